@@ -26,10 +26,10 @@ $(STAMP): pyproject.toml
 	touch $@
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check hdfd_cli tests bench examples
+	$(VENV)/bin/ruff check .
 
 format: $(STAMP)
-	$(VENV)/bin/ruff format hdfd_cli tests bench examples
+	$(VENV)/bin/ruff format .
 
 test: lint
 	$(PY) -m pytest -q $(PYTEST_ARGS)
