@@ -1,0 +1,182 @@
+"""Inference: precision choice, an inference copy of a model (BN folded, bf16, channels_last),
+and `predict` (pad to the network stride by edge replication, forward, crop back).
+
+Images are never resized: the blur size in pixels is the depth cue of the DfD stream.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import logging
+import weakref
+from collections.abc import Mapping
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from hdfd_cli.errors import InputError
+from hdfd_cli.models.networks import split_inputs
+
+logger = logging.getLogger(__name__)
+
+PRECISIONS = ("auto", "fp32", "bf16")
+_BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+_READOUT_NAMES = ("head", "out")  # read-out convs kept in fp32 (see networks.py)
+
+
+@functools.cache
+def cpu_has_fast_bf16() -> bool:
+    """True when /proc/cpuinfo lists AMX-BF16 or AVX512-BF16 (native bf16 matmul on CPU)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(encoding="ascii", errors="replace")
+    except OSError:
+        return False
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            flags = set(line.split(":", 1)[-1].split())
+            return any(flag in flags for flag in _BF16_CPU_FLAGS)
+    return False
+
+
+def resolve_precision(precision: str = "auto", device: torch.device | str = "cpu") -> str:
+    """'fp32' or 'bf16' for a requested precision on a device.
+
+    auto: bf16 on CUDA and on CPUs with AMX-BF16 / AVX512-BF16, else fp32.
+
+    Raises:
+        InputError: precision is not one of auto, fp32, bf16.
+    """
+    if precision not in PRECISIONS:
+        raise InputError(f"unknown precision {precision!r}; choose from {', '.join(PRECISIONS)}")
+    if precision != "auto":
+        return precision
+    kind = torch.device(device).type
+    return "bf16" if kind == "cuda" or (kind == "cpu" and cpu_has_fast_bf16()) else "fp32"
+
+
+def _fold_bn(conv: nn.Conv2d | nn.ConvTranspose2d, bn: nn.BatchNorm2d) -> None:
+    """Fold eval-mode BN statistics into the preceding conv's weight and bias, in place."""
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    shift = bn.bias - bn.running_mean * scale
+    with torch.no_grad():
+        if isinstance(conv, nn.ConvTranspose2d):
+            conv.weight.mul_(scale.view(1, -1, 1, 1))
+        else:
+            conv.weight.mul_(scale.view(-1, 1, 1, 1))
+        bias = shift if conv.bias is None else conv.bias * scale + shift
+        conv.bias = nn.Parameter(bias.detach().clone())
+
+
+def fold_batchnorm(model: nn.Module) -> nn.Module:
+    """Replace every (conv, BN) pair inside an nn.Sequential by the folded conv (eval only)."""
+    for seq in [m for m in model.modules() if isinstance(m, nn.Sequential)]:
+        children = list(seq.named_children())
+        for (_, first), (name, second) in zip(children, children[1:]):
+            foldable = isinstance(first, nn.Conv2d | nn.ConvTranspose2d) and first.groups == 1
+            if foldable and isinstance(second, nn.BatchNorm2d) and second.track_running_stats:
+                _fold_bn(first, second)
+                setattr(seq, name, nn.Identity())
+    return model
+
+
+def prepare_inference_model(
+    model: nn.Module, precision: str = "auto", device: torch.device | str | None = None
+) -> nn.Module:
+    """An eval-mode copy for fast inference; the original model is left untouched.
+
+    BN is folded into the convs, weights and activations use channels_last (oneDNN/AMX on
+    CPU, tensor cores on CUDA; faster here for fp32 too), and bf16 casts everything but the
+    read-out convs.
+
+    Args:
+        model: a network from `build_model` (any mode, any device).
+        precision: auto, fp32 or bf16 (see `resolve_precision`).
+        device: target device; default: where the model's parameters are.
+    """
+    device = torch.device(device) if device is not None else next(model.parameters()).device
+    resolved = resolve_precision(precision, device)
+    prepared = fold_batchnorm(copy.deepcopy(model).eval()).to(device)
+    prepared = prepared.to(memory_format=torch.channels_last)
+    if resolved == "bf16":
+        prepared = prepared.to(dtype=torch.bfloat16)
+        for name, module in prepared.named_modules():
+            if name.rsplit(".", 1)[-1] in _READOUT_NAMES:
+                module.float()
+    prepared.precision = resolved
+    for p in prepared.parameters():
+        p.requires_grad_(False)
+    return prepared
+
+
+_CACHE: weakref.WeakKeyDictionary[nn.Module, tuple[tuple, nn.Module]] = weakref.WeakKeyDictionary()
+
+
+def _cached_inference_model(model: nn.Module, precision: str, device: torch.device) -> nn.Module:
+    """`prepare_inference_model`, reused while no parameter or buffer of `model` changed."""
+    tensors = [*model.parameters(), *model.buffers()]
+    key = (precision, str(device), tuple((id(t), t._version) for t in tensors))
+    hit = _CACHE.get(model)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    prepared = prepare_inference_model(model, precision, device)
+    _CACHE[model] = (key, prepared)
+    return prepared
+
+
+def pad_to_multiple(image: torch.Tensor, multiple: int) -> torch.Tensor:
+    """Replicate-pad (B, C, H, W) at the bottom and right to multiples of `multiple`."""
+    pad_h = -image.shape[-2] % multiple
+    pad_w = -image.shape[-1] % multiple
+    if pad_h == 0 and pad_w == 0:
+        return image
+    return F.pad(image, (0, pad_w, 0, pad_h), mode="replicate")
+
+
+def predict(
+    model: nn.Module,
+    images: Mapping[str, torch.Tensor],
+    precision: str = "auto",
+    *,
+    pad_multiple: int | None = None,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    """Final disparity of a network for a batch of images, in eval mode.
+
+    Args:
+        model: a network from `build_model` / `load_checkpoint` (its training mode is kept).
+        images: name -> (B, 3, H, W) float in [0, 1] RGB, the names in `INPUTS[arch]`
+            (extra names are ignored); any H, W.
+        precision: auto, fp32 or bf16 (see `resolve_precision`).
+        pad_multiple: pad to this multiple (replicated edges); default the network stride
+            (64 for the 4-level hourglass, as in training). Any value >= 1 runs.
+        device: where to run; default where the model is.
+
+    Returns:
+        (B, 1, H, W) float32 disparity in px, on the input images' device.
+
+    Raises:
+        InputError: missing or mis-shaped images, bad precision.
+    """
+    names = model.input_names
+    tensors = split_inputs(images, names)
+    out_device = tensors[0].device
+    run_device = torch.device(device) if device is not None else next(model.parameters()).device
+    resolved = resolve_precision(precision, run_device)
+    prepared = _cached_inference_model(model, resolved, run_device)
+    multiple = int(pad_multiple or getattr(model, "stride", 1))
+    if multiple < 1:
+        raise InputError(f"pad_multiple must be >= 1, got {pad_multiple}")
+    height, width = tensors[0].shape[-2:]
+    dtype = torch.bfloat16 if resolved == "bf16" else torch.float32
+    batch = {
+        name: pad_to_multiple(t.to(run_device, torch.float32), multiple).to(
+            dtype=dtype, memory_format=torch.channels_last
+        )
+        for name, t in zip(names, tensors)
+    }
+    with torch.inference_mode():
+        disparity = prepared(batch)[-1][..., :height, :width]
+    return disparity.float().contiguous().to(out_device)
