@@ -32,6 +32,9 @@ def he_init_(module: nn.Module) -> None:
     Args:
         module: any module; layers other than Conv2d, ConvTranspose2d, Linear are left alone.
     """
+    weight = getattr(module, "weight", None)
+    if isinstance(weight, torch.Tensor) and weight.is_meta:
+        return  # shape-only copies (MAC counting) need no values
     if isinstance(module, nn.ConvTranspose2d):
         c_in = module.in_channels // module.groups
         k_h, k_w = module.kernel_size
