@@ -21,6 +21,7 @@ from hdfd_cli.models import (
     preset_config,
     resolve_precision,
 )
+from hdfd_cli.models.export import export_onnx
 from hdfd_cli.models.predict import cpu_has_fast_bf16, fold_batchnorm, pad_to_multiple
 
 SIZES = [(64, 96), (67, 101)]
@@ -305,32 +306,31 @@ def test_overrides_and_config():
     assert dataclasses.asdict(model.config)["features"] == 16
 
 
-class PositionalInputs(nn.Module):
-    """Wraps a network so that it takes its images as positional tensors (for ONNX)."""
+@pytest.mark.parametrize("arch", ARCHS)
+def test_onnx_export_every_arch(tmp_path, arch):
+    """Every arch exports; the graph runs at another size and batch like torch does."""
+    onnx = pytest.importorskip("onnx")
+    from onnx.reference import ReferenceEvaluator
 
-    def __init__(self, net: nn.Module):
-        super().__init__()
-        self.net = net
-        self.names = net.input_names
+    model = tiny(arch, seed=9)
+    path = export_onnx(model, tmp_path / f"{arch}.onnx", height=128, width=128)
+    graph = onnx.load(path)
+    onnx.checker.check_model(graph)
+    assert [i.name for i in graph.graph.input] == ["images"]
+    if arch not in ("stereo", "fusion"):
+        return  # the reference runtime is slow; the other archs use the same op types
+    stacked = torch.rand(2, 3 * len(INPUTS[arch]), 48, 80)
+    with torch.no_grad():
+        expected = model(stacked)[-1]
+    got = ReferenceEvaluator(str(path)).run(None, {"images": stacked.numpy()})[0]
+    assert got.shape == (2, 1, 48, 80)
+    assert_close(torch.from_numpy(got), expected, rel=1e-4)
 
-    def forward(self, *images: torch.Tensor) -> torch.Tensor:
-        return self.net(dict(zip(self.names, images)))[-1]
 
-
-def test_onnx_export(tmp_path):
+@pytest.mark.slow
+def test_onnx_dynamo_export(tmp_path):
+    """The torch.export-based exporter (needs onnxscript) also handles the full network."""
     onnx = pytest.importorskip("onnx")
     pytest.importorskip("onnxscript")
-    for arch in ARCHS:
-        model = tiny(arch)
-        names = INPUTS[arch]
-        args = tuple(torch.rand(1, 3, 64, 64) for _ in names)
-        out = tmp_path / f"{arch}.onnx"
-        torch.onnx.export(
-            PositionalInputs(model),
-            args,
-            out,
-            input_names=list(names),
-            output_names=["disparity"],
-            dynamo=True,
-        )
-        onnx.checker.check_model(onnx.load(out))
+    path = export_onnx(tiny("fusion"), tmp_path / "fusion.onnx", dynamo=True)
+    onnx.checker.check_model(onnx.load(path))
