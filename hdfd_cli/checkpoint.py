@@ -44,7 +44,7 @@ _STRIP_PREFIXES = ("module.", "_orig_mod.")
 
 def _check_plain(value: Any, where: str) -> None:
     """Raise unless `value` is built only of dict/list/tuple, primitives and tensors."""
-    if isinstance(value, _PLAIN | torch.Tensor):
+    if isinstance(value, (*_PLAIN, torch.Tensor)):
         return
     if isinstance(value, Mapping):
         for key, item in value.items():
