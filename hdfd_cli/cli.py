@@ -81,6 +81,55 @@ def cli(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     _configure_logging(verbose, quiet)
 
 
+# --- models ---
+@cli.command("models")
+@click.option("--arch", "archs", multiple=True, metavar="ARCH",
+              help="Architecture(s) to list (repeatable; default: all six).")
+@click.option("--preset", "presets", multiple=True, metavar="PRESET",
+              help="Width preset(s): paper, medium, small, tiny, or 'all'.  [default: paper]")
+@click.option("--size", default="960x540", metavar="WxH",
+              help="Input size for the MAC count (padded to the network stride, as predict does).")
+@click.option("--format", "fmt", type=click.Choice(["table", "json"]), default="table")
+def models_command(archs: tuple[str, ...], presets: tuple[str, ...], size: str, fmt: str) -> None:
+    """List the networks with their inputs, parameter counts and multiply-accumulates.
+
+    \b
+    Examples:
+      hdfd models                              # the six architectures, paper widths
+      hdfd models --preset all --size 512x256 --format json
+    """
+    import json
+
+    from hdfd_cli.models import ARCHS, PRESETS
+    from hdfd_cli.models.summary import SummaryConfig, summarize_models
+
+    try:
+        width, height = (int(v) for v in size.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"expected WxH, got {size!r}", param_hint="--size") from None
+    chosen_presets = PRESETS if "all" in presets else (presets or ("paper",))
+    for name, value, known in (("--arch", archs, ARCHS), ("--preset", chosen_presets, PRESETS)):
+        unknown = [v for v in value if v not in known]
+        if unknown:
+            raise click.BadParameter(f"unknown {unknown[0]!r}; choose from {', '.join(known)}",
+                                     param_hint=name)
+    config = SummaryConfig(archs=archs or ARCHS, presets=chosen_presets, width=width,
+                           height=height)
+    rows = summarize_models(config)
+    if fmt == "json":
+        click.echo(json.dumps(rows, indent=2))
+        return
+    click.echo(f"{'arch':<16} {'preset':<7} {'inputs':<22} {'parameters':>11} {'outputs':>7} "
+               f"{'GMAC':>8}  padded size")
+    for row in rows:
+        click.echo(f"{row['arch']:<16} {row['preset']:<7} {','.join(row['inputs']):<22} "
+                   f"{row['parameters']:>11,} {row['outputs']:>7} {row['macs'] / 1e9:>8.2f}  "
+                   f"{row['padded_size']}")
+
+
+# --- end models ---
+
+
 def main() -> None:
     """Console-script entry point: runs the group and maps library errors to exit codes."""
     debug = "--debug" in sys.argv[1:]

@@ -334,3 +334,26 @@ def test_onnx_dynamo_export(tmp_path):
     pytest.importorskip("onnxscript")
     path = export_onnx(tiny("fusion"), tmp_path / "fusion.onnx", dynamo=True)
     onnx.checker.check_model(onnx.load(path))
+
+
+def test_models_cli_json_and_table():
+    import json
+
+    from click.testing import CliRunner
+
+    from hdfd_cli.cli import cli
+
+    runner = CliRunner()
+    args = ["models", "--arch", "dfd", "--arch", "fusion", "--preset", "tiny", "--size", "96x64"]
+    result = runner.invoke(cli, [*args, "--format", "json"])
+    assert result.exit_code == 0, result.output
+    rows = json.loads(result.stdout)
+    assert [r["arch"] for r in rows] == ["dfd", "fusion"]
+    fusion = build_model("fusion", "tiny")
+    assert rows[1]["parameters"] == count_parameters(fusion)
+    assert rows[1]["padded_size"] == "128x64" and rows[1]["outputs"] == 5
+    assert rows[1]["macs"] == count_macs(fusion, 64, 128)
+    table = runner.invoke(cli, args)
+    assert table.exit_code == 0 and "fusion" in table.stdout and "128x64" in table.stdout
+    assert runner.invoke(cli, ["models", "--preset", "huge"]).exit_code == 2
+    assert runner.invoke(cli, ["models", "--size", "big"]).exit_code == 2

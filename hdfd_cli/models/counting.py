@@ -55,11 +55,41 @@ def _channels(module: nn.Module) -> tuple[int, int]:
     return module.in_channels, module.out_channels
 
 
-def _probe_model(model: nn.Module) -> nn.Module | None:
-    """A 1-2 channel network with the same layer tree (same spatial sizes), or None.
+class _ShapeOnly(nn.Module):
+    """A probe conv / deconv stand-in: records sizes, returns zeros, computes nothing."""
 
-    Spatial sizes do not depend on widths, so the probe runs the real input size on the CPU in
-    milliseconds; only the `merge` residual's skip depends on widths, kept alike here.
+    def __init__(self, layer: nn.Conv2d | nn.ConvTranspose2d, name: str, calls: list) -> None:
+        super().__init__()
+        self.layer, self.name, self.calls = layer, name, calls
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Zeros of the layer's output shape; appends (name, in numel/ch, out numel/ch)."""
+        layer = self.layer
+        sizes = []
+        for axis in (0, 1):
+            n, k, s, p, d = (
+                x.shape[2 + axis],
+                layer.kernel_size[axis],
+                layer.stride[axis],
+                layer.padding[axis],
+                layer.dilation[axis],
+            )
+            if isinstance(layer, nn.ConvTranspose2d):
+                sizes.append((n - 1) * s - 2 * p + d * (k - 1) + layer.output_padding[axis] + 1)
+            else:
+                sizes.append((n + 2 * p - d * (k - 1) - 1) // s + 1)
+        batch = x.shape[0]
+        self.calls.append((self.name, x.numel() // x.shape[1], batch * sizes[0] * sizes[1]))
+        return x.new_zeros(batch, layer.out_channels, *sizes)
+
+
+def _probe_calls(model: nn.Module, height: int, width: int, batch: int) -> list | None:
+    """(name, in numel/ch, out numel/ch) per conv call, from a compute-free 1-channel probe.
+
+    Spatial sizes do not depend on widths, so a probe with the same layer tree (1-2
+    channels, convolutions replaced by shape-only stand-ins) runs the real input size in
+    milliseconds. Only the `merge` residual's skip depends on widths; it is kept alike.
+    Returns None for modules not built by `build_model`.
     """
     arch, config = getattr(model, "arch", None), getattr(model, "config", None)
     if arch is None or config is None:
@@ -67,25 +97,31 @@ def _probe_model(model: nn.Module) -> nn.Module | None:
     from hdfd_cli.models._registry import build_model
 
     merge_is_identity = 2 * config.stem_channels[1] == config.features
-    probe = build_model(
-        arch,
-        "paper",
-        **{
-            **dataclasses.asdict(config),
-            "features": 2 if merge_is_identity else 4,
-            "stem_channels": (1, 1),
-            "decoder_channels": (1, 1),
-        },
-    )
+    fields = {
+        **dataclasses.asdict(config),
+        "features": 2 if merge_is_identity else 4,
+        "stem_channels": (1, 1),
+        "decoder_channels": (1, 1),
+    }
+    probe = build_model(arch, "paper", **fields).eval()
     names = {n for n, m in model.named_modules() if isinstance(m, _COUNTED)}
-    probe_names = {n for n, m in probe.named_modules() if isinstance(m, _COUNTED)}
-    return probe.eval() if names == probe_names else None
+    layers = {n: m for n, m in probe.named_modules() if isinstance(m, _COUNTED)}
+    if names != set(layers) or any(isinstance(m, nn.Linear) for m in layers.values()):
+        return None
+    calls: list[tuple[str, int, int]] = []
+    for name, layer in layers.items():
+        parent_name, _, attr = name.rpartition(".")
+        parent = probe.get_submodule(parent_name) if parent_name else probe
+        setattr(parent, attr, _ShapeOnly(layer, name, calls))
+    images = {n: torch.zeros(batch, 3, height, width) for n in probe.input_names}
+    with torch.no_grad():
+        probe(images)
+    return calls
 
 
-def _per_channel_numels(
-    net: nn.Module, height: int, width: int, batch: int, device: str
-) -> list[tuple[str, int, int]]:
-    """(layer name, per-channel input numel, per-channel output numel) for each counted call."""
+def _meta_calls(model: nn.Module, height: int, width: int, batch: int) -> list:
+    """(name, in numel/ch, out numel/ch) per counted call, running a meta-device copy."""
+    meta = copy.deepcopy(model).to("meta").eval()
     calls: list[tuple[str, int, int]] = []
 
     def hook_for(name: str):
@@ -97,13 +133,13 @@ def _per_channel_numels(
 
     handles = [
         m.register_forward_hook(hook_for(n))
-        for n, m in net.named_modules()
+        for n, m in meta.named_modules()
         if isinstance(m, _COUNTED)
     ]
-    images = {name: torch.zeros(batch, 3, height, width, device=device) for name in net.input_names}
+    images = {n: torch.zeros(batch, 3, height, width, device="meta") for n in meta.input_names}
     try:
         with torch.no_grad():
-            net(images)
+            meta(images)
     finally:
         for handle in handles:
             handle.remove()
@@ -125,11 +161,8 @@ def count_macs(model: nn.Module, height: int, width: int, batch: int = 1) -> int
     Returns:
         multiply-accumulates of conv, transposed conv and linear layers.
     """
-    probe = _probe_model(model)
-    if probe is not None:
-        calls = _per_channel_numels(probe, height, width, batch, "cpu")
-    else:
-        meta = copy.deepcopy(model).to("meta").eval()
-        calls = _per_channel_numels(meta, height, width, batch, "meta")
+    calls = _probe_calls(model, height, width, batch)
+    if calls is None:
+        calls = _meta_calls(model, height, width, batch)
     layers = dict(model.named_modules())
     return sum(_layer_macs(layers[name], n_in, n_out) for name, n_in, n_out in calls)
