@@ -1,0 +1,273 @@
+"""Inference speed of every architecture at 960x540 against OpenCV SGBM, same input, same run.
+
+Each (arch, device, precision) runs in a fresh subprocess so that its peak RSS is its own:
+build the network (random He init; or --model CKPT), one warm-up `predict`, then the best and
+median of --repeats timed calls (padding to the stride, forward, crop, fp32 output included).
+SGBM (128 disparities, block 3, the OpenCV-documented P1/P2) runs on the same left/right pair
+with the same thread count, and each network time is also given as a ratio to it.
+
+    PYTHONPATH=. .venv/bin/python bench/infer_speed.py                 # all archs, paper preset
+    PYTHONPATH=. .venv/bin/python bench/infer_speed.py --archs fusion --repeats 5 --json out.json
+
+The machine is printed (CPU model, bf16 flags, threads, load average before and after):
+timings on a shared machine are upper bounds; re-run on a quiet one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def make_inputs(height: int, width: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """Deterministic textured left/right/defocus images (H, W, 3) float32 in [0, 1]."""
+    rng = np.random.default_rng(seed)
+    import cv2
+
+    base = rng.random((height // 4 + 1, width // 4 + 1, 3), dtype=np.float32)
+    base = cv2.resize(base, (width + 64, height), interpolation=cv2.INTER_CUBIC)
+    left = np.clip(base[:, 32 : 32 + width], 0, 1)
+    right = np.clip(base[:, 32 + 24 : 32 + 24 + width], 0, 1)  # 24 px disparity plane
+    right = np.ascontiguousarray(right) if right.shape[1] == width else left
+    defocus = cv2.GaussianBlur(left, (0, 0), 2.0)
+    return {"left": left, "right": right, "defocus": defocus}
+
+
+def cpu_description() -> dict[str, object]:
+    """CPU model, relevant ISA flags and core count."""
+    model, flags = platform.processor(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+            elif line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    wanted = ("avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
+    return {"cpu": model, "flags": [f for f in wanted if f in flags], "cores": os.cpu_count()}
+
+
+def time_calls(fn, repeats: int) -> tuple[float, float]:
+    """(best, median) seconds of `repeats` calls after one warm-up call."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times), statistics.median(times)
+
+
+def worker(args: argparse.Namespace) -> dict[str, object]:
+    """One measurement in this (fresh) process; returns a JSON-able record."""
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from hdfd_cli.models import INPUTS, build_model, count_macs, count_parameters, predict
+
+    arch, device, precision = args.worker
+    if args.model:
+        from hdfd_cli.checkpoint import load_checkpoint
+
+        model, _ = load_checkpoint(args.model, map_location=device)
+        arch = model.arch
+    else:
+        torch.manual_seed(0)
+        model = build_model(arch, args.preset).eval().to(device)
+    images_np = make_inputs(args.height, args.width)
+    images = {
+        k: torch.from_numpy(images_np[k]).permute(2, 0, 1)[None].to(device) for k in INPUTS[arch]
+    }
+
+    def run():
+        out = predict(model, images, precision)
+        if device == "cuda":
+            torch.cuda.synchronize()
+        return out
+
+    best, median = time_calls(run, args.repeats)
+    record = {
+        "arch": arch,
+        "device": device,
+        "precision": precision,
+        "best_s": best,
+        "median_s": median,
+        "params": count_parameters(model),
+        "gmac": count_macs(model, *padded(args.height, args.width, model.stride)) / 1e9,
+        "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
+    }
+    if device == "cuda":
+        record["peak_cuda_gib"] = torch.cuda.max_memory_allocated() / 2**30
+    if args.compare_fp32 and precision == "bf16":
+        diff = (run() - predict(model, images, "fp32").to(device)).abs()
+        record["bf16_vs_fp32_mae_px"] = float(diff.mean())
+    return record
+
+
+def padded(height: int, width: int, stride: int) -> tuple[int, int]:
+    """Size after padding to a multiple of the network stride."""
+    return -(-height // stride) * stride, -(-width // stride) * stride
+
+
+def time_sgbm(args: argparse.Namespace) -> dict[str, object]:
+    """OpenCV SGBM with 128 disparities on the same pair, same thread count."""
+    import cv2
+
+    cv2.setNumThreads(args.threads)
+    images = make_inputs(args.height, args.width)
+    left = (images["left"] * 255).astype(np.uint8)
+    right = (images["right"] * 255).astype(np.uint8)
+    block = 3
+    sgbm = cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=128,
+        blockSize=block,
+        P1=8 * 3 * block**2,
+        P2=32 * 3 * block**2,
+        disp12MaxDiff=1,
+        preFilterCap=63,
+        uniquenessRatio=10,
+        speckleWindowSize=100,
+        speckleRange=32,
+        mode=cv2.STEREO_SGBM_MODE_SGBM,
+    )
+    best, median = time_calls(lambda: sgbm.compute(left, right), args.repeats)
+    return {
+        "arch": "opencv-sgbm-128",
+        "device": "cpu",
+        "precision": "-",
+        "best_s": best,
+        "median_s": median,
+    }
+
+
+def run_worker(args: argparse.Namespace, arch: str, device: str, precision: str) -> dict:
+    """Run one measurement in a subprocess and parse its JSON line."""
+    cmd = [
+        sys.executable,
+        __file__,
+        "--worker",
+        arch,
+        device,
+        precision,
+        "--threads",
+        str(args.threads),
+        "--repeats",
+        str(args.repeats),
+        "--height",
+        str(args.height),
+        "--width",
+        str(args.width),
+        "--preset",
+        args.preset,
+    ]
+    if args.model:
+        cmd += ["--model", args.model]
+    if args.compare_fp32:
+        cmd.append("--compare-fp32")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
+    if done.returncode != 0:
+        return {
+            "arch": arch,
+            "device": device,
+            "precision": precision,
+            "error": done.stderr.strip().splitlines()[-1:] or ["failed"],
+        }
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def print_table(records: list[dict], sgbm_s: float) -> None:
+    """Human-readable table with the ratio to SGBM."""
+    print(
+        f"{'arch':<16} {'dev':<4} {'prec':<5} {'params':>10} {'GMAC':>7} {'best s':>7} "
+        f"{'median s':>8} {'x SGBM':>7} {'peak RSS GiB':>12} {'bf16-fp32 MAE px':>16}"
+    )
+    for r in records:
+        if "error" in r:
+            print(f"{r['arch']:<16} {r['device']:<4} {r['precision']:<5} ERROR {r['error']}")
+            continue
+        mae = r.get("bf16_vs_fp32_mae_px")
+        print(
+            f"{r['arch']:<16} {r['device']:<4} {r['precision']:<5} {r.get('params', 0):>10,} "
+            f"{r.get('gmac', 0):>7.1f} {r['best_s']:>7.3f} {r['median_s']:>8.3f} "
+            f"{r['best_s'] / sgbm_s:>7.1f} {r.get('peak_rss_gib', 0):>12.2f} "
+            f"{'' if mae is None else f'{mae:.4f}':>16}"
+        )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--archs", nargs="+", default=None, help="default: all")
+    parser.add_argument("--preset", default="paper")
+    parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
+    parser.add_argument("--height", type=int, default=540)
+    parser.add_argument("--width", type=int, default=960)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--model", help="checkpoint whose weights to time (one arch)")
+    parser.add_argument(
+        "--compare-fp32",
+        action="store_true",
+        help="also report the bf16 vs fp32 output MAE (meaningful when trained)",
+    )
+    parser.add_argument("--no-cuda", action="store_true")
+    parser.add_argument("--json", type=Path, help="also write the records here")
+    parser.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        print(json.dumps(worker(args)))
+        return
+    import torch
+
+    from hdfd_cli.models import ARCHS
+
+    archs = args.archs or list(ARCHS)
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() and not args.no_cuda else [])
+    machine = {
+        **cpu_description(),
+        "torch": torch.__version__,
+        "threads": args.threads,
+        "size": f"{args.width}x{args.height}",
+        "preset": args.preset,
+        "load_before": os.getloadavg(),
+    }
+    if "cuda" in devices:
+        machine["gpu"] = torch.cuda.get_device_name(0)
+    print("machine:", json.dumps(machine))
+    sgbm = time_sgbm(args)
+    records = [
+        run_worker(args, arch, dev, prec)
+        for dev in devices
+        for arch in archs
+        for prec in args.precisions
+    ]
+    machine["load_after"] = os.getloadavg()
+    print(
+        f"OpenCV SGBM (128 disparities, block 3): best {sgbm['best_s']:.3f} s, "
+        f"median {sgbm['median_s']:.3f} s"
+    )
+    print_table(records, sgbm["best_s"])
+    print("load average after:", machine["load_after"])
+    if args.json:
+        args.json.write_text(
+            json.dumps({"machine": machine, "sgbm": sgbm, "records": records}, indent=2)
+        )
+
+
+if __name__ == "__main__":
+    main()
