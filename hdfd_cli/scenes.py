@@ -41,7 +41,8 @@ PRESETS = ("flying", "staircase-stripes", "repetitive", "thin")
 TEXTURE_KINDS = ("noise", "fractal", "stripes", "checkers", "glyphs")
 SHAPE_KINDS = ("ellipse", "polygon", "star", "ring", "frame", "fence", "wheel", "stick", "glyph")
 
-_WARP_FLAGS = cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP
+_WARP_FLAGS = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+_OVERSAMPLE = 2  # rasters are kept 2x upsampled (bicubic, texel-aligned) and warped bilinearly
 _PAD_PX = 3  # empty texels around every object raster (cubic support + margin)
 _SUPERSAMPLE = 4  # coverage masks are drawn at 4x and area-averaged
 
@@ -87,7 +88,8 @@ class Layer:
     coverage: np.ndarray
     extend: bool = False
     name: str = "layer"
-    rgba: np.ndarray = field(init=False, repr=False)
+    colour_os: np.ndarray = field(init=False, repr=False)
+    coverage_os: np.ndarray = field(init=False, repr=False)
     opaque: bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -99,7 +101,8 @@ class Layer:
             )
         object.__setattr__(self, "texture_linear", tex)
         object.__setattr__(self, "coverage", cov)
-        object.__setattr__(self, "rgba", np.ascontiguousarray(np.dstack([tex, cov])))
+        object.__setattr__(self, "colour_os", _upsample(tex, self.extend))
+        object.__setattr__(self, "coverage_os", _upsample(cov, self.extend))
         object.__setattr__(self, "opaque", bool(cov.min() >= 1.0))
 
     def disparity_at(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray | float:
@@ -112,6 +115,21 @@ class Layer:
         x0, y0 = self.origin
         h, w = self.coverage.shape
         return np.array([[x0, y0], [x0 + w - 1, y0], [x0, y0 + h - 1], [x0 + w - 1, y0 + h - 1]])
+
+
+def _upsample(raster: np.ndarray, extend: bool) -> np.ndarray:
+    """Bicubic 2x upsampling that keeps texel (i, j) at (2i, 2j); result clipped to [0, 1].
+
+    Views are then resampled bilinearly from this raster: about 10x cheaper than bicubic
+    warps in OpenCV, and accurate for textures band-limited below ~0.25 cycles/px.
+    """
+    h, w = raster.shape[:2]
+    mat = np.array([[1.0 / _OVERSAMPLE, 0.0, 0.0], [0.0, 1.0 / _OVERSAMPLE, 0.0]])
+    size = (_OVERSAMPLE * (w - 1) + 1, _OVERSAMPLE * (h - 1) + 1)
+    border = cv2.BORDER_REFLECT_101 if extend else cv2.BORDER_CONSTANT
+    up = cv2.warpAffine(raster, mat, size, flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+                        borderMode=border)
+    return np.clip(up, 0.0, 1.0, out=up)
 
 
 @dataclass(frozen=True, eq=False)
@@ -382,20 +400,21 @@ def _paint_layer(layer, scene, ox, oy, focus_px, colour, zbuf, first: bool) -> N
     x0, y0, x1, y1 = roi
     mat, (pa, pb, pc) = _view_maps(layer, ox, oy, focus_px)
     mat[:, 2] += mat[:, 0] * x0 + mat[:, 1] * y0
+    mat *= _OVERSAMPLE
+    size = (x1 - x0, y1 - y0)
     border = cv2.BORDER_REFLECT_101 if layer.extend else cv2.BORDER_CONSTANT
-    warped = cv2.warpAffine(layer.rgba, mat, (x1 - x0, y1 - y0), flags=_WARP_FLAGS,
-                            borderMode=border, borderValue=(0, 0, 0, 0))
     xs = np.arange(x0, x1, dtype=np.float32) * np.float32(pa)
     ys = np.arange(y0, y1, dtype=np.float32) * np.float32(pb) + np.float32(pc)
-    disp = xs[None, :] + ys[:, None]
     if first and layer.extend and layer.opaque:
-        colour[...] = warped[..., :3]
-        zbuf[...] = disp
+        cv2.warpAffine(layer.colour_os, mat, size, dst=colour, flags=_WARP_FLAGS, borderMode=border)
+        np.add(xs[None, :], ys[:, None], out=zbuf)
         return
+    rgb = cv2.warpAffine(layer.colour_os, mat, size, flags=_WARP_FLAGS, borderMode=border)
+    alpha = cv2.warpAffine(layer.coverage_os, mat, size, flags=_WARP_FLAGS, borderMode=border)
+    disp = xs[None, :] + ys[:, None]
     zr, cr = zbuf[y0:y1, x0:x1], colour[y0:y1, x0:x1]
-    alpha = np.clip(warped[..., 3], 0.0, 1.0)
-    alpha *= disp >= zr
-    cr += alpha[..., None] * (warped[..., :3] - cr)
+    alpha[disp < zr] = 0.0
+    cr += alpha[..., None] * (rgb - cr)
     np.copyto(zr, disp, where=alpha >= 0.5)
 
 
