@@ -752,10 +752,15 @@ def _background(rng, cfg: SceneConfig, texture: np.ndarray | str, lo: float, hi:
     return make_layer(tex, plane, origin=(-m, -m), extend=True, name=name)
 
 
-def _object(rng, cfg: SceneConfig, shape: str, texture, lo: float, hi: float) -> Layer:
-    """A shaped, textured, possibly slanted plane at a random place, disparity in [lo, hi]."""
+def _object(
+    rng, cfg: SceneConfig, shape: str, texture, lo: float, hi: float, size=(0.04, 0.22)
+) -> Layer:
+    """A shaped, textured, possibly slanted plane at a random place, disparity in [lo, hi].
+
+    ``size``: log-uniform range of the shape's radius as a fraction of the frame's short side.
+    """
     short = min(cfg.width, cfg.height)
-    radius = float(np.exp(rng.uniform(np.log(0.04 * short), np.log(0.22 * short))))
+    radius = float(np.exp(rng.uniform(np.log(size[0] * short), np.log(size[1] * short))))
     cov = make_shape(shape, _seed(rng), max(radius, 4.0))
     n = cov.shape[0]
     tex = texture(rng, n, n) if callable(texture) else make_texture(texture, _seed(rng), n, n)
@@ -810,7 +815,8 @@ def _build_thin(rng, cfg: SceneConfig) -> list[Layer]:
     thin = ["fence", "wheel", "stick", "ring", "frame", "glyph"]
     for i in range(int(rng.integers(6, 15))):
         shape = str(rng.choice(thin if i % 4 else ["ellipse", "polygon"]))
-        layers.append(_object(rng, cfg, shape, str(rng.choice(TEXTURE_KINDS)), lo, hi))
+        texture = str(rng.choice(TEXTURE_KINDS))
+        layers.append(_object(rng, cfg, shape, texture, lo, hi, size=(0.06, 0.3)))
     return layers
 
 
