@@ -9,27 +9,21 @@ Usage:  python examples/scene_gallery.py [--seed 0] [--out docs/img]
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from hdfd_cli import scenes
-
-
-def disparity_colours(disp_px: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """TURBO colour preview (H, W, 3) uint8 RGB of a disparity map over [lo, hi] px."""
-    scaled = np.clip((np.nan_to_num(disp_px, nan=lo) - lo) / (hi - lo), 0.0, 1.0)
-    bgr = cv2.applyColorMap(np.round(scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
-    return bgr[..., ::-1]
+from hdfd_cli.io import atomic_path, disparity_preview
 
 
 def mosaic(preset: str, seed: int) -> np.ndarray:
     cfg = scenes.SceneConfig(preset=preset)
     views = scenes.render_stereo(scenes.make_scene(seed, cfg))
     left = np.round(views.left * 255).astype(np.uint8)
-    colours = disparity_colours(views.disparity_left, cfg.disparity_min_px, cfg.disparity_max_px)
+    value_range = (cfg.disparity_min_px, cfg.disparity_max_px)
+    colours = disparity_preview(views.disparity_left, value_range)
     small = [cv2.resize(p, (480, 270), interpolation=cv2.INTER_AREA) for p in (left, colours)]
     return np.hstack(small)
 
@@ -42,10 +36,9 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     for preset in scenes.PRESETS:
         path = args.out / f"scene-{preset}.png"
-        tmp = path.with_name(f".{path.stem}.tmp.png")
-        cv2.imwrite(str(tmp), mosaic(preset, args.seed)[..., ::-1],
-                    [cv2.IMWRITE_PNG_COMPRESSION, 9])
-        os.replace(tmp, path)
+        rgb = mosaic(preset, args.seed)
+        with atomic_path(path) as tmp:  # PNG level 9 keeps every mosaic < 300 KB
+            cv2.imwrite(str(tmp), rgb[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
         print(f"{path}  {path.stat().st_size / 1024:.0f} KB")
 
 
