@@ -257,3 +257,32 @@ def test_bad_configs_are_refused():
         scenes.make_scene(0, scenes.SceneConfig(preset="nope"))
     with pytest.raises(InputError, match="disparity"):
         scenes.make_scene(0, scenes.SceneConfig(disparity_min_px=50, disparity_max_px=10))
+
+
+def test_crossing_slanted_planes_show_the_nearer_one_everywhere():
+    w, h = 120, 80
+    tex_a = scenes.band_limited_texture(1, h + 40, w + 40)
+    tex_b = scenes.make_texture("stripes", 2, h + 40, w + 40)
+    a = scenes.make_layer(tex_a, (0.1, 0.0, 5.0), origin=(-20, -20), extend=True)
+    b = scenes.make_layer(tex_b, (-0.1, 0.02, 17.0), origin=(-20, -20))
+    scene = scenes.scene_from_layers(w, h, [a, b])
+    for offset in ((0.0, 0.0), (1.0, 0.0), (0.3, -0.4)):
+        _, disp = scenes.render_view(scene, *offset)
+        ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+        # plane a·x + b·y + c seen from offset o: D = (a·x' + b·y' + c) / (1 − a·ox − b·oy)
+        d_a = (0.1 * xs + 5.0) / (1 - 0.1 * offset[0])
+        d_b = (-0.1 * xs + 0.02 * ys + 17.0) / (1 + 0.1 * offset[0] - 0.02 * offset[1])
+        assert np.abs(disp - np.maximum(d_a, d_b)).max() < 1e-3
+
+
+def test_uniform_grey_world_stays_uniform_under_exact_defocus():
+    cfg = scenes.SceneConfig(width=160, height=96, disparity_min_px=2, disparity_max_px=30)
+    textured = scenes.make_scene(4, cfg)
+    grey = [
+        scenes.make_layer(np.full(layer.texture_linear.shape, 0.6, np.float32), layer.plane,
+                          layer.origin, layer.coverage, layer.extend, layer.name)
+        for layer in textured.layers
+    ]
+    scene = scenes.scene_from_layers(cfg.width, cfg.height, grey)
+    out = scenes.render_defocus_exact(scene, 16.0, K=0.25, max_step_px=1.0)
+    assert np.abs(out - 0.6).max() < 1e-4  # no holes, no dark or bright silhouettes
