@@ -726,10 +726,13 @@ def _margin_px(cfg: SceneConfig) -> int:
     return int(np.ceil(cfg.disparity_max_px)) + 8
 
 
-def _random_plane(rng, box, lo: float, hi: float, tilt: float) -> tuple[float, float, float]:
+def _random_plane(
+    rng, box, lo: float, hi: float, tilt: float, max_slope: float = 0.15
+) -> tuple[float, float, float]:
     """A plane whose disparity stays in [lo, hi] over box ``(x0, y0, x1, y1)``.
 
-    ``tilt`` in [0, 1] is the fraction of the available head-room used by the slant.
+    ``tilt`` in [0, 1] is the fraction of the available head-room used by the slant; the
+    slope is at most ``max_slope`` px of disparity per px (so views rarely fore-shorten much).
     """
     x0, y0, x1, y1 = box
     cx, cy = (x0 + x1) / 2.0, (y0 + y1) / 2.0
@@ -739,6 +742,8 @@ def _random_plane(rng, box, lo: float, hi: float, tilt: float) -> tuple[float, f
     share = rng.uniform()
     gx = rng.choice([-1.0, 1.0]) * share * room / hw
     gy = rng.choice([-1.0, 1.0]) * (1.0 - share) * room / hh
+    shrink = min(1.0, max_slope / max(abs(gx), abs(gy), 1e-12))
+    gx, gy = gx * shrink, gy * shrink
     return gx, gy, dc - gx * cx - gy * cy
 
 
@@ -853,8 +858,7 @@ def _build_staircase(rng, cfg: SceneConfig) -> list[Layer]:
     n = int(rng.integers(5, 10))
     d_far, d_near = lo + rng.uniform(0.0, 0.15) * span, lo + rng.uniform(0.7, 1.0) * span
     riser_d = d_near + (d_far - d_near) * np.arange(n) / (n - 1)
-    tread_frac = rng.uniform(0.25, 0.45)
-    riser_h = cfg.height / (n + (n - 1) * tread_frac)
+    tread_h, riser_h = _step_heights(rng, cfg.height, n, abs(riser_d[0] - riser_d[1]))
     m = _margin_px(cfg)
     bg = make_layer(_horizontal_stripes(rng, cfg.height + 2 * m, cfg.width + 2 * m),
                     (0.0, 0.0, lo), origin=(-m, -m), extend=True, name="background:stripes")
@@ -864,12 +868,23 @@ def _build_staircase(rng, cfg: SceneConfig) -> list[Layer]:
         layers.append(_band_layer(rng, cfg, top, cfg.height + m, (0.0, 0.0, riser_d[k]),
                                   f"riser{k}:stripes"))
         if k < n - 1:
-            t_top = top - riser_h * tread_frac
+            t_top = top - tread_h
             slope = (riser_d[k] - riser_d[k + 1]) / (top - t_top)
             plane = (0.0, slope, riser_d[k] - slope * top)
             layers.append(_band_layer(rng, cfg, t_top, top, plane, f"tread{k}:stripes"))
-        bottom_edge = top - riser_h * tread_frac
+        bottom_edge = top - tread_h
     return layers
+
+
+def _step_heights(rng, height: int, n: int, step_px: float) -> tuple[float, float]:
+    """Tread and riser heights (px) of n steps filling the frame height.
+
+    Treads are tall enough that their disparity slope is ≤ 0.3 px/px where the frame allows
+    (a horizontal plane seen from a camera above it has a modest slope).
+    """
+    tread_h = rng.uniform(0.25, 0.45) * height / n
+    tread_h = min(max(tread_h, step_px / 0.3), 0.6 * height / (n - 1))
+    return tread_h, (height - (n - 1) * tread_h) / n
 
 
 _BUILDERS = {
