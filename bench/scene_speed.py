@@ -1,7 +1,7 @@
 """Speed of the procedural scene engine (hdfd_cli.scenes).
 
 Prints, for the machine it runs on:
-  1. make_scene + render_stereo of a 960x540 "flying" scene (left/right views, both
+  1. make_scene + render_stereo of a 960x540 scene of every preset (left/right views, both
      disparities, occlusion mask), against a baseline of two plain bicubic warps of a
      960x540 RGB frame measured in the same run;
   2. render_defocus_exact of a 480x272 "flying" frame whose largest blur kernel is 23 px
@@ -41,8 +41,8 @@ def machine() -> str:
             f"numpy {np.__version__}, OpenCV {cv2.__version__}")
 
 
-def bench_stereo(seed: int, repeat: int) -> None:
-    cfg = scenes.SceneConfig(preset="flying", width=960, height=540)
+def bench_stereo(seed: int, repeat: int, preset: str = "flying") -> None:
+    cfg = scenes.SceneConfig(preset=preset, width=960, height=540)
     t_make, scene = timed(lambda: scenes.make_scene(seed, cfg), repeat)
     t_stereo, views = timed(lambda: scenes.render_stereo(scene), repeat)
     frame = np.random.default_rng(0).random((540, 960, 3), dtype=np.float32)
@@ -54,7 +54,7 @@ def bench_stereo(seed: int, repeat: int) -> None:
 
     t_base, _ = timed(two_warps, repeat)
     d = views.disparity_left
-    print(f"stereo 960x540 'flying' seed {seed}: {len(scene.layers)} layers, "
+    print(f"stereo 960x540 '{preset}' seed {seed}: {len(scene.layers)} layers, "
           f"disparity {np.nanmin(d):.1f}..{np.nanmax(d):.1f} px")
     print(f"  make_scene      {t_make * 1e3:8.1f} ms")
     print(f"  render_stereo   {t_stereo * 1e3:8.1f} ms   "
@@ -92,7 +92,8 @@ def main() -> None:
     args = parser.parse_args()
     print(f"machine: {machine()}")
     print(f"load average at start: {os.getloadavg()[0]:.2f} (other work may share the CPU)")
-    bench_stereo(args.seed, args.repeat)
+    for preset in scenes.PRESETS:
+        bench_stereo(args.seed, args.repeat, preset)
     bench_defocus(args.seed, args.kernel_px)
 
 

@@ -118,18 +118,32 @@ class Layer:
 
 
 def _upsample(raster: np.ndarray, extend: bool) -> np.ndarray:
-    """Bicubic 2x upsampling that keeps texel (i, j) at (2i, 2j); result clipped to [0, 1].
+    """2x upsampling that keeps texel (i, j) at (2i, 2j); result clipped to [0, 1].
 
+    New texels are the 4-tap cubic (Catmull-Rom) midpoints ``(−1, 9, 9, −1)/16``, separably.
     Views are then resampled bilinearly from this raster: about 10x cheaper than bicubic
     warps in OpenCV, and accurate for textures band-limited below ~0.25 cycles/px.
     """
-    h, w = raster.shape[:2]
-    mat = np.array([[1.0 / _OVERSAMPLE, 0.0, 0.0], [0.0, 1.0 / _OVERSAMPLE, 0.0]])
-    size = (_OVERSAMPLE * (w - 1) + 1, _OVERSAMPLE * (h - 1) + 1)
     border = cv2.BORDER_REFLECT_101 if extend else cv2.BORDER_CONSTANT
-    up = cv2.warpAffine(raster, mat, size, flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
-                        borderMode=border)
-    return np.clip(up, 0.0, 1.0, out=up)
+    kernel = np.array([[-1.0, 9.0, 9.0, -1.0]], np.float32) / 16.0
+    out = np.ascontiguousarray(raster, dtype=np.float32)
+    for axis in (1, 0):
+        k = kernel if axis == 1 else kernel.T
+        anchor = (1, 0) if axis == 1 else (0, 1)
+        mid = cv2.filter2D(out, -1, k, anchor=anchor, borderType=border)
+        n = out.shape[axis]
+        shape = list(out.shape)
+        shape[axis] = 2 * n - 1
+        up = np.empty(shape, np.float32)
+        index = [slice(None)] * out.ndim
+        index[axis] = slice(0, None, 2)
+        up[tuple(index)] = out
+        head = [slice(None)] * out.ndim
+        head[axis] = slice(0, n - 1)
+        index[axis] = slice(1, None, 2)
+        up[tuple(index)] = mid[tuple(head)]
+        out = up
+    return np.clip(out, 0.0, 1.0, out=out)
 
 
 @dataclass(frozen=True, eq=False)
@@ -851,8 +865,9 @@ def _band_layer(rng, cfg: SceneConfig, top: float, bottom: float, plane, name: s
 def _build_staircase(rng, cfg: SceneConfig) -> list[Layer]:
     """Risers (fronto-parallel) and treads (slanted in y) of a staircase seen from the front.
 
-    The bottom step is nearest. Every riser extends down behind the nearer steps so that
-    views from other lens positions see real surfaces; all textures are horizontal stripes.
+    The bottom step is nearest. Every riser extends down behind the nearer steps (by the raster
+    margin, ≥ d_max px) so that views from other lens positions see real surfaces; all
+    textures are horizontal stripes.
     """
     lo, span = cfg.disparity_min_px, cfg.disparity_max_px - cfg.disparity_min_px
     n = int(rng.integers(5, 10))
@@ -865,7 +880,8 @@ def _build_staircase(rng, cfg: SceneConfig) -> list[Layer]:
     layers, bottom_edge = [bg], cfg.height - 0.5
     for k in range(n):
         top = bottom_edge - riser_h if k < n - 1 else -m
-        layers.append(_band_layer(rng, cfg, top, cfg.height + m, (0.0, 0.0, riser_d[k]),
+        hidden_bottom = min(bottom_edge + m, cfg.height + m)  # m px of surface behind nearer steps
+        layers.append(_band_layer(rng, cfg, top, hidden_bottom, (0.0, 0.0, riser_d[k]),
                                   f"riser{k}:stripes"))
         if k < n - 1:
             t_top = top - tread_h
