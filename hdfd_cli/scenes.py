@@ -184,7 +184,15 @@ class Scene:
 
 @dataclass(frozen=True, eq=False)
 class StereoViews:
-    """Rendered stereo pair: images (H, W, 3) sRGB, disparities (H, W) px, occlusion (H, W)."""
+    """Rendered stereo pair.
+
+    Attributes:
+        left, right: ``(H, W, 3)`` float32 sRGB in [0, 1]; right = view at offset (1, 0).
+        disparity_left, disparity_right: ``(H, W)`` float32 px, positive; x_right = x_left − d
+            (for the right map: x_left = x_right + d).
+        occlusion_left: ``(H, W)`` bool, True where the left pixel's surface point is hidden
+            in the right view by a nearer surface or falls outside the right frame.
+    """
 
     left: np.ndarray
     right: np.ndarray
