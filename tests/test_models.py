@@ -308,12 +308,17 @@ def test_overrides_and_config():
 
 @pytest.mark.parametrize("arch", ARCHS)
 def test_onnx_export_every_arch(tmp_path, arch):
-    """Every arch exports; the graph runs at another size and batch like torch does."""
+    """Every arch exports; the graph runs at another size and batch like torch does.
+
+    Two-level hourglasses keep the trace short (the op types are those of four levels; the
+    slow test exports the full depth).
+    """
     onnx = pytest.importorskip("onnx")
     from onnx.reference import ReferenceEvaluator
 
-    model = tiny(arch, seed=9)
-    path = export_onnx(model, tmp_path / f"{arch}.onnx", height=128, width=128)
+    torch.manual_seed(9)
+    model = calibrate_batchnorm(build_model(arch, "tiny", hourglass_depth=2), arch, seed=9)
+    path = export_onnx(model, tmp_path / f"{arch}.onnx", height=64, width=64)
     graph = onnx.load(path)
     onnx.checker.check_model(graph)
     assert [i.name for i in graph.graph.input] == ["images"]
@@ -328,12 +333,22 @@ def test_onnx_export_every_arch(tmp_path, arch):
 
 
 @pytest.mark.slow
-def test_onnx_dynamo_export(tmp_path):
-    """The torch.export-based exporter (needs onnxscript) also handles the full network."""
+@pytest.mark.parametrize("dynamo", [False, True])
+def test_onnx_export_full_depth(tmp_path, dynamo):
+    """The full tiny Fusion-Net exports with both exporters (dynamo needs onnxscript)."""
     onnx = pytest.importorskip("onnx")
-    pytest.importorskip("onnxscript")
-    path = export_onnx(tiny("fusion"), tmp_path / "fusion.onnx", dynamo=True)
+    if dynamo:
+        pytest.importorskip("onnxscript")
+    from onnx.reference import ReferenceEvaluator
+
+    model = tiny("fusion")
+    path = export_onnx(model, tmp_path / "fusion.onnx", dynamo=dynamo)
     onnx.checker.check_model(onnx.load(path))
+    stacked = torch.rand(1, 9, 96, 160)
+    with torch.no_grad():
+        expected = model(stacked)[-1]
+    got = ReferenceEvaluator(str(path)).run(None, {"images": stacked.numpy()})[0]
+    assert_close(torch.from_numpy(got), expected, rel=1e-4)
 
 
 def test_models_cli_json_and_table():
