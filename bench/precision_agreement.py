@@ -98,7 +98,7 @@ def train(model, names, steps: int, batch: int, height: int, width: int, seed: i
         optimizer.step()
         if step % 25 == 0 or step == steps - 1:
             print(
-                f"step {step:4d} loss {float(loss):8.3f} ({time.perf_counter() - start:.0f} s)",
+                f"step {step:4d} loss {loss.item():8.3f} ({time.perf_counter() - start:.0f} s)",
                 flush=True,
             )
     return model.eval()
