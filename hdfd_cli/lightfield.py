@@ -1,0 +1,632 @@
+"""Lenslet images → 4D light fields: calibration, devignetting, demosaicing, slicing, refocus.
+
+Geometry (sensor pixel coordinates, pixel centres at integers, x right, y down). A lenslet grid
+is an affine lattice::
+
+    centre(k, r) = origin + (k + s·(r mod 2))·col_step + r·row_step,   s = ½ (hex) or 0 (square)
+
+Row 0 is the topmost row of lenslets lying inside the sensor (by half a pitch), lenslet (0, 0)
+its leftmost. Views are sampled at ``centre + ((u − c)·â + (v − c)·n̂)·step`` where â is the
+row direction, n̂ its normal (pointing down), ``step = pitch / n_views`` and c = (n − 1)/2.
+
+Spatial resampling ("dehex"): output pixels are square with the size of one lenslet row
+spacing; pixel (X, r) lies at lattice abscissa ``X·w`` (w = row spacing / pitch ≈ √3/2 on a
+hexagonal grid, 1 on a square grid); each row is interpolated along x only (cubic).
+
+Radiometry: raw and white image are demosaiced separately (OpenCV bilinear Bayer) and every
+sample is the ratio (raw − black) / (white − black) of the two, which devignets and cancels the
+per-channel sensor response; camera RGB → linear sRGB primaries is ``ccm @ diag(wb_gains)``.
+Light fields are float32 (V, U, H, W, 3) *linear* RGB; display images are sRGB-encoded.
+
+No torch here (numpy + OpenCV only).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+from hdfd_cli.errors import FormatError, InputError
+from hdfd_cli.lytro import FrameInfo, MlaModel, RawFormat
+
+logger = logging.getLogger(__name__)
+
+_BAYER_TO_CV = {
+    "BGGR": cv2.COLOR_BayerBGGR2RGB,
+    "GRBG": cv2.COLOR_BayerGRBG2RGB,
+    "RGGB": cv2.COLOR_BayerRGGB2RGB,
+    "GBRG": cv2.COLOR_BayerGBRG2RGB,
+}
+#: lenslets whose centre is closer than this fraction of the pitch to an edge are not used
+EDGE_MARGIN_PITCH = 0.45
+#: a view is "valid" when its sample lies this far inside the lit micro-image radius (px):
+#: bilinear demosaicing and sampling reach one pixel, beyond that neighbours' light mixes in
+RIM_GUARD_PX = 1.0
+#: radial step of the micro-image profile (px)
+PROFILE_STEP_PX = 0.25
+
+
+# ---------------------------------------------------------------------------------------------
+# lattice
+
+
+@dataclass(frozen=True)
+class LensletGrid:
+    """An affine lenslet lattice and the part of it the decoder uses.
+
+    Attributes:
+        origin_xy: sensor px of lenslet (0, 0).
+        col_step_xy: sensor px from a lenslet to the next one in its row (length = pitch).
+        row_step_xy: sensor px from a row to the next, without the hexagonal half shift.
+        hexagonal: odd rows are shifted by half a pitch along the row.
+        n_rows, n_cols: rows used and lenslets used per row.
+        residual_px: median distance of measured centres from the fitted lattice (NaN if none).
+        source: how it was obtained ("white", "metadata", "metadata+raw").
+    """
+
+    origin_xy: tuple[float, float]
+    col_step_xy: tuple[float, float]
+    row_step_xy: tuple[float, float]
+    hexagonal: bool
+    n_rows: int = 0
+    n_cols: int = 0
+    residual_px: float = float("nan")
+    source: str = ""
+    lit_radius_px: float = float("nan")
+    profile: tuple[float, ...] = ()
+
+    @property
+    def pitch_px(self) -> float:
+        return float(math.hypot(*self.col_step_xy))
+
+    @property
+    def row_spacing_px(self) -> float:
+        return float(math.hypot(*self.row_step_xy))
+
+    @property
+    def rotation_rad(self) -> float:
+        return float(math.atan2(self.col_step_xy[1], self.col_step_xy[0]))
+
+    @property
+    def width_units(self) -> float:
+        """Output pixel width in pitches (row spacing / pitch on hex grids, 1 on square grids)."""
+        return self.row_spacing_px / self.pitch_px if self.hexagonal else 1.0
+
+    @property
+    def out_size_hw(self) -> tuple[int, int]:
+        """(H, W) of the decoded views."""
+        return self.n_rows, int(math.floor((self.n_cols - 1) / self.width_units + 1e-9)) + 1
+
+    def centres(self, k: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Sensor (x, y) of lenslets (k, r) (float64 arrays of the broadcast shape)."""
+        k = np.asarray(k, dtype=np.float64)
+        r = np.asarray(r, dtype=np.float64)
+        kk = k + (0.5 * np.mod(r, 2) if self.hexagonal else 0.0)
+        (ox, oy), (ax, ay), (px, py) = self.origin_xy, self.col_step_xy, self.row_step_xy
+        return ox + kk * ax + r * px, oy + kk * ay + r * py
+
+    def summary(self) -> dict:
+        """JSON-ready calibration figures."""
+        return {
+            "origin_xy_px": [round(v, 4) for v in self.origin_xy],
+            "pitch_px": round(self.pitch_px, 5),
+            "row_spacing_px": round(self.row_spacing_px, 5),
+            "rotation_rad": round(self.rotation_rad, 7),
+            "hexagonal": self.hexagonal,
+            "lenslets_rows_cols": [self.n_rows, self.n_cols],
+            "fit_residual_px": None if math.isnan(self.residual_px) else round(self.residual_px, 4),
+            "source": self.source,
+            "lit_radius_px": None if math.isnan(self.lit_radius_px) else round(self.lit_radius_px, 3),
+        }
+
+    def view_radius_px(self, n_views: int, v: int, u: int) -> float:
+        """Distance of view (v, u)'s sample from its lenslet centre, sensor px."""
+        c = (n_views - 1) / 2
+        return float(math.hypot(u - c, v - c) * self.pitch_px / n_views)
+
+    def view_weight(self, n_views: int, v: int, u: int) -> float:
+        """White-image level at view (v, u)'s sample relative to the centre (radial profile)."""
+        if not self.profile:
+            return 1.0
+        rho = self.view_radius_px(n_views, v, u) / PROFILE_STEP_PX
+        return float(np.interp(rho, np.arange(len(self.profile)), self.profile, right=0.0))
+
+    def view_valid(self, n_views: int, v: int, u: int) -> bool:
+        """True when the sample lies inside the lit micro-image by at least `RIM_GUARD_PX`."""
+        lit = self.lit_radius_px if not math.isnan(self.lit_radius_px) else 0.45 * self.pitch_px
+        return self.view_radius_px(n_views, v, u) <= lit - RIM_GUARD_PX
+
+
+def grid_from_metadata(mla: MlaModel, width: int, height: int) -> LensletGrid:
+    """The lattice the metadata describes (a lattice point at the image centre + sensorOffset).
+
+    Convention (uncertain for real cameras, refined afterwards): image centre ((W−1)/2, (H−1)/2),
+    pitch projected from the exit pupil, rotation counter-clockwise in image axes.
+    """
+    pitch = mla.lens_pitch_m / mla.pixel_pitch_m
+    z = mla.sensor_offset_m[2]
+    if mla.exit_pupil_z_m:
+        pitch *= (mla.exit_pupil_z_m + z) / mla.exit_pupil_z_m
+    th = mla.rotation_rad
+    a = pitch * mla.scale_xy[0]
+    p = pitch * mla.scale_xy[1] * (math.sqrt(3) / 2 if mla.hexagonal else 1.0)
+    ox = (width - 1) / 2 + mla.sensor_offset_m[0] / mla.pixel_pitch_m
+    oy = (height - 1) / 2 + mla.sensor_offset_m[1] / mla.pixel_pitch_m
+    return LensletGrid(
+        (ox, oy), (a * math.cos(th), a * math.sin(th)), (-p * math.sin(th), p * math.cos(th)),
+        mla.hexagonal, source="metadata",
+    )
+
+
+def lattice_coords(grid: LensletGrid, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous lattice coordinates (kk, r) of sensor points (kk = k + half shift)."""
+    m = np.array([grid.col_step_xy, grid.row_step_xy], dtype=np.float64).T
+    inv = np.linalg.inv(m)
+    dx = np.asarray(x, np.float64) - grid.origin_xy[0]
+    dy = np.asarray(y, np.float64) - grid.origin_xy[1]
+    return inv[0, 0] * dx + inv[0, 1] * dy, inv[1, 0] * dx + inv[1, 1] * dy
+
+
+def _lattice_points(grid: LensletGrid, width: int, height: int, pad: int = 2):
+    """All lattice indices (k, r) whose centres may fall on a width×height sensor."""
+    cx = np.array([0, width - 1, 0, width - 1], np.float64)
+    cy = np.array([0, 0, height - 1, height - 1], np.float64)
+    kk, rr = lattice_coords(grid, cx, cy)
+    r = np.arange(math.floor(rr.min()) - pad, math.ceil(rr.max()) + pad + 1)
+    k = np.arange(math.floor(kk.min()) - pad, math.ceil(kk.max()) + pad + 1)
+    return np.meshgrid(k, r)
+
+
+def frame_grid(grid: LensletGrid, width: int, height: int) -> LensletGrid:
+    """Re-base a lattice on the top-left inside lenslet and count usable rows and columns."""
+    k, r = _lattice_points(grid, width, height)
+    x, y = grid.centres(k, r)
+    m = EDGE_MARGIN_PITCH * grid.pitch_px
+    inside = (x >= m) & (x <= width - 1 - m) & (y >= m) & (y <= height - 1 - m)
+    if inside.sum() < 4:
+        raise InputError(f"lenslet grid (pitch {grid.pitch_px:.2f} px) leaves no lenslet on the sensor")
+    rows_in = np.nonzero(inside.any(axis=1))[0]
+    r0 = rows_in[0]
+    k0 = np.nonzero(inside[r0])[0][0]
+    ox, oy = x[r0, k0], y[r0, k0]
+    based = replace(grid, origin_xy=(float(ox), float(oy)))
+    k2, r2 = _lattice_points(based, width, height)
+    x2, y2 = based.centres(k2, r2)
+    in2 = (x2 >= m) & (x2 <= width - 1 - m) & (y2 >= m) & (y2 <= height - 1 - m)
+    n_rows, n_cols = _count_rows_cols(in2, k2[0], r2[:, 0])
+    return replace(based, n_rows=n_rows, n_cols=n_cols)
+
+
+def _count_rows_cols(inside: np.ndarray, ks: np.ndarray, rs: np.ndarray) -> tuple[int, int]:
+    """Consecutive rows from r = 0 whose lenslet k = 0 is inside; min run of inside k ≥ 0."""
+    r_start = int(np.nonzero(rs == 0)[0][0])
+    k_start = int(np.nonzero(ks == 0)[0][0])
+    n_rows, n_cols = 0, 10**9
+    for ri in range(r_start, len(rs)):
+        row = inside[ri, k_start:]
+        if not row[0]:
+            break
+        run = int(np.argmin(row)) if not row.all() else len(row)
+        n_cols = min(n_cols, run)
+        n_rows += 1
+    return n_rows, n_cols
+
+
+def fit_lattice(
+    k: np.ndarray, r: np.ndarray, x: np.ndarray, y: np.ndarray, hexagonal: bool
+) -> tuple[LensletGrid, np.ndarray]:
+    """Least-squares affine lattice through measured centres (two passes, outliers dropped).
+
+    Returns:
+        (grid, residual distances px of the kept points).
+    """
+    kk = k + (0.5 * np.mod(r, 2) if hexagonal else 0.0)
+    a = np.stack([np.ones_like(kk), kk, r.astype(np.float64)], axis=1)
+    keep = np.ones(len(kk), bool)
+    for _ in range(3):
+        cx, *_ = np.linalg.lstsq(a[keep], x[keep], rcond=None)
+        cy, *_ = np.linalg.lstsq(a[keep], y[keep], rcond=None)
+        res = np.hypot(a @ cx - x, a @ cy - y)
+        mad = np.median(res[keep]) + 1e-6
+        keep = res < max(6 * mad, 0.05)
+    grid = LensletGrid((cx[0], cy[0]), (cx[1], cy[1]), (cx[2], cy[2]), hexagonal)
+    return grid, res[keep]
+
+
+# ---------------------------------------------------------------------------------------------
+# calibration
+
+
+def normalised_mosaic(dn: np.ndarray, fmt: RawFormat) -> np.ndarray:
+    """(dn − black) / (white − black) per Bayer site, float32 (H, W)."""
+    out = np.empty(dn.shape, np.float32)
+    for (dy, dx), site in zip(((0, 0), (0, 1), (1, 0), (1, 1)), _site_names(fmt.bayer), strict=True):
+        b, w = fmt.black[site], fmt.white[site]
+        out[dy::2, dx::2] = (dn[dy::2, dx::2].astype(np.float32) - b) / max(w - b, 1.0)
+    return out
+
+
+def _site_names(bayer: str) -> list[str]:
+    """Lytro site names ("r", "gr", "gb", "b") of the 2×2 pattern positions."""
+    names = []
+    for i, c in enumerate(bayer.upper()):
+        if c == "G":
+            row_other = bayer.upper()[1 - i % 2 + 2 * (i // 2)]
+            names.append("gr" if row_other == "R" else "gb")
+        else:
+            names.append(c.lower())
+    return names
+
+
+def _flat_white(white_dn: np.ndarray, fmt: RawFormat) -> np.ndarray:
+    """White image with the four Bayer sites equalised (each divided by its 95th percentile)."""
+    w = normalised_mosaic(white_dn, fmt)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            site = w[dy::2, dx::2]
+            sample = site[:: max(1, site.shape[0] // 256), :: max(1, site.shape[1] // 256)]
+            site /= max(float(np.percentile(sample, 95)), 1e-6)
+    return cv2.GaussianBlur(w, (0, 0), 0.7)
+
+
+def _centroids(img: np.ndarray, x: np.ndarray, y: np.ndarray, radius: float):
+    """Intensity-weighted centroids (weights img⁴) in disks of `radius` around (x, y)."""
+    h = int(math.ceil(radius))
+    oy, ox = np.mgrid[-h : h + 1, -h : h + 1]
+    xi = np.rint(x).astype(np.int64)
+    yi = np.rint(y).astype(np.int64)
+    px = xi[:, None, None] + ox
+    py = yi[:, None, None] + oy
+    disk = (px - x[:, None, None]) ** 2 + (py - y[:, None, None]) ** 2 <= radius**2
+    ok = (px >= 0) & (px < img.shape[1]) & (py >= 0) & (py < img.shape[0])
+    vals = img[np.clip(py, 0, img.shape[0] - 1), np.clip(px, 0, img.shape[1] - 1)]
+    wgt = np.where(disk & ok, np.clip(vals, 0, None) ** 4, 0.0)
+    tot = wgt.sum(axis=(1, 2)) + 1e-12
+    return (wgt * px).sum(axis=(1, 2)) / tot, (wgt * py).sum(axis=(1, 2)) / tot
+
+
+def radial_profile(img: np.ndarray, grid: LensletGrid, max_lenslets: int = 3000):
+    """Median micro-image profile around the centres, normalised to 1 at the centre.
+
+    Returns:
+        (profile at radii 0, 0.25, 0.5 … pitch/2 px, radius px where it falls below one half).
+    """
+    k, r = np.meshgrid(np.arange(grid.n_cols), np.arange(grid.n_rows))
+    stride = max(1, int(math.ceil(math.sqrt(k.size / max_lenslets))))
+    cx, cy = grid.centres(k[::stride, ::stride].ravel(), r[::stride, ::stride].ravel())
+    rho = np.arange(0, 0.5 * grid.pitch_px + 1e-9, PROFILE_STEP_PX)
+    phi = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    px = cx[:, None, None] + rho[None, :, None] * np.cos(phi)[None, None, :]
+    py = cy[:, None, None] + rho[None, :, None] * np.sin(phi)[None, None, :]
+    vals = cv2.remap(img, px.reshape(len(cx), -1).astype(np.float32),
+                     py.reshape(len(cx), -1).astype(np.float32), cv2.INTER_LINEAR)
+    prof = np.median(np.median(vals.reshape(len(cx), len(rho), len(phi)), axis=2), axis=0)
+    prof = prof / max(float(prof[0]), 1e-6)
+    below = np.nonzero(prof < 0.5)[0]
+    radius = float(rho[below[0]] - PROFILE_STEP_PX / 2) if len(below) else float(rho[-1])
+    return tuple(float(round(p, 4)) for p in prof), radius
+
+
+def _with_profile(grid: LensletGrid, img: np.ndarray) -> LensletGrid:
+    prof, radius = radial_profile(img, grid)
+    return replace(grid, profile=prof, lit_radius_px=radius)
+
+
+def _coarse_offset(img_smooth: np.ndarray, grid: LensletGrid) -> LensletGrid:
+    """Shift the lattice within one cell to where the smoothed image is brightest on average."""
+    h, w = img_smooth.shape
+    k, r = np.meshgrid(np.arange(-8, 9), np.arange(-8, 9))
+    cx, cy = (w - 1) / 2, (h - 1) / 2
+    kk0, r0 = lattice_coords(grid, np.array([cx]), np.array([cy]))
+    k = k + int(np.rint(kk0[0]))
+    r = r + int(np.rint(r0[0]))
+    x, y = grid.centres(k, r)
+    best, best_off = -1.0, (0.0, 0.0)
+    p = grid.pitch_px
+    for dy in np.arange(-0.5 * p, 0.5 * p, 0.5):
+        for dx in np.arange(-0.5 * p, 0.5 * p, 0.5):
+            mx = (x + dx).astype(np.float32)
+            my = (y + dy).astype(np.float32)
+            v = cv2.remap(img_smooth, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            score = float(v.mean())
+            if score > best:
+                best, best_off = score, (dx, dy)
+    o = grid.origin_xy
+    return replace(grid, origin_xy=(o[0] + best_off[0], o[1] + best_off[1]))
+
+
+def refine_grid(img: np.ndarray, prior: LensletGrid, max_points: int = 20000) -> LensletGrid:
+    """Refine a lattice on an image whose lenslet centres are bright (white image or similar).
+
+    Fits on growing windows around the sensor centre so that a slightly wrong pitch or
+    rotation in the prior cannot mislabel far lenslets. Returns an un-framed grid with the
+    residual set.
+    """
+    h, w = img.shape
+    smooth = cv2.GaussianBlur(img, (0, 0), prior.pitch_px / 4)
+    grid = _coarse_offset(smooth, prior)
+    kk0, r0 = lattice_coords(grid, np.array([(w - 1) / 2]), np.array([(h - 1) / 2]))
+    kc, rc = int(np.rint(kk0[0])), int(np.rint(r0[0]))
+    res = np.array([np.nan])
+    for half in (6, 20, 60, 200, 10**6):
+        k, r = _window_points(grid, kc, rc, half, w, h, max_points)
+        x, y = grid.centres(k, r)
+        for _ in range(2):
+            x, y = _centroids(img, x, y, 0.42 * grid.pitch_px)
+        grid, res = fit_lattice(k, r, x, y, grid.hexagonal)
+        if half >= 10**6:
+            break
+    return replace(grid, residual_px=float(np.median(res)))
+
+
+def _window_points(grid, kc, rc, half, w, h, max_points):
+    k, r = _lattice_points(grid, w, h)
+    k, r = k.ravel(), r.ravel()
+    sel = (np.abs(k - kc) <= half) & (np.abs(r - rc) <= half)
+    x, y = grid.centres(k, r)
+    m = 0.6 * grid.pitch_px
+    sel &= (x >= m) & (x <= w - 1 - m) & (y >= m) & (y <= h - 1 - m)
+    k, r = k[sel], r[sel]
+    stride = max(1, int(math.ceil(math.sqrt(len(k) / max_points))))
+    if stride > 1:
+        keep = (np.mod(k, stride) == 0) & (np.mod(r, stride) == 0)
+        k, r = k[keep], r[keep]
+    return k, r
+
+
+def calibrate_from_white(white_dn: np.ndarray, white_info: FrameInfo, mla: MlaModel) -> LensletGrid:
+    """Lenslet grid from a white image (metadata lattice as the prior, refined on the image)."""
+    fmt = white_info.raw
+    img = _flat_white(white_dn, fmt)
+    prior = grid_from_metadata(mla, fmt.width, fmt.height)
+    grid = refine_grid(img, prior)
+    grid = frame_grid(grid, fmt.width, fmt.height)
+    return replace(_with_profile(grid, img), source="white")
+
+
+def calibrate_from_raw(raw_dn: np.ndarray, info: FrameInfo) -> LensletGrid:
+    """Lenslet grid without a white image: metadata lattice refined on the picture itself.
+
+    The picture is divided by its local mean (a blur over several lenslets) so that the
+    micro-image structure (bright centres, dark gaps) dominates the scene texture; the
+    affine fit over thousands of lenslets averages out what texture remains.
+    """
+    fmt = info.raw
+    img = _flat_white(raw_dn, fmt)
+    local = cv2.GaussianBlur(img, (0, 0), 2.0 * _pitch_guess(info))
+    img = img / np.maximum(local, 1e-3)
+    prior = grid_from_metadata(info.mla, fmt.width, fmt.height)
+    grid = frame_grid(refine_grid(img, prior), fmt.width, fmt.height)
+    return replace(_with_profile(grid, img), source="metadata+raw")
+
+
+def _pitch_guess(info: FrameInfo) -> float:
+    return info.mla.lens_pitch_m / info.mla.pixel_pitch_m
+
+
+def synthetic_white(grid: LensletGrid, fmt: RawFormat) -> np.ndarray:
+    """A white image (uint16 DN) drawn from the grid: a flat disk per lenslet, no vignetting."""
+    h, w = fmt.height, fmt.width
+    yy, xx = np.mgrid[0:h, 0:w]
+    kk, rr = lattice_coords(grid, xx, yy)
+    dist = _nearest_lenslet_distance(grid, kk, rr, xx, yy)
+    radius = 0.5 * grid.pitch_px
+    level = np.clip((radius - dist) / 1.5 + 0.5, 0, 1)
+    black = fmt.black["gr"]
+    span = fmt.white["gr"] - black
+    return np.rint(black + 0.9 * span * level).astype(np.uint16)
+
+
+def _nearest_lenslet_distance(grid, kk, rr, xx, yy):
+    best = np.full(np.shape(xx), np.inf)
+    for dr in (0, 1):
+        r = np.floor(rr) + dr
+        k = np.rint(kk - (0.5 * np.mod(r, 2) if grid.hexagonal else 0.0))
+        cx, cy = grid.centres(k, r)
+        best = np.minimum(best, np.hypot(xx - cx, yy - cy))
+    return best
+
+
+# ---------------------------------------------------------------------------------------------
+# decoding
+
+
+@dataclass
+class Prepared:
+    """A capture ready for view sampling: demosaiced raw and white (uint16 RGB, 16-bit scale)."""
+
+    raw_rgb: np.ndarray
+    white_rgb: np.ndarray
+    black_raw: np.ndarray
+    span_raw: np.ndarray
+    black_white: np.ndarray
+    span_white: np.ndarray
+    info: FrameInfo
+    grid: LensletGrid
+    white_is_synthetic: bool = False
+
+
+def demosaic(dn: np.ndarray, fmt: RawFormat) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bilinear demosaic (OpenCV) at 16-bit scale.
+
+    Returns:
+        (uint16 (H, W, 3) RGB scaled by 2^(16 − bits), black (3,), span white − black (3,)),
+        levels in the same scaled units.
+    """
+    code = _BAYER_TO_CV.get(fmt.bayer.upper())
+    if code is None:
+        raise FormatError(f"unsupported Bayer pattern {fmt.bayer}")
+    shift = 16 - fmt.bits
+    scaled = dn if shift <= 0 else np.left_shift(dn, shift, dtype=np.uint16)
+    rgb = cv2.cvtColor(scaled, code)
+    mul = float(1 << max(shift, 0))
+    black = np.array([fmt.black["r"], 0.5 * (fmt.black["gr"] + fmt.black["gb"]), fmt.black["b"]])
+    white = np.array([fmt.white["r"], 0.5 * (fmt.white["gr"] + fmt.white["gb"]), fmt.white["b"]])
+    return rgb, (black * mul).astype(np.float32), ((white - black) * mul).astype(np.float32)
+
+
+def prepare(raw_dn: np.ndarray, info: FrameInfo, white_dn: np.ndarray, white_info: FrameInfo,
+            grid: LensletGrid, white_is_synthetic: bool = False) -> Prepared:
+    """Demosaic raw and white image of one capture for `sample_view`."""
+    raw_rgb, b_r, s_r = demosaic(raw_dn, info.raw)
+    white_rgb, b_w, s_w = demosaic(white_dn, white_info.raw)
+    return Prepared(raw_rgb, white_rgb, b_r, s_r, b_w, s_w, info, grid, white_is_synthetic)
+
+
+def view_step_px(grid: LensletGrid, n_views: int) -> float:
+    """Sensor px between neighbouring views inside a micro-image (pitch / n_views)."""
+    return grid.pitch_px / n_views
+
+
+def _stage1_maps(grid: LensletGrid, n_views: int, v: int, u: int):
+    """Sensor coordinates of view (v, u) at lenslets k = −2 … n_cols + 1 of every row."""
+    k = np.arange(-2, grid.n_cols + 2)
+    r = np.arange(grid.n_rows)
+    kg, rg = np.meshgrid(k, r)
+    x, y = grid.centres(kg, rg)
+    c = (n_views - 1) / 2
+    step = view_step_px(grid, n_views)
+    ax, ay = np.asarray(grid.col_step_xy) / grid.pitch_px
+    du, dv = (u - c) * step, (v - c) * step
+    x = x + du * ax - dv * ay
+    y = y + du * ay + dv * ax
+    return x.astype(np.float32), y.astype(np.float32)
+
+
+def _dehex_maps(grid: LensletGrid):
+    h, w = grid.out_size_hw
+    xs = np.arange(w, dtype=np.float64) * grid.width_units
+    r = np.arange(h)
+    shift = 0.5 * np.mod(r, 2)[:, None] if grid.hexagonal else 0.0
+    mapx = (xs[None, :] - shift + 2).astype(np.float32)
+    mapy = np.repeat(r[:, None].astype(np.float32), w, axis=1)
+    return mapx, mapy
+
+
+def color_matrix(info: FrameInfo) -> np.ndarray:
+    """3×3 camera RGB → linear sRGB-primaries matrix: ccm @ diag(white-balance gains)."""
+    return (info.color.matrix() @ np.diag(info.color.wb_gains)).astype(np.float32)
+
+
+def sample_view(prep: Prepared, n_views: int, v: int, u: int,
+                dehex: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Decode one sub-aperture view: linear RGB float32 (H, W, 3), not clipped."""
+    mx, my = _stage1_maps(prep.grid, n_views, v, u)
+    num = cv2.remap(prep.raw_rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    den = cv2.remap(prep.white_rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    num = (num.astype(np.float32) - prep.black_raw) / prep.span_raw
+    den = (den.astype(np.float32) - prep.black_white) / prep.span_white
+    ok = den > 0.02
+    ratio = np.where(ok, num / np.where(ok, den, 1.0), 0.0).astype(np.float32)
+    dx, dy = dehex if dehex is not None else _dehex_maps(prep.grid)
+    view = cv2.remap(ratio, dx, dy, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    m = color_matrix(prep.info)
+    return (view.reshape(-1, 3) @ m.T).reshape(view.shape).astype(np.float32)
+
+
+def iter_views(prep: Prepared, n_views: int, views: Iterable[tuple[int, int]]
+               ) -> Iterator[tuple[int, int, np.ndarray]]:
+    """Yield (v, u, linear view) for each requested view."""
+    dehex = _dehex_maps(prep.grid)
+    for v, u in views:
+        yield v, u, sample_view(prep, n_views, v, u, dehex)
+
+
+@dataclass
+class LightField:
+    """A decoded light field.
+
+    Attributes:
+        views: float32 (V, U, H, W, 3) linear RGB, clipped to [0, 1].
+        weight: float32 (V, U) white-image level at each view's sample (1 at the centre).
+        valid: bool (V, U) views whose samples lie inside the lit micro-image (see
+            `LensletGrid.view_valid`); the others mix in neighbouring lenslets' light.
+        step_px: sensor px between neighbouring views.
+    """
+
+    views: np.ndarray
+    weight: np.ndarray
+    valid: np.ndarray
+    step_px: float
+
+    @property
+    def n_views(self) -> int:
+        return self.views.shape[0]
+
+    def central(self) -> np.ndarray:
+        c = self.n_views // 2
+        return self.views[c, c]
+
+
+def decode_lightfield(prep: Prepared, n_views: int) -> LightField:
+    """Decode all n_views × n_views views of a prepared capture."""
+    h, w = prep.grid.out_size_hw
+    views = np.empty((n_views, n_views, h, w, 3), np.float32)
+    weight = np.zeros((n_views, n_views), np.float32)
+    grid_vu = [(v, u) for v in range(n_views) for u in range(n_views)]
+    valid = np.zeros((n_views, n_views), bool)
+    for v, u, view in iter_views(prep, n_views, grid_vu):
+        np.clip(view, 0.0, 1.0, out=views[v, u])
+        weight[v, u] = prep.grid.view_weight(n_views, v, u)
+        valid[v, u] = prep.grid.view_valid(n_views, v, u)
+    return LightField(views, weight, valid, view_step_px(prep.grid, n_views))
+
+
+def aperture_views(n_views: int, aperture_views_radius: float) -> list[tuple[int, int]]:
+    """Views (v, u) with (u − c)² + (v − c)² ≤ radius² (c = centre index)."""
+    c = (n_views - 1) / 2
+    rad2 = aperture_views_radius**2 + 1e-9
+    return [(v, u) for v in range(n_views) for u in range(n_views)
+            if (u - c) ** 2 + (v - c) ** 2 <= rad2]
+
+
+def shift_view(view: np.ndarray, du: float, dv: float, disparity_px_per_view: float) -> np.ndarray:
+    """Resample a view so points of the given disparity align with the central view.
+
+    A point of per-view disparity δ appears in view (u, v) at x − (u − c)·δ; the result is
+    ``view(x − du·δ, y − dv·δ)`` with du = u − c, dv = v − c (bilinear, edges replicated).
+    """
+    m = np.array([[1, 0, -du * disparity_px_per_view], [0, 1, -dv * disparity_px_per_view]],
+                 np.float32)
+    h, w = view.shape[:2]
+    return cv2.warpAffine(view, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
+
+
+class RefocusAccumulator:
+    """Shift-and-add refocus, one view at a time (linear light, mean over accepted views)."""
+
+    def __init__(self, n_views: int, disparity_px_per_view: float):
+        self.c = (n_views - 1) / 2
+        self.disparity = float(disparity_px_per_view)
+        self.total: np.ndarray | None = None
+        self.count = 0
+
+    def add(self, v: int, u: int, view_linear: np.ndarray) -> None:
+        shifted = shift_view(view_linear, u - self.c, v - self.c, self.disparity)
+        self.total = shifted.astype(np.float64) if self.total is None else self.total + shifted
+        self.count += 1
+
+    def result(self) -> np.ndarray:
+        if self.total is None:
+            raise InputError("refocus: no views inside the aperture")
+        return (self.total / self.count).astype(np.float32)
+
+
+def refocus(views: np.ndarray, disparity_px_per_view: float, aperture_views_radius: float,
+            valid: np.ndarray | None = None) -> np.ndarray:
+    """Shift-and-add refocus of a (V, U, H, W, 3) linear light field over a disk of views.
+
+    Points of per-view disparity δ get a blur disk of radius ``aperture·|δ − disparity|`` px.
+    """
+    n = views.shape[0]
+    acc = RefocusAccumulator(n, disparity_px_per_view)
+    for v, u in aperture_views(n, aperture_views_radius):
+        if valid is None or valid[v, u]:
+            acc.add(v, u, views[v, u])
+    return acc.result()
