@@ -80,12 +80,35 @@ class CameraSpec:
 def camera_spec(generation: str, **overrides) -> CameraSpec:
     """Defaults of a synthetic F01 (10 px pitch, 12-bit BGGR) or Illum (14.3 px, 10-bit GRBG)."""
     if generation.upper() == "F01":
-        base = CameraSpec("F01", 10.0, 11, 12, "big", 168.0, 4095.0, "BGGR", gamma=0.41666,
-                          exit_pupil_z_m=0.2236, mla_z_m=2.5e-5, serial="A303100001",
-                          rotation_rad=-8.6e-4, scale_y=1.00037)
+        base = CameraSpec(
+            "F01",
+            10.0,
+            11,
+            12,
+            "big",
+            168.0,
+            4095.0,
+            "BGGR",
+            gamma=0.41666,
+            exit_pupil_z_m=0.2236,
+            mla_z_m=2.5e-5,
+            serial="A303100001",
+            rotation_rad=-8.6e-4,
+            scale_y=1.00037,
+        )
     else:
-        base = CameraSpec("ILLUM", 2.0e-5 / PIXEL_PITCH_M * (0.0973 + 3.7e-5) / 0.0973, 15, 10,
-                          "little", 64.0, 1023.0, "GRBG", rotation_rad=-5.4e-4, scale_y=1.00034)
+        base = CameraSpec(
+            "ILLUM",
+            2.0e-5 / PIXEL_PITCH_M * (0.0973 + 3.7e-5) / 0.0973,
+            15,
+            10,
+            "little",
+            64.0,
+            1023.0,
+            "GRBG",
+            rotation_rad=-5.4e-4,
+            scale_y=1.00034,
+        )
     return replace(base, **overrides)
 
 
@@ -109,12 +132,20 @@ class CapturePlan:
 def _truth_grid(spec: CameraSpec, origin: tuple[float, float]) -> LensletGrid:
     th = spec.rotation_rad
     a, p = spec.pitch_px, spec.row_spacing_px
-    return LensletGrid(origin, (a * math.cos(th), a * math.sin(th)),
-                       (-p * math.sin(th), p * math.cos(th)), spec.hexagonal, source="truth")
+    return LensletGrid(
+        origin,
+        (a * math.cos(th), a * math.sin(th)),
+        (-p * math.sin(th), p * math.cos(th)),
+        spec.hexagonal,
+        source="truth",
+    )
 
 
-def plan_capture(spec: CameraSpec, lenslets: tuple[int, int] | None = None,
-                 sensor_wh: tuple[int, int] | None = None) -> CapturePlan:
+def plan_capture(
+    spec: CameraSpec,
+    lenslets: tuple[int, int] | None = None,
+    sensor_wh: tuple[int, int] | None = None,
+) -> CapturePlan:
     """Place the lattice on a sensor: give (cols, rows) of lenslets or a (width, height) sensor."""
     a, rs = spec.pitch_px, spec.row_spacing_px
     m = EDGE_MARGIN_PITCH * a
@@ -153,7 +184,10 @@ def frame_info(spec: CameraSpec, plan: CapturePlan, modulation: bool = False) ->
     proj = (spec.exit_pupil_z_m + spec.mla_z_m) / spec.exit_pupil_z_m
     mla = MlaModel(
         "hexUniformRowMajor" if spec.hexagonal else "squareUniform",
-        spec.pitch_px * PIXEL_PITCH_M / proj, PIXEL_PITCH_M, spec.rotation_rad, (1.0, spec.scale_y),
+        spec.pitch_px * PIXEL_PITCH_M / proj,
+        PIXEL_PITCH_M,
+        spec.rotation_rad,
+        (1.0, spec.scale_y),
         ((float(px) - cx) * PIXEL_PITCH_M, (float(py) - cy) * PIXEL_PITCH_M, spec.mla_z_m),
         spec.exit_pupil_z_m,
     )
@@ -163,9 +197,18 @@ def frame_info(spec: CameraSpec, plan: CapturePlan, modulation: bool = False) ->
     model = spec.model
     if modulation and spec.generation == "ILLUM":
         model = "B01"
-    return FrameInfo(model, spec.generation, raw, mla, ColorInfo(spec.wb_gains, spec.ccm, spec.gamma),
-                     serial=spec.serial, sensor_serial="0C220593", zoom_step=spec.zoom_step,
-                     focus_step=spec.focus_step, modulation=modulation)
+    return FrameInfo(
+        model,
+        spec.generation,
+        raw,
+        mla,
+        ColorInfo(spec.wb_gains, spec.ccm, spec.gamma),
+        serial=spec.serial,
+        sensor_serial="0C220593",
+        zoom_step=spec.zoom_step,
+        focus_step=spec.focus_step,
+        modulation=modulation,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -184,8 +227,9 @@ def _lenslet_samples(lf_cam: np.ndarray, grid: LensletGrid) -> np.ndarray:
     out = np.empty((len(r), len(k), n_v, n_u, 3), np.float32)
     for v in range(n_v):
         for u in range(n_u):
-            out[:, :, v, u] = cv2.remap(lf_cam[v, u], mapx, mapy, cv2.INTER_CUBIC,
-                                        borderMode=cv2.BORDER_REPLICATE)
+            out[:, :, v, u] = cv2.remap(
+                lf_cam[v, u], mapx, mapy, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE
+            )
     return out
 
 
@@ -215,8 +259,13 @@ def _bayer_channels(bayer: str, yy: np.ndarray, xx: np.ndarray) -> np.ndarray:
     return lut[yy % 2, xx % 2]
 
 
-def render_capture(lf_srgb: np.ndarray, spec: CameraSpec, plan: CapturePlan, seed: int = 0,
-                   rows_per_chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
+def render_capture(
+    lf_srgb: np.ndarray,
+    spec: CameraSpec,
+    plan: CapturePlan,
+    seed: int = 0,
+    rows_per_chunk: int = 256,
+) -> tuple[np.ndarray, np.ndarray]:
     """Render the raw lenslet image and the white image of a light field.
 
     Args:
@@ -231,7 +280,7 @@ def render_capture(lf_srgb: np.ndarray, spec: CameraSpec, plan: CapturePlan, see
         raise ValueError(f"light field {lf_srgb.shape} does not match plan {plan.lf_hw}, {n} views")
     info = frame_info(spec, plan)
     minv = np.linalg.inv(color_matrix(info)).astype(np.float32)
-    lf_cam = (srgb_to_linear(lf_srgb.astype(np.float32)).reshape(-1, 3) @ minv.T)
+    lf_cam = srgb_to_linear(lf_srgb.astype(np.float32)).reshape(-1, 3) @ minv.T
     samples = _lenslet_samples(lf_cam.reshape(lf_srgb.shape).astype(np.float32), plan.grid)
     raw = np.empty((plan.height, plan.width), np.uint16)
     white = np.empty_like(raw)
@@ -258,8 +307,12 @@ def _render_rows(samples, spec: CameraSpec, plan: CapturePlan, y0: int, y1: int,
     ki = np.clip(k + 2, 0, samples.shape[1] - 1)
     scene = sum(
         wgt * samples[ri, ki, v0 + dv, u0 + du, ch]
-        for dv, du, wgt in ((0, 0, (1 - fu) * (1 - fv)), (0, 1, fu * (1 - fv)),
-                            (1, 0, (1 - fu) * fv), (1, 1, fu * fv))
+        for dv, du, wgt in (
+            (0, 0, (1 - fu) * (1 - fv)),
+            (0, 1, fu * (1 - fv)),
+            (1, 0, (1 - fu) * fv),
+            (1, 1, fu * fv),
+        )
     )
     light = _optics(spec, plan, xx, yy, dist, ch)
     span = spec.white - spec.black
@@ -279,7 +332,9 @@ def _optics(spec: CameraSpec, plan: CapturePlan, xx, yy, dist, ch) -> np.ndarray
     return spec.white_level * disk * (1 - spec.vignetting * rad2) * resp
 
 
-def _quantise(rel: np.ndarray, spec: CameraSpec, span: float, rng, noise_scale: float) -> np.ndarray:
+def _quantise(
+    rel: np.ndarray, spec: CameraSpec, span: float, rng, noise_scale: float
+) -> np.ndarray:
     sigma = np.sqrt(spec.read_noise**2 + spec.shot_noise**2 * np.clip(rel, 0, None)) * noise_scale
     dn = spec.black + span * (rel + sigma * rng.standard_normal(rel.shape))
     return np.clip(np.rint(dn), 0, spec.white).astype(np.uint16)
@@ -312,21 +367,30 @@ def _fourier_shift(img: np.ndarray, sx: float, sy: float) -> np.ndarray:
     return np.real(np.fft.ifft2(f * ph[..., None], axes=(0, 1))).astype(np.float32)
 
 
-def plane_lightfield(h: int, w: int, n_views: int, disparity_px_per_view: float, seed: int = 0,
-                     f_max: float = 0.15) -> np.ndarray:
+def plane_lightfield(
+    h: int, w: int, n_views: int, disparity_px_per_view: float, seed: int = 0, f_max: float = 0.15
+) -> np.ndarray:
     """Fronto-parallel textured plane: view (v, u) = T(x + (u−c)δ, y + (v−c)δ), (V,U,H,W,3) sRGB."""
     tex = bandlimited_texture(h, w, seed, f_max)
     c = (n_views - 1) / 2
     out = np.empty((n_views, n_views, h, w, 3), np.float32)
     for v in range(n_views):
         for u in range(n_views):
-            out[v, u] = _fourier_shift(tex, (u - c) * disparity_px_per_view,
-                                       (v - c) * disparity_px_per_view)
+            out[v, u] = _fourier_shift(
+                tex, (u - c) * disparity_px_per_view, (v - c) * disparity_px_per_view
+            )
     return np.clip(out, 0, 1)
 
 
-def two_plane_lightfield(h: int, w: int, n_views: int, back_px_per_view: float,
-                         front_px_per_view: float, seed: int = 0, f_max: float = 0.15) -> np.ndarray:
+def two_plane_lightfield(
+    h: int,
+    w: int,
+    n_views: int,
+    back_px_per_view: float,
+    front_px_per_view: float,
+    seed: int = 0,
+    f_max: float = 0.15,
+) -> np.ndarray:
     """A textured disk (front plane) over a textured background plane, with occlusion."""
     back = plane_lightfield(h, w, n_views, back_px_per_view, seed, f_max)
     front = plane_lightfield(h, w, n_views, front_px_per_view, seed + 1, f_max)
@@ -335,8 +399,9 @@ def two_plane_lightfield(h: int, w: int, n_views: int, back_px_per_view: float,
     radius = 0.3 * min(h, w)
     for v in range(n_views):
         for u in range(n_views):
-            d = np.hypot(xx + (u - c) * front_px_per_view - w / 2,
-                         yy + (v - c) * front_px_per_view - h / 2)
+            d = np.hypot(
+                xx + (u - c) * front_px_per_view - w / 2, yy + (v - c) * front_px_per_view - h / 2
+            )
             alpha = np.clip(radius - d + 0.5, 0, 1)[..., None]
             lin = srgb_to_linear(front[v, u]) * alpha + srgb_to_linear(back[v, u]) * (1 - alpha)
             back[v, u] = linear_to_srgb(lin)
@@ -356,9 +421,15 @@ def thumbnail_jpeg(lf_srgb: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def write_capture_file(path: str | Path, spec: CameraSpec, plan: CapturePlan, raw: np.ndarray,
-                       white: np.ndarray | None = None, layout: str | None = None,
-                       toc_pad_to: int | None = None) -> Path:
+def write_capture_file(
+    path: str | Path,
+    spec: CameraSpec,
+    plan: CapturePlan,
+    raw: np.ndarray,
+    white: np.ndarray | None = None,
+    layout: str | None = None,
+    toc_pad_to: int | None = None,
+) -> Path:
     """Write a synthetic capture as a real file layout (default: the camera's own).
 
     Layouts: "f01-lfp" (TOC first, 3 chunks), "illum-lfr" (11 chunks, TOC last),
@@ -380,22 +451,29 @@ def write_capture_file(path: str | Path, spec: CameraSpec, plan: CapturePlan, ra
     return write_bytes(path, data)
 
 
-def write_white_lfp(path: str | Path, spec: CameraSpec, plan: CapturePlan, white: np.ndarray) -> Path:
+def write_white_lfp(
+    path: str | Path, spec: CameraSpec, plan: CapturePlan, white: np.ndarray
+) -> Path:
     """A white image as its own LFP (F01-style TOC, modulationFrame true)."""
     info = frame_info(spec, plan, modulation=True)
     return write_bytes(path, lytro.encode_f01_lfp(info, white))
 
 
-def white_files(spec: CameraSpec, plan: CapturePlan, white: np.ndarray, index: int = 0,
-                **info_overrides) -> dict[str, bytes]:
+def white_files(
+    spec: CameraSpec, plan: CapturePlan, white: np.ndarray, index: int = 0, **info_overrides
+) -> dict[str, bytes]:
     """``MOD_xxxx.RAW`` and ``MOD_xxxx.TXT`` bytes of a white image."""
     info = replace(frame_info(spec, plan, modulation=True), **info_overrides)
     name = f"MOD_{index:04d}"
-    return {f"{name}.RAW": lytro.pack_raw(white, info.raw.bits, info.raw.endianness),
-            f"{name}.TXT": lytro.white_txt_json(info)}
+    return {
+        f"{name}.RAW": lytro.pack_raw(white, info.raw.bits, info.raw.endianness),
+        f"{name}.TXT": lytro.white_txt_json(info),
+    }
 
 
-def write_calibration_archive(folder: str | Path, files: dict[str, bytes], volumes: int = 2) -> Path:
+def write_calibration_archive(
+    folder: str | Path, files: dict[str, bytes], volumes: int = 2
+) -> Path:
     """``data.C.0`` … ``data.C.<volumes−1>`` holding `files` (``C:\\CALIB\\`` names)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -411,7 +489,9 @@ def write_calibration_archive(folder: str | Path, files: dict[str, bytes], volum
 
 def write_caldata_tar(path: str | Path, serial: str, files: dict[str, bytes]) -> Path:
     """``caldata-<serial>.tar``: ``<serial>/cal_file_manifest.json`` plus the MOD files."""
-    manifest = {"calibrationFiles": [{"name": n, "hash": lytro.sha1_ref(b)} for n, b in files.items()]}
+    manifest = {
+        "calibrationFiles": [{"name": n, "hash": lytro.sha1_ref(b)} for n, b in files.items()]
+    }
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w") as tar:
         members = {"cal_file_manifest.json": json.dumps(manifest, indent=2).encode(), **files}

@@ -121,7 +121,9 @@ class LensletGrid:
             "lenslets_rows_cols": [self.n_rows, self.n_cols],
             "fit_residual_px": None if math.isnan(self.residual_px) else round(self.residual_px, 4),
             "source": self.source,
-            "lit_radius_px": None if math.isnan(self.lit_radius_px) else round(self.lit_radius_px, 3),
+            "lit_radius_px": None
+            if math.isnan(self.lit_radius_px)
+            else round(self.lit_radius_px, 3),
         }
 
     def view_radius_px(self, n_views: int, v: int, u: int) -> float:
@@ -158,12 +160,17 @@ def grid_from_metadata(mla: MlaModel, width: int, height: int) -> LensletGrid:
     ox = (width - 1) / 2 + mla.sensor_offset_m[0] / mla.pixel_pitch_m
     oy = (height - 1) / 2 + mla.sensor_offset_m[1] / mla.pixel_pitch_m
     return LensletGrid(
-        (ox, oy), (a * math.cos(th), a * math.sin(th)), (-p * math.sin(th), p * math.cos(th)),
-        mla.hexagonal, source="metadata",
+        (ox, oy),
+        (a * math.cos(th), a * math.sin(th)),
+        (-p * math.sin(th), p * math.cos(th)),
+        mla.hexagonal,
+        source="metadata",
     )
 
 
-def lattice_coords(grid: LensletGrid, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def lattice_coords(
+    grid: LensletGrid, x: np.ndarray, y: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Continuous lattice coordinates (kk, r) of sensor points (kk = k + half shift)."""
     m = np.array([grid.col_step_xy, grid.row_step_xy], dtype=np.float64).T
     inv = np.linalg.inv(m)
@@ -189,7 +196,9 @@ def frame_grid(grid: LensletGrid, width: int, height: int) -> LensletGrid:
     m = EDGE_MARGIN_PITCH * grid.pitch_px
     inside = (x >= m) & (x <= width - 1 - m) & (y >= m) & (y <= height - 1 - m)
     if inside.sum() < 4:
-        raise InputError(f"lenslet grid (pitch {grid.pitch_px:.2f} px) leaves no lenslet on the sensor")
+        raise InputError(
+            f"lenslet grid (pitch {grid.pitch_px:.2f} px) leaves no lenslet on the sensor"
+        )
     rows_in = np.nonzero(inside.any(axis=1))[0]
     r0 = rows_in[0]
     k0 = np.nonzero(inside[r0])[0][0]
@@ -245,7 +254,9 @@ def fit_lattice(
 def normalised_mosaic(dn: np.ndarray, fmt: RawFormat) -> np.ndarray:
     """(dn − black) / (white − black) per Bayer site, float32 (H, W)."""
     out = np.empty(dn.shape, np.float32)
-    for (dy, dx), site in zip(((0, 0), (0, 1), (1, 0), (1, 1)), _site_names(fmt.bayer), strict=True):
+    for (dy, dx), site in zip(
+        ((0, 0), (0, 1), (1, 0), (1, 1)), _site_names(fmt.bayer), strict=True
+    ):
         b, w = fmt.black[site], fmt.white[site]
         out[dy::2, dx::2] = (dn[dy::2, dx::2].astype(np.float32) - b) / max(w - b, 1.0)
     return out
@@ -303,8 +314,12 @@ def radial_profile(img: np.ndarray, grid: LensletGrid, max_lenslets: int = 3000)
     phi = np.linspace(0, 2 * np.pi, 16, endpoint=False)
     px = cx[:, None, None] + rho[None, :, None] * np.cos(phi)[None, None, :]
     py = cy[:, None, None] + rho[None, :, None] * np.sin(phi)[None, None, :]
-    vals = cv2.remap(img, px.reshape(len(cx), -1).astype(np.float32),
-                     py.reshape(len(cx), -1).astype(np.float32), cv2.INTER_LINEAR)
+    vals = cv2.remap(
+        img,
+        px.reshape(len(cx), -1).astype(np.float32),
+        py.reshape(len(cx), -1).astype(np.float32),
+        cv2.INTER_LINEAR,
+    )
     prof = np.median(np.median(vals.reshape(len(cx), len(rho), len(phi)), axis=2), axis=0)
     prof = prof / max(float(prof[0]), 1e-6)
     below = np.nonzero(prof < 0.5)[0]
@@ -470,8 +485,14 @@ def demosaic(dn: np.ndarray, fmt: RawFormat) -> tuple[np.ndarray, np.ndarray, np
     return rgb, (black * mul).astype(np.float32), ((white - black) * mul).astype(np.float32)
 
 
-def prepare(raw_dn: np.ndarray, info: FrameInfo, white_dn: np.ndarray, white_info: FrameInfo,
-            grid: LensletGrid, white_is_synthetic: bool = False) -> Prepared:
+def prepare(
+    raw_dn: np.ndarray,
+    info: FrameInfo,
+    white_dn: np.ndarray,
+    white_info: FrameInfo,
+    grid: LensletGrid,
+    white_is_synthetic: bool = False,
+) -> Prepared:
     """Demosaic raw and white image of one capture for `sample_view`."""
     raw_rgb, b_r, s_r = demosaic(raw_dn, info.raw)
     white_rgb, b_w, s_w = demosaic(white_dn, white_info.raw)
@@ -513,8 +534,9 @@ def color_matrix(info: FrameInfo) -> np.ndarray:
     return (info.color.matrix() @ np.diag(info.color.wb_gains)).astype(np.float32)
 
 
-def sample_view(prep: Prepared, n_views: int, v: int, u: int,
-                dehex: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+def sample_view(
+    prep: Prepared, n_views: int, v: int, u: int, dehex: tuple[np.ndarray, np.ndarray] | None = None
+) -> np.ndarray:
     """Decode one sub-aperture view: linear RGB float32 (H, W, 3), not clipped."""
     mx, my = _stage1_maps(prep.grid, n_views, v, u)
     num = cv2.remap(prep.raw_rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -529,8 +551,9 @@ def sample_view(prep: Prepared, n_views: int, v: int, u: int,
     return (view.reshape(-1, 3) @ m.T).reshape(view.shape).astype(np.float32)
 
 
-def iter_views(prep: Prepared, n_views: int, views: Iterable[tuple[int, int]]
-               ) -> Iterator[tuple[int, int, np.ndarray]]:
+def iter_views(
+    prep: Prepared, n_views: int, views: Iterable[tuple[int, int]]
+) -> Iterator[tuple[int, int, np.ndarray]]:
     """Yield (v, u, linear view) for each requested view."""
     dehex = _dehex_maps(prep.grid)
     for v, u in views:
@@ -581,8 +604,12 @@ def aperture_views(n_views: int, aperture_views_radius: float) -> list[tuple[int
     """Views (v, u) with (u − c)² + (v − c)² ≤ radius² (c = centre index)."""
     c = (n_views - 1) / 2
     rad2 = aperture_views_radius**2 + 1e-9
-    return [(v, u) for v in range(n_views) for u in range(n_views)
-            if (u - c) ** 2 + (v - c) ** 2 <= rad2]
+    return [
+        (v, u)
+        for v in range(n_views)
+        for u in range(n_views)
+        if (u - c) ** 2 + (v - c) ** 2 <= rad2
+    ]
 
 
 def shift_view(view: np.ndarray, du: float, dv: float, disparity_px_per_view: float) -> np.ndarray:
@@ -591,11 +618,17 @@ def shift_view(view: np.ndarray, du: float, dv: float, disparity_px_per_view: fl
     A point of per-view disparity δ appears in view (u, v) at x − (u − c)·δ; the result is
     ``view(x − du·δ, y − dv·δ)`` with du = u − c, dv = v − c (bilinear, edges replicated).
     """
-    m = np.array([[1, 0, -du * disparity_px_per_view], [0, 1, -dv * disparity_px_per_view]],
-                 np.float32)
+    m = np.array(
+        [[1, 0, -du * disparity_px_per_view], [0, 1, -dv * disparity_px_per_view]], np.float32
+    )
     h, w = view.shape[:2]
-    return cv2.warpAffine(view, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                          borderMode=cv2.BORDER_REPLICATE)
+    return cv2.warpAffine(
+        view,
+        m,
+        (w, h),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
 
 
 class RefocusAccumulator:
@@ -618,8 +651,12 @@ class RefocusAccumulator:
         return (self.total / self.count).astype(np.float32)
 
 
-def refocus(views: np.ndarray, disparity_px_per_view: float, aperture_views_radius: float,
-            valid: np.ndarray | None = None) -> np.ndarray:
+def refocus(
+    views: np.ndarray,
+    disparity_px_per_view: float,
+    aperture_views_radius: float,
+    valid: np.ndarray | None = None,
+) -> np.ndarray:
     """Shift-and-add refocus of a (V, U, H, W, 3) linear light field over a disk of views.
 
     Points of per-view disparity δ get a blur disk of radius ``aperture·|δ − disparity|`` px.

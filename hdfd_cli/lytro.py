@@ -46,7 +46,11 @@ NAME_FIELD_BYTES = 80
 ALIGN_BYTES = 16
 
 #: camera model -> (generation, metadata path style)
-CAMERA_MODELS = {"F01": ("F01", "rawDetails"), "ILLUM": ("ILLUM", "flat"), "B01": ("ILLUM", "rawDetails")}
+CAMERA_MODELS = {
+    "F01": ("F01", "rawDetails"),
+    "ILLUM": ("ILLUM", "flat"),
+    "B01": ("ILLUM", "rawDetails"),
+}
 #: views per axis the decoder samples by default (LFToolbox: 11 on the F01, 15 on the Illum)
 DEFAULT_VIEWS = {"F01": 11, "ILLUM": 15}
 _BAYER_CODES = ("r", "gr", "gb", "b")
@@ -296,7 +300,9 @@ def pack_raw(image: np.ndarray, bits: int, endianness: str) -> bytes:
         p = v.reshape(-1, 4)
         out = np.empty((p.shape[0], 5), dtype=np.uint8)
         out[:, :4] = p >> 2
-        out[:, 4] = (p[:, 0] & 3) | ((p[:, 1] & 3) << 2) | ((p[:, 2] & 3) << 4) | ((p[:, 3] & 3) << 6)
+        out[:, 4] = (
+            (p[:, 0] & 3) | ((p[:, 1] & 3) << 2) | ((p[:, 2] & 3) << 4) | ((p[:, 3] & 3) << 6)
+        )
     elif bits == 16:
         return v.astype(">u2" if packing[1] == "big" else "<u2").tobytes()
     else:
@@ -383,9 +389,13 @@ def _get(d: dict, dotted: str, where: str, default: Any = ...) -> Any:
 
 
 def bayer_pattern(tile: str, upper_left: str, where: str) -> str:
-    """The 2×2 pattern at pixel (0,0) from Lytro's mosaic ``tile`` ("r,gr:gb,b") and ``upperLeftPixel``."""
+    """The 2×2 pattern at pixel (0, 0), e.g. "BGGR", from a mosaic ``tile`` + ``upperLeftPixel``."""
     rows = [r.split(",") for r in str(tile).split(":")]
-    if len(rows) != 2 or any(len(r) != 2 for r in rows) or sorted(sum(rows, [])) != sorted(_BAYER_CODES):
+    if (
+        len(rows) != 2
+        or any(len(r) != 2 for r in rows)
+        or sorted(sum(rows, [])) != sorted(_BAYER_CODES)
+    ):
         raise FormatError(f"{where}: unsupported mosaic tile {tile!r}")
     flat = sum(rows, [])
     if upper_left not in flat:
@@ -404,7 +414,9 @@ def _levels(d: Any, where: str, name: str) -> dict:
     return {k: float(d[k]) for k in _BAYER_CODES}
 
 
-def parse_frame_info(meta: dict, private: dict | None, where: str, modulation: bool = False) -> FrameInfo:
+def parse_frame_info(
+    meta: dict, private: dict | None, where: str, modulation: bool = False
+) -> FrameInfo:
     """Read a frame's metadata (and private metadata) by camera generation.
 
     Raises:
@@ -444,14 +456,24 @@ def _parse_raw_format(meta: dict, style: str, generation: str, where: str) -> Ra
         raise FormatError(f"{where}: metadata gives a non-positive image size {width}x{height}")
     bits = int(_get(meta, base + "pixelPacking.bitsPerPixel", where))
     endian = str(_get(meta, base + "pixelPacking.endianness", where))
-    black = _levels(_get(meta, base + "pixelFormat.black", where), where, base + "pixelFormat.black")
-    white = _levels(_get(meta, base + "pixelFormat.white", where), where, base + "pixelFormat.white")
+    black = _levels(
+        _get(meta, base + "pixelFormat.black", where), where, base + "pixelFormat.black"
+    )
+    white = _levels(
+        _get(meta, base + "pixelFormat.white", where), where, base + "pixelFormat.white"
+    )
     default_ul = "b" if generation == "F01" else "gr"
     tile = _get(meta, base + "mosaic.tile", where, "r,gr:gb,b")
     upper_left = _get(meta, base + "mosaic.upperLeftPixel", where, default_ul)
     origin = _get(meta, "image.originOnSensor", where, {"x": 0, "y": 0})
     return RawFormat(
-        width, height, bits, endian, black, white, bayer_pattern(tile, upper_left, where),
+        width,
+        height,
+        bits,
+        endian,
+        black,
+        white,
+        bayer_pattern(tile, upper_left, where),
         (int(origin.get("x", 0)), int(origin.get("y", 0))),
     )
 
@@ -466,7 +488,11 @@ def _parse_mla(meta: dict, where: str) -> MlaModel:
         pixel_pitch_m=float(_get(meta, "devices.sensor.pixelPitch", where)),
         rotation_rad=float(mla.get("rotation", 0.0)),
         scale_xy=(float(scale.get("x", 1.0)), float(scale.get("y", 1.0))),
-        sensor_offset_m=(float(off.get("x", 0.0)), float(off.get("y", 0.0)), float(off.get("z", 0.0))),
+        sensor_offset_m=(
+            float(off.get("x", 0.0)),
+            float(off.get("y", 0.0)),
+            float(off.get("z", 0.0)),
+        ),
         exit_pupil_z_m=_get(meta, "devices.lens.exitPupilOffset.z", where, None),
     )
 
@@ -521,8 +547,10 @@ def build_frame_metadata(info: FrameInfo) -> tuple[dict, dict]:
     if generation == "ILLUM" and style == "flat":
         meta["generator"] = "lightning"
     sensor_key = "sensorSerial" if info.generation == "F01" else "serialNumber"
-    private = {"devices": {"sensor": {sensor_key: info.sensor_serial or "0"}},
-               "camera": {"serialNumber": info.serial or ""}}
+    private = {
+        "devices": {"sensor": {sensor_key: info.sensor_serial or "0"}},
+        "camera": {"serialNumber": info.serial or ""},
+    }
     return meta, private
 
 
@@ -539,7 +567,9 @@ def _devices_json(info: FrameInfo) -> dict:
     if info.generation == "ILLUM":
         sensor.update(pixelWidth=info.raw.width, pixelHeight=info.raw.height)
     mla = {
-        "tiling": m.tiling, "lensPitch": m.lens_pitch_m, "rotation": m.rotation_rad,
+        "tiling": m.tiling,
+        "lensPitch": m.lens_pitch_m,
+        "rotation": m.rotation_rad,
         "scaleFactor": {"x": m.scale_xy[0], "y": m.scale_xy[1]},
         "sensorOffset": dict(zip("xyz", m.sensor_offset_m, strict=True)),
         "config": "com.lytro.mla.synthetic",
@@ -578,6 +608,7 @@ class Capture:
     white_info: FrameInfo | None = None
     metadata: dict = field(default_factory=dict)
     private: dict = field(default_factory=dict)
+    frame_refs: dict = field(default_factory=dict)
 
 
 def frame_refs(toc: dict, where: str) -> dict:
@@ -590,7 +621,9 @@ def frame_refs(toc: dict, where: str) -> dict:
         else:
             raise KeyError("picture/frames")
     except (KeyError, IndexError, TypeError):
-        raise FormatError(f"{where}: table of contents has no frame (picture.frameArray or frames)") from None
+        raise FormatError(
+            f"{where}: table of contents has no frame (picture.frameArray or frames)"
+        ) from None
     if not isinstance(frame, dict):
         raise FormatError(f"{where}: table of contents frame is not an object")
     return frame
@@ -616,13 +649,22 @@ def read_capture(path: str | Path, verify: bool = True) -> Capture:
         raise FormatError(f"{where}: is a calibration archive, not a picture")
     frame = frame_refs(cont.toc, where)
     meta = cont.json_chunk(frame.get("metadataRef"), "metadataRef")
-    private = cont.json_chunk(frame["privateMetadataRef"], "privateMetadataRef") if (
-        "privateMetadataRef" in frame) else {}
+    private = (
+        cont.json_chunk(frame["privateMetadataRef"], "privateMetadataRef")
+        if ("privateMetadataRef" in frame)
+        else {}
+    )
     info = parse_frame_info(meta, private, where, modulation=_is_modulation(cont.toc))
     r = info.raw
-    raw = unpack_raw(cont.chunk(frame.get("imageRef"), "imageRef"), r.width, r.height, r.bits,
-                     r.endianness, f"{where}: imageRef")
-    cap = Capture(cont.path, info, raw, metadata=meta, private=private)
+    raw = unpack_raw(
+        cont.chunk(frame.get("imageRef"), "imageRef"),
+        r.width,
+        r.height,
+        r.bits,
+        r.endianness,
+        f"{where}: imageRef",
+    )
+    cap = Capture(cont.path, info, raw, metadata=meta, private=private, frame_refs=dict(frame))
     if "modulationDataRef" in frame:
         cap.white, cap.white_info = _embedded_white(cont, frame, info, where)
     return cap
@@ -635,8 +677,14 @@ def _embedded_white(cont: Container, frame: dict, info: FrameInfo, where: str):
         wmeta = cont.json_chunk(wmeta_ref, "modulationDataMetadataRef")
         winfo = parse_frame_info(wmeta, None, f"{where}: modulation metadata", modulation=True)
     r = winfo.raw
-    white = unpack_raw(cont.chunk(frame["modulationDataRef"], "modulationDataRef"), r.width,
-                       r.height, r.bits, r.endianness, f"{where}: modulationDataRef")
+    white = unpack_raw(
+        cont.chunk(frame["modulationDataRef"], "modulationDataRef"),
+        r.width,
+        r.height,
+        r.bits,
+        r.endianness,
+        f"{where}: modulationDataRef",
+    )
     return white, winfo
 
 
@@ -644,7 +692,9 @@ def capture_chunks(info: FrameInfo, raw: np.ndarray) -> tuple[bytes, bytes, byte
     """Packed raw, metadata JSON and private-metadata JSON bytes of a frame."""
     meta, private = build_frame_metadata(info)
     if raw.shape != (info.raw.height, info.raw.width):
-        raise InputError(f"raw image {raw.shape} disagrees with metadata {info.raw.height}x{info.raw.width}")
+        raise InputError(
+            f"raw image {raw.shape} disagrees with metadata {info.raw.height}x{info.raw.width}"
+        )
     return pack_raw(raw, info.raw.bits, info.raw.endianness), json_bytes(meta), json_bytes(private)
 
 
@@ -659,13 +709,26 @@ def encode_f01_lfp(info: FrameInfo, raw: np.ndarray, toc_pad_to: int | None = No
     toc = {
         "version": {"major": 1, "minor": 0, "provisionalDate": "2011-08-03"},
         "picture": {
-            "frameArray": [{
-                "frame": {"metadataRef": sha1_ref(meta_b), "privateMetadataRef": sha1_ref(priv_b),
-                          "imageRef": sha1_ref(raw_b)},
-                "parameters": {"vendorContent": {"com.lytro.tags": {
-                    "darkFrame": False, "modulationFrame": bool(info.modulation)}}},
-            }],
-            "viewArray": [], "accelerationArray": [], "derivationArray": [],
+            "frameArray": [
+                {
+                    "frame": {
+                        "metadataRef": sha1_ref(meta_b),
+                        "privateMetadataRef": sha1_ref(priv_b),
+                        "imageRef": sha1_ref(raw_b),
+                    },
+                    "parameters": {
+                        "vendorContent": {
+                            "com.lytro.tags": {
+                                "darkFrame": False,
+                                "modulationFrame": bool(info.modulation),
+                            }
+                        }
+                    },
+                }
+            ],
+            "viewArray": [],
+            "accelerationArray": [],
+            "derivationArray": [],
         },
         "thumbnailArray": [],
     }
@@ -676,8 +739,13 @@ def encode_f01_lfp(info: FrameInfo, raw: np.ndarray, toc_pad_to: int | None = No
 
 
 ILLUM_AUX_REFS = (
-    "hotPixelRef", "exposureHistogramRef", "geometryCorrectionRef", "aberrationCorrectionRef",
-    "aberrationCorrectionMetadataRef", "reconstructionFilterRef", "reconstructionFilterMetadataRef",
+    "hotPixelRef",
+    "exposureHistogramRef",
+    "geometryCorrectionRef",
+    "aberrationCorrectionRef",
+    "aberrationCorrectionMetadataRef",
+    "reconstructionFilterRef",
+    "reconstructionFilterMetadataRef",
 )
 
 
@@ -692,8 +760,11 @@ def encode_illum(
     raw_b, meta_b, priv_b = capture_chunks(info, raw)
     aux = {name: json_bytes({"synthetic": name}) for name in ILLUM_AUX_REFS}
     chunks = [raw_b, meta_b, priv_b, *aux.values(), thumbnail_jpeg]
-    frame = {"imageRef": sha1_ref(raw_b), "metadataRef": sha1_ref(meta_b),
-             "privateMetadataRef": sha1_ref(priv_b)}
+    frame = {
+        "imageRef": sha1_ref(raw_b),
+        "metadataRef": sha1_ref(meta_b),
+        "privateMetadataRef": sha1_ref(priv_b),
+    }
     frame.update({name: sha1_ref(data) for name, data in aux.items()})
     if white is not None:
         winfo, wraw = white
@@ -702,10 +773,19 @@ def encode_illum(
         frame["modulationDataRef"] = sha1_ref(wraw_b)
         frame["modulationDataMetadataRef"] = sha1_ref(wmeta_b)
     toc = {
-        "derivations": [], "views": [], "annotations": [],
+        "derivations": [],
+        "views": [],
+        "annotations": [],
         "schema": "http://schema.lytro.com/lfp/picture/2.1.4/picture_schema.json",
-        "thumbnails": [{"width": 128, "height": 96, "imageRef": sha1_ref(thumbnail_jpeg),
-                        "colorSpace": "sRGB", "representation": "jpeg"}],
+        "thumbnails": [
+            {
+                "width": 128,
+                "height": 96,
+                "imageRef": sha1_ref(thumbnail_jpeg),
+                "colorSpace": "sRGB",
+                "representation": "jpeg",
+            }
+        ],
         "frames": [{"assignedProperties": {}, "accelerations": [], "frame": frame}],
         "generators": ["lightning"],
     }
@@ -739,7 +819,9 @@ def read_calibration_archive(path: str | Path) -> dict[str, bytes]:
         cont = read_container(path)
         entries = cont.toc.get("files")
         if not isinstance(entries, list):
-            raise FormatError(f"{path}: table of contents has no 'files' list (not a calibration archive)")
+            raise FormatError(
+                f"{path}: table of contents has no 'files' list (not a calibration archive)"
+            )
         for entry in entries:
             name = str(entry.get("name", "")).replace("\\", "/").rsplit("/", 1)[-1]
             files[name] = bytes(cont.chunk(entry.get("dataRef"), f"file {name}"))

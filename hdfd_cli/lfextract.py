@@ -1,0 +1,360 @@
+"""`hdfd lf-extract`: two Lytro captures → an all-focus stereo pair plus a refocused left image.
+
+The paper's real-scene rig: two captures from a translation stage. Each capture is calibrated
+(white image → lenslet grid; or metadata lattice refined on the picture), decoded to a 4D light
+field, and the triplet is
+
+* ``left.png`` / ``right.png``: the central sub-aperture views (pinhole aperture: all in focus),
+* ``defocus.png``: shift-and-add refocus of the left light field over a disk of views,
+* ``meta.json``: calibration figures, refocus parameters, cameras' serials (written last).
+
+No ``disparity.pfm`` (real captures have no ground truth). ``save_lightfield`` also writes
+``views.png`` (all views tiled, row v, column u) and ``lightfield.npy`` (float16 sRGB
+(V, U, H, W, 3)); a single capture writes ``left.png``, ``defocus.png`` and those two.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from hdfd_cli import __version__, lfwhite, lightfield, lytro
+from hdfd_cli.color import linear_to_srgb
+from hdfd_cli.errors import InputError
+from hdfd_cli.io import Triplet, atomic_path, write_image, write_triplet
+from hdfd_cli.lightfield import LensletGrid, Prepared, RefocusAccumulator
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LfConfig:
+    """Options of `extract`.
+
+    Attributes:
+        white_left, white_right: white-image source per capture (see `hdfd_cli.lfwhite`).
+        calibration: calibration folder/archive/tar used for captures without a white image.
+        refocus_disparity_px_per_view: in-focus per-view disparity of the refocused image;
+            None = auto (5th percentile of the scene's per-view disparities: the far end).
+        aperture_views: radius of the disk of views averaged (views); None = the largest disk
+            of valid views.
+        n_views: views per axis (None: 11 on the F01, 15 on the Illum).
+        save_lightfield: also write views.png and lightfield.npy.
+        overwrite: redo a complete output folder.
+        bits: PNG bits per channel (8 or 16).
+        progress_disable: tqdm's `disable` (None = only on a terminal, True = never).
+    """
+
+    white_left: Path | None = None
+    white_right: Path | None = None
+    calibration: Path | None = None
+    refocus_disparity_px_per_view: float | None = None
+    aperture_views: float | None = None
+    n_views: int | None = None
+    save_lightfield: bool = False
+    overwrite: bool = False
+    bits: int = 16
+    progress_disable: bool | None = None
+
+
+@dataclass
+class ExtractResult:
+    """What `extract` did: output folder, whether it was skipped, files written, meta."""
+
+    out_dir: Path
+    skipped: bool
+    files: list[Path] = field(default_factory=list)
+    meta: dict = field(default_factory=dict)
+
+
+def expected_files(stereo: bool, save_lightfield: bool) -> list[str]:
+    names = ["left.png", "defocus.png"] + (["right.png"] if stereo else [])
+    if save_lightfield or not stereo:
+        names += ["views.png", "lightfield.npy"]
+    return names + ["meta.json"]
+
+
+def extract(
+    left: str | Path, right: str | Path | None, out: str | Path, config: LfConfig = LfConfig()
+) -> ExtractResult:
+    """Decode one or two Lytro captures and write the triplet (see module docstring).
+
+    Every input is read and checked before anything is written.
+
+    Raises:
+        FormatError, InputError: bad files (named in the message); nothing is written.
+    """
+    out = Path(out)
+    names = expected_files(right is not None, config.save_lightfield)
+    if not config.overwrite and all((out / n).exists() for n in names):
+        logger.info("%s: complete, skipped (use --overwrite to redo)", out)
+        return ExtractResult(out, True, [out / n for n in names])
+    caps = [lytro.read_capture(left)] + ([lytro.read_capture(right)] if right else [])
+    _check_pair(caps)
+    white_args = [config.white_left, config.white_right]
+    whites = [_resolve_white(c, white_args[i], config.calibration) for i, c in enumerate(caps)]
+    n_views = config.n_views or lytro.DEFAULT_VIEWS[caps[0].info.generation]
+    grids = [_calibrate(c, w) for c, w in zip(caps, whites, strict=True)]
+    right_view = None
+    if right is not None:
+        prep = _prepare(caps[1], whites[1], grids[1])
+        right_view = lightfield.sample_view(prep, n_views, n_views // 2, n_views // 2)
+        del prep
+    prep = _prepare(caps[0], whites[0], grids[0])
+    del caps[0].raw
+    result = _decode_left(prep, n_views, config, stereo=right is not None)
+    return _write(out, config, caps, whites, grids, n_views, result, right_view)
+
+
+def _check_pair(caps: list[lytro.Capture]) -> None:
+    if len(caps) == 2 and caps[0].info.model != caps[1].info.model:
+        raise InputError(
+            f"{caps[0].path} is from a {caps[0].info.model} camera but "
+            f"{caps[1].path} is from a {caps[1].info.model}: use one camera model"
+        )
+
+
+def _resolve_white(
+    cap: lytro.Capture, white: Path | None, calibration: Path | None
+) -> lfwhite.WhiteImage | None:
+    if white is not None:
+        w = lfwhite.load_white(white, cap)
+    elif calibration is not None:
+        w = lfwhite.select_white(lfwhite.calibration_candidates(calibration), cap, str(calibration))
+    elif cap.white is not None:
+        w = lfwhite.WhiteImage(cap.white, cap.white_info, f"{cap.path} (modulationDataRef)")
+    else:
+        logger.warning(
+            "%s: no white image; lenslet grid from metadata refined on the picture, "
+            "no devignetting",
+            cap.path,
+        )
+        return None
+    lfwhite.check_white(w, cap)
+    return w
+
+
+def _calibrate(cap: lytro.Capture, white: lfwhite.WhiteImage | None) -> LensletGrid:
+    if white is None:
+        grid = lightfield.calibrate_from_raw(cap.raw, cap.info)
+    else:
+        grid = lightfield.calibrate_from_white(white.dn, white.info, cap.info.mla)
+    logger.info("%s: lenslet grid %s", cap.path, grid.summary())
+    return grid
+
+
+def _prepare(cap: lytro.Capture, white: lfwhite.WhiteImage | None, grid: LensletGrid) -> Prepared:
+    if white is None:
+        dn = lightfield.synthetic_white(grid, cap.info.raw)
+        return lightfield.prepare(cap.raw, cap.info, dn, cap.info, grid, white_is_synthetic=True)
+    return lightfield.prepare(cap.raw, cap.info, white.dn, white.info, grid)
+
+
+# ---------------------------------------------------------------------------------------------
+# left light field: central view, refocus, optional full light field
+
+
+@dataclass
+class LeftResult:
+    central: np.ndarray
+    defocus: np.ndarray
+    disparity_px_per_view: float
+    auto_range: tuple[float, float] | None
+    aperture_views: float
+    views_used: int
+    lightfield: lightfield.LightField | None
+
+
+def max_valid_aperture(grid: LensletGrid, n_views: int) -> float:
+    """Largest disk radius (views, in steps of 0.5) whose views are all valid."""
+    best = 0.0
+    for r2 in np.arange(0.0, n_views / 2 + 0.01, 0.5):
+        if all(grid.view_valid(n_views, v, u) for v, u in lightfield.aperture_views(n_views, r2)):
+            best = float(r2)
+        else:
+            break
+    return best
+
+
+def _decode_left(prep: Prepared, n_views: int, config: LfConfig, stereo: bool) -> LeftResult:
+    c = n_views // 2
+    aperture = config.aperture_views
+    if aperture is None:
+        aperture = max_valid_aperture(prep.grid, n_views)
+    need_all = config.save_lightfield or not stereo
+    lf = lightfield.decode_lightfield(prep, n_views) if need_all else None
+    delta, auto_range = config.refocus_disparity_px_per_view, None
+    if delta is None:
+        k = max(1, int(aperture // 2))
+        pair = (
+            [lf.views[c, c - k], lf.views[c, c + k]]
+            if lf is not None
+            else [
+                np.clip(lightfield.sample_view(prep, n_views, c, u), 0, 1) for u in (c - k, c + k)
+            ]
+        )
+        delta, auto_range = estimate_focus_disparity(pair[0], pair[1], k)
+    acc = RefocusAccumulator(n_views, delta)
+    views = lightfield.aperture_views(n_views, aperture)
+    central = None
+    if lf is not None:
+        for v, u in tqdm(views, desc="refocus", disable=config.progress_disable, leave=False):
+            acc.add(v, u, lf.views[v, u])
+        central = lf.views[c, c]
+    else:
+        stream = lightfield.iter_views(prep, n_views, views)
+        for v, u, view in tqdm(
+            stream, total=len(views), desc="views", leave=False, disable=config.progress_disable
+        ):
+            np.clip(view, 0, 1, out=view)
+            acc.add(v, u, view)
+            if (v, u) == (c, c):
+                central = view
+    if central is None:
+        central = np.clip(lightfield.sample_view(prep, n_views, c, c), 0, 1)
+    return LeftResult(
+        central, acc.result(), float(delta), auto_range, float(aperture), len(views), lf
+    )
+
+
+def estimate_focus_disparity(
+    view_a: np.ndarray, view_b: np.ndarray, k: int
+) -> tuple[float, tuple[float, float] | None]:
+    """Auto focus: the far end (5th percentile) of per-view disparities between two views.
+
+    `view_a` is view u = c − k and `view_b` view u = c + k of the same row (linear RGB); a point
+    of per-view disparity δ is 2kδ px further left in `view_b`.
+
+    Returns:
+        (in-focus disparity px per view, (5th, 95th) percentile) — (0, None) when too little
+        texture is matched.
+    """
+
+    def gray(img):
+        srgb = linear_to_srgb(np.clip(img, 0, 1)).mean(axis=2)
+        return cv2.resize(
+            np.rint(srgb * 255).astype(np.uint8), None, fx=2, fy=2, interpolation=cv2.INTER_CUBIC
+        )
+
+    sgbm = cv2.StereoSGBM_create(
+        minDisparity=-48, numDisparities=96, blockSize=5, P1=8 * 25, P2=32 * 25, uniquenessRatio=5
+    )
+    disp = sgbm.compute(gray(view_a), gray(view_b)).astype(np.float32) / 16.0
+    ok = disp > -48
+    border = 16
+    ok[:border], ok[-border:], ok[:, : border + 96], ok[:, -border:] = False, False, False, False
+    if ok.sum() < 100:
+        logger.warning("auto refocus: too little texture matched; focusing at 0 px/view")
+        return 0.0, None
+    delta = disp[ok] / (2.0 * 2 * k)
+    lo, hi = (float(x) for x in np.percentile(delta, [5, 95]))
+    return lo, (lo, hi)
+
+
+# ---------------------------------------------------------------------------------------------
+# output
+
+
+def _display(linear: np.ndarray) -> np.ndarray:
+    return linear_to_srgb(np.clip(linear, 0.0, 1.0)).astype(np.float32)
+
+
+def _camera_meta(
+    cap: lytro.Capture, white: lfwhite.WhiteImage | None, grid: LensletGrid, n_views: int
+) -> dict:
+    info = cap.info
+    return {
+        "file": str(cap.path),
+        "camera_model": info.model,
+        "camera_serial": info.serial,
+        "sensor_serial": info.sensor_serial,
+        "raw_size_wh": [info.raw.width, info.raw.height],
+        "bayer": info.raw.bayer,
+        "zoom_step": info.zoom_step,
+        "focus_step": info.focus_step,
+        "white_image": white.source if white else None,
+        "calibration": grid.summary(),
+        "views_valid": int(
+            sum(grid.view_valid(n_views, v, u) for v in range(n_views) for u in range(n_views))
+        ),
+        "view_step_px": round(lightfield.view_step_px(grid, n_views), 5),
+    }
+
+
+def _write(
+    out: Path,
+    config: LfConfig,
+    caps,
+    whites,
+    grids,
+    n_views: int,
+    res: LeftResult,
+    right_view: np.ndarray | None,
+) -> ExtractResult:
+    left, defocus = res.central, res.defocus
+    right = None if right_view is None else np.clip(right_view, 0, 1)
+    if right is not None:
+        h = min(left.shape[0], right.shape[0])
+        w = min(left.shape[1], right.shape[1])
+        left, defocus, right = left[:h, :w], defocus[:h, :w], right[:h, :w]
+    meta = _meta(caps, whites, grids, n_views, res, left.shape)
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    if res.lightfield is not None:
+        files += _write_lightfield(out, res.lightfield, config.bits)
+    triplet = Triplet(
+        left=_display(left),
+        right=None if right is None else _display(right),
+        defocus=_display(defocus),
+        meta=meta,
+    )
+    write_triplet(out, triplet, bits=config.bits)
+    names = ["left.png", "defocus.png"] + (["right.png"] if right is not None else [])
+    return ExtractResult(out, False, files + [out / n for n in names] + [out / "meta.json"], meta)
+
+
+def _meta(caps, whites, grids, n_views, res: LeftResult, hw) -> dict:
+    cams = [_camera_meta(c, w, g, n_views) for c, w, g in zip(caps, whites, grids, strict=True)]
+    return {
+        "source": "lf-extract",
+        "hdfd_version": __version__,
+        "generation": caps[0].info.generation,
+        "cameras": {"left": cams[0], **({"right": cams[1]} if len(cams) > 1 else {})},
+        "size_hw": [int(hw[0]), int(hw[1])],
+        "n_views": n_views,
+        "refocus": {
+            "disparity_px_per_view": round(res.disparity_px_per_view, 5),
+            "auto": res.auto_range is not None,
+            "auto_range_px_per_view": None
+            if res.auto_range is None
+            else [round(x, 4) for x in res.auto_range],
+            "aperture_views": res.aperture_views,
+            "views_averaged": res.views_used,
+            "blur_radius_px": "aperture_views * |disparity_px_per_view(point) - "
+            "refocus.disparity_px_per_view|",
+        },
+        "images": {
+            "left": "central view of left capture",
+            "right": "central view of right capture",
+            "defocus": "shift-and-add refocus of the left light field",
+        },
+        "color": "raw/white ratio, ccm @ diag(white-balance gains), clipped, sRGB-encoded",
+    }
+
+
+def _write_lightfield(out: Path, lf: lightfield.LightField, bits: int) -> list[Path]:
+    n_v, n_u, h, w, _ = lf.views.shape
+    srgb = np.empty(lf.views.shape, np.float16)
+    for v in range(n_v):
+        for u in range(n_u):
+            srgb[v, u] = _display(lf.views[v, u])
+    with atomic_path(out / "lightfield.npy") as tmp:
+        np.save(tmp, srgb)
+    tiles = srgb.transpose(0, 2, 1, 3, 4).reshape(n_v * h, n_u * w, 3).astype(np.float32)
+    write_image(out / "views.png", tiles, bits=8 if bits == 8 or tiles.size > 5e7 else bits)
+    return [out / "lightfield.npy", out / "views.png"]
