@@ -81,6 +81,129 @@ def cli(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     _configure_logging(verbose, quiet)
 
 
+# --- lf-extract ---
+@cli.command("lf-extract")
+@click.argument("left", type=click.Path(exists=True, dir_okay=False))
+@click.argument("right", required=False, type=click.Path(exists=True, dir_okay=False))
+@click.option(
+    "--out",
+    "out_dir",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="Output folder (the triplet).",
+)
+@click.option(
+    "--white-left",
+    type=click.Path(exists=True),
+    help="White image of the left camera: MOD_*.RAW(+.TXT), white LFP, Desktop export.",
+)
+@click.option(
+    "--white-right",
+    type=click.Path(exists=True),
+    help="White image of the right camera (same forms).",
+)
+@click.option(
+    "--calibration",
+    type=click.Path(exists=True),
+    help="Calibration folder, data.C.0 archive or caldata-<serial>.tar; the white image "
+    "matching each capture is chosen.",
+)
+@click.option(
+    "--refocus-disparity",
+    default="auto",
+    show_default=True,
+    help="In-focus disparity of the defocused image, px per view, or 'auto'.",
+)
+@click.option(
+    "--aperture",
+    "aperture_views",
+    type=float,
+    default=None,
+    help="Radius of the disk of views averaged (views) [default: all valid views].",
+)
+@click.option(
+    "--views",
+    "n_views",
+    type=click.IntRange(3, 31),
+    default=None,
+    help="Views per axis [default: 11 on the F01, 15 on the Illum].",
+)
+@click.option("--save-lightfield", is_flag=True, help="Also write views.png and lightfield.npy.")
+@click.option("--bits", type=click.Choice(["8", "16"]), default="16", help="PNG bits per channel.")
+@click.option("--overwrite", is_flag=True, help="Redo a complete output folder.")
+@pass_state
+def lf_extract(
+    state: AppState,
+    left: str,
+    right: str | None,
+    out_dir: str,
+    white_left,
+    white_right,
+    calibration,
+    refocus_disparity: str,
+    aperture_views,
+    n_views,
+    save_lightfield: bool,
+    bits: str,
+    overwrite: bool,
+) -> None:
+    """Decode Lytro captures (F01 .lfp, Illum .lfr/.lfp) into a triplet.
+
+    LEFT and RIGHT are captures from two positions: their central sub-aperture views become
+    left.png and right.png, and a shift-and-add refocus of the left light field becomes
+    defocus.png; meta.json records the calibration. With LEFT alone the folder holds its
+    views and refocus, for inspection.
+
+    \b
+    Example:
+      hdfd lf-extract a.lfr b.lfr --out real/0001 --calibration caldata-B5143909630.tar
+    """
+    from pathlib import Path
+
+    from hdfd_cli.lfextract import LfConfig, extract
+
+    if refocus_disparity.strip().lower() == "auto":
+        focus = None
+    else:
+        try:
+            focus = float(refocus_disparity)
+        except ValueError:
+            raise click.BadParameter(
+                "a number (px per view) or 'auto'", param_hint="--refocus-disparity"
+            ) from None
+    if white_right is not None and right is None:
+        raise click.UsageError("--white-right needs a RIGHT capture")
+
+    def opt_path(p):
+        return None if p is None else Path(p)
+
+    config = LfConfig(
+        white_left=opt_path(white_left),
+        white_right=opt_path(white_right),
+        calibration=opt_path(calibration),
+        refocus_disparity_px_per_view=focus,
+        aperture_views=aperture_views,
+        n_views=n_views,
+        save_lightfield=save_lightfield,
+        overwrite=overwrite,
+        bits=int(bits),
+        progress_disable=state.show_progress,
+    )
+    result = extract(Path(left), opt_path(right), Path(out_dir), config)
+    if result.skipped:
+        click.echo(f"{out_dir}: complete, skipped (--overwrite to redo)", err=True)
+        return
+    refocus = result.meta["refocus"]
+    click.echo(
+        f"{out_dir}\tsize={result.meta['size_hw'][1]}x{result.meta['size_hw'][0]}"
+        f"\tviews={result.meta['n_views']}\trefocus={refocus['disparity_px_per_view']}"
+        f"px/view\taperture={refocus['aperture_views']}"
+    )
+
+
+# --- end lf-extract ---
+
+
 def main() -> None:
     """Console-script entry point: runs the group and maps library errors to exit codes."""
     debug = "--debug" in sys.argv[1:]

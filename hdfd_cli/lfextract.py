@@ -241,13 +241,15 @@ def estimate_focus_disparity(
             np.rint(srgb * 255).astype(np.uint8), None, fx=2, fy=2, interpolation=cv2.INTER_CUBIC
         )
 
+    a, b = gray(view_a), gray(view_b)
+    half = int(min(48, max(16, a.shape[1] // 6)) // 16 * 16)
     sgbm = cv2.StereoSGBM_create(
-        minDisparity=-48, numDisparities=96, blockSize=5, P1=8 * 25, P2=32 * 25, uniquenessRatio=5
+        minDisparity=-half, numDisparities=2 * half, blockSize=5, P1=8 * 25, P2=32 * 25,
+        uniquenessRatio=5,
     )
-    disp = sgbm.compute(gray(view_a), gray(view_b)).astype(np.float32) / 16.0
-    ok = disp > -48
-    border = 16
-    ok[:border], ok[-border:], ok[:, : border + 96], ok[:, -border:] = False, False, False, False
+    disp = sgbm.compute(a, b).astype(np.float32) / 16.0
+    ok = disp > -half - 0.5
+    ok[:4], ok[-4:], ok[:, :4], ok[:, -4:] = False, False, False, False
     if ok.sum() < 100:
         logger.warning("auto refocus: too little texture matched; focusing at 0 px/view")
         return 0.0, None
