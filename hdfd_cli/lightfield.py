@@ -524,7 +524,7 @@ def _dehex_maps(grid: LensletGrid):
     xs = np.arange(w, dtype=np.float64) * grid.width_units
     r = np.arange(h)
     shift = 0.5 * np.mod(r, 2)[:, None] if grid.hexagonal else 0.0
-    mapx = (xs[None, :] - shift + 2).astype(np.float32)
+    mapx = np.broadcast_to(xs[None, :] - shift + 2, (h, w)).astype(np.float32)
     mapy = np.repeat(r[:, None].astype(np.float32), w, axis=1)
     return mapx, mapy
 
