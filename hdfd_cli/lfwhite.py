@@ -62,7 +62,8 @@ def _pair_candidates(
         hashes.setdefault(stem, []).append(str(entry.get("hash", "")))
     out = []
     for upper, name in sorted(by_upper.items()):
-        if not (upper.startswith("MOD_") and upper.endswith(".TXT")):
+        base = upper.replace("\\", "/").rsplit("/", 1)[-1]
+        if not (base.startswith("MOD_") and base.endswith(".TXT")):
             continue
         raw_name = by_upper.get(upper[:-4] + ".RAW")
         if raw_name is None:
