@@ -319,9 +319,7 @@ def raw_camera_white_balance(path: str | os.PathLike[str]) -> list[float]:
         return [float(v) for v in raw.camera_whitebalance]
 
 
-def read_raw(
-    path: str | os.PathLike[str], white_balance: list[float] | None = None
-) -> np.ndarray:
+def read_raw(path: str | os.PathLike[str], white_balance: list[float] | None = None) -> np.ndarray:
     """Develop a DSLR RAW file to *linear* float32 ``(H, W, 3)`` RGB in [0, 1].
 
     LibRaw (through rawpy) demosaics with gamma 1, no auto-brightening, 16-bit output.
@@ -379,8 +377,10 @@ def read_disparity_png(path: str | os.PathLike[str]) -> np.ndarray:
     """
     coded = read_png(path)
     if coded.dtype != np.uint16 or coded.ndim != 2:
-        raise FormatError(f"{path}: a disparity PNG must be 16-bit grey, got {coded.dtype} "
-                          f"with shape {coded.shape}")
+        raise FormatError(
+            f"{path}: a disparity PNG must be 16-bit grey, got {coded.dtype} "
+            f"with shape {coded.shape}"
+        )
     d = coded.astype(np.float32) / DISPARITY_PNG_SCALE
     d[coded == 0] = np.nan
     return d
@@ -499,9 +499,7 @@ def find_image(triplet_dir: Path, stem: str) -> Path | None:
 
 def is_triplet_dir(path: Path) -> bool:
     """True when ``path`` is a folder holding at least a left or defocused image."""
-    return path.is_dir() and any(
-        find_image(path, stem) is not None for stem in ("left", "defocus")
-    )
+    return path.is_dir() and any(find_image(path, stem) is not None for stem in ("left", "defocus"))
 
 
 def read_triplet(
@@ -605,8 +603,10 @@ def find_triplets(paths: Iterable[str | os.PathLike[str]], split: str | None = N
         triplets = _triplets_under(path, split)
         if not triplets:
             where = f" (split {split!r})" if split else ""
-            raise InputError(f"{path}: no triplet found{where} (expected left.png/defocus.png "
-                             "in the folder, in its sub-folders, or in train/ and test/)")
+            raise InputError(
+                f"{path}: no triplet found{where} (expected left.png/defocus.png "
+                "in the folder, in its sub-folders, or in train/ and test/)"
+            )
         found.update(triplets)
     if not found:
         raise InputError("no input triplets given")

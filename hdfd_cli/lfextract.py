@@ -102,9 +102,8 @@ def extract(
     grids = [_calibrate(c, w) for c, w in zip(caps, whites, strict=True)]
     right_view = None
     if right is not None:
-        prep = _prepare(caps[1], whites[1], grids[1])
-        right_view = lightfield.sample_view(prep, n_views, n_views // 2, n_views // 2)
-        del prep
+        right_view = _central_direct(caps[1], whites[1], grids[1], n_views)
+        del caps[1].raw
     prep = _prepare(caps[0], whites[0], grids[0])
     del caps[0].raw
     result = _decode_left(prep, n_views, config, stereo=right is not None)
@@ -153,6 +152,19 @@ def _prepare(cap: lytro.Capture, white: lfwhite.WhiteImage | None, grid: Lenslet
         dn = lightfield.synthetic_white(grid, cap.info.raw)
         return lightfield.prepare(cap.raw, cap.info, dn, cap.info, grid, white_is_synthetic=True)
     return lightfield.prepare(cap.raw, cap.info, white.dn, white.info, grid)
+
+
+def _central_direct(
+    cap: lytro.Capture, white: lfwhite.WhiteImage | None, grid: LensletGrid, n_views: int
+) -> np.ndarray:
+    """The central view alone (no full-image devignetting: cheaper for the right capture)."""
+    c = n_views // 2
+    if white is None:
+        dn, winfo = lightfield.synthetic_white(grid, cap.info.raw), cap.info
+    else:
+        dn, winfo = white.dn, white.info
+    views = lightfield.sample_views_direct(cap.raw, cap.info, dn, winfo, grid, n_views, [(c, c)])
+    return views[(c, c)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -244,7 +256,11 @@ def estimate_focus_disparity(
     a, b = gray(view_a), gray(view_b)
     half = int(min(48, max(16, a.shape[1] // 6)) // 16 * 16)
     sgbm = cv2.StereoSGBM_create(
-        minDisparity=-half, numDisparities=2 * half, blockSize=5, P1=8 * 25, P2=32 * 25,
+        minDisparity=-half,
+        numDisparities=2 * half,
+        blockSize=5,
+        P1=8 * 25,
+        P2=32 * 25,
         uniquenessRatio=5,
     )
     disp = sgbm.compute(a, b).astype(np.float32) / 16.0

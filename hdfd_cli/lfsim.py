@@ -359,27 +359,25 @@ def bandlimited_texture(h: int, w: int, seed: int, f_max: float = 0.15) -> np.nd
     return np.clip(out, 0.15, 0.85).astype(np.float32)
 
 
-def _fourier_shift(img: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """img(x + sx, y + sy) for a periodic band-limited image (exact)."""
-    h, w = img.shape[:2]
-    ph = np.exp(2j * np.pi * (np.fft.fftfreq(w)[None, :] * sx + np.fft.fftfreq(h)[:, None] * sy))
-    f = np.fft.fft2(img, axes=(0, 1))
-    return np.real(np.fft.ifft2(f * ph[..., None], axes=(0, 1))).astype(np.float32)
-
-
 def plane_lightfield(
     h: int, w: int, n_views: int, disparity_px_per_view: float, seed: int = 0, f_max: float = 0.15
 ) -> np.ndarray:
-    """Fronto-parallel textured plane: view (v, u) = T(x + (u−c)δ, y + (v−c)δ), (V,U,H,W,3) sRGB."""
+    """Fronto-parallel textured plane: view (v, u) = T(x + (u−c)δ, y + (v−c)δ), (V,U,H,W,3) sRGB.
+
+    Exact for the periodic band-limited texture T (shifts applied as Fourier phases).
+    """
     tex = bandlimited_texture(h, w, seed, f_max)
+    spec = np.fft.rfft2(tex, axes=(0, 1))
+    fx = np.fft.rfftfreq(w)[None, :, None]
+    fy = np.fft.fftfreq(h)[:, None, None]
     c = (n_views - 1) / 2
     out = np.empty((n_views, n_views, h, w, 3), np.float32)
     for v in range(n_views):
+        row_phase = np.exp(2j * np.pi * fy * (v - c) * disparity_px_per_view)
         for u in range(n_views):
-            out[v, u] = _fourier_shift(
-                tex, (u - c) * disparity_px_per_view, (v - c) * disparity_px_per_view
-            )
-    return np.clip(out, 0, 1)
+            phase = row_phase * np.exp(2j * np.pi * fx * (u - c) * disparity_px_per_view)
+            out[v, u] = np.fft.irfft2(spec * phase, s=(h, w), axes=(0, 1))
+    return np.clip(out, 0, 1, out=out)
 
 
 def two_plane_lightfield(

@@ -47,6 +47,8 @@ EDGE_MARGIN_PITCH = 0.45
 #: a view is "valid" when its sample lies this far inside the lit micro-image radius (px):
 #: bilinear demosaicing and sampling reach one pixel, beyond that neighbours' light mixes in
 RIM_GUARD_PX = 1.0
+#: half-sizes (lenslets) of the growing fitting windows of `refine_grid`
+HALF_WINDOWS = (6, 20, 60, 200, 10**6)
 #: radial step of the micro-image profile (px)
 PROFILE_STEP_PX = 0.25
 
@@ -275,30 +277,45 @@ def _site_names(bayer: str) -> list[str]:
 
 
 def _flat_white(white_dn: np.ndarray, fmt: RawFormat) -> np.ndarray:
-    """White image with the four Bayer sites equalised (each divided by its 95th percentile)."""
-    w = normalised_mosaic(white_dn, fmt)
-    for dy in (0, 1):
-        for dx in (0, 1):
-            site = w[dy::2, dx::2]
-            sample = site[:: max(1, site.shape[0] // 256), :: max(1, site.shape[1] // 256)]
-            site /= max(float(np.percentile(sample, 95)), 1e-6)
-    return cv2.GaussianBlur(w, (0, 0), 0.7)
+    """White image with the four Bayer sites equalised (each scaled to its 95th percentile)."""
+    h, w = white_dn.shape
+    out = white_dn.astype(np.float32)
+    gains = np.ones((2, 2), np.float32)
+    blacks = np.zeros((2, 2), np.float32)
+    for (dy, dx), site in zip(
+        ((0, 0), (0, 1), (1, 0), (1, 1)), _site_names(fmt.bayer), strict=True
+    ):
+        sub = white_dn[dy::2, dx::2]
+        sample = sub[:: max(1, sub.shape[0] // 256), :: max(1, sub.shape[1] // 256)]
+        blacks[dy, dx] = fmt.black[site]
+        gains[dy, dx] = 1.0 / max(float(np.percentile(sample, 95)) - fmt.black[site], 1e-6)
+    if h % 2 == 0 and w % 2 == 0:
+        tiles = out.reshape(h // 2, 2, w // 2, 2)
+        tiles -= blacks[None, :, None, :]
+        tiles *= gains[None, :, None, :]
+    else:
+        for dy in (0, 1):
+            for dx in (0, 1):
+                out[dy::2, dx::2] = (out[dy::2, dx::2] - blacks[dy, dx]) * gains[dy, dx]
+    return cv2.GaussianBlur(out, (0, 0), 0.7)
 
 
 def _centroids(img: np.ndarray, x: np.ndarray, y: np.ndarray, radius: float):
     """Intensity-weighted centroids (weights img⁴) in disks of `radius` around (x, y)."""
+    h_img, w_img = img.shape
     h = int(math.ceil(radius))
     oy, ox = np.mgrid[-h : h + 1, -h : h + 1]
-    xi = np.rint(x).astype(np.int64)
-    yi = np.rint(y).astype(np.int64)
-    px = xi[:, None, None] + ox
-    py = yi[:, None, None] + oy
-    disk = (px - x[:, None, None]) ** 2 + (py - y[:, None, None]) ** 2 <= radius**2
-    ok = (px >= 0) & (px < img.shape[1]) & (py >= 0) & (py < img.shape[0])
-    vals = img[np.clip(py, 0, img.shape[0] - 1), np.clip(px, 0, img.shape[1] - 1)]
-    wgt = np.where(disk & ok, np.clip(vals, 0, None) ** 4, 0.0)
-    tot = wgt.sum(axis=(1, 2)) + 1e-12
-    return (wgt * px).sum(axis=(1, 2)) / tot, (wgt * py).sum(axis=(1, 2)) / tot
+    xi = np.clip(np.rint(x).astype(np.int64), h, w_img - 1 - h)
+    yi = np.clip(np.rint(y).astype(np.int64), h, h_img - 1 - h)
+    idx = (yi * w_img + xi)[:, None] + (oy * w_img + ox).ravel()[None, :]
+    vals = np.clip(img.ravel()[idx], 0, None)
+    fx = (xi - x)[:, None] + ox.ravel()[None, :]
+    fy = (yi - y)[:, None] + oy.ravel()[None, :]
+    wgt = vals * vals
+    wgt *= wgt
+    wgt[fx * fx + fy * fy > radius * radius] = 0.0
+    tot = wgt.sum(axis=1) + 1e-12
+    return x + (wgt * fx).sum(axis=1) / tot, y + (wgt * fy).sum(axis=1) / tot
 
 
 def radial_profile(img: np.ndarray, grid: LensletGrid, max_lenslets: int = 3000):
@@ -332,30 +349,39 @@ def _with_profile(grid: LensletGrid, img: np.ndarray) -> LensletGrid:
     return replace(grid, profile=prof, lit_radius_px=radius)
 
 
-def _coarse_offset(img_smooth: np.ndarray, grid: LensletGrid) -> LensletGrid:
-    """Shift the lattice within one cell to where the smoothed image is brightest on average."""
-    h, w = img_smooth.shape
-    k, r = np.meshgrid(np.arange(-8, 9), np.arange(-8, 9))
-    cx, cy = (w - 1) / 2, (h - 1) / 2
-    kk0, r0 = lattice_coords(grid, np.array([cx]), np.array([cy]))
-    k = k + int(np.rint(kk0[0]))
-    r = r + int(np.rint(r0[0]))
-    x, y = grid.centres(k, r)
-    best, best_off = -1.0, (0.0, 0.0)
+def _coarse_offset(img: np.ndarray, grid: LensletGrid) -> LensletGrid:
+    """Shift the lattice within one cell to where the (blurred) image is brightest on average.
+
+    Only a window of ±12 pitches around the sensor centre is blurred and searched.
+    """
+    h, w = img.shape
     p = grid.pitch_px
+    half = int(12 * p)
+    x0, y0 = max(0, w // 2 - half), max(0, h // 2 - half)
+    crop = np.ascontiguousarray(img[y0 : h // 2 + half, x0 : w // 2 + half])
+    smooth = cv2.GaussianBlur(crop, (0, 0), p / 4)
+    k, r = np.meshgrid(np.arange(-8, 9), np.arange(-8, 9))
+    kk0, r0 = lattice_coords(grid, np.array([(w - 1) / 2]), np.array([(h - 1) / 2]))
+    x, y = grid.centres(k + int(np.rint(kk0[0])), r + int(np.rint(r0[0])))
+    x, y = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
+    best, best_off = -1.0, (0.0, 0.0)
     for dy in np.arange(-0.5 * p, 0.5 * p, 0.5):
         for dx in np.arange(-0.5 * p, 0.5 * p, 0.5):
-            mx = (x + dx).astype(np.float32)
-            my = (y + dy).astype(np.float32)
-            v = cv2.remap(img_smooth, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            v = cv2.remap(
+                smooth,
+                x + np.float32(dx),
+                y + np.float32(dy),
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+            )
             score = float(v.mean())
             if score > best:
-                best, best_off = score, (dx, dy)
+                best, best_off = score, (float(dx), float(dy))
     o = grid.origin_xy
     return replace(grid, origin_xy=(o[0] + best_off[0], o[1] + best_off[1]))
 
 
-def refine_grid(img: np.ndarray, prior: LensletGrid, max_points: int = 20000) -> LensletGrid:
+def refine_grid(img: np.ndarray, prior: LensletGrid, max_points: int = 8000) -> LensletGrid:
     """Refine a lattice on an image whose lenslet centres are bright (white image or similar).
 
     Fits on growing windows around the sensor centre so that a slightly wrong pitch or
@@ -363,12 +389,11 @@ def refine_grid(img: np.ndarray, prior: LensletGrid, max_points: int = 20000) ->
     residual set.
     """
     h, w = img.shape
-    smooth = cv2.GaussianBlur(img, (0, 0), prior.pitch_px / 4)
-    grid = _coarse_offset(smooth, prior)
+    grid = _coarse_offset(img, prior)
     kk0, r0 = lattice_coords(grid, np.array([(w - 1) / 2]), np.array([(h - 1) / 2]))
     kc, rc = int(np.rint(kk0[0])), int(np.rint(r0[0]))
     res = np.array([np.nan])
-    for half in (6, 20, 60, 200, 10**6):
+    for half in HALF_WINDOWS:
         k, r = _window_points(grid, kc, rc, half, w, h, max_points)
         x, y = grid.centres(k, r)
         for _ in range(2):
@@ -453,17 +478,32 @@ def _nearest_lenslet_distance(grid, kk, rr, xx, yy):
 
 @dataclass
 class Prepared:
-    """A capture ready for view sampling: demosaiced raw and white (uint16 RGB, 16-bit scale)."""
+    """A capture ready for view sampling.
 
-    raw_rgb: np.ndarray
-    white_rgb: np.ndarray
-    black_raw: np.ndarray
-    span_raw: np.ndarray
-    black_white: np.ndarray
-    span_white: np.ndarray
+    Attributes:
+        linear: float32 (H, W, 3) devignetted linear RGB of the whole lenslet image:
+            ``color_matrix @ (demosaic(raw) − black) / (demosaic(white) − black)``, 0 where the
+            white image is dark (below 2 % of its range).
+        info, grid: capture metadata and lenslet grid.
+        base_x, base_y: float32 (n_rows, n_cols + 4) sensor centres of lenslets k = −2 … n_cols+1.
+        dehex: the (map_x, map_y) of the row-wise resampling to square pixels.
+        white_is_synthetic: the white image was drawn from the grid (no devignetting).
+    """
+
+    linear: np.ndarray
     info: FrameInfo
     grid: LensletGrid
+    base_x: np.ndarray
+    base_y: np.ndarray
+    dehex: tuple[np.ndarray, np.ndarray]
     white_is_synthetic: bool = False
+
+
+def _levels_rgb(fmt: RawFormat) -> tuple[np.ndarray, np.ndarray]:
+    """(black, white − black) per RGB channel, digital numbers."""
+    black = np.array([fmt.black["r"], 0.5 * (fmt.black["gr"] + fmt.black["gb"]), fmt.black["b"]])
+    white = np.array([fmt.white["r"], 0.5 * (fmt.white["gr"] + fmt.white["gb"]), fmt.white["b"]])
+    return black.astype(np.float32), np.maximum(white - black, 1.0).astype(np.float32)
 
 
 def demosaic(dn: np.ndarray, fmt: RawFormat) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -476,13 +516,41 @@ def demosaic(dn: np.ndarray, fmt: RawFormat) -> tuple[np.ndarray, np.ndarray, np
     code = _BAYER_TO_CV.get(fmt.bayer.upper())
     if code is None:
         raise FormatError(f"unsupported Bayer pattern {fmt.bayer}")
-    shift = 16 - fmt.bits
-    scaled = dn if shift <= 0 else np.left_shift(dn, shift, dtype=np.uint16)
-    rgb = cv2.cvtColor(scaled, code)
-    mul = float(1 << max(shift, 0))
-    black = np.array([fmt.black["r"], 0.5 * (fmt.black["gr"] + fmt.black["gb"]), fmt.black["b"]])
-    white = np.array([fmt.white["r"], 0.5 * (fmt.white["gr"] + fmt.white["gb"]), fmt.white["b"]])
-    return rgb, (black * mul).astype(np.float32), ((white - black) * mul).astype(np.float32)
+    shift = max(16 - fmt.bits, 0)
+    scaled = dn if shift == 0 else np.left_shift(dn, shift, dtype=np.uint16)
+    black, span = _levels_rgb(fmt)
+    mul = np.float32(1 << shift)
+    return cv2.cvtColor(scaled, code), black * mul, span * mul
+
+
+def devignetted(
+    raw_dn: np.ndarray,
+    info: FrameInfo,
+    white_dn: np.ndarray,
+    white_info: FrameInfo,
+    band_rows: int = 512,
+) -> np.ndarray:
+    """Linear RGB (H, W, 3) float32: colour matrix applied to demosaiced raw / white.
+
+    ``M · ((raw − b_r) / s_r) / ((white − b_w) / s_w)`` is computed as
+    ``(M · diag(s_w / s_r)) · (raw − b_r) / (white − b_w)``; white samples below 2 % of their
+    range give 0. Works in bands of rows (demosaiced with a 2-row overlap) to bound memory.
+    """
+    h, w = raw_dn.shape
+    out = np.empty((h, w, 3), np.float32)
+    _, s_r = _levels_rgb(info.raw)
+    _, s_w = _levels_rgb(white_info.raw)
+    m = color_matrix(info) @ np.diag(s_w / s_r).astype(np.float32)
+    for y0 in range(0, h, band_rows):
+        y1 = min(h, y0 + band_rows)
+        p0, p1 = max(0, y0 - 2), min(h, y1 + 2)
+        num, b_r, _ = demosaic(raw_dn[p0:p1], info.raw)
+        den, b_w, sw16 = demosaic(white_dn[p0:p1], white_info.raw)
+        num = cv2.subtract(num[y0 - p0 : y1 - p0], (*b_r.tolist(), 0.0), dtype=cv2.CV_32F)
+        den = cv2.subtract(den[y0 - p0 : y1 - p0], (*b_w.tolist(), 0.0), dtype=cv2.CV_32F)
+        cv2.threshold(den, 0.02 * float(sw16.min()), 0.0, cv2.THRESH_TOZERO, dst=den)
+        cv2.transform(cv2.divide(num, den), m, dst=out[y0:y1])  # divide gives 0 where den is 0
+    return out
 
 
 def prepare(
@@ -493,10 +561,20 @@ def prepare(
     grid: LensletGrid,
     white_is_synthetic: bool = False,
 ) -> Prepared:
-    """Demosaic raw and white image of one capture for `sample_view`."""
-    raw_rgb, b_r, s_r = demosaic(raw_dn, info.raw)
-    white_rgb, b_w, s_w = demosaic(white_dn, white_info.raw)
-    return Prepared(raw_rgb, white_rgb, b_r, s_r, b_w, s_w, info, grid, white_is_synthetic)
+    """Devignette, demosaic and colour-correct one capture for `sample_view`."""
+    linear = devignetted(raw_dn, info, white_dn, white_info)
+    k = np.arange(-2, grid.n_cols + 2)
+    kg, rg = np.meshgrid(k, np.arange(grid.n_rows))
+    x, y = grid.centres(kg, rg)
+    return Prepared(
+        linear,
+        info,
+        grid,
+        x.astype(np.float32),
+        y.astype(np.float32),
+        _dehex_maps(grid),
+        white_is_synthetic,
+    )
 
 
 def view_step_px(grid: LensletGrid, n_views: int) -> float:
@@ -504,19 +582,13 @@ def view_step_px(grid: LensletGrid, n_views: int) -> float:
     return grid.pitch_px / n_views
 
 
-def _stage1_maps(grid: LensletGrid, n_views: int, v: int, u: int):
-    """Sensor coordinates of view (v, u) at lenslets k = −2 … n_cols + 1 of every row."""
-    k = np.arange(-2, grid.n_cols + 2)
-    r = np.arange(grid.n_rows)
-    kg, rg = np.meshgrid(k, r)
-    x, y = grid.centres(kg, rg)
+def view_offset_px(grid: LensletGrid, n_views: int, v: int, u: int) -> tuple[float, float]:
+    """Sensor (dx, dy) of view (v, u)'s sample from its lenslet centre."""
     c = (n_views - 1) / 2
     step = view_step_px(grid, n_views)
     ax, ay = np.asarray(grid.col_step_xy) / grid.pitch_px
     du, dv = (u - c) * step, (v - c) * step
-    x = x + du * ax - dv * ay
-    y = y + du * ay + dv * ax
-    return x.astype(np.float32), y.astype(np.float32)
+    return float(du * ax - dv * ay), float(du * ay + dv * ax)
 
 
 def _dehex_maps(grid: LensletGrid):
@@ -534,30 +606,63 @@ def color_matrix(info: FrameInfo) -> np.ndarray:
     return (info.color.matrix() @ np.diag(info.color.wb_gains)).astype(np.float32)
 
 
-def sample_view(
-    prep: Prepared, n_views: int, v: int, u: int, dehex: tuple[np.ndarray, np.ndarray] | None = None
-) -> np.ndarray:
-    """Decode one sub-aperture view: linear RGB float32 (H, W, 3), not clipped."""
-    mx, my = _stage1_maps(prep.grid, n_views, v, u)
-    num = cv2.remap(prep.raw_rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    den = cv2.remap(prep.white_rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    num = (num.astype(np.float32) - prep.black_raw) / prep.span_raw
-    den = (den.astype(np.float32) - prep.black_white) / prep.span_white
-    ok = den > 0.02
-    ratio = np.where(ok, num / np.where(ok, den, 1.0), 0.0).astype(np.float32)
-    dx, dy = dehex if dehex is not None else _dehex_maps(prep.grid)
-    view = cv2.remap(ratio, dx, dy, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-    m = color_matrix(prep.info)
-    return (view.reshape(-1, 3) @ m.T).reshape(view.shape).astype(np.float32)
+def sample_view(prep: Prepared, n_views: int, v: int, u: int) -> np.ndarray:
+    """Decode one sub-aperture view: linear RGB float32 (H, W, 3), not clipped.
+
+    Bilinear sampling at every lenslet centre + the view's offset, then row-wise cubic
+    resampling of the hexagonal rows onto square pixels.
+    """
+    dx, dy = view_offset_px(prep.grid, n_views, v, u)
+    mx = prep.base_x + np.float32(dx)
+    my = prep.base_y + np.float32(dy)
+    rows = cv2.remap(prep.linear, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return cv2.remap(rows, *prep.dehex, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+
+
+def sample_views_direct(
+    raw_dn: np.ndarray,
+    info: FrameInfo,
+    white_dn: np.ndarray,
+    white_info: FrameInfo,
+    grid: LensletGrid,
+    n_views: int,
+    views: Iterable[tuple[int, int]],
+) -> dict[tuple[int, int], np.ndarray]:
+    """Decode a few views without devignetting the whole image (e.g. a right central view).
+
+    Demosaiced raw and white are sampled separately at the view positions and divided there
+    (normalised interpolation); otherwise as `sample_view`.
+
+    Returns:
+        (v, u) → linear RGB float32 (H, W, 3), not clipped.
+    """
+    raw_rgb, b_r, s_r = demosaic(raw_dn, info.raw)
+    white_rgb, b_w, s_w = demosaic(white_dn, white_info.raw)
+    k = np.arange(-2, grid.n_cols + 2)
+    kg, rg = np.meshgrid(k, np.arange(grid.n_rows))
+    bx, by = (a.astype(np.float32) for a in grid.centres(kg, rg))
+    dehex = _dehex_maps(grid)
+    m = color_matrix(info)
+    out = {}
+    for v, u in views:
+        dx, dy = view_offset_px(grid, n_views, v, u)
+        mx, my = bx + np.float32(dx), by + np.float32(dy)
+        num = cv2.remap(raw_rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        den = cv2.remap(white_rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        num = (num.astype(np.float32) - b_r) / s_r
+        den = (den.astype(np.float32) - b_w) / s_w
+        ratio = np.divide(num, den, out=np.zeros_like(num), where=den > 0.02)
+        rows = cv2.transform(ratio, m)
+        out[(v, u)] = cv2.remap(rows, *dehex, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    return out
 
 
 def iter_views(
     prep: Prepared, n_views: int, views: Iterable[tuple[int, int]]
 ) -> Iterator[tuple[int, int, np.ndarray]]:
     """Yield (v, u, linear view) for each requested view."""
-    dehex = _dehex_maps(prep.grid)
     for v, u in views:
-        yield v, u, sample_view(prep, n_views, v, u, dehex)
+        yield v, u, sample_view(prep, n_views, v, u)
 
 
 @dataclass
@@ -642,7 +747,10 @@ class RefocusAccumulator:
 
     def add(self, v: int, u: int, view_linear: np.ndarray) -> None:
         shifted = shift_view(view_linear, u - self.c, v - self.c, self.disparity)
-        self.total = shifted.astype(np.float64) if self.total is None else self.total + shifted
+        if self.total is None:
+            self.total = shifted
+        else:
+            self.total += shifted
         self.count += 1
 
     def result(self) -> np.ndarray:
