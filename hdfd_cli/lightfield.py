@@ -548,8 +548,12 @@ def devignetted(
         den, b_w, sw16 = demosaic(white_dn[p0:p1], white_info.raw)
         num = cv2.subtract(num[y0 - p0 : y1 - p0], (*b_r.tolist(), 0.0), dtype=cv2.CV_32F)
         den = cv2.subtract(den[y0 - p0 : y1 - p0], (*b_w.tolist(), 0.0), dtype=cv2.CV_32F)
-        cv2.threshold(den, 0.02 * float(sw16.min()), 0.0, cv2.THRESH_TOZERO, dst=den)
-        cv2.transform(cv2.divide(num, den), m, dst=out[y0:y1])  # divide gives 0 where den is 0
+        dark = 0.02 * float(sw16.min())
+        cv2.threshold(den, dark, 0.0, cv2.THRESH_TOZERO, dst=den)
+        with np.errstate(divide="ignore"):
+            np.reciprocal(den, out=den)  # inf where the white image is dark ...
+        cv2.threshold(den, 1.0 / dark, 0.0, cv2.THRESH_TOZERO_INV, dst=den)  # ... then 0
+        cv2.transform(cv2.multiply(num, den), m, dst=out[y0:y1])
     return out
 
 

@@ -81,6 +81,7 @@ def test_every_valid_view_at_least_30_db_central_32(decoded):
             for v in range(n)
         ]
     )
+    assert np.isfinite(field.views).all()
     assert psnr[c, c] >= 32.0, psnr[c, c]
     assert psnr[field.valid].min() >= 30.0, psnr[field.valid].min()
     # the valid set is a disk covering most of the micro-image (pi * 6^2 on the Illum)
