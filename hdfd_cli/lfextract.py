@@ -249,12 +249,10 @@ def estimate_focus_disparity(
 
     def gray(img):
         srgb = linear_to_srgb(np.clip(img, 0, 1)).mean(axis=2)
-        return cv2.resize(
-            np.rint(srgb * 255).astype(np.uint8), None, fx=2, fy=2, interpolation=cv2.INTER_CUBIC
-        )
+        return np.rint(srgb * 255).astype(np.uint8)
 
     a, b = gray(view_a), gray(view_b)
-    half = int(min(48, max(16, a.shape[1] // 6)) // 16 * 16)
+    half = 16 if 4 * k <= 12 else 32  # |δ| ≤ 2 px/view → |2kδ| ≤ 4k px
     sgbm = cv2.StereoSGBM_create(
         minDisparity=-half,
         numDisparities=2 * half,
@@ -269,7 +267,7 @@ def estimate_focus_disparity(
     if ok.sum() < 100:
         logger.warning("auto refocus: too little texture matched; focusing at 0 px/view")
         return 0.0, None
-    delta = disp[ok] / (2.0 * 2 * k)
+    delta = disp[ok] / (2.0 * k)
     lo, hi = (float(x) for x in np.percentile(delta, [5, 95]))
     return lo, (lo, hi)
 

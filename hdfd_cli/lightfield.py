@@ -276,49 +276,82 @@ def _site_names(bayer: str) -> list[str]:
     return names
 
 
-def _flat_white(white_dn: np.ndarray, fmt: RawFormat) -> np.ndarray:
-    """White image with the four Bayer sites equalised (each scaled to its 95th percentile)."""
-    h, w = white_dn.shape
-    out = white_dn.astype(np.float32)
-    gains = np.ones((2, 2), np.float32)
-    blacks = np.zeros((2, 2), np.float32)
-    for (dy, dx), site in zip(
-        ((0, 0), (0, 1), (1, 0), (1, 1)), _site_names(fmt.bayer), strict=True
-    ):
-        sub = white_dn[dy::2, dx::2]
-        sample = sub[:: max(1, sub.shape[0] // 256), :: max(1, sub.shape[1] // 256)]
-        blacks[dy, dx] = fmt.black[site]
-        gains[dy, dx] = 1.0 / max(float(np.percentile(sample, 95)) - fmt.black[site], 1e-6)
-    if h % 2 == 0 and w % 2 == 0:
-        tiles = out.reshape(h // 2, 2, w // 2, 2)
-        tiles -= blacks[None, :, None, :]
-        tiles *= gains[None, :, None, :]
-    else:
-        for dy in (0, 1):
-            for dx in (0, 1):
-                out[dy::2, dx::2] = (out[dy::2, dx::2] - blacks[dy, dx]) * gains[dy, dx]
-    return cv2.GaussianBlur(out, (0, 0), 0.7)
+class MosaicSampler:
+    """Random access to a Bayer mosaic with its four sites equalised, without building it.
+
+    value(y, x) = (dn[y, x] − black[site]) · gain[site]; site = (y mod 2, x mod 2). The gains
+    scale each site's 95th percentile to 1 (a white image's bright micro-image centres).
+    """
+
+    def __init__(self, data: np.ndarray, black: np.ndarray, gain: np.ndarray):
+        self.data = data
+        self.flat = data.reshape(-1)
+        self.black = np.asarray(black, np.float32).reshape(4)
+        self.gain = np.asarray(gain, np.float32).reshape(4)
+        self.shape = data.shape
+
+    @classmethod
+    def from_white(cls, white_dn: np.ndarray, fmt: RawFormat) -> MosaicSampler:
+        gains = np.ones((2, 2), np.float32)
+        blacks = np.zeros((2, 2), np.float32)
+        sites = ((0, 0), (0, 1), (1, 0), (1, 1))
+        for (dy, dx), site in zip(sites, _site_names(fmt.bayer), strict=True):
+            sub = white_dn[dy::2, dx::2]
+            sample = sub[:: max(1, sub.shape[0] // 256), :: max(1, sub.shape[1] // 256)]
+            blacks[dy, dx] = fmt.black[site]
+            gains[dy, dx] = 1.0 / max(float(np.percentile(sample, 95)) - fmt.black[site], 1e-6)
+        return cls(white_dn, blacks, gains)
+
+    @classmethod
+    def dense(cls, img: np.ndarray) -> MosaicSampler:
+        return cls(img.astype(np.float32, copy=False), np.zeros(4), np.ones(4))
+
+    def take(self, yi: np.ndarray, xi: np.ndarray) -> np.ndarray:
+        """Values at integer (yi, xi) (must be inside the image)."""
+        site = (yi & 1) * 2 + (xi & 1)
+        vals = self.flat[yi * self.shape[1] + xi].astype(np.float32)
+        return (vals - self.black[site]) * self.gain[site]
+
+    def bilinear(self, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Bilinear values at real (y, x), clamped to the image."""
+        h, w = self.shape
+        y = np.clip(y, 0, h - 1.001)
+        x = np.clip(x, 0, w - 1.001)
+        y0, x0 = np.floor(y).astype(np.int64), np.floor(x).astype(np.int64)
+        fy, fx = (y - y0).astype(np.float32), (x - x0).astype(np.float32)
+        top = self.take(y0, x0) * (1 - fx) + self.take(y0, x0 + 1) * fx
+        bottom = self.take(y0 + 1, x0) * (1 - fx) + self.take(y0 + 1, x0 + 1) * fx
+        return top * (1 - fy) + bottom * fy
+
+    def crop(self, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
+        """A dense float32 block [y0:y1, x0:x1]."""
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        return self.take(yy, xx)
 
 
-def _centroids(img: np.ndarray, x: np.ndarray, y: np.ndarray, radius: float):
-    """Intensity-weighted centroids (weights img⁴) in disks of `radius` around (x, y)."""
+def _centroids(img: MosaicSampler, x: np.ndarray, y: np.ndarray, radius: float):
+    """Intensity-weighted centroids (weights value²) in disks of `radius` around (x, y).
+
+    With `radius` = half a pitch the whole micro-image lies inside the disk, so the centroid
+    is its centre whatever the starting point (a few iterations remove the truncation bias).
+    """
     h_img, w_img = img.shape
     h = int(math.ceil(radius))
     oy, ox = np.mgrid[-h : h + 1, -h : h + 1]
     xi = np.clip(np.rint(x).astype(np.int64), h, w_img - 1 - h)
     yi = np.clip(np.rint(y).astype(np.int64), h, h_img - 1 - h)
-    idx = (yi * w_img + xi)[:, None] + (oy * w_img + ox).ravel()[None, :]
-    vals = np.clip(img.ravel()[idx], 0, None)
+    py = yi[:, None] + oy.ravel()[None, :]
+    px = xi[:, None] + ox.ravel()[None, :]
+    wgt = np.clip(img.take(py, px), 0, None)
     fx = (xi - x)[:, None] + ox.ravel()[None, :]
     fy = (yi - y)[:, None] + oy.ravel()[None, :]
-    wgt = vals * vals
     wgt *= wgt
     wgt[fx * fx + fy * fy > radius * radius] = 0.0
     tot = wgt.sum(axis=1) + 1e-12
     return x + (wgt * fx).sum(axis=1) / tot, y + (wgt * fy).sum(axis=1) / tot
 
 
-def radial_profile(img: np.ndarray, grid: LensletGrid, max_lenslets: int = 3000):
+def radial_profile(img: MosaicSampler, grid: LensletGrid, max_lenslets: int = 3000):
     """Median micro-image profile around the centres, normalised to 1 at the centre.
 
     Returns:
@@ -331,25 +364,20 @@ def radial_profile(img: np.ndarray, grid: LensletGrid, max_lenslets: int = 3000)
     phi = np.linspace(0, 2 * np.pi, 16, endpoint=False)
     px = cx[:, None, None] + rho[None, :, None] * np.cos(phi)[None, None, :]
     py = cy[:, None, None] + rho[None, :, None] * np.sin(phi)[None, None, :]
-    vals = cv2.remap(
-        img,
-        px.reshape(len(cx), -1).astype(np.float32),
-        py.reshape(len(cx), -1).astype(np.float32),
-        cv2.INTER_LINEAR,
-    )
-    prof = np.median(np.median(vals.reshape(len(cx), len(rho), len(phi)), axis=2), axis=0)
+    vals = img.bilinear(py, px)
+    prof = np.median(np.median(vals, axis=2), axis=0)
     prof = prof / max(float(prof[0]), 1e-6)
     below = np.nonzero(prof < 0.5)[0]
     radius = float(rho[below[0]] - PROFILE_STEP_PX / 2) if len(below) else float(rho[-1])
     return tuple(float(round(p, 4)) for p in prof), radius
 
 
-def _with_profile(grid: LensletGrid, img: np.ndarray) -> LensletGrid:
+def _with_profile(grid: LensletGrid, img: MosaicSampler) -> LensletGrid:
     prof, radius = radial_profile(img, grid)
     return replace(grid, profile=prof, lit_radius_px=radius)
 
 
-def _coarse_offset(img: np.ndarray, grid: LensletGrid) -> LensletGrid:
+def _coarse_offset(img: MosaicSampler, grid: LensletGrid) -> LensletGrid:
     """Shift the lattice within one cell to where the (blurred) image is brightest on average.
 
     Only a window of ±12 pitches around the sensor centre is blurred and searched.
@@ -358,7 +386,7 @@ def _coarse_offset(img: np.ndarray, grid: LensletGrid) -> LensletGrid:
     p = grid.pitch_px
     half = int(12 * p)
     x0, y0 = max(0, w // 2 - half), max(0, h // 2 - half)
-    crop = np.ascontiguousarray(img[y0 : h // 2 + half, x0 : w // 2 + half])
+    crop = img.crop(y0, min(h, h // 2 + half), x0, min(w, w // 2 + half))
     smooth = cv2.GaussianBlur(crop, (0, 0), p / 4)
     k, r = np.meshgrid(np.arange(-8, 9), np.arange(-8, 9))
     kk0, r0 = lattice_coords(grid, np.array([(w - 1) / 2]), np.array([(h - 1) / 2]))
@@ -381,7 +409,7 @@ def _coarse_offset(img: np.ndarray, grid: LensletGrid) -> LensletGrid:
     return replace(grid, origin_xy=(o[0] + best_off[0], o[1] + best_off[1]))
 
 
-def refine_grid(img: np.ndarray, prior: LensletGrid, max_points: int = 8000) -> LensletGrid:
+def refine_grid(img: MosaicSampler, prior: LensletGrid, max_points: int = 8000) -> LensletGrid:
     """Refine a lattice on an image whose lenslet centres are bright (white image or similar).
 
     Fits on growing windows around the sensor centre so that a slightly wrong pitch or
@@ -396,8 +424,8 @@ def refine_grid(img: np.ndarray, prior: LensletGrid, max_points: int = 8000) -> 
     for half in HALF_WINDOWS:
         k, r = _window_points(grid, kc, rc, half, w, h, max_points)
         x, y = grid.centres(k, r)
-        for _ in range(2):
-            x, y = _centroids(img, x, y, 0.42 * grid.pitch_px)
+        for _ in range(3):
+            x, y = _centroids(img, x, y, 0.5 * grid.pitch_px)
         grid, res = fit_lattice(k, r, x, y, grid.hexagonal)
         if half >= 10**6:
             break
@@ -422,7 +450,7 @@ def _window_points(grid, kc, rc, half, w, h, max_points):
 def calibrate_from_white(white_dn: np.ndarray, white_info: FrameInfo, mla: MlaModel) -> LensletGrid:
     """Lenslet grid from a white image (metadata lattice as the prior, refined on the image)."""
     fmt = white_info.raw
-    img = _flat_white(white_dn, fmt)
+    img = MosaicSampler.from_white(white_dn, fmt)
     prior = grid_from_metadata(mla, fmt.width, fmt.height)
     grid = refine_grid(img, prior)
     grid = frame_grid(grid, fmt.width, fmt.height)
@@ -437,9 +465,10 @@ def calibrate_from_raw(raw_dn: np.ndarray, info: FrameInfo) -> LensletGrid:
     affine fit over thousands of lenslets averages out what texture remains.
     """
     fmt = info.raw
-    img = _flat_white(raw_dn, fmt)
-    local = cv2.GaussianBlur(img, (0, 0), 2.0 * _pitch_guess(info))
-    img = img / np.maximum(local, 1e-3)
+    sampler = MosaicSampler.from_white(raw_dn, fmt)
+    flat = cv2.GaussianBlur(sampler.crop(0, fmt.height, 0, fmt.width), (0, 0), 0.7)
+    local = cv2.GaussianBlur(flat, (0, 0), 2.0 * _pitch_guess(info))
+    img = MosaicSampler.dense(flat / np.maximum(local, 1e-3))
     prior = grid_from_metadata(info.mla, fmt.width, fmt.height)
     grid = frame_grid(refine_grid(img, prior), fmt.width, fmt.height)
     return replace(_with_profile(grid, img), source="metadata+raw")
