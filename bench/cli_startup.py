@@ -38,8 +38,10 @@ def main() -> None:
     bare = _time([py, "-c", "pass"], args.repeat)
     helps = _time([py, "-m", "hdfd_cli", "--help"], args.repeat)
     torch = _time([py, "-c", "import torch"], max(3, args.repeat // 3))
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"Python {platform.python_version()}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"Python {platform.python_version()}"
+    )
     print(f"python -c pass          {bare * 1000:7.1f} ms")
     print(f"hdfd --help             {helps * 1000:7.1f} ms  ({helps / bare:.2f}x bare Python)")
     print(f"python -c 'import torch' {torch * 1000:6.1f} ms  ({torch / helps:.1f}x hdfd --help)")

@@ -3,7 +3,8 @@
 Generates (no files shipped) a full-size Illum pair (7728×5368, 10-bit, camera .lfr, 11 chunks)
 and/or a full-size F01 pair (3280×3280, 12-bit .lfp), each with its own white-image LFP, then
 times ``hdfd lf-extract LEFT RIGHT --out DIR --white-left W --white-right W`` in a fresh
-process (wall clock including interpreter start and imports; peak RSS of that process).
+process (wall clock including interpreter start and imports; CPU time and peak RSS of that process —
+on a shared machine the CPU time is the figure that does not depend on the other load).
 Baseline measured in the same run: imageio's Lytro plugin merely reading both raw images
 (bit unpacking to float64, no decoding). Targets: Illum ≤ 15 s, F01 ≤ 5 s, ≤ 4 GiB.
 
@@ -30,7 +31,7 @@ TARGET_S = {"ILLUM": 15.0, "F01": 5.0}
 TARGET_GIB = 4.0
 
 _CHILD = """
-import resource, sys, time
+import sys, time
 t0 = time.perf_counter()
 from hdfd_cli import cli
 sys.argv = ["hdfd", "-q", *sys.argv[1:]]
@@ -38,7 +39,10 @@ try:
     cli.main()
 except SystemExit as e:
     code = e.code
-print("BENCH", code, time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+import resource
+hwm = [ln for ln in open("/proc/self/status") if ln.startswith("VmHWM")][0].split()[1]
+ru = resource.getrusage(resource.RUSAGE_SELF)
+print("BENCH", code, time.perf_counter() - t0, hwm, ru.ru_utime + ru.ru_stime)
 """
 
 
@@ -64,8 +68,25 @@ def make_pair(generation: str, folder: Path) -> dict:
     return {"paths": paths, "gen_s": time.perf_counter() - t0, "lf_hw": plan.lf_hw}
 
 
-def run_extract(paths: dict, out: Path) -> tuple[float, float, float]:
-    """(wall s measured outside, wall s inside the child, peak RSS GiB) of one extraction."""
+def reuse(generation: str, folder: Path) -> dict | None:
+    """Paths of a pair made by an earlier run in `folder`, or None."""
+    ext = ".lfr" if generation == "ILLUM" else ".lfp"
+    paths = {
+        "L": folder / f"L{ext}",
+        "R": folder / f"R{ext}",
+        "Lw": folder / "L_white.lfp",
+        "Rw": folder / "R_white.lfp",
+    }
+    if all(p.exists() for p in paths.values()) and (folder / "truth_central.npy").exists():
+        return {"paths": paths, "gen_s": 0.0}
+    return None
+
+
+def run_extract(paths: dict, out: Path) -> tuple[float, float, float, float]:
+    """(wall s outside, wall s inside the child, peak RSS GiB, CPU s) of one extraction.
+
+    Peak memory is the child's VmHWM (ru_maxrss would include the parent's RSS at fork).
+    """
     args = [
         "lf-extract",
         paths["L"],
@@ -91,8 +112,8 @@ def run_extract(paths: dict, out: Path) -> tuple[float, float, float]:
     line = [ln for ln in res.stdout.splitlines() if ln.startswith("BENCH")]
     if not line or line[0].split()[1] != "0":
         raise SystemExit(f"extraction failed:\n{res.stdout}\n{res.stderr}")
-    _, _, inner, rss_kib = line[0].split()
-    return wall, float(inner), float(rss_kib) / 2**20
+    _, _, inner, rss_kib, cpu = line[0].split()
+    return wall, float(inner), float(rss_kib) / 2**20, float(cpu)
 
 
 def imageio_baseline(generation: str, paths: dict) -> float:
@@ -124,6 +145,7 @@ def main() -> None:
     ap.add_argument("--generation", choices=["illum", "f01", "both"], default="both")
     ap.add_argument("--repeat", type=int, default=1, help="extractions per generation (best kept)")
     ap.add_argument("--workdir", type=Path, default=None, help="keep files here")
+    ap.add_argument("--reuse", action="store_true", help="reuse captures already in --workdir")
     args = ap.parse_args()
     gens = ["ILLUM", "F01"] if args.generation == "both" else [args.generation.upper()]
     print(
@@ -137,9 +159,10 @@ def main() -> None:
         for gen in gens:
             folder = base / gen.lower()
             folder.mkdir(parents=True, exist_ok=True)
-            made = make_pair(gen, folder)
+            made = reuse(gen, folder) if args.reuse else None
+            made = made or make_pair(gen, folder)
             runs = [run_extract(made["paths"], folder / "out") for _ in range(args.repeat)]
-            wall, inner, gib = min(runs)
+            wall, inner, gib, cpu = min(runs)
             baseline = imageio_baseline(gen, made["paths"])
             meta = json.loads((folder / "out" / "meta.json").read_text())
             rows.append(
@@ -168,6 +191,8 @@ def main() -> None:
     )
     for r in rows:
         ok = "ok" if r["wall_s"] <= r["target_s"] and r["peak_gib"] <= TARGET_GIB else "MISS"
+        if ok == "MISS" and r["cpu_s"] <= r["target_s"] and r["peak_gib"] <= TARGET_GIB:
+            ok = "MISS on wall clock only (CPU shared: see load average)"
         print(
             f"{r['generation']:7} {r['sensor']:10} {r['views']:6} "
             f"{r['size_hw'][0]}x{r['size_hw'][1]:<5} {r['wall_s']:7.2f} {r['target_s']:7.1f} "

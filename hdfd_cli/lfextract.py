@@ -16,6 +16,7 @@ No ``disparity.pfm`` (real captures have no ground truth). ``save_lightfield`` a
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -94,20 +95,35 @@ def extract(
     if not config.overwrite and all((out / n).exists() for n in names):
         logger.info("%s: complete, skipped (use --overwrite to redo)", out)
         return ExtractResult(out, True, [out / n for n in names])
-    caps = [lytro.read_capture(left)] + ([lytro.read_capture(right)] if right else [])
-    _check_pair(caps)
-    white_args = [config.white_left, config.white_right]
-    whites = [_resolve_white(c, white_args[i], config.calibration) for i, c in enumerate(caps)]
-    n_views = config.n_views or lytro.DEFAULT_VIEWS[caps[0].info.generation]
-    grids = [_calibrate(c, w) for c, w in zip(caps, whites, strict=True)]
-    right_view = None
-    if right is not None:
-        right_view = _central_direct(caps[1], whites[1], grids[1], n_views)
-        del caps[1].raw
-    prep = _prepare(caps[0], whites[0], grids[0])
-    del caps[0].raw
-    result = _decode_left(prep, n_views, config, stereo=right is not None)
+    with ThreadPoolExecutor(max_workers=1) as pool:  # the right capture runs beside the left
+        right_read = pool.submit(lytro.read_capture, right) if right is not None else None
+        caps = [lytro.read_capture(left)] + ([right_read.result()] if right_read else [])
+        _check_pair(caps)
+        n_views = config.n_views or lytro.DEFAULT_VIEWS[caps[0].info.generation]
+        right_job = None
+        if right_read is not None:
+            right_job = pool.submit(_right_job, caps[1], config, n_views)
+        white = _resolve_white(caps[0], config.white_left, config.calibration)
+        grid = _calibrate(caps[0], white)
+        prep = _prepare(caps[0], white, grid)
+        del caps[0].raw  # free memory: the prepared image replaces it
+        result = _decode_left(prep, n_views, config, stereo=right is not None)
+        del prep
+        whites, grids, right_view = [white], [grid], None
+        if right_job is not None:
+            r_white, r_grid, right_view = right_job.result()
+            whites.append(r_white)
+            grids.append(r_grid)
     return _write(out, config, caps, whites, grids, n_views, result, right_view)
+
+
+def _right_job(cap: lytro.Capture, config: LfConfig, n_views: int):
+    """White image, calibration and central view of the right capture."""
+    white = _resolve_white(cap, config.white_right, config.calibration)
+    grid = _calibrate(cap, white)
+    view = _central_direct(cap, white, grid, n_views)
+    del cap.raw
+    return white, grid, view
 
 
 def _check_pair(caps: list[lytro.Capture]) -> None:

@@ -409,7 +409,7 @@ def _coarse_offset(img: MosaicSampler, grid: LensletGrid) -> LensletGrid:
     return replace(grid, origin_xy=(o[0] + best_off[0], o[1] + best_off[1]))
 
 
-def refine_grid(img: MosaicSampler, prior: LensletGrid, max_points: int = 8000) -> LensletGrid:
+def refine_grid(img: MosaicSampler, prior: LensletGrid, max_points: int = 5000) -> LensletGrid:
     """Refine a lattice on an image whose lenslet centres are bright (white image or similar).
 
     Fits on growing windows around the sensor centre so that a slightly wrong pitch or
@@ -424,7 +424,7 @@ def refine_grid(img: MosaicSampler, prior: LensletGrid, max_points: int = 8000) 
     for half in HALF_WINDOWS:
         k, r = _window_points(grid, kc, rc, half, w, h, max_points)
         x, y = grid.centres(k, r)
-        for _ in range(3):
+        for _ in range(3 if half <= 20 else 2):
             x, y = _centroids(img, x, y, 0.5 * grid.pitch_px)
         grid, res = fit_lattice(k, r, x, y, grid.hexagonal)
         if half >= 10**6:
