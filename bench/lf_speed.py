@@ -174,6 +174,8 @@ def main() -> None:
                     "views_averaged": meta["refocus"]["views_averaged"],
                     "wall_s": round(wall, 2),
                     "in_process_s": round(inner, 2),
+                    "cpu_s": round(cpu, 2),
+                    "load_average_1min": round(os.getloadavg()[0], 1),
                     "target_s": TARGET_S[gen],
                     "peak_gib": round(gib, 2),
                     "target_gib": TARGET_GIB,
@@ -186,18 +188,19 @@ def main() -> None:
             print(json.dumps(rows[-1]), flush=True)
     print()
     print(
-        f"{'camera':7} {'sensor':10} {'views':6} {'out HxW':9} {'wall s':>7} {'target':>7} "
-        f"{'peak GiB':>9} {'imageio read s':>15} {'ratio':>6} {'central dB':>11}"
+        f"{'camera':7} {'sensor':10} {'views':6} {'out HxW':9} {'wall s':>7} {'CPU s':>6} "
+        f"{'target':>7} {'peak GiB':>9} {'imageio read s':>15} {'ratio':>6} {'central dB':>11}"
     )
     for r in rows:
-        ok = "ok" if r["wall_s"] <= r["target_s"] and r["peak_gib"] <= TARGET_GIB else "MISS"
-        if ok == "MISS" and r["cpu_s"] <= r["target_s"] and r["peak_gib"] <= TARGET_GIB:
-            ok = "MISS on wall clock only (CPU shared: see load average)"
+        fits = r["peak_gib"] <= TARGET_GIB
+        ok = "ok" if r["wall_s"] <= r["target_s"] and fits else "MISS"
+        if ok == "MISS" and r["cpu_s"] <= r["target_s"] and fits:
+            ok = "wall clock over target, CPU time within (CPU shared: see load average)"
         print(
             f"{r['generation']:7} {r['sensor']:10} {r['views']:6} "
-            f"{r['size_hw'][0]}x{r['size_hw'][1]:<5} {r['wall_s']:7.2f} {r['target_s']:7.1f} "
-            f"{r['peak_gib']:9.2f} {r['imageio_read_s']:15.2f} {r['ratio_vs_imageio_read']:6.2f} "
-            f"{r['central_psnr_db']:11.2f}  {ok}"
+            f"{r['size_hw'][0]}x{r['size_hw'][1]:<5} {r['wall_s']:7.2f} {r['cpu_s']:6.2f} "
+            f"{r['target_s']:7.1f} {r['peak_gib']:9.2f} {r['imageio_read_s']:15.2f} "
+            f"{r['ratio_vs_imageio_read']:6.2f} {r['central_psnr_db']:11.2f}  {ok}"
         )
 
 
