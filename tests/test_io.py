@@ -14,8 +14,9 @@ from hdfd_cli.errors import FormatError, InputError
 RNG = np.random.default_rng(1234)
 
 
-def _pfm_bytes(magic: bytes, values: np.ndarray, little: bool, header_sep=b"\n", dims_tail=b"",
-               scale=None) -> bytes:
+def _pfm_bytes(
+    magic: bytes, values: np.ndarray, little: bool, header_sep=b"\n", dims_tail=b"", scale=None
+) -> bytes:
     """Hand-made PFM: rows bottom-to-top, explicit endianness."""
     h, w = values.shape[:2]
     if scale is None:

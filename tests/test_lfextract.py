@@ -262,3 +262,14 @@ def test_geometry_correction_hash_selects_the_white(rig, tmp_path, monkeypatch):
     out = tmp_path / "g"
     assert _run(monkeypatch, "lf-extract", rig["L"], "--out", out, "--calibration", src) == 0
     assert "MOD_0003.RAW" in read_json(out / "meta.json")["cameras"]["left"]["white_image"]
+
+
+def test_white_left_may_name_a_desktop_export(rig, tmp_path, monkeypatch):
+    out = tmp_path / "w"
+    assert (
+        _run(monkeypatch, "lf-extract", rig["L"], "--out", out, "--white-left", rig["L_desktop"])
+        == 0
+    )
+    meta = read_json(out / "meta.json")["cameras"]["left"]
+    assert meta["white_image"].endswith("(modulationDataRef)")
+    assert meta["calibration"]["source"] == "white"

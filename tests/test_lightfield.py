@@ -6,6 +6,7 @@ px), band-limited to 0.15 cycles/px, rendered through `hdfd_cli.lfsim`'s lenslet
 
 from __future__ import annotations
 
+import functools
 from dataclasses import replace
 
 import numpy as np
@@ -23,7 +24,17 @@ def _psnr(a: np.ndarray, b: np.ndarray) -> float:
     return float(10 * np.log10(1.0 / np.mean((a.astype(np.float64) - b) ** 2)))
 
 
-def _render(generation: str, **spec_kw):
+@functools.lru_cache(maxsize=4)
+def _render_cached(generation: str, hexagonal: bool = True):
+    return _render_uncached(generation, hexagonal=hexagonal)
+
+
+def _render(generation: str, hexagonal: bool = True):
+    """Spec, plan, truth light field, raw and white image (cached; do not modify)."""
+    return _render_cached(generation, hexagonal)
+
+
+def _render_uncached(generation: str, **spec_kw):
     spec = lfsim.camera_spec(generation, **spec_kw)
     plan = lfsim.plan_capture(spec, lenslets=LENSLETS)
     h, w = plan.lf_hw
@@ -186,3 +197,35 @@ def test_demosaic_pattern_names():
         )
         out, _black, _span = lf.demosaic(mosaic, fmt)
         np.testing.assert_array_equal(out[3, 3], rgb)
+
+
+def test_scene_engine_light_field_end_to_end():
+    """A 'flying' scene from the scene engine: views, and refocus vs its exact defocus."""
+    from hdfd_cli import scenes
+
+    spec = lfsim.camera_spec("ILLUM")
+    plan = lfsim.plan_capture(spec, lenslets=(90, 80))
+    h, w = plan.lf_hw
+    config = scenes.SceneConfig("flying", w, h, disparity_min_px=2.0, disparity_max_px=30.0)
+    scene = scenes.make_scene(3, config)
+    spacing = 0.015  # baselines per view: per-view disparities 0.03 … 0.45 px
+    gt = scenes.render_lightfield(scene, spec.n_views, spacing)
+    raw, white = lfsim.render_capture(gt, spec, plan, seed=4)
+    info = lfsim.frame_info(spec, plan)
+    winfo = lfsim.frame_info(spec, plan, modulation=True)
+    grid = lf.calibrate_from_white(white, winfo, info.mla)
+    field = lf.decode_lightfield(lf.prepare(raw, info, white, winfo, grid), spec.n_views)
+    hw = (min(h, field.views.shape[2]), min(w, field.views.shape[3]))
+    c = spec.n_views // 2
+    psnr = [
+        _psnr(linear_to_srgb(_crop(field.views[v, u], hw)), _crop(gt[v, u], hw))
+        for v in range(spec.n_views)
+        for u in range(spec.n_views)
+        if field.valid[v, u]
+    ]
+    assert min(psnr) >= 30.0
+    assert _psnr(linear_to_srgb(_crop(field.views[c, c], hw)), _crop(gt[c, c], hw)) >= 32.0
+    focus_px, aperture = 10.0, 6
+    got = lf.refocus(field.views[:, :, : hw[0], : hw[1]], spacing * focus_px, aperture)
+    exact = scenes.render_defocus_exact(scene, focus_px, aperture * spacing)[: hw[0], : hw[1]]
+    assert _psnr(linear_to_srgb(_crop(got, hw)), _crop(exact, hw)) >= 30.0

@@ -279,8 +279,14 @@ def test_uniform_grey_world_stays_uniform_under_exact_defocus():
     cfg = scenes.SceneConfig(width=160, height=96, disparity_min_px=2, disparity_max_px=30)
     textured = scenes.make_scene(4, cfg)
     grey = [
-        scenes.make_layer(np.full(layer.texture_linear.shape, 0.6, np.float32), layer.plane,
-                          layer.origin, layer.coverage, layer.extend, layer.name)
+        scenes.make_layer(
+            np.full(layer.texture_linear.shape, 0.6, np.float32),
+            layer.plane,
+            layer.origin,
+            layer.coverage,
+            layer.extend,
+            layer.name,
+        )
         for layer in textured.layers
     ]
     scene = scenes.scene_from_layers(cfg.width, cfg.height, grey)
