@@ -36,9 +36,11 @@ def timed(fn, repeat: int) -> tuple[float, object]:
 
 def machine() -> str:
     cpu = platform.processor() or platform.machine()
-    return (f"{platform.system()} {platform.machine()}, processor {cpu!r}, "
-            f"{os.cpu_count()} logical cores, OpenCV threads {cv2.getNumThreads()}, "
-            f"numpy {np.__version__}, OpenCV {cv2.__version__}")
+    return (
+        f"{platform.system()} {platform.machine()}, processor {cpu!r}, "
+        f"{os.cpu_count()} logical cores, OpenCV threads {cv2.getNumThreads()}, "
+        f"numpy {np.__version__}, OpenCV {cv2.__version__}"
+    )
 
 
 def bench_stereo(seed: int, repeat: int, preset: str = "flying") -> None:
@@ -54,11 +56,15 @@ def bench_stereo(seed: int, repeat: int, preset: str = "flying") -> None:
 
     t_base, _ = timed(two_warps, repeat)
     d = views.disparity_left
-    print(f"stereo 960x540 '{preset}' seed {seed}: {len(scene.layers)} layers, "
-          f"disparity {np.nanmin(d):.1f}..{np.nanmax(d):.1f} px")
+    print(
+        f"stereo 960x540 '{preset}' seed {seed}: {len(scene.layers)} layers, "
+        f"disparity {np.nanmin(d):.1f}..{np.nanmax(d):.1f} px"
+    )
     print(f"  make_scene      {t_make * 1e3:8.1f} ms")
-    print(f"  render_stereo   {t_stereo * 1e3:8.1f} ms   "
-          f"({t_stereo / t_base:.1f}x two plain 960x540 bicubic warps = {t_base * 1e3:.1f} ms)")
+    print(
+        f"  render_stereo   {t_stereo * 1e3:8.1f} ms   "
+        f"({t_stereo / t_base:.1f}x two plain 960x540 bicubic warps = {t_base * 1e3:.1f} ms)"
+    )
 
 
 def bench_defocus(seed: int, kernel_px: int) -> None:
@@ -76,12 +82,16 @@ def bench_defocus(seed: int, kernel_px: int) -> None:
     disk = np.zeros((kernel_px, kernel_px), np.float32)
     cv2.circle(disk, (kernel_px // 2, kernel_px // 2), int(radius), 1.0, -1)
     t_base, _ = timed(lambda: cv2.filter2D(left, -1, disk / disk.sum()), 3)
-    print(f"exact defocus 480x272 'flying' seed {seed}: {len(scene.layers)} layers, "
-          f"disparity {lo:.1f}..{hi:.1f} px, focus {focus:.1f} px, K {k:.4f}, "
-          f"max kernel {kernel_px} px, {n_samples} lens samples (<= 0.5 px steps)")
-    print(f"  render_defocus_exact {t_exact:8.2f} s  ({t_exact / n_samples * 1e3:.2f} ms per view; "
-          f"{t_exact / t_base:.0f}x one {kernel_px} px disk filter2D = {t_base * 1e3:.1f} ms); "
-          f"mean |defocus - left| {np.abs(out - left).mean():.4f}")
+    print(
+        f"exact defocus 480x272 'flying' seed {seed}: {len(scene.layers)} layers, "
+        f"disparity {lo:.1f}..{hi:.1f} px, focus {focus:.1f} px, K {k:.4f}, "
+        f"max kernel {kernel_px} px, {n_samples} lens samples (<= 0.5 px steps)"
+    )
+    print(
+        f"  render_defocus_exact {t_exact:8.2f} s  ({t_exact / n_samples * 1e3:.2f} ms per view; "
+        f"{t_exact / t_base:.0f}x one {kernel_px} px disk filter2D = {t_base * 1e3:.1f} ms); "
+        f"mean |defocus - left| {np.abs(out - left).mean():.4f}"
+    )
 
 
 def main() -> None:
