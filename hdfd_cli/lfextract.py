@@ -16,6 +16,7 @@ No ``disparity.pfm`` (real captures have no ground truth). ``save_lightfield`` a
 from __future__ import annotations
 
 import logging
+import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -196,6 +197,7 @@ class LeftResult:
     aperture_views: float
     views_used: int
     lightfield: lightfield.LightField | None
+    delta_map: np.ndarray | None = None
 
 
 def max_valid_aperture(grid: LensletGrid, n_views: int) -> float:
@@ -216,76 +218,113 @@ def _decode_left(prep: Prepared, n_views: int, config: LfConfig, stereo: bool) -
         aperture = max_valid_aperture(prep.grid, n_views)
     need_all = config.save_lightfield or not stereo
     lf = lightfield.decode_lightfield(prep, n_views) if need_all else None
+    k = max(1, min(int(aperture), c))
+
+    def view(u: int) -> np.ndarray:
+        if lf is not None:
+            return lf.views[c, u]
+        return np.clip(lightfield.sample_view(prep, n_views, c, u), 0, 1)
+
+    central = view(c)
+    delta_map = view_disparity_map(view(c - k), view(c + k), k)
     delta, auto_range = config.refocus_disparity_px_per_view, None
     if delta is None:
-        k = max(1, int(aperture // 2))
-        pair = (
-            [lf.views[c, c - k], lf.views[c, c + k]]
-            if lf is not None
-            else [
-                np.clip(lightfield.sample_view(prep, n_views, c, u), 0, 1) for u in (c - k, c + k)
-            ]
-        )
-        delta, auto_range = estimate_focus_disparity(pair[0], pair[1], k)
+        delta, auto_range = auto_focus(delta_map)
     acc = RefocusAccumulator(n_views, delta)
     views = lightfield.aperture_views(n_views, aperture)
-    central = None
     if lf is not None:
         for v, u in tqdm(views, desc="refocus", disable=config.progress_disable, leave=False):
             acc.add(v, u, lf.views[v, u])
-        central = lf.views[c, c]
     else:
         stream = lightfield.iter_views(prep, n_views, views)
-        for v, u, view in tqdm(
+        for v, u, img in tqdm(
             stream, total=len(views), desc="views", leave=False, disable=config.progress_disable
         ):
-            np.clip(view, 0, 1, out=view)
-            acc.add(v, u, view)
-            if (v, u) == (c, c):
-                central = view
-    if central is None:
-        central = np.clip(lightfield.sample_view(prep, n_views, c, c), 0, 1)
+            acc.add(v, u, np.clip(img, 0, 1, out=img))
     return LeftResult(
-        central, acc.result(), float(delta), auto_range, float(aperture), len(views), lf
+        central, acc.result(), float(delta), auto_range, float(aperture), len(views), lf, delta_map
     )
 
 
-def estimate_focus_disparity(
-    view_a: np.ndarray, view_b: np.ndarray, k: int
-) -> tuple[float, tuple[float, float] | None]:
-    """Auto focus: the far end (5th percentile) of per-view disparities between two views.
+def _gray8(linear: np.ndarray) -> np.ndarray:
+    return np.rint(linear_to_srgb(np.clip(linear, 0, 1)).mean(axis=2) * 255).astype(np.uint8)
 
-    `view_a` is view u = c − k and `view_b` view u = c + k of the same row (linear RGB); a point
-    of per-view disparity δ is 2kδ px further left in `view_b`.
 
-    Returns:
-        (in-focus disparity px per view, (5th, 95th) percentile) — (0, None) when too little
-        texture is matched.
-    """
-
-    def gray(img):
-        srgb = linear_to_srgb(np.clip(img, 0, 1)).mean(axis=2)
-        return np.rint(srgb * 255).astype(np.uint8)
-
-    a, b = gray(view_a), gray(view_b)
-    half = 16 if 4 * k <= 12 else 32  # |δ| ≤ 2 px/view → |2kδ| ≤ 4k px
-    sgbm = cv2.StereoSGBM_create(
-        minDisparity=-half,
-        numDisparities=2 * half,
+def _sgbm(left8: np.ndarray, right8: np.ndarray, min_disp: int, num_disp: int) -> np.ndarray:
+    """SGBM disparity (left reference, x_right = x_left − d), NaN where unmatched."""
+    matcher = cv2.StereoSGBM_create(
+        minDisparity=min_disp,
+        numDisparities=num_disp,
         blockSize=5,
         P1=8 * 25,
         P2=32 * 25,
         uniquenessRatio=5,
+        mode=cv2.STEREO_SGBM_MODE_SGBM,
     )
-    disp = sgbm.compute(a, b).astype(np.float32) / 16.0
-    ok = disp > -half - 0.5
-    ok[:4], ok[-4:], ok[:, :4], ok[:, -4:] = False, False, False, False
-    if ok.sum() < 100:
+    disp = matcher.compute(left8, right8).astype(np.float32) / 16.0
+    disp[disp < min_disp - 0.5] = np.nan
+    disp[:4], disp[-4:], disp[:, :4], disp[:, -4:] = np.nan, np.nan, np.nan, np.nan
+    return disp
+
+
+def view_disparity_map(view_minus: np.ndarray, view_plus: np.ndarray, k: int) -> np.ndarray:
+    """Per-view disparity δ (px per view, NaN unmatched), (H, W), from views (c, c∓k).
+
+    A point of per-view disparity δ lies 2k·δ px further left in view (c, c + k) than in view
+    (c, c − k); both are upsampled 2× first so that sub-pixel disparities are resolved. The
+    map is referenced to view (c, c − k) (within k·|δ| px of the central view).
+    """
+    scale = 2
+    half = 16 * max(1, math.ceil(2 * k * 2 * scale / 16))  # |δ| ≤ 2 px/view
+
+    def up(img):
+        return cv2.resize(_gray8(img), None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
+
+    disp = _sgbm(up(view_minus), up(view_plus), -half, 2 * half)
+    return disp[::scale, ::scale] / (2 * k * scale)
+
+
+def auto_focus(delta_map: np.ndarray) -> tuple[float, tuple[float, float] | None]:
+    """The far end (5th percentile) of the scene's per-view disparities.
+
+    Returns:
+        (in-focus disparity px per view, (5th, 95th) percentile); (0, None) when too little
+        texture is matched.
+    """
+    good = delta_map[np.isfinite(delta_map)]
+    if good.size < 100:
         logger.warning("auto refocus: too little texture matched; focusing at 0 px/view")
         return 0.0, None
-    delta = disp[ok] / (2.0 * k)
-    lo, hi = (float(x) for x in np.percentile(delta, [5, 95]))
+    lo, hi = (float(x) for x in np.percentile(good, [5, 95]))
     return lo, (lo, hi)
+
+
+def stereo_relation(left: np.ndarray, right: np.ndarray, delta_map: np.ndarray) -> dict | None:
+    """Fit per-view disparity δ = a·d + b against the stereo disparity d of the pair.
+
+    Then the defocused image's blur radius is ``K·|d − d_f|`` px with ``K = aperture·a`` and
+    ``d_f = (δ_f − b)/a`` — the convention of the rest of hdfd. None when the fit is unusable.
+    """
+    w = left.shape[1]
+    num = int(min(256, max(16, 16 * math.ceil(w / 4 / 16))))
+    d = _sgbm(_gray8(left), _gray8(right), 0, num)
+    ok = np.isfinite(d) & np.isfinite(delta_map) & (d > 0.5)
+    if ok.sum() < 200 or np.ptp(d[ok]) < 2.0:
+        return None
+    x, y = d[ok].astype(np.float64), delta_map[ok].astype(np.float64)
+    keep = np.ones(len(x), bool)
+    for _ in range(4):
+        a, b = np.polyfit(x[keep], y[keep], 1)
+        res = np.abs(a * x + b - y)
+        keep = res <= max(3.0 * np.median(res[keep]), 1e-3)
+    if a <= 0:
+        return None
+    return {
+        "px_per_view_per_stereo_px": float(a),
+        "offset_px_per_view": float(b),
+        "fit_median_abs_px_per_view": float(np.median(res[keep])),
+        "pixels_used": int(keep.sum()),
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -334,7 +373,10 @@ def _write(
         h = min(left.shape[0], right.shape[0])
         w = min(left.shape[1], right.shape[1])
         left, defocus, right = left[:h, :w], defocus[:h, :w], right[:h, :w]
-    meta = _meta(caps, whites, grids, n_views, res, left.shape)
+    relation = None
+    if right is not None and res.delta_map is not None:
+        relation = stereo_relation(left, right, res.delta_map[: left.shape[0], : left.shape[1]])
+    meta = _meta(caps, whites, grids, n_views, res, left.shape, relation)
     out.mkdir(parents=True, exist_ok=True)
     files = []
     if res.lightfield is not None:
@@ -350,9 +392,17 @@ def _write(
     return ExtractResult(out, False, files + [out / n for n in names] + [out / "meta.json"], meta)
 
 
-def _meta(caps, whites, grids, n_views, res: LeftResult, hw) -> dict:
+def _meta(caps, whites, grids, n_views, res: LeftResult, hw, relation: dict | None) -> dict:
     cams = [_camera_meta(c, w, g, n_views) for c, w, g in zip(caps, whites, grids, strict=True)]
+    focus_px = k_blur = None
+    if relation is not None:
+        a, b = relation["px_per_view_per_stereo_px"], relation["offset_px_per_view"]
+        focus_px = round((res.disparity_px_per_view - b) / a, 4)
+        k_blur = round(res.aperture_views * a, 6)
     return {
+        "focus_disparity_px": focus_px,
+        "K": k_blur,
+        "stereo_relation": relation,
         "source": "lf-extract",
         "hdfd_version": __version__,
         "generation": caps[0].info.generation,
@@ -368,7 +418,7 @@ def _meta(caps, whites, grids, n_views, res: LeftResult, hw) -> dict:
             "aperture_views": res.aperture_views,
             "views_averaged": res.views_used,
             "blur_radius_px": "aperture_views * |disparity_px_per_view(point) - "
-            "refocus.disparity_px_per_view|",
+            "refocus.disparity_px_per_view| = K * |d - focus_disparity_px| (d: stereo px)",
         },
         "images": {
             "left": "central view of left capture",

@@ -892,14 +892,20 @@ def _build_staircase(rng, cfg: SceneConfig) -> list[Layer]:
     riser_d = d_near + (d_far - d_near) * np.arange(n) / (n - 1)
     tread_h, riser_h = _step_heights(rng, cfg.height, n, abs(riser_d[0] - riser_d[1]))
     m = _margin_px(cfg)
-    bg = make_layer(_horizontal_stripes(rng, cfg.height + 2 * m, cfg.width + 2 * m),
-                    (0.0, 0.0, lo), origin=(-m, -m), extend=True, name="background:stripes")
+    bg = make_layer(
+        _horizontal_stripes(rng, cfg.height + 2 * m, cfg.width + 2 * m),
+        (0.0, 0.0, lo),
+        origin=(-m, -m),
+        extend=True,
+        name="background:stripes",
+    )
     layers, bottom_edge = [bg], cfg.height - 0.5
     for k in range(n):
         top = bottom_edge - riser_h if k < n - 1 else -m
         hidden_bottom = min(bottom_edge + m, cfg.height + m)  # m px of surface behind nearer steps
-        layers.append(_band_layer(rng, cfg, top, hidden_bottom, (0.0, 0.0, riser_d[k]),
-                                  f"riser{k}:stripes"))
+        layers.append(
+            _band_layer(rng, cfg, top, hidden_bottom, (0.0, 0.0, riser_d[k]), f"riser{k}:stripes")
+        )
         if k < n - 1:
             t_top = top - tread_h
             slope = (riser_d[k] - riser_d[k + 1]) / (top - t_top)

@@ -78,6 +78,7 @@ def test_pair_to_triplet_then_skip_then_overwrite(rig, tmp_path, monkeypatch, ca
     assert cal["source"] == "white" and cal["fit_residual_px"] < 0.2
     assert abs(cal["pitch_px"] - rig["L_parts"][0].pitch_px) < 0.01
     assert meta["refocus"]["auto"] and meta["refocus"]["aperture_views"] >= 5
+    assert "focus_disparity_px" in meta and "K" in meta and "stereo_relation" in meta
     lo, hi = meta["refocus"]["auto_range_px_per_view"]
     assert -0.3 < lo < -0.1 and 0.2 < hi < 0.4  # planes at -0.2 and +0.3 px/view
     # the central view is the all-focus image: close to the truth's central view
@@ -273,3 +274,24 @@ def test_white_left_may_name_a_desktop_export(rig, tmp_path, monkeypatch):
     meta = read_json(out / "meta.json")["cameras"]["left"]
     assert meta["white_image"].endswith("(modulationDataRef)")
     assert meta["calibration"]["source"] == "white"
+
+
+def test_view_disparity_and_stereo_relation_recover_known_geometry():
+    from hdfd_cli import lfextract
+    from hdfd_cli.color import srgb_to_linear
+
+    views = srgb_to_linear(lfsim.plane_lightfield(64, 96, 15, 0.3, seed=4))
+    delta = lfextract.view_disparity_map(views[7, 1], views[7, 13], 6)
+    assert abs(np.nanmedian(delta) - 0.3) < 0.03
+    assert lfextract.auto_focus(delta)[0] == pytest.approx(0.3, abs=0.05)
+    # a stereo pair of three fronto-parallel bands at d = 6, 14, 22 px (x_right = x_left - d),
+    # whose per-view disparities are 0.02·d + 0.1
+    tex = srgb_to_linear(lfsim.bandlimited_texture(96, 220, seed=2))
+    d_true = np.repeat(np.array([6.0, 14.0, 22.0], np.float32), 32)[:, None].repeat(160, 1)
+    left = tex[:, 30:190]
+    shifts = d_true[:, 0].astype(int)
+    right = np.stack([tex[y, 30 + shifts[y] : 190 + shifts[y]] for y in range(96)])
+    rel = lfextract.stereo_relation(left, right, 0.02 * d_true + 0.1)
+    assert rel is not None
+    assert rel["px_per_view_per_stereo_px"] == pytest.approx(0.02, rel=0.05)
+    assert rel["offset_px_per_view"] == pytest.approx(0.1, abs=0.02)
