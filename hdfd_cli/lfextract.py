@@ -275,7 +275,8 @@ def view_disparity_map(view_minus: np.ndarray, view_plus: np.ndarray, k: int) ->
     map is referenced to view (c, c − k) (within k·|δ| px of the central view).
     """
     scale = 2
-    half = 16 * max(1, math.ceil(2 * k * 2 * scale / 16))  # |δ| ≤ 2 px/view
+    need = 16 * max(1, math.ceil(2 * k * 1.5 * scale / 16))  # |δ| ≤ 1.5 px/view
+    half = max(16, min(need, 16 * (view_minus.shape[1] * scale // 64)))  # ≤ a quarter width
 
     def up(img):
         return cv2.resize(_gray8(img), None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
