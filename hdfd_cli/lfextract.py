@@ -28,7 +28,7 @@ from tqdm import tqdm
 from hdfd_cli import __version__, lfwhite, lightfield, lytro
 from hdfd_cli.color import linear_to_srgb
 from hdfd_cli.errors import InputError
-from hdfd_cli.io import Triplet, atomic_path, write_image, write_triplet
+from hdfd_cli.io import Triplet, atomic_path, write_png, write_triplet
 from hdfd_cli.lightfield import LensletGrid, Prepared, RefocusAccumulator
 
 logger = logging.getLogger(__name__)
@@ -431,13 +431,18 @@ def _meta(caps, whites, grids, n_views, res: LeftResult, hw, relation: dict | No
 
 
 def _write_lightfield(out: Path, lf: lightfield.LightField, bits: int) -> list[Path]:
+    """lightfield.npy (float16 sRGB (V, U, H, W, 3)) and views.png (tiled; 8-bit when large)."""
     n_v, n_u, h, w, _ = lf.views.shape
     srgb = np.empty(lf.views.shape, np.float16)
+    big = n_v * n_u * h * w * 3 > 5e7
+    dtype, top = (np.uint8, 255.0) if bits == 8 or big else (np.uint16, 65535.0)
+    tiles = np.empty((n_v * h, n_u * w, 3), dtype)
     for v in range(n_v):
         for u in range(n_u):
-            srgb[v, u] = _display(lf.views[v, u])
+            view = _display(lf.views[v, u])
+            srgb[v, u] = view
+            tiles[v * h : (v + 1) * h, u * w : (u + 1) * w] = np.rint(view * top)
     with atomic_path(out / "lightfield.npy") as tmp:
         np.save(tmp, srgb)
-    tiles = srgb.transpose(0, 2, 1, 3, 4).reshape(n_v * h, n_u * w, 3).astype(np.float32)
-    write_image(out / "views.png", tiles, bits=8 if bits == 8 or tiles.size > 5e7 else bits)
+    write_png(out / "views.png", tiles)
     return [out / "lightfield.npy", out / "views.png"]
