@@ -310,3 +310,93 @@ def test_raw_size_disagrees_with_metadata(tmp_path):
 def test_archive_is_not_a_picture(tmp_path):
     data = lytro.encode_calibration_archive({"a.txt": b"x"})
     _expect(_write(tmp_path, data, "data.C.0"), "calibration archive")
+
+
+# ---------------------------------------------------------------------------------- real metadata
+
+# Field values of a real Illum capture (IMG_0813, firmware 1.1.1), abridged; the values are the
+# ones published as ground truth of imageio's Lytro tests.
+REAL_ILLUM_META = {
+    "generator": "lightning",
+    "camera": {"make": "Lytro, Inc.", "model": "ILLUM", "firmware": "1.1.1 (23)"},
+    "image": {
+        "width": 7728,
+        "height": 5368,
+        "orientation": 1,
+        "iso": 80,
+        "pixelPacking": {"bitsPerPixel": 10, "endianness": "little"},
+        "pixelFormat": {
+            "white": {"gr": 1023, "r": 1023, "b": 1023, "gb": 1023},
+            "black": {"gr": 64, "r": 64, "b": 64, "gb": 64},
+            "rightShift": 0,
+        },
+        "originOnSensor": {"x": 0, "y": 0},
+        "mosaic": {"tile": "r,gr:gb,b", "upperLeftPixel": "gr"},
+        "color": {
+            "whiteBalanceGain": {
+                "gr": 1.0,
+                "r": 1.378859281539917,
+                "b": 1.1484659910202026,
+                "gb": 1.0,
+            },
+            "ccm": [
+                2.2271547317504883,
+                -1.055293321609497,
+                -0.1718614399433136,
+                -0.4269128441810608,
+                1.7458617687225342,
+                -0.3189488351345062,
+                -0.20497213304042816,
+                -0.7469924688339233,
+                1.9519646167755127,
+            ],
+        },
+    },
+    "devices": {
+        "sensor": {
+            "pixelPitch": 1.4e-06,
+            "pixelWidth": 7728,
+            "pixelHeight": 5368,
+            "bitsPerPixel": 10,
+            "baseIso": 80,
+        },
+        "mla": {
+            "config": "com.lytro.mla.3",
+            "rotation": -0.0005426123971119523,
+            "tiling": "hexUniformRowMajor",
+            "scaleFactor": {"x": 1.0, "y": 1.0003429651260376},
+            "lensPitch": 2e-05,
+            "sensorOffset": {"x": 8.421777725219726e-06, "y": -9.545820355415345e-07, "z": 3.7e-05},
+        },
+        "lens": {
+            "fNumber": 2.199776378914589,
+            "exitPupilOffset": {"z": 0.09728562164306641},
+            "zoomStep": -297,
+            "focusStep": 309,
+            "focalLength": 0.024199465511189833,
+        },
+    },
+}
+REAL_ILLUM_PRIVATE = {
+    "devices": {"sensor": {"serialNumber": "0C220593"}},
+    "camera": {"serialNumber": "B5143909630"},
+}
+
+
+def test_real_illum_metadata_parses_and_gives_the_paper_view_size():
+    from hdfd_cli import lightfield as lf
+
+    info = lytro.parse_frame_info(REAL_ILLUM_META, REAL_ILLUM_PRIVATE, "IMG_0813.LFR")
+    assert info.generation == "ILLUM" and info.raw.bayer == "GRBG"
+    assert (info.raw.width, info.raw.height, info.raw.bits) == (7728, 5368, 10)
+    assert info.raw.black["gr"] == 64 and info.serial == "B5143909630"
+    assert info.sensor_serial == "0C220593" and info.zoom_step == -297
+    assert info.color.wb_gains[0] == pytest.approx(1.3789, abs=1e-4)
+    grid = lf.frame_grid(lf.grid_from_metadata(info.mla, 7728, 5368), 7728, 5368)
+    assert grid.pitch_px == pytest.approx(14.2912, abs=1e-3)  # 20 µm / 1.4 µm, pupil-projected
+    assert grid.row_spacing_px == pytest.approx(14.2912 * 1.000343 * 3**0.5 / 2, abs=1e-3)
+    h, w = grid.out_size_hw
+    assert abs(h - 433) <= 2 and abs(w - 625) <= 3  # the paper's Illum views: 625×433
+    # round trip through our writer keeps every parsed field
+    meta, private = lytro.build_frame_metadata(info)
+    assert lytro.parse_frame_info(meta, private, "x") == info
