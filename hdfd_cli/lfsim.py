@@ -82,7 +82,7 @@ def camera_spec(generation: str, **overrides) -> CameraSpec:
     if generation.upper() == "F01":
         base = CameraSpec(
             "F01",
-            10.0,
+            1.4e-5 / PIXEL_PITCH_M * (0.2236 + 2.5e-5) / 0.2236,  # 14 µm lenses, pupil-projected
             11,
             12,
             "big",

@@ -368,7 +368,12 @@ def radial_profile(img: MosaicSampler, grid: LensletGrid, max_lenslets: int = 30
     prof = np.median(np.median(vals, axis=2), axis=0)
     prof = prof / max(float(prof[0]), 1e-6)
     below = np.nonzero(prof < 0.5)[0]
-    radius = float(rho[below[0]] - PROFILE_STEP_PX / 2) if len(below) else float(rho[-1])
+    if len(below) and below[0] > 0:  # linear interpolation of the half-level crossing
+        i = below[0]
+        t = (prof[i - 1] - 0.5) / max(prof[i - 1] - prof[i], 1e-9)
+        radius = float(rho[i - 1] + t * PROFILE_STEP_PX)
+    else:
+        radius = float(rho[-1])
     return tuple(float(round(p, 4)) for p in prof), radius
 
 
