@@ -1,0 +1,178 @@
+"""Classical baselines behind the same "method" interface as a trained model.
+
+A *method* has a ``name``, the triplet images it ``inputs`` (from ``"defocus"``, ``"left"``,
+``"right"``), ``predict(images) -> disparity`` for one triplet, and ``describe()`` returning
+its parameters for reports. ``hdfd_cli.infer`` wraps checkpoints in the same interface, so
+``hdfd evaluate`` scores baselines and networks side by side.
+
+OpenCV StereoSGBM, as run here (:class:`SGBMBaseline`):
+
+* Input: the all-focus stereo pair, quantised to 8 bits, three channels (colour SGBM).
+* Search range: disparities 0 … ``num_disparities − 1`` with ``num_disparities`` the smallest
+  multiple of 16 above ``max_disparity_px``. ``hdfd evaluate`` sets ``max_disparity_px`` from
+  the data: the largest finite ground-truth disparity of the test set (or the
+  ``--max-disparity`` cap when smaller), as Middlebury hands ``ndisp`` to every method.
+* Parameters (OpenCV's documented guidance): ``blockSize`` 5, ``P1 = 8·3·5²``,
+  ``P2 = 32·3·5²``, ``uniquenessRatio`` 10, ``speckleWindowSize`` 100, ``speckleRange`` 2,
+  ``disp12MaxDiff`` 1, ``preFilterCap`` 63, mode ``SGBM_3WAY``.
+* Left border: SGBM cannot match the leftmost ``num_disparities`` columns, so both images are
+  padded on the left by that many replicated columns and the result is cropped back.
+* Holes (pixels SGBM marks invalid: occlusions, uniqueness and left-right check failures,
+  speckles) are filled by the *background rule* of the KITTI devkit: along each row, a hole
+  takes the smaller of the nearest valid disparities to its left and right (one side when the
+  other has none); a row without any valid pixel takes the image's smallest valid disparity;
+  an image without any takes 0. The fraction SGBM left valid is ``last_valid_fraction``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from hdfd_cli.errors import InputError
+
+BASELINES = ("sgbm",)
+"""Names accepted by :func:`build_baseline`."""
+
+
+class Method(Protocol):
+    """What ``hdfd evaluate`` scores: a model or a baseline."""
+
+    name: str
+    inputs: tuple[str, ...]
+
+    def predict(self, images: dict[str, np.ndarray]) -> np.ndarray:
+        """images: name → float32 (H, W, 3) RGB in [0, 1]; returns float32 (H, W) px."""
+        ...
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-ready parameters for reports."""
+        ...
+
+
+@dataclass
+class SGBMBaseline:
+    """OpenCV StereoSGBM with the documented parameters and hole filling (see module doc).
+
+    Attributes:
+        max_disparity_px: the largest disparity to search, px.
+        block_size: matching block size (odd).
+    """
+
+    max_disparity_px: float = 128.0
+    block_size: int = 5
+    name: str = "sgbm"
+    inputs: tuple[str, ...] = ("left", "right")
+    last_valid_fraction: float = field(default=float("nan"), compare=False)
+
+    @property
+    def num_disparities(self) -> int:
+        """Smallest multiple of 16 strictly above ``max_disparity_px`` (at least 16)."""
+        return max(16, 16 * (math.floor(self.max_disparity_px / 16.0) + 1))
+
+    def describe(self) -> dict[str, Any]:
+        """Parameters as run, for reports."""
+        return {
+            "kind": "baseline",
+            "algorithm": "OpenCV StereoSGBM (SGBM_3WAY), colour, 8-bit input",
+            "num_disparities": self.num_disparities,
+            "block_size": self.block_size,
+            "P1": 8 * 3 * self.block_size**2,
+            "P2": 32 * 3 * self.block_size**2,
+            "uniqueness_ratio": 10,
+            "speckle_window_size": 100,
+            "speckle_range": 2,
+            "disp12_max_diff": 1,
+            "pre_filter_cap": 63,
+            "left_padding": "num_disparities replicated columns, cropped back",
+            "hole_filling": "row-wise min of nearest valid left/right (KITTI background rule)",
+        }
+
+    def predict(self, images: dict[str, np.ndarray]) -> np.ndarray:
+        """Disparity of the left view, float32 (H, W) px, holes filled.
+
+        Raises:
+            InputError: the left or right image is missing or their sizes differ.
+        """
+        left, right = _stereo_pair(images)
+        raw = _run_sgbm(_to_uint8(left), _to_uint8(right), self.num_disparities, self.block_size)
+        valid = raw >= 0
+        self.last_valid_fraction = float(valid.mean())
+        disparity = raw.astype(np.float32) / 16.0
+        return fill_holes_background(disparity, valid)
+
+
+def build_baseline(name: str, max_disparity_px: float = 128.0) -> SGBMBaseline:
+    """Return the baseline called ``name`` (one of ``BASELINES``).
+
+    Raises:
+        InputError: unknown name.
+    """
+    if name != "sgbm":
+        raise InputError(f"unknown baseline {name!r}; available: {', '.join(BASELINES)}")
+    return SGBMBaseline(max_disparity_px=max_disparity_px)
+
+
+def _stereo_pair(images: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    missing = [n for n in ("left", "right") if images.get(n) is None]
+    if missing:
+        raise InputError(f"SGBM needs the left and right images; missing {', '.join(missing)}")
+    left, right = images["left"], images["right"]
+    if left.shape != right.shape:
+        raise InputError(f"SGBM: left {left.shape} and right {right.shape} differ in size")
+    return left, right
+
+
+def _to_uint8(rgb01: np.ndarray) -> np.ndarray:
+    return np.rint(np.clip(rgb01, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def _run_sgbm(left: np.ndarray, right: np.ndarray, num_disp: int, block: int) -> np.ndarray:
+    """Raw SGBM output as int16 ×16 fixed point, negative where invalid, (H, W)."""
+    import cv2
+
+    matcher = cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=num_disp,
+        blockSize=block,
+        P1=8 * 3 * block**2,
+        P2=32 * 3 * block**2,
+        disp12MaxDiff=1,
+        preFilterCap=63,
+        uniquenessRatio=10,
+        speckleWindowSize=100,
+        speckleRange=2,
+        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    )
+    pad = ((0, 0), (num_disp, 0), (0, 0))
+    raw = matcher.compute(np.pad(left, pad, mode="edge"), np.pad(right, pad, mode="edge"))
+    return raw[:, num_disp:]
+
+
+def fill_holes_background(disparity_px: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Fill invalid pixels row by row with the smaller nearest valid neighbour (left/right).
+
+    Args:
+        disparity_px: float32 (H, W), px; values at invalid pixels are ignored.
+        valid: bool (H, W).
+
+    Returns:
+        float32 (H, W) with every pixel finite (rules in the module doc).
+    """
+    h, w = disparity_px.shape
+    if not valid.any():
+        return np.zeros((h, w), np.float32)
+    cols = np.arange(w)
+    left_idx = np.maximum.accumulate(np.where(valid, cols, -1), axis=1)
+    right_idx = np.minimum.accumulate(np.where(valid, cols, w)[:, ::-1], axis=1)[:, ::-1]
+    rows = np.arange(h)[:, None]
+    inf = np.float32(np.inf)
+    from_left = np.where(left_idx >= 0, disparity_px[rows, np.clip(left_idx, 0, w - 1)], inf)
+    from_right = np.where(right_idx < w, disparity_px[rows, np.clip(right_idx, 0, w - 1)], inf)
+    filled = np.where(valid, disparity_px, np.minimum(from_left, from_right))
+    background = np.float32(disparity_px[valid].min())
+    filled[~np.isfinite(filled)] = background
+    return filled.astype(np.float32)
