@@ -1,0 +1,304 @@
+"""Evaluation reports: the Table 1 rows as JSON, CSV and markdown, and the Fig. 4-style grid.
+
+Pure numpy/OpenCV; no torch, no printing. ``hdfd_cli.infer.evaluate`` fills an
+:class:`EvaluationReport`; ``cli.py`` renders it (rich table on stderr, ``--format`` on stdout).
+"""
+
+from __future__ import annotations
+
+import csv
+import io as _stringio
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hdfd_cli import io, metrics
+
+COLUMNS = (
+    ("method", "Method"),
+    ("bad_1px_pct", ">1 px (%)"),
+    ("bad_3px_pct", ">3 px (%)"),
+    ("bad_5px_pct", ">5 px (%)"),
+    ("mae_px", "MAE (px)"),
+    ("seconds_per_image", "Time (s)"),
+)
+"""(key, heading) of the table columns, as in the paper's Table 1."""
+
+ERROR_MAP_MAX_PX = 5.0
+"""Error maps in the figure saturate at this error (the largest Table 1 threshold)."""
+
+
+@dataclass(frozen=True)
+class MethodResult:
+    """One method's scores on the test set.
+
+    Attributes:
+        name: display name (checkpoint stem or baseline name).
+        description: JSON-ready parameters (arch, checkpoint, precision... or SGBM settings).
+        summary: metrics aggregated with the report's averaging mode.
+        pooled: the same metrics pooled over all pixels (always computed, for reference).
+        seconds_per_image: mean prediction time per image, s (no file I/O).
+        per_image: one JSON-ready dict per triplet.
+    """
+
+    name: str
+    description: dict[str, Any]
+    summary: metrics.Summary
+    pooled: metrics.Summary
+    seconds_per_image: float
+    per_image: list[dict[str, Any]] = field(default_factory=list)
+
+    def row(self) -> dict[str, Any]:
+        """The table row: COLUMNS keys → values (floats unrounded)."""
+        bad = self.summary.bad_percent
+        return {
+            "method": self.name,
+            "bad_1px_pct": bad[0],
+            "bad_3px_pct": bad[1],
+            "bad_5px_pct": bad[2],
+            "mae_px": self.summary.mae_px,
+            "seconds_per_image": self.seconds_per_image,
+        }
+
+
+@dataclass(frozen=True)
+class EvaluationReport:
+    """Everything ``hdfd evaluate`` found.
+
+    Attributes:
+        data: the dataset paths given.
+        triplets: number of test triplets.
+        policy: the scoring rules (``metrics.policy`` plus the timing rule).
+        methods: one result per method, in the order given.
+    """
+
+    data: list[str]
+    triplets: int
+    policy: dict[str, Any]
+    methods: list[MethodResult]
+
+    def rows(self) -> list[dict[str, Any]]:
+        """Table rows, one per method."""
+        return [m.row() for m in self.methods]
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready report: rows, policy, per-method details and per-image scores."""
+        return _json_safe({
+            "data": self.data,
+            "triplets": self.triplets,
+            "policy": self.policy,
+            "rows": self.rows(),
+            "methods": [
+                {
+                    "name": m.name,
+                    "description": m.description,
+                    "images": m.summary.images,
+                    "images_without_ground_truth": m.summary.images_without_ground_truth,
+                    "valid_pixels": m.summary.valid_pixels,
+                    "pooled": m.pooled.__dict__ | {"bad_percent": list(m.pooled.bad_percent)},
+                    "per_image": m.per_image,
+                }
+                for m in self.methods
+            ],
+        })
+
+
+def _json_safe(obj: Any) -> Any:
+    """Replace NaN/inf by None (JSON has no NaN); tuples become lists."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+def format_value(key: str, value: Any) -> str:
+    """Table text of one cell: % with 2 decimals, MAE 3, time 3 significant; NaN as '-'."""
+    if key == "method":
+        return str(value)
+    if value is None or not math.isfinite(value):
+        return "-"
+    if key == "seconds_per_image":
+        return f"{value:.3g}"
+    return f"{value:.3f}" if key == "mae_px" else f"{value:.2f}"
+
+
+def render_json(report: EvaluationReport) -> str:
+    """The report as pretty JSON (sorted keys)."""
+    return json.dumps(report.as_dict(), indent=2, sort_keys=True, allow_nan=False)
+
+
+def render_csv(report: EvaluationReport) -> str:
+    """One header line and one line per method; full-precision numbers, empty for NaN.
+
+    Two extra columns carry the policy: ``averaging`` and ``mask``.
+    """
+    buffer = _stringio.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    keys = [k for k, _ in COLUMNS]
+    writer.writerow([*keys, "images", "valid_pixels", "averaging", "mask"])
+    for result, row in zip(report.methods, report.rows()):
+        values = ["" if isinstance(row[k], float) and not math.isfinite(row[k]) else row[k]
+                  for k in keys]
+        writer.writerow([*values, result.summary.images, result.summary.valid_pixels,
+                         result.summary.averaging, report.policy["mask"]])
+    return buffer.getvalue()
+
+
+def render_markdown(report: EvaluationReport) -> str:
+    """A GitHub markdown table with the policy as a footnote."""
+    lines = [
+        "| " + " | ".join(h for _, h in COLUMNS) + " |",
+        "|" + "|".join([":---"] + ["---:"] * (len(COLUMNS) - 1)) + "|",
+    ]
+    for row in report.rows():
+        lines.append("| " + " | ".join(format_value(k, row[k]) for k, _ in COLUMNS) + " |")
+    lines.append("")
+    lines.append(f"{report.triplets} test triplets. {policy_sentence(report.policy)}")
+    return "\n".join(lines) + "\n"
+
+
+def policy_sentence(policy: dict[str, Any]) -> str:
+    """The scoring rules in one line (table caption, markdown footnote)."""
+    return (f"Scored pixels: {policy['mask']}. Averaging: {policy['averaging']}. "
+            f"Missing estimates: {policy['missing_estimate']}. Time: {policy['timing']}.")
+
+
+# ----------------------------------------------------------------------------- figure grid
+
+
+@dataclass(frozen=True)
+class FigureSample:
+    """One row of the figure: a triplet's inputs, its ground truth and each method's estimate.
+
+    Attributes:
+        name: triplet name (written on the first tile).
+        inputs: image name → float32 (H, W, 3) sRGB in [0, 1], in display order.
+        ground_truth_px: float32 (H, W), NaN/inf where unknown.
+        estimates_px: method name → float32 (H, W) px, in column order.
+        scored: bool (H, W), the pixels the metrics scored.
+    """
+
+    name: str
+    inputs: dict[str, np.ndarray]
+    ground_truth_px: np.ndarray
+    estimates_px: dict[str, np.ndarray]
+    scored: np.ndarray
+
+
+def figure_grid(samples: list[FigureSample], tile_width: int = 240) -> np.ndarray:
+    """Draw the Fig. 4-style grid: inputs, ground truth, then per method disparity and error.
+
+    Each row is one triplet; its disparity tiles share the ground truth's range (turbo
+    colours); error tiles show |estimate − gt| from 0 (black) to ``ERROR_MAP_MAX_PX`` px
+    (white, inferno colours), unscored pixels blue-grey. A legend strip closes the picture.
+
+    Returns:
+        uint8 (H, W, 3) RGB.
+    """
+    if not samples:
+        raise ValueError("figure_grid needs at least one sample")
+    h0, w0 = samples[0].ground_truth_px.shape
+    tile_h = max(1, round(tile_width * h0 / w0))
+    headings = _figure_headings(samples[0])
+    rows = [_header_strip(headings, tile_width)]
+    rows += [_figure_row(s, tile_width, tile_h) for s in samples]
+    rows.append(_legend_strip(len(headings) * tile_width))
+    return np.concatenate(rows, axis=0)
+
+
+def write_figure_grid(path: str | Path, samples: list[FigureSample], tile_width: int = 240):
+    """Write :func:`figure_grid` as an 8-bit PNG, atomically; returns the path."""
+    return io.write_png(path, figure_grid(samples, tile_width))
+
+
+def _figure_headings(sample: FigureSample) -> list[str]:
+    names = [*sample.inputs, "ground truth"]
+    for method in sample.estimates_px:
+        names += [method, f"{method} |error|"]
+    return names
+
+
+def _figure_row(sample: FigureSample, tile_w: int, tile_h: int) -> np.ndarray:
+    value_range = io.disparity_range(np.where(sample.scored, sample.ground_truth_px, np.nan))
+    tiles = [_to_uint8(image) for image in sample.inputs.values()]
+    gt_shown = np.where(sample.scored, sample.ground_truth_px, np.nan)
+    tiles.append(io.disparity_preview(gt_shown, value_range))
+    captions = [""] * len(tiles)
+    captions[0] = sample.name
+    captions[-1] = f"{value_range[0]:.1f}-{value_range[1]:.1f} px"
+    for estimate in sample.estimates_px.values():
+        err = metrics.absolute_error_px(estimate, sample.ground_truth_px)
+        mae = float(err[sample.scored].mean()) if sample.scored.any() else float("nan")
+        tiles += [io.disparity_preview(estimate, value_range), _error_map(err, sample.scored)]
+        captions += ["", f"MAE {mae:.2f} px"]
+    resized = [_fit_tile(t, tile_w, tile_h) for t in tiles]
+    for tile, caption in zip(resized, captions):
+        _put_text(tile, caption, (4, tile_h - 6))
+    return np.concatenate(resized, axis=1)
+
+
+def _to_uint8(rgb01: np.ndarray) -> np.ndarray:
+    return np.rint(np.clip(rgb01, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def _error_map(abs_error_px: np.ndarray, scored: np.ndarray) -> np.ndarray:
+    import cv2
+
+    norm = np.nan_to_num(abs_error_px / ERROR_MAP_MAX_PX, nan=0.0, posinf=1.0)
+    levels = np.rint(np.clip(norm, 0, 1) * 255).astype(np.uint8)
+    rgb = cv2.cvtColor(cv2.applyColorMap(levels, cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
+    rgb[~scored] = (70, 80, 100)
+    return rgb
+
+
+def _fit_tile(image: np.ndarray, tile_w: int, tile_h: int) -> np.ndarray:
+    import cv2
+
+    interp = cv2.INTER_AREA if image.shape[1] > tile_w else cv2.INTER_NEAREST
+    return np.ascontiguousarray(cv2.resize(image, (tile_w, tile_h), interpolation=interp))
+
+
+def _put_text(image: np.ndarray, text: str, origin: tuple[int, int], scale: float = 0.45):
+    """Draw white text with a black outline in place (ASCII only)."""
+    import cv2
+
+    if not text:
+        return
+    text = text.encode("ascii", "replace").decode("ascii")
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    cv2.putText(image, text, origin, font, scale, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(image, text, origin, font, scale, (255, 255, 255), 1, cv2.LINE_AA)
+
+
+def _header_strip(headings: list[str], tile_w: int) -> np.ndarray:
+    strip = np.full((24, tile_w * len(headings), 3), 255, np.uint8)
+    import cv2
+
+    for i, heading in enumerate(headings):
+        cv2.putText(strip, heading.encode("ascii", "replace").decode("ascii"),
+                    (i * tile_w + 4, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+    return strip
+
+
+def _legend_strip(width: int) -> np.ndarray:
+    """Error colour bar 0 → ERROR_MAP_MAX_PX px with labels, on white."""
+    import cv2
+
+    strip = np.full((28, width, 3), 255, np.uint8)
+    bar_w = min(256, max(16, width - 200))
+    ramp = np.tile(np.linspace(0, 255, bar_w).astype(np.uint8), (12, 1))
+    bar = cv2.cvtColor(cv2.applyColorMap(ramp, cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
+    strip[8:20, 90 : 90 + bar_w] = bar[:, : max(0, min(bar_w, width - 90))]
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    cv2.putText(strip, "|error| 0 px", (4, 19), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(strip, f"{ERROR_MAP_MAX_PX:g}+ px", (94 + bar_w, 19), font, 0.4, (0, 0, 0), 1,
+                cv2.LINE_AA)
+    return strip

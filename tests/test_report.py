@@ -1,0 +1,83 @@
+"""Report rendering (JSON, CSV, markdown) and the figure grid, on generated scores."""
+
+from __future__ import annotations
+
+import csv
+import io as stringio
+import json
+
+import numpy as np
+import pytest
+
+from hdfd_cli import io, metrics, report
+
+
+def _report(nan_method=False):
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(2, 60, (3, 20, 30)).astype(np.float32)
+    gt[:, 0, :] = np.nan
+    results = []
+    for name, noise in (("good", 0.5), ("noisy", 4.0)):
+        per = [metrics.image_errors(g + rng.normal(0, noise, g.shape), g) for g in gt]
+        results.append(report.MethodResult(
+            name=name, description={"noise": noise},
+            summary=metrics.summarize(per, "image"), pooled=metrics.summarize(per, "pixel"),
+            seconds_per_image=0.0123,
+            per_image=[{"triplet": f"t{i}", "mae_px": e.mae_px} for i, e in enumerate(per)],
+        ))
+    if nan_method:
+        empty = metrics.summarize([], "image")
+        results.append(report.MethodResult("empty", {}, empty, empty, float("nan")))
+    policy = metrics.policy(None, "image") | {"timing": "mean forward time"}
+    return report.EvaluationReport(data=["d"], triplets=3, policy=policy, methods=results)
+
+
+def test_csv_round_trips_the_rows():
+    rep = _report(nan_method=True)
+    rows = list(csv.DictReader(stringio.StringIO(report.render_csv(rep))))
+    assert [r["method"] for r in rows] == ["good", "noisy", "empty"]
+    for parsed, row in zip(rows, rep.rows()[:2]):
+        for key in ("bad_1px_pct", "bad_3px_pct", "bad_5px_pct", "mae_px"):
+            assert float(parsed[key]) == pytest.approx(row[key], abs=1e-9)
+        assert parsed["averaging"] == "image" and "finite" in parsed["mask"]
+    assert rows[2]["mae_px"] == ""
+    assert float(rows[1]["bad_1px_pct"]) > float(rows[0]["bad_1px_pct"])
+
+
+def test_json_and_markdown():
+    rep = _report(nan_method=True)
+    data = json.loads(report.render_json(rep))
+    assert data["rows"][0]["method"] == "good" and data["rows"][2]["mae_px"] is None
+    assert data["policy"]["averaging"].startswith("per image")
+    assert len(data["methods"][0]["per_image"]) == 3
+    assert data["methods"][0]["valid_pixels"] == 3 * 19 * 30
+    md = report.render_markdown(rep)
+    lines = md.splitlines()
+    assert lines[0].startswith("| Method | >1 px (%) | >3 px (%) | >5 px (%) | MAE (px)")
+    assert lines[3].startswith("| noisy |") and "| - |" in lines[4]
+    assert "Averaging: per image" in md
+
+
+def test_figure_grid_layout_and_error_tiles(tmp_path):
+    h, w = 30, 40
+    gt = np.tile(np.linspace(5, 25, w, dtype=np.float32), (h, 1))
+    gt[:3] = np.nan
+    scored = metrics.evaluation_mask(gt)
+    rgb = np.random.default_rng(1).random((h, w, 3)).astype(np.float32)
+    sample = report.FigureSample(
+        name="0001", inputs={"left": rgb, "right": rgb}, ground_truth_px=gt,
+        estimates_px={"perfect": gt.copy(), "off": gt + 10.0}, scored=scored,
+    )
+    grid = report.figure_grid([sample, sample], tile_width=80)
+    tile_h = 60
+    # 2 inputs + gt + 2 × (disparity, error) = 7 columns; header, 2 rows, legend
+    assert grid.shape == (24 + 2 * tile_h + 28, 7 * 80, 3) and grid.dtype == np.uint8
+    row0 = grid[24 : 24 + tile_h]
+    perfect_err = row0[20:40, 4 * 80 + 10 : 4 * 80 + 70]
+    off_err = row0[20:40, 6 * 80 + 10 : 6 * 80 + 70]
+    assert perfect_err.max() < 10  # zero error is black
+    assert off_err.mean() > 200  # 10 px error saturates near white-yellow
+    path = report.write_figure_grid(tmp_path / "grid.png", [sample])
+    assert io.read_png(path).shape[1] == 7 * 240
+    with pytest.raises(ValueError):
+        report.figure_grid([])
