@@ -36,6 +36,8 @@ from hdfd_cli.errors import InputError
 
 BASELINES = ("sgbm",)
 """Names accepted by :func:`build_baseline`."""
+DEFAULT_MAX_DISPARITY_PX = 127.0
+"""Search range of SGBM when nothing better is known (128 disparities)."""
 
 
 class Method(Protocol):
@@ -58,11 +60,12 @@ class SGBMBaseline:
     """OpenCV StereoSGBM with the documented parameters and hole filling (see module doc).
 
     Attributes:
-        max_disparity_px: the largest disparity to search, px.
+        max_disparity_px: the largest disparity to search, px; None = "from the data"
+            (``hdfd evaluate`` fills it in; ``DEFAULT_MAX_DISPARITY_PX`` when run alone).
         block_size: matching block size (odd).
     """
 
-    max_disparity_px: float = 128.0
+    max_disparity_px: float | None = None
     block_size: int = 5
     name: str = "sgbm"
     inputs: tuple[str, ...] = ("left", "right")
@@ -71,13 +74,15 @@ class SGBMBaseline:
     @property
     def num_disparities(self) -> int:
         """Smallest multiple of 16 strictly above ``max_disparity_px`` (at least 16)."""
-        return max(16, 16 * (math.floor(self.max_disparity_px / 16.0) + 1))
+        top = DEFAULT_MAX_DISPARITY_PX if self.max_disparity_px is None else self.max_disparity_px
+        return max(16, 16 * (math.floor(top / 16.0) + 1))
 
     def describe(self) -> dict[str, Any]:
         """Parameters as run, for reports."""
         return {
             "kind": "baseline",
             "algorithm": "OpenCV StereoSGBM (SGBM_3WAY), colour, 8-bit input",
+            "max_disparity_px": self.max_disparity_px,
             "num_disparities": self.num_disparities,
             "block_size": self.block_size,
             "P1": 8 * 3 * self.block_size**2,
@@ -105,7 +110,7 @@ class SGBMBaseline:
         return fill_holes_background(disparity, valid)
 
 
-def build_baseline(name: str, max_disparity_px: float = 128.0) -> SGBMBaseline:
+def build_baseline(name: str, max_disparity_px: float | None = None) -> SGBMBaseline:
     """Return the baseline called ``name`` (one of ``BASELINES``).
 
     Raises:

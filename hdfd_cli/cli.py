@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import click
 
@@ -79,6 +80,165 @@ def cli(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     """
     ctx.obj = AppState(verbosity=verbose, quiet=quiet, debug=debug)
     _configure_logging(verbose, quiet)
+
+# --- infer ---
+
+
+def _device_option(func):
+    return click.option(
+        "--device", default="auto", metavar="auto|cpu|cuda[:N]",
+        help="Where the networks run (auto: CUDA when available).",
+    )(func)
+
+
+def _precision_option(func):
+    return click.option(
+        "--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto",
+        help="Network precision (auto: bf16 on CUDA and AMX/AVX512-BF16 CPUs, else fp32).",
+    )(func)
+
+
+def _parse_range(value: str) -> str | tuple[float, float]:
+    if value in ("auto", "shared"):
+        return value
+    try:
+        low, high = (float(v) for v in value.split(":"))
+    except ValueError:
+        raise click.BadParameter("use auto, shared or LOW:HIGH in px (e.g. 0:96)") from None
+    if not low < high:
+        raise click.BadParameter(f"LOW must be below HIGH, got {value}")
+    return low, high
+
+
+@cli.command("infer")
+@click.argument("triplets", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--model", "model_spec", required=True, metavar="CKPT",
+              help="Checkpoint (.pt or .safetensors); its arch decides which images are read.")
+@click.option("--out", required=True, type=click.Path(path_type=Path),
+              help="Output folder; one sub-folder per triplet.")
+@click.option("--overwrite", is_flag=True, help="Redo triplets whose outputs exist.")
+@click.option("--batch-size", type=click.IntRange(min=1), default=4,
+              help="Triplets per forward pass (same-size triplets only).")
+@_device_option
+@_precision_option
+@click.option("--range", "value_range", default="auto", metavar="auto|shared|LOW:HIGH",
+              help="Preview colour range: per map, shared by all maps of the run, or fixed px.")
+@click.option("--match-exposure", is_flag=True,
+              help="Normalise the defocused image's brightness to the all-focus image "
+                   "(DSLR captures with a changed aperture).")
+@click.option("--workers", type=click.IntRange(min=1), default=2,
+              help="Threads decoding inputs and encoding outputs (each).")
+@pass_state
+def infer_command(
+    state: AppState, triplets: tuple[Path, ...], model_spec: str, out: Path, overwrite: bool,
+    batch_size: int, device: str, precision: str, value_range: str, match_exposure: bool,
+    workers: int,
+) -> None:
+    """Predict disparity for triplet folders, dataset folders or globs of them.
+
+    \b
+    Writes, per triplet, OUT/<triplet>/:
+      disparity.pfm        float32 px (left view, positive)
+      disparity.png        16-bit, value = disparity x 256, 0 = invalid
+      disparity_color.png  turbo preview
+      disparity.json       sidecar: model, precision, device, time, size, range
+    Prints the written files on stdout, one per line. Images of any size are padded, never
+    resized. DfD reads defocus+left, stereo left+right, fusion all three.
+    """
+    from hdfd_cli import infer as infer_lib
+
+    config = infer_lib.InferConfig(
+        batch_size=batch_size, value_range=_parse_range(value_range), overwrite=overwrite,
+        match_exposure=match_exposure, workers=workers,
+    )
+    method = infer_lib.resolve_model(model_spec, device=device, precision=precision)
+    written = infer_lib.infer(triplets, method, out, config, progress=state.show_progress)
+    for path in written:
+        click.echo(str(path))
+
+
+# --- end infer ---
+
+# --- evaluate ---
+
+
+def _rich_table(rep, console) -> None:
+    from rich.table import Table
+
+    from hdfd_cli import report
+
+    table = Table(title=f"{rep.triplets} test triplets")
+    for key, heading in report.COLUMNS:
+        table.add_column(heading, justify="left" if key == "method" else "right")
+    for row in rep.rows():
+        table.add_row(*(report.format_value(k, row[k]) for k, _ in report.COLUMNS))
+    console.print(table)
+    console.print(report.policy_sentence(rep.policy), style="dim", highlight=False)
+
+
+@cli.command("evaluate")
+@click.argument("data", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--model", "models", multiple=True, metavar="CKPT",
+              help="Checkpoint to score (repeat for several).")
+@click.option("--baseline", "baselines", multiple=True, type=click.Choice(["sgbm"]),
+              help="Classical baseline to score (repeat for several).")
+@click.option("--max-disparity", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Do not score ground truth at or above this many px.")
+@click.option("--averaging", type=click.Choice(["image", "pixel"]), default="image",
+              help="Mean of per-image metrics (paper style) or pooled over all pixels.")
+@click.option("--split", type=click.Choice(["train", "test"]), default=None,
+              help="Dataset split [default: test when the folder has one].")
+@click.option("--format", "fmt", type=click.Choice(["table", "json", "csv", "markdown"]),
+              default="table", help="What goes to stdout (json/csv/markdown: the table "
+                                    "is then shown on stderr).")
+@click.option("--figure", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Write a picture grid (inputs, ground truth, disparity and error per "
+                   "method) to this PNG.")
+@click.option("--figure-rows", type=click.IntRange(min=1), default=4,
+              help="Triplets shown in the figure.")
+@_device_option
+@_precision_option
+@click.option("--workers", type=click.IntRange(min=1), default=2, help="Decoding threads.")
+@pass_state
+def evaluate_command(
+    state: AppState, data: tuple[Path, ...], models: tuple[str, ...],
+    baselines: tuple[str, ...], max_disparity: float | None, averaging: str,
+    split: str | None, fmt: str, figure: Path | None, figure_rows: int, device: str,
+    precision: str, workers: int,
+) -> None:
+    """Score checkpoints and baselines on test triplets: >1/>3/>5 px, MAE, time per image.
+
+    The columns of the paper's Table 1. NaN/inf ground truth (and, with --max-disparity,
+    large values) is not scored; the rules are printed with the results.
+    """
+    from rich.console import Console
+
+    from hdfd_cli import baselines as baselines_lib
+    from hdfd_cli import infer as infer_lib
+    from hdfd_cli import report
+
+    if not models and not baselines:
+        raise click.UsageError("give at least one --model or --baseline")
+    config = infer_lib.EvaluateConfig(
+        max_disparity_px=max_disparity, averaging=averaging, split=split, figure=figure,
+        figure_rows=figure_rows, workers=workers,
+    )
+    methods = [infer_lib.resolve_model(m, device=device, precision=precision) for m in models]
+    methods += [baselines_lib.build_baseline(b) for b in baselines]
+    rep = infer_lib.evaluate(data, methods, config, progress=state.show_progress)
+    if fmt == "table":
+        _rich_table(rep, Console())
+    else:
+        if not state.quiet:
+            _rich_table(rep, Console(stderr=True))
+        render = {"json": report.render_json, "csv": report.render_csv,
+                  "markdown": report.render_markdown}[fmt]
+        click.echo(render(rep).rstrip("\n"))
+    if figure is not None:
+        click.echo(f"hdfd: figure written to {figure}", err=True)
+
+
+# --- end evaluate ---
 
 
 def main() -> None:

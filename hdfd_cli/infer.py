@@ -1,0 +1,777 @@
+"""`hdfd infer` and `hdfd evaluate`: run checkpoints (and baselines) on triplets.
+
+Inference pipeline (:func:`infer`): triplets are decoded by a thread pool ahead of the model,
+same-size triplets are batched, and the outputs are encoded by a second pool while the model
+runs on the next batch, so that file I/O hides behind the forward pass. Per triplet, under
+``OUT/<triplet name>/``::
+
+    disparity.pfm        float32 px, left view (PFM, rows bottom-to-top on disk)
+    disparity.png        uint16, round(d × 256), 0 = invalid (KITTI convention)
+    disparity_color.png  8-bit turbo preview (range in the sidecar)
+    disparity.json       sidecar, written last: model, precision, device, time, size...
+
+A triplet whose sidecar exists is done and skipped unless ``overwrite``. Every file is
+written atomically, and the sidecar last, so an interrupted run never leaves a triplet that
+looks done.
+
+Colour handling: the networks were trained on sRGB-encoded images. DSLR RAW inputs are read
+linear (one white balance for the triplet, see ``io.read_triplet``) and sRGB-encoded before
+the model; exposure matching (``hdfd_cli.exposure``) always works in linear light.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import hashlib
+import logging
+import os
+import struct
+import tempfile
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hdfd_cli import __version__, io, metrics, report
+from hdfd_cli.baselines import Method, SGBMBaseline
+from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+from hdfd_cli.errors import CheckpointError, HdfdError, InputError
+from hdfd_cli.exposure import ExposureConfig, match_exposure
+
+logger = logging.getLogger(__name__)
+
+OUTPUT_FILES = ("disparity.pfm", "disparity.png", "disparity_color.png", "disparity.json")
+"""Files written per triplet, in writing order (the sidecar last marks the triplet done)."""
+SIDECAR = OUTPUT_FILES[-1]
+CHECKPOINT_SUFFIXES = (".pt", ".pth", ".safetensors")
+RANGE_MODES = ("auto", "shared")
+
+
+# ----------------------------------------------------------------------------- configs
+
+
+@dataclass(frozen=True)
+class InferConfig:
+    """Options of :func:`infer`.
+
+    Attributes:
+        batch_size: triplets per forward pass (only same-size triplets share a batch).
+        value_range: preview colour range: ``"auto"`` (each map's own min..max),
+            ``"shared"`` (min..max over all maps of this run) or a fixed ``(low, high)`` px.
+        overwrite: redo triplets whose outputs exist.
+        match_exposure: normalise the defocused image to the all-focus one first.
+        workers: threads for decoding and for encoding (each pool).
+    """
+
+    batch_size: int = 4
+    value_range: str | tuple[float, float] = "auto"
+    overwrite: bool = False
+    match_exposure: bool = False
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        if self.batch_size < 1 or self.workers < 1:
+            raise InputError("batch size and workers must be at least 1")
+        if isinstance(self.value_range, str):
+            if self.value_range not in RANGE_MODES:
+                raise InputError(f"--range must be auto, shared or LOW:HIGH, "
+                                 f"got {self.value_range!r}")
+        elif not self.value_range[0] < self.value_range[1]:
+            raise InputError(f"--range needs LOW < HIGH, got {self.value_range}")
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """Options of :func:`evaluate`.
+
+    Attributes:
+        max_disparity_px: ground truth at or above this is not scored (None: no cap).
+        averaging: ``"image"`` or ``"pixel"`` (see ``hdfd_cli.metrics``).
+        split: dataset split to score; ``None`` = ``test`` when the folder has one.
+        figure: write a Fig. 4-style grid PNG here (None: no figure).
+        figure_rows: triplets shown in the figure (the first ones).
+        workers: decoding threads.
+    """
+
+    max_disparity_px: float | None = None
+    averaging: str = "image"
+    split: str | None = None
+    figure: Path | None = None
+    figure_rows: int = 4
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        if self.averaging not in metrics.AVERAGING_MODES:
+            raise InputError(f"averaging must be image or pixel, got {self.averaging!r}")
+        if self.max_disparity_px is not None and self.max_disparity_px <= 0:
+            raise InputError(f"--max-disparity must be positive, got {self.max_disparity_px}")
+
+
+# ----------------------------------------------------------------------------- models
+
+
+def resolve_device(device: str = "auto"):
+    """``auto`` → CUDA when available, else CPU; ``cpu`` / ``cuda`` / ``cuda:N`` as given.
+
+    Raises:
+        InputError: unknown device, or CUDA asked for but not available.
+    """
+    import torch
+
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        resolved = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise InputError(f"unknown device {device!r}; use auto, cpu or cuda[:N]") from None
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise InputError(f"device {device!r} asked for, but CUDA is not available here")
+    if resolved.type not in ("cpu", "cuda"):
+        raise InputError(f"unsupported device {device!r}; use auto, cpu or cuda[:N]")
+    return resolved
+
+
+@dataclass
+class ModelMethod:
+    """A loaded checkpoint behind the method interface of ``hdfd_cli.baselines``.
+
+    Attributes:
+        name: display name (the checkpoint's file stem).
+        inputs: the images its arch reads (``models.INPUTS[arch]``).
+        model: the network, on ``device``, eval mode.
+        info: the checkpoint's info dict (arch, preset, config, metrics...).
+        source: the checkpoint path as given.
+        sha256: hash of the checkpoint file.
+        device: torch device it runs on.
+        precision: precision asked for (``auto``, ``fp32``, ``bf16``).
+        precision_used: what ``auto`` resolved to on this device.
+    """
+
+    name: str
+    inputs: tuple[str, ...]
+    model: Any
+    info: dict[str, Any]
+    source: str
+    sha256: str
+    device: Any
+    precision: str
+    precision_used: str
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-ready description, for sidecars and reports."""
+        return {
+            "kind": "checkpoint",
+            "source": self.source,
+            "sha256": self.sha256,
+            "arch": self.info.get("arch"),
+            "preset": self.info.get("preset"),
+            "inputs": list(self.inputs),
+            "device": str(self.device),
+            "precision": self.precision_used,
+        }
+
+    def predict(self, images: dict[str, np.ndarray]) -> np.ndarray:
+        """One triplet: name → float32 (H, W, 3) sRGB in [0, 1]; returns float32 (H, W) px."""
+        return self.predict_batch([images])[0]
+
+    def predict_batch(self, batch: Sequence[dict[str, np.ndarray]]) -> list[np.ndarray]:
+        """Same-size triplets in one forward pass; returns float32 (H, W) px per triplet."""
+        import torch
+
+        from hdfd_cli.models import predict
+
+        tensors = {}
+        for name in self.inputs:
+            stacked = torch.from_numpy(np.stack([images[name] for images in batch]))
+            tensor = stacked.permute(0, 3, 1, 2)
+            if self.device.type == "cuda":
+                tensor = tensor.pin_memory().to(self.device, non_blocking=True)
+            tensors[name] = tensor
+        disparity = predict(self.model, tensors, precision=self.precision_used)
+        out = disparity[:, 0].float().cpu().numpy()
+        return [np.ascontiguousarray(d) for d in out]
+
+
+def resolve_model(spec: str, device: str = "auto", precision: str = "auto") -> ModelMethod:
+    """Turn a ``--model`` value into a runnable method.
+
+    Today ``spec`` is a checkpoint path (``.pt``/``.pth``/``.safetensors``); shipped model
+    names will be resolved here too.
+
+    Raises:
+        InputError: no such file, unknown suffix, bad device or precision.
+        CheckpointError: the file is not a loadable checkpoint (corrupt, truncated...).
+    """
+    from hdfd_cli.models import INPUTS, resolve_precision
+
+    path = Path(spec)
+    if not path.is_file():
+        raise InputError(f"{spec}: no such checkpoint file")
+    if path.suffix.lower() not in CHECKPOINT_SUFFIXES:
+        raise InputError(f"{spec}: not a checkpoint (expected {', '.join(CHECKPOINT_SUFFIXES)})")
+    run_device = resolve_device(device)
+    model, info = _load_checkpoint(path, run_device)
+    arch = info.get("arch") or getattr(model, "arch", None)
+    if arch not in INPUTS:
+        raise CheckpointError(f"{spec}: checkpoint has unknown arch {arch!r}")
+    return ModelMethod(
+        name=path.stem,
+        inputs=tuple(INPUTS[arch]),
+        model=model,
+        info={**info, "arch": arch},
+        source=str(spec),
+        sha256=_sha256(path),
+        device=run_device,
+        precision=precision,
+        precision_used=resolve_precision(precision, run_device),
+    )
+
+
+def _load_checkpoint(path: Path, device) -> tuple[Any, dict[str, Any]]:
+    from hdfd_cli.checkpoint import load_checkpoint
+
+    try:
+        model, info = load_checkpoint(path, map_location="cpu")
+    except HdfdError:
+        raise
+    except Exception as err:  # torch/safetensors raise many types on a damaged file
+        raise CheckpointError(f"{path}: cannot load checkpoint ({type(err).__name__}: "
+                              f"{str(err).splitlines()[0] if str(err) else 'no detail'})"
+                              ) from None
+    return model.to(device).eval(), dict(info)
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def method_batch_predict(method: Method, batch: Sequence[dict[str, np.ndarray]]):
+    """Run a method on same-size triplets (one forward pass when it supports batches)."""
+    batch_fn = getattr(method, "predict_batch", None)
+    if batch_fn is not None:
+        return batch_fn(batch)
+    return [method.predict(images) for images in batch]
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+@dataclass
+class LoadedTriplet:
+    """A triplet's images ready for a method.
+
+    Attributes:
+        path: the triplet folder.
+        images: name → float32 (H, W, 3) sRGB-encoded RGB in [0, 1].
+        ground_truth_px: float32 (H, W) or None.
+        exposure: the exposure fit (JSON-ready) when ``match_exposure`` ran.
+        linear_inputs: names of the images that were read linear (RAW).
+    """
+
+    path: Path
+    images: dict[str, np.ndarray]
+    ground_truth_px: np.ndarray | None = None
+    exposure: dict[str, Any] | None = None
+    linear_inputs: tuple[str, ...] = ()
+
+    @property
+    def size_hw(self) -> tuple[int, int]:
+        """(H, W) of the images."""
+        first = next(iter(self.images.values()))
+        return first.shape[0], first.shape[1]
+
+
+def load_triplet(
+    folder: Path,
+    inputs: Sequence[str],
+    match_exposure_first: bool = False,
+    need_disparity: bool = False,
+) -> LoadedTriplet:
+    """Read the images ``inputs`` of a triplet, sRGB-encode RAW ones, match exposure.
+
+    With ``match_exposure_first`` and a defocused image among ``inputs``, the left image is
+    read too (as the reference) and the defocused image is normalised to it in linear light.
+
+    Raises:
+        InputError: missing image, sizes differ, missing ground truth when needed.
+        FormatError: undecodable file.
+    """
+    wanted = list(inputs)
+    matching = match_exposure_first and "defocus" in wanted
+    if matching and "left" not in wanted:
+        wanted.append("left")
+    triplet = io.read_triplet(folder, images=wanted, need_disparity=need_disparity)
+    linear = tuple(n for n in wanted if _is_raw(folder, n))
+    images = {n: triplet.image(n) for n in wanted}
+    fit = None
+    if matching:
+        images["defocus"], fit = _matched_defocus(images, linear)
+    for name in linear:
+        images[name] = np.clip(linear_to_srgb(images[name]), 0, 1).astype(np.float32)
+    selected = {n: np.ascontiguousarray(images[n], dtype=np.float32) for n in inputs}
+    return LoadedTriplet(folder, selected, triplet.disparity, fit, linear)
+
+
+def _is_raw(folder: Path, name: str) -> bool:
+    found = io.find_image(folder, name)
+    return found is not None and found.suffix.lower() in io.RAW_SUFFIXES
+
+
+def _matched_defocus(images: dict[str, np.ndarray], linear: tuple[str, ...]):
+    """The defocused image normalised to the left one; same encoding as it came in."""
+    def to_linear(name):
+        return images[name] if name in linear else srgb_to_linear(images[name])
+
+    corrected, fit = match_exposure(to_linear("defocus"), to_linear("left"), ExposureConfig())
+    if "defocus" not in linear:
+        corrected = np.clip(linear_to_srgb(corrected), 0, 1).astype(np.float32)
+    return corrected, fit.as_dict()
+
+
+def check_inputs_present(triplets: Sequence[Path], method: Method) -> None:
+    """Fail before any work when a triplet lacks an image the method reads.
+
+    PNG sizes are compared from their headers too, so a size mismatch is caught before
+    anything is written (other formats are checked when decoded).
+
+    Raises:
+        InputError: naming the triplet, the method and the missing image.
+    """
+    for folder in triplets:
+        paths = {}
+        for name in method.inputs:
+            found = io.find_image(folder, name)
+            if found is None:
+                raise InputError(f"{folder}: missing {name} image, which {method.name} "
+                                 f"({_arch_text(method)}) needs")
+            paths[name] = found
+        sizes = {n: _png_size(p) for n, p in paths.items()}
+        known = {n: s for n, s in sizes.items() if s is not None}
+        if len(set(known.values())) > 1:
+            listing = ", ".join(f"{n} {w}×{h}" for n, (w, h) in known.items())
+            raise InputError(f"{folder}: images differ in size ({listing})")
+
+
+def _arch_text(method: Method) -> str:
+    arch = getattr(method, "info", {}).get("arch")
+    needs = "+".join(method.inputs)
+    return f"arch {arch}, reads {needs}" if arch else f"reads {needs}"
+
+
+def _png_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from a PNG header, None for other or damaged files."""
+    if path.suffix.lower() != ".png":
+        return None
+    with path.open("rb") as fh:
+        head = fh.read(24)
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        return None
+    return struct.unpack(">II", head[16:24])
+
+
+def prefetch(
+    pool: ThreadPoolExecutor, items: Sequence[Any], load: Callable[[Any], Any], depth: int
+) -> Iterator[Any]:
+    """Yield ``load(item)`` in order while up to ``depth`` loads run ahead in ``pool``."""
+    pending: deque[Future] = deque()
+    items_iter = iter(items)
+    for item in items_iter:
+        pending.append(pool.submit(load, item))
+        if len(pending) >= depth:
+            break
+    while pending:
+        result = pending.popleft().result()
+        for item in items_iter:
+            pending.append(pool.submit(load, item))
+            break
+        yield result
+
+
+def batches_by_size(loaded: Iterable[LoadedTriplet], batch_size: int):
+    """Group triplets of equal size into batches of up to ``batch_size``, order kept per size."""
+    buckets: dict[tuple[int, int], list[LoadedTriplet]] = {}
+    for item in loaded:
+        bucket = buckets.setdefault(item.size_hw, [])
+        bucket.append(item)
+        if len(bucket) == batch_size:
+            yield buckets.pop(item.size_hw)
+    yield from buckets.values()
+
+
+# ----------------------------------------------------------------------------- infer
+
+
+def output_names(triplets: Sequence[Path]) -> dict[Path, Path]:
+    """Output sub-folder per triplet: its name, or its path below the common parent when
+    two triplets share a name (``train/0001`` and ``test/0001``)."""
+    names = [t.name for t in triplets]
+    if len(set(names)) == len(names):
+        return {t: Path(t.name) for t in triplets}
+    absolute = [t.resolve() for t in triplets]
+    root = Path(os.path.commonpath(absolute))
+    if len(triplets) == 1 or root in absolute:
+        root = root.parent
+    return {t: a.relative_to(root) for t, a in zip(triplets, absolute)}
+
+
+def prepare_output_folder(out: Path) -> Path:
+    """Create ``out`` and prove it is writable, before any work.
+
+    Raises:
+        InputError: it cannot be created or written to.
+    """
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".hdfd-write-test-"):
+            pass
+    except OSError as err:
+        raise InputError(f"{out}: output folder is not writable ({err.strerror or err})"
+                         ) from None
+    return out
+
+
+def is_done(folder: Path) -> bool:
+    """A triplet's outputs are complete when its sidecar (written last) exists."""
+    return (folder / SIDECAR).is_file()
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """What every sidecar of a run shares."""
+
+    method: dict[str, Any]
+    batch_size: int
+    range_mode: str
+
+
+def write_outputs(
+    folder: Path,
+    loaded: LoadedTriplet,
+    disparity_px: np.ndarray,
+    seconds: float,
+    run: RunInfo,
+    value_range: tuple[float, float] | None,
+    sidecar: bool = True,
+) -> list[Path]:
+    """Write disparity PFM + PNG, and (when ``value_range`` is known) preview and sidecar.
+
+    ``value_range`` None means "not known yet" (shared range): only PFM and PNG are written;
+    :func:`finish_outputs` writes the rest later.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    written = [io.write_pfm(folder / OUTPUT_FILES[0], disparity_px),
+               io.write_disparity_png(folder / OUTPUT_FILES[1], disparity_px)]
+    if sidecar:
+        written += finish_outputs(folder, loaded, disparity_px, seconds, run, value_range)
+    return written
+
+
+def finish_outputs(
+    folder: Path,
+    loaded: LoadedTriplet,
+    disparity_px: np.ndarray,
+    seconds: float,
+    run: RunInfo,
+    value_range: tuple[float, float] | None,
+) -> list[Path]:
+    """Write the preview, then the sidecar (which marks the triplet done)."""
+    shown = value_range if value_range is not None else io.disparity_range(disparity_px)
+    preview = io.write_disparity_preview(folder / OUTPUT_FILES[2], disparity_px, shown)
+    side = io.write_json(folder / SIDECAR, _sidecar(loaded, disparity_px, seconds, run, shown))
+    return [preview, side]
+
+
+def _sidecar(loaded, disparity_px, seconds, run: RunInfo, shown) -> dict[str, Any]:
+    h, w = disparity_px.shape
+    finite = disparity_px[np.isfinite(disparity_px)]
+    return {
+        "hdfd_version": __version__,
+        "triplet": str(loaded.path),
+        "model": run.method,
+        "precision": run.method.get("precision", "fp32"),
+        "device": run.method.get("device", "cpu"),
+        "time": {
+            "forward_s_per_image": seconds,
+            "batch_size": run.batch_size,
+            "finished_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        },
+        "size": {"height": h, "width": w},
+        "inputs": {n: io.find_image(loaded.path, n).name for n in loaded.images},
+        "linear_inputs_srgb_encoded": list(loaded.linear_inputs),
+        "exposure_match": loaded.exposure,
+        "outputs": {
+            "disparity_pfm": {"file": OUTPUT_FILES[0], "unit": "px", "view": "left"},
+            "disparity_png": {"file": OUTPUT_FILES[1], "scale": io.DISPARITY_PNG_SCALE,
+                              "invalid": 0},
+            "preview": {"file": OUTPUT_FILES[2], "colormap": "turbo",
+                        "range_px": [float(shown[0]), float(shown[1])],
+                        "range_mode": run.range_mode},
+        },
+        "disparity_px": {
+            "min": float(finite.min()) if finite.size else None,
+            "max": float(finite.max()) if finite.size else None,
+            "mean": float(finite.mean()) if finite.size else None,
+            "valid_fraction": float(finite.size / disparity_px.size),
+        },
+    }
+
+
+def infer(
+    paths: Iterable[str | os.PathLike[str]],
+    model: Method,
+    out: str | os.PathLike[str],
+    config: InferConfig = InferConfig(),
+    progress: bool | None = None,
+) -> list[Path]:
+    """Predict disparity for every triplet under ``paths`` and write it under ``out``.
+
+    Args:
+        paths: triplet folders, dataset folders or parents of triplets.
+        model: a :class:`ModelMethod` (or any method, e.g. a baseline).
+        out: output folder; one sub-folder per triplet.
+        config: options.
+        progress: tqdm ``disable`` semantics (None: only on a terminal; True: silent).
+
+    Returns:
+        The files written, per triplet in ``OUTPUT_FILES`` order (skipped triplets absent).
+
+    Raises:
+        InputError: bad inputs (before anything is written where detectable up front).
+        FormatError: an image cannot be decoded.
+    """
+    triplets = io.find_triplets(paths)
+    check_inputs_present(triplets, model)
+    out_dir = prepare_output_folder(Path(out))
+    names = output_names(triplets)
+    todo = [t for t in triplets if config.overwrite or not is_done(out_dir / names[t])]
+    if len(todo) < len(triplets):
+        logger.info("skipping %d triplet(s) already done (use --overwrite to redo)",
+                    len(triplets) - len(todo))
+    if not todo:
+        return []
+    range_mode = config.value_range if isinstance(config.value_range, str) else "fixed"
+    run = RunInfo(model.describe(), config.batch_size, range_mode)
+    return _run_pipeline(todo, model, {t: out_dir / names[t] for t in todo}, run, config,
+                         progress)
+
+
+def _run_pipeline(todo, method, folders, run, config: InferConfig, progress) -> list[Path]:
+    """Decode ahead, predict in same-size batches, encode behind; returns files in order."""
+    from tqdm import tqdm
+
+    shared = config.value_range == "shared"
+    fixed = config.value_range if isinstance(config.value_range, tuple) else None
+    written: dict[Path, list[Path]] = {}
+    pending: deque[tuple[LoadedTriplet, float, Future]] = deque()
+    done: list[tuple[LoadedTriplet, float]] = []
+    ranges: list[tuple[float, float]] = []
+
+    def load(folder: Path) -> LoadedTriplet:
+        return load_triplet(folder, method.inputs, config.match_exposure)
+
+    def collect_one() -> None:
+        item, seconds, future = pending.popleft()
+        written[item.path] = future.result()
+        done.append((item, seconds))
+
+    with (
+        ThreadPoolExecutor(config.workers, "hdfd-read") as readers,
+        ThreadPoolExecutor(config.workers, "hdfd-write") as writers,
+        tqdm(total=len(todo), disable=progress, unit="triplet", desc="infer") as bar,
+    ):
+        loaded = prefetch(readers, todo, load, depth=config.batch_size + config.workers)
+        for batch in batches_by_size(loaded, config.batch_size):
+            start = time.perf_counter()
+            disparities = method_batch_predict(method, [item.images for item in batch])
+            seconds = (time.perf_counter() - start) / len(batch)
+            for item, disparity in zip(batch, disparities):
+                ranges.append(io.disparity_range(disparity))
+                light = dataclasses.replace(item, images=dict.fromkeys(item.images))
+                future = writers.submit(write_outputs, folders[item.path], light, disparity,
+                                        seconds, run, fixed, not shared)
+                pending.append((light, seconds, future))
+            while len(pending) > 2 * config.workers + config.batch_size:
+                collect_one()
+            bar.update(len(batch))
+        while pending:
+            collect_one()
+    if shared:
+        shared_range = (min(r[0] for r in ranges), max(r[1] for r in ranges))
+        _finish_shared(done, folders, run, written, shared_range)
+    return [path for folder in todo for path in written[folder]]
+
+
+def _finish_shared(done, folders, run: RunInfo, written, shared_range) -> None:
+    """Shared preview range (min..max over every map of the run): previews + sidecars."""
+    logger.info("shared preview range %.3f..%.3f px", *shared_range)
+    for item, seconds in done:
+        folder = folders[item.path]
+        disparity = io.read_pfm(folder / OUTPUT_FILES[0])
+        written[item.path] += finish_outputs(folder, item, disparity, seconds, run,
+                                             shared_range)
+
+
+# ----------------------------------------------------------------------------- evaluate
+
+TIMING_RULE = ("mean wall time of one prediction per image (batch 1, after one untimed "
+               "warm-up run; host-device copies included, file reading excluded)")
+
+
+def evaluate(
+    data: Iterable[str | os.PathLike[str]],
+    methods: Sequence[Method],
+    config: EvaluateConfig = EvaluateConfig(),
+    progress: bool | None = None,
+) -> report.EvaluationReport:
+    """Score methods on the test triplets of ``data`` (Table 1 columns).
+
+    Args:
+        data: dataset folders (their ``test/`` split when present), triplet folders or
+            parents of triplets; every triplet needs ``disparity.pfm``.
+        methods: models (:func:`resolve_model`) and baselines, scored in this order. An
+            SGBM baseline without a search range gets the largest ground truth of the set.
+        config: options.
+        progress: tqdm ``disable`` semantics.
+
+    Returns:
+        The report (rows, policy, per-image scores); the figure is written when asked.
+
+    Raises:
+        InputError: no method, missing images or ground truth, unwritable figure folder.
+    """
+    if not methods:
+        raise InputError("evaluate needs at least one --model or --baseline")
+    paths = [Path(p) for p in data]
+    split = config.split or ("test" if any((p / "test").is_dir() for p in paths) else None)
+    triplets = io.find_triplets(paths, split=split)
+    for method in methods:
+        check_inputs_present(triplets, method)
+    missing_gt = [t for t in triplets if not (t / "disparity.pfm").is_file()]
+    if missing_gt:
+        raise InputError(f"{missing_gt[0]}: missing ground truth disparity.pfm "
+                         f"({len(missing_gt)} of {len(triplets)} test triplets lack it)")
+    if config.figure is not None:
+        prepare_output_folder(Path(config.figure).parent)
+    methods = _with_data_range(_unique_names(methods), triplets, config.max_disparity_px)
+    scores, samples = _score_all(triplets, methods, config, progress)
+    policy = metrics.policy(config.max_disparity_px, config.averaging) | {
+        "timing": TIMING_RULE, "split": split}
+    results = [_method_result(m, scores[m.name], config.averaging) for m in methods]
+    rep = report.EvaluationReport([str(p) for p in paths], len(triplets), policy, results)
+    if config.figure is not None:
+        report.write_figure_grid(config.figure, samples)
+    return rep
+
+
+def _unique_names(methods: Sequence[Method]) -> list[Method]:
+    """Give methods sharing a name (two ``best.pt``) distinct names: best, best#2."""
+    seen: dict[str, int] = {}
+    unique = []
+    for method in methods:
+        count = seen.get(method.name, 0) + 1
+        seen[method.name] = count
+        if count > 1:
+            method = dataclasses.replace(method, name=f"{method.name}#{count}")
+        unique.append(method)
+    return unique
+
+
+def _with_data_range(methods, triplets, cap: float | None) -> list[Method]:
+    """Fill in the SGBM search range from the data: the largest finite ground truth."""
+    if not any(isinstance(m, SGBMBaseline) and m.max_disparity_px is None for m in methods):
+        return list(methods)
+    top = 0.0
+    for folder in triplets:
+        gt = io.read_pfm(folder / "disparity.pfm")
+        top = max(top, float(np.nanmax(np.where(np.isfinite(gt), gt, np.nan), initial=0.0)))
+    if cap is not None:
+        top = min(top, cap)
+    logger.info("SGBM search range from the data: 0..%.2f px", top)
+    return [dataclasses.replace(m, max_disparity_px=top)
+            if isinstance(m, SGBMBaseline) and m.max_disparity_px is None else m
+            for m in methods]
+
+
+@dataclass
+class _Scores:
+    errors: list[metrics.ImageErrors] = field(default_factory=list)
+    seconds: list[float] = field(default_factory=list)
+    per_image: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _score_all(triplets, methods, config: EvaluateConfig, progress):
+    """Run every method on every triplet; returns scores per method and figure samples."""
+    from tqdm import tqdm
+
+    needed = tuple(n for n in ("defocus", "left", "right") if any(n in m.inputs for m in methods))
+    scores = {m.name: _Scores() for m in methods}
+    samples: list[report.FigureSample] = []
+
+    def load(folder: Path) -> LoadedTriplet:
+        return load_triplet(folder, needed, need_disparity=True)
+
+    with (
+        ThreadPoolExecutor(config.workers, "hdfd-read") as readers,
+        tqdm(total=len(triplets), disable=progress, unit="triplet", desc="evaluate") as bar,
+    ):
+        for index, item in enumerate(prefetch(readers, triplets, load, config.workers + 1)):
+            if index == 0:
+                for method in methods:  # warm-up (lazy init, caches, cuDNN autotune)
+                    _predict_one(method, item)
+            estimates = {m.name: _score_one(m, item, scores[m.name], config) for m in methods}
+            if config.figure is not None and index < config.figure_rows:
+                samples.append(_figure_sample(item, estimates, config))
+            bar.update(1)
+    return scores, samples
+
+
+def _predict_one(method: Method, item: LoadedTriplet) -> tuple[np.ndarray, float]:
+    images = {n: item.images[n] for n in method.inputs}
+    start = time.perf_counter()
+    estimate = method_batch_predict(method, [images])[0]
+    return estimate, time.perf_counter() - start
+
+
+def _score_one(method, item: LoadedTriplet, scores: _Scores, config) -> np.ndarray:
+    estimate, seconds = _predict_one(method, item)
+    errors = metrics.image_errors(estimate, item.ground_truth_px, config.max_disparity_px)
+    scores.errors.append(errors)
+    scores.seconds.append(seconds)
+    bad = errors.bad_percent
+    scores.per_image.append({
+        "triplet": str(item.path), "valid_pixels": errors.valid_pixels,
+        "bad_1px_pct": bad[0], "bad_3px_pct": bad[1], "bad_5px_pct": bad[2],
+        "mae_px": errors.mae_px, "seconds": seconds,
+    })
+    return estimate
+
+
+def _figure_sample(item: LoadedTriplet, estimates, config) -> report.FigureSample:
+    return report.FigureSample(
+        name=item.path.name,
+        inputs=dict(item.images),
+        ground_truth_px=item.ground_truth_px,
+        estimates_px=estimates,
+        scored=metrics.evaluation_mask(item.ground_truth_px, config.max_disparity_px),
+    )
+
+
+def _method_result(method: Method, scores: _Scores, averaging: str) -> report.MethodResult:
+    return report.MethodResult(
+        name=method.name,
+        description=method.describe(),
+        summary=metrics.summarize(scores.errors, averaging),
+        pooled=metrics.summarize(scores.errors, "pixel"),
+        seconds_per_image=float(np.mean(scores.seconds)) if scores.seconds else float("nan"),
+        per_image=scores.per_image,
+    )
