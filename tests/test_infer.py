@@ -1,0 +1,210 @@
+"""infer() and evaluate() on generated triplets: outputs, skipping, ranges, errors, reports."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from hdfd_cli import baselines, cli, infer, io, metrics
+from hdfd_cli.errors import InputError
+
+
+def _pair(h, w, seed, near=21.0, far=6.0):
+    """Two fronto-parallel planes (top rows far, bottom rows near), exact integer shifts."""
+    rng = np.random.default_rng(seed)
+    texture = cv2.GaussianBlur(rng.random((h, w + 64, 3)).astype(np.float32), (0, 0), 1.0)
+    disparity = np.where(np.arange(h)[:, None] < h // 2, far, near) * np.ones((1, w))
+    cols = np.arange(w)[None, :]
+    left = texture[np.arange(h)[:, None], (64 + cols - disparity).astype(int)]
+    return left.astype(np.float32), texture[:, 64 : 64 + w].copy(), disparity.astype(np.float32)
+
+
+def make_triplet(folder, h=48, w=96, seed=0, gt=True):
+    left, right, disparity = _pair(h, w, seed)
+    defocus = cv2.GaussianBlur(left, (0, 0), 1.5)
+    io.write_triplet(folder, io.Triplet(left=left, right=right, defocus=defocus,
+                                        disparity=disparity if gt else None,
+                                        meta={"seed": seed}), bits=8)
+    return folder
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    root = tmp_path / "data"
+    for split, seeds in (("train", (0, 2)), ("test", (2, 3, 4))):  # 0002 in both splits
+        for seed in seeds:
+            make_triplet(root / split / f"{seed:04d}", seed=seed)
+    return root
+
+
+def sgbm():
+    return baselines.SGBMBaseline(max_disparity_px=30.0)
+
+
+def test_infer_writes_outputs_that_match_the_method(dataset, tmp_path):
+    out = tmp_path / "out"
+    written = infer.infer([dataset / "test"], sgbm(), out, infer.InferConfig(batch_size=2))
+    assert [p.name for p in written] == list(infer.OUTPUT_FILES) * 3
+    folder = out / "0002"
+    pfm = io.read_pfm(folder / "disparity.pfm")
+    loaded = io.read_triplet(dataset / "test" / "0002")
+    direct = sgbm().predict({"left": loaded.left, "right": loaded.right})
+    np.testing.assert_array_equal(pfm, direct)
+    png = io.read_disparity_png(folder / "disparity.png")
+    assert np.nanmax(np.abs(png - pfm)) <= 0.5 / 256 + 1e-6
+    preview = io.read_png(folder / "disparity_color.png")
+    assert preview.shape == (48, 96, 3) and preview.dtype == np.uint8
+    side = io.read_json(folder / "disparity.json")
+    assert side["size"] == {"height": 48, "width": 96}
+    assert side["model"]["algorithm"].startswith("OpenCV StereoSGBM")
+    assert side["inputs"] == {"left": "left.png", "right": "right.png"}
+    assert side["outputs"]["disparity_png"]["scale"] == 256.0
+    assert side["time"]["forward_s_per_image"] > 0
+    assert not list(out.rglob(".*tmp*"))  # no temporary files left behind
+
+
+def test_dataset_folder_keeps_duplicate_names_apart(dataset, tmp_path):
+    written = infer.infer([dataset], sgbm(), tmp_path / "out")
+    folders = sorted({p.parent.relative_to(tmp_path / "out").as_posix() for p in written})
+    assert folders == ["test/0002", "test/0003", "test/0004", "train/0000", "train/0002"]
+
+
+def test_skips_done_unless_overwrite(dataset, tmp_path):
+    out = tmp_path / "out"
+    first = infer.infer([dataset / "test"], sgbm(), out)
+    assert infer.infer([dataset / "test"], sgbm(), out) == []
+    (out / "0003" / "disparity.json").unlink()  # as if interrupted before the sidecar
+    again = infer.infer([dataset / "test"], sgbm(), out)
+    assert {p.parent.name for p in again} == {"0003"}
+    redo = infer.infer([dataset / "test"], sgbm(), out, infer.InferConfig(overwrite=True))
+    assert redo == first
+
+
+def test_preview_ranges_fixed_and_shared(dataset, tmp_path):
+    config = infer.InferConfig(value_range=(0.0, 40.0))
+    written = infer.infer([dataset / "test"], sgbm(), tmp_path / "fixed", config)
+    sidecars = [io.read_json(p) for p in written if p.name == "disparity.json"]
+    assert all(s["outputs"]["preview"]["range_px"] == [0.0, 40.0] for s in sidecars)
+
+    written = infer.infer([dataset / "test"], sgbm(), tmp_path / "shared",
+                          infer.InferConfig(value_range="shared"))
+    maps = [io.read_pfm(p) for p in written if p.suffix == ".pfm"]
+    want = [min(float(m.min()) for m in maps), max(float(m.max()) for m in maps)]
+    for side in (io.read_json(p) for p in written if p.name == "disparity.json"):
+        assert side["outputs"]["preview"]["range_px"] == want
+        assert side["outputs"]["preview"]["range_mode"] == "shared"
+    assert [p.name for p in written] == list(infer.OUTPUT_FILES) * 3
+
+
+def test_mixed_sizes_and_formats_are_batched_by_size(tmp_path):
+    make_triplet(tmp_path / "in" / "a", h=40, w=80, seed=1)
+    make_triplet(tmp_path / "in" / "b", h=56, w=72, seed=2)
+    make_triplet(tmp_path / "in" / "c", h=40, w=80, seed=3)
+    gray = (io.read_image(tmp_path / "in" / "c" / "left.png").mean(axis=2) * 255).astype(np.uint8)
+    io.write_png(tmp_path / "in" / "c" / "left.png", gray)  # grey 8-bit becomes 3 channels
+    rgb16 = io.read_png(tmp_path / "in" / "a" / "right.png").astype(np.uint16) * 257
+    (tmp_path / "in" / "a" / "right.png").unlink()
+    io.write_png(tmp_path / "in" / "a" / "right.tif", rgb16)  # 16-bit TIFF
+    triplets = sorted((tmp_path / "in").iterdir())  # what a shell glob in/* expands to
+    written = infer.infer(triplets, sgbm(), tmp_path / "out", infer.InferConfig(batch_size=2))
+    sizes = {p.parent.name: io.read_pfm(p).shape for p in written if p.suffix == ".pfm"}
+    assert sizes == {"a": (40, 80), "b": (56, 72), "c": (40, 80)}
+    side = io.read_json(tmp_path / "out" / "a" / "disparity.json")
+    assert side["inputs"]["right"] == "right.tif"
+
+
+def test_batches_by_size_groups_and_flushes():
+    items = [infer.LoadedTriplet(path=Path(str(i)),
+                                 images={"left": np.zeros((h, 4, 3), np.float32)})
+             for i, h in enumerate((2, 3, 2, 2, 3))]
+    batches = [[int(t.path.name) for t in b] for b in infer.batches_by_size(items, 2)]
+    assert batches == [[0, 2], [1, 4], [3]]
+
+
+def test_bad_inputs_fail_before_writing(dataset, tmp_path):
+    out = tmp_path / "out"
+    (dataset / "test" / "0004" / "right.png").unlink()
+    with pytest.raises(InputError, match=r"0004: missing right image, which sgbm"):
+        infer.infer([dataset / "test"], sgbm(), out)
+    assert not out.exists() or not any(out.iterdir())
+
+    small = io.read_png(dataset / "test" / "0003" / "left.png")[:40]
+    io.write_png(dataset / "test" / "0003" / "left.png", small)
+    make_triplet(dataset / "test" / "0004", seed=4)
+    with pytest.raises(InputError, match=r"0003: images differ in size \(left 96×40, right 96×48"):
+        infer.infer([dataset / "test"], sgbm(), out)
+    assert not out.exists() or not any(out.iterdir())
+
+    blocker = tmp_path / "file.txt"
+    blocker.write_text("not a folder")
+    with pytest.raises(InputError, match="output folder is not writable"):
+        infer.infer([dataset / "train"], sgbm(), blocker / "out")
+    with pytest.raises(InputError, match="no such file or folder"):
+        infer.infer([tmp_path / "nowhere"], sgbm(), out)
+
+
+def test_exposure_matching_in_load_triplet(tmp_path):
+    folder = make_triplet(tmp_path / "t", h=120, w=200, seed=5)
+    left = io.read_image(folder / "left.png")
+    blurred = cv2.GaussianBlur(left, (0, 0), 2.0)
+    y, x = np.meshgrid(np.linspace(-1, 1, 120), np.linspace(-1, 1, 200), indexing="ij")
+    from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+    dim = linear_to_srgb(srgb_to_linear(blurred) * 0.6 * (1 - 0.25 * (x**2 + y**2))[..., None])
+    io.write_image(folder / "defocus.png", dim, bits=16)
+    plain = infer.load_triplet(folder, ("defocus", "left"))
+    matched = infer.load_triplet(folder, ("defocus", "left"), match_exposure_first=True)
+    assert plain.exposure is None and matched.exposure["field_degree"] == 4
+    before = np.abs(plain.images["defocus"] - blurred).mean()
+    after = np.abs(matched.images["defocus"] - blurred).mean()
+    assert after < before / 8 and after < 0.01
+    only_defocus = infer.load_triplet(folder, ("defocus",), match_exposure_first=True)
+    assert set(only_defocus.images) == {"defocus"}
+
+
+def test_evaluate_scores_the_test_split(dataset, tmp_path):
+    config = infer.EvaluateConfig(max_disparity_px=15.0, figure=tmp_path / "fig" / "grid.png",
+                                  figure_rows=2)
+    rep = infer.evaluate([dataset], [baselines.build_baseline("sgbm")], config)
+    assert rep.triplets == 3 and rep.policy["split"] == "test"
+    (result,) = rep.methods
+    assert result.description["max_disparity_px"] == 15.0  # from the data, capped
+    # independent check of one triplet: re-run and score it directly
+    loaded = io.read_triplet(dataset / "test" / "0002", need_disparity=True)
+    est = baselines.SGBMBaseline(max_disparity_px=15.0).predict(
+        {"left": loaded.left, "right": loaded.right})
+    errors = metrics.image_errors(est, loaded.disparity, 15.0)
+    assert result.per_image[0]["mae_px"] == pytest.approx(errors.mae_px, abs=1e-9)
+    assert result.per_image[0]["valid_pixels"] == 48 * 96 // 2  # only the far plane < 15 px
+    grid = io.read_png(tmp_path / "fig" / "grid.png")
+    assert grid.shape[1] == 5 * 240  # left, right, ground truth, sgbm, sgbm error
+
+
+def test_evaluate_errors(dataset, tmp_path):
+    with pytest.raises(InputError, match="at least one"):
+        infer.evaluate([dataset], [])
+    make_triplet(dataset / "test" / "0009", seed=9, gt=False)
+    with pytest.raises(InputError, match="missing ground truth"):
+        infer.evaluate([dataset], [sgbm()])
+
+
+def test_cli_evaluate_formats(dataset):
+    runner = CliRunner()
+    base = ["evaluate", str(dataset), "--baseline", "sgbm"]
+    result = runner.invoke(cli.cli, [*base, "--format", "json"])
+    assert result.exit_code == 0, result.output
+    data = json.loads(result.stdout)
+    assert data["rows"][0]["method"] == "sgbm" and data["triplets"] == 3
+    result = runner.invoke(cli.cli, ["-q", *base, "--format", "csv", "--averaging", "pixel"])
+    lines = result.stdout.strip().splitlines()
+    assert lines[0].startswith("method,bad_1px_pct") and lines[1].startswith("sgbm,")
+    assert ",pixel," in lines[1]
+    result = runner.invoke(cli.cli, base)
+    assert result.exit_code == 0 and ">1 px (%)" in result.stdout and "sgbm" in result.stdout
+    assert runner.invoke(cli.cli, ["evaluate", str(dataset)]).exit_code == 2
+    bad_range = ["infer", str(dataset), "--model", "x.pt", "--out", "o", "--range", "9:1"]
+    assert runner.invoke(cli.cli, bad_range).exit_code == 2
