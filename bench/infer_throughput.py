@@ -88,7 +88,7 @@ def main() -> None:
         folders = make_triplets(root / "in", args.n, args.height, args.width)
         ckpt = root / "model.pt"
         model = build_model(args.arch, preset=args.preset)
-        save_checkpoint(ckpt, model, args.arch, {"preset": args.preset})
+        save_checkpoint(ckpt, model, args.arch, model.config)
         method = infer.resolve_model(str(ckpt), device=args.device, precision=args.precision)
         config = infer.InferConfig(batch_size=args.batch_size, workers=args.workers)
 

@@ -551,6 +551,9 @@ def infer(
     """
     triplets = io.find_triplets(paths)
     check_inputs_present(triplets, model)
+    if config.match_exposure and "defocus" not in model.inputs:
+        logger.warning("--match-exposure ignored: %s does not read the defocused image",
+                       model.name)
     out_dir = prepare_output_folder(Path(out))
     names = output_names(triplets)
     todo = [t for t in triplets if config.overwrite or not is_done(out_dir / names[t])]
