@@ -30,10 +30,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from hdfd_cli.checkpoint import save_checkpoint
-from hdfd_cli.models import build_model
 
 from hdfd_cli import infer, io
+from hdfd_cli.checkpoint import save_checkpoint
+from hdfd_cli.models import build_model
 
 
 def make_triplets(root: Path, n: int, height: int, width: int, distinct: int = 4) -> list[Path]:
