@@ -3,7 +3,9 @@
 Generates N triplets (default 100 of 960×540, 8-bit PNG, random textures), saves a freshly
 initialised checkpoint (default: fusion, preset `small`), then measures
 
-1. bare forward: `predict` on pre-decoded, in-memory batches (no file I/O), N images;
+1. bare forward: `predict` on pre-decoded, in-memory batches (no file I/O), N images, once
+   before and once after step 2 (their mean is the reference, so drifting machine load
+   biases neither side);
 2. `infer()` (the library call behind `hdfd infer`): decode, forward, encode and write every
    output (PFM, 16-bit PNG, preview, sidecar) for the same N triplets;
 3. optionally (`--cli`) the `hdfd infer` command as a subprocess (adds interpreter start-up,
@@ -92,14 +94,15 @@ def main() -> None:
         method = infer.resolve_model(str(ckpt), device=args.device, precision=args.precision)
         config = infer.InferConfig(batch_size=args.batch_size, workers=args.workers)
 
-        bare = bare_forward_seconds(method, folders, args.batch_size)
+        bare_before = bare_forward_seconds(method, folders, args.batch_size)
         t0 = time.perf_counter()
         written = infer.infer([root / "in"], method, root / "out", config, progress=True)
         pipeline = time.perf_counter() - t0
         assert len(written) == 4 * args.n
+        bare_after = bare_forward_seconds(method, folders, args.batch_size)
         cli_s = _time_cli(ckpt, root, args) if args.cli else None
 
-    _report(args, method, bare, pipeline, cli_s)
+    _report(args, method, (bare_before, bare_after), pipeline, cli_s)
 
 
 def _time_cli(ckpt: Path, root: Path, args) -> float:
@@ -111,15 +114,18 @@ def _time_cli(ckpt: Path, root: Path, args) -> float:
     return time.perf_counter() - t0
 
 
-def _report(args, method, bare: float, pipeline: float, cli_s: float | None) -> None:
+def _report(args, method, bares: tuple[float, float], pipeline: float, cli_s) -> None:
+    """Print the figures; the bare time is the mean of the runs before and after infer()."""
     n = args.n
+    bare = sum(bares) / 2
     device = (torch.cuda.get_device_name(method.device) if method.device.type == "cuda"
               else f"CPU {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                    f"torch threads {torch.get_num_threads()}")
     print(f"machine: {device}; torch {torch.__version__}")
     print(f"model: {args.arch}/{args.preset}, precision {method.precision_used}, "
           f"batch {args.batch_size}, {n} triplets of {args.width}x{args.height}")
-    print(f"bare forward      {bare:8.2f} s  {n / bare:7.2f} img/s  {bare / n * 1000:8.1f} ms/img")
+    print(f"bare forward      {bare:8.2f} s  {n / bare:7.2f} img/s  {bare / n * 1000:8.1f} ms/img"
+          f"  (before {bares[0]:.2f} s, after {bares[1]:.2f} s)")
     print(f"infer() pipeline  {pipeline:8.2f} s  {n / pipeline:7.2f} img/s  "
           f"ratio {pipeline / bare:.3f} (target <= 1.10)")
     if cli_s is not None:
