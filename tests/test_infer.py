@@ -110,12 +110,16 @@ def test_mixed_sizes_and_formats_are_batched_by_size(tmp_path):
     rgb16 = io.read_png(tmp_path / "in" / "a" / "right.png").astype(np.uint16) * 257
     (tmp_path / "in" / "a" / "right.png").unlink()
     io.write_png(tmp_path / "in" / "a" / "right.tif", rgb16)  # 16-bit TIFF
+    jpeg = io.read_png(tmp_path / "in" / "b" / "left.png")
+    (tmp_path / "in" / "b" / "left.png").unlink()
+    io.write_png(tmp_path / "in" / "b" / "left.jpg", jpeg)  # 8-bit JPEG
     triplets = sorted((tmp_path / "in").iterdir())  # what a shell glob in/* expands to
     written = infer.infer(triplets, sgbm(), tmp_path / "out", infer.InferConfig(batch_size=2))
     sizes = {p.parent.name: io.read_pfm(p).shape for p in written if p.suffix == ".pfm"}
     assert sizes == {"a": (40, 80), "b": (56, 72), "c": (40, 80)}
     side = io.read_json(tmp_path / "out" / "a" / "disparity.json")
     assert side["inputs"]["right"] == "right.tif"
+    assert io.read_json(tmp_path / "out" / "b" / "disparity.json")["inputs"]["left"] == "left.jpg"
 
 
 def test_batches_by_size_groups_and_flushes():
