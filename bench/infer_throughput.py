@@ -3,18 +3,17 @@
 Generates N triplets (default 100 of 960×540, 8-bit PNG, random textures), saves a freshly
 initialised checkpoint (default: fusion, preset `small`), then measures
 
-1. bare forward: `predict` on pre-decoded, in-memory batches (no file I/O), N images, once
-   before and once after step 2 (their mean is the reference, so drifting machine load
-   biases neither side);
+1. bare forward: `predict` on pre-decoded, in-memory batches (no file I/O), N images;
 2. `infer()` (the library call behind `hdfd infer`): decode, forward, encode and write every
-   output (PFM, 16-bit PNG, preview, sidecar) for the same N triplets;
+   output (PFM, 16-bit PNG, preview, sidecar) for the same N triplets — 1 and 2 alternate
+   in `--rounds` chunks, so drifting load from other processes hits both alike;
 3. optionally (`--cli`) the `hdfd infer` command as a subprocess (adds interpreter start-up,
    torch import and checkpoint loading, amortised over N).
 
-and prints images/s and the ratio infer/bare (target: within 10 %, i.e. ratio ≤ 1.10).
+and prints images/s, CPU time per image and the ratio infer/bare (target: ratio ≤ 1.10).
 
     .venv/bin/python bench/infer_throughput.py [--n 100] [--arch fusion] [--preset small]
-        [--batch-size 1] [--device auto] [--precision auto] [--cli]
+        [--batch-size 1] [--device auto] [--precision auto] [--rounds 4] [--cli]
 """
 
 from __future__ import annotations
@@ -57,18 +56,40 @@ def make_triplets(root: Path, n: int, height: int, width: int, distinct: int = 4
     return folders
 
 
-def bare_forward_seconds(method: infer.ModelMethod, folders: list[Path], batch: int) -> float:
-    """Total forward time over all folders' images, pre-decoded (decode not timed)."""
-    decoded = [infer.load_triplet(f, method.inputs).images for f in folders[:4]]
-    method.predict_batch(decoded[:batch])  # warm-up
+def bare_forward_seconds(method: infer.ModelMethod, decoded: list[dict], n: int,
+                         batch: int) -> float:
+    """Forward time of `n` images from pre-decoded, in-memory inputs (no file I/O)."""
     total = 0.0
-    for start in range(0, len(folders), batch):
-        items = [decoded[(start + k) % len(decoded)]
-                 for k in range(min(batch, len(folders) - start))]
+    for start in range(0, n, batch):
+        items = [decoded[(start + k) % len(decoded)] for k in range(min(batch, n - start))]
         t0 = time.perf_counter()
         method.predict_batch(items)
         total += time.perf_counter() - t0
     return total
+
+
+def interleaved(method, folders: list[Path], out: Path, config, rounds: int):
+    """Alternate bare-forward and infer() chunks so that drifting machine load hits both.
+
+    Returns (bare seconds, infer seconds, bare CPU seconds, infer CPU seconds) over all
+    folders. Each infer() chunk fills and drains its own pipeline, which counts against it.
+    """
+    decoded = [infer.load_triplet(f, method.inputs).images for f in folders[:4]]
+    method.predict_batch(decoded[: config.batch_size])  # warm-up
+    bare = pipe = bare_cpu = pipe_cpu = 0.0
+    chunk = -(-len(folders) // rounds)
+    for start in range(0, len(folders), chunk):
+        part = folders[start : start + chunk]
+        c0 = time.process_time()
+        bare += bare_forward_seconds(method, decoded, len(part), config.batch_size)
+        c1 = time.process_time()
+        t0 = time.perf_counter()
+        written = infer.infer(part, method, out, config, progress=True)
+        pipe += time.perf_counter() - t0
+        pipe_cpu += time.process_time() - c1
+        bare_cpu += c1 - c0
+        assert len(written) == 4 * len(part)
+    return bare, pipe, bare_cpu, pipe_cpu
 
 
 def main() -> None:
@@ -82,6 +103,8 @@ def main() -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--precision", default="auto")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=4,
+                        help="alternations of bare forward and infer() chunks")
     parser.add_argument("--cli", action="store_true", help="also time the hdfd infer command")
     args = parser.parse_args()
 
@@ -93,16 +116,10 @@ def main() -> None:
         save_checkpoint(ckpt, model, args.arch, model.config)
         method = infer.resolve_model(str(ckpt), device=args.device, precision=args.precision)
         config = infer.InferConfig(batch_size=args.batch_size, workers=args.workers)
-
-        bare_before = bare_forward_seconds(method, folders, args.batch_size)
-        t0 = time.perf_counter()
-        written = infer.infer([root / "in"], method, root / "out", config, progress=True)
-        pipeline = time.perf_counter() - t0
-        assert len(written) == 4 * args.n
-        bare_after = bare_forward_seconds(method, folders, args.batch_size)
+        figures = interleaved(method, folders, root / "out", config, args.rounds)
         cli_s = _time_cli(ckpt, root, args) if args.cli else None
 
-    _report(args, method, (bare_before, bare_after), pipeline, cli_s)
+    _report(args, method, figures, cli_s)
 
 
 def _time_cli(ckpt: Path, root: Path, args) -> float:
@@ -114,22 +131,24 @@ def _time_cli(ckpt: Path, root: Path, args) -> float:
     return time.perf_counter() - t0
 
 
-def _report(args, method, bares: tuple[float, float], pipeline: float, cli_s) -> None:
-    """Print the figures; the bare time is the mean of the runs before and after infer()."""
+def _report(args, method, figures, cli_s: float | None) -> None:
+    bare, pipe, bare_cpu, pipe_cpu = figures
     n = args.n
-    bare = sum(bares) / 2
     device = (torch.cuda.get_device_name(method.device) if method.device.type == "cuda"
               else f"CPU {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                    f"torch threads {torch.get_num_threads()}")
-    print(f"machine: {device}; torch {torch.__version__}")
+    print(f"machine: {device}; torch {torch.__version__}; load average "
+          f"{os.getloadavg()[0]:.1f} (other processes share the CPU when > cores)")
     print(f"model: {args.arch}/{args.preset}, precision {method.precision_used}, "
-          f"batch {args.batch_size}, {n} triplets of {args.width}x{args.height}")
-    print(f"bare forward      {bare:8.2f} s  {n / bare:7.2f} img/s  {bare / n * 1000:8.1f} ms/img"
-          f"  (before {bares[0]:.2f} s, after {bares[1]:.2f} s)")
-    print(f"infer() pipeline  {pipeline:8.2f} s  {n / pipeline:7.2f} img/s  "
-          f"ratio {pipeline / bare:.3f} (target <= 1.10)")
+          f"batch {args.batch_size}, {n} triplets of {args.width}x{args.height}, "
+          f"{args.rounds} interleaved rounds")
+    print(f"bare forward      {bare:8.2f} s  {n / bare:7.3f} img/s  {bare / n * 1000:8.1f} ms/img"
+          f"  CPU {bare_cpu / n * 1000:7.1f} ms/img")
+    print(f"infer() pipeline  {pipe:8.2f} s  {n / pipe:7.3f} img/s  {pipe / n * 1000:8.1f} ms/img"
+          f"  CPU {pipe_cpu / n * 1000:7.1f} ms/img")
+    print(f"ratio infer/bare  {pipe / bare:.3f}  (target <= 1.10)")
     if cli_s is not None:
-        print(f"hdfd infer (CLI)  {cli_s:8.2f} s  {n / cli_s:7.2f} img/s  "
+        print(f"hdfd infer (CLI)  {cli_s:8.2f} s  {n / cli_s:7.3f} img/s  "
               f"ratio {cli_s / bare:.3f} (includes start-up and checkpoint loading)")
 
 
