@@ -13,7 +13,7 @@ initialised checkpoint (default: fusion, preset `small`), then measures
 and prints images/s, CPU time per image and the ratio infer/bare (target: ratio ≤ 1.10).
 
     .venv/bin/python bench/infer_throughput.py [--n 100] [--arch fusion] [--preset small]
-        [--batch-size 1] [--device auto] [--precision auto] [--rounds 4] [--cli]
+        [--batch-size 1] [--device auto] [--precision auto] [--rounds 4] [--threads 0] [--cli]
 """
 
 from __future__ import annotations
@@ -105,8 +105,12 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--rounds", type=int, default=4,
                         help="alternations of bare forward and infer() chunks")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch threads (0: torch's default)")
     parser.add_argument("--cli", action="store_true", help="also time the hdfd infer command")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     with tempfile.TemporaryDirectory(prefix="hdfd-bench-") as tmp:
         root = Path(tmp)

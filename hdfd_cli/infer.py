@@ -379,6 +379,30 @@ def _png_size(path: Path) -> tuple[int, int] | None:
     return struct.unpack(">II", head[16:24])
 
 
+IO_THREAD_NICENESS = 10
+"""Decode/encode threads run this much nicer than the caller (Linux), see :func:`io_pool`."""
+
+
+def io_pool(workers: int, name: str) -> ThreadPoolExecutor:
+    """A thread pool for file decoding/encoding that yields the CPU to the forward pass.
+
+    On a CPU-bound machine the network's OpenMP threads stall at every barrier when an I/O
+    thread takes their core; lowering the I/O threads' priority (per-thread niceness on
+    Linux, ignored elsewhere) lets the I/O fill idle gaps instead.
+    """
+    return ThreadPoolExecutor(workers, name, initializer=_lower_thread_priority)
+
+
+def _lower_thread_priority() -> None:
+    import contextlib
+    import threading
+
+    with contextlib.suppress(AttributeError, OSError):
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid)
+                       + IO_THREAD_NICENESS)
+
+
 def prefetch(
     pool: ThreadPoolExecutor, items: Sequence[Any], load: Callable[[Any], Any], depth: int
 ) -> Iterator[Any]:
@@ -588,8 +612,8 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress) -> 
         done.append((item, seconds))
 
     with (
-        ThreadPoolExecutor(config.workers, "hdfd-read") as readers,
-        ThreadPoolExecutor(config.workers, "hdfd-write") as writers,
+        io_pool(config.workers, "hdfd-read") as readers,
+        io_pool(config.workers, "hdfd-write") as writers,
         tqdm(total=len(todo), disable=progress, unit="triplet", desc="infer") as bar,
     ):
         loaded = prefetch(readers, todo, load, depth=config.batch_size + config.workers)
@@ -724,7 +748,7 @@ def _score_all(triplets, methods, config: EvaluateConfig, progress):
         return load_triplet(folder, needed, need_disparity=True)
 
     with (
-        ThreadPoolExecutor(config.workers, "hdfd-read") as readers,
+        io_pool(config.workers, "hdfd-read") as readers,
         tqdm(total=len(triplets), disable=progress, unit="triplet", desc="evaluate") as bar,
     ):
         for index, item in enumerate(prefetch(readers, triplets, load, config.workers + 1)):

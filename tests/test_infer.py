@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import cv2
@@ -212,3 +213,14 @@ def test_cli_evaluate_formats(dataset):
     assert runner.invoke(cli.cli, ["evaluate", str(dataset)]).exit_code == 2
     bad_range = ["infer", str(dataset), "--model", "x.pt", "--out", "o", "--range", "9:1"]
     assert runner.invoke(cli.cli, bad_range).exit_code == 2
+
+
+@pytest.mark.skipif(not hasattr(os, "setpriority"), reason="per-thread niceness is Linux-only")
+def test_io_threads_yield_to_the_forward_pass():
+    import threading
+
+    def niceness():
+        return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    with infer.io_pool(1, "test") as pool:
+        assert pool.submit(niceness).result() == niceness() + infer.IO_THREAD_NICENESS
