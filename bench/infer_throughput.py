@@ -68,6 +68,19 @@ def bare_forward_seconds(method: infer.ModelMethod, decoded: list[dict], n: int,
     return total
 
 
+def io_cpu_seconds(method, folders: list[Path], out: Path) -> float:
+    """CPU seconds per triplet of decoding its inputs and writing its outputs, serially."""
+    run = infer.RunInfo(method.describe(), 1, "auto")
+    loaded = infer.load_triplet(folders[0], method.inputs)
+    h, w = loaded.size_hw
+    disparity = np.tile(np.linspace(2.0, 90.0, w, dtype=np.float32), (h, 1))
+    c0 = time.process_time()
+    for i, folder in enumerate(folders[:4]):
+        item = infer.load_triplet(folder, method.inputs)
+        infer.write_outputs(out / f"io{i}", item, disparity, 0.0, run, None)
+    return (time.process_time() - c0) / min(4, len(folders))
+
+
 def interleaved(method, folders: list[Path], out: Path, config, rounds: int):
     """Alternate bare-forward and infer() chunks so that drifting machine load hits both.
 
@@ -121,6 +134,7 @@ def main() -> None:
         method = infer.resolve_model(str(ckpt), device=args.device, precision=args.precision)
         config = infer.InferConfig(batch_size=args.batch_size, workers=args.workers)
         figures = interleaved(method, folders, root / "out", config, args.rounds)
+        figures += (io_cpu_seconds(method, folders, root / "io"),)
         cli_s = _time_cli(ckpt, root, args) if args.cli else None
 
     _report(args, method, figures, cli_s)
@@ -136,7 +150,7 @@ def _time_cli(ckpt: Path, root: Path, args) -> float:
 
 
 def _report(args, method, figures, cli_s: float | None) -> None:
-    bare, pipe, bare_cpu, pipe_cpu = figures
+    bare, pipe, bare_cpu, pipe_cpu, io_cpu = figures
     n = args.n
     device = (torch.cuda.get_device_name(method.device) if method.device.type == "cuda"
               else f"CPU {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
@@ -151,6 +165,8 @@ def _report(args, method, figures, cli_s: float | None) -> None:
     print(f"infer() pipeline  {pipe:8.2f} s  {n / pipe:7.3f} img/s  {pipe / n * 1000:8.1f} ms/img"
           f"  CPU {pipe_cpu / n * 1000:7.1f} ms/img")
     print(f"ratio infer/bare  {pipe / bare:.3f}  (target <= 1.10)")
+    print(f"CPU overhead of the pipeline {(pipe_cpu - bare_cpu) / n * 1000:.1f} ms/img vs decode + "
+          f"encode measured alone {io_cpu * 1000:.1f} ms/img (equal = no waste beyond the I/O)")
     if cli_s is not None:
         print(f"hdfd infer (CLI)  {cli_s:8.2f} s  {n / cli_s:7.3f} img/s  "
               f"ratio {cli_s / bare:.3f} (includes start-up and checkpoint loading)")
