@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import hashlib
+import itertools
 import logging
 import os
 import struct
@@ -175,6 +176,13 @@ class ModelMethod:
             "device": str(self.device),
             "precision": self.precision_used,
         }
+
+    def warm_up(self) -> None:
+        """Build the cached inference copy (BN folded, precision cast) on a small input, so
+        that the first real batch's time is the forward pass only."""
+        side = int(getattr(self.model, "stride", 64))
+        blank = np.zeros((side, side, 3), np.float32)
+        self.predict_batch([dict.fromkeys(self.inputs, blank)])
 
     def predict(self, images: dict[str, np.ndarray]) -> np.ndarray:
         """One triplet: name → float32 (H, W, 3) sRGB in [0, 1]; returns float32 (H, W) px."""
@@ -406,18 +414,23 @@ def _lower_thread_priority() -> None:
 def prefetch(
     pool: ThreadPoolExecutor, items: Sequence[Any], load: Callable[[Any], Any], depth: int
 ) -> Iterator[Any]:
-    """Yield ``load(item)`` in order while up to ``depth`` loads run ahead in ``pool``."""
-    pending: deque[Future] = deque()
+    """Yield ``load(item)`` in order while up to ``depth`` loads run ahead in ``pool``.
+
+    The first ``depth`` loads are submitted at once (before the first value is asked for),
+    so work done between this call and the first ``next()`` overlaps with them.
+    """
     items_iter = iter(items)
-    for item in items_iter:
-        pending.append(pool.submit(load, item))
-        if len(pending) >= depth:
-            break
+    pending: deque[Future] = deque(
+        pool.submit(load, item) for item in itertools.islice(items_iter, max(1, depth))
+    )
+    return _drain(pool, pending, items_iter, load)
+
+
+def _drain(pool, pending: deque[Future], items_iter: Iterator[Any], load) -> Iterator[Any]:
     while pending:
         result = pending.popleft().result()
-        for item in items_iter:
+        for item in itertools.islice(items_iter, 1):
             pending.append(pool.submit(load, item))
-            break
         yield result
 
 
@@ -617,6 +630,8 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress) -> 
         tqdm(total=len(todo), disable=progress, unit="triplet", desc="infer") as bar,
     ):
         loaded = prefetch(readers, todo, load, depth=config.batch_size + config.workers)
+        if hasattr(method, "warm_up"):
+            method.warm_up()  # overlaps with the first reads
         for batch in batches_by_size(loaded, config.batch_size):
             start = time.perf_counter()
             disparities = method_batch_predict(method, [item.images for item in batch])

@@ -224,3 +224,25 @@ def test_io_threads_yield_to_the_forward_pass():
 
     with infer.io_pool(1, "test") as pool:
         assert pool.submit(niceness).result() == niceness() + infer.IO_THREAD_NICENESS
+
+
+def test_prefetch_keeps_order_and_starts_at_once():
+    import threading
+    import time
+
+    started = []
+    lock = threading.Lock()
+
+    def load(i):
+        with lock:
+            started.append(i)
+        time.sleep(0.01 * (3 - i % 3))  # later items finish first
+        return i * 10
+
+    with infer.io_pool(3, "test") as pool:
+        results = infer.prefetch(pool, range(7), load, depth=3)
+        deadline = time.monotonic() + 5.0
+        while len(started) < 3 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert sorted(started) == [0, 1, 2]  # submitted before the first next(), no more
+        assert list(results) == [0, 10, 20, 30, 40, 50, 60]
