@@ -1,0 +1,167 @@
+"""Defocus quality of the synth renderers against exact light-field defocus.
+
+Scene (scene engine, band-limited textures): a slanted background (d = 8 + 0.01·(x − W/2)),
+a slanted disc (d = 30 + 0.05·(x − x_c)) and a foreground bar plus a 6 px thin bar at d = 50.
+Three regimes, each with a largest kernel of 23 px: occluder in focus (d_f = 50), occluder
+blurred over a sharp background (d_f = 8), both sides blurred (d_f = 30).
+
+Reported per renderer: PSNR (sRGB, peak 1) over all pixels / the band within r_max + 1 px of
+a disparity edge / the interior, and the band's colour-bleeding (attribution) error: the same
+scene is rendered with one-hot layer textures through the reference and the renderer, and
+half the L1 difference (linear light) is the fraction of a pixel's light given to the wrong
+layer. A border of r_max + 2 px is excluded. Targets (issue 3): band PSNR / attribution
+≥ 39 dB / ≤ 0.005, ≥ 29 dB / ≤ 0.005, ≥ 31 dB / ≤ 0.03, and ≥ 2 dB above naive gather and
+normalised scatter in every band.
+
+    PYTHONPATH=. python bench/defocus_quality.py [--size 480x270] [--step 0.5] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import time
+
+import cv2
+import numpy as np
+
+from hdfd_cli import defocus, scenes
+from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+
+REGIMES = (("occluder in focus", 50.0), ("occluder blurred", 8.0), ("both blurred", 30.0))
+RENDERERS = ("virtual", "naive", "scatter")
+MAX_KERNEL_PX = 23
+TARGETS = {"occluder in focus": (39.0, 0.005), "occluder blurred": (29.0, 0.005),
+           "both blurred": (31.0, 0.03)}
+
+
+def _disc(radius: float) -> np.ndarray:
+    n = int(math.ceil(radius)) * 2 + 3
+    ss = 4
+    c = (np.arange(n * ss) + 0.5) / ss - n / 2
+    yy, xx = np.meshgrid(c, c, indexing="ij")
+    inside = (xx**2 + yy**2 <= radius**2).astype(np.float32)
+    return inside.reshape(n, ss, n, ss).mean(axis=(1, 3))
+
+
+TEXTURE = {"sigma_px": 2.5, "contrast": 0.15}
+
+
+def build_layers(width: int, height: int, onehot: bool) -> list:
+    """The three layers; one-hot textures (layer i → colour e_i) for the attribution test."""
+    def tex(i: int, h: int, w: int) -> np.ndarray:
+        if onehot:
+            t = np.zeros((h, w, 3), np.float32)
+            t[:, :, i] = 1.0
+            return t
+        return scenes.band_limited_texture(11 + i, h, w, **TEXTURE)
+
+    bg = scenes.make_layer(tex(0, height, width), (0.01, 0.0, 8.0 - 0.01 * width / 2),
+                           extend=True, name="background")
+    radius = 0.26 * height
+    cov = _disc(radius)
+    n = cov.shape[0]
+    xc, yc = 0.6 * width, 0.5 * height
+    disc = scenes.make_layer(tex(1, n, n), (0.05, 0.0, 30.0 - 0.05 * xc),
+                             origin=(xc - n / 2 + 0.5, yc - n / 2 + 0.5), coverage=cov,
+                             name="disc")
+    bars = np.zeros((height, width), np.float32)
+    x0 = int(0.2 * width)
+    bars[:, x0 : x0 + int(50 * width / 480)] = 1.0
+    x1 = int(0.36 * width)
+    bars[:, x1 : x1 + 6] = 1.0
+    fg = scenes.make_layer(tex(2, height, width), (0.0, 0.0, 50.0), coverage=bars, name="bars")
+    return [bg, disc, fg]
+
+
+def regions(disparity: np.ndarray, r_max: float) -> tuple[np.ndarray, np.ndarray]:
+    """Band (within r_max + 1 px of a disparity edge) and interior masks, border excluded."""
+    gy, gx = np.gradient(disparity)
+    edge = ((np.abs(gx) > 1) | (np.abs(gy) > 1)).astype(np.uint8)
+    rr = int(math.ceil(r_max + 1))
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rr + 1, 2 * rr + 1))
+    band = cv2.dilate(edge, kernel) > 0
+    valid = np.zeros_like(band)
+    b = int(math.ceil(r_max)) + 2
+    valid[b:-b, b:-b] = True
+    return band & valid, ~band & valid
+
+
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    err = float(np.mean((a[mask] - b[mask]) ** 2))
+    return 10.0 * math.log10(1.0 / max(err, 1e-12))
+
+
+def run_regime(size, focus, step, spacing):
+    w, h = size
+    scene = scenes.scene_from_layers(w, h, build_layers(w, h, False))
+    onehot = scenes.scene_from_layers(w, h, build_layers(w, h, True))
+    aif, disp = scenes.render_view(scene, 0.0, 0.0)
+    aif_1h, _ = scenes.render_view(onehot, 0.0, 0.0)
+    K = defocus.aperture_from_max_kernel(disp, focus, MAX_KERNEL_PX)
+    r_max = (MAX_KERNEL_PX - 1) / 2
+    t0 = time.perf_counter()
+    ref = scenes.render_defocus_exact(scene, focus, K, step)
+    ref_1h = srgb_to_linear(scenes.render_defocus_exact(onehot, focus, K, step))
+    t_ref = (time.perf_counter() - t0) / 2
+    band, inner = regions(disp, r_max)
+    valid = band | inner
+    rows = {}
+    for name in RENDERERS:
+        t0 = time.perf_counter()
+        out = defocus.defocus_linear(srgb_to_linear(aif), disp, focus, K, name, spacing)
+        dt = time.perf_counter() - t0
+        out = linear_to_srgb(np.clip(out, 0, 1))
+        out_1h = defocus.defocus_linear(srgb_to_linear(aif_1h), disp, focus, K, name, spacing)
+        attribution = 0.5 * np.abs(out_1h - ref_1h).sum(axis=2)
+        rows[name] = {"psnr_all": psnr(out, ref, valid), "psnr_band": psnr(out, ref, band),
+                      "psnr_interior": psnr(out, ref, inner),
+                      "attribution_band": float(attribution[band].mean()), "seconds": dt}
+    return {"focus_disparity_px": focus, "K": K, "reference_seconds": t_ref, "renderers": rows}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", default="480x270")
+    ap.add_argument("--step", type=float, default=0.5, help="reference view spacing, px")
+    ap.add_argument("--spacing", type=float, default=defocus.DEFAULT_VIEW_SPACING_PX,
+                    help="virtual renderer view spacing, px")
+    ap.add_argument("--texture-sigma", type=float, default=TEXTURE["sigma_px"],
+                    help="texture low-pass sigma, px (band limit)")
+    ap.add_argument("--contrast", type=float, default=TEXTURE["contrast"],
+                    help="texture standard deviation")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    size = tuple(int(v) for v in args.size.lower().split("x"))
+    TEXTURE.update(sigma_px=args.texture_sigma, contrast=args.contrast)
+    print(f"machine: {platform.node()} {platform.processor() or platform.machine()}, "
+          f"numpy {np.__version__}; size {size[0]}x{size[1]}, reference step {args.step} px, "
+          f"virtual view spacing {args.spacing} px; texture {TEXTURE}")
+    results, ok = {}, True
+    for regime, focus in REGIMES:
+        res = run_regime(size, focus, args.step, args.spacing)
+        results[regime] = res
+        print(f"\n{regime} (d_f = {focus:g}, K = {res['K']:.4f}, reference "
+              f"{res['reference_seconds']:.1f} s)")
+        print(f"  {'renderer':8s} {'all':>6s} {'band':>6s} {'inner':>6s} {'attrib':>7s} {'s':>6s}")
+        for name, r in res["renderers"].items():
+            print(f"  {name:8s} {r['psnr_all']:6.1f} {r['psnr_band']:6.1f} "
+                  f"{r['psnr_interior']:6.1f} {r['attribution_band']:7.4f} {r['seconds']:6.2f}")
+        v = res["renderers"]["virtual"]
+        t_psnr, t_att = TARGETS[regime]
+        margin = v["psnr_band"] - max(res["renderers"][n]["psnr_band"] for n in ("naive",
+                                                                                   "scatter"))
+        met = v["psnr_band"] >= t_psnr and v["attribution_band"] <= t_att and margin >= 2.0
+        ok &= met
+        print(f"  target band ≥ {t_psnr} dB, attribution ≤ {t_att}, ≥ 2 dB over baselines: "
+              f"{'met' if met else 'NOT met'} (margin {margin:+.1f} dB)")
+    print(f"\nall targets {'met' if ok else 'NOT met'}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,464 @@
+"""Defocus rendering from one all-focus image and its disparity map, and sensor shot noise.
+
+Pure array functions (numpy + OpenCV, no torch, no files). Images are float32 ``(H, W, 3)``
+RGB in [0, 1]; functions whose argument is called ``image_linear`` work on *linear* light
+(decode sRGB first with `hdfd_cli.color.srgb_to_linear`, or call `render_defocus`, which does
+both conversions). Disparity is float32 ``(H, W)`` px and must be finite here (fill invalid
+ground truth before rendering). Blur model: a point at disparity ``d`` images as a uniform
+disk of radius ``r = K·|d − d_f|`` px (K = aperture radius in stereo baselines).
+
+Renderers (``RENDERERS``):
+
+``virtual`` (default) — depth-guided light-field rendering in the spirit of Virtual DSLR
+    (Yang et al. 2016), without storing the light field. The aperture disk is cut into square
+    cells; for each cell centre ``u`` (unit-disk coordinates) every source pixel ``q`` is
+    forward-warped to ``q + K·(d_q − d_f)·u`` (nearest pixel) and a z-buffer keeps, per target
+    pixel, the nearest surface (largest disparity; ``np.maximum.at`` on the pixel's rank in
+    disparity order, so ties break deterministically). Disocclusion holes — target pixels no
+    source lands on, i.e. surfaces the single view never saw — are filled by *extending the
+    background*: along ±u the first warped sample on each side is found and the farther one
+    (smaller disparity) is used. Views are averaged on the fly, weighted by each cell's area
+    inside the disk. Anti-aliasing: the cell spacing ``g`` is chosen so that neighbouring views
+    shift the most-blurred pixel by ``view_spacing_px``; each source pixel is pre-filtered by a
+    box the size of its own footprint of one cell (``g·K·|d − d_f|`` px), computed per
+    footprint level and normalised within the level so that colour never mixes across depth
+    edges (the MIP-map idea of Yu, Wang & Yu 2010). A pixel at the focus disparity has a
+    zero footprint and never moves, so it is returned unchanged unless a nearer blurred surface
+    covers it.
+
+``naive`` — per-pixel gather: each output pixel averages the input over its own blur disk
+    (the brute-force blur-based synthesis the paper warns about: halos and sharp silhouettes).
+
+``scatter`` — normalised scatter: each source pixel spreads over its own disk with weight
+    1/area, the sum normalised by the total weight (BokehMe's classical renderer without its
+    neural fix-up); no visibility.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import cv2
+import numpy as np
+
+from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+from hdfd_cli.errors import InputError
+
+log = logging.getLogger(__name__)
+
+RENDERERS = ("virtual", "naive", "scatter")
+DEFAULT_VIEW_SPACING_PX = 2.5
+"""Largest shift (px) between neighbouring lens samples of the virtual renderer."""
+_LEVEL_STEP_PX = 0.5  # radius step of the level-based gather/scatter blurs
+_GRID_ANGLE = math.atan2(1.0, 2.0)  # rotated grid: no lens columns aligned with image axes
+_GRID_ROTATION = np.array([[math.cos(_GRID_ANGLE), -math.sin(_GRID_ANGLE)],
+                           [math.sin(_GRID_ANGLE), math.cos(_GRID_ANGLE)]])
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+def max_abs_defocus_px(disparity_px: np.ndarray, focus_disparity_px: float) -> float:
+    """Largest ``|d − d_f|`` (px) over the finite pixels of a disparity map."""
+    d = np.asarray(disparity_px, dtype=np.float64)
+    finite = d[np.isfinite(d)]
+    if finite.size == 0:
+        raise InputError("disparity map has no finite pixel")
+    return float(np.max(np.abs(finite - focus_disparity_px)))
+
+
+def aperture_from_max_kernel(
+    disparity_px: np.ndarray, focus_disparity_px: float, max_kernel_px: float
+) -> float:
+    """Aperture K (px of blur radius per px of disparity) giving a largest kernel of N px.
+
+    The largest kernel diameter N belongs to the pixel farthest from focus:
+    ``r_max = (N − 1)/2`` and ``K = r_max / max|d − d_f|``.
+
+    Raises:
+        InputError: N < 1, or every pixel lies at the focus disparity (K undefined).
+    """
+    if max_kernel_px < 1:
+        raise InputError(f"largest kernel must be at least 1 px, got {max_kernel_px}")
+    span = max_abs_defocus_px(disparity_px, focus_disparity_px)
+    if span <= 1e-6:
+        raise InputError("every pixel lies at the focus disparity; the aperture is undefined")
+    return (max_kernel_px - 1.0) / 2.0 / span
+
+
+def disk_kernel(radius_px: float, supersample: int = 8) -> np.ndarray:
+    """Anti-aliased uniform disk, float32 ``(2R+1, 2R+1)`` with R = ceil(radius − 0.5), sum 1.
+
+    Each tap is the fraction of its pixel square inside the disk (supersampled); a radius below
+    0.5 px gives the 1×1 identity kernel.
+    """
+    half = max(0, math.ceil(radius_px - 0.5))
+    n = 2 * half + 1
+    sub = (np.arange(n * supersample) + 0.5) / supersample - half - 0.5
+    yy, xx = np.meshgrid(sub, sub, indexing="ij")
+    inside = (xx**2 + yy**2 <= radius_px**2).astype(np.float64)
+    kernel = inside.reshape(n, supersample, n, supersample).mean(axis=(1, 3))
+    if kernel.sum() <= 0:
+        kernel[half, half] = 1.0
+    return (kernel / kernel.sum()).astype(np.float32)
+
+
+def lens_grid(max_radius_px: float, view_spacing_px: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Square grid of lens samples over the unit disk, with area weights.
+
+    The spacing ``g`` (unit-disk coordinates) is the largest with ``g·max_radius_px ≤
+    view_spacing_px`` and a whole number of cells across the disk. The grid is rotated by
+    atan(1/2) so that no column of samples lines up with the image axes (axis-aligned edges
+    would otherwise see the columns as a staircase).
+
+    Returns:
+        offsets ``(S, 2)`` float64 (x, y) cell centres (centroids of the part inside the disk
+        for rim cells), weights ``(S,)`` summing to 1 (each
+        cell's area inside the disk), and the spacing ``g``.
+    """
+    cells = max(1, math.ceil(2.0 * max_radius_px / max(view_spacing_px, 1e-3)))
+    g = 2.0 / cells
+    centres = (np.arange(cells) - (cells - 1) / 2) * g
+    cy, cx = np.meshgrid(centres, centres, indexing="ij")
+    sub = (np.arange(8) + 0.5) / 8 * g - g / 2
+    sy, sx = np.meshgrid(sub, sub, indexing="ij")
+    px = cx[:, :, None, None] + sx[None, None]
+    py = cy[:, :, None, None] + sy[None, None]
+    inside = px**2 + py**2 <= 1.0
+    area = inside.mean(axis=(2, 3))
+    keep = area > 0
+    count = inside.sum(axis=(2, 3))[keep]
+    centroid_x = (px * inside).sum(axis=(2, 3))[keep] / count  # rim cells: centroid of the
+    centroid_y = (py * inside).sum(axis=(2, 3))[keep] / count  # part inside the disk
+    offsets = np.stack([centroid_x, centroid_y], axis=1) @ _GRID_ROTATION.T
+    weights = area[keep] / area[keep].sum()
+    return offsets, weights, g
+
+
+def _check_inputs(image: np.ndarray, disparity_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    img = np.ascontiguousarray(image, dtype=np.float32)
+    disp = np.ascontiguousarray(disparity_px, dtype=np.float32)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise InputError(f"image must be (H, W, 3), got shape {img.shape}")
+    if disp.shape != img.shape[:2]:
+        raise InputError(f"disparity {disp.shape} does not match image {img.shape[:2]}")
+    if not np.isfinite(disp).all():
+        raise InputError("disparity has non-finite pixels; fill them before rendering")
+    return img, disp
+
+
+# ----------------------------------------------------------------------------- virtual DSLR
+
+
+def defocus_virtual(
+    image_linear: np.ndarray,
+    disparity_px: np.ndarray,
+    focus_disparity_px: float,
+    aperture_k: float,
+    view_spacing_px: float = DEFAULT_VIEW_SPACING_PX,
+    fill_holes: bool = True,
+) -> np.ndarray:
+    """Occlusion-aware defocus by depth-guided light-field rendering (see module docstring).
+
+    Args:
+        image_linear: ``(H, W, 3)`` float32 linear RGB, the all-focus view.
+        disparity_px: ``(H, W)`` float32 finite disparity of that view, px.
+        focus_disparity_px: disparity that stays sharp.
+        aperture_k: K, blur radius (px) per px of ``|d − d_f|``.
+        view_spacing_px: largest shift between neighbouring lens samples (anti-aliasing is by
+            pre-filtering to this footprint; smaller is slower and closer to exact).
+        fill_holes: extend the background into disocclusions (False: leave the z-buffer's
+            nearest neighbour, i.e. the occluder, which dilates blurred foregrounds).
+
+    Returns:
+        ``(H, W, 3)`` float32 linear RGB.
+    """
+    img, disp = _check_inputs(image_linear, disparity_px)
+    shift_px = (aperture_k * (disp.astype(np.float64) - focus_disparity_px)).astype(np.float32)
+    r_max = float(np.abs(shift_px).max())
+    if r_max < 1e-6:
+        return img.copy()
+    offsets, weights, g = lens_grid(r_max, view_spacing_px)
+    filtered = _prefilter_footprint(img, shift_px, g) if PREFILTER else img
+    warp = _Warper(disp, shift_px, r_max)
+    colour = filtered.reshape(-1, 3)
+    abs_shift = np.abs(shift_px).ravel()
+    acc = np.zeros((disp.size, 3), dtype=np.float32)
+    widest = np.zeros(disp.size, dtype=np.float32)
+    for (ux, uy), w in zip(offsets, weights, strict=True):
+        seen = warp.view(float(ux), float(uy), fill_holes)
+        sample = np.take(colour, seen, axis=0)
+        sample *= np.float32(w)
+        acc += sample
+        np.maximum(widest, np.take(abs_shift, seen), out=widest)
+    out = acc.reshape(img.shape)
+    if POSTFILTER:
+        out = _postfilter_footprint(out, widest.reshape(disp.shape) * np.float32(g))
+    return out
+
+
+PREFILTER = True
+POSTFILTER = True
+
+
+def _postfilter_footprint(image: np.ndarray, footprint_px: np.ndarray) -> np.ndarray:
+    """Smooth the lens-grid staircase: box of each pixel's widest visible cell footprint.
+
+    Levels of whole px; normalised within the level, so in-focus pixels (footprint 0) are
+    untouched and never mixed into blurred neighbours.
+    """
+    level = np.rint(footprint_px / POST_STEP).astype(np.int32)
+    out = image.copy()
+    for value in np.unique(level):
+        if value * POST_STEP < 1.5:
+            continue
+        _masked_box(image, level == value, float(value * POST_STEP), out)
+    return out
+
+
+POST_STEP = 0.25
+
+
+def _prefilter_footprint(image: np.ndarray, shift_px: np.ndarray, cell: float) -> np.ndarray:
+    """Box-filter each pixel over its footprint of one lens cell, ``cell·|shift|`` px wide.
+
+    Footprints are quantised to whole px per signed level; each level is filtered with a mask
+    of its own pixels only (normalised convolution), so no colour crosses a depth edge.
+    """
+    level = np.rint(shift_px * cell).astype(np.int32)
+    out = image.copy()
+    for value in np.unique(level):
+        if abs(value) < 2:  # footprints under 1.5 px: the nearest-pixel warp is finer
+            continue
+        _masked_box(image, level == value, float(abs(int(value))), out)
+    return out
+
+
+def _masked_box(image: np.ndarray, sel: np.ndarray, width_px: float, out: np.ndarray) -> None:
+    """Write into ``out[sel]`` the box-filtered ``image`` using only pixels of ``sel``."""
+    rows, cols = np.nonzero(sel.any(axis=1))[0], np.nonzero(sel.any(axis=0))[0]
+    half = int(math.ceil(width_px / 2)) + 1
+    y0, y1 = max(rows[0] - half, 0), min(rows[-1] + half + 1, sel.shape[0])
+    x0, x1 = max(cols[0] - half, 0), min(cols[-1] + half + 1, sel.shape[1])
+    mask = sel[y0:y1, x0:x1].astype(np.float32)
+    stack = np.dstack([image[y0:y1, x0:x1] * mask[:, :, None], mask])
+    kern = _box_taps(width_px)
+    blurred = cv2.sepFilter2D(stack, -1, kern, kern, borderType=cv2.BORDER_CONSTANT)
+    inside = mask > 0
+    out[y0:y1, x0:x1][inside] = blurred[inside, :3] / blurred[inside, 3:4]
+
+
+def _box_taps(width_px: float) -> np.ndarray:
+    """1-D box of width ``width_px`` centred on a pixel, as pixel-overlap taps (sum 1)."""
+    half = width_px / 2.0
+    n = int(math.ceil(half - 0.5))
+    pos = np.arange(-n, n + 1, dtype=np.float64)
+    taps = np.clip(np.minimum(pos + 0.5, half) - np.maximum(pos - 0.5, -half), 0.0, None)
+    return (taps / taps.sum()).astype(np.float32)
+
+
+class _Warper:
+    """Forward warps of one image into lens views, with a z-test and background fill.
+
+    The z-buffer holds int64 keys ``rank << bits | pixel``: ``rank`` is the pixel's position
+    in ascending disparity order, so "nearest surface wins" is ``np.maximum.at`` on keys
+    (ties broken deterministically) and the winner's pixel index is the key's low bits.
+    Targets land in a buffer padded by ``ceil(r_max) + 1`` px on every side, so no sample is
+    ever out of range and samples just outside the frame can fill border holes.
+    """
+
+    def __init__(self, disp: np.ndarray, shift_px: np.ndarray, r_max: float):
+        self.h, self.w = disp.shape
+        self.pad = int(math.ceil(r_max)) + 1
+        self.wp, self.hp = self.w + 2 * self.pad, self.h + 2 * self.pad
+        self.max_steps = int(math.ceil(2 * r_max)) + 1
+        n = disp.size
+        self.bits = max(1, int(n - 1).bit_length())
+        self.mask = (1 << self.bits) - 1
+        rank = np.empty(n, dtype=np.int64)
+        rank[np.argsort(disp.ravel(), kind="stable")] = np.arange(n, dtype=np.int64)
+        self.key = (rank << self.bits) | np.arange(n, dtype=np.int64)
+        yy, xx = np.mgrid[0 : self.h, 0 : self.w]
+        self.x = (xx.ravel() + self.pad + 0.5).astype(np.float32)  # +0.5: int() rounds
+        self.y = (yy.ravel() + self.pad + 0.5).astype(np.float32)
+        self.shift = shift_px.ravel().astype(np.float32)
+        self.buffer = np.empty(self.hp * self.wp, dtype=np.int64)
+        self.crop = ((yy + self.pad) * self.wp + (xx + self.pad)).ravel()
+
+    def view(self, ux: float, uy: float, fill_holes: bool) -> np.ndarray:
+        """Pixel indices ``(H·W,)`` int64 of the source pixels seen from lens position (ux, uy)."""
+        tx = (self.x + self.shift * np.float32(ux)).astype(np.int32)
+        ty = (self.y + self.shift * np.float32(uy)).astype(np.int32)
+        target = ty * self.wp + tx
+        self.buffer.fill(-1)
+        np.maximum.at(self.buffer, target, self.key)
+        seen = self.buffer[self.crop]
+        holes = np.flatnonzero(seen < 0)
+        if holes.size:
+            seen[holes] = self._fill(holes, ux, uy) if fill_holes else self.key[holes]
+        return seen & self.mask
+
+    def _fill(self, holes: np.ndarray, ux: float, uy: float) -> np.ndarray:
+        """Keys for hole pixels: the farther of the first samples found along ±(ux, uy)."""
+        norm = math.hypot(ux, uy)
+        if norm == 0:
+            return self.key[holes]
+        dx, dy = ux / norm, uy / norm
+        hy, hx = np.divmod(holes, self.w)
+        best = np.full(holes.size, np.iinfo(np.int64).max, dtype=np.int64)
+        for sign in (1.0, -1.0):
+            found = self._march(hx + self.pad, hy + self.pad, sign * dx, sign * dy)
+            hit = found >= 0
+            best[hit] = np.minimum(best[hit], found[hit])
+        missing = best == np.iinfo(np.int64).max
+        best[missing] = self.key[holes[missing]]
+        return best
+
+    def _march(self, x0: np.ndarray, y0: np.ndarray, dx: float, dy: float) -> np.ndarray:
+        """First non-hole buffer entry along (dx, dy) from each (x0, y0); −1 when none."""
+        found = np.full(x0.size, -1, dtype=np.int64)
+        pending = np.arange(x0.size)
+        grid = self.buffer.reshape(self.hp, self.wp)
+        for step in range(1, self.max_steps + 1):
+            px = np.clip(np.rint(x0[pending] + step * dx), 0, self.wp - 1).astype(np.int64)
+            py = np.clip(np.rint(y0[pending] + step * dy), 0, self.hp - 1).astype(np.int64)
+            value = grid[py, px]
+            hit = value >= 0
+            found[pending[hit]] = value[hit]
+            pending = pending[~hit]
+            if pending.size == 0:
+                break
+        return found
+
+
+# ----------------------------------------------------------------------------- baselines
+
+
+def _radius_levels(radius_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Levels every ``_LEVEL_STEP_PX`` up to max radius; per pixel lower index and weight."""
+    top = float(radius_px.max())
+    levels = np.arange(0.0, top + _LEVEL_STEP_PX, _LEVEL_STEP_PX)
+    pos = np.clip(radius_px / _LEVEL_STEP_PX, 0, len(levels) - 1)
+    low = np.minimum(np.floor(pos).astype(np.int32), max(len(levels) - 2, 0))
+    frac = (pos - low).astype(np.float32)
+    return levels, low, frac
+
+
+def _level_weight(low: np.ndarray, frac: np.ndarray, index: int) -> np.ndarray:
+    """Weight of level ``index`` for each pixel under linear interpolation between levels."""
+    return np.where(low == index, 1.0 - frac, 0.0) + np.where(low == index - 1, frac, 0.0)
+
+
+def defocus_gather(
+    image_linear: np.ndarray,
+    disparity_px: np.ndarray,
+    focus_disparity_px: float,
+    aperture_k: float,
+) -> np.ndarray:
+    """Naive gather blur: each output pixel is the mean of the input over its own disk.
+
+    Implemented as a stack of disk blurs every 0.5 px of radius, interpolated per pixel.
+    Returns ``(H, W, 3)`` float32 linear RGB.
+    """
+    img, disp = _check_inputs(image_linear, disparity_px)
+    radius = np.abs(aperture_k * (disp - focus_disparity_px)).astype(np.float32)
+    levels, low, frac = _radius_levels(radius)
+    out = np.zeros_like(img)
+    for index, r in enumerate(levels):
+        weight = _level_weight(low, frac, index).astype(np.float32)
+        if not weight.any():
+            continue
+        blurred = cv2.filter2D(img, -1, disk_kernel(r), borderType=cv2.BORDER_REFLECT)
+        out += blurred * weight[:, :, None]
+    return out
+
+
+def defocus_scatter(
+    image_linear: np.ndarray,
+    disparity_px: np.ndarray,
+    focus_disparity_px: float,
+    aperture_k: float,
+) -> np.ndarray:
+    """Normalised scatter: each pixel spreads over its own disk (weight 1/area), no z-test.
+
+    Returns ``(H, W, 3)`` float32 linear RGB: the splatted colour divided by the splatted
+    weight.
+    """
+    img, disp = _check_inputs(image_linear, disparity_px)
+    radius = np.abs(aperture_k * (disp - focus_disparity_px)).astype(np.float32)
+    levels, low, frac = _radius_levels(radius)
+    acc = np.zeros(img.shape[:2] + (4,), dtype=np.float32)
+    for index, r in enumerate(levels):
+        weight = _level_weight(low, frac, index).astype(np.float32)
+        if not weight.any():
+            continue
+        stack = np.dstack([img * weight[:, :, None], weight])
+        acc += cv2.filter2D(stack, -1, disk_kernel(r), borderType=cv2.BORDER_REFLECT)
+    return acc[:, :, :3] / np.maximum(acc[:, :, 3:], 1e-12)
+
+
+# ----------------------------------------------------------------------------- entry points
+
+
+def defocus_linear(
+    image_linear: np.ndarray,
+    disparity_px: np.ndarray,
+    focus_disparity_px: float,
+    aperture_k: float,
+    renderer: str = "virtual",
+    view_spacing_px: float = DEFAULT_VIEW_SPACING_PX,
+) -> np.ndarray:
+    """Dispatch to one of `RENDERERS` on linear light; returns ``(H, W, 3)`` float32."""
+    if renderer == "virtual":
+        return defocus_virtual(
+            image_linear, disparity_px, focus_disparity_px, aperture_k, view_spacing_px
+        )
+    if renderer == "naive":
+        return defocus_gather(image_linear, disparity_px, focus_disparity_px, aperture_k)
+    if renderer == "scatter":
+        return defocus_scatter(image_linear, disparity_px, focus_disparity_px, aperture_k)
+    raise InputError(f"unknown renderer {renderer!r}; expected one of {', '.join(RENDERERS)}")
+
+
+def render_defocus(
+    image_srgb: np.ndarray,
+    disparity_px: np.ndarray,
+    focus_disparity_px: float,
+    aperture_k: float,
+    renderer: str = "virtual",
+    view_spacing_px: float = DEFAULT_VIEW_SPACING_PX,
+) -> np.ndarray:
+    """Defocus an sRGB all-focus image: decode to linear light, render, re-encode.
+
+    Returns ``(H, W, 3)`` float32 sRGB in [0, 1].
+    """
+    linear = srgb_to_linear(np.asarray(image_srgb, dtype=np.float32))
+    out = defocus_linear(linear, disparity_px, focus_disparity_px, aperture_k, renderer,
+                         view_spacing_px)
+    return linear_to_srgb(np.clip(out, 0.0, 1.0)).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- noise
+
+
+def add_poisson_noise(
+    image_linear: np.ndarray, peak_photons: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Shot noise: ``Poisson(λ·x)/λ`` for linear x in [0, 1], λ = photons at full scale.
+
+    Returns float32 linear RGB clipped to [0, 1]. Deterministic for a given ``rng`` state.
+    """
+    if peak_photons <= 0:
+        raise InputError(f"noise peak must be positive, got {peak_photons}")
+    x = np.clip(np.asarray(image_linear, dtype=np.float64), 0.0, 1.0)
+    counts = rng.poisson(x * peak_photons)
+    return np.clip(counts / peak_photons, 0.0, 1.0).astype(np.float32)
+
+
+def add_poisson_noise_srgb(
+    image_srgb: np.ndarray, peak_photons: float, rng: np.random.Generator
+) -> np.ndarray:
+    """`add_poisson_noise` on an sRGB image (decode, noise in linear light, re-encode)."""
+    linear = srgb_to_linear(np.asarray(image_srgb, dtype=np.float32))
+    return linear_to_srgb(add_poisson_noise(linear, peak_photons, rng)).astype(np.float32)
