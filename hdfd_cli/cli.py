@@ -81,6 +81,103 @@ def cli(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     _configure_logging(verbose, quiet)
 
 
+# --- synth ---
+
+
+def _parse_size(value: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"expected WxH, got {value!r}") from None
+    if width < 16 or height < 16:
+        raise click.BadParameter(f"size must be at least 16x16, got {value!r}")
+    return width, height
+
+
+def _parse_shard(value: str) -> tuple[int, int]:
+    try:
+        index, count = (int(v) for v in value.split("/"))
+    except ValueError:
+        raise click.BadParameter(f"expected i/n, got {value!r}") from None
+    if count < 1 or not 0 <= index < count:
+        raise click.BadParameter(f"need 0 <= i < n, got {value!r}")
+    return index, count
+
+
+@cli.command("synth")
+@click.option("--root", type=click.Path(exists=True, file_okay=False), default=None,
+              help="FlyingThings3D (full or subset) or Middlebury 2014 tree.")
+@click.option("--procedural", is_flag=True, help="Use the built-in procedural scenes.")
+@click.option("--image", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="One all-focus image to defocus (with --disparity).")
+@click.option("--disparity", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Disparity of --image (PFM or 16-bit disparity PNG).")
+@click.option("--focus-disparity", type=float, default=None, help="Sharp disparity, px.")
+@click.option("--max-kernel", type=int, default=None,
+              help="Largest kernel diameter N, px (r_max = (N-1)/2).")
+@click.option("--noise-peak", type=float, default=None,
+              help="--image: Poisson photon peak (default: no noise).")
+@click.option("--out", required=True, type=click.Path(), help="Dataset folder or image path.")
+@click.option("--train", "n_train", type=click.IntRange(min=0), default=750)
+@click.option("--test", "n_test", type=click.IntRange(min=0), default=160)
+@click.option("--seed", type=int, default=0)
+@click.option("--workers", type=click.IntRange(min=1), default=1)
+@click.option("--shard", default="0/1", help="i/n: write every n-th sample from i.")
+@click.option("--overwrite", is_flag=True, help="Redo finished samples.")
+@click.option("--preset", type=click.Choice(["default", "paper"]), default="default",
+              help="paper: noise peak 1000 photons (default: log-uniform 300-3000).")
+@click.option("--no-noise", is_flag=True, help="Clean set: no Poisson noise.")
+@click.option("--renderer", type=click.Choice(["virtual", "naive"]), default="virtual")
+@click.option("--max-disparity", type=float, default=100.0,
+              help="Skip frames whose maximum disparity reaches this, px.")
+@click.option("--pass", "frames_pass", type=click.Choice(["clean", "final"]), default="clean",
+              help="FlyingThings3D render pass.")
+@click.option("--scene-preset", default="flying", help="Procedural scene preset.")
+@click.option("--size", default="960x540", help="Procedural frame size WxH.")
+@pass_state
+def synth_command(state: AppState, root, procedural, image, disparity, focus_disparity,
+                  max_kernel, noise_peak, out, n_train, n_test, seed, workers, shard,
+                  overwrite, preset, no_noise, renderer, max_disparity, frames_pass,
+                  scene_preset, size) -> None:
+    """Synthesize defocused triplets (stereo pair + defocused left view + disparity).
+
+    \b
+    hdfd synth --root FlyingThings3D/ --out data/          # paper recipe, 750/160
+    hdfd synth --procedural --out data/ --size 480x270     # built-in scenes
+    hdfd synth --image L.png --disparity D.pfm --focus-disparity 30 --max-kernel 15 --out X.png
+    """
+    modes = sum([root is not None, procedural, image is not None])
+    if modes != 1:
+        raise click.UsageError("give exactly one of --root, --procedural or --image")
+    if image is not None:
+        if disparity is None or focus_disparity is None or max_kernel is None:
+            raise click.UsageError("--image needs --disparity, --focus-disparity, --max-kernel")
+        from hdfd_cli.datasets import synthesize_image
+
+        peak = None if no_noise else noise_peak
+        path = synthesize_image(image, disparity, out, focus_disparity, max_kernel,
+                                noise_peak=peak, seed=seed, renderer=renderer)
+        click.echo(str(path))
+        return
+    from hdfd_cli.datasets import SynthConfig, synthesize
+
+    config = SynthConfig(train=n_train, test=n_test, seed=seed, workers=workers,
+                         shard=_parse_shard(shard), overwrite=overwrite, preset=preset,
+                         noise=not no_noise, renderer=renderer, max_disparity_px=max_disparity,
+                         frames_pass=frames_pass, scene_preset=scene_preset,
+                         size=_parse_size(size))
+    summary = synthesize(root, out, config, progress=state.show_progress)
+    for split, reasons in summary.skipped.items():
+        for reason, count in reasons.items():
+            click.echo(f"hdfd: {split}: skipped {count} frames ({reason})", err=True)
+    if summary.manifest is None:
+        click.echo("hdfd: dataset incomplete (other shards pending); no manifest yet", err=True)
+    click.echo(str(summary.out))
+
+
+# --- end synth ---
+
+
 def main() -> None:
     """Console-script entry point: runs the group and maps library errors to exit codes."""
     debug = "--debug" in sys.argv[1:]
