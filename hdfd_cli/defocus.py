@@ -195,6 +195,8 @@ def defocus_virtual(
     out = acc.reshape(img.shape)
     if POSTFILTER:
         out = _postfilter_footprint(out, widest.reshape(disp.shape) * np.float32(g))
+    still = (widest == 0).reshape(disp.shape)  # saw only itself in every view: keep exact
+    out[still] = img[still]
     return out
 
 

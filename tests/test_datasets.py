@@ -1,0 +1,254 @@
+"""Dataset synthesis: source detection on miniature trees, skips, seeds, workers, resume, CLI."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from hdfd_cli import datasets, io
+from hdfd_cli.cli import cli
+from hdfd_cli.datasets import SynthConfig, synthesize
+from hdfd_cli.errors import InputError
+
+W, H = 48, 32
+
+
+def _image(seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return (rng.random((H, W, 3)) * 255).astype(np.uint8)
+
+
+def _disparity(seed: int, lo: float = 3.0, hi: float = 30.0) -> np.ndarray:
+    d = np.full((H, W), lo, np.float32)
+    d[8:24, 10 + seed % 5 : 30] = hi
+    return d
+
+
+def _write_pfm_ft3d(path: Path, d: np.ndarray) -> None:
+    """FlyingThings3D-style header: trailing spaces, '-1.0' scale, rows bottom-to-top."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = b"Pf \n%d %d \n-1.0\n" % (d.shape[1], d.shape[0])
+    path.write_bytes(header + np.ascontiguousarray(d[::-1], "<f4").tobytes())
+
+
+def _write_pfm_cv2(path: Path, d: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), d):
+        io.write_pfm(path, d)
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+
+
+def _make_ft3d_full(root: Path) -> dict[str, np.ndarray]:
+    """TRAIN: 6 good + 3 bad frames + 1 listed unused; TEST: 3 good frames."""
+    truth = {}
+    frames = [("TRAIN", "A", "0000", f"{i:04d}") for i in range(6, 16)]
+    frames += [("TEST", "B", "0001", f"{i:04d}") for i in range(6, 9)]
+    writers = [_write_pfm_ft3d, _write_pfm_cv2, io.write_pfm]
+    for n, (split, letter, seq, num) in enumerate(frames):
+        d = _disparity(n)
+        if (split, num) == ("TRAIN", "0007"):
+            d[0, 0] = -1.0
+        if (split, num) == ("TRAIN", "0008"):
+            d[5, 5] = 120.0
+        if (split, num) == ("TRAIN", "0009"):
+            d[3, 3] = np.nan
+        rel = Path(split, letter, seq)
+        for side in ("left", "right"):
+            _write_png(root / "frames_cleanpass" / rel / side / f"{num}.png", _image(n))
+        writers[n % 3](root / "disparity" / rel / "left" / f"{num}.pfm", d)
+        truth[f"{rel.as_posix()}/left/{num}"] = d
+    (root / "all_unused_files.txt").write_text("TRAIN/A/0000/left/0010.png\n")
+    return truth
+
+
+def _tree_digest(out: Path) -> dict[str, str]:
+    return {
+        p.relative_to(out).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(out.rglob("*"))
+        if p.is_file()
+    }
+
+
+CFG = SynthConfig(train=3, test=2, seed=4, size=(96, 64), view_spacing_px=3.0)
+
+
+def test_procedural_bytes_do_not_depend_on_workers(tmp_path):
+    one = synthesize(None, tmp_path / "w1", CFG, progress=True)
+    two = synthesize(None, tmp_path / "w2", SynthConfig(**{**CFG.__dict__, "workers": 2}),
+                     progress=True)
+    assert one.counts == two.counts == {"train": 3, "test": 2}
+    assert one.manifest is not None and two.manifest is not None
+    digest = _tree_digest(tmp_path / "w1")
+    assert digest == _tree_digest(tmp_path / "w2")
+    assert len([k for k in digest if k.endswith("meta.json")]) == 5
+    t = io.read_triplet(tmp_path / "w1" / "train" / "000000", need_disparity=True)
+    assert t.left.shape == (64, 96, 3) and t.disparity.shape == (64, 96)
+    meta = t.meta
+    assert meta["max_kernel_px"] in datasets.KERNEL_SIZES_PX
+    assert meta["K"] == pytest.approx(
+        (meta["max_kernel_px"] - 1) / 2
+        / max(abs(np.nanmax(t.disparity) - meta["focus_disparity_px"]),
+              abs(np.nanmin(t.disparity) - meta["focus_disparity_px"])), rel=1e-5)
+    assert 300 <= meta["noise_peak_photons"] <= 3000
+    assert meta["seed"] == [4, 0, 0]
+
+
+def test_shards_and_seed(tmp_path):
+    for i in range(2):
+        cfg = SynthConfig(**{**CFG.__dict__, "shard": (i, 2)})
+        summary = synthesize(None, tmp_path / "sh", cfg, progress=True)
+        assert (summary.manifest is None) == (i == 0)
+    full = synthesize(None, tmp_path / "full", CFG, progress=True)
+    assert _tree_digest(tmp_path / "sh") == _tree_digest(full.out)
+    other = synthesize(None, tmp_path / "seed5", SynthConfig(**{**CFG.__dict__, "seed": 5}),
+                       progress=True)
+    a = (tmp_path / "full/train/000000/defocus.png").read_bytes()
+    assert a != (other.out / "train/000000/defocus.png").read_bytes()
+
+
+def test_killed_run_resumes_to_the_same_result(tmp_path, monkeypatch):
+    reference = synthesize(None, tmp_path / "ref", CFG, progress=True)
+    real_write = io.write_triplet
+    calls = {"n": 0}
+
+    def dying_write(folder, triplet, bits=16):
+        calls["n"] += 1
+        if calls["n"] == 3:  # die half-way through writing the third sample
+            (Path(folder)).mkdir(parents=True, exist_ok=True)
+            io.write_image(Path(folder) / "left.png", triplet.left)
+            raise KeyboardInterrupt
+        return real_write(folder, triplet, bits)
+
+    monkeypatch.setattr(datasets.io, "write_triplet", dying_write)
+    with pytest.raises(KeyboardInterrupt):
+        synthesize(None, tmp_path / "run", CFG, progress=True)
+    assert not (tmp_path / "run" / "manifest.json").exists()
+    monkeypatch.setattr(datasets.io, "write_triplet", real_write)
+    resumed = synthesize(None, tmp_path / "run", CFG, progress=True)
+    assert resumed.already_done == 2 and resumed.written == 3
+    assert _tree_digest(tmp_path / "run") == _tree_digest(reference.out)
+    again = synthesize(None, tmp_path / "run", CFG, progress=True)
+    assert again.written == 0
+    redo = synthesize(None, tmp_path / "run", SynthConfig(**{**CFG.__dict__, "overwrite": True}),
+                      progress=True)
+    assert redo.written == 5 and _tree_digest(tmp_path / "run") == _tree_digest(reference.out)
+
+
+def test_flyingthings_full_tree_ingests_and_counts_skips(tmp_path):
+    truth = _make_ft3d_full(tmp_path / "ft3d")
+    cfg = SynthConfig(train=5, test=3, seed=1, noise=False)
+    summary = synthesize(tmp_path / "ft3d", tmp_path / "out", cfg, progress=True)
+    assert summary.counts == {"train": 5, "test": 3}
+    skipped = summary.skipped["train"]
+    assert skipped["listed in all_unused_files.txt"] == 1
+    assert sum(v for k, v in skipped.items() if k != "listed in all_unused_files.txt") <= 3
+    manifest = io.read_json(tmp_path / "out" / "manifest.json")
+    assert manifest["source"] == "flyingthings3d" and manifest["counts"]["train"] == 5
+    frames = set()
+    for folder in io.find_triplets([tmp_path / "out"]):
+        t = io.read_triplet(folder, need_disparity=True)
+        frames.add(t.meta["frame"])
+        np.testing.assert_array_equal(t.disparity, truth[t.meta["frame"]])
+        assert t.meta["noise_peak_photons"] is None
+    assert "TRAIN/A/0000/left/0010" not in frames
+    assert not frames & {"TRAIN/A/0000/left/0007", "TRAIN/A/0000/left/0008",
+                         "TRAIN/A/0000/left/0009"}
+
+
+def test_flyingthings_bad_frames_are_counted_by_reason(tmp_path):
+    _make_ft3d_full(tmp_path / "ft3d")
+    summary = synthesize(tmp_path / "ft3d", tmp_path / "out",
+                         SynthConfig(train=20, test=0, noise=False), progress=True)
+    assert summary.counts["train"] == 6
+    assert summary.skipped["train"] == {
+        "listed in all_unused_files.txt": 1,
+        "max disparity >= 100 px": 1,
+        "negative disparity": 1,
+        "non-finite disparity": 1,
+    }
+
+
+def test_flyingthings_subset_negative_disparity_made_positive(tmp_path):
+    root = tmp_path / "subset"
+    truth = {}
+    for part, n in (("train", 3), ("val", 2)):
+        for i in range(n):
+            name = f"{i:07d}"
+            for side in ("left", "right"):
+                _write_png(root / part / "image_clean" / side / f"{name}.png", _image(i))
+            d = _disparity(i)
+            _write_pfm_ft3d(root / part / "disparity" / "left" / f"{name}.pfm", -d)
+            truth[f"{part}/{name}"] = d
+    summary = synthesize(root, tmp_path / "out", SynthConfig(train=3, test=2, noise=False),
+                         progress=True)
+    assert summary.counts == {"train": 3, "test": 2}
+    for folder in io.find_triplets([tmp_path / "out"]):
+        t = io.read_triplet(folder, need_disparity=True)
+        np.testing.assert_array_equal(t.disparity, truth[t.meta["frame"]])
+        assert t.meta["frame_meta"]["disparity_negated"] is True
+    assert io.read_json(tmp_path / "out" / "manifest.json")["source"] == "flyingthings3d-subset"
+
+
+def test_middlebury_inf_stays_invalid_and_is_filled_for_rendering(tmp_path):
+    root = tmp_path / "mb"
+    for i, name in enumerate(("Adirondack-perfect", "Bicycle1-perfect", "Cable-perfect")):
+        _write_png(root / name / "im0.png", _image(i))
+        _write_png(root / name / "im1.png", _image(i + 10))
+        d = _disparity(i)
+        d[:, 40:] = np.inf
+        gt = "disp0GT.pfm" if i else "disp0.pfm"
+        io.write_pfm(root / name / gt, d)
+    summary = synthesize(root, tmp_path / "out", SynthConfig(train=2, test=1, noise=False),
+                         progress=True)
+    assert summary.counts == {"train": 2, "test": 1}
+    for folder in io.find_triplets([tmp_path / "out"]):
+        t = io.read_triplet(folder, need_disparity=True)
+        assert np.isinf(t.disparity[:, 40:]).all() and np.isfinite(t.disparity[:, :40]).all()
+        assert np.isfinite(t.defocus).all()
+    assert io.read_json(tmp_path / "out" / "manifest.json")["source"] == "middlebury2014"
+
+
+def test_fill_invalid_disparity_takes_the_farther_row_neighbour():
+    d = np.array([[5.0, np.inf, np.inf, 9.0], [np.inf, 7.0, np.nan, np.inf],
+                  [np.inf] * 4], np.float32)
+    f = datasets.fill_invalid_disparity(d)
+    np.testing.assert_array_equal(f, [[5, 5, 5, 9], [7, 7, 7, 7], [5, 5, 5, 5]])
+
+
+def test_unknown_tree_names_the_layouts(tmp_path):
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "a.txt").write_text("x")
+    with pytest.raises(InputError, match="FlyingThings3D full.*Middlebury"):
+        synthesize(tmp_path / "junk", tmp_path / "out", CFG)
+
+
+def test_cli_single_image_and_procedural(tmp_path):
+    _write_png(tmp_path / "L.png", _image(0))
+    io.write_pfm(tmp_path / "D.pfm", _disparity(0))
+    runner = CliRunner()
+    args = ["synth", "--image", str(tmp_path / "L.png"), "--disparity", str(tmp_path / "D.pfm"),
+            "--focus-disparity", "3", "--max-kernel", "9", "--out", str(tmp_path / "X.png")]
+    result = runner.invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    assert result.stdout.strip() == str(tmp_path / "X.png")
+    out = io.read_image(tmp_path / "X.png")
+    src = io.read_image(tmp_path / "L.png")
+    near = _disparity(0) > 3
+    assert np.abs(out - src)[near].mean() > 0.05  # the near block is blurred
+    assert np.abs(out - src)[:, :5].max() < 1e-4  # in focus, > r_max from the block: kept
+    result = runner.invoke(cli, ["-q", "synth", "--procedural", "--out", str(tmp_path / "ds"),
+                                 "--train", "1", "--test", "1", "--size", "96x64"])
+    assert result.exit_code == 0, result.output
+    assert result.stdout.strip() == str(tmp_path / "ds")
+    assert (tmp_path / "ds" / "manifest.json").is_file()
+    result = runner.invoke(cli, ["synth", "--out", str(tmp_path / "z")])
+    assert result.exit_code == 2

@@ -1,0 +1,139 @@
+"""Defocus renderers and shot noise: exact properties and a small scored occlusion scene."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from hdfd_cli import defocus, scenes
+from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+from hdfd_cli.errors import InputError
+
+
+def _texture_linear(h: int, w: int, seed: int = 3) -> np.ndarray:
+    return srgb_to_linear(scenes.band_limited_texture(seed, h, w))
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    return 10 * math.log10(1.0 / max(float(np.mean((a - b) ** 2)), 1e-12))
+
+
+@pytest.mark.parametrize("renderer", defocus.RENDERERS)
+def test_plane_at_focus_is_unchanged(renderer):
+    img = _texture_linear(40, 50)
+    disp = np.full((40, 50), 20.0, np.float32)
+    out = defocus.defocus_linear(img, disp, 20.0, 0.5, renderer)
+    assert np.array_equal(out, img)
+
+
+def test_in_focus_foreground_is_bit_identical_next_to_blurred_background():
+    img = _texture_linear(48, 64)
+    disp = np.full((48, 64), 10.0, np.float32)
+    disp[:, :30] = 50.0  # near half in focus, far half blurred (r = 8 px)
+    out = defocus.defocus_virtual(img, disp, 50.0, 0.2)
+    assert np.array_equal(out[:, :30], img[:, :30])
+    assert not np.allclose(out[:, 40:], img[:, 40:], atol=1e-3)
+
+
+@pytest.mark.parametrize("radius_px", [2.5, 6.0, 11.0])
+def test_single_plane_equals_disk_convolution(radius_px):
+    h, w = 80, 96
+    img = _texture_linear(h, w, seed=5)
+    disp = np.full((h, w), 30.0, np.float32)
+    out = defocus.defocus_virtual(img, disp, 20.0, radius_px / 10.0)
+    ref = cv2.filter2D(img, -1, defocus.disk_kernel(radius_px), borderType=cv2.BORDER_REPLICATE)
+    m = int(math.ceil(radius_px)) + 2
+    assert _psnr(out[m:-m, m:-m], ref[m:-m, m:-m]) > 42.0
+
+
+def test_point_light_spreads_into_a_disk_of_the_blur_radius():
+    img = np.zeros((61, 61, 3), np.float32)
+    img[30, 30] = 1.0
+    disp = np.full((61, 61), 40.0, np.float32)
+    out = defocus.defocus_virtual(img, disp, 20.0, 0.4, view_spacing_px=1.0)  # r = 8 px
+    energy = out[:, :, 0]
+    assert energy.sum() == pytest.approx(1.0, abs=1e-4)
+    yy, xx = np.mgrid[:61, :61]
+    second_moment = float((energy * ((xx - 30) ** 2 + (yy - 30) ** 2)).sum())
+    assert math.sqrt(2 * second_moment) == pytest.approx(8.0, abs=0.35)  # disk: r²/2
+
+
+@pytest.mark.parametrize("renderer", defocus.RENDERERS)
+def test_energy_is_conserved_on_layer_indicators(renderer):
+    """One-hot layer images: every output pixel's light sums to exactly one."""
+    h, w = 48, 64
+    disp = np.full((h, w), 8.0, np.float32)
+    disp[10:38, 20:44] = 40.0
+    disp[20:30, 5:15] = 25.0
+    onehot = np.zeros((h, w, 3), np.float32)
+    for i, value in enumerate((8.0, 25.0, 40.0)):
+        onehot[disp == value, i] = 1.0
+    out = defocus.defocus_linear(onehot, disp, 25.0, 0.4, renderer)
+    np.testing.assert_allclose(out.sum(axis=2), 1.0, atol=1e-5)
+    assert out.min() >= -1e-6
+
+
+def test_virtual_beats_naive_gather_at_an_in_focus_occluder():
+    """Against exact light-field defocus, the z-test removes the halo naive gather leaves."""
+    w, h = 128, 72
+    bg = scenes.make_layer(scenes.band_limited_texture(1, h, w), (0.0, 0.0, 8.0), extend=True)
+    cov = np.zeros((h, w), np.float32)
+    cov[:, 40:60] = 1.0
+    fg = scenes.make_layer(scenes.band_limited_texture(2, h, w), (0.0, 0.0, 40.0), coverage=cov)
+    scene = scenes.scene_from_layers(w, h, [bg, fg])
+    aif, disp = scenes.render_view(scene, 0.0, 0.0)
+    k = defocus.aperture_from_max_kernel(disp, 40.0, 15)
+    ref = scenes.render_defocus_exact(scene, 40.0, k, max_step_px=1.0)
+    band = np.zeros((h, w), bool)
+    band[10:-10, 28:72] = True
+    scores = {}
+    for name in ("virtual", "naive"):
+        out = linear_to_srgb(defocus.defocus_linear(srgb_to_linear(aif), disp, 40.0, k, name))
+        scores[name] = _psnr(out[band], ref[band])
+    assert scores["virtual"] > 36.0
+    assert scores["virtual"] > scores["naive"] + 3.0
+
+
+def test_aperture_from_max_kernel():
+    disp = np.array([[10.0, 30.0], [np.inf, 20.0]], np.float32)
+    assert defocus.aperture_from_max_kernel(disp, 15.0, 23) == pytest.approx(11.0 / 15.0)
+    with pytest.raises(InputError):
+        defocus.aperture_from_max_kernel(np.full((2, 2), 5.0), 5.0, 9)
+
+
+def test_lens_grid_weights_and_disk_kernel():
+    offsets, weights, g = defocus.lens_grid(11.0, 3.0)
+    assert weights.sum() == pytest.approx(1.0)
+    assert g * 11.0 <= 3.0 + 1e-9
+    assert (np.hypot(offsets[:, 0], offsets[:, 1]) <= 1.0 + 1e-9).all()
+    # second moment of the unit disk is 1/4 per axis
+    assert (weights * offsets[:, 0] ** 2).sum() == pytest.approx(0.25, abs=0.01)
+    assert defocus.disk_kernel(0.3).shape == (1, 1)
+    assert defocus.disk_kernel(4.0).sum() == pytest.approx(1.0)
+
+
+def test_bad_inputs_are_refused():
+    img = np.zeros((4, 4, 3), np.float32)
+    with pytest.raises(InputError):
+        defocus.defocus_virtual(img, np.full((4, 5), 1.0), 1.0, 1.0)
+    d = np.full((4, 4), 1.0, np.float32)
+    d[0, 0] = np.nan
+    with pytest.raises(InputError):
+        defocus.defocus_virtual(img, d, 1.0, 1.0)
+    with pytest.raises(InputError):
+        defocus.defocus_linear(img, np.ones((4, 4)), 1.0, 1.0, renderer="nope")
+
+
+def test_poisson_noise_is_seeded_and_has_shot_noise_variance():
+    x = np.full((200, 200, 3), 0.25, np.float32)
+    a = defocus.add_poisson_noise(x, 1000.0, np.random.default_rng(7))
+    b = defocus.add_poisson_noise(x, 1000.0, np.random.default_rng(7))
+    c = defocus.add_poisson_noise(x, 1000.0, np.random.default_rng(8))
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    assert a.mean() == pytest.approx(0.25, abs=2e-3)
+    assert a.var() == pytest.approx(0.25 / 1000.0, rel=0.05)
+    with pytest.raises(InputError):
+        defocus.add_poisson_noise(x, 0.0, np.random.default_rng(0))
