@@ -47,6 +47,21 @@ def _disc(radius: float) -> np.ndarray:
 
 
 TEXTURE = {"sigma_px": 2.5, "contrast": 0.15}
+TEXTURE_KIND = {"kind": "sinusoids"}
+
+
+def sinusoid_texture(seed: int, h: int, w: int, contrast: float) -> np.ndarray:
+    """Band-limited sRGB texture: 8 random plane waves per channel, 0.04–0.2 cycles/px."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    chans = []
+    for _ in range(3):
+        t = np.zeros((h, w))
+        for _ in range(8):
+            f, th, ph = rng.uniform(0.04, 0.2), rng.uniform(0, np.pi), rng.uniform(0, 2 * np.pi)
+            t += np.sin(2 * np.pi * f * (xx * np.cos(th) + yy * np.sin(th)) + ph)
+        chans.append(0.5 + contrast * t / 2.0)  # 8 unit waves: std 2
+    return np.clip(np.dstack(chans), 0.0, 1.0).astype(np.float32)
 
 
 def build_layers(width: int, height: int, onehot: bool) -> list:
@@ -56,6 +71,8 @@ def build_layers(width: int, height: int, onehot: bool) -> list:
             t = np.zeros((h, w, 3), np.float32)
             t[:, :, i] = 1.0
             return t
+        if TEXTURE_KIND["kind"] == "sinusoids":
+            return sinusoid_texture(11 + i, h, w, TEXTURE["contrast"])
         return scenes.band_limited_texture(11 + i, h, w, **TEXTURE)
 
     bg = scenes.make_layer(tex(0, height, width), (0.01, 0.0, 8.0 - 0.01 * width / 2),
@@ -128,6 +145,9 @@ def main() -> None:
     ap.add_argument("--step", type=float, default=0.5, help="reference view spacing, px")
     ap.add_argument("--spacing", type=float, default=defocus.DEFAULT_VIEW_SPACING_PX,
                     help="virtual renderer view spacing, px")
+    ap.add_argument("--texture", choices=("sinusoids", "lowpass"), default="sinusoids",
+                    help="sinusoids: plane waves 0.04-0.2 cycles/px; lowpass: the scene "
+                         "engine's Gaussian-filtered noise (most power below 0.06 cycles/px)")
     ap.add_argument("--texture-sigma", type=float, default=TEXTURE["sigma_px"],
                     help="texture low-pass sigma, px (band limit)")
     ap.add_argument("--contrast", type=float, default=TEXTURE["contrast"],
@@ -136,9 +156,10 @@ def main() -> None:
     args = ap.parse_args()
     size = tuple(int(v) for v in args.size.lower().split("x"))
     TEXTURE.update(sigma_px=args.texture_sigma, contrast=args.contrast)
+    TEXTURE_KIND["kind"] = args.texture
     print(f"machine: {platform.node()} {platform.processor() or platform.machine()}, "
           f"numpy {np.__version__}; size {size[0]}x{size[1]}, reference step {args.step} px, "
-          f"virtual view spacing {args.spacing} px; texture {TEXTURE}")
+          f"virtual view spacing {args.spacing} px; texture {args.texture} {TEXTURE}")
     results, ok = {}, True
     for regime, focus in REGIMES:
         res = run_regime(size, focus, args.step, args.spacing)

@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 
 from hdfd_cli import __version__, io
+from hdfd_cli.defocus import DEFAULT_VIEW_SPACING_PX
 from hdfd_cli.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -104,7 +105,7 @@ class SynthConfig:
     preset: str = "default"
     noise: bool = True
     renderer: str = "virtual"
-    view_spacing_px: float = 3.0
+    view_spacing_px: float = DEFAULT_VIEW_SPACING_PX
     max_disparity_px: float = 100.0
     frames_pass: str = "clean"
     scene_preset: str = "flying"
@@ -665,7 +666,7 @@ def _write_manifest(out_dir, source, jobs, skipped, config) -> Path:
 def synthesize_image(image: str | os.PathLike[str], disparity: str | os.PathLike[str],
                      out: str | os.PathLike[str], focus_disparity_px: float,
                      max_kernel_px: int, noise_peak: float | None = None, seed: int = 0,
-                     renderer: str = "virtual", view_spacing_px: float = 3.0,
+                     renderer: str = "virtual", view_spacing_px: float = DEFAULT_VIEW_SPACING_PX,
                      bits: int = 16) -> Path:
     """Render one defocused image with exactly the given parameters and write it.
 

@@ -48,8 +48,9 @@ from hdfd_cli.errors import InputError
 log = logging.getLogger(__name__)
 
 RENDERERS = ("virtual", "naive", "scatter")
-DEFAULT_VIEW_SPACING_PX = 2.5
+DEFAULT_VIEW_SPACING_PX = 4.4
 """Largest shift (px) between neighbouring lens samples of the virtual renderer."""
+_MIN_CELLS = 5  # fewer lens cells across the disk than this and the footprint filters fail
 _LEVEL_STEP_PX = 0.5  # radius step of the level-based gather/scatter blurs
 _GRID_ANGLE = math.atan2(1.0, 2.0)  # rotated grid: no lens columns aligned with image axes
 _GRID_ROTATION = np.array([[math.cos(_GRID_ANGLE), -math.sin(_GRID_ANGLE)],
@@ -108,7 +109,7 @@ def lens_grid(max_radius_px: float, view_spacing_px: float) -> tuple[np.ndarray,
     """Square grid of lens samples over the unit disk, with area weights.
 
     The spacing ``g`` (unit-disk coordinates) is the largest with ``g·max_radius_px ≤
-    view_spacing_px`` and a whole number of cells across the disk. The grid is rotated by
+    view_spacing_px`` and a whole number (at least 5) of cells across the disk. The grid is rotated by
     atan(1/2) so that no column of samples lines up with the image axes (axis-aligned edges
     would otherwise see the columns as a staircase).
 
@@ -117,7 +118,7 @@ def lens_grid(max_radius_px: float, view_spacing_px: float) -> tuple[np.ndarray,
         for rim cells), weights ``(S,)`` summing to 1 (each
         cell's area inside the disk), and the spacing ``g``.
     """
-    cells = max(1, math.ceil(2.0 * max_radius_px / max(view_spacing_px, 1e-3)))
+    cells = max(_MIN_CELLS, math.ceil(2.0 * max_radius_px / max(view_spacing_px, 1e-3)))
     g = 2.0 / cells
     centres = (np.arange(cells) - (cells - 1) / 2) * g
     cy, cx = np.meshgrid(centres, centres, indexing="ij")
@@ -180,46 +181,105 @@ def defocus_virtual(
     if r_max < 1e-6:
         return img.copy()
     offsets, weights, g = lens_grid(r_max, view_spacing_px)
-    filtered = _prefilter_footprint(img, shift_px, g) if PREFILTER else img
+    table = _sample_table(img, shift_px, g)
     warp = _Warper(disp, shift_px, r_max)
-    colour = filtered.reshape(-1, 3)
-    abs_shift = np.abs(shift_px).ravel()
-    acc = np.zeros((disp.size, 3), dtype=np.float32)
-    widest = np.zeros(disp.size, dtype=np.float32)
+    acc = np.zeros((disp.size, table.shape[1]), dtype=np.float32)
     for (ux, uy), w in zip(offsets, weights, strict=True):
-        seen = warp.view(float(ux), float(uy), fill_holes)
-        sample = np.take(colour, seen, axis=0)
+        sample = np.take(table, warp.view(float(ux), float(uy), fill_holes), axis=0)
         sample *= np.float32(w)
         acc += sample
-        np.maximum(widest, np.take(abs_shift, seen), out=widest)
-    out = acc.reshape(img.shape)
-    if POSTFILTER:
-        out = _postfilter_footprint(out, widest.reshape(disp.shape) * np.float32(g))
-    still = (widest == 0).reshape(disp.shape)  # saw only itself in every view: keep exact
+    out = _merge_layers(acc.reshape(disp.shape + (table.shape[1],)), g)
+    still = acc[:, 8].reshape(disp.shape) == 0  # saw only itself in every view: keep exact
     out[still] = img[still]
     return out
 
 
-PREFILTER = True
-POSTFILTER = True
+_BLURRED_FOOTPRINT_PX = 1.5  # cell footprints from here on are anti-aliased by the post-filter
+_POST_STEP_PX = 0.25  # post-filter width quantisation
+_FILL_FACTOR = 4.0  # background fill: local mean over FILL_FACTOR·|shift| px
 
 
-def _postfilter_footprint(image: np.ndarray, footprint_px: np.ndarray) -> np.ndarray:
-    """Smooth the lens-grid staircase: box of each pixel's widest visible cell footprint.
+def _sample_table(image: np.ndarray, shift_px: np.ndarray, cell: float) -> np.ndarray:
+    """What one view sample carries, for source pixels (rows 0…N−1) and fills (N…2N−1).
 
-    Levels of whole px; normalised within the level, so in-focus pixels (footprint 0) are
-    untouched and never mixed into blurred neighbours.
+    Columns: linear RGB; RGB again where the pixel is *blurred* (its footprint of one lens
+    cell ≥ 1.5 px), else 0; the blurred flag; ``|shift|`` where blurred; ``|shift|``.
+    Accumulated over views these give the total colour, the blurred layer (premultiplied)
+    with its coverage and mean shift, and a "moved at all" indicator.
     """
-    level = np.rint(footprint_px / POST_STEP).astype(np.int32)
-    out = image.copy()
+    filtered = _prefilter_footprint(image, shift_px, cell)
+    fill = _fill_colour(image, shift_px, cell)
+    abs_shift = np.abs(shift_px).ravel()
+    blurred = (abs_shift * cell >= _BLURRED_FOOTPRINT_PX).astype(np.float32)
+    rows = []
+    for colour in (filtered, fill):
+        rgb = colour.reshape(-1, 3)
+        rows.append(np.column_stack([rgb, rgb * blurred[:, None], blurred,
+                                     abs_shift * blurred, abs_shift]))
+    return np.ascontiguousarray(np.concatenate(rows), dtype=np.float32)
+
+
+def _merge_layers(acc: np.ndarray, cell: float) -> np.ndarray:
+    """Anti-alias the blurred layer's lens-grid staircase and composite over the sharp rest.
+
+    The blurred layer (premultiplied colour + coverage) is box-filtered by its mean cell
+    footprint; the sharp remainder is rescaled so that the weights still sum to one. Pixels
+    that saw no blurred sample are left as accumulated.
+    """
+    total, layer, cover = acc[:, :, :3], acc[:, :, 3:6], acc[:, :, 6]
+    footprint = np.where(cover > 1e-6, acc[:, :, 7] / np.maximum(cover, 1e-6), 0.0) * cell
+    level = np.rint(footprint / _POST_STEP_PX).astype(np.int32)
+    out = total.copy()
+    stack = np.dstack([layer, cover])
     for value in np.unique(level):
-        if value * POST_STEP < 1.5:
+        width = float(value) * _POST_STEP_PX
+        if width < _BLURRED_FOOTPRINT_PX:
             continue
-        _masked_box(image, level == value, float(value * POST_STEP), out)
+        sel = level == value
+        smooth = _box_region(stack, sel, width)
+        sharp_weight = 1.0 - cover[sel]
+        ratio = np.where(sharp_weight > 1e-4, (1.0 - smooth[:, 3]) / np.maximum(sharp_weight,
+                                                                                 1e-4), 0.0)
+        merged = smooth[:, :3] + (total[sel] - layer[sel]) * ratio[:, None]
+        norm = smooth[:, 3] + sharp_weight * ratio
+        out[sel] = merged / np.maximum(norm, 1e-6)[:, None]
     return out
 
 
-POST_STEP = 0.25
+def _box_region(stack: np.ndarray, sel: np.ndarray, width_px: float) -> np.ndarray:
+    """Plain (unmasked) box filter of ``stack`` evaluated at the pixels of ``sel``: (n, C)."""
+    rows, cols = np.nonzero(sel.any(axis=1))[0], np.nonzero(sel.any(axis=0))[0]
+    half = int(math.ceil(width_px / 2)) + 1
+    y0, y1 = max(rows[0] - half, 0), min(rows[-1] + half + 1, sel.shape[0])
+    x0, x1 = max(cols[0] - half, 0), min(cols[-1] + half + 1, sel.shape[1])
+    kern = _box_taps(width_px)
+    blurred = cv2.sepFilter2D(np.ascontiguousarray(stack[y0:y1, x0:x1]), -1, kern, kern,
+                              borderType=cv2.BORDER_REPLICATE)
+    return blurred[sel[y0:y1, x0:x1]]
+
+
+def _fill_colour(image: np.ndarray, shift_px: np.ndarray, cell: float) -> np.ndarray:
+    """Colours used where a background is extended: the surface's local mean.
+
+    Hidden texture is unknown, and its local mean is a better guess than a copy of the edge
+    pixel. Per footprint level (as in `_prefilter_footprint`), a box of width
+    ``_FILL_FACTOR·|shift|`` masked to the level's pixels that are not at a depth edge (edge
+    pixels may mix both surfaces' colours); sharp surfaces only get their edge pixels
+    replaced.
+    """
+    level = np.rint(shift_px * cell).astype(np.int32)
+    square = np.ones((3, 3), np.uint8)
+    spread = cv2.dilate(shift_px, square) - cv2.erode(shift_px, square)
+    interior = spread <= 0.5
+    out = image.copy()
+    for value in np.unique(level):
+        sel = level == value
+        width = _FILL_FACTOR * float(np.median(np.abs(shift_px[sel])))
+        if width >= 1.5:
+            _masked_box(image, sel, width, out, source=sel & interior)
+        elif (sel & ~interior).any():
+            _masked_box(image, sel & ~interior, 3.0, out, source=sel & interior)
+    return out
 
 
 def _prefilter_footprint(image: np.ndarray, shift_px: np.ndarray, cell: float) -> np.ndarray:
@@ -237,17 +297,23 @@ def _prefilter_footprint(image: np.ndarray, shift_px: np.ndarray, cell: float) -
     return out
 
 
-def _masked_box(image: np.ndarray, sel: np.ndarray, width_px: float, out: np.ndarray) -> None:
-    """Write into ``out[sel]`` the box-filtered ``image`` using only pixels of ``sel``."""
+def _masked_box(image: np.ndarray, sel: np.ndarray, width_px: float, out: np.ndarray,
+                source: np.ndarray | None = None) -> None:
+    """Write into ``out[sel]`` the box-filtered ``image`` using only pixels of ``source``.
+
+    ``source`` defaults to ``sel``; pixels of ``sel`` with no source pixel in reach keep
+    ``out``'s value.
+    """
+    src = sel if source is None else source
     rows, cols = np.nonzero(sel.any(axis=1))[0], np.nonzero(sel.any(axis=0))[0]
     half = int(math.ceil(width_px / 2)) + 1
     y0, y1 = max(rows[0] - half, 0), min(rows[-1] + half + 1, sel.shape[0])
     x0, x1 = max(cols[0] - half, 0), min(cols[-1] + half + 1, sel.shape[1])
-    mask = sel[y0:y1, x0:x1].astype(np.float32)
+    mask = src[y0:y1, x0:x1].astype(np.float32)
     stack = np.dstack([image[y0:y1, x0:x1] * mask[:, :, None], mask])
     kern = _box_taps(width_px)
     blurred = cv2.sepFilter2D(stack, -1, kern, kern, borderType=cv2.BORDER_CONSTANT)
-    inside = mask > 0
+    inside = sel[y0:y1, x0:x1] & (blurred[:, :, 3] > 1e-6)
     out[y0:y1, x0:x1][inside] = blurred[inside, :3] / blurred[inside, 3:4]
 
 
@@ -282,14 +348,17 @@ class _Warper:
         rank[np.argsort(disp.ravel(), kind="stable")] = np.arange(n, dtype=np.int64)
         self.key = (rank << self.bits) | np.arange(n, dtype=np.int64)
         yy, xx = np.mgrid[0 : self.h, 0 : self.w]
+        self.shift = shift_px.ravel().astype(np.float32)
         self.x = (xx.ravel() + self.pad + 0.5).astype(np.float32)  # +0.5: int() rounds
         self.y = (yy.ravel() + self.pad + 0.5).astype(np.float32)
-        self.shift = shift_px.ravel().astype(np.float32)
         self.buffer = np.empty(self.hp * self.wp, dtype=np.int64)
         self.crop = ((yy + self.pad) * self.wp + (xx + self.pad)).ravel()
 
     def view(self, ux: float, uy: float, fill_holes: bool) -> np.ndarray:
-        """Pixel indices ``(H·W,)`` int64 of the source pixels seen from lens position (ux, uy)."""
+        """Indices ``(H·W,)`` int64 of what is seen from lens position (ux, uy) of the disk.
+
+        ``i < H·W``: source pixel i; ``H·W + i``: a hole filled by extending pixel i.
+        """
         tx = (self.x + self.shift * np.float32(ux)).astype(np.int32)
         ty = (self.y + self.shift * np.float32(uy)).astype(np.int32)
         target = ty * self.wp + tx
@@ -297,28 +366,36 @@ class _Warper:
         np.maximum.at(self.buffer, target, self.key)
         seen = self.buffer[self.crop]
         holes = np.flatnonzero(seen < 0)
+        pixel = seen & self.mask
         if holes.size:
-            seen[holes] = self._fill(holes, ux, uy) if fill_holes else self.key[holes]
-        return seen & self.mask
+            if fill_holes:  # extended background: the second half of the colour table
+                pixel[holes] = self._fill(holes, ux, uy)
+            else:
+                pixel[holes] = holes
+        return pixel
 
     def _fill(self, holes: np.ndarray, ux: float, uy: float) -> np.ndarray:
-        """Keys for hole pixels: the farther of the first samples found along ±(ux, uy)."""
+        """Table rows for hole pixels: the farther of the first samples found along ±(ux, uy).
+
+        Row ``N + i`` is the fill colour of pixel i.
+        """
+        n = self.h * self.w
         norm = math.hypot(ux, uy)
         if norm == 0:
-            return self.key[holes]
+            return holes + n
         dx, dy = ux / norm, uy / norm
         hy, hx = np.divmod(holes, self.w)
         best = np.full(holes.size, np.iinfo(np.int64).max, dtype=np.int64)
         for sign in (1.0, -1.0):
             found = self._march(hx + self.pad, hy + self.pad, sign * dx, sign * dy)
-            hit = found >= 0
-            best[hit] = np.minimum(best[hit], found[hit])
+            better = (found >= 0) & (found < best)
+            best[better] = found[better]
         missing = best == np.iinfo(np.int64).max
-        best[missing] = self.key[holes[missing]]
-        return best
+        best[missing] = holes[missing]
+        return (best & self.mask) + n
 
     def _march(self, x0: np.ndarray, y0: np.ndarray, dx: float, dy: float) -> np.ndarray:
-        """First non-hole buffer entry along (dx, dy) from each (x0, y0); −1 when none."""
+        """First non-hole key along (dx, dy) from each (x0, y0); −1 when none."""
         found = np.full(x0.size, -1, dtype=np.int64)
         pending = np.arange(x0.size)
         grid = self.buffer.reshape(self.hp, self.wp)

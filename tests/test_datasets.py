@@ -78,7 +78,7 @@ def _tree_digest(out: Path) -> dict[str, str]:
     }
 
 
-CFG = SynthConfig(train=3, test=2, seed=4, size=(96, 64), view_spacing_px=3.0)
+CFG = SynthConfig(train=3, test=2, seed=4, size=(96, 64))
 
 
 def test_procedural_bytes_do_not_depend_on_workers(tmp_path):

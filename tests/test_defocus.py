@@ -17,6 +17,18 @@ def _texture_linear(h: int, w: int, seed: int = 3) -> np.ndarray:
     return srgb_to_linear(scenes.band_limited_texture(seed, h, w))
 
 
+def _waves(seed: int, h: int, w: int) -> np.ndarray:
+    """Band-limited sRGB texture: 8 plane waves per channel, 0.04–0.2 cycles/px."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    chans = []
+    for _ in range(3):
+        t = sum(np.sin(2 * np.pi * rng.uniform(0.04, 0.2) * (xx * np.cos(a) + yy * np.sin(a))
+                       + rng.uniform(0, 6.3)) for a in rng.uniform(0, np.pi, 8))
+        chans.append(0.5 + 0.075 * t)
+    return np.clip(np.dstack(chans), 0, 1).astype(np.float32)
+
+
 def _psnr(a: np.ndarray, b: np.ndarray) -> float:
     return 10 * math.log10(1.0 / max(float(np.mean((a - b) ** 2)), 1e-12))
 
@@ -76,25 +88,41 @@ def test_energy_is_conserved_on_layer_indicators(renderer):
     assert out.min() >= -1e-6
 
 
+def _bar_scene(w: int, h: int, onehot: bool):
+    def tex(i, seed):
+        if not onehot:
+            return _waves(seed, h, w)
+        t = np.zeros((h, w, 3), np.float32)
+        t[:, :, i] = 1.0
+        return t
+
+    cov = np.zeros((h, w), np.float32)
+    cov[:, 40:60] = 1.0
+    bg = scenes.make_layer(tex(0, 1), (0.0, 0.0, 8.0), extend=True)
+    fg = scenes.make_layer(tex(1, 2), (0.0, 0.0, 40.0), coverage=cov)
+    return scenes.scene_from_layers(w, h, [bg, fg])
+
+
 def test_virtual_beats_naive_gather_at_an_in_focus_occluder():
     """Against exact light-field defocus, the z-test removes the halo naive gather leaves."""
     w, h = 128, 72
-    bg = scenes.make_layer(scenes.band_limited_texture(1, h, w), (0.0, 0.0, 8.0), extend=True)
-    cov = np.zeros((h, w), np.float32)
-    cov[:, 40:60] = 1.0
-    fg = scenes.make_layer(scenes.band_limited_texture(2, h, w), (0.0, 0.0, 40.0), coverage=cov)
-    scene = scenes.scene_from_layers(w, h, [bg, fg])
-    aif, disp = scenes.render_view(scene, 0.0, 0.0)
-    k = defocus.aperture_from_max_kernel(disp, 40.0, 15)
-    ref = scenes.render_defocus_exact(scene, 40.0, k, max_step_px=1.0)
     band = np.zeros((h, w), bool)
     band[10:-10, 28:72] = True
     scores = {}
-    for name in ("virtual", "naive"):
-        out = linear_to_srgb(defocus.defocus_linear(srgb_to_linear(aif), disp, 40.0, k, name))
-        scores[name] = _psnr(out[band], ref[band])
-    assert scores["virtual"] > 36.0
-    assert scores["virtual"] > scores["naive"] + 3.0
+    for onehot in (False, True):
+        scene = _bar_scene(w, h, onehot)
+        aif, disp = scenes.render_view(scene, 0.0, 0.0)
+        k = defocus.aperture_from_max_kernel(disp, 40.0, 15)
+        ref = srgb_to_linear(scenes.render_defocus_exact(scene, 40.0, k, max_step_px=1.0))
+        for name in ("virtual", "naive"):
+            out = defocus.defocus_linear(srgb_to_linear(aif), disp, 40.0, k, name)
+            if onehot:  # light given to the wrong layer
+                scores[name, "attribution"] = 0.5 * np.abs(out - ref).sum(axis=2)[band].mean()
+            else:
+                scores[name, "psnr"] = _psnr(linear_to_srgb(out)[band], linear_to_srgb(ref)[band])
+    assert scores["virtual", "psnr"] > 38.0
+    assert scores["virtual", "attribution"] < 0.005
+    assert scores["naive", "attribution"] > 0.03
 
 
 def test_aperture_from_max_kernel():
