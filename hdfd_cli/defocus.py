@@ -109,9 +109,9 @@ def lens_grid(max_radius_px: float, view_spacing_px: float) -> tuple[np.ndarray,
     """Square grid of lens samples over the unit disk, with area weights.
 
     The spacing ``g`` (unit-disk coordinates) is the largest with ``g·max_radius_px ≤
-    view_spacing_px`` and a whole number (at least 5) of cells across the disk. The grid is rotated by
-    atan(1/2) so that no column of samples lines up with the image axes (axis-aligned edges
-    would otherwise see the columns as a staircase).
+    view_spacing_px`` and a whole number (at least 5) of cells across the disk. The grid is
+    rotated by atan(1/2) so that no column of samples lines up with the image axes
+    (axis-aligned edges would otherwise see the columns as a staircase).
 
     Returns:
         offsets ``(S, 2)`` float64 (x, y) cell centres (centroids of the part inside the disk
@@ -195,7 +195,7 @@ def defocus_virtual(
 
 
 _BLURRED_FOOTPRINT_PX = 1.5  # cell footprints from here on are anti-aliased by the post-filter
-_POST_STEP_PX = 0.25  # post-filter width quantisation
+_POST_STEP_PX = 0.5  # post-filter width quantisation
 _FILL_FACTOR = 4.0  # background fill: local mean over FILL_FACTOR·|shift| px
 
 
@@ -311,8 +311,13 @@ def _masked_box(image: np.ndarray, sel: np.ndarray, width_px: float, out: np.nda
     x0, x1 = max(cols[0] - half, 0), min(cols[-1] + half + 1, sel.shape[1])
     mask = src[y0:y1, x0:x1].astype(np.float32)
     stack = np.dstack([image[y0:y1, x0:x1] * mask[:, :, None], mask])
-    kern = _box_taps(width_px)
-    blurred = cv2.sepFilter2D(stack, -1, kern, kern, borderType=cv2.BORDER_CONSTANT)
+    if width_px > 6.0:  # wide: running-sum box of the nearest odd width, O(1) per pixel
+        size = 2 * int(round(width_px / 2)) + 1
+        blurred = cv2.boxFilter(stack, -1, (size, size), normalize=False,
+                                borderType=cv2.BORDER_CONSTANT)
+    else:
+        kern = _box_taps(width_px)
+        blurred = cv2.sepFilter2D(stack, -1, kern, kern, borderType=cv2.BORDER_CONSTANT)
     inside = sel[y0:y1, x0:x1] & (blurred[:, :, 3] > 1e-6)
     out[y0:y1, x0:x1][inside] = blurred[inside, :3] / blurred[inside, 3:4]
 
@@ -332,13 +337,14 @@ class _Warper:
     The z-buffer holds int64 keys ``rank << bits | pixel``: ``rank`` is the pixel's position
     in ascending disparity order, so "nearest surface wins" is ``np.maximum.at`` on keys
     (ties broken deterministically) and the winner's pixel index is the key's low bits.
-    Targets land in a buffer padded by ``ceil(r_max) + 1`` px on every side, so no sample is
-    ever out of range and samples just outside the frame can fill border holes.
+    Targets land in a buffer padded by ``ceil(2·r_max) + 2`` px on every side, so neither a
+    sample nor the hole march is ever out of range, and samples just outside the frame can
+    fill border holes.
     """
 
     def __init__(self, disp: np.ndarray, shift_px: np.ndarray, r_max: float):
         self.h, self.w = disp.shape
-        self.pad = int(math.ceil(r_max)) + 1
+        self.pad = int(math.ceil(2 * r_max)) + 2  # room for the hole march, unclipped
         self.wp, self.hp = self.w + 2 * self.pad, self.h + 2 * self.pad
         self.max_steps = int(math.ceil(2 * r_max)) + 1
         n = disp.size
@@ -400,8 +406,8 @@ class _Warper:
         pending = np.arange(x0.size)
         grid = self.buffer.reshape(self.hp, self.wp)
         for step in range(1, self.max_steps + 1):
-            px = np.clip(np.rint(x0[pending] + step * dx), 0, self.wp - 1).astype(np.int64)
-            py = np.clip(np.rint(y0[pending] + step * dy), 0, self.hp - 1).astype(np.int64)
+            px = (x0[pending] + (step * dx + 0.5)).astype(np.int64)  # positive: floor
+            py = (y0[pending] + (step * dy + 0.5)).astype(np.int64)
             value = grid[py, px]
             hit = value >= 0
             found[pending[hit]] = value[hit]

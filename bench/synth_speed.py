@@ -1,0 +1,83 @@
+"""Seconds per 960×540 synth sample: virtual renderer, naive gather, exact light-field reference.
+
+One procedural frame (scene engine, preset ``flying``) with the worst-case kernel of the
+paper's range (23 px); for the two synthesizers the time is a whole sample — defocus
+rendering, Poisson noise on the three images, writing the 16-bit triplet — and for the
+exact reference it is the defocus alone (light-field integration over the scene's layers,
+0.5 px view spacing). Median of ``--repeat`` runs, single process.
+
+    PYTHONPATH=. python bench/synth_speed.py [--size 960x540] [--repeat 3] [--kernel 23]
+
+Target (issue 3): ≤ 1.0 s per sample on a 2-core CPU, so the 910-sample paper set takes
+< 20 min with ``--workers 2``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hdfd_cli import datasets, io, scenes
+from hdfd_cli.defocus import DEFAULT_VIEW_SPACING_PX
+
+
+def time_sample(frame, renderer: str, kernel: int, out: Path, repeat: int) -> float:
+    cfg = datasets.SynthConfig(renderer=renderer)
+    filled = datasets.fill_invalid_disparity(frame.disparity_px)
+    params = datasets.sample_parameters(cfg, "train", 0, filled)
+    lo, hi = float(filled.min()), float(filled.max())
+    focus = lo + 0.25 * (hi - lo)
+    params.update(focus_disparity_px=focus, max_kernel_px=kernel,
+                  K=(kernel - 1) / 2 / max(hi - focus, focus - lo), noise_peak_photons=1000.0)
+    times = []
+    for i in range(repeat):
+        t0 = time.perf_counter()
+        triplet = datasets.render_sample(frame, params, cfg, "train", 0)
+        triplet.meta = {"bench": renderer}
+        io.write_triplet(out / f"{renderer}-{i}", triplet)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", default="960x540")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--kernel", type=int, default=23, help="largest kernel diameter, px")
+    ap.add_argument("--reference-step", type=float, default=0.5)
+    args = ap.parse_args()
+    width, height = (int(v) for v in args.size.lower().split("x"))
+    print(f"machine: {platform.node()} {platform.machine()}, {os.cpu_count()} CPUs "
+          f"(load average {os.getloadavg()[0]:.1f}), numpy {np.__version__}; "
+          f"{width}x{height}, kernel {args.kernel} px, view spacing {DEFAULT_VIEW_SPACING_PX} px")
+    scene = scenes.make_scene(1, scenes.SceneConfig(width=width, height=height))
+    views = scenes.render_stereo(scene)
+    frame = datasets.Frame(views.left, views.right, views.disparity_left.astype(np.float32))
+    with tempfile.TemporaryDirectory() as tmp:
+        virtual = time_sample(frame, "virtual", args.kernel, Path(tmp), args.repeat)
+        naive = time_sample(frame, "naive", args.kernel, Path(tmp), args.repeat)
+    d = frame.disparity_px
+    lo, hi = float(d.min()), float(d.max())
+    focus = lo + 0.25 * (hi - lo)
+    k = (args.kernel - 1) / 2 / max(hi - focus, focus - lo)
+    t0 = time.perf_counter()
+    scenes.render_defocus_exact(scene, focus, k, args.reference_step)
+    exact = time.perf_counter() - t0
+    print(f"\n{'method':28s} {'s/sample':>9s} {'vs exact':>9s}")
+    print(f"{'virtual (render+noise+write)':28s} {virtual:9.2f} {exact / virtual:8.1f}x faster")
+    print(f"{'naive gather (same)':28s} {naive:9.2f} {exact / naive:8.1f}x faster")
+    print(f"{'exact light field (render)':28s} {exact:9.2f} {1.0:8.1f}x")
+    print(f"\n910 samples with --workers 2 at this speed: {910 * virtual / 2 / 60:.1f} min "
+          f"(target < 20 min; per-sample target ≤ 1.0 s: "
+          f"{'met' if virtual <= 1.0 else 'NOT met'})")
+
+
+if __name__ == "__main__":
+    main()
