@@ -9,7 +9,10 @@ pixel ``(x0 + j, y0 + i)``. Pixel centres are at integer coordinates.
 A pinhole view of the left camera moved by ``(ox, oy)`` baselines shows the surface point of
 disparity ``d`` at ``(x − ox·d, y − oy·d)``; offset ``(1, 0)`` is the right camera. For a planar
 layer this map is affine, so every view of a layer is an affine warp of its rasters, solved in
-closed form and resampled with `cv2.warpAffine` (bicubic). Views are composited with
+closed form and resampled with `cv2.warpAffine` (bilinear, from rasters kept 2x upsampled by
+a texel-aligned cubic filter: the left view reproduces the texture exactly, and the exact
+defocus of a band-limited plane matches the disk convolution at 68–80 dB PSNR). Views are
+composited with
 nearest-surface visibility: layers are painted far to near with a per-pixel z-test against the
 analytic disparity of the layer; the colour is anti-aliased by the layer's fractional coverage
 and the disparity is that of the nearest layer covering the pixel centre (coverage ≥ 0.5).
@@ -18,6 +21,12 @@ Exact defocus averages (in linear light) views over a disk aperture of radius ``
 refocused so that ``d = d_f`` is still; lens samples lie on a square grid fine enough that
 neighbouring views shift by at most ``max_step_px`` and are weighted by their cell's area inside
 the disk. This is light-field integration, so visibility and hidden surfaces are exact.
+
+Anti-aliasing: coverage masks are drawn at 4x and area-averaged; generated textures are
+smooth (noise is low-passed, stripes/checkers have edges ≥ ~1.5 px wide, glyphs are drawn
+anti-aliased and lightly blurred). A view is one sample per pixel of these (no further
+supersampling). Rasters beyond a background's border are mirrored; the default margin
+(d_max + 8 px) keeps stereo views inside the generated texture.
 
 Shapes: images ``(H, W, 3)`` float32 RGB in [0, 1] (sRGB-encoded unless named ``linear``),
 disparities ``(H, W)`` float32 px.
@@ -118,18 +127,32 @@ class Layer:
 
 
 def _upsample(raster: np.ndarray, extend: bool) -> np.ndarray:
-    """Bicubic 2x upsampling that keeps texel (i, j) at (2i, 2j); result clipped to [0, 1].
+    """2x upsampling that keeps texel (i, j) at (2i, 2j); result clipped to [0, 1].
 
+    New texels are the 4-tap cubic (Catmull-Rom) midpoints ``(−1, 9, 9, −1)/16``, separably.
     Views are then resampled bilinearly from this raster: about 10x cheaper than bicubic
     warps in OpenCV, and accurate for textures band-limited below ~0.25 cycles/px.
     """
-    h, w = raster.shape[:2]
-    mat = np.array([[1.0 / _OVERSAMPLE, 0.0, 0.0], [0.0, 1.0 / _OVERSAMPLE, 0.0]])
-    size = (_OVERSAMPLE * (w - 1) + 1, _OVERSAMPLE * (h - 1) + 1)
     border = cv2.BORDER_REFLECT_101 if extend else cv2.BORDER_CONSTANT
-    up = cv2.warpAffine(raster, mat, size, flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
-                        borderMode=border)
-    return np.clip(up, 0.0, 1.0, out=up)
+    kernel = np.array([[-1.0, 9.0, 9.0, -1.0]], np.float32) / 16.0
+    out = np.ascontiguousarray(raster, dtype=np.float32)
+    for axis in (1, 0):
+        k = kernel if axis == 1 else kernel.T
+        anchor = (1, 0) if axis == 1 else (0, 1)
+        mid = cv2.filter2D(out, -1, k, anchor=anchor, borderType=border)
+        n = out.shape[axis]
+        shape = list(out.shape)
+        shape[axis] = 2 * n - 1
+        up = np.empty(shape, np.float32)
+        index = [slice(None)] * out.ndim
+        index[axis] = slice(0, None, 2)
+        up[tuple(index)] = out
+        head = [slice(None)] * out.ndim
+        head[axis] = slice(0, n - 1)
+        index[axis] = slice(1, None, 2)
+        up[tuple(index)] = mid[tuple(head)]
+        out = up
+    return np.clip(out, 0.0, 1.0, out=out)
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,7 +184,15 @@ class Scene:
 
 @dataclass(frozen=True, eq=False)
 class StereoViews:
-    """Rendered stereo pair: images (H, W, 3) sRGB, disparities (H, W) px, occlusion (H, W)."""
+    """Rendered stereo pair.
+
+    Attributes:
+        left, right: ``(H, W, 3)`` float32 sRGB in [0, 1]; right = view at offset (1, 0).
+        disparity_left, disparity_right: ``(H, W)`` float32 px, positive; x_right = x_left − d
+            (for the right map: x_left = x_right + d).
+        occlusion_left: ``(H, W)`` bool, True where the left pixel's surface point is hidden
+            in the right view by a nearer surface or falls outside the right frame.
+    """
 
     left: np.ndarray
     right: np.ndarray
@@ -726,10 +757,13 @@ def _margin_px(cfg: SceneConfig) -> int:
     return int(np.ceil(cfg.disparity_max_px)) + 8
 
 
-def _random_plane(rng, box, lo: float, hi: float, tilt: float) -> tuple[float, float, float]:
+def _random_plane(
+    rng, box, lo: float, hi: float, tilt: float, max_slope: float = 0.15
+) -> tuple[float, float, float]:
     """A plane whose disparity stays in [lo, hi] over box ``(x0, y0, x1, y1)``.
 
-    ``tilt`` in [0, 1] is the fraction of the available head-room used by the slant.
+    ``tilt`` in [0, 1] is the fraction of the available head-room used by the slant; the
+    slope is at most ``max_slope`` px of disparity per px (so views rarely fore-shorten much).
     """
     x0, y0, x1, y1 = box
     cx, cy = (x0 + x1) / 2.0, (y0 + y1) / 2.0
@@ -739,6 +773,8 @@ def _random_plane(rng, box, lo: float, hi: float, tilt: float) -> tuple[float, f
     share = rng.uniform()
     gx = rng.choice([-1.0, 1.0]) * share * room / hw
     gy = rng.choice([-1.0, 1.0]) * (1.0 - share) * room / hh
+    shrink = min(1.0, max_slope / max(abs(gx), abs(gy), 1e-12))
+    gx, gy = gx * shrink, gy * shrink
     return gx, gy, dc - gx * cx - gy * cy
 
 
@@ -752,10 +788,15 @@ def _background(rng, cfg: SceneConfig, texture: np.ndarray | str, lo: float, hi:
     return make_layer(tex, plane, origin=(-m, -m), extend=True, name=name)
 
 
-def _object(rng, cfg: SceneConfig, shape: str, texture, lo: float, hi: float) -> Layer:
-    """A shaped, textured, possibly slanted plane at a random place, disparity in [lo, hi]."""
+def _object(
+    rng, cfg: SceneConfig, shape: str, texture, lo: float, hi: float, size=(0.04, 0.22)
+) -> Layer:
+    """A shaped, textured, possibly slanted plane at a random place, disparity in [lo, hi].
+
+    ``size``: log-uniform range of the shape's radius as a fraction of the frame's short side.
+    """
     short = min(cfg.width, cfg.height)
-    radius = float(np.exp(rng.uniform(np.log(0.04 * short), np.log(0.22 * short))))
+    radius = float(np.exp(rng.uniform(np.log(size[0] * short), np.log(size[1] * short))))
     cov = make_shape(shape, _seed(rng), max(radius, 4.0))
     n = cov.shape[0]
     tex = texture(rng, n, n) if callable(texture) else make_texture(texture, _seed(rng), n, n)
@@ -810,7 +851,8 @@ def _build_thin(rng, cfg: SceneConfig) -> list[Layer]:
     thin = ["fence", "wheel", "stick", "ring", "frame", "glyph"]
     for i in range(int(rng.integers(6, 15))):
         shape = str(rng.choice(thin if i % 4 else ["ellipse", "polygon"]))
-        layers.append(_object(rng, cfg, shape, str(rng.choice(TEXTURE_KINDS)), lo, hi))
+        texture = str(rng.choice(TEXTURE_KINDS))
+        layers.append(_object(rng, cfg, shape, texture, lo, hi, size=(0.06, 0.3)))
     return layers
 
 
@@ -840,30 +882,42 @@ def _band_layer(rng, cfg: SceneConfig, top: float, bottom: float, plane, name: s
 def _build_staircase(rng, cfg: SceneConfig) -> list[Layer]:
     """Risers (fronto-parallel) and treads (slanted in y) of a staircase seen from the front.
 
-    The bottom step is nearest. Every riser extends down behind the nearer steps so that
-    views from other lens positions see real surfaces; all textures are horizontal stripes.
+    The bottom step is nearest. Every riser extends down behind the nearer steps (by the raster
+    margin, ≥ d_max px) so that views from other lens positions see real surfaces; all
+    textures are horizontal stripes.
     """
     lo, span = cfg.disparity_min_px, cfg.disparity_max_px - cfg.disparity_min_px
     n = int(rng.integers(5, 10))
     d_far, d_near = lo + rng.uniform(0.0, 0.15) * span, lo + rng.uniform(0.7, 1.0) * span
     riser_d = d_near + (d_far - d_near) * np.arange(n) / (n - 1)
-    tread_frac = rng.uniform(0.25, 0.45)
-    riser_h = cfg.height / (n + (n - 1) * tread_frac)
+    tread_h, riser_h = _step_heights(rng, cfg.height, n, abs(riser_d[0] - riser_d[1]))
     m = _margin_px(cfg)
     bg = make_layer(_horizontal_stripes(rng, cfg.height + 2 * m, cfg.width + 2 * m),
                     (0.0, 0.0, lo), origin=(-m, -m), extend=True, name="background:stripes")
     layers, bottom_edge = [bg], cfg.height - 0.5
     for k in range(n):
         top = bottom_edge - riser_h if k < n - 1 else -m
-        layers.append(_band_layer(rng, cfg, top, cfg.height + m, (0.0, 0.0, riser_d[k]),
+        hidden_bottom = min(bottom_edge + m, cfg.height + m)  # m px of surface behind nearer steps
+        layers.append(_band_layer(rng, cfg, top, hidden_bottom, (0.0, 0.0, riser_d[k]),
                                   f"riser{k}:stripes"))
         if k < n - 1:
-            t_top = top - riser_h * tread_frac
+            t_top = top - tread_h
             slope = (riser_d[k] - riser_d[k + 1]) / (top - t_top)
             plane = (0.0, slope, riser_d[k] - slope * top)
             layers.append(_band_layer(rng, cfg, t_top, top, plane, f"tread{k}:stripes"))
-        bottom_edge = top - riser_h * tread_frac
+        bottom_edge = top - tread_h
     return layers
+
+
+def _step_heights(rng, height: int, n: int, step_px: float) -> tuple[float, float]:
+    """Tread and riser heights (px) of n steps filling the frame height.
+
+    Treads are tall enough that their disparity slope is ≤ 0.3 px/px where the frame allows
+    (a horizontal plane seen from a camera above it has a modest slope).
+    """
+    tread_h = rng.uniform(0.25, 0.45) * height / n
+    tread_h = min(max(tread_h, step_px / 0.3), 0.6 * height / (n - 1))
+    return tread_h, (height - (n - 1) * tread_h) / n
 
 
 _BUILDERS = {
