@@ -116,18 +116,23 @@ def _parse_shard(value: str) -> tuple[int, int]:
 @click.option("--max-kernel", type=int, default=None,
               help="Largest kernel diameter N, px (r_max = (N-1)/2).")
 @click.option("--noise-peak", type=float, default=None,
-              help="--image: Poisson photon peak (default: no noise).")
+              help="--image: Poisson photon peak at white (default: no noise).")
 @click.option("--out", required=True, type=click.Path(), help="Dataset folder or image path.")
-@click.option("--train", "n_train", type=click.IntRange(min=0), default=750)
-@click.option("--test", "n_test", type=click.IntRange(min=0), default=160)
-@click.option("--seed", type=int, default=0)
-@click.option("--workers", type=click.IntRange(min=1), default=1)
+@click.option("--train", "n_train", type=click.IntRange(min=0), default=750,
+              help="Training samples (drawn from TRAIN).")
+@click.option("--test", "n_test", type=click.IntRange(min=0), default=160,
+              help="Test samples (drawn from TEST).")
+@click.option("--seed", type=int, default=0,
+              help="Selection and per-sample seed (same seed, same bytes).")
+@click.option("--workers", type=click.IntRange(min=1), default=1,
+              help="Processes; the output does not depend on it.")
 @click.option("--shard", default="0/1", help="i/n: write every n-th sample from i.")
 @click.option("--overwrite", is_flag=True, help="Redo finished samples.")
 @click.option("--preset", type=click.Choice(["default", "paper"]), default="default",
               help="paper: noise peak 1000 photons (default: log-uniform 300-3000).")
 @click.option("--no-noise", is_flag=True, help="Clean set: no Poisson noise.")
-@click.option("--renderer", type=click.Choice(["virtual", "naive"]), default="virtual")
+@click.option("--renderer", type=click.Choice(["virtual", "naive"]), default="virtual",
+              help="virtual: occlusion-aware light-field rendering; naive: per-pixel gather.")
 @click.option("--max-disparity", type=float, default=100.0,
               help="Skip frames whose maximum disparity reaches this, px.")
 @click.option("--pass", "frames_pass", type=click.Choice(["clean", "final"]), default="clean",
