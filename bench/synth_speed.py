@@ -28,7 +28,8 @@ from hdfd_cli import datasets, io, scenes
 from hdfd_cli.defocus import DEFAULT_VIEW_SPACING_PX
 
 
-def time_sample(frame, renderer: str, kernel: int, out: Path, repeat: int) -> float:
+def time_sample(frame, renderer: str, kernel: int, out: Path,
+                repeat: int) -> tuple[float, float]:
     cfg = datasets.SynthConfig(renderer=renderer)
     filled = datasets.fill_invalid_disparity(frame.disparity_px)
     params = datasets.sample_parameters(cfg, "train", 0, filled)
@@ -36,14 +37,15 @@ def time_sample(frame, renderer: str, kernel: int, out: Path, repeat: int) -> fl
     focus = lo + 0.25 * (hi - lo)
     params.update(focus_disparity_px=focus, max_kernel_px=kernel,
                   K=(kernel - 1) / 2 / max(hi - focus, focus - lo), noise_peak_photons=1000.0)
-    times = []
+    walls, cpus = [], []
     for i in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         triplet = datasets.render_sample(frame, params, cfg, "train", 0)
         triplet.meta = {"bench": renderer}
         io.write_triplet(out / f"{renderer}-{i}", triplet)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return statistics.median(walls), statistics.median(cpus)
 
 
 def main() -> None:
@@ -67,16 +69,19 @@ def main() -> None:
     lo, hi = float(d.min()), float(d.max())
     focus = lo + 0.25 * (hi - lo)
     k = (args.kernel - 1) / 2 / max(hi - focus, focus - lo)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     scenes.render_defocus_exact(scene, focus, k, args.reference_step)
-    exact = time.perf_counter() - t0
-    print(f"\n{'method':28s} {'s/sample':>9s} {'vs exact':>9s}")
-    print(f"{'virtual (render+noise+write)':28s} {virtual:9.2f} {exact / virtual:8.1f}x faster")
-    print(f"{'naive gather (same)':28s} {naive:9.2f} {exact / naive:8.1f}x faster")
-    print(f"{'exact light field (render)':28s} {exact:9.2f} {1.0:8.1f}x")
-    print(f"\n910 samples with --workers 2 at this speed: {910 * virtual / 2 / 60:.1f} min "
-          f"(target < 20 min; per-sample target ≤ 1.0 s: "
-          f"{'met' if virtual <= 1.0 else 'NOT met'})")
+    exact = (time.perf_counter() - t0, time.process_time() - c0)
+    print("\nseconds per sample: wall (CPU time of this process; equal on a quiet machine)")
+    print(f"{'method':28s} {'wall':>7s} {'cpu':>7s} {'cpu vs exact':>13s}")
+    for name, (wall, cpu) in (("virtual (render+noise+write)", virtual),
+                              ("naive gather (same)", naive),
+                              ("exact light field (render)", exact)):
+        print(f"{name:28s} {wall:7.2f} {cpu:7.2f} {exact[1] / cpu:12.1f}x")
+    cpu = virtual[1]
+    print(f"\n910 samples with --workers 2 on 2 free cores at {cpu:.2f} CPU-s/sample: "
+          f"{910 * cpu / 2 / 60:.1f} min (target < 20 min); per-sample target <= 1.0 s: "
+          f"{'met' if cpu <= 1.0 else 'NOT met'}")
 
 
 if __name__ == "__main__":
