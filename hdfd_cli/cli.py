@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import click
 
@@ -79,6 +80,390 @@ def cli(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     """
     ctx.obj = AppState(verbosity=verbose, quiet=quiet, debug=debug)
     _configure_logging(verbose, quiet)
+
+# --- infer ---
+
+
+def _device_option(func):
+    return click.option(
+        "--device", default="auto", metavar="auto|cpu|cuda[:N]",
+        help="Where the networks run (auto: CUDA when available).",
+    )(func)
+
+
+def _precision_option(func):
+    return click.option(
+        "--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto",
+        help="Network precision (auto: bf16 on CUDA and AMX/AVX512-BF16 CPUs, else fp32).",
+    )(func)
+
+
+def _parse_range(value: str) -> str | tuple[float, float]:
+    if value in ("auto", "shared"):
+        return value
+    try:
+        low, high = (float(v) for v in value.split(":"))
+    except ValueError:
+        raise click.BadParameter("use auto, shared or LOW:HIGH in px (e.g. 0:96)") from None
+    if not low < high:
+        raise click.BadParameter(f"LOW must be below HIGH, got {value}")
+    return low, high
+
+
+@cli.command("infer")
+@click.argument("triplets", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--model", "model_spec", required=True, metavar="CKPT",
+              help="Checkpoint (.pt or .safetensors); its arch decides which images are read.")
+@click.option("--out", required=True, type=click.Path(path_type=Path),
+              help="Output folder; one sub-folder per triplet.")
+@click.option("--overwrite", is_flag=True, help="Redo triplets whose outputs exist.")
+@click.option("--batch-size", type=click.IntRange(min=1), default=4,
+              help="Triplets per forward pass (same-size triplets only).")
+@_device_option
+@_precision_option
+@click.option("--range", "value_range", default="auto", metavar="auto|shared|LOW:HIGH",
+              help="Preview colour range: per map, shared by all maps of the run, or fixed px.")
+@click.option("--match-exposure", is_flag=True,
+              help="Normalise the defocused image's brightness to the all-focus image "
+                   "(DSLR captures with a changed aperture).")
+@click.option("--workers", type=click.IntRange(min=1), default=2,
+              help="Threads decoding inputs and encoding outputs (each).")
+@pass_state
+def infer_command(
+    state: AppState, triplets: tuple[Path, ...], model_spec: str, out: Path, overwrite: bool,
+    batch_size: int, device: str, precision: str, value_range: str, match_exposure: bool,
+    workers: int,
+) -> None:
+    """Predict disparity for triplet folders, dataset folders or globs of them.
+
+    \b
+    Writes, per triplet, OUT/<triplet>/:
+      disparity.pfm        float32 px (left view, positive)
+      disparity.png        16-bit, value = disparity x 256, 0 = invalid
+      disparity_color.png  turbo preview
+      disparity.json       sidecar: model, precision, device, time, size, range
+    Prints the written files on stdout, one per line. Images of any size are padded, never
+    resized. DfD reads defocus+left, stereo left+right, fusion all three.
+    """
+    from hdfd_cli import infer as infer_lib
+
+    config = infer_lib.InferConfig(
+        batch_size=batch_size, value_range=_parse_range(value_range), overwrite=overwrite,
+        match_exposure=match_exposure, workers=workers,
+    )
+    method = infer_lib.resolve_model(model_spec, device=device, precision=precision)
+    written = infer_lib.infer(triplets, method, out, config, progress=state.show_progress)
+    for path in written:
+        click.echo(str(path))
+
+
+# --- end infer ---
+
+# --- evaluate ---
+
+
+def _rich_table(rep, console) -> None:
+    from rich.table import Table
+
+    from hdfd_cli import report
+
+    table = Table(title=f"{rep.triplets} test triplets")
+    for key, heading in report.COLUMNS:
+        table.add_column(heading, justify="left" if key == "method" else "right")
+    for row in rep.rows():
+        table.add_row(*(report.format_value(k, row[k]) for k, _ in report.COLUMNS))
+    console.print(table)
+    console.print(report.policy_sentence(rep.policy), style="dim", highlight=False)
+
+
+@cli.command("evaluate")
+@click.argument("data", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--model", "models", multiple=True, metavar="CKPT",
+              help="Checkpoint to score (repeat for several).")
+@click.option("--baseline", "baselines", multiple=True, type=click.Choice(["sgbm"]),
+              help="Classical baseline to score (repeat for several).")
+@click.option("--max-disparity", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Do not score ground truth at or above this many px.")
+@click.option("--averaging", type=click.Choice(["image", "pixel"]), default="image",
+              help="Mean of per-image metrics (paper style) or pooled over all pixels.")
+@click.option("--split", type=click.Choice(["train", "test"]), default=None,
+              help="Dataset split [default: test when the folder has one].")
+@click.option("--format", "fmt", type=click.Choice(["table", "json", "csv", "markdown"]),
+              default="table", help="What goes to stdout (json/csv/markdown: the table "
+                                    "is then shown on stderr).")
+@click.option("--figure", type=click.Path(path_type=Path, dir_okay=False), default=None,
+              help="Write a picture grid (inputs, ground truth, disparity and error per "
+                   "method) to this PNG.")
+@click.option("--figure-rows", type=click.IntRange(min=1), default=4,
+              help="Triplets shown in the figure.")
+@_device_option
+@_precision_option
+@click.option("--workers", type=click.IntRange(min=1), default=2, help="Decoding threads.")
+@pass_state
+def evaluate_command(
+    state: AppState, data: tuple[Path, ...], models: tuple[str, ...],
+    baselines: tuple[str, ...], max_disparity: float | None, averaging: str,
+    split: str | None, fmt: str, figure: Path | None, figure_rows: int, device: str,
+    precision: str, workers: int,
+) -> None:
+    """Score checkpoints and baselines on test triplets: >1/>3/>5 px, MAE, time per image.
+
+    The columns of the paper's Table 1. NaN/inf ground truth (and, with --max-disparity,
+    large values) is not scored; the rules are printed with the results.
+    """
+    from rich.console import Console
+
+    from hdfd_cli import baselines as baselines_lib
+    from hdfd_cli import infer as infer_lib
+    from hdfd_cli import report
+
+    if not models and not baselines:
+        raise click.UsageError("give at least one --model or --baseline")
+    config = infer_lib.EvaluateConfig(
+        max_disparity_px=max_disparity, averaging=averaging, split=split, figure=figure,
+        figure_rows=figure_rows, workers=workers,
+    )
+    methods = [infer_lib.resolve_model(m, device=device, precision=precision) for m in models]
+    methods += [baselines_lib.build_baseline(b) for b in baselines]
+    rep = infer_lib.evaluate(data, methods, config, progress=state.show_progress)
+    if fmt == "table":
+        _rich_table(rep, Console())
+    else:
+        if not state.quiet:
+            _rich_table(rep, Console(stderr=True))
+        render = {"json": report.render_json, "csv": report.render_csv,
+                  "markdown": report.render_markdown}[fmt]
+        click.echo(render(rep).rstrip("\n"))
+    if figure is not None:
+        click.echo(f"hdfd: figure written to {figure}", err=True)
+
+
+# --- end evaluate ---
+
+
+# --- lf-extract ---
+@cli.command("lf-extract")
+@click.argument("left", type=click.Path(exists=True, dir_okay=False))
+@click.argument("right", required=False, type=click.Path(exists=True, dir_okay=False))
+@click.option(
+    "--out",
+    "out_dir",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="Output folder (the triplet).",
+)
+@click.option(
+    "--white-left",
+    type=click.Path(exists=True),
+    help="White image of the left camera: MOD_*.RAW(+.TXT), white LFP, Desktop export.",
+)
+@click.option(
+    "--white-right",
+    type=click.Path(exists=True),
+    help="White image of the right camera (same forms).",
+)
+@click.option(
+    "--calibration",
+    type=click.Path(exists=True),
+    help="Calibration folder, data.C.0 archive or caldata-<serial>.tar; the white image "
+    "matching each capture is chosen.",
+)
+@click.option(
+    "--refocus-disparity",
+    default="auto",
+    show_default=True,
+    help="In-focus disparity of the defocused image, px per view, or 'auto'.",
+)
+@click.option(
+    "--aperture",
+    "aperture_views",
+    type=float,
+    default=None,
+    help="Radius of the disk of views averaged (views) [default: all valid views].",
+)
+@click.option(
+    "--views",
+    "n_views",
+    type=click.IntRange(3, 31),
+    default=None,
+    help="Views per axis [default: 11 on the F01, 15 on the Illum].",
+)
+@click.option("--save-lightfield", is_flag=True, help="Also write views.png and lightfield.npy.")
+@click.option("--bits", type=click.Choice(["8", "16"]), default="16", help="PNG bits per channel.")
+@click.option("--overwrite", is_flag=True, help="Redo a complete output folder.")
+@pass_state
+def lf_extract(
+    state: AppState,
+    left: str,
+    right: str | None,
+    out_dir: str,
+    white_left,
+    white_right,
+    calibration,
+    refocus_disparity: str,
+    aperture_views,
+    n_views,
+    save_lightfield: bool,
+    bits: str,
+    overwrite: bool,
+) -> None:
+    """Decode Lytro captures (F01 .lfp, Illum .lfr/.lfp) into a triplet.
+
+    LEFT and RIGHT are captures from two positions: their central sub-aperture views become
+    left.png and right.png, and a shift-and-add refocus of the left light field becomes
+    defocus.png; meta.json records the calibration. With LEFT alone the folder holds its
+    views and refocus, for inspection.
+
+    \b
+    Example:
+      hdfd lf-extract a.lfr b.lfr --out real/0001 --calibration caldata-B5143909630.tar
+    """
+    from pathlib import Path
+
+    from hdfd_cli.lfextract import LfConfig, extract
+
+    if refocus_disparity.strip().lower() == "auto":
+        focus = None
+    else:
+        try:
+            focus = float(refocus_disparity)
+        except ValueError:
+            raise click.BadParameter(
+                "a number (px per view) or 'auto'", param_hint="--refocus-disparity"
+            ) from None
+    if white_right is not None and right is None:
+        raise click.UsageError("--white-right needs a RIGHT capture")
+
+    def opt_path(p):
+        return None if p is None else Path(p)
+
+    config = LfConfig(
+        white_left=opt_path(white_left),
+        white_right=opt_path(white_right),
+        calibration=opt_path(calibration),
+        refocus_disparity_px_per_view=focus,
+        aperture_views=aperture_views,
+        n_views=n_views,
+        save_lightfield=save_lightfield,
+        overwrite=overwrite,
+        bits=int(bits),
+        progress_disable=state.show_progress,
+    )
+    result = extract(Path(left), opt_path(right), Path(out_dir), config)
+    if result.skipped:
+        click.echo(f"{out_dir}: complete, skipped (--overwrite to redo)", err=True)
+        return
+    refocus = result.meta["refocus"]
+    click.echo(
+        f"{out_dir}\tsize={result.meta['size_hw'][1]}x{result.meta['size_hw'][0]}"
+        f"\tviews={result.meta['n_views']}\trefocus={refocus['disparity_px_per_view']}"
+        f"px/view\taperture={refocus['aperture_views']}"
+    )
+
+
+# --- end lf-extract ---
+
+
+# --- synth ---
+
+
+def _parse_size(value: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"expected WxH, got {value!r}") from None
+    if width < 16 or height < 16:
+        raise click.BadParameter(f"size must be at least 16x16, got {value!r}")
+    return width, height
+
+
+def _parse_shard(value: str) -> tuple[int, int]:
+    try:
+        index, count = (int(v) for v in value.split("/"))
+    except ValueError:
+        raise click.BadParameter(f"expected i/n, got {value!r}") from None
+    if count < 1 or not 0 <= index < count:
+        raise click.BadParameter(f"need 0 <= i < n, got {value!r}")
+    return index, count
+
+
+@cli.command("synth")
+@click.option("--root", type=click.Path(exists=True, file_okay=False), default=None,
+              help="FlyingThings3D (full or subset) or Middlebury 2014 tree.")
+@click.option("--procedural", is_flag=True, help="Use the built-in procedural scenes.")
+@click.option("--image", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="One all-focus image to defocus (with --disparity).")
+@click.option("--disparity", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Disparity of --image (PFM or 16-bit disparity PNG).")
+@click.option("--focus-disparity", type=float, default=None, help="Sharp disparity, px.")
+@click.option("--max-kernel", type=int, default=None,
+              help="Largest kernel diameter N, px (r_max = (N-1)/2).")
+@click.option("--noise-peak", type=float, default=None,
+              help="--image: Poisson photon peak at white (default: no noise).")
+@click.option("--out", required=True, type=click.Path(), help="Dataset folder or image path.")
+@click.option("--train", "n_train", type=click.IntRange(min=0), default=750,
+              help="Training samples (drawn from TRAIN).")
+@click.option("--test", "n_test", type=click.IntRange(min=0), default=160,
+              help="Test samples (drawn from TEST).")
+@click.option("--seed", type=int, default=0,
+              help="Selection and per-sample seed (same seed, same bytes).")
+@click.option("--workers", type=click.IntRange(min=1), default=1,
+              help="Processes; the output does not depend on it.")
+@click.option("--shard", default="0/1", help="i/n: write every n-th sample from i.")
+@click.option("--overwrite", is_flag=True, help="Redo finished samples.")
+@click.option("--preset", type=click.Choice(["default", "paper"]), default="default",
+              help="paper: noise peak 1000 photons (default: log-uniform 300-3000).")
+@click.option("--no-noise", is_flag=True, help="Clean set: no Poisson noise.")
+@click.option("--renderer", type=click.Choice(["virtual", "naive"]), default="virtual",
+              help="virtual: occlusion-aware light-field rendering; naive: per-pixel gather.")
+@click.option("--max-disparity", type=float, default=100.0,
+              help="Skip frames whose maximum disparity reaches this, px.")
+@click.option("--pass", "frames_pass", type=click.Choice(["clean", "final"]), default="clean",
+              help="FlyingThings3D render pass.")
+@click.option("--scene-preset", default="flying", help="Procedural scene preset.")
+@click.option("--size", default="960x540", help="Procedural frame size WxH.")
+@pass_state
+def synth_command(state: AppState, root, procedural, image, disparity, focus_disparity,
+                  max_kernel, noise_peak, out, n_train, n_test, seed, workers, shard,
+                  overwrite, preset, no_noise, renderer, max_disparity, frames_pass,
+                  scene_preset, size) -> None:
+    """Synthesize defocused triplets (stereo pair + defocused left view + disparity).
+
+    \b
+    hdfd synth --root FlyingThings3D/ --out data/          # paper recipe, 750/160
+    hdfd synth --procedural --out data/ --size 480x270     # built-in scenes
+    hdfd synth --image L.png --disparity D.pfm --focus-disparity 30 --max-kernel 15 --out X.png
+    """
+    modes = sum([root is not None, procedural, image is not None])
+    if modes != 1:
+        raise click.UsageError("give exactly one of --root, --procedural or --image")
+    if image is not None:
+        if disparity is None or focus_disparity is None or max_kernel is None:
+            raise click.UsageError("--image needs --disparity, --focus-disparity, --max-kernel")
+        from hdfd_cli.datasets import synthesize_image
+
+        peak = None if no_noise else noise_peak
+        path = synthesize_image(image, disparity, out, focus_disparity, max_kernel,
+                                noise_peak=peak, seed=seed, renderer=renderer)
+        click.echo(str(path))
+        return
+    from hdfd_cli.datasets import SynthConfig, synthesize
+
+    config = SynthConfig(train=n_train, test=n_test, seed=seed, workers=workers,
+                         shard=_parse_shard(shard), overwrite=overwrite, preset=preset,
+                         noise=not no_noise, renderer=renderer, max_disparity_px=max_disparity,
+                         frames_pass=frames_pass, scene_preset=scene_preset,
+                         size=_parse_size(size))
+    summary = synthesize(root, out, config, progress=state.show_progress)
+    for split, reasons in summary.skipped.items():
+        for reason, count in reasons.items():
+            click.echo(f"hdfd: {split}: skipped {count} frames ({reason})", err=True)
+    if summary.manifest is None:
+        click.echo("hdfd: dataset incomplete (other shards pending); no manifest yet", err=True)
+    click.echo(str(summary.out))
+
+
+# --- end synth ---
 
 
 # --- models ---

@@ -1,0 +1,549 @@
+"""Defocus rendering from one all-focus image and its disparity map, and sensor shot noise.
+
+Pure array functions (numpy + OpenCV, no torch, no files). Images are float32 ``(H, W, 3)``
+RGB in [0, 1]; functions whose argument is called ``image_linear`` work on *linear* light
+(decode sRGB first with `hdfd_cli.color.srgb_to_linear`, or call `render_defocus`, which does
+both conversions). Disparity is float32 ``(H, W)`` px and must be finite here (fill invalid
+ground truth before rendering). Blur model: a point at disparity ``d`` images as a uniform
+disk of radius ``r = K·|d − d_f|`` px (K = aperture radius in stereo baselines).
+
+Renderers (``RENDERERS``):
+
+``virtual`` (default) — depth-guided light-field rendering in the spirit of Virtual DSLR
+    (Yang et al. 2016), without storing the light field. The aperture disk is cut into square
+    cells; for each cell centre ``u`` (unit-disk coordinates) every source pixel ``q`` is
+    forward-warped to ``q + K·(d_q − d_f)·u`` (nearest pixel) and a z-buffer keeps, per target
+    pixel, the nearest surface (largest disparity; ``np.maximum.at`` on the pixel's rank in
+    disparity order, so ties break deterministically). Disocclusion holes — target pixels no
+    source lands on, i.e. surfaces the single view never saw — are filled by *extending the
+    background*: along ±u the first warped sample on each side is found and the farther one
+    (smaller disparity) is used. Views are averaged on the fly, weighted by each cell's area
+    inside the disk. Anti-aliasing: the cell spacing ``g`` is chosen so that neighbouring views
+    shift the most-blurred pixel by ``view_spacing_px``; each source pixel is pre-filtered by a
+    box the size of its own footprint of one cell (``g·K·|d − d_f|`` px), computed per
+    footprint level and normalised within the level so that colour never mixes across depth
+    edges (the MIP-map idea of Yu, Wang & Yu 2010). A pixel at the focus disparity has a
+    zero footprint and never moves, so it is returned unchanged unless a nearer blurred surface
+    covers it.
+
+``naive`` — per-pixel gather: each output pixel averages the input over its own blur disk
+    (the brute-force blur-based synthesis the paper warns about: halos and sharp silhouettes).
+
+``scatter`` — normalised scatter: each source pixel spreads over its own disk with weight
+    1/area, the sum normalised by the total weight (BokehMe's classical renderer without its
+    neural fix-up); no visibility.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import cv2
+import numpy as np
+
+from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+from hdfd_cli.errors import InputError
+
+log = logging.getLogger(__name__)
+
+RENDERERS = ("virtual", "naive", "scatter")
+DEFAULT_VIEW_SPACING_PX = 4.4
+"""Largest shift (px) between neighbouring lens samples of the virtual renderer."""
+_MIN_CELLS = 5  # fewer lens cells across the disk than this and the footprint filters fail
+_LEVEL_STEP_PX = 0.5  # radius step of the level-based gather/scatter blurs
+_GRID_ANGLE = math.atan2(1.0, 2.0)  # rotated grid: no lens columns aligned with image axes
+_GRID_ROTATION = np.array([[math.cos(_GRID_ANGLE), -math.sin(_GRID_ANGLE)],
+                           [math.sin(_GRID_ANGLE), math.cos(_GRID_ANGLE)]])
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+def max_abs_defocus_px(disparity_px: np.ndarray, focus_disparity_px: float) -> float:
+    """Largest ``|d − d_f|`` (px) over the finite pixels of a disparity map."""
+    d = np.asarray(disparity_px, dtype=np.float64)
+    finite = d[np.isfinite(d)]
+    if finite.size == 0:
+        raise InputError("disparity map has no finite pixel")
+    return float(np.max(np.abs(finite - focus_disparity_px)))
+
+
+def aperture_from_max_kernel(
+    disparity_px: np.ndarray, focus_disparity_px: float, max_kernel_px: float
+) -> float:
+    """Aperture K (px of blur radius per px of disparity) giving a largest kernel of N px.
+
+    The largest kernel diameter N belongs to the pixel farthest from focus:
+    ``r_max = (N − 1)/2`` and ``K = r_max / max|d − d_f|``.
+
+    Raises:
+        InputError: N < 1, or every pixel lies at the focus disparity (K undefined).
+    """
+    if max_kernel_px < 1:
+        raise InputError(f"largest kernel must be at least 1 px, got {max_kernel_px}")
+    span = max_abs_defocus_px(disparity_px, focus_disparity_px)
+    if span <= 1e-6:
+        raise InputError("every pixel lies at the focus disparity; the aperture is undefined")
+    return (max_kernel_px - 1.0) / 2.0 / span
+
+
+def disk_kernel(radius_px: float, supersample: int = 8) -> np.ndarray:
+    """Anti-aliased uniform disk, float32 ``(2R+1, 2R+1)`` with R = ceil(radius − 0.5), sum 1.
+
+    Each tap is the fraction of its pixel square inside the disk (supersampled); a radius below
+    0.5 px gives the 1×1 identity kernel.
+    """
+    half = max(0, math.ceil(radius_px - 0.5))
+    n = 2 * half + 1
+    sub = (np.arange(n * supersample) + 0.5) / supersample - half - 0.5
+    yy, xx = np.meshgrid(sub, sub, indexing="ij")
+    inside = (xx**2 + yy**2 <= radius_px**2).astype(np.float64)
+    kernel = inside.reshape(n, supersample, n, supersample).mean(axis=(1, 3))
+    if kernel.sum() <= 0:
+        kernel[half, half] = 1.0
+    return (kernel / kernel.sum()).astype(np.float32)
+
+
+def lens_grid(max_radius_px: float, view_spacing_px: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Square grid of lens samples over the unit disk, with area weights.
+
+    The spacing ``g`` (unit-disk coordinates) is the largest with ``g·max_radius_px ≤
+    view_spacing_px`` and a whole number (at least 5) of cells across the disk. The grid is
+    rotated by atan(1/2) so that no column of samples lines up with the image axes
+    (axis-aligned edges would otherwise see the columns as a staircase).
+
+    Returns:
+        offsets ``(S, 2)`` float64 (x, y) cell centres (centroids of the part inside the disk
+        for rim cells), weights ``(S,)`` summing to 1 (each
+        cell's area inside the disk), and the spacing ``g``.
+    """
+    cells = max(_MIN_CELLS, math.ceil(2.0 * max_radius_px / max(view_spacing_px, 1e-3)))
+    g = 2.0 / cells
+    centres = (np.arange(cells) - (cells - 1) / 2) * g
+    cy, cx = np.meshgrid(centres, centres, indexing="ij")
+    sub = (np.arange(8) + 0.5) / 8 * g - g / 2
+    sy, sx = np.meshgrid(sub, sub, indexing="ij")
+    px = cx[:, :, None, None] + sx[None, None]
+    py = cy[:, :, None, None] + sy[None, None]
+    inside = px**2 + py**2 <= 1.0
+    area = inside.mean(axis=(2, 3))
+    keep = area > 0
+    count = inside.sum(axis=(2, 3))[keep]
+    centroid_x = (px * inside).sum(axis=(2, 3))[keep] / count  # rim cells: centroid of the
+    centroid_y = (py * inside).sum(axis=(2, 3))[keep] / count  # part inside the disk
+    offsets = np.stack([centroid_x, centroid_y], axis=1) @ _GRID_ROTATION.T
+    weights = area[keep] / area[keep].sum()
+    return offsets, weights, g
+
+
+def _check_inputs(image: np.ndarray, disparity_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    img = np.ascontiguousarray(image, dtype=np.float32)
+    disp = np.ascontiguousarray(disparity_px, dtype=np.float32)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise InputError(f"image must be (H, W, 3), got shape {img.shape}")
+    if disp.shape != img.shape[:2]:
+        raise InputError(f"disparity {disp.shape} does not match image {img.shape[:2]}")
+    if not np.isfinite(disp).all():
+        raise InputError("disparity has non-finite pixels; fill them before rendering")
+    return img, disp
+
+
+# ----------------------------------------------------------------------------- virtual DSLR
+
+
+def defocus_virtual(
+    image_linear: np.ndarray,
+    disparity_px: np.ndarray,
+    focus_disparity_px: float,
+    aperture_k: float,
+    view_spacing_px: float = DEFAULT_VIEW_SPACING_PX,
+    fill_holes: bool = True,
+) -> np.ndarray:
+    """Occlusion-aware defocus by depth-guided light-field rendering (see module docstring).
+
+    Args:
+        image_linear: ``(H, W, 3)`` float32 linear RGB, the all-focus view.
+        disparity_px: ``(H, W)`` float32 finite disparity of that view, px.
+        focus_disparity_px: disparity that stays sharp.
+        aperture_k: K, blur radius (px) per px of ``|d − d_f|``.
+        view_spacing_px: largest shift between neighbouring lens samples (anti-aliasing is by
+            pre-filtering to this footprint; smaller is slower and closer to exact).
+        fill_holes: extend the background into disocclusions (False: leave the z-buffer's
+            nearest neighbour, i.e. the occluder, which dilates blurred foregrounds).
+
+    Returns:
+        ``(H, W, 3)`` float32 linear RGB.
+    """
+    img, disp = _check_inputs(image_linear, disparity_px)
+    shift_px = (aperture_k * (disp.astype(np.float64) - focus_disparity_px)).astype(np.float32)
+    r_max = float(np.abs(shift_px).max())
+    if r_max < 1e-6:
+        return img.copy()
+    offsets, weights, g = lens_grid(r_max, view_spacing_px)
+    table = _sample_table(img, shift_px, g)
+    warp = _Warper(disp, shift_px, r_max)
+    acc = np.zeros((disp.size, table.shape[1]), dtype=np.float32)
+    for (ux, uy), w in zip(offsets, weights, strict=True):
+        sample = np.take(table, warp.view(float(ux), float(uy), fill_holes), axis=0)
+        sample *= np.float32(w)
+        acc += sample
+    out = _merge_layers(acc.reshape(disp.shape + (table.shape[1],)), g)
+    still = acc[:, 8].reshape(disp.shape) == 0  # saw only itself in every view: keep exact
+    out[still] = img[still]
+    return out
+
+
+_BLURRED_FOOTPRINT_PX = 1.5  # cell footprints from here on are anti-aliased by the post-filter
+_POST_STEP_PX = 0.5  # post-filter width quantisation
+_FILL_FACTOR = 4.0  # background fill: local mean over FILL_FACTOR·|shift| px
+
+
+def _sample_table(image: np.ndarray, shift_px: np.ndarray, cell: float) -> np.ndarray:
+    """What one view sample carries, for source pixels (rows 0…N−1) and fills (N…2N−1).
+
+    Columns: linear RGB; RGB again where the pixel is *blurred* (its footprint of one lens
+    cell ≥ 1.5 px), else 0; the blurred flag; ``|shift|`` where blurred; ``|shift|``.
+    Accumulated over views these give the total colour, the blurred layer (premultiplied)
+    with its coverage and mean shift, and a "moved at all" indicator.
+    """
+    filtered = _prefilter_footprint(image, shift_px, cell)
+    fill = _fill_colour(image, shift_px, cell)
+    abs_shift = np.abs(shift_px).ravel()
+    blurred = (abs_shift * cell >= _BLURRED_FOOTPRINT_PX).astype(np.float32)
+    rows = []
+    for colour in (filtered, fill):
+        rgb = colour.reshape(-1, 3)
+        rows.append(np.column_stack([rgb, rgb * blurred[:, None], blurred,
+                                     abs_shift * blurred, abs_shift]))
+    return np.ascontiguousarray(np.concatenate(rows), dtype=np.float32)
+
+
+def _merge_layers(acc: np.ndarray, cell: float) -> np.ndarray:
+    """Anti-alias the blurred layer's lens-grid staircase and composite over the sharp rest.
+
+    The blurred layer (premultiplied colour + coverage) is box-filtered by its mean cell
+    footprint; the sharp remainder is rescaled so that the weights still sum to one. Pixels
+    that saw no blurred sample are left as accumulated.
+    """
+    total, layer, cover = acc[:, :, :3], acc[:, :, 3:6], acc[:, :, 6]
+    footprint = np.where(cover > 1e-6, acc[:, :, 7] / np.maximum(cover, 1e-6), 0.0) * cell
+    level = np.rint(footprint / _POST_STEP_PX).astype(np.int32)
+    out = total.copy()
+    stack = np.dstack([layer, cover])
+    for value in np.unique(level):
+        width = float(value) * _POST_STEP_PX
+        if width < _BLURRED_FOOTPRINT_PX:
+            continue
+        sel = level == value
+        smooth = _box_region(stack, sel, width)
+        sharp_weight = 1.0 - cover[sel]
+        ratio = np.where(sharp_weight > 1e-4, (1.0 - smooth[:, 3]) / np.maximum(sharp_weight,
+                                                                                 1e-4), 0.0)
+        merged = smooth[:, :3] + (total[sel] - layer[sel]) * ratio[:, None]
+        norm = smooth[:, 3] + sharp_weight * ratio
+        out[sel] = merged / np.maximum(norm, 1e-6)[:, None]
+    return out
+
+
+def _box_region(stack: np.ndarray, sel: np.ndarray, width_px: float) -> np.ndarray:
+    """Plain (unmasked) box filter of ``stack`` evaluated at the pixels of ``sel``: (n, C)."""
+    rows, cols = np.nonzero(sel.any(axis=1))[0], np.nonzero(sel.any(axis=0))[0]
+    half = int(math.ceil(width_px / 2)) + 1
+    y0, y1 = max(rows[0] - half, 0), min(rows[-1] + half + 1, sel.shape[0])
+    x0, x1 = max(cols[0] - half, 0), min(cols[-1] + half + 1, sel.shape[1])
+    kern = _box_taps(width_px)
+    blurred = cv2.sepFilter2D(np.ascontiguousarray(stack[y0:y1, x0:x1]), -1, kern, kern,
+                              borderType=cv2.BORDER_REPLICATE)
+    return blurred[sel[y0:y1, x0:x1]]
+
+
+def _fill_colour(image: np.ndarray, shift_px: np.ndarray, cell: float) -> np.ndarray:
+    """Colours used where a background is extended: the surface's local mean.
+
+    Hidden texture is unknown, and its local mean is a better guess than a copy of the edge
+    pixel. Per footprint level (as in `_prefilter_footprint`), a box of width
+    ``_FILL_FACTOR·|shift|`` masked to the level's pixels that are not at a depth edge (edge
+    pixels may mix both surfaces' colours); sharp surfaces only get their edge pixels
+    replaced.
+    """
+    level = np.rint(shift_px * cell).astype(np.int32)
+    square = np.ones((3, 3), np.uint8)
+    spread = cv2.dilate(shift_px, square) - cv2.erode(shift_px, square)
+    interior = spread <= 0.5
+    out = image.copy()
+    for value in np.unique(level):
+        sel = level == value
+        width = _FILL_FACTOR * float(np.median(np.abs(shift_px[sel])))
+        if width >= 1.5:
+            _masked_box(image, sel, width, out, source=sel & interior)
+        elif (sel & ~interior).any():
+            _masked_box(image, sel & ~interior, 3.0, out, source=sel & interior)
+    return out
+
+
+def _prefilter_footprint(image: np.ndarray, shift_px: np.ndarray, cell: float) -> np.ndarray:
+    """Box-filter each pixel over its footprint of one lens cell, ``cell·|shift|`` px wide.
+
+    Footprints are quantised to whole px per signed level; each level is filtered with a mask
+    of its own pixels only (normalised convolution), so no colour crosses a depth edge.
+    """
+    level = np.rint(shift_px * cell).astype(np.int32)
+    out = image.copy()
+    for value in np.unique(level):
+        if abs(value) < 2:  # footprints under 1.5 px: the nearest-pixel warp is finer
+            continue
+        _masked_box(image, level == value, float(abs(int(value))), out)
+    return out
+
+
+def _masked_box(image: np.ndarray, sel: np.ndarray, width_px: float, out: np.ndarray,
+                source: np.ndarray | None = None) -> None:
+    """Write into ``out[sel]`` the box-filtered ``image`` using only pixels of ``source``.
+
+    ``source`` defaults to ``sel``; pixels of ``sel`` with no source pixel in reach keep
+    ``out``'s value.
+    """
+    src = sel if source is None else source
+    rows, cols = np.nonzero(sel.any(axis=1))[0], np.nonzero(sel.any(axis=0))[0]
+    half = int(math.ceil(width_px / 2)) + 1
+    y0, y1 = max(rows[0] - half, 0), min(rows[-1] + half + 1, sel.shape[0])
+    x0, x1 = max(cols[0] - half, 0), min(cols[-1] + half + 1, sel.shape[1])
+    mask = src[y0:y1, x0:x1].astype(np.float32)
+    stack = np.dstack([image[y0:y1, x0:x1] * mask[:, :, None], mask])
+    if width_px > 6.0:  # wide: running-sum box of the nearest odd width, O(1) per pixel
+        size = 2 * int(round(width_px / 2)) + 1
+        blurred = cv2.boxFilter(stack, -1, (size, size), normalize=False,
+                                borderType=cv2.BORDER_CONSTANT)
+    else:
+        kern = _box_taps(width_px)
+        blurred = cv2.sepFilter2D(stack, -1, kern, kern, borderType=cv2.BORDER_CONSTANT)
+    inside = sel[y0:y1, x0:x1] & (blurred[:, :, 3] > 1e-6)
+    out[y0:y1, x0:x1][inside] = blurred[inside, :3] / blurred[inside, 3:4]
+
+
+def _box_taps(width_px: float) -> np.ndarray:
+    """1-D box of width ``width_px`` centred on a pixel, as pixel-overlap taps (sum 1)."""
+    half = width_px / 2.0
+    n = int(math.ceil(half - 0.5))
+    pos = np.arange(-n, n + 1, dtype=np.float64)
+    taps = np.clip(np.minimum(pos + 0.5, half) - np.maximum(pos - 0.5, -half), 0.0, None)
+    return (taps / taps.sum()).astype(np.float32)
+
+
+class _Warper:
+    """Forward warps of one image into lens views, with a z-test and background fill.
+
+    The z-buffer holds int64 keys ``rank << bits | pixel``: ``rank`` is the pixel's position
+    in ascending disparity order, so "nearest surface wins" is ``np.maximum.at`` on keys
+    (ties broken deterministically) and the winner's pixel index is the key's low bits.
+    Targets land in a buffer padded by ``ceil(2·r_max) + 2`` px on every side, so neither a
+    sample nor the hole march is ever out of range, and samples just outside the frame can
+    fill border holes.
+    """
+
+    def __init__(self, disp: np.ndarray, shift_px: np.ndarray, r_max: float):
+        self.h, self.w = disp.shape
+        self.pad = int(math.ceil(2 * r_max)) + 2  # room for the hole march, unclipped
+        self.wp, self.hp = self.w + 2 * self.pad, self.h + 2 * self.pad
+        self.max_steps = int(math.ceil(2 * r_max)) + 1
+        n = disp.size
+        self.bits = max(1, int(n - 1).bit_length())
+        self.mask = (1 << self.bits) - 1
+        rank = np.empty(n, dtype=np.int64)
+        rank[np.argsort(disp.ravel(), kind="stable")] = np.arange(n, dtype=np.int64)
+        self.key = (rank << self.bits) | np.arange(n, dtype=np.int64)
+        yy, xx = np.mgrid[0 : self.h, 0 : self.w]
+        self.shift = shift_px.ravel().astype(np.float32)
+        self.x = (xx.ravel() + self.pad + 0.5).astype(np.float32)  # +0.5: int() rounds
+        self.y = (yy.ravel() + self.pad + 0.5).astype(np.float32)
+        self.buffer = np.empty(self.hp * self.wp, dtype=np.int64)
+        self.crop = ((yy + self.pad) * self.wp + (xx + self.pad)).ravel()
+
+    def view(self, ux: float, uy: float, fill_holes: bool) -> np.ndarray:
+        """Indices ``(H·W,)`` int64 of what is seen from lens position (ux, uy) of the disk.
+
+        ``i < H·W``: source pixel i; ``H·W + i``: a hole filled by extending pixel i.
+        """
+        tx = (self.x + self.shift * np.float32(ux)).astype(np.int32)
+        ty = (self.y + self.shift * np.float32(uy)).astype(np.int32)
+        target = ty * self.wp + tx
+        self.buffer.fill(-1)
+        np.maximum.at(self.buffer, target, self.key)
+        seen = self.buffer[self.crop]
+        holes = np.flatnonzero(seen < 0)
+        pixel = seen & self.mask
+        if holes.size:
+            if fill_holes:  # extended background: the second half of the colour table
+                pixel[holes] = self._fill(holes, ux, uy)
+            else:
+                pixel[holes] = holes
+        return pixel
+
+    def _fill(self, holes: np.ndarray, ux: float, uy: float) -> np.ndarray:
+        """Table rows for hole pixels: the farther of the first samples found along ±(ux, uy).
+
+        Row ``N + i`` is the fill colour of pixel i.
+        """
+        n = self.h * self.w
+        norm = math.hypot(ux, uy)
+        if norm == 0:
+            return holes + n
+        dx, dy = ux / norm, uy / norm
+        hy, hx = np.divmod(holes, self.w)
+        best = np.full(holes.size, np.iinfo(np.int64).max, dtype=np.int64)
+        for sign in (1.0, -1.0):
+            found = self._march(hx + self.pad, hy + self.pad, sign * dx, sign * dy)
+            better = (found >= 0) & (found < best)
+            best[better] = found[better]
+        missing = best == np.iinfo(np.int64).max
+        best[missing] = holes[missing]
+        return (best & self.mask) + n
+
+    def _march(self, x0: np.ndarray, y0: np.ndarray, dx: float, dy: float) -> np.ndarray:
+        """First non-hole key along (dx, dy) from each (x0, y0); −1 when none."""
+        found = np.full(x0.size, -1, dtype=np.int64)
+        pending = np.arange(x0.size)
+        grid = self.buffer.reshape(self.hp, self.wp)
+        for step in range(1, self.max_steps + 1):
+            px = (x0[pending] + (step * dx + 0.5)).astype(np.int64)  # positive: floor
+            py = (y0[pending] + (step * dy + 0.5)).astype(np.int64)
+            value = grid[py, px]
+            hit = value >= 0
+            found[pending[hit]] = value[hit]
+            pending = pending[~hit]
+            if pending.size == 0:
+                break
+        return found
+
+
+# ----------------------------------------------------------------------------- baselines
+
+
+def _radius_levels(radius_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Levels every ``_LEVEL_STEP_PX`` up to max radius; per pixel lower index and weight."""
+    top = float(radius_px.max())
+    levels = np.arange(0.0, top + _LEVEL_STEP_PX, _LEVEL_STEP_PX)
+    pos = np.clip(radius_px / _LEVEL_STEP_PX, 0, len(levels) - 1)
+    low = np.minimum(np.floor(pos).astype(np.int32), max(len(levels) - 2, 0))
+    frac = (pos - low).astype(np.float32)
+    return levels, low, frac
+
+
+def _level_weight(low: np.ndarray, frac: np.ndarray, index: int) -> np.ndarray:
+    """Weight of level ``index`` for each pixel under linear interpolation between levels."""
+    return np.where(low == index, 1.0 - frac, 0.0) + np.where(low == index - 1, frac, 0.0)
+
+
+def defocus_gather(
+    image_linear: np.ndarray,
+    disparity_px: np.ndarray,
+    focus_disparity_px: float,
+    aperture_k: float,
+) -> np.ndarray:
+    """Naive gather blur: each output pixel is the mean of the input over its own disk.
+
+    Implemented as a stack of disk blurs every 0.5 px of radius, interpolated per pixel.
+    Returns ``(H, W, 3)`` float32 linear RGB.
+    """
+    img, disp = _check_inputs(image_linear, disparity_px)
+    radius = np.abs(aperture_k * (disp - focus_disparity_px)).astype(np.float32)
+    levels, low, frac = _radius_levels(radius)
+    out = np.zeros_like(img)
+    for index, r in enumerate(levels):
+        weight = _level_weight(low, frac, index).astype(np.float32)
+        if not weight.any():
+            continue
+        blurred = cv2.filter2D(img, -1, disk_kernel(r), borderType=cv2.BORDER_REFLECT)
+        out += blurred * weight[:, :, None]
+    return out
+
+
+def defocus_scatter(
+    image_linear: np.ndarray,
+    disparity_px: np.ndarray,
+    focus_disparity_px: float,
+    aperture_k: float,
+) -> np.ndarray:
+    """Normalised scatter: each pixel spreads over its own disk (weight 1/area), no z-test.
+
+    Returns ``(H, W, 3)`` float32 linear RGB: the splatted colour divided by the splatted
+    weight.
+    """
+    img, disp = _check_inputs(image_linear, disparity_px)
+    radius = np.abs(aperture_k * (disp - focus_disparity_px)).astype(np.float32)
+    levels, low, frac = _radius_levels(radius)
+    acc = np.zeros(img.shape[:2] + (4,), dtype=np.float32)
+    for index, r in enumerate(levels):
+        weight = _level_weight(low, frac, index).astype(np.float32)
+        if not weight.any():
+            continue
+        stack = np.dstack([img * weight[:, :, None], weight])
+        acc += cv2.filter2D(stack, -1, disk_kernel(r), borderType=cv2.BORDER_REFLECT)
+    return acc[:, :, :3] / np.maximum(acc[:, :, 3:], 1e-12)
+
+
+# ----------------------------------------------------------------------------- entry points
+
+
+def defocus_linear(
+    image_linear: np.ndarray,
+    disparity_px: np.ndarray,
+    focus_disparity_px: float,
+    aperture_k: float,
+    renderer: str = "virtual",
+    view_spacing_px: float = DEFAULT_VIEW_SPACING_PX,
+) -> np.ndarray:
+    """Dispatch to one of `RENDERERS` on linear light; returns ``(H, W, 3)`` float32."""
+    if renderer == "virtual":
+        return defocus_virtual(
+            image_linear, disparity_px, focus_disparity_px, aperture_k, view_spacing_px
+        )
+    if renderer == "naive":
+        return defocus_gather(image_linear, disparity_px, focus_disparity_px, aperture_k)
+    if renderer == "scatter":
+        return defocus_scatter(image_linear, disparity_px, focus_disparity_px, aperture_k)
+    raise InputError(f"unknown renderer {renderer!r}; expected one of {', '.join(RENDERERS)}")
+
+
+def render_defocus(
+    image_srgb: np.ndarray,
+    disparity_px: np.ndarray,
+    focus_disparity_px: float,
+    aperture_k: float,
+    renderer: str = "virtual",
+    view_spacing_px: float = DEFAULT_VIEW_SPACING_PX,
+) -> np.ndarray:
+    """Defocus an sRGB all-focus image: decode to linear light, render, re-encode.
+
+    Returns ``(H, W, 3)`` float32 sRGB in [0, 1].
+    """
+    linear = srgb_to_linear(np.asarray(image_srgb, dtype=np.float32))
+    out = defocus_linear(linear, disparity_px, focus_disparity_px, aperture_k, renderer,
+                         view_spacing_px)
+    return linear_to_srgb(np.clip(out, 0.0, 1.0)).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- noise
+
+
+def add_poisson_noise(
+    image_linear: np.ndarray, peak_photons: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Shot noise: ``Poisson(λ·x)/λ`` for linear x in [0, 1], λ = photons at full scale.
+
+    Returns float32 linear RGB clipped to [0, 1]. Deterministic for a given ``rng`` state.
+    """
+    if peak_photons <= 0:
+        raise InputError(f"noise peak must be positive, got {peak_photons}")
+    x = np.clip(np.asarray(image_linear, dtype=np.float64), 0.0, 1.0)
+    counts = rng.poisson(x * peak_photons)
+    return np.clip(counts / peak_photons, 0.0, 1.0).astype(np.float32)
+
+
+def add_poisson_noise_srgb(
+    image_srgb: np.ndarray, peak_photons: float, rng: np.random.Generator
+) -> np.ndarray:
+    """`add_poisson_noise` on an sRGB image (decode, noise in linear light, re-encode)."""
+    linear = srgb_to_linear(np.asarray(image_srgb, dtype=np.float32))
+    return linear_to_srgb(add_poisson_noise(linear, peak_photons, rng)).astype(np.float32)

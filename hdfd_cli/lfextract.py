@@ -1,0 +1,448 @@
+"""`hdfd lf-extract`: two Lytro captures → an all-focus stereo pair plus a refocused left image.
+
+The paper's real-scene rig: two captures from a translation stage. Each capture is calibrated
+(white image → lenslet grid; or metadata lattice refined on the picture), decoded to a 4D light
+field, and the triplet is
+
+* ``left.png`` / ``right.png``: the central sub-aperture views (pinhole aperture: all in focus),
+* ``defocus.png``: shift-and-add refocus of the left light field over a disk of views,
+* ``meta.json``: calibration figures, refocus parameters, cameras' serials (written last).
+
+No ``disparity.pfm`` (real captures have no ground truth). ``save_lightfield`` also writes
+``views.png`` (all views tiled, row v, column u) and ``lightfield.npy`` (float16 sRGB
+(V, U, H, W, 3)); a single capture writes ``left.png``, ``defocus.png`` and those two.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from hdfd_cli import __version__, lfwhite, lightfield, lytro
+from hdfd_cli.color import linear_to_srgb
+from hdfd_cli.errors import InputError
+from hdfd_cli.io import Triplet, atomic_path, write_png, write_triplet
+from hdfd_cli.lightfield import LensletGrid, Prepared, RefocusAccumulator
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LfConfig:
+    """Options of `extract`.
+
+    Attributes:
+        white_left, white_right: white-image source per capture (see `hdfd_cli.lfwhite`).
+        calibration: calibration folder/archive/tar used for captures without a white image.
+        refocus_disparity_px_per_view: in-focus per-view disparity of the refocused image;
+            None = auto (5th percentile of the scene's per-view disparities: the far end).
+        aperture_views: radius of the disk of views averaged (views); None = the largest disk
+            of valid views.
+        n_views: views per axis (None: 11 on the F01, 15 on the Illum).
+        save_lightfield: also write views.png and lightfield.npy.
+        overwrite: redo a complete output folder.
+        bits: PNG bits per channel (8 or 16).
+        progress_disable: tqdm's `disable` (None = only on a terminal, True = never).
+    """
+
+    white_left: Path | None = None
+    white_right: Path | None = None
+    calibration: Path | None = None
+    refocus_disparity_px_per_view: float | None = None
+    aperture_views: float | None = None
+    n_views: int | None = None
+    save_lightfield: bool = False
+    overwrite: bool = False
+    bits: int = 16
+    progress_disable: bool | None = None
+
+
+@dataclass
+class ExtractResult:
+    """What `extract` did: output folder, whether it was skipped, files written, meta."""
+
+    out_dir: Path
+    skipped: bool
+    files: list[Path] = field(default_factory=list)
+    meta: dict = field(default_factory=dict)
+
+
+def expected_files(stereo: bool, save_lightfield: bool) -> list[str]:
+    names = ["left.png", "defocus.png"] + (["right.png"] if stereo else [])
+    if save_lightfield or not stereo:
+        names += ["views.png", "lightfield.npy"]
+    return names + ["meta.json"]
+
+
+def extract(
+    left: str | Path, right: str | Path | None, out: str | Path, config: LfConfig = LfConfig()
+) -> ExtractResult:
+    """Decode one or two Lytro captures and write the triplet (see module docstring).
+
+    Every input is read and checked before anything is written.
+
+    Raises:
+        FormatError, InputError: bad files (named in the message); nothing is written.
+    """
+    out = Path(out)
+    names = expected_files(right is not None, config.save_lightfield)
+    if not config.overwrite and all((out / n).exists() for n in names):
+        logger.info("%s: complete, skipped (use --overwrite to redo)", out)
+        return ExtractResult(out, True, [out / n for n in names])
+    with ThreadPoolExecutor(max_workers=1) as pool:  # the right capture runs beside the left
+        right_read = pool.submit(lytro.read_capture, right) if right is not None else None
+        caps = [lytro.read_capture(left)] + ([right_read.result()] if right_read else [])
+        _check_pair(caps)
+        n_views = config.n_views or lytro.DEFAULT_VIEWS[caps[0].info.generation]
+        right_job = None
+        if right_read is not None:
+            right_job = pool.submit(_right_job, caps[1], config, n_views)
+        white = _resolve_white(caps[0], config.white_left, config.calibration)
+        grid = _calibrate(caps[0], white)
+        prep = _prepare(caps[0], white, grid)
+        del caps[0].raw  # free memory: the prepared image replaces it
+        result = _decode_left(prep, n_views, config, stereo=right is not None)
+        del prep
+        whites, grids, right_view = [white], [grid], None
+        if right_job is not None:
+            r_white, r_grid, right_view = right_job.result()
+            whites.append(r_white)
+            grids.append(r_grid)
+    return _write(out, config, caps, whites, grids, n_views, result, right_view)
+
+
+def _right_job(cap: lytro.Capture, config: LfConfig, n_views: int):
+    """White image, calibration and central view of the right capture."""
+    white = _resolve_white(cap, config.white_right, config.calibration)
+    grid = _calibrate(cap, white)
+    view = _central_direct(cap, white, grid, n_views)
+    del cap.raw
+    return white, grid, view
+
+
+def _check_pair(caps: list[lytro.Capture]) -> None:
+    if len(caps) == 2 and caps[0].info.model != caps[1].info.model:
+        raise InputError(
+            f"{caps[0].path} is from a {caps[0].info.model} camera but "
+            f"{caps[1].path} is from a {caps[1].info.model}: use one camera model"
+        )
+
+
+def _resolve_white(
+    cap: lytro.Capture, white: Path | None, calibration: Path | None
+) -> lfwhite.WhiteImage | None:
+    if white is not None:
+        w = lfwhite.load_white(white, cap)
+    elif calibration is not None:
+        w = lfwhite.select_white(lfwhite.calibration_candidates(calibration), cap, str(calibration))
+    elif cap.white is not None:
+        w = lfwhite.WhiteImage(cap.white, cap.white_info, f"{cap.path} (modulationDataRef)")
+    else:
+        logger.warning(
+            "%s: no white image; lenslet grid from metadata refined on the picture, "
+            "no devignetting",
+            cap.path,
+        )
+        return None
+    lfwhite.check_white(w, cap)
+    return w
+
+
+def _calibrate(cap: lytro.Capture, white: lfwhite.WhiteImage | None) -> LensletGrid:
+    if white is None:
+        grid = lightfield.calibrate_from_raw(cap.raw, cap.info)
+    else:
+        grid = lightfield.calibrate_from_white(white.dn, white.info, cap.info.mla)
+    logger.info("%s: lenslet grid %s", cap.path, grid.summary())
+    return grid
+
+
+def _prepare(cap: lytro.Capture, white: lfwhite.WhiteImage | None, grid: LensletGrid) -> Prepared:
+    if white is None:
+        dn = lightfield.synthetic_white(grid, cap.info.raw)
+        return lightfield.prepare(cap.raw, cap.info, dn, cap.info, grid, white_is_synthetic=True)
+    return lightfield.prepare(cap.raw, cap.info, white.dn, white.info, grid)
+
+
+def _central_direct(
+    cap: lytro.Capture, white: lfwhite.WhiteImage | None, grid: LensletGrid, n_views: int
+) -> np.ndarray:
+    """The central view alone (no full-image devignetting: cheaper for the right capture)."""
+    c = n_views // 2
+    if white is None:
+        dn, winfo = lightfield.synthetic_white(grid, cap.info.raw), cap.info
+    else:
+        dn, winfo = white.dn, white.info
+    views = lightfield.sample_views_direct(cap.raw, cap.info, dn, winfo, grid, n_views, [(c, c)])
+    return views[(c, c)]
+
+
+# ---------------------------------------------------------------------------------------------
+# left light field: central view, refocus, optional full light field
+
+
+@dataclass
+class LeftResult:
+    central: np.ndarray
+    defocus: np.ndarray
+    disparity_px_per_view: float
+    auto_range: tuple[float, float] | None
+    aperture_views: float
+    views_used: int
+    lightfield: lightfield.LightField | None
+    delta_map: np.ndarray | None = None
+
+
+def max_valid_aperture(grid: LensletGrid, n_views: int) -> float:
+    """Largest disk radius (views, in steps of 0.5) whose views are all valid."""
+    best = 0.0
+    for r2 in np.arange(0.0, n_views / 2 + 0.01, 0.5):
+        if all(grid.view_valid(n_views, v, u) for v, u in lightfield.aperture_views(n_views, r2)):
+            best = float(r2)
+        else:
+            break
+    return best
+
+
+def _decode_left(prep: Prepared, n_views: int, config: LfConfig, stereo: bool) -> LeftResult:
+    c = n_views // 2
+    aperture = config.aperture_views
+    if aperture is None:
+        aperture = max_valid_aperture(prep.grid, n_views)
+    need_all = config.save_lightfield or not stereo
+    lf = lightfield.decode_lightfield(prep, n_views) if need_all else None
+    k = max(1, min(int(aperture), c))
+
+    def view(u: int) -> np.ndarray:
+        if lf is not None:
+            return lf.views[c, u]
+        return np.clip(lightfield.sample_view(prep, n_views, c, u), 0, 1)
+
+    central = view(c)
+    delta_map = view_disparity_map(view(c - k), view(c + k), k)
+    delta, auto_range = config.refocus_disparity_px_per_view, None
+    if delta is None:
+        delta, auto_range = auto_focus(delta_map)
+    acc = RefocusAccumulator(n_views, delta)
+    views = lightfield.aperture_views(n_views, aperture)
+    if lf is not None:
+        for v, u in tqdm(views, desc="refocus", disable=config.progress_disable, leave=False):
+            acc.add(v, u, lf.views[v, u])
+    else:
+        stream = lightfield.iter_views(prep, n_views, views)
+        for v, u, img in tqdm(
+            stream, total=len(views), desc="views", leave=False, disable=config.progress_disable
+        ):
+            acc.add(v, u, np.clip(img, 0, 1, out=img))
+    return LeftResult(
+        central, acc.result(), float(delta), auto_range, float(aperture), len(views), lf, delta_map
+    )
+
+
+def _gray8(linear: np.ndarray) -> np.ndarray:
+    return np.rint(linear_to_srgb(np.clip(linear, 0, 1)).mean(axis=2) * 255).astype(np.uint8)
+
+
+def _sgbm(left8: np.ndarray, right8: np.ndarray, min_disp: int, num_disp: int) -> np.ndarray:
+    """SGBM disparity (left reference, x_right = x_left − d), NaN where unmatched."""
+    matcher = cv2.StereoSGBM_create(
+        minDisparity=min_disp,
+        numDisparities=num_disp,
+        blockSize=5,
+        P1=8 * 25,
+        P2=32 * 25,
+        uniquenessRatio=5,
+        mode=cv2.STEREO_SGBM_MODE_SGBM,
+    )
+    disp = matcher.compute(left8, right8).astype(np.float32) / 16.0
+    disp[disp < min_disp - 0.5] = np.nan
+    disp[:4], disp[-4:], disp[:, :4], disp[:, -4:] = np.nan, np.nan, np.nan, np.nan
+    return disp
+
+
+def view_disparity_map(view_minus: np.ndarray, view_plus: np.ndarray, k: int) -> np.ndarray:
+    """Per-view disparity δ (px per view, NaN unmatched), (H, W), from views (c, c∓k).
+
+    A point of per-view disparity δ lies 2k·δ px further left in view (c, c + k) than in view
+    (c, c − k); both are upsampled 2× first so that sub-pixel disparities are resolved. The
+    map is referenced to view (c, c − k) (within k·|δ| px of the central view).
+    """
+    scale = 2
+    need = 16 * max(1, math.ceil(2 * k * 1.5 * scale / 16))  # |δ| ≤ 1.5 px/view
+    half = max(16, min(need, 16 * (view_minus.shape[1] * scale // 64)))  # ≤ a quarter width
+
+    def up(img):
+        return cv2.resize(_gray8(img), None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
+
+    disp = _sgbm(up(view_minus), up(view_plus), -half, 2 * half)
+    return disp[::scale, ::scale] / (2 * k * scale)
+
+
+def auto_focus(delta_map: np.ndarray) -> tuple[float, tuple[float, float] | None]:
+    """The far end (5th percentile) of the scene's per-view disparities.
+
+    Returns:
+        (in-focus disparity px per view, (5th, 95th) percentile); (0, None) when too little
+        texture is matched.
+    """
+    good = delta_map[np.isfinite(delta_map)]
+    if good.size < 100:
+        logger.warning("auto refocus: too little texture matched; focusing at 0 px/view")
+        return 0.0, None
+    lo, hi = (float(x) for x in np.percentile(good, [5, 95]))
+    return lo, (lo, hi)
+
+
+def stereo_relation(left: np.ndarray, right: np.ndarray, delta_map: np.ndarray) -> dict | None:
+    """Fit per-view disparity δ = a·d + b against the stereo disparity d of the pair.
+
+    Then the defocused image's blur radius is ``K·|d − d_f|`` px with ``K = aperture·a`` and
+    ``d_f = (δ_f − b)/a`` — the convention of the rest of hdfd. None when the fit is unusable.
+    """
+    w = left.shape[1]
+    num = int(min(256, max(16, 16 * math.ceil(w / 4 / 16))))
+    d = _sgbm(_gray8(left), _gray8(right), 0, num)
+    ok = np.isfinite(d) & np.isfinite(delta_map) & (d > 0.5)
+    if ok.sum() < 200 or np.ptp(d[ok]) < 2.0:
+        return None
+    x, y = d[ok].astype(np.float64), delta_map[ok].astype(np.float64)
+    keep = np.ones(len(x), bool)
+    for _ in range(4):
+        a, b = np.polyfit(x[keep], y[keep], 1)
+        res = np.abs(a * x + b - y)
+        keep = res <= max(3.0 * np.median(res[keep]), 1e-3)
+    if a <= 0:
+        return None
+    return {
+        "px_per_view_per_stereo_px": float(a),
+        "offset_px_per_view": float(b),
+        "fit_median_abs_px_per_view": float(np.median(res[keep])),
+        "pixels_used": int(keep.sum()),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# output
+
+
+def _display(linear: np.ndarray) -> np.ndarray:
+    return linear_to_srgb(np.clip(linear, 0.0, 1.0)).astype(np.float32)
+
+
+def _camera_meta(
+    cap: lytro.Capture, white: lfwhite.WhiteImage | None, grid: LensletGrid, n_views: int
+) -> dict:
+    info = cap.info
+    return {
+        "file": str(cap.path),
+        "camera_model": info.model,
+        "camera_serial": info.serial,
+        "sensor_serial": info.sensor_serial,
+        "raw_size_wh": [info.raw.width, info.raw.height],
+        "bayer": info.raw.bayer,
+        "zoom_step": info.zoom_step,
+        "focus_step": info.focus_step,
+        "white_image": white.source if white else None,
+        "calibration": grid.summary(),
+        "views_valid": int(
+            sum(grid.view_valid(n_views, v, u) for v in range(n_views) for u in range(n_views))
+        ),
+        "view_step_px": round(lightfield.view_step_px(grid, n_views), 5),
+    }
+
+
+def _write(
+    out: Path,
+    config: LfConfig,
+    caps,
+    whites,
+    grids,
+    n_views: int,
+    res: LeftResult,
+    right_view: np.ndarray | None,
+) -> ExtractResult:
+    left, defocus = res.central, res.defocus
+    right = None if right_view is None else np.clip(right_view, 0, 1)
+    if right is not None:
+        h = min(left.shape[0], right.shape[0])
+        w = min(left.shape[1], right.shape[1])
+        left, defocus, right = left[:h, :w], defocus[:h, :w], right[:h, :w]
+    relation = None
+    if right is not None and res.delta_map is not None:
+        relation = stereo_relation(left, right, res.delta_map[: left.shape[0], : left.shape[1]])
+    meta = _meta(caps, whites, grids, n_views, res, left.shape, relation)
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    if res.lightfield is not None:
+        files += _write_lightfield(out, res.lightfield, config.bits)
+    triplet = Triplet(
+        left=_display(left),
+        right=None if right is None else _display(right),
+        defocus=_display(defocus),
+        meta=meta,
+    )
+    write_triplet(out, triplet, bits=config.bits)
+    names = ["left.png", "defocus.png"] + (["right.png"] if right is not None else [])
+    return ExtractResult(out, False, files + [out / n for n in names] + [out / "meta.json"], meta)
+
+
+def _meta(caps, whites, grids, n_views, res: LeftResult, hw, relation: dict | None) -> dict:
+    cams = [_camera_meta(c, w, g, n_views) for c, w, g in zip(caps, whites, grids, strict=True)]
+    focus_px = k_blur = None
+    if relation is not None:
+        a, b = relation["px_per_view_per_stereo_px"], relation["offset_px_per_view"]
+        focus_px = round((res.disparity_px_per_view - b) / a, 4)
+        k_blur = round(res.aperture_views * a, 6)
+    return {
+        "focus_disparity_px": focus_px,
+        "K": k_blur,
+        "stereo_relation": relation,
+        "source": "lf-extract",
+        "hdfd_version": __version__,
+        "generation": caps[0].info.generation,
+        "cameras": {"left": cams[0], **({"right": cams[1]} if len(cams) > 1 else {})},
+        "size_hw": [int(hw[0]), int(hw[1])],
+        "n_views": n_views,
+        "refocus": {
+            "disparity_px_per_view": round(res.disparity_px_per_view, 5),
+            "auto": res.auto_range is not None,
+            "auto_range_px_per_view": None
+            if res.auto_range is None
+            else [round(x, 4) for x in res.auto_range],
+            "aperture_views": res.aperture_views,
+            "views_averaged": res.views_used,
+            "blur_radius_px": "aperture_views * |disparity_px_per_view(point) - "
+            "refocus.disparity_px_per_view| = K * |d - focus_disparity_px| (d: stereo px)",
+        },
+        "images": {
+            "left": "central view of left capture",
+            "right": "central view of right capture",
+            "defocus": "shift-and-add refocus of the left light field",
+        },
+        "color": "raw/white ratio, ccm @ diag(white-balance gains), clipped, sRGB-encoded",
+    }
+
+
+def _write_lightfield(out: Path, lf: lightfield.LightField, bits: int) -> list[Path]:
+    """lightfield.npy (float16 sRGB (V, U, H, W, 3)) and views.png (tiled; 8-bit when large)."""
+    n_v, n_u, h, w, _ = lf.views.shape
+    srgb = np.empty(lf.views.shape, np.float16)
+    big = n_v * n_u * h * w * 3 > 5e7
+    dtype, top = (np.uint8, 255.0) if bits == 8 or big else (np.uint16, 65535.0)
+    tiles = np.empty((n_v * h, n_u * w, 3), dtype)
+    for v in range(n_v):
+        for u in range(n_u):
+            view = _display(lf.views[v, u])
+            srgb[v, u] = view
+            tiles[v * h : (v + 1) * h, u * w : (u + 1) * w] = np.rint(view * top)
+    with atomic_path(out / "lightfield.npy") as tmp:
+        np.save(tmp, srgb)
+    write_png(out / "views.png", tiles)
+    return [out / "lightfield.npy", out / "views.png"]
