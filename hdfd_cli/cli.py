@@ -81,6 +81,114 @@ def cli(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     _configure_logging(verbose, quiet)
 
 
+# --- train ---
+_TRAIN_ARCHS = ("dfd", "stereo", "fusion", "fusion-nointer", "fusion-less", "fusion-identity")
+_TRAIN_PRESETS = ("paper", "medium", "small", "tiny")
+
+_TRAIN_EPILOG = """\b
+Multi-GPU / multi-node (one process per GPU; --batch-size is per process):
+  torchrun --standalone --nproc-per-node=N -m hdfd_cli train DATA --out RUN ...
+  torchrun --nnodes=2 --node-rank=R --nproc-per-node=N \\
+           --rdzv-backend=c10d --rdzv-endpoint=HOST:29500 -m hdfd_cli train ...
+Only rank 0 writes the run folder and shows progress. On CPU, torchrun uses gloo.
+\b
+Run folder: config.json, metrics.jsonl, last.pt (resumable), best.pt.
+Horizontal flips are used for dfd only (a mirrored stereo pair would need the right
+view's disparity, which triplets lack); vertical flips for every arch.
+"""
+
+
+def _parse_patch(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, int]:
+    """'512x256' -> (width, height)."""
+    try:
+        width, height = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"expected WIDTHxHEIGHT such as 512x256, got {value!r}") from None
+    return width, height
+
+
+@cli.command("train", epilog=_TRAIN_EPILOG)
+@click.argument("data", nargs=-1, required=True, type=click.Path(exists=True))
+@click.option("--arch", type=click.Choice(_TRAIN_ARCHS), default="fusion", help="Network.")
+@click.option("--preset", type=click.Choice(_TRAIN_PRESETS), default="paper",
+              help="Widths: paper (as described) or smaller ones for CPU work.")
+@click.option("--out", "run_dir", required=True, type=click.Path(file_okay=False),
+              help="Run folder.")
+@click.option("--epochs", type=click.IntRange(min=1), default=10, help="Passes over the patches.")
+@click.option("--steps", type=click.IntRange(min=1), default=None,
+              help="Total optimizer steps (overrides --epochs).")
+@click.option("--batch-size", type=click.IntRange(min=1), default=4,
+              help="Patches per step and process.")
+@click.option("--patch", "patch_wh", default="512x256", callback=_parse_patch,
+              help="Patch WIDTHxHEIGHT, multiples of the network stride (64).")
+@click.option("--stride", type=click.IntRange(min=1), default=64, help="Patch grid step, px.")
+@click.option("--lr", type=float, default=1e-3, help="Adam learning rate.")
+@click.option("--weight-decay", type=float, default=0.002, help="L2 (coupled, MXNet's wd).")
+@click.option("--lr-schedule", type=click.Choice(("constant", "cosine")), default="constant")
+@click.option("--warmup-steps", type=click.IntRange(min=0), default=0)
+@click.option("--hflip/--no-hflip", default=None,
+              help="Horizontal flips [default: on for dfd, off when the right image is used].")
+@click.option("--vflip/--no-vflip", default=True, help="Vertical flips.")
+@click.option("--workers", type=click.IntRange(min=0), default=2, help="DataLoader workers.")
+@click.option("--device", default="auto", help="auto, cpu, cuda or cuda:N.")
+@click.option("--precision", type=click.Choice(("auto", "fp32", "bf16", "fp16")),
+              default="auto", help="auto: bf16 on CUDA and AMX/AVX512-BF16 CPUs, else fp32.")
+@click.option("--seed", type=int, default=0, help="Initialisation, patch order and flips.")
+@click.option("--val", "val_data", multiple=True, type=click.Path(exists=True),
+              help="Extra test triplets (a dataset's test/ split is used anyway).")
+@click.option("--val-every", type=click.IntRange(min=0), default=1,
+              help="Validate every N epochs (0: only at the end).")
+@click.option("--val-limit", type=click.IntRange(min=1), default=None,
+              help="Validate on the first N test images only.")
+@click.option("--save-every", type=click.IntRange(min=0), default=500,
+              help="Also save last.pt every N steps (0: per epoch only).")
+@click.option("--log-every", type=click.IntRange(min=1), default=10,
+              help="Write a step record to metrics.jsonl every N steps.")
+@click.option("--cache-gib", type=click.FloatRange(min=0), default=8.0,
+              help="Keep decoded triplets in memory up to this size.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out exactly where it stopped.")
+@click.option("--overwrite", is_flag=True, help="Delete the run in --out and start again.")
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
+@pass_state
+def train_command(state: AppState, data, run_dir, patch_wh, val_data, resume, overwrite,
+                  as_json, **options) -> None:
+    """Train a network on triplets (a synth dataset folder, triplet folders, or their parents).
+
+    \b
+    Example:
+      hdfd synth --procedural --out data/
+      hdfd train data/ --arch fusion --preset small --out runs/fusion-small
+      hdfd train data/ --arch fusion --preset small --out runs/fusion-small --resume
+    """
+    import json
+
+    from hdfd_cli.train import TrainConfig, train
+
+    width, height = patch_wh
+    options["patch_stride"] = options.pop("stride")
+    config = TrainConfig(patch_width=width, patch_height=height, **options)
+    result = train(list(data), run_dir, config, progress=state.show_progress,
+                   val_data=list(val_data), resume=resume, overwrite=overwrite)
+    summary = {
+        "run_dir": str(result.run_dir), "steps": result.steps, "epochs": result.epochs,
+        "best_checkpoint": str(result.best_checkpoint), "train_loss": result.train_loss,
+        "val": result.val, "start_val": result.start_val,
+        "mean_disparity_baseline": result.mean_baseline,
+    }
+    if as_json:
+        click.echo(json.dumps(summary, indent=2, sort_keys=True))
+        return
+    val = result.val or {}
+    line = f"{result.run_dir}: {result.steps} steps ({result.epochs:g} epochs)"
+    if val:
+        line += (f", test MAE {val['mae_px']:.3f} px, >1px {val['bad1_percent']:.1f} %, "
+                 f">3px {val['bad3_percent']:.1f} %, >5px {val['bad5_percent']:.1f} %")
+    click.echo(line + f"; best: {result.best_checkpoint}")
+
+
+# --- end train ---
+
+
 def main() -> None:
     """Console-script entry point: runs the group and maps library errors to exit codes."""
     debug = "--debug" in sys.argv[1:]
