@@ -146,6 +146,8 @@ def _parse_patch(ctx: click.Context, param: click.Parameter, value: str) -> tupl
               help="Write a step record to metrics.jsonl every N steps.")
 @click.option("--cache-gib", type=click.FloatRange(min=0), default=8.0,
               help="Keep decoded triplets in memory up to this size.")
+@click.option("--batch-norm", type=click.Choice(("batch", "sync", "frozen")), default="batch",
+              help="BN statistics: per-process batch, synced across GPUs, or frozen.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out exactly where it stopped.")
 @click.option("--overwrite", is_flag=True, help="Delete the run in --out and start again.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")

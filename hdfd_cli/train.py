@@ -74,6 +74,7 @@ logger = logging.getLogger(__name__)
 
 TRAIN_PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 LR_SCHEDULES = ("constant", "cosine")
+BN_MODES = ("batch", "sync", "frozen")
 RUN_FILES = ("config.json", "metrics.jsonl", "last.pt", "best.pt")
 # Fields that may change when a run is resumed; every other field must match config.json.
 RESUMABLE_CHANGES = frozenset(
@@ -103,6 +104,10 @@ class TrainConfig:
         log_every: write a step record every N steps; save_every: also save last.pt every N
             steps (0: only after each epoch).
         cache_gib: keep decoded triplets in memory up to this size.
+        batch_norm: ``batch`` (statistics of each process's batch, the default), ``sync``
+            (SyncBatchNorm across processes; CUDA under torchrun) or ``frozen`` (running
+            statistics, only the affine parameters train; per-sample independent, so
+            results do not depend on how a batch is split across processes).
     """
 
     arch: str = "fusion"
@@ -129,6 +134,7 @@ class TrainConfig:
     log_every: int = 10
     save_every: int = 500
     cache_gib: float = 8.0
+    batch_norm: str = "batch"
 
     def __post_init__(self) -> None:
         positive = {"epochs": self.epochs, "batch_size": self.batch_size,
@@ -144,6 +150,9 @@ class TrainConfig:
         if self.lr_schedule not in LR_SCHEDULES:
             raise InputError(f"unknown lr schedule {self.lr_schedule!r}; choose from "
                              f"{', '.join(LR_SCHEDULES)}")
+        if self.batch_norm not in BN_MODES:
+            raise InputError(f"unknown batch-norm mode {self.batch_norm!r}; choose from "
+                             f"{', '.join(BN_MODES)}")
         if self.arch not in INPUTS:
             raise InputError(f"unknown arch {self.arch!r}; choose from {', '.join(INPUTS)}")
 
@@ -665,6 +674,7 @@ def _new_run(config: TrainConfig, ctx: DistContext, run_dir: Path, model: nn.Mod
     precision = resolve_train_precision(config.precision, ctx.device)
     if precision != "fp32":
         model = model.to(memory_format=torch.channels_last)
+    model = _apply_batch_norm_mode(model, config.batch_norm, ctx)
     net: nn.Module = model
     if ctx.world_size > 1:
         ids = [ctx.device.index] if ctx.device.type == "cuda" else None
@@ -678,6 +688,28 @@ def _new_run(config: TrainConfig, ctx: DistContext, run_dir: Path, model: nn.Mod
     scaler = torch.amp.GradScaler("cuda", enabled=precision == "fp16")
     return _Run(config, ctx, run_dir, model, net, optimizer, scheduler, scaler, precision,
                 steps_per_epoch, total)
+
+
+def _apply_batch_norm_mode(model: nn.Module, mode: str, ctx: DistContext) -> nn.Module:
+    """Frozen: BN layers in eval mode (running statistics); sync: SyncBatchNorm (CUDA DDP).
+
+    Raises:
+        InputError: sync asked for on CPU (torch's SyncBatchNorm runs on GPUs only).
+    """
+    if mode == "frozen":
+        for module in model.modules():
+            if isinstance(module, nn.modules.batchnorm._BatchNorm):
+                module.eval()
+    elif mode == "sync":
+        if ctx.device.type != "cuda":
+            raise InputError("--batch-norm sync needs CUDA (torch's SyncBatchNorm is GPU-only)")
+        if ctx.world_size > 1:
+            converted = nn.SyncBatchNorm.convert_sync_batchnorm(model)
+            for name in ("arch", "preset", "stride", "input_names", "config"):
+                if hasattr(model, name):
+                    setattr(converted, name, getattr(model, name))
+            model = converted
+    return model
 
 
 def _write_config(run: _Run, dataset: PatchDataset, test_store: TripletStore | None) -> None:
