@@ -566,9 +566,7 @@ def save(run: _Run, path: Path, metrics: dict[str, Any] | None = None,
     """Write a checkpoint of the run (rank 0 only; other ranks return at once)."""
     if not run.ctx.is_main:
         return path
-    model_config = {"arch": run.config.arch, "preset": run.config.preset,
-                    **config_to_dict(run.model.config)}
-    save_checkpoint(path, run.model, run.config.arch, model_config, metrics=metrics,
+    save_checkpoint(path, run.model, run.config.arch, run.model.config, metrics=metrics,
                     train_state=_train_state(run) if with_train_state else None)
     return path
 
