@@ -170,6 +170,7 @@ class DistContext:
     world_size: int
     local_rank: int
     device: torch.device
+    owns_group: bool = False
 
     @property
     def is_main(self) -> bool:
@@ -213,6 +214,7 @@ class _Run:
     epoch_loss_sum: float = 0.0
     epoch_loss_steps: int = 0
     patches_per_s: float | None = None
+    saved_step: int | None = None
     history: dict[str, Any] = field(default_factory=dict)
 
 
@@ -249,11 +251,13 @@ def setup_distributed(device: str = "auto") -> DistContext:
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     resolved = resolve_device(device, local_rank)
-    if world_size > 1 and not dist.is_initialized():
-        if resolved.type == "cuda":
-            torch.cuda.set_device(resolved)
+    if resolved.type == "cuda":
+        torch.cuda.set_device(resolved)
+        torch.backends.cudnn.benchmark = True  # fixed patch sizes: pick the fastest kernels
+    owns = world_size > 1 and not dist.is_initialized()
+    if owns:
         dist.init_process_group("nccl" if resolved.type == "cuda" else "gloo")
-    return DistContext(rank, world_size, local_rank, resolved)
+    return DistContext(rank, world_size, local_rank, resolved, owns)
 
 
 def resolve_train_precision(precision: str, device: torch.device) -> str:
@@ -568,6 +572,8 @@ def save(run: _Run, path: Path, metrics: dict[str, Any] | None = None,
         return path
     save_checkpoint(path, run.model, run.config.arch, run.model.config, metrics=metrics,
                     train_state=_train_state(run) if with_train_state else None)
+    if with_train_state:
+        run.saved_step = run.step
     return path
 
 
@@ -622,6 +628,8 @@ def _prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite
     """Check or clear the run folder; True when last.pt should be resumed from."""
     last = run_dir / "last.pt"
     if resume and last.exists():
+        if not (run_dir / "config.json").is_file():
+            raise InputError(f"{run_dir}: last.pt without config.json; cannot resume")
         saved = json.loads((run_dir / "config.json").read_text(encoding="utf-8"))["train"]
         current = json.loads(json.dumps(dataclasses.asdict(config)))
         changed = sorted(k for k in current if k not in RESUMABLE_CHANGES
@@ -633,7 +641,7 @@ def _prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite
     if any((run_dir / name).exists() for name in RUN_FILES) and not (overwrite or resume):
         raise InputError(f"{run_dir}: run folder already holds a run; pass --resume to "
                          "continue it or --overwrite to start again")
-    if ctx.is_main and overwrite:
+    if ctx.is_main and (overwrite or resume):  # resume without last.pt: a fresh start
         for name in RUN_FILES:
             (run_dir / name).unlink(missing_ok=True)
     return False
@@ -767,8 +775,9 @@ def _start_references(run: _Run, dataset: PatchDataset, test_store: TripletStore
     run.history.update(mean_baseline=baseline, start_val=start)
     _log(run, {"kind": "baseline", "step": 0, "epoch": 0.0, "mean_disparity": baseline,
                "val": start})
-    logger.info("step 0: val MAE %.3f px; mean-disparity predictor MAE %.3f px",
-                start["mae_px"], baseline["mae_px"])
+    if run.ctx.is_main:
+        logger.info("step 0: val MAE %.3f px; mean-disparity predictor MAE %.3f px",
+                    start["mae_px"], baseline["mae_px"])
 
 
 def _finish_unit(run: _Run, test_store: TripletStore | None) -> None:
@@ -787,8 +796,9 @@ def _finish_unit(run: _Run, test_store: TripletStore | None) -> None:
         record["val"] = val
         run.history["val"] = val
     _log(run, record)
-    logger.info("epoch %.2f (step %d): train loss %.4f%s", _epoch_float(run), run.step,
-                train_loss, f", val MAE {val['mae_px']:.3f} px" if val else "")
+    if run.ctx.is_main:
+        logger.info("epoch %.2f (step %d): train loss %.4f%s", _epoch_float(run), run.step,
+                    train_loss, f", val MAE {val['mae_px']:.3f} px" if val else "")
     score = val["mae_px"] if val is not None else train_loss
     metrics = {"train_loss": train_loss, "step": run.step, **(val or {})}
     if epoch_done:
@@ -828,7 +838,15 @@ def train(
         HdfdError: the loss became NaN/inf (last.pt keeps the last good state).
     """
     ctx = setup_distributed(config.device)
-    run_dir = Path(run_dir)
+    try:
+        return _train(data, Path(run_dir), config, progress, val_data, resume, overwrite, ctx)
+    finally:
+        if ctx.owns_group:
+            dist.destroy_process_group()
+
+
+def _train(data, run_dir: Path, config: TrainConfig, progress: bool | None, val_data,
+           resume: bool, overwrite: bool, ctx: DistContext) -> TrainResult:
     run_dir.mkdir(parents=True, exist_ok=True)
     resuming = _prepare_run_dir(run_dir, config, resume, overwrite, ctx)
     _seed_everything(config.seed)
@@ -838,8 +856,10 @@ def train(
     run = _new_run(config, ctx, run_dir, model, dataset, sampler)
     if resuming:
         _restore(run, run_dir / "last.pt")
-        _truncate_metrics(run_dir, run.step) if ctx.is_main else None
-        logger.info("resuming %s at step %d of %d", run_dir, run.step, run.total_steps)
+        run.saved_step = run.step
+        if ctx.is_main:
+            _truncate_metrics(run_dir, run.step)
+            logger.info("resuming %s at step %d of %d", run_dir, run.step, run.total_steps)
     _write_config(run, dataset, test_store)
     if not resuming:
         _start_references(run, dataset, test_store)
@@ -854,9 +874,16 @@ def _loop(run: _Run, dataset: PatchDataset, sampler: EpochSampler,
     disable = True if not run.ctx.is_main else progress
     with tqdm(total=run.total_steps, initial=run.step, disable=disable, unit="step",
               desc=f"train {run.config.arch}", dynamic_ncols=True) as bar:
-        while run.step < run.total_steps:
-            train_one_epoch(run, _make_loader(dataset, run, sampler), bar)
-            _finish_unit(run, test_store)
+        try:
+            while run.step < run.total_steps:
+                train_one_epoch(run, _make_loader(dataset, run, sampler), bar)
+                _finish_unit(run, test_store)
+        except KeyboardInterrupt:
+            if run.ctx.is_main:
+                held = "nothing" if run.saved_step is None else f"step {run.saved_step}"
+                logger.warning("interrupted at step %d; %s holds %s; continue with --resume",
+                               run.step, run.run_dir / "last.pt", held)
+            raise
     if run.ctx.world_size > 1:
         dist.barrier()
 
