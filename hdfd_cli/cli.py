@@ -148,6 +148,10 @@ def _parse_patch(ctx: click.Context, param: click.Parameter, value: str) -> tupl
               help="Keep decoded triplets in memory up to this size.")
 @click.option("--batch-norm", type=click.Choice(("batch", "sync", "frozen")), default="batch",
               help="BN statistics: per-process batch, synced across GPUs, or frozen.")
+@click.option("--readout-init", type=click.Choice(("mean", "he")), default="mean",
+              help="Start the disparity read-outs at the training mean (or He init).")
+@click.option("--max-minutes", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Stop (validate, save) after this much training time; --resume goes on.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out exactly where it stopped.")
 @click.option("--overwrite", is_flag=True, help="Delete the run in --out and start again.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")

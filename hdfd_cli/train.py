@@ -75,11 +75,12 @@ logger = logging.getLogger(__name__)
 TRAIN_PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 LR_SCHEDULES = ("constant", "cosine")
 BN_MODES = ("batch", "sync", "frozen")
+READOUT_INITS = ("mean", "he")
 RUN_FILES = ("config.json", "metrics.jsonl", "last.pt", "best.pt")
 # Fields that may change when a run is resumed; every other field must match config.json.
 RESUMABLE_CHANGES = frozenset(
     {"epochs", "steps", "workers", "device", "val_every", "val_limit", "log_every",
-     "save_every", "cache_gib"}
+     "save_every", "cache_gib", "max_minutes"}
 )
 
 
@@ -108,6 +109,11 @@ class TrainConfig:
             (SyncBatchNorm across processes; CUDA under torchrun) or ``frozen`` (running
             statistics, only the affine parameters train; per-sample independent, so
             results do not depend on how a batch is split across processes).
+        readout_init: ``mean`` (read-out convs start at zero weights and a bias giving the
+            training set's mean disparity, see :func:`init_readouts_to_mean`) or ``he`` (the
+            networks' own He initialisation everywhere).
+        max_minutes: stop (validate, save) after the first step that ends this many minutes
+            after training started; ``--resume`` continues to ``steps``/``epochs`` later.
     """
 
     arch: str = "fusion"
@@ -135,6 +141,8 @@ class TrainConfig:
     save_every: int = 500
     cache_gib: float = 8.0
     batch_norm: str = "batch"
+    readout_init: str = "mean"
+    max_minutes: float | None = None
 
     def __post_init__(self) -> None:
         positive = {"epochs": self.epochs, "batch_size": self.batch_size,
@@ -150,6 +158,9 @@ class TrainConfig:
         if self.lr_schedule not in LR_SCHEDULES:
             raise InputError(f"unknown lr schedule {self.lr_schedule!r}; choose from "
                              f"{', '.join(LR_SCHEDULES)}")
+        if self.readout_init not in READOUT_INITS:
+            raise InputError(f"unknown read-out init {self.readout_init!r}; choose from "
+                             f"{', '.join(READOUT_INITS)}")
         if self.batch_norm not in BN_MODES:
             raise InputError(f"unknown batch-norm mode {self.batch_norm!r}; choose from "
                              f"{', '.join(BN_MODES)}")
@@ -215,6 +226,7 @@ class _Run:
     epoch_loss_steps: int = 0
     patches_per_s: float | None = None
     saved_step: int | None = None
+    deadline: float = math.inf
     history: dict[str, Any] = field(default_factory=dict)
 
 
@@ -445,8 +457,24 @@ def train_one_epoch(run: _Run, loader: DataLoader, bar: Any) -> None:
         if config.save_every and run.step % config.save_every == 0 and not at_epoch_end \
                 and run.step < run.total_steps:
             save(run, run.run_dir / "last.pt")
+        if run.step < run.total_steps and _time_is_up(run, now):
+            run.total_steps = run.step
         if run.step >= run.total_steps:
             break
+
+
+def _time_is_up(run: _Run, now: float) -> bool:
+    """True once ``max_minutes`` has passed (rank 0's clock decides for every process)."""
+    if run.config.max_minutes is None:
+        return False
+    flag = torch.tensor([float(now >= run.deadline)])
+    if run.ctx.world_size > 1:
+        flag = flag.to(run.ctx.device)
+        dist.broadcast(flag, src=0)
+    up = bool(flag.item())
+    if up and run.ctx.is_main:
+        logger.info("time limit of %g min reached at step %d", run.config.max_minutes, run.step)
+    return up
 
 
 def _epoch_float(run: _Run) -> float:
@@ -504,18 +532,23 @@ def validate(
     return _summary_dict(_gather(per_image, ctx))
 
 
+def mean_disparity(store: TripletStore) -> float:
+    """Mean ground-truth disparity over every valid pixel of a store, px."""
+    total, pixels = 0.0, 0
+    for index in range(len(store)):
+        gt = store.arrays(index)[DISPARITY_KEY]
+        valid = gt[np.isfinite(gt)]
+        total += float(valid.sum(dtype=np.float64))
+        pixels += valid.size
+    return total / max(pixels, 1)
+
+
 def mean_disparity_baseline(
     train_store: TripletStore, test_store: TripletStore, ctx: DistContext,
     limit: int | None = None,
 ) -> dict[str, Any]:
     """Metrics of predicting the training set's mean ground-truth disparity everywhere."""
-    total, pixels = 0.0, 0
-    for index in range(len(train_store)):
-        gt = train_store.arrays(index)[DISPARITY_KEY]
-        valid = gt[np.isfinite(gt)]
-        total += float(valid.sum(dtype=np.float64))
-        pixels += valid.size
-    mean_px = total / max(pixels, 1)
+    mean_px = mean_disparity(train_store)
     count = len(test_store) if limit is None else min(limit, len(test_store))
     per_image = []
     for index in _shard(range(count), ctx):
@@ -722,6 +755,66 @@ def use_fast_prelu(model: nn.Module) -> nn.Module:
     return model
 
 
+READOUT_NAMES = ("head", "out")
+"""Names of the 1-channel read-out convs of the networks (stack heads, final conv)."""
+
+
+def _readout_convs(model: nn.Module) -> list[tuple[str, nn.Conv2d]]:
+    return [(name, m) for name, m in model.named_modules()
+            if name.rsplit(".", 1)[-1] in READOUT_NAMES and isinstance(m, nn.Conv2d)
+            and m.out_channels == 1 and m.bias is not None]
+
+
+@torch.no_grad()
+def init_readouts_to_mean(model: nn.Module, mean_disparity_px: float,
+                          image_hw: tuple[int, int]) -> bool:
+    """Start every output at the training set's mean disparity (zero read-out weights).
+
+    He-initialised read-outs make an untrained network's outputs noise of tens to
+    thousands of px, and Adam at lr 1e-3 needs many hundred steps just to bring them to
+    the disparity scale. With zero read-out weights every output is a constant set by its
+    bias; one probe forward pass measures each output's scale per unit bias (×4 for the
+    quarter-resolution heads) and the biases are set so every output is exactly the mean.
+
+    Returns:
+        True when done; False (weights untouched) when the network has no recognisable
+        read-outs or the probe does not give constant outputs.
+    """
+    readouts = _readout_convs(model)
+    if not readouts:
+        return False
+    saved = [(conv.weight.clone(), conv.bias.clone()) for _, conv in readouts]
+    for _, conv in readouts:
+        conv.weight.zero_()
+        conv.bias.fill_(1.0)
+    scales = _probe_output_scales(model, image_hw)
+    if scales is None:
+        for (_, conv), (weight, bias) in zip(readouts, saved):
+            conv.weight.copy_(weight)
+            conv.bias.copy_(bias)
+        return False
+    for name, conv in readouts:
+        conv.bias.fill_(mean_disparity_px / scales["head" if name.endswith("head") else "out"])
+    return True
+
+
+def _probe_output_scales(model: nn.Module, image_hw: tuple[int, int]) -> dict | None:
+    """Output per unit read-out bias, {"head": s, "out": s}, when all outputs are constant."""
+    was_training = model.training
+    model.eval()
+    generator = torch.Generator().manual_seed(0)
+    probe = {name: torch.rand(1, 3, *image_hw, generator=generator)
+             for name in model.input_names}
+    outputs = model(probe)
+    model.train(was_training)
+    values = [float(out.flatten()[0]) for out in outputs]
+    constant = all(torch.allclose(out, torch.full_like(out, v)) for out, v in zip(outputs, values))
+    heads = set(values[:-1])
+    if not constant or len(heads) > 1 or min(values) <= 0:
+        return None
+    return {"head": heads.pop() if heads else 1.0, "out": values[-1]}
+
+
 def _apply_batch_norm_mode(model: nn.Module, mode: str, ctx: DistContext) -> nn.Module:
     """Frozen: BN layers in eval mode (running statistics); sync: SyncBatchNorm (CUDA DDP).
 
@@ -852,6 +945,10 @@ def _train(data, run_dir: Path, config: TrainConfig, progress: bool | None, val_
     _seed_everything(config.seed)
     model = build_model(config.arch, config.preset)
     dataset, test_store = _build_data(data, val_data, config, int(model.stride))
+    if config.readout_init == "mean" and not resuming:
+        mean_px = mean_disparity(dataset.store)
+        if not init_readouts_to_mean(model, mean_px, config.patch_hw):
+            logger.warning("%s: no read-out convs found; kept the He initialisation", config.arch)
     sampler = EpochSampler(dataset, ctx.world_size, ctx.rank, config.seed)
     run = _new_run(config, ctx, run_dir, model, dataset, sampler)
     if resuming:
@@ -872,6 +969,8 @@ def _loop(run: _Run, dataset: PatchDataset, sampler: EpochSampler,
     from tqdm.auto import tqdm
 
     disable = True if not run.ctx.is_main else progress
+    if run.config.max_minutes is not None:
+        run.deadline = time.perf_counter() + 60.0 * run.config.max_minutes
     with tqdm(total=run.total_steps, initial=run.step, disable=disable, unit="step",
               desc=f"train {run.config.arch}", dynamic_ncols=True) as bar:
         try:

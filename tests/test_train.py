@@ -109,6 +109,9 @@ def test_run_folder_contents(tmp_path):
     assert kinds[0] == "baseline" and kinds.count("step") == 5 and kinds.count("epoch") == 2
     baseline = records[0]
     assert baseline["mean_disparity"]["mae_px"] > 0 and "bad3_percent" in baseline["val"]
+    # Read-outs start at the training mean: the untrained network is the mean predictor.
+    assert math.isclose(baseline["val"]["mae_px"], baseline["mean_disparity"]["mae_px"],
+                        rel_tol=1e-4)
     assert result.steps == 5 and result.val["images"] == 1
     _, info = load_checkpoint(run / "last.pt")
     state = info["train_state"]
@@ -296,3 +299,25 @@ def test_fast_prelu_matches_torch_prelu():
     assert list(model.state_dict()) == keys
     assert any(type(m) is train_module.FastPReLU for m in model.modules())
     assert not any(type(m) is torch.nn.PReLU for m in model.modules())
+
+
+@torch.no_grad()
+def test_readout_init_makes_every_output_the_training_mean():
+    torch.manual_seed(0)
+    model = train_module.build_model("fusion", "tiny")
+    assert train_module.init_readouts_to_mean(model, 17.5, (64, 64))
+    outputs = model({k: torch.rand(2, 3, 64, 128) for k in model.input_names})
+    assert len(outputs) == 5
+    for out in outputs:
+        torch.testing.assert_close(out, torch.full_like(out, 17.5))
+    he = train_module.build_model("fusion", "tiny")
+    assert float(he({k: torch.rand(2, 3, 64, 128) for k in he.input_names})[-1].std()) > 0
+
+
+def test_time_limit_stops_then_resume_finishes(tmp_path):
+    data = _write_dataset(tmp_path / "data")
+    first = train([data], tmp_path / "run", _config(max_minutes=1e-6, readout_init="he"))
+    assert first.steps == 1 and first.val is not None
+    assert first.start_val["mae_px"] > 10 * first.mean_baseline["mae_px"]  # He init: far off
+    done = train([data], tmp_path / "run", _config(readout_init="he"), resume=True)
+    assert done.steps == 5
