@@ -34,6 +34,21 @@ format: $(STAMP)
 test: lint
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
+# The whole path on generated data with the shipped models (< 3 min on a 2-core CPU):
+# a simulated Lytro capture pair -> lf-extract -> triplet, a rendered test set with ground
+# truth -> infer (shipped fusion) -> disparity maps and previews -> evaluation table + grid.
+DEMO ?= build/demo
+HDFD := $(PY) -m hdfd_cli
+demo: $(STAMP)
+	$(PY) examples/lytro_demo.py --out $(DEMO)/lytro
+	$(HDFD) synth --procedural --size 256x128 --train 0 --test 4 --seed 7 --workers 2 \
+	    --out $(DEMO)/data
+	$(HDFD) infer $(DEMO)/lytro/triplet $(DEMO)/data --out $(DEMO)/infer
+	$(HDFD) evaluate $(DEMO)/data --model dfd --model stereo --model fusion --baseline sgbm \
+	    --format markdown --figure $(DEMO)/grid.png > $(DEMO)/table.md
+	cat $(DEMO)/table.md
+	@echo "demo outputs: $(DEMO)/infer/*/disparity_color.png, $(DEMO)/grid.png, $(DEMO)/table.md"
+
 bench: $(STAMP)
 	for f in bench/*.py; do echo "== $$f"; $(PY) $$f; done
 

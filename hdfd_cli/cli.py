@@ -112,8 +112,9 @@ def _parse_range(value: str) -> str | tuple[float, float]:
 
 @cli.command("infer")
 @click.argument("triplets", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("--model", "model_spec", required=True, metavar="CKPT",
-              help="Checkpoint (.pt or .safetensors); its arch decides which images are read.")
+@click.option("--model", "model_spec", default="fusion", show_default=True, metavar="CKPT|NAME",
+              help="Checkpoint (.pt or .safetensors) or shipped model (dfd, stereo, fusion); "
+                   "its arch decides which images are read.")
 @click.option("--out", required=True, type=click.Path(path_type=Path),
               help="Output folder; one sub-folder per triplet.")
 @click.option("--overwrite", is_flag=True, help="Redo triplets whose outputs exist.")
@@ -178,8 +179,9 @@ def _rich_table(rep, console) -> None:
 
 @cli.command("evaluate")
 @click.argument("data", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("--model", "models", multiple=True, metavar="CKPT",
-              help="Checkpoint to score (repeat for several).")
+@click.option("--model", "models", multiple=True, metavar="CKPT|NAME",
+              help="Checkpoint or shipped model (dfd, stereo, fusion) to score (repeat for "
+                   "several).")
 @click.option("--baseline", "baselines", multiple=True, type=click.Choice(["sgbm"]),
               help="Classical baseline to score (repeat for several).")
 @click.option("--max-disparity", type=click.FloatRange(min=0, min_open=True), default=None,

@@ -143,7 +143,7 @@ class ModelMethod:
     """A loaded checkpoint behind the method interface of ``hdfd_cli.baselines``.
 
     Attributes:
-        name: display name (the checkpoint's file stem).
+        name: display name (shipped name, file stem, or run folder for best/last.pt).
         inputs: the images its arch reads (``models.INPUTS[arch]``).
         model: the network, on ``device``, eval mode.
         info: the checkpoint's info dict (arch, preset, config, metrics...).
@@ -206,19 +206,69 @@ class ModelMethod:
         return [np.ascontiguousarray(d) for d in out]
 
 
-def resolve_model(spec: str, device: str = "auto", precision: str = "auto") -> ModelMethod:
-    """Turn a ``--model`` value into a runnable method.
+PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
+PRETRAINED_INDEX = "models.json"
+DEFAULT_MODEL = "fusion"
 
-    Today ``spec`` is a checkpoint path (``.pt``/``.pth``/``.safetensors``); shipped model
-    names will be resolved here too.
+
+def shipped_models() -> dict[str, dict[str, Any]]:
+    """The models shipped in ``hdfd_cli/pretrained``: name -> entry of ``models.json``.
+
+    Each entry holds ``file`` (the safetensors file next to the index), ``arch``, ``preset``,
+    the training recipe and the metrics it reached. Empty when nothing is shipped.
+    """
+    index = PRETRAINED_DIR / PRETRAINED_INDEX
+    if not index.is_file():
+        return {}
+    return dict(io.read_json(index))
+
+
+def shipped_model_path(name: str) -> Path:
+    """Checkpoint file of the shipped model ``name``.
 
     Raises:
-        InputError: no such file, unknown suffix, bad device or precision.
+        InputError: no shipped model has that name (the message lists the names).
+    """
+    models = shipped_models()
+    if name not in models:
+        names = ", ".join(sorted(models)) or "none are installed"
+        raise InputError(f"{name}: no such checkpoint file or shipped model (shipped: {names})")
+    path = PRETRAINED_DIR / models[name]["file"]
+    if not path.is_file():
+        raise InputError(f"{path}: shipped model {name!r} is listed but its file is missing")
+    return path
+
+
+def _is_model_name(spec: str) -> bool:
+    """A bare word without a checkpoint suffix that is not an existing file is a name."""
+    path = Path(spec)
+    return (len(path.parts) == 1 and path.suffix.lower() not in CHECKPOINT_SUFFIXES
+            and not path.exists())
+
+
+def _display_name(spec: str, path: Path) -> str:
+    """Shipped name, else the file stem (the run folder's name for ``best``/``last``)."""
+    if _is_model_name(spec):
+        return spec
+    if path.stem in ("best", "last") and path.resolve().parent.name:
+        return path.resolve().parent.name
+    return path.stem
+
+
+def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
+                  precision: str = "auto") -> ModelMethod:
+    """Turn a ``--model`` value into a runnable method.
+
+    ``spec`` is a checkpoint path (``.pt``/``.pth``/``.safetensors``) or the name of a shipped
+    model (``shipped_models()``: dfd, stereo, fusion).
+
+    Raises:
+        InputError: no such file or shipped model, unknown suffix, bad device or precision.
         CheckpointError: the file is not a loadable checkpoint (corrupt, truncated...).
     """
     from hdfd_cli.models import INPUTS, resolve_precision
 
-    path = Path(spec)
+    path = shipped_model_path(spec) if _is_model_name(spec) else Path(spec)
     if not path.is_file():
         raise InputError(f"{spec}: no such checkpoint file")
     if path.suffix.lower() not in CHECKPOINT_SUFFIXES:
@@ -229,7 +279,7 @@ def resolve_model(spec: str, device: str = "auto", precision: str = "auto") -> M
     if arch not in INPUTS:
         raise CheckpointError(f"{spec}: checkpoint has unknown arch {arch!r}")
     return ModelMethod(
-        name=path.stem,
+        name=_display_name(spec, path),
         inputs=tuple(INPUTS[arch]),
         model=model,
         info={**info, "arch": arch},

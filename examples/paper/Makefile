@@ -1,0 +1,109 @@
+# Reproduce the paper's Table 1 and Fig. 5b: synth -> train all six archs -> evaluate (+ SGBM).
+#
+#   make -C examples/paper                       # CPU scale: procedural scenes, tiny nets
+#   make -C examples/paper -j2 THREADS=1         # two trainings at a time, one thread each
+#   make -C examples/paper FT3D=path/to/FlyingThings3D PRESET=paper DEVICE=cuda \
+#        SIZE= PATCH=512x256 STEPS= EPOCHS=10 MAX_MINUTES= TRAIN_N=750 TEST_N=160 BATCH=4
+#
+# Every target is a file written atomically at the end of its step (a synth manifest, a
+# training result.json, a table), so an interrupted run continues where it stopped: synth
+# skips finished samples and train resumes from last.pt.  To train longer, raise STEPS and
+# delete runs/*/result.json (train --resume goes on from the saved step).
+SHELL := bash
+.SHELLFLAGS := -eu -o pipefail -c
+.DELETE_ON_ERROR:
+.SUFFIXES:
+MAKEFLAGS += --no-builtin-rules
+
+ROOT := $(abspath $(dir $(lastword $(MAKEFILE_LIST)))/../..)
+PY ?= $(if $(wildcard $(ROOT)/.venv/bin/python),$(ROOT)/.venv/bin/python,python3)
+HDFD ?= PYTHONPATH=$(ROOT) $(PY) -m hdfd_cli -q
+OUT ?= $(ROOT)/build/paper
+FT3D ?=
+PRESET ?= tiny
+DEVICE ?= cpu
+SIZE ?= 256x128
+PATCH ?= 256x128
+TRAIN_N ?= 200
+TEST_N ?= 40
+STAIRS_N ?= 24
+SEED ?= 0
+STEPS ?= 600
+EPOCHS ?=
+MAX_MINUTES ?= 8
+BATCH ?= 4
+THREADS ?=
+SYNTH_WORKERS ?= 2
+FIGURE_ROWS ?= 4
+
+ARCHS := dfd stereo fusion fusion-nointer fusion-less fusion-identity
+RUNS := $(ARCHS) fusion-clean
+DATA := $(OUT)/data
+TAB := $(OUT)/tables
+FIG := $(OUT)/figures
+
+# The source: FlyingThings3D (paper recipe) or the built-in procedural scenes at SIZE.
+ifeq ($(strip $(FT3D)),)
+SOURCE := --procedural --size $(SIZE)
+else
+SOURCE := --root $(FT3D)
+endif
+SYNTH_PRESET := $(if $(filter paper,$(PRESET)),--preset paper,)
+SYNTH := $(HDFD) synth $(SOURCE) $(SYNTH_PRESET) --seed $(SEED) --workers $(SYNTH_WORKERS)
+LENGTH := $(if $(strip $(STEPS)),--steps $(STEPS),--epochs $(EPOCHS)) \
+          $(if $(strip $(MAX_MINUTES)),--max-minutes $(MAX_MINUTES),)
+THREAD_ENV := $(if $(strip $(THREADS)),OMP_NUM_THREADS=$(THREADS) MKL_NUM_THREADS=$(THREADS),)
+TRAIN := $(THREAD_ENV) $(HDFD) train --preset $(PRESET) --device $(DEVICE) --patch $(PATCH) \
+         --batch-size $(BATCH) --workers 0 --val-every 0 --val-limit 8 --save-every 50 $(LENGTH)
+EVAL := $(HDFD) evaluate --device $(DEVICE) --format markdown --figure-rows $(FIGURE_ROWS)
+ckpt = $(foreach r,$(1),--model $(OUT)/runs/$(r)/best.pt)
+
+.PHONY: all data train tables clean-tables
+all: tables
+
+data: $(DATA)/noisy/manifest.json $(DATA)/clean/manifest.json $(DATA)/stairs/manifest.json
+
+$(DATA)/noisy/manifest.json:
+	$(SYNTH) --train $(TRAIN_N) --test $(TEST_N) --out $(DATA)/noisy
+# The noise-free twin: same seed, same scenes and blur, no Poisson noise.
+$(DATA)/clean/manifest.json:
+	$(SYNTH) --train $(TRAIN_N) --test $(TEST_N) --no-noise --out $(DATA)/clean
+# Fig. 5b: staircase of vertical stripes (always procedural, test split only).
+$(DATA)/stairs/manifest.json:
+	$(HDFD) synth --procedural --size $(or $(SIZE),960x540) --scene-preset staircase-stripes \
+	    --train 0 --test $(STAIRS_N) --seed 1 --workers $(SYNTH_WORKERS) --out $(DATA)/stairs
+
+train: $(foreach r,$(RUNS),$(OUT)/runs/$(r)/result.json)
+
+$(OUT)/runs/%/result.json: $(DATA)/noisy/manifest.json
+	mkdir -p $(@D)
+	$(TRAIN) $(DATA)/noisy --arch $* --out $(@D) --resume --json > $@.tmp
+	mv $@.tmp $@
+# Fusion trained on the clean set (Section 5.2, noise robustness).
+$(OUT)/runs/fusion-clean/result.json: $(DATA)/clean/manifest.json
+	mkdir -p $(@D)
+	$(TRAIN) $(DATA)/clean --arch fusion --out $(@D) --resume --json > $@.tmp
+	mv $@.tmp $@
+
+tables: $(TAB)/table1.md $(TAB)/fig5b-stairs.md $(TAB)/noise-noisy.md $(TAB)/noise-clean.md
+
+# Table 1: all six archs and SGBM on the noisy test split, with a Fig. 4-style grid.
+$(TAB)/table1.md: $(DATA)/noisy/manifest.json $(foreach r,$(ARCHS),$(OUT)/runs/$(r)/result.json)
+	mkdir -p $(@D) $(FIG)
+	$(EVAL) $(DATA)/noisy $(call ckpt,$(ARCHS)) --baseline sgbm \
+	    --figure $(FIG)/table1-grid.png > $@.tmp
+	mv $@.tmp $@
+# Fig. 5b: staircase stripes, DfD and Fusion against Stereo and SGBM.
+$(TAB)/fig5b-stairs.md: $(DATA)/stairs/manifest.json $(foreach r,dfd stereo fusion,$(OUT)/runs/$(r)/result.json)
+	mkdir -p $(@D) $(FIG)
+	$(EVAL) $(DATA)/stairs $(call ckpt,dfd stereo fusion) --baseline sgbm \
+	    --figure $(FIG)/fig5b-grid.png > $@.tmp
+	mv $@.tmp $@
+# Section 5.2: Fusion trained with and without noise, scored on noisy and on clean inputs.
+$(TAB)/noise-%.md: $(DATA)/%/manifest.json $(foreach r,fusion fusion-clean,$(OUT)/runs/$(r)/result.json)
+	mkdir -p $(@D)
+	$(EVAL) $(DATA)/$* $(call ckpt,fusion fusion-clean) > $@.tmp
+	mv $@.tmp $@
+
+clean-tables:
+	rm -rf $(TAB) $(FIG)

@@ -1,0 +1,85 @@
+"""Shipped models (hdfd_cli/pretrained): name resolution, loading, running, and errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from hdfd_cli import cli, io
+from hdfd_cli import infer as infer_lib
+from hdfd_cli.checkpoint import save_checkpoint
+from hdfd_cli.errors import InputError
+from hdfd_cli.models import INPUTS, build_model
+
+NAMES = ("dfd", "stereo", "fusion")
+
+
+def _triplet(path, seed: int = 0, height: int = 64, width: int = 128):
+    """A small generated triplet: textured left, right shifted by 4 px, a blurred copy."""
+    rng = np.random.default_rng(seed)
+    left = rng.random((height, width + 4, 3), dtype=np.float32)
+    right = left[:, 4:]  # x_right = x_left - 4 -> constant disparity 4 px
+    left = left[:, :width]
+    defocus = (left + np.roll(left, 1, axis=1) + np.roll(left, 1, axis=0)) / 3
+    disparity = np.full((height, width), 4.0, np.float32)
+    io.write_triplet(path, io.Triplet(left=left, right=np.ascontiguousarray(right),
+                                      defocus=defocus.astype(np.float32), disparity=disparity,
+                                      meta={"generated": "test_pretrained"}))
+    return path
+
+
+def test_index_lists_the_three_models_with_metrics_and_size():
+    models = infer_lib.shipped_models()
+    assert set(NAMES) <= set(models)
+    total = 0
+    for name in NAMES:
+        entry = models[name]
+        path = infer_lib.PRETRAINED_DIR / entry["file"]
+        assert path.suffix == ".safetensors" and path.stat().st_size == entry["bytes"]
+        assert entry["arch"] == name
+        assert np.isfinite(entry["test_metrics"]["mae_px"])
+        total += path.stat().st_size
+    assert total <= 20 * 2**20
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_shipped_name_loads_and_runs(tmp_path, name):
+    method = infer_lib.resolve_model(name, device="cpu", precision="fp32")
+    assert method.name == name and method.info["arch"] == name
+    assert method.inputs == tuple(INPUTS[name])
+    _triplet(tmp_path / "t" / "0000")
+    written = infer_lib.infer([tmp_path / "t"], method, tmp_path / "out",
+                              infer_lib.InferConfig(workers=1), progress=False)
+    pfm = next(p for p in written if p.name == "disparity.pfm")
+    disparity = io.read_pfm(pfm)
+    assert disparity.shape == (64, 128) and np.isfinite(disparity).all()
+    assert io.read_json(pfm.with_name("disparity.json"))["model"]["source"] == name
+
+
+def test_unknown_name_lists_the_shipped_names():
+    with pytest.raises(InputError, match=r"nosuch: .*shipped: dfd, fusion, stereo"):
+        infer_lib.resolve_model("nosuch", device="cpu")
+
+
+def test_paths_still_resolve_and_best_pt_is_named_after_its_run(tmp_path):
+    torch.manual_seed(0)
+    model = build_model("stereo", preset="tiny")
+    run = tmp_path / "stereo-run"
+    run.mkdir()
+    save_checkpoint(run / "best.pt", model, "stereo", model.config)
+    method = infer_lib.resolve_model(str(run / "best.pt"), device="cpu")
+    assert method.name == "stereo-run" and method.info["arch"] == "stereo"
+    with pytest.raises(InputError, match="no such checkpoint file"):
+        infer_lib.resolve_model(str(tmp_path / "missing.pt"), device="cpu")
+
+
+def test_infer_cli_uses_shipped_fusion_by_default(tmp_path):
+    _triplet(tmp_path / "t" / "0000")
+    result = CliRunner().invoke(cli.cli, ["-q", "infer", str(tmp_path / "t"), "--out",
+                                          str(tmp_path / "out"), "--device", "cpu",
+                                          "--workers", "1"])
+    assert result.exit_code == 0, result.output
+    sidecar = io.read_json(tmp_path / "out" / "0000" / "disparity.json")
+    assert sidecar["model"]["source"] == "fusion" and sidecar["model"]["arch"] == "fusion"
