@@ -23,12 +23,15 @@ FT3D ?=
 PRESET ?= tiny
 DEVICE ?= cpu
 SIZE ?= 256x128
+# Procedural scenes get disparities up to 0.96 x this: 32 px at 256 px width keeps the
+# paper's ratio (FlyingThings3D: < 100 px at 960 px).  FT3D frames at/above it are skipped.
+MAX_DISPARITY ?= $(if $(strip $(FT3D)),100,32)
 PATCH ?= 256x128
 TRAIN_N ?= 200
 TEST_N ?= 40
 STAIRS_N ?= 24
 SEED ?= 0
-STEPS ?= 600
+STEPS ?= 1000
 EPOCHS ?=
 MAX_MINUTES ?= 8
 BATCH ?= 4
@@ -49,7 +52,8 @@ else
 SOURCE := --root $(FT3D)
 endif
 SYNTH_PRESET := $(if $(filter paper,$(PRESET)),--preset paper,)
-SYNTH := $(HDFD) synth $(SOURCE) $(SYNTH_PRESET) --seed $(SEED) --workers $(SYNTH_WORKERS)
+SYNTH := $(HDFD) synth $(SOURCE) $(SYNTH_PRESET) --seed $(SEED) --workers $(SYNTH_WORKERS) \
+         --max-disparity $(MAX_DISPARITY)
 LENGTH := $(if $(strip $(STEPS)),--steps $(STEPS),--epochs $(EPOCHS)) \
           $(if $(strip $(MAX_MINUTES)),--max-minutes $(MAX_MINUTES),)
 THREAD_ENV := $(if $(strip $(THREADS)),OMP_NUM_THREADS=$(THREADS) MKL_NUM_THREADS=$(THREADS),)
@@ -58,7 +62,7 @@ TRAIN := $(THREAD_ENV) $(HDFD) train --preset $(PRESET) --device $(DEVICE) --pat
 EVAL := $(HDFD) evaluate --device $(DEVICE) --format markdown --figure-rows $(FIGURE_ROWS)
 ckpt = $(foreach r,$(1),--model $(OUT)/runs/$(r)/best.pt)
 
-.PHONY: all data train tables clean-tables
+.PHONY: all data train tables ship clean-tables
 all: tables
 
 data: $(DATA)/noisy/manifest.json $(DATA)/clean/manifest.json $(DATA)/stairs/manifest.json
@@ -71,7 +75,8 @@ $(DATA)/clean/manifest.json:
 # Fig. 5b: staircase of vertical stripes (always procedural, test split only).
 $(DATA)/stairs/manifest.json:
 	$(HDFD) synth --procedural --size $(or $(SIZE),960x540) --scene-preset staircase-stripes \
-	    --train 0 --test $(STAIRS_N) --seed 1 --workers $(SYNTH_WORKERS) --out $(DATA)/stairs
+	    --train 0 --test $(STAIRS_N) --seed 1 --workers $(SYNTH_WORKERS) \
+	    --max-disparity $(MAX_DISPARITY) --out $(DATA)/stairs
 
 train: $(foreach r,$(RUNS),$(OUT)/runs/$(r)/result.json)
 
@@ -104,6 +109,17 @@ $(TAB)/noise-%.md: $(DATA)/%/manifest.json $(foreach r,fusion fusion-clean,$(OUT
 	mkdir -p $(@D)
 	$(EVAL) $(DATA)/$* $(call ckpt,fusion fusion-clean) > $@.tmp
 	mv $@.tmp $@
+
+# Shipped models: dfd, stereo and fusion re-saved as safetensors into the package, with the
+# metrics each reached on the noisy test split (models.json).
+PRETRAINED ?= $(ROOT)/hdfd_cli/pretrained
+$(TAB)/shipped.json: $(DATA)/noisy/manifest.json $(foreach r,dfd stereo fusion,$(OUT)/runs/$(r)/result.json)
+	mkdir -p $(@D)
+	$(HDFD) evaluate --device $(DEVICE) --format json $(DATA)/noisy \
+	    $(call ckpt,dfd stereo fusion) > $@.tmp
+	mv $@.tmp $@
+ship: $(TAB)/shipped.json
+	PYTHONPATH=$(ROOT) $(PY) ship_models.py --runs $(OUT)/runs --report $< --out $(PRETRAINED)
 
 clean-tables:
 	rm -rf $(TAB) $(FIG)
