@@ -41,8 +41,8 @@ DEMO ?= build/demo
 HDFD := $(PY) -m hdfd_cli
 demo: $(STAMP)
 	$(PY) examples/lytro_demo.py --out $(DEMO)/lytro
-	$(HDFD) synth --procedural --size 256x128 --train 0 --test 4 --seed 7 --workers 2 \
-	    --out $(DEMO)/data
+	$(HDFD) synth --procedural --size 256x128 --max-disparity 32 --train 0 --test 4 --seed 7 \
+	    --workers 2 --out $(DEMO)/data
 	$(HDFD) infer $(DEMO)/lytro/triplet $(DEMO)/data --out $(DEMO)/infer
 	$(HDFD) evaluate $(DEMO)/data --model dfd --model stereo --model fusion --baseline sgbm \
 	    --format markdown --figure $(DEMO)/grid.png > $(DEMO)/table.md

@@ -29,7 +29,8 @@ def test_metrics(report: dict, name: str) -> dict:
         raise SystemExit(f"{name}: not in the report (methods: {', '.join(rows)})")
     row = dict(rows[name])
     row.pop("method")
-    return {**row, "triplets": report["triplets"], "data": report["data"],
+    return {**row, "triplets": report["triplets"],
+            "data": [f"{Path(p).name}/test" for p in report["data"]],
             "averaging": report["policy"].get("averaging")}
 
 
@@ -63,6 +64,7 @@ def main() -> None:
         metrics = test_metrics(report, name)
         path = save_checkpoint(args.out / f"{name}.safetensors", model, info["arch"],
                                info["config"], metrics=metrics)
+        path.chmod(0o644)  # package data: readable by everyone (atomic writes make 0600)
         index[name] = {
             "file": path.name,
             "arch": info["arch"],
@@ -75,6 +77,7 @@ def main() -> None:
         }
         print(f"{path}  {path.stat().st_size} bytes  MAE {metrics['mae_px']:.3f} px")
     write_json(args.out / "models.json", index)
+    (args.out / "models.json").chmod(0o644)
 
 
 if __name__ == "__main__":
