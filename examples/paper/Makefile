@@ -90,6 +90,10 @@ $(OUT)/runs/fusion-clean/result.json: $(DATA)/clean/manifest.json
 	$(TRAIN) $(DATA)/clean --arch fusion --out $(@D) --resume --json > $@.tmp
 	mv $@.tmp $@
 
+.PHONY: table1 fig5b noise
+table1: $(TAB)/table1.md
+fig5b: $(TAB)/fig5b-stairs.md
+noise: $(TAB)/noise-noisy.md $(TAB)/noise-clean.md
 tables: $(TAB)/table1.md $(TAB)/fig5b-stairs.md $(TAB)/noise-noisy.md $(TAB)/noise-clean.md
 
 # Table 1: all six archs and SGBM on the noisy test split, with a Fig. 4-style grid.
