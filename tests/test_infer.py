@@ -223,7 +223,8 @@ def test_io_threads_yield_to_the_forward_pass():
         return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
 
     with infer.io_pool(1, "test") as pool:
-        assert pool.submit(niceness).result() == niceness() + infer.IO_THREAD_NICENESS
+        expected = min(19, niceness() + infer.IO_THREAD_NICENESS)  # Linux caps niceness at 19
+        assert pool.submit(niceness).result() == expected
 
 
 def test_prefetch_keeps_order_and_starts_at_once():
