@@ -60,7 +60,9 @@ THREAD_ENV := $(if $(strip $(THREADS)),OMP_NUM_THREADS=$(THREADS) MKL_NUM_THREAD
 TRAIN := $(THREAD_ENV) $(HDFD) train --preset $(PRESET) --device $(DEVICE) --patch $(PATCH) \
          --batch-size $(BATCH) --workers 0 --val-every 0 --val-limit 8 --save-every 50 $(LENGTH)
 EVAL := $(HDFD) evaluate --device $(DEVICE) --format markdown --figure-rows $(FIGURE_ROWS)
-ckpt = $(foreach r,$(1),--model $(OUT)/runs/$(r)/best.pt)
+# last.pt = the model after the last step (best.pt may be an earlier one chosen on the
+# validation images, which are the test split: never used for the tables).
+ckpt = $(foreach r,$(1),--model $(OUT)/runs/$(r)/last.pt)
 
 .PHONY: all data train tables ship clean-tables
 all: tables

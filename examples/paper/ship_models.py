@@ -1,6 +1,6 @@
 """Copy trained runs into the package as shipped models (``hdfd_cli/pretrained``).
 
-For each name, ``RUNS/<name>/best.pt`` is re-saved as ``OUT/<name>.safetensors`` (weights,
+For each name, ``RUNS/<name>/last.pt`` (the model after the last step) is re-saved as ``OUT/<name>.safetensors`` (weights,
 arch and net config only; no optimizer state) with the metrics it reached on the test split
 (the rows of an ``hdfd evaluate --format json`` report), and ``OUT/models.json`` indexes them:
 
@@ -60,7 +60,7 @@ def main() -> None:
     index = {}
     for name in args.names:
         run = args.runs / name
-        model, info = load_checkpoint(run / "best.pt")
+        model, info = load_checkpoint(run / "last.pt")
         metrics = test_metrics(report, name)
         path = save_checkpoint(args.out / f"{name}.safetensors", model, info["arch"],
                                info["config"], metrics=metrics)
