@@ -1,7 +1,8 @@
 """Copy trained runs into the package as shipped models (``hdfd_cli/pretrained``).
 
 For each name, ``RUNS/<name>/last.pt`` (the model after the last step) is re-saved as
-``OUT/<name>.safetensors`` (weights, arch and net config only; no optimizer state) with the metrics it reached on the test split
+``OUT/<name>.safetensors`` (weights, arch and net config only; no optimizer state) with the
+metrics it reached on the test split
 (the rows of an ``hdfd evaluate --format json`` report), and ``OUT/models.json`` indexes them:
 
     python examples/paper/ship_models.py --runs build/paper/runs \
