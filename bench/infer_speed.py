@@ -3,8 +3,9 @@
 Each (arch, device, precision) runs in a fresh subprocess so that its peak RSS is its own:
 build the network (random He init; or --model CKPT), one warm-up `predict`, then the best and
 median of --repeats timed calls (padding to the stride, forward, crop, fp32 output included).
-SGBM (128 disparities, block 3, the OpenCV-documented P1/P2) runs on the same left/right pair
-with the same thread count, and each network time is also given as a ratio to it.
+hdfd's SGBM baseline (`hdfd_cli.baselines`, 128 disparities, exactly what `hdfd evaluate
+--baseline sgbm` runs) works on the same left/right pair with the same thread count, and
+each network time is also given as a ratio to it.
 
     PYTHONPATH=. .venv/bin/python bench/infer_speed.py                 # all archs, paper preset
     PYTHONPATH=. .venv/bin/python bench/infer_speed.py --archs fusion --repeats 5 --json out.json
@@ -124,28 +125,18 @@ def padded(height: int, width: int, stride: int) -> tuple[int, int]:
 
 
 def time_sgbm(args: argparse.Namespace) -> dict[str, object]:
-    """OpenCV SGBM with 128 disparities on the same pair, same thread count."""
+    """The project's SGBM baseline (128 disparities) on the same pair, same thread count.
+
+    This is `hdfd evaluate --baseline sgbm` exactly: padding and hole filling included.
+    """
     import cv2
+
+    from hdfd_cli.baselines import SGBMBaseline
 
     cv2.setNumThreads(args.threads)
     images = make_inputs(args.height, args.width)
-    left = (images["left"] * 255).astype(np.uint8)
-    right = (images["right"] * 255).astype(np.uint8)
-    block = 3
-    sgbm = cv2.StereoSGBM_create(
-        minDisparity=0,
-        numDisparities=128,
-        blockSize=block,
-        P1=8 * 3 * block**2,
-        P2=32 * 3 * block**2,
-        disp12MaxDiff=1,
-        preFilterCap=63,
-        uniquenessRatio=10,
-        speckleWindowSize=100,
-        speckleRange=32,
-        mode=cv2.STEREO_SGBM_MODE_SGBM,
-    )
-    best, median = time_calls(lambda: sgbm.compute(left, right), args.repeats)
+    sgbm = SGBMBaseline(max_disparity_px=127.0)  # -> numDisparities 128
+    best, median = time_calls(lambda: sgbm.predict(images), args.repeats)
     return {
         "arch": "opencv-sgbm-128",
         "device": "cpu",
@@ -258,7 +249,7 @@ def main() -> None:
     ]
     machine["load_after"] = os.getloadavg()
     print(
-        f"OpenCV SGBM (128 disparities, block 3): best {sgbm['best_s']:.3f} s, "
+        f"hdfd SGBM baseline (128 disparities, block 5, hole fill): best {sgbm['best_s']:.3f} s, "
         f"median {sgbm['median_s']:.3f} s"
     )
     print_table(records, sgbm["best_s"])

@@ -152,20 +152,16 @@ class TrainConfig:
                 raise InputError(f"{name} must be >= 1, got {value}")
         if self.steps is not None and self.steps < 1:
             raise InputError(f"steps must be >= 1, got {self.steps}")
-        if self.precision not in TRAIN_PRECISIONS:
-            raise InputError(f"unknown precision {self.precision!r}; choose from "
-                             f"{', '.join(TRAIN_PRECISIONS)}")
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise InputError(f"unknown lr schedule {self.lr_schedule!r}; choose from "
-                             f"{', '.join(LR_SCHEDULES)}")
-        if self.readout_init not in READOUT_INITS:
-            raise InputError(f"unknown read-out init {self.readout_init!r}; choose from "
-                             f"{', '.join(READOUT_INITS)}")
-        if self.batch_norm not in BN_MODES:
-            raise InputError(f"unknown batch-norm mode {self.batch_norm!r}; choose from "
-                             f"{', '.join(BN_MODES)}")
-        if self.arch not in INPUTS:
-            raise InputError(f"unknown arch {self.arch!r}; choose from {', '.join(INPUTS)}")
+        choices = (
+            ("precision", self.precision, TRAIN_PRECISIONS),
+            ("lr schedule", self.lr_schedule, LR_SCHEDULES),
+            ("read-out init", self.readout_init, READOUT_INITS),
+            ("batch-norm mode", self.batch_norm, BN_MODES),
+            ("arch", self.arch, tuple(INPUTS)),
+        )
+        for label, value, options in choices:
+            if value not in options:
+                raise InputError(f"unknown {label} {value!r}; choose from {', '.join(options)}")
 
     @property
     def patch_hw(self) -> tuple[int, int]:
