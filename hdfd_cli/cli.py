@@ -425,6 +425,9 @@ def _parse_patch(ctx: click.Context, param: click.Parameter, value: str) -> tupl
               help="Validate every N epochs (0: only at the end).")
 @click.option("--val-limit", type=click.IntRange(min=1), default=None,
               help="Validate on the first N test images only.")
+@click.option("--holdout", type=click.IntRange(min=0), default=0,
+              help="Validate (and pick best.pt) on N training triplets set aside by seed, "
+                   "not on the test split.")
 @click.option("--save-every", type=click.IntRange(min=0), default=500,
               help="Also save last.pt every N steps (0: per epoch only).")
 @click.option("--log-every", type=click.IntRange(min=1), default=10,

@@ -11,9 +11,11 @@ Recipe (paper Sec. 5, research note networks.md §1.3):
   step, each with optional linear warm-up.
 * **Data.** See :mod:`hdfd_cli.patches` (512×256 patches with stride 64; vertical flips
   always, horizontal flips for ``dfd`` only).
-* **Validation.** On the test split, whole images through :func:`hdfd_cli.models.predict`
-  (padded to the network stride), scored with :mod:`hdfd_cli.metrics` like ``hdfd
-  evaluate``: >1/>3/>5 px (%) and MAE (px), per-image averaging (pooled MAE also logged).
+* **Validation.** On the test split (or, with ``holdout``, on training triplets set aside by
+  seed, so that ``best.pt`` is chosen without looking at the test split), whole images
+  through :func:`hdfd_cli.models.predict` (padded to the network stride), scored with
+  :mod:`hdfd_cli.metrics` like ``hdfd evaluate``: >1/>3/>5 px (%) and MAE (px), per-image
+  averaging (pooled MAE also logged).
   Before the first step the run also scores itself and the mean-disparity predictor (the
   training set's mean ground truth everywhere), as references.
 
@@ -102,6 +104,8 @@ class TrainConfig:
         precision: ``auto``, ``fp32``, ``bf16`` or ``fp16`` (CUDA only).
         seed: seeds initialisation, patch order and flips.
         val_every: validate every N epochs (0: only at the end); val_limit: first N test images.
+        holdout: set this many training triplets aside (drawn by ``seed``) and validate on
+            them instead of the test split (0: validate on the test split and ``val_data``).
         log_every: write a step record every N steps; save_every: also save last.pt every N
             steps (0: only after each epoch).
         cache_gib: keep decoded triplets in memory up to this size.
@@ -137,6 +141,7 @@ class TrainConfig:
     seed: int = 0
     val_every: int = 1
     val_limit: int | None = None
+    holdout: int = 0
     log_every: int = 10
     save_every: int = 500
     cache_gib: float = 8.0
@@ -150,6 +155,8 @@ class TrainConfig:
         for name, value in positive.items():
             if value < 1:
                 raise InputError(f"{name} must be >= 1, got {value}")
+        if self.holdout < 0:
+            raise InputError(f"holdout must be >= 0, got {self.holdout}")
         if self.steps is not None and self.steps < 1:
             raise InputError(f"steps must be >= 1, got {self.steps}")
         choices = (
@@ -315,6 +322,28 @@ def split_data(
     if not train_dirs:
         raise InputError("no training triplets given (empty dataset)")
     return sorted(set(train_dirs)), sorted(set(test_dirs))
+
+
+def hold_out(train_dirs: Sequence[Path], count: int, seed: int) -> tuple[list[Path], list[Path]]:
+    """Split ``count`` validation triplets off the training triplets, drawn by ``seed``.
+
+    The draw depends only on (sorted folders, count, seed), so a resumed run holds out the
+    same triplets.
+
+    Returns:
+        (remaining training folders, held-out folders), each sorted.
+
+    Raises:
+        InputError: ``count`` leaves no training triplet.
+    """
+    if count >= len(train_dirs):
+        raise InputError(f"--holdout {count} leaves no training triplet "
+                         f"(there are {len(train_dirs)})")
+    rng = np.random.default_rng([seed, count])
+    chosen = set(rng.choice(len(train_dirs), size=count, replace=False).tolist())
+    kept = [p for i, p in enumerate(train_dirs) if i not in chosen]
+    held = [p for i, p in enumerate(train_dirs) if i in chosen]
+    return kept, held
 
 
 def _seed_everything(seed: int) -> None:
@@ -687,6 +716,8 @@ def _prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite
 
 def _build_data(data, val_data, config: TrainConfig, stride: int):
     train_dirs, test_dirs = split_data(data, val_data)
+    if config.holdout:
+        train_dirs, test_dirs = hold_out(train_dirs, config.holdout, config.seed)
     names = INPUTS[config.arch]
     flips = flip_policy(names, config.hflip, config.vflip)
     check_patch_size(config.patch_hw, config.patch_stride, stride)

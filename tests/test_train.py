@@ -118,6 +118,23 @@ def test_run_folder_contents(tmp_path):
     assert state["step"] == 5 and {"optimizer", "scheduler", "scaler", "rng"} <= set(state)
 
 
+def test_holdout_validates_on_training_triplets_not_the_test_split(tmp_path):
+    data = _write_dataset(tmp_path / "data", n_train=4, n_test=2)
+    train([data], tmp_path / "run", _config(holdout=1, steps=2), progress=True)
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    held = [p for p in config["data"]["test"]]
+    assert len(held) == 1 and "/train/" in held[0].replace(os.sep, "/")
+    assert held[0] not in config["data"]["train"] and len(config["data"]["train"]) == 3
+    assert _records(tmp_path / "run")[0]["val"]["images"] == 1
+    # The draw depends on the seed only, so a resumed run holds out the same triplet.
+    folders = sorted((data / "train").iterdir())
+    assert train_module.hold_out(folders, 1, 0) == train_module.hold_out(folders, 1, 0)
+    draws = {tuple(train_module.hold_out(folders, 2, seed)[1]) for seed in range(10)}
+    assert len(draws) > 1
+    with pytest.raises(InputError, match="leaves no training triplet"):
+        train_module.hold_out(folders, 4, 0)
+
+
 @pytest.fixture(scope="module")
 def straight_run(tmp_path_factory):
     """A dataset and a 5-step run (3 steps per epoch) that ran without interruption."""
