@@ -517,8 +517,9 @@ def _parse_shard(value: str) -> tuple[int, int]:
 @click.option("--focus-disparity", type=float, default=None, help="Sharp disparity, px.")
 @click.option("--max-kernel", type=int, default=None,
               help="Largest kernel diameter N, px (r_max = (N-1)/2).")
-@click.option("--noise-peak", type=float, default=None,
-              help="--image: Poisson photon peak at white (default: no noise).")
+@click.option("--noise-peak", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Poisson photon peak at white: for --image (default: no noise), or one "
+                   "peak for every sample of a dataset (default: see --preset).")
 @click.option("--out", required=True, type=click.Path(), help="Dataset folder or image path.")
 @click.option("--train", "n_train", type=click.IntRange(min=0), default=750,
               help="Training samples (drawn from TRAIN).")
@@ -570,7 +571,8 @@ def synth_command(state: AppState, root, procedural, image, disparity, focus_dis
 
     config = SynthConfig(train=n_train, test=n_test, seed=seed, workers=workers,
                          shard=_parse_shard(shard), overwrite=overwrite, preset=preset,
-                         noise=not no_noise, renderer=renderer, max_disparity_px=max_disparity,
+                         noise=not no_noise, noise_peak=noise_peak, renderer=renderer,
+                         max_disparity_px=max_disparity,
                          frames_pass=frames_pass, scene_preset=scene_preset,
                          size=_parse_size(size))
     summary = synthesize(root, out, config, progress=state.show_progress)

@@ -87,6 +87,8 @@ class SynthConfig:
         overwrite: redo finished samples.
         preset: ``default`` (noise peak log-uniform 300–3000) or ``paper`` (peak 1000).
         noise: False builds the clean set (no Poisson noise anywhere).
+        noise_peak: one photon peak for every sample (overrides ``preset``; e.g. a low
+            peak builds a harder, noisier test set).
         renderer: `hdfd_cli.defocus.RENDERERS` name.
         view_spacing_px: lens-sample spacing of the virtual renderer.
         max_disparity_px: frames whose maximum disparity reaches this are skipped.
@@ -104,6 +106,7 @@ class SynthConfig:
     overwrite: bool = False
     preset: str = "default"
     noise: bool = True
+    noise_peak: float | None = None
     renderer: str = "virtual"
     view_spacing_px: float = DEFAULT_VIEW_SPACING_PX
     max_disparity_px: float = 100.0
@@ -116,6 +119,8 @@ class SynthConfig:
         """(low, high) photon peak, log-uniform; None without noise."""
         if not self.noise:
             return None
+        if self.noise_peak is not None:
+            return (float(self.noise_peak), float(self.noise_peak))
         return (1000.0, 1000.0) if self.preset == "paper" else (300.0, 3000.0)
 
 

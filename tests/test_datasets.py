@@ -250,5 +250,11 @@ def test_cli_single_image_and_procedural(tmp_path):
     assert result.exit_code == 0, result.output
     assert result.stdout.strip() == str(tmp_path / "ds")
     assert (tmp_path / "ds" / "manifest.json").is_file()
+    result = runner.invoke(cli, ["-q", "synth", "--procedural", "--out", str(tmp_path / "n"),
+                                 "--train", "0", "--test", "1", "--size", "96x64",
+                                 "--noise-peak", "50"])
+    assert result.exit_code == 0, result.output
+    assert io.read_json(tmp_path / "n" / "test" / "000000" / "meta.json")[
+        "noise_peak_photons"] == 50.0
     result = runner.invoke(cli, ["synth", "--out", str(tmp_path / "z")])
     assert result.exit_code == 2
