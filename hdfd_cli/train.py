@@ -61,6 +61,7 @@ from hdfd_cli.errors import HdfdError, InputError
 from hdfd_cli.io import atomic_path, find_triplets, write_json
 from hdfd_cli.metrics import image_errors, summarize
 from hdfd_cli.models import INPUTS, build_model, config_to_dict, predict, resolve_precision
+from hdfd_cli.models.blocks import FastPReLU
 from hdfd_cli.patches import (
     DISPARITY_KEY,
     EpochSampler,
@@ -729,18 +730,6 @@ def _new_run(config: TrainConfig, ctx: DistContext, run_dir: Path, model: nn.Mod
     scaler = torch.amp.GradScaler("cuda", enabled=precision == "fp16")
     return _Run(config, ctx, run_dir, model, net, optimizer, scheduler, scaler, precision,
                 steps_per_epoch, total)
-
-
-class FastPReLU(nn.PReLU):
-    """nn.PReLU computed as relu(x) − a·relu(−x): the same values (bitwise in forward) and
-    parameter, 2× (bf16, channels_last) to 9× (fp32, NCHW) faster forward + backward on CPU
-    than torch's PReLU kernels, which dominate a CPU training step otherwise."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
-        weight = self.weight.to(x.dtype)
-        if weight.numel() > 1:
-            weight = weight.view(1, -1, *([1] * (x.dim() - 2)))
-        return torch.relu(x) - weight * torch.relu(-x)
 
 
 def use_fast_prelu(model: nn.Module) -> nn.Module:

@@ -14,16 +14,30 @@ Readings of the paper (Chen et al., ICCP 2018, Sec. 3-4) made here:
 * "the technique from [He et al. 2015] to initialise the weights": Kaiming-normal with the
   PReLU slope a = 0.25 (MXNet's MSRAPrelu), fan-in computed per output pixel (for a
   transposed convolution: C_in * k * k / stride^2). BN starts at weight 1, bias 0.
+
+Speed (same parameters and state_dict keys as plain torch layers, same fp32 values to ~1e-6):
+
+* `PhaseDeconv4x4`: the 4x4 / stride-2 / padding-1 transposed convolution computed as ONE
+  ordinary 2x2 convolution to 4 * C_out channels (the four output phases) from the same
+  ConvTranspose2d weight, then a pixel interleave. oneDNN's transposed-convolution kernels
+  have no fast bf16 path on CPUs without native bf16 (measured 14x slower than this on an
+  AVX2 CPU). Which path runs: `set_deconv_impl` / env `HDFD_DECONV` (auto|native|phase).
+* `FastPReLU`: torch's PReLU kernel without autograd (inference), relu(x) - a*relu(-x) when a
+  gradient is needed (training).
 """
 
 from __future__ import annotations
 
 import math
+import os
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 PRELU_INIT = 0.25
+DECONV_IMPLS = ("auto", "native", "phase")
+_LOW_PRECISION = (torch.bfloat16, torch.float16)
 
 
 def he_init_(module: nn.Module) -> None:
@@ -52,6 +66,170 @@ def he_init_(module: nn.Module) -> None:
         nn.init.zeros_(module.bias)
 
 
+class FastPReLU(nn.PReLU):
+    """nn.PReLU (same parameter, same values) with the faster CPU formulation for each use.
+
+    Without autograd (inference): torch's fused PReLU kernel (one pass over the tensor).
+    With autograd (training): relu(x) - a * relu(-x), whose backward is made of simple
+    element-wise kernels (faster than torch's PReLU backward on the project's AVX-512 CPU).
+    Shapes: any (B, C, ...) -> same.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        weight = self.weight.to(x.dtype)
+        if not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)):
+            return F.prelu(x, weight)
+        if weight.numel() > 1:
+            weight = weight.view(1, -1, *([1] * (x.dim() - 2)))
+        return torch.relu(x) - weight * torch.relu(-x)
+
+
+_deconv_impl = os.environ.get("HDFD_DECONV", "auto")
+
+
+def set_deconv_impl(impl: str) -> str:
+    """Choose how `PhaseDeconv4x4` layers compute; returns the previous choice.
+
+    Args:
+        impl: "phase" (2x2 conv to the four output phases + interleave), "native"
+            (torch's conv_transpose2d), or "auto": phase for bf16/fp16 on CPU (oneDNN's bf16
+            transposed convolution is the slow case), native elsewhere.
+
+    Raises:
+        ValueError: unknown impl.
+    """
+    global _deconv_impl
+    if impl not in DECONV_IMPLS:
+        raise ValueError(f"unknown deconv impl {impl!r}; choose from {DECONV_IMPLS}")
+    previous, _deconv_impl = _deconv_impl, impl
+    return previous
+
+
+def phase_weight(weight: torch.Tensor) -> torch.Tensor:
+    """A 4x4 stride-2 ConvTranspose2d weight as the weight of one 2x2 conv giving its phases.
+
+    Output pixel (2m + a, 2n + b) of the transposed conv (padding 1) reads input rows
+    m - 1 + a + dy (dy in {0, 1}) with kernel row 3 - a - 2 * dy, and the same for columns; so
+    after flipping the kernel, tap k' = a + 2 * dy splits into (dy, a).
+
+    Args:
+        weight: (C_in, C_out, 4, 4).
+
+    Returns:
+        (4 * C_out, C_in, 2, 2); output channel (2a + b) * C_out + c is phase (a, b) of c.
+    """
+    c_in, c_out = weight.shape[:2]
+    taps = weight.flip(2, 3).reshape(c_in, c_out, 2, 2, 2, 2)  # ci, co, dy, a, dx, b
+    return taps.permute(3, 5, 1, 0, 2, 4).reshape(4 * c_out, c_in, 2, 2)
+
+
+def _layout_like(t: torch.Tensor) -> torch.memory_format:
+    """channels_last when `t` (4-D) is stored that way, else contiguous."""
+    if t.is_contiguous() or not t.is_contiguous(memory_format=torch.channels_last):
+        return torch.contiguous_format
+    return torch.channels_last
+
+
+def _new_6d(like: torch.Tensor, b: int, c: int, h: int, w: int) -> torch.Tensor:
+    """Empty (B, C, h, 2, w, 2) view of a (B, C, 2h, 2w) tensor in `like`'s layout."""
+    if _layout_like(like) is torch.channels_last:
+        base = torch.empty((b, h, 2, w, 2, c), dtype=like.dtype, device=like.device)
+        return base.permute(0, 5, 1, 2, 3, 4)
+    return torch.empty((b, c, h, 2, w, 2), dtype=like.dtype, device=like.device)
+
+
+def interleave_phases(phases: torch.Tensor) -> torch.Tensor:
+    """(B, 4C, h+1, w+1) phase maps -> (B, C, 2h, 2w); out[2m+a, 2n+b] = phase_ab[m+a, n+b]."""
+    b, c4, h1, w1 = phases.shape
+    c, h, w = c4 // 4, h1 - 1, w1 - 1
+    src = phases.unflatten(1, (2, 2, c))
+    out = _new_6d(phases, b, c, h, w)
+    for a in (0, 1):
+        for bx in (0, 1):
+            out[:, :, :, a, :, bx].copy_(src[:, a, bx, :, a : a + h, bx : bx + w])
+    return out.flatten(4, 5).flatten(2, 3)
+
+
+def deinterleave_phases(grad: torch.Tensor, memory_format: torch.memory_format) -> torch.Tensor:
+    """Adjoint of `interleave_phases`: (B, C, 2h, 2w) -> (B, 4C, h+1, w+1), unused cells 0."""
+    b, c, h2, w2 = grad.shape
+    h, w = h2 // 2, w2 // 2
+    out = torch.empty(
+        (b, 4 * c, h + 1, w + 1), dtype=grad.dtype, device=grad.device, memory_format=memory_format
+    )
+    dst = out.unflatten(1, (2, 2, c))
+    src = grad.unflatten(3, (w, 2)).unflatten(2, (h, 2))
+    for a in (0, 1):
+        for bx in (0, 1):
+            phase = dst[:, a, bx]
+            phase[:, :, a : a + h, bx : bx + w].copy_(src[:, :, :, a, :, bx])
+            phase[:, :, h * (1 - a)].zero_()  # the row this phase never writes
+            phase[:, :, :, w * (1 - bx)].zero_()
+    return out
+
+
+class _InterleavePhases(torch.autograd.Function):
+    """`interleave_phases` with its exact adjoint as backward (strided copies both ways)."""
+
+    @staticmethod
+    def forward(ctx, phases: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        ctx.memory_format = _layout_like(phases)
+        return interleave_phases(phases)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        return deinterleave_phases(grad, ctx.memory_format)
+
+
+def phase_conv_transpose4x4(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None
+) -> torch.Tensor:
+    """conv_transpose2d(x, weight, bias, stride=2, padding=1) for a 4x4 kernel, via phases.
+
+    One 2x2 convolution (padding 1) of x to the four phase maps, then the interleave; the
+    same multiply count as the transposed conv (+ one border row/column per phase).
+
+    Args:
+        x: (B, C_in, h, w).
+        weight: (C_in, C_out, 4, 4), a ConvTranspose2d weight.
+        bias: (C_out,) or None.
+
+    Returns:
+        (B, C_out, 2h, 2w), stored like x (channels_last or contiguous).
+    """
+    phase_bias = None if bias is None else bias.repeat(4)
+    phases = F.conv2d(x, phase_weight(weight), phase_bias, padding=1)
+    return _InterleavePhases.apply(phases)
+
+
+def _uses_phases(x: torch.Tensor) -> bool:
+    """Whether a PhaseDeconv4x4 call on `x` takes the phase path (see `set_deconv_impl`)."""
+    if _deconv_impl != "auto":
+        return _deconv_impl == "phase"
+    if x.device.type != "cpu":
+        return False
+    low = x.dtype in _LOW_PRECISION
+    if torch.is_autocast_enabled("cpu"):
+        low = low or torch.get_autocast_dtype("cpu") in _LOW_PRECISION
+    return low
+
+
+class PhaseDeconv4x4(nn.ConvTranspose2d):
+    """ConvTranspose2d(c_in, c_out, 4, stride=2, padding=1): same parameters, phase path.
+
+    Shapes: (B, c_in, h, w) -> (B, c_out, 2h, 2w).
+    """
+
+    def __init__(self, c_in: int, c_out: int, bias: bool = False) -> None:
+        super().__init__(c_in, c_out, 4, stride=2, padding=1, bias=bias)
+
+    def forward(self, x: torch.Tensor, output_size: list[int] | None = None) -> torch.Tensor:
+        """The transposed conv, through `phase_conv_transpose4x4` when `_uses_phases(x)`."""
+        if output_size is not None or not _uses_phases(x):
+            return super().forward(x, output_size)
+        return phase_conv_transpose4x4(x, self.weight, self.bias)
+
+
 class ConvBNAct(nn.Sequential):
     """Conv2d (no bias) -> BatchNorm2d -> optional PReLU; 'same' padding, optional stride.
 
@@ -66,7 +244,7 @@ class ConvBNAct(nn.Sequential):
             nn.BatchNorm2d(c_out),
         ]
         if act:
-            layers.append(nn.PReLU(c_out, init=PRELU_INIT))
+            layers.append(FastPReLU(c_out, init=PRELU_INIT))
         super().__init__(*layers)
 
 
@@ -78,9 +256,9 @@ class DeconvBNAct(nn.Sequential):
 
     def __init__(self, c_in: int, c_out: int) -> None:
         super().__init__(
-            nn.ConvTranspose2d(c_in, c_out, 4, stride=2, padding=1, bias=False),
+            PhaseDeconv4x4(c_in, c_out),
             nn.BatchNorm2d(c_out),
-            nn.PReLU(c_out, init=PRELU_INIT),
+            FastPReLU(c_out, init=PRELU_INIT),
         )
 
 
