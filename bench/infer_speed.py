@@ -9,6 +9,13 @@ each network time is also given as a ratio to it.
 
     PYTHONPATH=. .venv/bin/python bench/infer_speed.py                 # all archs, paper preset
     PYTHONPATH=. .venv/bin/python bench/infer_speed.py --archs fusion --repeats 5 --json out.json
+    PYTHONPATH=. .venv/bin/python bench/infer_speed.py --archs fusion --deconv auto native  # A/B
+
+--deconv runs each measurement once per transposed-convolution path (`HDFD_DECONV`: auto =
+what hdfd uses, native = torch's ConvTranspose2d as before the phase path, phase), the paths
+interleaved per arch and precision, and prints each path's time as a ratio to the first one.
+Besides wall time, the CPU time (user + system) of the timed call is recorded: on a shared
+machine it varies far less than wall time.
 
 The machine is printed (CPU model, bf16 flags, threads, load average before and after):
 timings on a shared machine are upper bounds; re-run on a quiet one.
@@ -62,15 +69,22 @@ def cpu_description() -> dict[str, object]:
     return {"cpu": model, "flags": [f for f in wanted if f in flags], "cores": os.cpu_count()}
 
 
-def time_calls(fn, repeats: int) -> tuple[float, float]:
-    """(best, median) seconds of `repeats` calls after one warm-up call."""
+def _cpu_seconds() -> float:
+    """User + system CPU time of this process so far."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def time_calls(fn, repeats: int) -> tuple[float, float, float]:
+    """(best, median) wall seconds and best CPU seconds of `repeats` calls after a warm-up."""
     fn()
-    times = []
+    times, cpu_times = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        cpu_start, start = _cpu_seconds(), time.perf_counter()
         fn()
         times.append(time.perf_counter() - start)
-    return min(times), statistics.median(times)
+        cpu_times.append(_cpu_seconds() - cpu_start)
+    return min(times), statistics.median(times), min(cpu_times)
 
 
 def worker(args: argparse.Namespace) -> dict[str, object]:
@@ -100,13 +114,15 @@ def worker(args: argparse.Namespace) -> dict[str, object]:
             torch.cuda.synchronize()
         return out
 
-    best, median = time_calls(run, args.repeats)
+    best, median, cpu = time_calls(run, args.repeats)
     record = {
         "arch": arch,
         "device": device,
         "precision": precision,
+        "deconv": os.environ.get("HDFD_DECONV", "auto"),
         "best_s": best,
         "median_s": median,
+        "best_cpu_s": cpu,
         "params": count_parameters(model),
         "gmac": count_macs(model, *padded(args.height, args.width, model.stride)) / 1e9,
         "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
@@ -136,18 +152,21 @@ def time_sgbm(args: argparse.Namespace) -> dict[str, object]:
     cv2.setNumThreads(args.threads)
     images = make_inputs(args.height, args.width)
     sgbm = SGBMBaseline(max_disparity_px=127.0)  # -> numDisparities 128
-    best, median = time_calls(lambda: sgbm.predict(images), args.repeats)
+    best, median, cpu = time_calls(lambda: sgbm.predict(images), args.repeats)
     return {
         "arch": "opencv-sgbm-128",
         "device": "cpu",
         "precision": "-",
         "best_s": best,
         "median_s": median,
+        "best_cpu_s": cpu,
     }
 
 
-def run_worker(args: argparse.Namespace, arch: str, device: str, precision: str) -> dict:
-    """Run one measurement in a subprocess and parse its JSON line."""
+def run_worker(
+    args: argparse.Namespace, arch: str, device: str, precision: str, deconv: str
+) -> dict:
+    """Run one measurement in a subprocess (deconv path `deconv`) and parse its JSON line."""
     cmd = [
         sys.executable,
         __file__,
@@ -170,13 +189,14 @@ def run_worker(args: argparse.Namespace, arch: str, device: str, precision: str)
         cmd += ["--model", args.model]
     if args.compare_fp32:
         cmd.append("--compare-fp32")
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env = {**os.environ, "PYTHONPATH": str(REPO), "HDFD_DECONV": deconv}
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     if done.returncode != 0:
         return {
             "arch": arch,
             "device": device,
             "precision": precision,
+            "deconv": deconv,
             "error": done.stderr.strip().splitlines()[-1:] or ["failed"],
         }
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -185,19 +205,41 @@ def run_worker(args: argparse.Namespace, arch: str, device: str, precision: str)
 def print_table(records: list[dict], sgbm_s: float) -> None:
     """Human-readable table with the ratio to SGBM."""
     print(
-        f"{'arch':<16} {'dev':<4} {'prec':<5} {'params':>10} {'GMAC':>7} {'best s':>7} "
-        f"{'median s':>8} {'x SGBM':>7} {'peak RSS GiB':>12} {'bf16-fp32 MAE px':>16}"
+        f"{'arch':<16} {'dev':<4} {'prec':<5} {'deconv':<6} {'params':>10} {'GMAC':>7} "
+        f"{'best s':>7} {'median s':>8} {'cpu s':>7} {'x SGBM':>7} {'peak RSS GiB':>12} "
+        f"{'bf16-fp32 MAE px':>16}"
     )
     for r in records:
+        head = f"{r['arch']:<16} {r['device']:<4} {r['precision']:<5} {r['deconv']:<6}"
         if "error" in r:
-            print(f"{r['arch']:<16} {r['device']:<4} {r['precision']:<5} ERROR {r['error']}")
+            print(f"{head} ERROR {r['error']}")
             continue
         mae = r.get("bf16_vs_fp32_mae_px")
         print(
-            f"{r['arch']:<16} {r['device']:<4} {r['precision']:<5} {r.get('params', 0):>10,} "
-            f"{r.get('gmac', 0):>7.1f} {r['best_s']:>7.3f} {r['median_s']:>8.3f} "
-            f"{r['best_s'] / sgbm_s:>7.1f} {r.get('peak_rss_gib', 0):>12.2f} "
-            f"{'' if mae is None else f'{mae:.4f}':>16}"
+            f"{head} {r.get('params', 0):>10,} {r.get('gmac', 0):>7.1f} {r['best_s']:>7.3f} "
+            f"{r['median_s']:>8.3f} {r['best_cpu_s']:>7.2f} {r['best_s'] / sgbm_s:>7.1f} "
+            f"{r.get('peak_rss_gib', 0):>12.2f} {'' if mae is None else f'{mae:.4f}':>16}"
+        )
+
+
+def print_ratios(records: list[dict], deconvs: list[str]) -> None:
+    """Each deconv path's best wall and CPU time over the first path's, same arch/precision."""
+    if len(deconvs) < 2:
+        return
+    first = {
+        (r["arch"], r["device"], r["precision"]): r
+        for r in records
+        if r["deconv"] == deconvs[0] and "error" not in r
+    }
+    print(f"time ratios to --deconv {deconvs[0]} (same run; < 1 = faster):")
+    for r in records:
+        base = first.get((r["arch"], r["device"], r["precision"]))
+        if r["deconv"] == deconvs[0] or base is None or "error" in r:
+            continue
+        wall, cpu = r["best_s"] / base["best_s"], r["best_cpu_s"] / base["best_cpu_s"]
+        print(
+            f"  {r['arch']:<16} {r['device']:<4} {r['precision']:<5} {r['deconv']:<6} "
+            f"wall {wall:.2f}  cpu {cpu:.2f}"
         )
 
 
@@ -215,6 +257,13 @@ def main() -> None:
         "--compare-fp32",
         action="store_true",
         help="also report the bf16 vs fp32 output MAE (meaningful when trained)",
+    )
+    parser.add_argument(
+        "--deconv",
+        nargs="+",
+        default=["auto"],
+        choices=["auto", "native", "phase"],
+        help="transposed-conv paths to time, interleaved (native = before the phase path)",
     )
     parser.add_argument("--no-cuda", action="store_true")
     parser.add_argument("--json", type=Path, help="also write the records here")
@@ -242,10 +291,11 @@ def main() -> None:
     print("machine:", json.dumps(machine))
     sgbm = time_sgbm(args)
     records = [
-        run_worker(args, arch, dev, prec)
+        run_worker(args, arch, dev, prec, deconv)
         for dev in devices
         for arch in archs
         for prec in args.precisions
+        for deconv in args.deconv
     ]
     machine["load_after"] = os.getloadavg()
     print(
@@ -253,6 +303,7 @@ def main() -> None:
         f"median {sgbm['median_s']:.3f} s"
     )
     print_table(records, sgbm["best_s"])
+    print_ratios(records, args.deconv)
     print("load average after:", machine["load_after"])
     if args.json:
         args.json.write_text(

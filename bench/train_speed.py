@@ -7,6 +7,10 @@ The baseline is fp32 on the same machine in the same run; the ratio bf16/fp32 is
 
     python bench/train_speed.py                       # CPU: small + paper Fusion-Net
     python bench/train_speed.py --device cuda --presets paper --batch-size 8
+    python bench/train_speed.py --precisions bf16 --deconv auto native   # A/B of deconv paths
+
+--deconv trains once per transposed-convolution path (auto = what hdfd uses, native = torch's
+ConvTranspose2d as before the phase path, phase), interleaved, and prints ratios to the first.
 
 Targets (issue 6, 2-core CPU): small ≥ 4 patches/s and paper ≥ 0.5 patches/s in bf16.
 The machine is shared: the load average before and after is printed with the figures.
@@ -27,6 +31,7 @@ import numpy as np
 import torch
 
 from hdfd_cli.io import Triplet, write_triplet
+from hdfd_cli.models.blocks import DECONV_IMPLS, set_deconv_impl
 from hdfd_cli.train import TrainConfig, train
 
 
@@ -79,6 +84,8 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--patch", default="512x256")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--deconv", nargs="+", default=["auto"], choices=DECONV_IMPLS,
+                        help="transposed-conv paths to time (native = before the phase path)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -93,14 +100,22 @@ def main() -> None:
         for preset in args.presets:
             rates = {}
             for precision in args.precisions:
-                start = time.perf_counter()
-                rates[precision] = measure(data, Path(tmp) / "run", args.arch, preset,
-                                           precision, args.device, args.batch_size, args.steps,
-                                           args.warmup, width, height)
-                print(f"  {preset:6s} {precision}: {rates[precision]:7.3f} patches/s "
-                      f"({time.perf_counter() - start:.0f} s incl. start-up)", flush=True)
-            if "fp32" in rates and "bf16" in rates:
-                print(f"  {preset:6s} bf16 / fp32 = {rates['bf16'] / rates['fp32']:.2f}×")
+                for deconv in args.deconv:
+                    set_deconv_impl(deconv)
+                    start = time.perf_counter()
+                    rates[precision, deconv] = rate = measure(
+                        data, Path(tmp) / "run", args.arch, preset, precision, args.device,
+                        args.batch_size, args.steps, args.warmup, width, height)
+                    print(f"  {preset:6s} {precision} deconv={deconv:6s}: {rate:7.3f} patches/s "
+                          f"({time.perf_counter() - start:.0f} s incl. start-up)", flush=True)
+                    first = rates[precision, args.deconv[0]]
+                    if deconv != args.deconv[0]:
+                        print(f"  {preset:6s} {precision} {deconv} / {args.deconv[0]} = "
+                              f"{rate / first:.2f}×")
+            main_deconv = args.deconv[0]
+            if ("fp32", main_deconv) in rates and ("bf16", main_deconv) in rates:
+                ratio = rates["bf16", main_deconv] / rates["fp32", main_deconv]
+                print(f"  {preset:6s} bf16 / fp32 = {ratio:.2f}× (deconv={main_deconv})")
     print(f"load average at end: {os.getloadavg()}")
 
 
