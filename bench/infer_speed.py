@@ -10,12 +10,17 @@ each network time is also given as a ratio to it.
     PYTHONPATH=. .venv/bin/python bench/infer_speed.py                 # all archs, paper preset
     PYTHONPATH=. .venv/bin/python bench/infer_speed.py --archs fusion --repeats 5 --json out.json
     PYTHONPATH=. .venv/bin/python bench/infer_speed.py --archs fusion --deconv auto native  # A/B
+    PYTHONPATH=. .venv/bin/python bench/infer_speed.py --archs fusion --baseline ../main
 
 --deconv runs each measurement once per transposed-convolution path (`HDFD_DECONV`: auto =
-what hdfd uses, native = torch's ConvTranspose2d as before the phase path, phase), the paths
-interleaved per arch and precision, and prints each path's time as a ratio to the first one.
-Besides wall time, the CPU time (user + system) of the timed call is recorded: on a shared
-machine it varies far less than wall time.
+what hdfd uses, native = torch's ConvTranspose2d, phase); --baseline DIR also runs it with the
+hdfd_cli package of another checkout (e.g. the commit before a speed change). The variants are
+interleaved per arch and precision, and each one's time is printed as a ratio to the first
+(the baseline, when given).
+Each worker applies what the `hdfd` CLI of its code version sets before importing torch
+(`hdfd_cli.runtime`: huge-page tensors). Besides wall time, the CPU time (user + system) of
+the timed call is recorded: on a shared machine, with OMP_WAIT_POLICY=PASSIVE (no spinning
+threads), it varies far less than wall time.
 
 The machine is printed (CPU model, bf16 flags, threads, load average before and after):
 timings on a shared machine are upper bounds; re-run on a quiet one.
@@ -37,7 +42,8 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+# workers import the hdfd_cli of the variant they time (--baseline), the others this checkout's
+sys.path.insert(0, os.environ.get("HDFD_BENCH_ROOT", str(REPO)))
 
 
 def make_inputs(height: int, width: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -87,8 +93,18 @@ def time_calls(fn, repeats: int) -> tuple[float, float, float]:
     return min(times), statistics.median(times), min(cpu_times)
 
 
+def apply_cli_runtime() -> None:
+    """What the `hdfd` CLI of the timed code version sets before importing torch, if any."""
+    try:
+        from hdfd_cli.runtime import enable_huge_page_tensors
+    except ImportError:  # older checkouts (--baseline) have no process-level settings
+        return
+    enable_huge_page_tensors()
+
+
 def worker(args: argparse.Namespace) -> dict[str, object]:
     """One measurement in this (fresh) process; returns a JSON-able record."""
+    apply_cli_runtime()
     import torch
 
     torch.set_num_threads(args.threads)
@@ -119,7 +135,8 @@ def worker(args: argparse.Namespace) -> dict[str, object]:
         "arch": arch,
         "device": device,
         "precision": precision,
-        "deconv": os.environ.get("HDFD_DECONV", "auto"),
+        "variant": os.environ.get("HDFD_BENCH_VARIANT", "auto"),
+        "package": str(Path(sys.modules["hdfd_cli"].__file__).parent),
         "best_s": best,
         "median_s": median,
         "best_cpu_s": cpu,
@@ -163,10 +180,17 @@ def time_sgbm(args: argparse.Namespace) -> dict[str, object]:
     }
 
 
+def variants(args: argparse.Namespace) -> list[tuple[str, Path, str]]:
+    """(label, package root, HDFD_DECONV) of every code variant to time; baseline first."""
+    own = [(deconv, REPO, deconv) for deconv in args.deconv]
+    return ([("base", args.baseline.resolve(), "auto")] if args.baseline else []) + own
+
+
 def run_worker(
-    args: argparse.Namespace, arch: str, device: str, precision: str, deconv: str
+    args: argparse.Namespace, arch: str, device: str, precision: str, variant: tuple
 ) -> dict:
-    """Run one measurement in a subprocess (deconv path `deconv`) and parse its JSON line."""
+    """Run one measurement of one code variant in a subprocess and parse its JSON line."""
+    label, root, deconv = variant
     cmd = [
         sys.executable,
         __file__,
@@ -189,14 +213,20 @@ def run_worker(
         cmd += ["--model", args.model]
     if args.compare_fp32:
         cmd.append("--compare-fp32")
-    env = {**os.environ, "PYTHONPATH": str(REPO), "HDFD_DECONV": deconv}
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(root),
+        "HDFD_DECONV": deconv,
+        "HDFD_BENCH_VARIANT": label,
+        "HDFD_BENCH_ROOT": str(root),
+    }
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     if done.returncode != 0:
         return {
             "arch": arch,
             "device": device,
             "precision": precision,
-            "deconv": deconv,
+            "variant": label,
             "error": done.stderr.strip().splitlines()[-1:] or ["failed"],
         }
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -205,12 +235,12 @@ def run_worker(
 def print_table(records: list[dict], sgbm_s: float) -> None:
     """Human-readable table with the ratio to SGBM."""
     print(
-        f"{'arch':<16} {'dev':<4} {'prec':<5} {'deconv':<6} {'params':>10} {'GMAC':>7} "
+        f"{'arch':<16} {'dev':<4} {'prec':<5} {'code':<6} {'params':>10} {'GMAC':>7} "
         f"{'best s':>7} {'median s':>8} {'cpu s':>7} {'x SGBM':>7} {'peak RSS GiB':>12} "
         f"{'bf16-fp32 MAE px':>16}"
     )
     for r in records:
-        head = f"{r['arch']:<16} {r['device']:<4} {r['precision']:<5} {r['deconv']:<6}"
+        head = f"{r['arch']:<16} {r['device']:<4} {r['precision']:<5} {r['variant']:<6}"
         if "error" in r:
             print(f"{head} ERROR {r['error']}")
             continue
@@ -222,23 +252,23 @@ def print_table(records: list[dict], sgbm_s: float) -> None:
         )
 
 
-def print_ratios(records: list[dict], deconvs: list[str]) -> None:
-    """Each deconv path's best wall and CPU time over the first path's, same arch/precision."""
-    if len(deconvs) < 2:
+def print_ratios(records: list[dict], labels: list[str]) -> None:
+    """Each variant's best wall and CPU time over the first variant's, same arch/precision."""
+    if len(labels) < 2:
         return
     first = {
         (r["arch"], r["device"], r["precision"]): r
         for r in records
-        if r["deconv"] == deconvs[0] and "error" not in r
+        if r["variant"] == labels[0] and "error" not in r
     }
-    print(f"time ratios to --deconv {deconvs[0]} (same run; < 1 = faster):")
+    print(f"time ratios to {labels[0]} (same run; < 1 = faster):")
     for r in records:
         base = first.get((r["arch"], r["device"], r["precision"]))
-        if r["deconv"] == deconvs[0] or base is None or "error" in r:
+        if r["variant"] == labels[0] or base is None or "error" in r:
             continue
         wall, cpu = r["best_s"] / base["best_s"], r["best_cpu_s"] / base["best_cpu_s"]
         print(
-            f"  {r['arch']:<16} {r['device']:<4} {r['precision']:<5} {r['deconv']:<6} "
+            f"  {r['arch']:<16} {r['device']:<4} {r['precision']:<5} {r['variant']:<6} "
             f"wall {wall:.2f}  cpu {cpu:.2f}"
         )
 
@@ -264,6 +294,11 @@ def main() -> None:
         default=["auto"],
         choices=["auto", "native", "phase"],
         help="transposed-conv paths to time, interleaved (native = before the phase path)",
+    )
+    parser.add_argument(
+        "--baseline",
+        type=Path,
+        help="also time the hdfd_cli of this checkout (e.g. the main branch), interleaved",
     )
     parser.add_argument("--no-cuda", action="store_true")
     parser.add_argument("--json", type=Path, help="also write the records here")
@@ -291,11 +326,11 @@ def main() -> None:
     print("machine:", json.dumps(machine))
     sgbm = time_sgbm(args)
     records = [
-        run_worker(args, arch, dev, prec, deconv)
+        run_worker(args, arch, dev, prec, variant)
         for dev in devices
         for arch in archs
         for prec in args.precisions
-        for deconv in args.deconv
+        for variant in variants(args)
     ]
     machine["load_after"] = os.getloadavg()
     print(
@@ -303,7 +338,7 @@ def main() -> None:
         f"median {sgbm['median_s']:.3f} s"
     )
     print_table(records, sgbm["best_s"])
-    print_ratios(records, args.deconv)
+    print_ratios(records, [label for label, _, _ in variants(args)])
     print("load average after:", machine["load_after"])
     if args.json:
         args.json.write_text(

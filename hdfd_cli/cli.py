@@ -18,6 +18,7 @@ import click
 
 from hdfd_cli import __version__
 from hdfd_cli.errors import HdfdError
+from hdfd_cli.runtime import enable_huge_page_tensors
 
 CONTEXT_SETTINGS = {
     "help_option_names": ["-h", "--help"],
@@ -633,6 +634,7 @@ def models_command(archs: tuple[str, ...], presets: tuple[str, ...], size: str, 
 
 def main() -> None:
     """Console-script entry point: runs the group and maps library errors to exit codes."""
+    enable_huge_page_tensors()
     debug = "--debug" in sys.argv[1:]
     try:
         cli.main(prog_name="hdfd", standalone_mode=False)

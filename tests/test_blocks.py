@@ -227,3 +227,35 @@ def test_folded_phase_deconv_keeps_the_eval_function():
     assert isinstance(folded[1], nn.Identity) and folded[0].bias is not None
     with torch.no_grad(), deconv_impl("phase"):
         torch.testing.assert_close(folded(x), want, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("size", [(64, 128), (67, 101)])
+def test_inference_fast_paths_give_the_autograd_paths_values(size):
+    """No-grad forward (in-place sums, broadcast upsampling, deconvs written into buffers)
+    equals the grad-recording forward bitwise on the phase path, and the native path to 1e-5."""
+    torch.manual_seed(0)
+    model = build_model("fusion", "tiny").eval()
+    images = _images("fusion", *size)
+    with deconv_impl("phase"):
+        recorded = [t.detach() for t in model(images)]
+        with torch.no_grad():
+            fast = model(images)
+    with deconv_impl("native"), torch.no_grad():
+        native = model(images)
+    for a, b, c in zip(fast, recorded, native, strict=True):
+        assert torch.equal(a, b)
+        torch.testing.assert_close(a, c, rtol=1e-5, atol=1e-5 * float(c.abs().max()))
+
+
+def test_decoder_writes_into_buffers_only_without_autograd_and_bn_statistics():
+    decoder_block = blocks.DeconvBNAct(4, 2)
+    x = torch.randn(1, 4, 3, 3).to(torch.bfloat16)
+    assert not decoder_block.can_write_into(x)  # BN in training mode
+    decoder_block.eval()
+    assert not decoder_block.can_write_into(x)  # parameters record gradients
+    with torch.no_grad():
+        assert decoder_block.can_write_into(x)
+        assert not decoder_block.can_write_into(x.float())  # auto: native for fp32
+        out = torch.empty(1, 2, 5, 6)
+        decoder_block.to(torch.bfloat16).forward_into(x, out)
+        torch.testing.assert_close(out, decoder_block(x).float()[..., :5, :6])

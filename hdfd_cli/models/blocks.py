@@ -123,31 +123,41 @@ def phase_weight(weight: torch.Tensor) -> torch.Tensor:
     return taps.permute(3, 5, 1, 0, 2, 4).reshape(4 * c_out, c_in, 2, 2)
 
 
-def _layout_like(t: torch.Tensor) -> torch.memory_format:
-    """channels_last when `t` (4-D) is stored that way, else contiguous."""
+def layout_of(t: torch.Tensor) -> torch.memory_format:
+    """channels_last when `t` (4-D) is stored that way (and not also contiguous), else
+    contiguous."""
     if t.is_contiguous() or not t.is_contiguous(memory_format=torch.channels_last):
         return torch.contiguous_format
     return torch.channels_last
 
 
-def _new_6d(like: torch.Tensor, b: int, c: int, h: int, w: int) -> torch.Tensor:
-    """Empty (B, C, h, 2, w, 2) view of a (B, C, 2h, 2w) tensor in `like`'s layout."""
-    if _layout_like(like) is torch.channels_last:
-        base = torch.empty((b, h, 2, w, 2, c), dtype=like.dtype, device=like.device)
-        return base.permute(0, 5, 1, 2, 3, 4)
-    return torch.empty((b, c, h, 2, w, 2), dtype=like.dtype, device=like.device)
+def interleave_phases(phases: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Phase maps -> the transposed-conv output: out[2m+a, 2n+b] = phase_ab[m+a, n+b].
 
+    Args:
+        phases: (B, 4C, h+1, w+1), channel (2a + b) * C + c = phase (a, b) of channel c.
+        out: optional (B, C, H, W) destination with H <= 2h, W <= 2w (e.g. a channel slice of
+            a concatenation buffer, or an fp32 buffer: the copy converts the dtype); only its
+            top-left H x W part of the full output is written. Default: a new (B, C, 2h, 2w)
+            tensor stored like `phases`.
 
-def interleave_phases(phases: torch.Tensor) -> torch.Tensor:
-    """(B, 4C, h+1, w+1) phase maps -> (B, C, 2h, 2w); out[2m+a, 2n+b] = phase_ab[m+a, n+b]."""
+    Returns:
+        `out` (or the new tensor).
+    """
     b, c4, h1, w1 = phases.shape
-    c, h, w = c4 // 4, h1 - 1, w1 - 1
-    src = phases.unflatten(1, (2, 2, c))
-    out = _new_6d(phases, b, c, h, w)
+    c = c4 // 4
+    if out is None:
+        out = torch.empty(
+            (b, c, 2 * (h1 - 1), 2 * (w1 - 1)), dtype=phases.dtype, device=phases.device,
+            memory_format=layout_of(phases),
+        )
     for a in (0, 1):
         for bx in (0, 1):
-            out[:, :, :, a, :, bx].copy_(src[:, a, bx, :, a : a + h, bx : bx + w])
-    return out.flatten(4, 5).flatten(2, 3)
+            dst = out[:, :, a::2, bx::2]
+            rows, cols = dst.shape[-2:]
+            k = 2 * a + bx
+            dst.copy_(phases[:, k * c : (k + 1) * c, a : a + rows, bx : bx + cols])
+    return out
 
 
 def deinterleave_phases(grad: torch.Tensor, memory_format: torch.memory_format) -> torch.Tensor:
@@ -157,12 +167,11 @@ def deinterleave_phases(grad: torch.Tensor, memory_format: torch.memory_format) 
     out = torch.empty(
         (b, 4 * c, h + 1, w + 1), dtype=grad.dtype, device=grad.device, memory_format=memory_format
     )
-    dst = out.unflatten(1, (2, 2, c))
-    src = grad.unflatten(3, (w, 2)).unflatten(2, (h, 2))
     for a in (0, 1):
         for bx in (0, 1):
-            phase = dst[:, a, bx]
-            phase[:, :, a : a + h, bx : bx + w].copy_(src[:, :, :, a, :, bx])
+            k = 2 * a + bx
+            phase = out[:, k * c : (k + 1) * c]
+            phase[:, :, a : a + h, bx : bx + w].copy_(grad[:, :, a::2, bx::2])
             phase[:, :, h * (1 - a)].zero_()  # the row this phase never writes
             phase[:, :, :, w * (1 - bx)].zero_()
     return out
@@ -173,12 +182,29 @@ class _InterleavePhases(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, phases: torch.Tensor) -> torch.Tensor:  # noqa: D102
-        ctx.memory_format = _layout_like(phases)
+        ctx.memory_format = layout_of(phases)
         return interleave_phases(phases)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:  # noqa: D102
         return deinterleave_phases(grad, ctx.memory_format)
+
+
+def phase_maps(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The four output phases of a 4x4 / stride-2 / padding-1 transposed conv of x.
+
+    Args:
+        x: (B, C_in, h, w).
+        weight: (C_in, C_out, 4, 4), a ConvTranspose2d weight.
+        bias: (C_out,) or None.
+
+    Returns:
+        (B, 4 * C_out, h + 1, w + 1), see `interleave_phases`.
+    """
+    phase_bias = None if bias is None else bias.repeat(4)
+    return F.conv2d(x, phase_weight(weight), phase_bias, padding=1)
 
 
 def phase_conv_transpose4x4(
@@ -197,9 +223,7 @@ def phase_conv_transpose4x4(
     Returns:
         (B, C_out, 2h, 2w), stored like x (channels_last or contiguous).
     """
-    phase_bias = None if bias is None else bias.repeat(4)
-    phases = F.conv2d(x, phase_weight(weight), phase_bias, padding=1)
-    return _InterleavePhases.apply(phases)
+    return _InterleavePhases.apply(phase_maps(x, weight, bias))
 
 
 def _uses_phases(x: torch.Tensor) -> bool:
@@ -228,6 +252,20 @@ class PhaseDeconv4x4(nn.ConvTranspose2d):
         if output_size is not None or not _uses_phases(x):
             return super().forward(x, output_size)
         return phase_conv_transpose4x4(x, self.weight, self.bias)
+
+
+def no_autograd(*tensors: torch.Tensor) -> bool:
+    """True when no autograd graph is recorded for ops on `tensors` (in-place ops are safe)."""
+    return not torch.is_grad_enabled() or not any(t.requires_grad for t in tensors)
+
+
+def add_(out: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+    """out + other, written into `out` (a fresh intermediate) when no gradient is recorded.
+
+    In place saves one allocation (and its page faults) per residual sum in inference; the
+    values are identical either way.
+    """
+    return out.add_(other) if no_autograd(out, other) else out + other
 
 
 class ConvBNAct(nn.Sequential):
@@ -261,6 +299,34 @@ class DeconvBNAct(nn.Sequential):
             FastPReLU(c_out, init=PRELU_INIT),
         )
 
+    def can_write_into(self, x: torch.Tensor) -> bool:
+        """Whether `forward_into` applies: phase path, no autograd, BN folded or in eval."""
+        bn = self[1]
+        return (
+            isinstance(self[0], PhaseDeconv4x4)
+            and _uses_phases(x)
+            and no_autograd(x, *self.parameters())
+            and not (isinstance(bn, nn.BatchNorm2d) and bn.training)
+        )
+
+    def forward_into(self, x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """This block's output, cropped to `out`'s size, written into `out` (see
+        `interleave_phases`): BN and PReLU act on the phase maps (per-channel, so they
+        commute with the interleave), which then go straight to their destination.
+
+        Only where `can_write_into(x)`. Shapes: x (B, c_in, h, w), out (B, c_out, H, W) with
+        H <= 2h, W <= 2w, any dtype/layout. Returns `out`.
+        """
+        deconv, bn, act = self
+        phases = phase_maps(x, deconv.weight, deconv.bias)
+        if isinstance(bn, nn.BatchNorm2d):
+            phases = F.batch_norm(
+                phases, bn.running_mean.repeat(4), bn.running_var.repeat(4),
+                bn.weight.repeat(4), bn.bias.repeat(4), False, 0.0, bn.eps,
+            )
+        phases = F.prelu(phases, act.weight.to(phases.dtype).repeat(4))
+        return interleave_phases(phases, out)
+
 
 class Residual(nn.Module):
     """Bottleneck residual module: 1x1 -> 3x3 -> 1x1 (each + BN, PReLU after the first two).
@@ -282,7 +348,7 @@ class Residual(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Sum of the bottleneck and the skip path (no activation after the sum)."""
-        return self.body(x) + self.skip(x)
+        return add_(self.body(x), self.skip(x))
 
 
 def conv1x1(c_in: int, c_out: int) -> nn.Conv2d:

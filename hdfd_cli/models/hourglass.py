@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hdfd_cli.models.blocks import Residual
+from hdfd_cli.models.blocks import Residual, add_, no_autograd
 
 
 class Hourglass(nn.Module):
@@ -42,5 +42,10 @@ class Hourglass(nn.Module):
         upper = self.upper(x)
         low = F.max_pool2d(x, kernel_size=2, stride=2, ceil_mode=True)
         low = self.up(self.inner(self.down(low)))
-        low = F.interpolate(low, size=x.shape[-2:], mode="nearest")
-        return upper + low
+        (h, w), (h2, w2) = low.shape[-2:], upper.shape[-2:]
+        if (h2, w2) == (2 * h, 2 * w) and no_autograd(upper, low):
+            # inference: nearest x2 upsampling as a broadcast, added in place (same values)
+            blocks = upper.unflatten(3, (w, 2)).unflatten(2, (h, 2))
+            blocks.add_(low[:, :, :, None, :, None])
+            return upper
+        return add_(upper, F.interpolate(low, size=x.shape[-2:], mode="nearest"))

@@ -44,7 +44,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from hdfd_cli.errors import InputError
-from hdfd_cli.models.blocks import ConvBNAct, DeconvBNAct, Residual, conv1x1, he_init_
+from hdfd_cli.models.blocks import (
+    ConvBNAct,
+    DeconvBNAct,
+    Residual,
+    add_,
+    conv1x1,
+    he_init_,
+    layout_of,
+)
 from hdfd_cli.models.hourglass import Hourglass
 
 Inputs = Mapping[str, torch.Tensor] | torch.Tensor
@@ -171,7 +179,7 @@ class Stack(nn.Module):
         """Hourglass, read out a disparity map, add its remapped features back."""
         y = self.hourglass(x)
         disparity = fp32_readout(self.head, y)
-        return y + self.remap(disparity.to(y.dtype)), disparity
+        return add_(y, self.remap(disparity.to(y.dtype))), disparity
 
 
 class Trunk(nn.Module):
@@ -206,9 +214,38 @@ class Decoder(nn.Module):
         size: tuple[int, int],
     ) -> torch.Tensor:
         """Upsample with skip concatenation; crop each deconv output to the skip size."""
+        x = torch.cat([x, *quarters], dim=1)
+        if self.deconv1.can_write_into(x) and self.deconv2.can_write_into(x):
+            return self._forward_into_buffers(x, halves, size)
         h2, w2 = halves[0].shape[-2:]
-        y = self.deconv1(torch.cat([x, *quarters], dim=1))[..., :h2, :w2]
+        y = self.deconv1(x)[..., :h2, :w2]
         y = self.deconv2(torch.cat([y, *halves], dim=1))[..., : size[0], : size[1]]
+        return fp32_readout(self.out, y)
+
+    def _forward_into_buffers(
+        self, x: torch.Tensor, halves: Sequence[torch.Tensor], size: tuple[int, int]
+    ) -> torch.Tensor:
+        """Inference with the phase path: deconv1 writes straight into the second
+        concatenation buffer, deconv2 straight into the fp32 read-out input (no crop copies,
+        no separate up-cast). Same values as `forward`'s general path.
+        """
+        d1, d2 = self.deconv1[0].out_channels, self.deconv2[0].out_channels
+        h2, w2 = halves[0].shape[-2:]
+        fmt = layout_of(x)
+        skip_channels = sum(h.shape[1] for h in halves)
+        cat = torch.empty(
+            (x.shape[0], d1 + skip_channels, h2, w2), dtype=x.dtype, device=x.device,
+            memory_format=fmt,
+        )
+        self.deconv1.forward_into(x, cat[:, :d1])
+        offset = d1
+        for half in halves:
+            cat[:, offset : offset + half.shape[1]].copy_(half)
+            offset += half.shape[1]
+        y = torch.empty(
+            (x.shape[0], d2, *size), dtype=torch.float32, device=x.device, memory_format=fmt
+        )
+        self.deconv2.forward_into(cat, y)
         return fp32_readout(self.out, y)
 
 
@@ -277,7 +314,7 @@ class FusionNetwork(nn.Module):
         if self.mode == "identity":
             return x_dfd + x_st, x_st + x_dfd
         if k < len(self.to_dfd):
-            return x_dfd + self.to_dfd[k](x_st), x_st + self.to_stereo[k](x_dfd)
+            return add_(self.to_dfd[k](x_st), x_dfd), add_(self.to_stereo[k](x_dfd), x_st)
         return x_dfd, x_st
 
     def forward(self, inputs: Inputs) -> list[torch.Tensor]:
