@@ -259,3 +259,17 @@ def test_decoder_writes_into_buffers_only_without_autograd_and_bn_statistics():
         out = torch.empty(1, 2, 5, 6)
         decoder_block.to(torch.bfloat16).forward_into(x, out)
         torch.testing.assert_close(out, decoder_block(x).float()[..., :5, :6])
+
+
+def test_inference_fast_paths_are_off_while_tracing():
+    seen = []
+
+    def probe(x: torch.Tensor) -> torch.Tensor:
+        seen.append(blocks.eager_inference(x))
+        return x + 1
+
+    with torch.no_grad():
+        assert blocks.eager_inference(torch.zeros(1))
+        torch.jit.trace(probe, torch.zeros(1), check_trace=False)
+    assert seen == [False]  # exported graphs keep the general, size-matched ops
+    assert not blocks.eager_inference(torch.zeros(1, requires_grad=True))

@@ -19,11 +19,15 @@ Speed (same parameters and state_dict keys as plain torch layers, same fp32 valu
 
 * `PhaseDeconv4x4`: the 4x4 / stride-2 / padding-1 transposed convolution computed as ONE
   ordinary 2x2 convolution to 4 * C_out channels (the four output phases) from the same
-  ConvTranspose2d weight, then a pixel interleave. oneDNN's transposed-convolution kernels
-  have no fast bf16 path on CPUs without native bf16 (measured 14x slower than this on an
-  AVX2 CPU). Which path runs: `set_deconv_impl` / env `HDFD_DECONV` (auto|native|phase).
-* `FastPReLU`: torch's PReLU kernel without autograd (inference), relu(x) - a*relu(-x) when a
-  gradient is needed (training).
+  ConvTranspose2d weight, then a pixel interleave. Same multiply count; the forward conv is
+  oneDNN's best-tuned primitive. Measured on a 2-core AVX2 EPYC (torch 2.13): bf16 14x
+  faster than torch's bf16 conv_transpose2d (no fast bf16 deconv kernel there), fp32 3-9 %
+  slower; so "auto" takes it for bf16/fp16 on CPU only. Not measured on AMX CPUs: compare
+  with `bench/infer_speed.py --deconv auto native`. Which path runs: `set_deconv_impl` / env
+  `HDFD_DECONV` (auto|native|phase).
+* `FastPReLU`: torch's PReLU kernel without autograd (inference: one pass, 5x faster than the
+  decomposition below on the EPYC), relu(x) - a*relu(-x) when a gradient is needed (training;
+  train.py measured it 2-9x faster than torch's PReLU backward on the project's Xeon).
 """
 
 from __future__ import annotations
@@ -254,8 +258,13 @@ class PhaseDeconv4x4(nn.ConvTranspose2d):
         return phase_conv_transpose4x4(x, self.weight, self.bias)
 
 
-def no_autograd(*tensors: torch.Tensor) -> bool:
-    """True when no autograd graph is recorded for ops on `tensors` (in-place ops are safe)."""
+def eager_inference(*tensors: torch.Tensor) -> bool:
+    """True when ops on `tensors` record no autograd graph (so in-place ops are safe) and no
+    tracer or compiler is capturing a graph (ONNX export, torch.export, torch.compile keep the
+    general, size-matched ops).
+    """
+    if torch.jit.is_tracing() or torch.compiler.is_compiling():
+        return False
     return not torch.is_grad_enabled() or not any(t.requires_grad for t in tensors)
 
 
@@ -265,7 +274,7 @@ def add_(out: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
     In place saves one allocation (and its page faults) per residual sum in inference; the
     values are identical either way.
     """
-    return out.add_(other) if no_autograd(out, other) else out + other
+    return out.add_(other) if eager_inference(out, other) else out + other
 
 
 class ConvBNAct(nn.Sequential):
@@ -305,7 +314,7 @@ class DeconvBNAct(nn.Sequential):
         return (
             isinstance(self[0], PhaseDeconv4x4)
             and _uses_phases(x)
-            and no_autograd(x, *self.parameters())
+            and eager_inference(x, *self.parameters())
             and not (isinstance(bn, nn.BatchNorm2d) and bn.training)
         )
 

@@ -9,6 +9,8 @@ x2 upsampling; output = upper + lower (element-wise).
 Any size runs: pooling uses ceil mode and the upsampling targets the skip tensor's size, so a
 side that is not a multiple of 2^n still works (at multiples of 2^n both are exactly the
 paper's 2x pool / 2x nearest upsampling). `predict` pads to the full stride anyway.
+In eager inference at exact 2x sizes the upsampling is a broadcast added in place (the same
+values, one pass and no extra tensor).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hdfd_cli.models.blocks import Residual, add_, no_autograd
+from hdfd_cli.models.blocks import Residual, add_, eager_inference
 
 
 class Hourglass(nn.Module):
@@ -43,7 +45,7 @@ class Hourglass(nn.Module):
         low = F.max_pool2d(x, kernel_size=2, stride=2, ceil_mode=True)
         low = self.up(self.inner(self.down(low)))
         (h, w), (h2, w2) = low.shape[-2:], upper.shape[-2:]
-        if (h2, w2) == (2 * h, 2 * w) and no_autograd(upper, low):
+        if (h2, w2) == (2 * h, 2 * w) and eager_inference(upper, low):
             # inference: nearest x2 upsampling as a broadcast, added in place (same values)
             blocks = upper.unflatten(3, (w, 2)).unflatten(2, (h, 2))
             blocks.add_(low[:, :, :, None, :, None])

@@ -31,6 +31,11 @@ Readings of the paper made here (each marked "Reading" where it is implemented):
   the same adds without convs; `fusion-nointer`: none.
 * Read-out convs (disparity heads and the final conv) run in fp32 even in a bf16 model, so
   the disparity keeps sub-pixel precision (bf16 steps are 0.5 px at 64-128 px).
+
+Speed, not a reading: without autograd (inference) residual and skip sums are done in place,
+and on the phase path of the deconvolutions (see `blocks`) each deconv writes its output
+straight into the next concatenation buffer / the fp32 read-out input; the values are those
+of the general path, which training, tracing and export use.
 """
 
 from __future__ import annotations
