@@ -181,11 +181,18 @@ def defocus_virtual(
     if r_max < 1e-6:
         return img.copy()
     offsets, weights, g = lens_grid(r_max, view_spacing_px)
+    interior = _interior_mask(shift_px)
+    mean = _fill_colour(img, shift_px, g, interior)
     table = _sample_table(img, shift_px, g)
     warp = _Warper(disp, shift_px, r_max)
+    hidden = _Continuation(img, disp, shift_px, interior, mean, warp.max_steps) if fill_holes \
+        else None
     acc = np.zeros((disp.size, table.shape[1]), dtype=np.float32)
     for (ux, uy), w in zip(offsets, weights, strict=True):
-        sample = np.take(table, warp.view(float(ux), float(uy), fill_holes), axis=0)
+        pixel, holes, found = warp.view(float(ux), float(uy), fill_holes)
+        sample = np.take(table, pixel, axis=0)
+        if hidden is not None and holes.size:
+            hidden.paint(sample, holes, found, float(ux), float(uy))
         sample *= np.float32(w)
         acc += sample
     out = _merge_layers(acc.reshape(disp.shape + (table.shape[1],)), g)
@@ -200,23 +207,25 @@ _FILL_FACTOR = 4.0  # background fill: local mean over FILL_FACTOR·|shift| px
 
 
 def _sample_table(image: np.ndarray, shift_px: np.ndarray, cell: float) -> np.ndarray:
-    """What one view sample carries, for source pixels (rows 0…N−1) and fills (N…2N−1).
+    """What one view sample carries, per source pixel: ``(H·W, 9)`` float32.
 
-    Columns: linear RGB; RGB again where the pixel is *blurred* (its footprint of one lens
-    cell ≥ 1.5 px), else 0; the blurred flag; ``|shift|`` where blurred; ``|shift|``.
-    Accumulated over views these give the total colour, the blurred layer (premultiplied)
-    with its coverage and mean shift, and a "moved at all" indicator.
+    Columns: linear RGB (pre-filtered to the pixel's footprint); RGB again where the pixel is
+    *blurred* (its footprint of one lens cell ≥ 1.5 px), else 0; the blurred flag; ``|shift|``
+    where blurred; ``|shift|``. Accumulated over views these give the total colour, the blurred
+    layer (premultiplied) with its coverage and mean shift, and a "moved at all" indicator.
+    Disocclusion samples take the row of the surface they extend, with its colour replaced
+    (`_Continuation.paint`).
     """
-    filtered = _prefilter_footprint(image, shift_px, cell)
-    fill = _fill_colour(image, shift_px, cell)
+    rgb = _prefilter_footprint(image, shift_px, cell).reshape(-1, 3)
     abs_shift = np.abs(shift_px).ravel()
     blurred = (abs_shift * cell >= _BLURRED_FOOTPRINT_PX).astype(np.float32)
-    rows = []
-    for colour in (filtered, fill):
-        rgb = colour.reshape(-1, 3)
-        rows.append(np.column_stack([rgb, rgb * blurred[:, None], blurred,
-                                     abs_shift * blurred, abs_shift]))
-    return np.ascontiguousarray(np.concatenate(rows), dtype=np.float32)
+    table = np.empty((rgb.shape[0], 9), dtype=np.float32)
+    table[:, 0:3] = rgb
+    np.multiply(rgb, blurred[:, None], out=table[:, 3:6])
+    table[:, 6] = blurred
+    table[:, 7] = abs_shift * blurred
+    table[:, 8] = abs_shift
+    return table
 
 
 def _merge_layers(acc: np.ndarray, cell: float) -> np.ndarray:
@@ -258,19 +267,25 @@ def _box_region(stack: np.ndarray, sel: np.ndarray, width_px: float) -> np.ndarr
     return blurred[sel[y0:y1, x0:x1]]
 
 
-def _fill_colour(image: np.ndarray, shift_px: np.ndarray, cell: float) -> np.ndarray:
-    """Colours used where a background is extended: the surface's local mean.
+def _interior_mask(shift_px: np.ndarray) -> np.ndarray:
+    """``(H, W)`` bool: pixels whose 3×3 neighbourhood has no depth edge (shift spread ≤ 0.5 px).
 
-    Hidden texture is unknown, and its local mean is a better guess than a copy of the edge
-    pixel. Per footprint level (as in `_prefilter_footprint`), a box of width
-    ``_FILL_FACTOR·|shift|`` masked to the level's pixels that are not at a depth edge (edge
-    pixels may mix both surfaces' colours); sharp surfaces only get their edge pixels
-    replaced.
+    Edge pixels may mix two surfaces' colours (anti-aliased silhouettes), so they are never
+    used as evidence for a hidden surface's texture.
+    """
+    square = np.ones((3, 3), np.uint8)
+    return cv2.dilate(shift_px, square) - cv2.erode(shift_px, square) <= 0.5
+
+
+def _fill_colour(image: np.ndarray, shift_px: np.ndarray, cell: float,
+                 interior: np.ndarray) -> np.ndarray:
+    """Each surface's local mean colour: the prior mean of its hidden continuation.
+
+    Per footprint level (as in `_prefilter_footprint`), a box of width
+    ``_FILL_FACTOR·|shift|`` masked to the level's interior pixels; sharp surfaces only get
+    their edge pixels replaced (by a 3 px masked box).
     """
     level = np.rint(shift_px * cell).astype(np.int32)
-    square = np.ones((3, 3), np.uint8)
-    spread = cv2.dilate(shift_px, square) - cv2.erode(shift_px, square)
-    interior = spread <= 0.5
     out = image.copy()
     for value in np.unique(level):
         sel = level == value
@@ -360,10 +375,15 @@ class _Warper:
         self.buffer = np.empty(self.hp * self.wp, dtype=np.int64)
         self.crop = ((yy + self.pad) * self.wp + (xx + self.pad)).ravel()
 
-    def view(self, ux: float, uy: float, fill_holes: bool) -> np.ndarray:
-        """Indices ``(H·W,)`` int64 of what is seen from lens position (ux, uy) of the disk.
+    def view(self, ux: float, uy: float,
+             fill_holes: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What is seen from lens position (ux, uy) of the disk.
 
-        ``i < H·W``: source pixel i; ``H·W + i``: a hole filled by extending pixel i.
+        Returns:
+            ``pixel`` ``(H·W,)`` int64, the source pixel seen at each target pixel (for a
+            hole: the surface extended into it, see `_fill`); ``holes`` (n,) int64, the target
+            pixels no source landed on; ``found`` (n,) int64, the source pixel extended into
+            each hole (with ``fill_holes`` False, the hole's own pixel).
         """
         tx = (self.x + self.shift * np.float32(ux)).astype(np.int32)
         ty = (self.y + self.shift * np.float32(uy)).astype(np.int32)
@@ -373,22 +393,18 @@ class _Warper:
         seen = self.buffer[self.crop]
         holes = np.flatnonzero(seen < 0)
         pixel = seen & self.mask
-        if holes.size:
-            if fill_holes:  # extended background: the second half of the colour table
-                pixel[holes] = self._fill(holes, ux, uy)
-            else:
-                pixel[holes] = holes
-        return pixel
+        found = self._fill(holes, ux, uy) if fill_holes and holes.size else holes
+        pixel[holes] = found
+        return pixel, holes, found
 
     def _fill(self, holes: np.ndarray, ux: float, uy: float) -> np.ndarray:
-        """Table rows for hole pixels: the farther of the first samples found along ±(ux, uy).
+        """Source pixels extended into holes: the farther of the first samples along ±(ux, uy).
 
-        Row ``N + i`` is the fill colour of pixel i.
+        A hole with no sample in reach on either side extends its own pixel.
         """
-        n = self.h * self.w
         norm = math.hypot(ux, uy)
         if norm == 0:
-            return holes + n
+            return holes
         dx, dy = ux / norm, uy / norm
         hy, hx = np.divmod(holes, self.w)
         best = np.full(holes.size, np.iinfo(np.int64).max, dtype=np.int64)
@@ -398,7 +414,7 @@ class _Warper:
             best[better] = found[better]
         missing = best == np.iinfo(np.int64).max
         best[missing] = holes[missing]
-        return (best & self.mask) + n
+        return best & self.mask
 
     def _march(self, x0: np.ndarray, y0: np.ndarray, dx: float, dy: float) -> np.ndarray:
         """First non-hole key along (dx, dy) from each (x0, y0); −1 when none."""
@@ -415,6 +431,179 @@ class _Warper:
             if pending.size == 0:
                 break
         return found
+
+
+_LINE_SAMPLES = 8  # interior samples per continuation line
+_LINE_START_PX = 2  # a line's first interior sample lies at most this far from its edge pixel
+_CORRELATION_LAGS = 40  # texture correlation tapered to 0 at this lag, px
+_CORRELATION_ANCHORS = 5000  # anchor pixels of the correlation estimate
+_KRIGING_NUGGET = 1e-2  # relative noise on every sample: keeps the systems well conditioned
+_DEPTH_STEP_PX = 0.25  # hidden depths are quantised to this for the weight tables
+_MIXED_KAPPA = 4.0  # an edge pixel is "mixed" when it departs from its surface's continuation
+_MIXED_TOLERANCE = 2e-3  # by more than KAPPA x the line's RMS step plus this (linear light)
+
+
+class _Continuation:
+    """Colours of hidden surfaces: each surface continued behind its occluder by kriging.
+
+    A disocclusion hole extends the surface of an edge pixel ``e`` (the farther of the two
+    samples `_Warper._fill` finds). The hidden point seen there lies at depth ``t`` behind
+    ``e`` along the edge normal ``n`` (from the disparity gradient, pointing into ``e``'s
+    surface). Its colour is predicted from the visible samples on the line ``e + k·n``
+    (``e`` itself unless it looks mixed with the occluder, then up to `_LINE_SAMPLES` interior
+    pixels of the same surface) by simple kriging around the surface's local mean, with the
+    texture correlation estimated from the image itself. Near the edge the prediction follows
+    the visible texture (gradients, oscillations); deeper it relaxes to the local mean, which
+    is the best guess when nothing is known.
+
+    Everything that does not depend on the view (normals, line samples, weights per depth) is
+    computed once; `paint` only looks up weights by depth.
+    """
+
+    def __init__(self, image: np.ndarray, disp: np.ndarray, shift_px: np.ndarray,
+                 interior: np.ndarray, mean: np.ndarray, max_depth_px: int):
+        self.h, self.w = disp.shape
+        edge = np.flatnonzero(~interior.ravel())
+        self.index = np.full(disp.size, -1, dtype=np.int64)
+        self.index[edge] = np.arange(edge.size)
+        self.normal = _edge_normals(disp, edge)
+        self.mean = mean.reshape(-1, 3)[edge]
+        self.shift = shift_px.ravel()
+        reach = min(_CORRELATION_LAGS, max_depth_px + _LINE_START_PX + _LINE_SAMPLES + 2)
+        rho = _texture_correlation(image, disp, interior, reach)
+        self.weights = _kriging_tables(rho, max_depth_px + 2)
+        self.resid, self.config = self._lines(image.reshape(-1, 3), disp.ravel(),
+                                              interior.ravel(), edge)
+
+    def _lines(self, rgb, disp, interior, edge):
+        """Residual samples ``(E, 1 + M, 3)`` (slot 0: the edge pixel) and table configs."""
+        m = _LINE_SAMPLES
+        ey, ex = np.divmod(edge, self.w)
+        nx, ny = self.normal[:, 0], self.normal[:, 1]
+        values = np.zeros((edge.size, m, 3), dtype=np.float32)
+        count = np.zeros(edge.size, dtype=np.int64)
+        start = np.zeros(edge.size, dtype=np.int64)
+        alive = np.ones(edge.size, dtype=bool)
+        for k in range(1, m + _LINE_START_PX + 1):
+            sx = np.rint(ex + k * nx).astype(np.int64)
+            sy = np.rint(ey + k * ny).astype(np.int64)
+            inside = (sx >= 0) & (sx < self.w) & (sy >= 0) & (sy < self.h)
+            idx = np.clip(sy, 0, self.h - 1) * self.w + np.clip(sx, 0, self.w - 1)
+            ok = inside & interior[idx] & (np.abs(disp[idx] - disp[edge]) <= 1.0 + 0.15 * k)
+            begin = (start == 0) & ok & (k <= _LINE_START_PX)
+            start[begin] = k
+            alive &= (start > 0) & ok | (start == 0) & (k < _LINE_START_PX)
+            take = alive & (start > 0) & (count < m)
+            values[take, count[take]] = rgb[idx[take]]
+            count += take
+        resid = np.zeros((edge.size, 1 + m, 3), dtype=np.float32)
+        used = (np.arange(m)[None, :] < count[:, None])[:, :, None]
+        resid[:, 1:] = (values - self.mean[:, None, :]) * used
+        own = rgb[edge] - self.mean
+        lag = np.maximum(start, 1) - 1
+        predicted = np.einsum("ns,nsc->nc", self.weights[0, lag, count, 0], resid)
+        steps = np.diff(values, axis=1) * used[:, 1:]
+        rms_step = np.sqrt((steps**2).sum(axis=1) / np.maximum(count - 1, 1)[:, None])
+        clean = (np.abs(own - predicted) <= _MIXED_KAPPA * rms_step + _MIXED_TOLERANCE).all(1)
+        with_own = clean | (count == 0)
+        resid[with_own, 0] = own[with_own]
+        config = np.stack([with_own.astype(np.int64), lag, count], axis=1)
+        return resid, config
+
+    def paint(self, sample: np.ndarray, holes: np.ndarray, found: np.ndarray,
+              ux: float, uy: float) -> None:
+        """Overwrite the colour of hole samples ``sample[holes]`` with the continuation."""
+        k = self.index[found]
+        sel = k >= 0  # holes extending an interior pixel are cracks: keep its own colour
+        if not sel.any():
+            return
+        k, rows, src = k[sel], holes[sel], found[sel]
+        hy, hx = np.divmod(rows, self.w)
+        sy, sx = np.divmod(src, self.w)
+        s = self.shift[src]
+        depth = (sx + s * ux - hx) * self.normal[k, 0] + (sy + s * uy - hy) * self.normal[k, 1]
+        step = np.clip(np.rint(depth / _DEPTH_STEP_PX), 0, self.weights.shape[3] - 1)
+        cfg = self.config[k]
+        w = self.weights[cfg[:, 0], cfg[:, 1], cfg[:, 2], step.astype(np.int64)]
+        colour = self.mean[k] + np.einsum("ns,nsc->nc", w, self.resid[k])
+        sample[rows, 0:3] = colour
+        sample[rows, 3:6] = colour * sample[rows, 6:7]
+
+
+def _edge_normals(disp: np.ndarray, edge: np.ndarray) -> np.ndarray:
+    """Unit normals ``(E, 2)`` (x, y) at edge pixels, pointing away from the nearer side."""
+    d = np.ascontiguousarray(disp, dtype=np.float32)
+    gx = cv2.Sobel(d, cv2.CV_32F, 1, 0, ksize=3).ravel()[edge]
+    gy = cv2.Sobel(d, cv2.CV_32F, 0, 1, ksize=3).ravel()[edge]
+    norm = np.maximum(np.hypot(gx, gy), 1e-12)
+    return np.stack([-gx / norm, -gy / norm], axis=1).astype(np.float64)
+
+
+def _texture_correlation(image: np.ndarray, disp: np.ndarray, interior: np.ndarray,
+                         lags: int) -> np.ndarray:
+    """Correlation ``ρ(τ)``, τ = 0…lags px, of the image texture within surfaces.
+
+    From interior anchor pixels on a regular grid (about `_CORRELATION_ANCHORS` of them),
+    pairs at horizontal and vertical lag τ count when both pixels are interior and their
+    disparities agree to within ``0.5 + 0.15·τ`` px; colour residuals are taken from the
+    anchors' mean. Tapered by ``cos²(π/2 · τ / _CORRELATION_LAGS)``. An untextured image
+    gives ``ρ = δ(τ)``.
+    """
+    h, w = disp.shape
+    stride = max(1, int(math.sqrt(h * w / _CORRELATION_ANCHORS)))
+    ay, ax = np.mgrid[0:h:stride, 0:w:stride]
+    keep = interior[ay, ax]
+    anchor_y, anchor_x = ay[keep][:, None], ax[keep][:, None]
+    rgb, flat_int, flat_disp = image.reshape(-1, 3), interior.ravel(), disp.ravel()
+    anchor = anchor_y * w + anchor_x
+    a_rgb, a_disp = rgb[anchor], flat_disp[anchor]
+    mean = a_rgb.mean(axis=(0, 1)) if a_rgb.size else np.zeros(3, np.float32)
+    a_resid = a_rgb - mean
+    tau = np.arange(lags + 1)
+    num, den = np.zeros(lags + 1), np.zeros(lags + 1)
+    for py, px in ((anchor_y + 0 * tau, anchor_x + tau), (anchor_y + tau, anchor_x + 0 * tau)):
+        inside = (px < w) & (py < h)
+        partner = np.minimum(py, h - 1) * w + np.minimum(px, w - 1)
+        pair = inside & flat_int[partner]
+        pair &= np.abs(flat_disp[partner] - a_disp) <= 0.5 + 0.15 * tau
+        prod = ((rgb[partner] - mean) * a_resid).sum(axis=2)
+        num += np.where(pair, prod, 0.0).sum(axis=0)
+        den += pair.sum(axis=0)
+    cov = num / np.maximum(den, 1.0)
+    rho = np.zeros(lags + 1)
+    rho[0] = 1.0
+    if cov[0] > 1e-12:
+        rho = np.clip(cov / cov[0], -1.0, 1.0)
+    return rho * np.cos(np.minimum(np.arange(lags + 1) / _CORRELATION_LAGS, 1.0) * math.pi / 2) ** 2
+
+
+def _kriging_tables(rho: np.ndarray, max_depth_px: float) -> np.ndarray:
+    """Simple-kriging weights ``(2, S, M + 1, T, 1 + M)`` for points behind an edge pixel.
+
+    Index ``[with_own, lag, m, t]``: samples at 0 (the edge pixel, when ``with_own``) and at
+    ``lag + 1 … lag + m`` along the normal; the target at ``−t·_DEPTH_STEP_PX``. The last
+    axis is the weight of each residual slot (slot 0: the edge pixel).
+    """
+    m_max = _LINE_SAMPLES
+    depths = np.arange(0.0, max_depth_px + _DEPTH_STEP_PX, _DEPTH_STEP_PX)
+    lag_axis = np.arange(rho.size, dtype=np.float64)
+
+    def corr(tau: np.ndarray) -> np.ndarray:
+        return np.interp(np.abs(tau), lag_axis, rho, right=0.0)
+
+    out = np.zeros((2, _LINE_START_PX, m_max + 1, depths.size, 1 + m_max))
+    for with_own in (0, 1):
+        for lag in range(_LINE_START_PX):
+            for m in range(m_max + 1):
+                pos = np.concatenate([[0.0] * with_own, lag + 1.0 + np.arange(m)])
+                if pos.size == 0:
+                    continue
+                a = corr(pos[:, None] - pos[None, :]) + _KRIGING_NUGGET * np.eye(pos.size)
+                b = corr(-depths[:, None] - pos[None, :])
+                w = np.linalg.solve(a, b.T).T
+                slots = ([0] if with_own else []) + list(range(1, m + 1))
+                out[with_own, lag, m][:, slots] = w
+    return out.astype(np.float32)
 
 
 # ----------------------------------------------------------------------------- baselines
