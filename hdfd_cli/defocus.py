@@ -188,13 +188,13 @@ def defocus_virtual(
     hidden = _Continuation(img, disp, shift_px, interior, mean, warp.max_steps) if fill_holes \
         else None
     acc = np.zeros((disp.size, table.shape[1]), dtype=np.float32)
+    sample = np.empty_like(acc)
     for (ux, uy), w in zip(offsets, weights, strict=True):
         pixel, holes, found = warp.view(float(ux), float(uy), fill_holes)
-        sample = np.take(table, pixel, axis=0)
+        np.take(table, pixel, axis=0, out=sample, mode="clip")  # "raise" would buffer out
         if hidden is not None and holes.size:
             hidden.paint(sample, holes, found, float(ux), float(uy))
-        sample *= np.float32(w)
-        acc += sample
+        cv2.scaleAdd(sample, float(w), acc, dst=acc)
     out = _merge_layers(acc.reshape(disp.shape + (table.shape[1],)), g)
     still = acc[:, 8].reshape(disp.shape) == 0  # saw only itself in every view: keep exact
     out[still] = img[still]
@@ -349,12 +349,11 @@ def _box_taps(width_px: float) -> np.ndarray:
 class _Warper:
     """Forward warps of one image into lens views, with a z-test and background fill.
 
-    The z-buffer holds int64 keys ``rank << bits | pixel``: ``rank`` is the pixel's position
-    in ascending disparity order, so "nearest surface wins" is ``np.maximum.at`` on keys
-    (ties broken deterministically) and the winner's pixel index is the key's low bits.
-    Targets land in a buffer padded by ``ceil(2·r_max) + 2`` px on every side, so neither a
-    sample nor the hole march is ever out of range, and samples just outside the frame can
-    fill border holes.
+    The z-buffer holds int32 *ranks*: a pixel's position in ascending disparity order (ties
+    broken by pixel index), so "nearest surface wins" is ``np.maximum.at`` on ranks and
+    ``order[rank]`` is the winning pixel. Targets land in a buffer padded by
+    ``ceil(2·r_max) + 2`` px on every side, so neither a sample nor the hole march is ever
+    out of range, and samples just outside the frame can fill border holes.
     """
 
     def __init__(self, disp: np.ndarray, shift_px: np.ndarray, r_max: float):
@@ -363,17 +362,18 @@ class _Warper:
         self.wp, self.hp = self.w + 2 * self.pad, self.h + 2 * self.pad
         self.max_steps = int(math.ceil(2 * r_max)) + 1
         n = disp.size
-        self.bits = max(1, int(n - 1).bit_length())
-        self.mask = (1 << self.bits) - 1
-        rank = np.empty(n, dtype=np.int64)
-        rank[np.argsort(disp.ravel(), kind="stable")] = np.arange(n, dtype=np.int64)
-        self.key = (rank << self.bits) | np.arange(n, dtype=np.int64)
+        self.order = np.argsort(disp.ravel(), kind="stable")
+        self.rank = np.empty(n, dtype=np.int32)
+        self.rank[self.order] = np.arange(n, dtype=np.int32)
         yy, xx = np.mgrid[0 : self.h, 0 : self.w]
         self.shift = shift_px.ravel().astype(np.float32)
         self.x = (xx.ravel() + self.pad + 0.5).astype(np.float32)  # +0.5: int() rounds
         self.y = (yy.ravel() + self.pad + 0.5).astype(np.float32)
-        self.buffer = np.empty(self.hp * self.wp, dtype=np.int64)
+        self.buffer = np.empty(self.hp * self.wp, dtype=np.int32)
         self.crop = ((yy + self.pad) * self.wp + (xx + self.pad)).ravel()
+        self._pos = np.empty(n, dtype=np.float32)
+        self._tx = np.empty(n, dtype=np.int32)
+        self._target = np.empty(n, dtype=np.int32)
 
     def view(self, ux: float, uy: float,
              fill_holes: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -385,14 +385,20 @@ class _Warper:
             pixels no source landed on; ``found`` (n,) int64, the source pixel extended into
             each hole (with ``fill_holes`` False, the hole's own pixel).
         """
-        tx = (self.x + self.shift * np.float32(ux)).astype(np.int32)
-        ty = (self.y + self.shift * np.float32(uy)).astype(np.int32)
-        target = ty * self.wp + tx
+        pos, tx, target = self._pos, self._tx, self._target
+        np.multiply(self.shift, np.float32(ux), out=pos)
+        pos += self.x
+        np.copyto(tx, pos, casting="unsafe")  # truncation = rounding (+0.5 above)
+        np.multiply(self.shift, np.float32(uy), out=pos)
+        pos += self.y
+        np.copyto(target, pos, casting="unsafe")
+        target *= self.wp
+        target += tx
         self.buffer.fill(-1)
-        np.maximum.at(self.buffer, target, self.key)
+        np.maximum.at(self.buffer, target, self.rank)
         seen = self.buffer[self.crop]
         holes = np.flatnonzero(seen < 0)
-        pixel = seen & self.mask
+        pixel = self.order[seen]
         found = self._fill(holes, ux, uy) if fill_holes and holes.size else holes
         pixel[holes] = found
         return pixel, holes, found
@@ -407,18 +413,16 @@ class _Warper:
             return holes
         dx, dy = ux / norm, uy / norm
         hy, hx = np.divmod(holes, self.w)
-        best = np.full(holes.size, np.iinfo(np.int64).max, dtype=np.int64)
+        none = np.iinfo(np.int32).max
+        best = np.full(holes.size, none, dtype=np.int32)
         for sign in (1.0, -1.0):
             found = self._march(hx + self.pad, hy + self.pad, sign * dx, sign * dy)
-            better = (found >= 0) & (found < best)
-            best[better] = found[better]
-        missing = best == np.iinfo(np.int64).max
-        best[missing] = holes[missing]
-        return best & self.mask
+            np.minimum(best, np.where(found >= 0, found, none), out=best)
+        return np.where(best == none, holes, self.order[np.minimum(best, self.order.size - 1)])
 
     def _march(self, x0: np.ndarray, y0: np.ndarray, dx: float, dy: float) -> np.ndarray:
-        """First non-hole key along (dx, dy) from each (x0, y0); −1 when none."""
-        found = np.full(x0.size, -1, dtype=np.int64)
+        """First non-hole rank along (dx, dy) from each (x0, y0); −1 when none."""
+        found = np.full(x0.size, -1, dtype=np.int32)
         pending = np.arange(x0.size)
         grid = self.buffer.reshape(self.hp, self.wp)
         for step in range(1, self.max_steps + 1):
@@ -716,18 +720,43 @@ def render_defocus(
 # ----------------------------------------------------------------------------- noise
 
 
+_EXACT_POISSON_BELOW = 20.0
+"""Expected photon counts below this are drawn exactly; above, by the skew-corrected normal."""
+
+
 def add_poisson_noise(
     image_linear: np.ndarray, peak_photons: float, rng: np.random.Generator
 ) -> np.ndarray:
     """Shot noise: ``Poisson(λ·x)/λ`` for linear x in [0, 1], λ = photons at full scale.
 
-    Returns float32 linear RGB clipped to [0, 1]. Deterministic for a given ``rng`` state.
+    Counts with mean ``μ = λ·x < _EXACT_POISSON_BELOW`` are exact Poisson draws
+    (`numpy.random.Generator.poisson`, slow for large means). Larger means use the normal
+    approximation with the first Cornish–Fisher (skewness) term, rounded to an integer:
+    ``⌊μ + √μ·z + (z² − 1)/6 + ½⌋`` with z standard normal. From μ = 20 up this matches the
+    Poisson mean, variance (+0.8 % at μ = 20, less above) and skewness, and its total
+    variation distance to the Poisson law is ≈ 0.001 (the plain normal approximation: 0.03
+    at μ = 20, 0.005 at μ = 1000). One normal per pixel is drawn first, then the exact draws,
+    so the result is deterministic for a given ``rng`` state.
+
+    Returns float32 linear RGB clipped to [0, 1].
     """
     if peak_photons <= 0:
         raise InputError(f"noise peak must be positive, got {peak_photons}")
-    x = np.clip(np.asarray(image_linear, dtype=np.float64), 0.0, 1.0)
-    counts = rng.poisson(x * peak_photons)
-    return np.clip(counts / peak_photons, 0.0, 1.0).astype(np.float32)
+    mean = np.clip(np.asarray(image_linear, dtype=np.float32), 0.0, 1.0)
+    mean *= np.float32(peak_photons)
+    z = rng.standard_normal(mean.shape, dtype=np.float32)
+    counts = np.sqrt(mean) * z
+    counts += mean
+    z *= z
+    z -= np.float32(1.0)
+    z *= np.float32(1.0 / 6.0)
+    counts += z
+    counts += np.float32(0.5)
+    np.floor(counts, out=counts)
+    small = mean < _EXACT_POISSON_BELOW
+    counts[small] = rng.poisson(mean[small])
+    counts *= np.float32(1.0 / peak_photons)
+    return np.clip(counts, 0.0, 1.0, out=counts)
 
 
 def add_poisson_noise_srgb(

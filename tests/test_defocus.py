@@ -165,3 +165,18 @@ def test_poisson_noise_is_seeded_and_has_shot_noise_variance():
     assert a.var() == pytest.approx(0.25 / 1000.0, rel=0.05)
     with pytest.raises(InputError):
         defocus.add_poisson_noise(x, 0.0, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("mean_photons", [3.0, 19.5, 20.0, 45.0, 400.0, 2500.0])
+def test_shot_noise_matches_poisson_moments_on_both_sides_of_the_exact_split(mean_photons):
+    """Exact draws below 20 photons, skew-corrected normal above: Poisson mean/var/skewness."""
+    peak = 3000.0
+    x = np.full((400, 500, 1), mean_photons / peak, np.float32)
+    counts = np.rint(defocus.add_poisson_noise(x, peak, np.random.default_rng(11)) * peak)
+    n, mu = counts.size, mean_photons
+    assert np.allclose(counts, np.round(counts))  # whole photons
+    assert abs(counts.mean() - mu) < 4 * math.sqrt(mu / n)
+    var = counts.var()
+    assert abs(var / mu - 1.0) < 4 * math.sqrt((2.0 + 1.0 / mu) / n) + 0.01
+    skew = float(((counts - counts.mean()) ** 3).mean() / var**1.5)
+    assert abs(skew - 1.0 / math.sqrt(mu)) < 4 * math.sqrt(6.0 / n) + 0.01
