@@ -349,9 +349,10 @@ def _box_taps(width_px: float) -> np.ndarray:
 class _Warper:
     """Forward warps of one image into lens views, with a z-test and background fill.
 
-    The z-buffer holds int32 *ranks*: a pixel's position in ascending disparity order (ties
-    broken by pixel index), so "nearest surface wins" is ``np.maximum.at`` on ranks and
-    ``order[rank]`` is the winning pixel. Targets land in a buffer padded by
+    The z-buffer holds int64 keys ``rank << bits | pixel``: ``rank`` is the pixel's position
+    in ascending disparity order, so "nearest surface wins" is ``np.maximum.at`` on keys
+    (ties broken deterministically) and the winner's pixel index is the key's low bits.
+    Targets land in a buffer padded by
     ``ceil(2·r_max) + 2`` px on every side, so neither a sample nor the hole march is ever
     out of range, and samples just outside the frame can fill border holes.
     """
@@ -362,14 +363,16 @@ class _Warper:
         self.wp, self.hp = self.w + 2 * self.pad, self.h + 2 * self.pad
         self.max_steps = int(math.ceil(2 * r_max)) + 1
         n = disp.size
-        self.order = np.argsort(disp.ravel(), kind="stable")
-        self.rank = np.empty(n, dtype=np.int32)
-        self.rank[self.order] = np.arange(n, dtype=np.int32)
+        self.bits = max(1, int(n - 1).bit_length())
+        self.mask = (1 << self.bits) - 1
+        rank = np.empty(n, dtype=np.int64)
+        rank[np.argsort(disp.ravel(), kind="stable")] = np.arange(n, dtype=np.int64)
+        self.key = (rank << self.bits) | np.arange(n, dtype=np.int64)
         yy, xx = np.mgrid[0 : self.h, 0 : self.w]
         self.shift = shift_px.ravel().astype(np.float32)
         self.x = (xx.ravel() + self.pad + 0.5).astype(np.float32)  # +0.5: int() rounds
         self.y = (yy.ravel() + self.pad + 0.5).astype(np.float32)
-        self.buffer = np.empty(self.hp * self.wp, dtype=np.int32)
+        self.buffer = np.empty(self.hp * self.wp, dtype=np.int64)
         self.crop = ((yy + self.pad) * self.wp + (xx + self.pad)).ravel()
         self._pos = np.empty(n, dtype=np.float32)
         self._tx = np.empty(n, dtype=np.int32)
@@ -395,10 +398,10 @@ class _Warper:
         target *= self.wp
         target += tx
         self.buffer.fill(-1)
-        np.maximum.at(self.buffer, target, self.rank)
+        np.maximum.at(self.buffer, target, self.key)
         seen = self.buffer[self.crop]
         holes = np.flatnonzero(seen < 0)
-        pixel = self.order[seen]
+        pixel = seen & self.mask
         found = self._fill(holes, ux, uy) if fill_holes and holes.size else holes
         pixel[holes] = found
         return pixel, holes, found
@@ -413,31 +416,35 @@ class _Warper:
             return holes
         dx, dy = ux / norm, uy / norm
         hy, hx = np.divmod(holes, self.w)
-        none = np.iinfo(np.int32).max
-        best = np.full(holes.size, none, dtype=np.int32)
+        base = (hy + self.pad) * self.wp + (hx + self.pad)
+        none = np.iinfo(np.int64).max
+        best = np.full(holes.size, none, dtype=np.int64)
         for sign in (1.0, -1.0):
-            found = self._march(hx + self.pad, hy + self.pad, sign * dx, sign * dy)
+            found = self._march(base, sign * dx, sign * dy)
             np.minimum(best, np.where(found >= 0, found, none), out=best)
-        return np.where(best == none, holes, self.order[np.minimum(best, self.order.size - 1)])
+        return np.where(best == none, holes, best & self.mask)
 
-    def _march(self, x0: np.ndarray, y0: np.ndarray, dx: float, dy: float) -> np.ndarray:
-        """First non-hole rank along (dx, dy) from each (x0, y0); −1 when none."""
-        found = np.full(x0.size, -1, dtype=np.int32)
-        pending = np.arange(x0.size)
-        grid = self.buffer.reshape(self.hp, self.wp)
+    def _march(self, base: np.ndarray, dx: float, dy: float) -> np.ndarray:
+        """First non-hole key along (dx, dy) from padded-buffer positions ``base``; −1 if none.
+
+        Step k looks at ``base + round(k·dy)·wp + round(k·dx)`` (the same offset for all).
+        """
+        found = np.full(base.size, -1, dtype=np.int64)
+        pending = np.arange(base.size)
+        at = base.copy()
         for step in range(1, self.max_steps + 1):
-            px = (x0[pending] + (step * dx + 0.5)).astype(np.int64)  # positive: floor
-            py = (y0[pending] + (step * dy + 0.5)).astype(np.int64)
-            value = grid[py, px]
+            offset = math.floor(step * dy + 0.5) * self.wp + math.floor(step * dx + 0.5)
+            value = self.buffer[at + offset]
             hit = value >= 0
             found[pending[hit]] = value[hit]
-            pending = pending[~hit]
+            miss = ~hit
+            pending, at = pending[miss], at[miss]
             if pending.size == 0:
                 break
         return found
 
 
-_LINE_SAMPLES = 8  # interior samples per continuation line
+_LINE_SAMPLES = 6  # interior samples per continuation line
 _LINE_START_PX = 2  # a line's first interior sample lies at most this far from its edge pixel
 _CORRELATION_LAGS = 40  # texture correlation tapered to 0 at this lag, px
 _CORRELATION_ANCHORS = 5000  # anchor pixels of the correlation estimate
@@ -472,14 +479,26 @@ class _Continuation:
         self.index[edge] = np.arange(edge.size)
         self.normal = _edge_normals(disp, edge)
         self.mean = mean.reshape(-1, 3)[edge]
-        self.shift = shift_px.ravel()
         reach = min(_CORRELATION_LAGS, max_depth_px + _LINE_START_PX + _LINE_SAMPLES + 2)
         rho = _texture_correlation(image, disp, interior, reach)
-        self.weights = _kriging_tables(rho, max_depth_px + 2)
-        self.resid, self.config = self._lines(image.reshape(-1, 3), disp.ravel(),
-                                              interior.ravel(), edge)
+        tables = _kriging_tables(rho, max_depth_px + 2)
+        self.depths = tables.shape[3]
+        self.weights = tables.reshape(-1, tables.shape[4])  # row: config · depths + depth
+        resid, config = self._lines(image.reshape(-1, 3), disp.ravel(), interior.ravel(), edge,
+                                    tables)
+        self.resid = resid
+        self.row0 = np.ravel_multi_index(config.T, tables.shape[:3]) * self.depths
+        # depth of a hole behind e = (e + s·u − hole)·n: the view-independent parts, in steps
+        ey, ex = np.divmod(edge, self.w)
+        nx, ny = self.normal[:, 0], self.normal[:, 1]
+        s = shift_px.ravel()[edge].astype(np.float64)
+        self.depth0 = ((ex * nx + ey * ny) / _DEPTH_STEP_PX + 0.5).astype(np.float32)
+        self.snx = (s * nx / _DEPTH_STEP_PX).astype(np.float32)
+        self.sny = (s * ny / _DEPTH_STEP_PX).astype(np.float32)
+        self.nx = (nx / _DEPTH_STEP_PX).astype(np.float32)
+        self.ny = (ny / _DEPTH_STEP_PX).astype(np.float32)
 
-    def _lines(self, rgb, disp, interior, edge):
+    def _lines(self, rgb, disp, interior, edge, tables):
         """Residual samples ``(E, 1 + M, 3)`` (slot 0: the edge pixel) and table configs."""
         m = _LINE_SAMPLES
         ey, ex = np.divmod(edge, self.w)
@@ -505,7 +524,7 @@ class _Continuation:
         resid[:, 1:] = (values - self.mean[:, None, :]) * used
         own = rgb[edge] - self.mean
         lag = np.maximum(start, 1) - 1
-        predicted = np.einsum("ns,nsc->nc", self.weights[0, lag, count, 0], resid)
+        predicted = np.einsum("ns,nsc->nc", tables[0, lag, count, 0], resid)
         steps = np.diff(values, axis=1) * used[:, 1:]
         rms_step = np.sqrt((steps**2).sum(axis=1) / np.maximum(count - 1, 1)[:, None])
         clean = (np.abs(own - predicted) <= _MIXED_KAPPA * rms_step + _MIXED_TOLERANCE).all(1)
@@ -521,17 +540,17 @@ class _Continuation:
         sel = k >= 0  # holes extending an interior pixel are cracks: keep its own colour
         if not sel.any():
             return
-        k, rows, src = k[sel], holes[sel], found[sel]
+        k, rows = k[sel], holes[sel]
         hy, hx = np.divmod(rows, self.w)
-        sy, sx = np.divmod(src, self.w)
-        s = self.shift[src]
-        depth = (sx + s * ux - hx) * self.normal[k, 0] + (sy + s * uy - hy) * self.normal[k, 1]
-        step = np.clip(np.rint(depth / _DEPTH_STEP_PX), 0, self.weights.shape[3] - 1)
-        cfg = self.config[k]
-        w = self.weights[cfg[:, 0], cfg[:, 1], cfg[:, 2], step.astype(np.int64)]
+        step = self.depth0[k] + np.float32(ux) * self.snx[k] + np.float32(uy) * self.sny[k]
+        step -= hx * self.nx[k] + hy * self.ny[k]
+        step = np.clip(step, 0, self.depths - 1).astype(np.int64)  # +0.5 in depth0: rounding
+        w = self.weights[self.row0[k] + step]
         colour = self.mean[k] + np.einsum("ns,nsc->nc", w, self.resid[k])
-        sample[rows, 0:3] = colour
-        sample[rows, 3:6] = colour * sample[rows, 6:7]
+        block = np.empty((rows.size, 6), dtype=np.float32)
+        block[:, 0:3] = colour
+        np.multiply(colour, sample[rows, 6:7], out=block[:, 3:6])
+        sample[rows, 0:6] = block
 
 
 def _edge_normals(disp: np.ndarray, edge: np.ndarray) -> np.ndarray:
