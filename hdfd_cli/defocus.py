@@ -182,10 +182,9 @@ def defocus_virtual(
         return img.copy()
     offsets, weights, g = lens_grid(r_max, view_spacing_px)
     interior = _interior_mask(shift_px)
-    mean = _fill_colour(img, shift_px, g, interior)
     table = _sample_table(img, shift_px, g)
     warp = _Warper(disp, shift_px, r_max)
-    hidden = _Continuation(img, disp, shift_px, interior, mean, warp.max_steps) if fill_holes \
+    hidden = _Continuation(img, disp, shift_px, interior, g, warp.max_steps) if fill_holes \
         else None
     acc = np.zeros((disp.size, table.shape[1]), dtype=np.float32)
     sample = np.empty_like(acc)
@@ -277,23 +276,42 @@ def _interior_mask(shift_px: np.ndarray) -> np.ndarray:
     return cv2.dilate(shift_px, square) - cv2.erode(shift_px, square) <= 0.5
 
 
-def _fill_colour(image: np.ndarray, shift_px: np.ndarray, cell: float,
-                 interior: np.ndarray) -> np.ndarray:
-    """Each surface's local mean colour: the prior mean of its hidden continuation.
+def _edge_means(image: np.ndarray, shift_px: np.ndarray, cell: float,
+                interior: np.ndarray) -> np.ndarray:
+    """Each edge pixel's surface mean colour ``(E, 3)``: the prior of its hidden continuation.
 
-    Per footprint level (as in `_prefilter_footprint`), a box of width
-    ``_FILL_FACTOR·|shift|`` masked to the level's interior pixels; sharp surfaces only get
-    their edge pixels replaced (by a 3 px masked box).
+    Edge pixels are those outside ``interior`` (in flat order). Per footprint level (as in
+    `_prefilter_footprint`), the mean over an odd box of about ``_FILL_FACTOR`` times the
+    level's mean ``|shift|`` (3 px for sharp levels) of the level's interior pixels, from an
+    integral image; an edge pixel with no such pixel in reach keeps its own colour.
     """
+    h, w = shift_px.shape
     level = np.rint(shift_px * cell).astype(np.int32)
-    out = image.copy()
-    for value in np.unique(level):
+    low = int(level.min())
+    counts = np.bincount((level - low).ravel())
+    mean_shift = np.bincount((level - low).ravel(), weights=np.abs(shift_px).ravel()) / \
+        np.maximum(counts, 1)
+    ys, xs = np.nonzero(~interior)
+    out = image[ys, xs].copy()
+    edge_level = level[ys, xs]
+    for value in np.unique(edge_level):
         sel = level == value
-        width = _FILL_FACTOR * float(np.median(np.abs(shift_px[sel])))
-        if width >= 1.5:
-            _masked_box(image, sel, width, out, source=sel & interior)
-        elif (sel & ~interior).any():
-            _masked_box(image, sel & ~interior, 3.0, out, source=sel & interior)
+        width = _FILL_FACTOR * float(mean_shift[value - low])
+        half = int(round(width / 2)) if width >= 1.5 else 1
+        at = np.flatnonzero(edge_level == value)
+        ty, tx = ys[at], xs[at]
+        y0, y1 = max(int(ty.min()) - half, 0), min(int(ty.max()) + half + 1, h)
+        x0, x1 = max(int(tx.min()) - half, 0), min(int(tx.max()) + half + 1, w)
+        mask = (sel[y0:y1, x0:x1] & interior[y0:y1, x0:x1]).astype(np.float32)
+        stack = np.empty((y1 - y0, x1 - x0, 4), dtype=np.float32)
+        np.multiply(image[y0:y1, x0:x1], mask[:, :, None], out=stack[:, :, :3])
+        stack[:, :, 3] = mask
+        total = cv2.integral(stack, sdepth=cv2.CV_64F)
+        a0, a1 = np.clip(ty - y0 - half, 0, y1 - y0), np.clip(ty - y0 + half + 1, 0, y1 - y0)
+        b0, b1 = np.clip(tx - x0 - half, 0, x1 - x0), np.clip(tx - x0 + half + 1, 0, x1 - x0)
+        box = total[a1, b1] - total[a0, b1] - total[a1, b0] + total[a0, b0]
+        ok = box[:, 3] > 1e-6
+        out[at[ok]] = box[ok, :3] / box[ok, 3:4]
     return out
 
 
@@ -472,13 +490,13 @@ class _Continuation:
     """
 
     def __init__(self, image: np.ndarray, disp: np.ndarray, shift_px: np.ndarray,
-                 interior: np.ndarray, mean: np.ndarray, max_depth_px: int):
+                 interior: np.ndarray, cell: float, max_depth_px: int):
         self.h, self.w = disp.shape
         edge = np.flatnonzero(~interior.ravel())
         self.index = np.full(disp.size, -1, dtype=np.int64)
         self.index[edge] = np.arange(edge.size)
         self.normal = _edge_normals(disp, edge)
-        self.mean = mean.reshape(-1, 3)[edge]
+        self.mean = _edge_means(image, shift_px, cell, interior)
         reach = min(_CORRELATION_LAGS, max_depth_px + _LINE_START_PX + _LINE_SAMPLES + 2)
         rho = _texture_correlation(image, disp, interior, reach)
         tables = _kriging_tables(rho, max_depth_px + 2)
