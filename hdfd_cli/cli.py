@@ -532,8 +532,10 @@ def _parse_shard(value: str) -> tuple[int, int]:
 @click.option("--no-noise", is_flag=True, help="Clean set: no Poisson noise.")
 @click.option("--renderer", type=click.Choice(["virtual", "naive"]), default="virtual",
               help="virtual: occlusion-aware light-field rendering; naive: per-pixel gather.")
-@click.option("--max-disparity", type=float, default=100.0,
-              help="Skip frames whose maximum disparity reaches this, px.")
+@click.option("--max-disparity", type=click.FloatRange(min=0, min_open=True), default=None,
+              metavar="FLOAT",
+              help="Skip frames whose maximum disparity reaches this, px [default: 100; "
+                   "procedural: 100 x width/960]. Procedural scenes stay below 0.96 x this.")
 @click.option("--pass", "frames_pass", type=click.Choice(["clean", "final"]), default="clean",
               help="FlyingThings3D render pass.")
 @click.option("--scene-preset", default="flying", help="Procedural scene preset.")

@@ -31,7 +31,10 @@ row (background fill, as for occlusions), rows without a valid pixel take the fr
 valid disparity. The written ``disparity.pfm`` keeps ``inf``.
 
 Frames whose valid disparity has a non-finite value (NaN, −inf; ``inf`` for FlyingThings3D),
-a negative value, or a maximum ≥ ``max_disparity_px`` are skipped and counted by reason.
+a negative value, or a maximum ≥ ``max_disparity_px`` are skipped and counted by reason. That
+limit defaults to the paper's 100 px for dataset trees; procedural scenes keep the paper's ratio
+to the frame width by default (100 px × width / 960, e.g. 26.7 px at 256 px) and are drawn with
+disparities up to 0.96 × the limit (any explicit limit included).
 
 Recipe per sample (seeded from ``SeedSequence([seed, split_id, index])``): focus disparity
 uniform in the frame's valid disparity range; largest kernel diameter N uniform over the odd
@@ -72,6 +75,8 @@ LAYOUTS = (
     "Middlebury 2014 (<scene>/im0.png, im1.png, disp0GT.pfm or disp0.pfm)",
 )
 _IMAGE_SUFFIXES = (".png", ".webp")
+DEFAULT_MAX_DISPARITY_PX = 100.0
+"""The paper's frame filter (FlyingThings3D, 960 px wide): maximum disparity below this."""
 _SCENE_ATTEMPTS = 8
 
 
@@ -89,7 +94,9 @@ class SynthConfig:
         noise: False builds the clean set (no Poisson noise anywhere).
         renderer: `hdfd_cli.defocus.RENDERERS` name.
         view_spacing_px: lens-sample spacing of the virtual renderer.
-        max_disparity_px: frames whose maximum disparity reaches this are skipped.
+        max_disparity_px: frames whose maximum disparity reaches this are skipped; None:
+            `DEFAULT_MAX_DISPARITY_PX`, scaled by width/960 for procedural scenes (see
+            `resolved_max_disparity_px`).
         frames_pass: FlyingThings3D render pass, ``clean`` or ``final``.
         scene_preset: procedural scene preset (`hdfd_cli.scenes.PRESETS`).
         size: procedural frame size ``(width, height)`` px.
@@ -106,7 +113,7 @@ class SynthConfig:
     noise: bool = True
     renderer: str = "virtual"
     view_spacing_px: float = DEFAULT_VIEW_SPACING_PX
-    max_disparity_px: float = 100.0
+    max_disparity_px: float | None = None
     frames_pass: str = "clean"
     scene_preset: str = "flying"
     size: tuple[int, int] = (960, 540)
@@ -117,6 +124,18 @@ class SynthConfig:
         if not self.noise:
             return None
         return (1000.0, 1000.0) if self.preset == "paper" else (300.0, 3000.0)
+
+
+def resolved_max_disparity_px(config: SynthConfig, procedural: bool) -> float:
+    """The frame filter's limit (px): ``config.max_disparity_px``, or by default the paper's
+    `DEFAULT_MAX_DISPARITY_PX`, for procedural scenes scaled to the frame width
+    (``100 · width / 960``) so that small frames keep the paper's disparity-to-width ratio.
+    """
+    if config.max_disparity_px is not None:
+        return float(config.max_disparity_px)
+    if procedural:
+        return DEFAULT_MAX_DISPARITY_PX * config.size[0] / 960.0
+    return DEFAULT_MAX_DISPARITY_PX
 
 
 @dataclass(frozen=True)
@@ -312,7 +331,7 @@ class Procedural(Source):
 
         index = int(ref.frame_id.rsplit("/", 1)[1])
         width, height = self.config.size
-        top = min(96.0, 0.96 * self.config.max_disparity_px)
+        top = 0.96 * resolved_max_disparity_px(self.config, procedural=True)
         cfg = scenes.SceneConfig(preset=self.config.scene_preset, width=width, height=height,
                                  disparity_min_px=min(2.0, top / 2), disparity_max_px=top)
         for attempt in range(_SCENE_ATTEMPTS):
@@ -461,7 +480,8 @@ def _screen(source, refs, want, config, split, counts) -> list[FrameRef]:
             finite = disparity[np.isfinite(disparity)]
             if finite.size and np.median(finite) < 0:
                 disparity = -disparity
-        problem = frame_problem(disparity, config.max_disparity_px, source.invalid_is_inf)
+        problem = frame_problem(disparity, resolved_max_disparity_px(config, False),
+                                source.invalid_is_inf)
         if problem:
             counts[problem] += 1
             continue
@@ -537,7 +557,8 @@ def _sample_meta(source_info, job: Job, params, frame: Frame, config: SynthConfi
 def _run_job(source: Source, job: Job, out: str, config: SynthConfig) -> str:
     """Worker body: load, render, write ``out/<split>/<index>``; returns the sample folder."""
     frame = source.load(job.frame)
-    problem = frame_problem(frame.disparity_px, config.max_disparity_px, source.invalid_is_inf)
+    limit = resolved_max_disparity_px(config, isinstance(source, Procedural))
+    problem = frame_problem(frame.disparity_px, limit, source.invalid_is_inf)
     if problem:
         raise InputError(f"{job.frame.frame_id}: {problem} (changed since screening?)")
     filled = fill_invalid_disparity(frame.disparity_px)
@@ -570,6 +591,7 @@ def synthesize(root: str | os.PathLike[str] | None, out: str | os.PathLike[str],
         InputError: unknown layout, bad shard, or no usable frame.
     """
     _check_config(config)
+    config = replace(config, max_disparity_px=resolved_max_disparity_px(config, root is None))
     out_dir = Path(out)
     source = detect_source(Path(root) if root is not None else None, config)
     jobs, skipped = select_jobs(source, config)
@@ -601,6 +623,8 @@ def _check_config(config: SynthConfig) -> None:
         raise InputError(f"unknown pass {config.frames_pass!r}; expected clean or final")
     if config.train < 0 or config.test < 0 or config.workers < 1:
         raise InputError("train/test counts must be ≥ 0 and workers ≥ 1")
+    if config.max_disparity_px is not None and not config.max_disparity_px > 0:
+        raise InputError(f"max disparity must be positive, got {config.max_disparity_px}")
 
 
 def _done(out_dir: Path, job: Job) -> bool:

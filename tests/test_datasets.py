@@ -252,3 +252,32 @@ def test_cli_single_image_and_procedural(tmp_path):
     assert (tmp_path / "ds" / "manifest.json").is_file()
     result = runner.invoke(cli, ["synth", "--out", str(tmp_path / "z")])
     assert result.exit_code == 2
+
+
+def test_procedural_disparity_range_follows_the_frame_width_by_default(tmp_path):
+    small = SynthConfig(train=4, test=0, size=(256, 128))
+    assert datasets.resolved_max_disparity_px(small, procedural=True) == pytest.approx(
+        100.0 * 256 / 960)
+    assert datasets.resolved_max_disparity_px(small, procedural=False) == 100.0
+    source = datasets.Procedural(None, small)
+    tops = [float(source.load(ref).disparity_px.max()) for ref in source.frames("train")]
+    assert max(tops) <= 0.96 * 100.0 * 256 / 960 + 1e-3
+    summary = synthesize(None, tmp_path / "ds", SynthConfig(train=1, test=0, size=(96, 64)),
+                         progress=True)
+    manifest = io.read_json(summary.manifest)
+    assert manifest["parameters"]["max_disparity_px"] == pytest.approx(10.0)
+
+
+def test_explicit_max_disparity_draws_the_same_scenes_as_before():
+    """--max-disparity 32 at 256x128 (the paper Makefile's setting) keeps its scene range."""
+    from hdfd_cli import scenes
+
+    cfg = SynthConfig(train=2, test=0, size=(256, 128), max_disparity_px=32.0)
+    source = datasets.Procedural(None, cfg)
+    for ref in source.frames("train"):
+        frame = source.load(ref)
+        scene_cfg = scenes.SceneConfig(width=256, height=128, disparity_min_px=2.0,
+                                       disparity_max_px=0.96 * 32.0)
+        views = scenes.render_stereo(scenes.make_scene(frame.meta["scene_seed"], scene_cfg))
+        assert np.array_equal(views.left, frame.left)
+        assert np.array_equal(views.disparity_left.astype(np.float32), frame.disparity_px)
