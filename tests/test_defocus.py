@@ -125,6 +125,61 @@ def test_virtual_beats_naive_gather_at_an_in_focus_occluder():
     assert scores["naive", "attribution"] > 0.03
 
 
+def _hidden_background_scene(w: int, h: int, kind: str):
+    """A background (ramp or band-limited noise) at d = 8 behind a 20 px bar at d = 40."""
+    if kind == "ramp":
+        t = 0.2 + 0.6 * np.mgrid[0:h, 0:w][1].astype(np.float32) / w
+        background = np.dstack([t, 1 - t, np.full_like(t, 0.5)])
+    else:
+        background = scenes.band_limited_texture(3, h, w, sigma_px=3.0)
+    cov = np.zeros((h, w), np.float32)
+    cov[:, 50:70] = 1.0
+    bg = scenes.make_layer(background, (0.0, 0.0, 8.0), extend=True)
+    fg = scenes.make_layer(scenes.band_limited_texture(5, h, w), (0.0, 0.0, 40.0), coverage=cov)
+    return scenes.scene_from_layers(w, h, [bg, fg])
+
+
+@pytest.mark.parametrize(("kind", "focus", "min_psnr"),
+                         [("ramp", 40.0, 50.0), ("noise", 40.0, 38.0), ("noise", 8.0, 39.0)])
+def test_hidden_background_is_continued_behind_the_occluder(kind, focus, min_psnr):
+    """Disocclusions show the background continued from its visible texture, not a flat mean.
+
+    (A local-mean fill reaches 44.5 / 34.5 / 36.6 dB here.)
+    """
+    w, h = 128, 72
+    scene = _hidden_background_scene(w, h, kind)
+    aif, disp = scenes.render_view(scene, 0.0, 0.0)
+    k = defocus.aperture_from_max_kernel(disp, focus, 15)
+    ref = scenes.render_defocus_exact(scene, focus, k, max_step_px=1.0)
+    out = linear_to_srgb(np.clip(defocus.defocus_virtual(srgb_to_linear(aif), disp, focus, k),
+                                 0, 1))
+    band = np.zeros((h, w), bool)
+    band[10:-10, 38:82] = True
+    assert _psnr(out[band], ref[band]) > min_psnr
+
+
+def test_mixed_edge_pixels_are_not_continued_into_the_hidden_background():
+    """An anti-aliased silhouette pixel (part occluder colour) is no evidence for the surface
+    behind: with one-hot layer colours, little light goes to the wrong layer (0.031 when such
+    pixels are extrapolated)."""
+    w, h = 128, 72
+    cov = np.zeros((h, w), np.float32)
+    cov[:, 51:69] = 1.0
+    cov[:, 50], cov[:, 69] = 0.4, 0.3
+    layers = []
+    for i, (d, c) in enumerate(((8.0, None), (40.0, cov))):
+        onehot = np.zeros((h, w, 3), np.float32)
+        onehot[:, :, i] = 1.0
+        layers.append(scenes.make_layer(onehot, (0.0, 0.0, d), extend=c is None, coverage=c))
+    scene = scenes.scene_from_layers(w, h, layers)
+    aif, disp = scenes.render_view(scene, 0.0, 0.0)
+    k = defocus.aperture_from_max_kernel(disp, 40.0, 15)
+    ref = srgb_to_linear(scenes.render_defocus_exact(scene, 40.0, k, max_step_px=1.0))
+    out = defocus.defocus_virtual(srgb_to_linear(aif), disp, 40.0, k)
+    wrong_light = 0.5 * np.abs(out - ref).sum(axis=2)[10:-10, 38:82].mean()
+    assert wrong_light < 0.025
+
+
 def test_aperture_from_max_kernel():
     disp = np.array([[10.0, 30.0], [np.inf, 20.0]], np.float32)
     assert defocus.aperture_from_max_kernel(disp, 15.0, 23) == pytest.approx(11.0 / 15.0)
