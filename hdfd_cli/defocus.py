@@ -240,36 +240,41 @@ def _merge_layers(acc: np.ndarray, cell: float) -> np.ndarray:
     footprint; the sharp remainder is rescaled so that the weights still sum to one. Pixels
     that saw no blurred sample are left as accumulated.
     """
-    total, layer, cover = acc[:, :, :3], acc[:, :, 3:6], acc[:, :, 6]
-    footprint = np.where(cover > 1e-6, acc[:, :, 7] / np.maximum(cover, 1e-6), 0.0) * cell
+    h, w = acc.shape[:2]
+    flat = acc.reshape(-1, acc.shape[2])
+    cover = flat[:, 6]
+    footprint = np.where(cover > 1e-6, flat[:, 7] / np.maximum(cover, 1e-6), 0.0) * cell
     level = np.rint(footprint / _POST_STEP_PX).astype(np.int32)
-    out = total.copy()
-    stack = np.dstack([layer, cover])
-    for value in np.unique(level):
-        width = float(value) * _POST_STEP_PX
-        if width < _BLURRED_FOOTPRINT_PX:
-            continue
-        sel = level == value
-        smooth = _box_region(stack, sel, width)
-        sharp_weight = 1.0 - cover[sel]
-        ratio = np.where(sharp_weight > 1e-4, (1.0 - smooth[:, 3]) / np.maximum(sharp_weight,
-                                                                                 1e-4), 0.0)
-        merged = smooth[:, :3] + (total[sel] - layer[sel]) * ratio[:, None]
+    out = flat[:, :3].copy()
+    first = math.ceil(_BLURRED_FOOTPRINT_PX / _POST_STEP_PX - 1e-9)
+    blurred = np.flatnonzero(level >= first)
+    order = np.argsort(level[blurred], kind="stable")
+    blurred = blurred[order]
+    values, starts = np.unique(level[blurred], return_index=True)
+    stack = acc[:, :, 3:7]  # premultiplied blurred colour and its coverage
+    for value, at in zip(values, np.split(blurred, starts[1:]), strict=True):
+        ys, xs = np.divmod(at, w)
+        smooth = _box_at(stack, ys, xs, float(value) * _POST_STEP_PX)
+        here = flat[at]
+        sharp_weight = 1.0 - here[:, 6]
+        ratio = np.where(sharp_weight > 1e-4,
+                         (1.0 - smooth[:, 3]) / np.maximum(sharp_weight, 1e-4), 0.0)
+        merged = smooth[:, :3] + (here[:, :3] - here[:, 3:6]) * ratio[:, None]
         norm = smooth[:, 3] + sharp_weight * ratio
-        out[sel] = merged / np.maximum(norm, 1e-6)[:, None]
-    return out
+        out[at] = merged / np.maximum(norm, 1e-6)[:, None]
+    return out.reshape(h, w, 3)
 
 
-def _box_region(stack: np.ndarray, sel: np.ndarray, width_px: float) -> np.ndarray:
-    """Plain (unmasked) box filter of ``stack`` evaluated at the pixels of ``sel``: (n, C)."""
-    rows, cols = np.nonzero(sel.any(axis=1))[0], np.nonzero(sel.any(axis=0))[0]
+def _box_at(stack: np.ndarray, ys: np.ndarray, xs: np.ndarray, width_px: float) -> np.ndarray:
+    """Plain (unmasked) box filter of ``stack`` (H, W, C) evaluated at pixels (ys, xs): (n, C)."""
+    h, w = stack.shape[:2]
     half = int(math.ceil(width_px / 2)) + 1
-    y0, y1 = max(rows[0] - half, 0), min(rows[-1] + half + 1, sel.shape[0])
-    x0, x1 = max(cols[0] - half, 0), min(cols[-1] + half + 1, sel.shape[1])
+    y0, y1 = max(int(ys.min()) - half, 0), min(int(ys.max()) + half + 1, h)
+    x0, x1 = max(int(xs.min()) - half, 0), min(int(xs.max()) + half + 1, w)
     kern = _box_taps(width_px)
     blurred = cv2.sepFilter2D(np.ascontiguousarray(stack[y0:y1, x0:x1]), -1, kern, kern,
                               borderType=cv2.BORDER_REPLICATE)
-    return blurred[sel[y0:y1, x0:x1]]
+    return blurred[ys - y0, xs - x0]
 
 
 def _interior_mask(shift_px: np.ndarray) -> np.ndarray:
