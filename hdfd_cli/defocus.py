@@ -248,6 +248,8 @@ def _merge_layers(acc: np.ndarray, cell: float) -> np.ndarray:
     out = flat[:, :3].copy()
     first = math.ceil(_BLURRED_FOOTPRINT_PX / _POST_STEP_PX - 1e-9)
     blurred = np.flatnonzero(level >= first)
+    if blurred.size == 0:
+        return out.reshape(h, w, 3)
     order = np.argsort(level[blurred], kind="stable")
     blurred = blurred[order]
     values, starts = np.unique(level[blurred], return_index=True)
