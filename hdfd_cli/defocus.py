@@ -295,8 +295,8 @@ def _edge_means(image: np.ndarray, shift_px: np.ndarray, cell: float,
 
     Edge pixels are those outside ``interior`` (in flat order). Per footprint level (as in
     `_prefilter_footprint`), the mean over an odd box of about ``_FILL_FACTOR`` times the
-    level's mean ``|shift|`` (3 px for sharp levels) of the level's interior pixels, from an
-    integral image; an edge pixel with no such pixel in reach keeps its own colour.
+    level's mean ``|shift|`` (3 px for sharp levels) of the level's interior pixels; an edge
+    pixel with no such pixel in reach keeps its own colour.
     """
     h, w = shift_px.shape
     level = np.rint(shift_px * cell).astype(np.int32)
@@ -316,13 +316,11 @@ def _edge_means(image: np.ndarray, shift_px: np.ndarray, cell: float,
         y0, y1 = max(int(ty.min()) - half, 0), min(int(ty.max()) + half + 1, h)
         x0, x1 = max(int(tx.min()) - half, 0), min(int(tx.max()) + half + 1, w)
         mask = (sel[y0:y1, x0:x1] & interior[y0:y1, x0:x1]).astype(np.float32)
-        stack = np.empty((y1 - y0, x1 - x0, 4), dtype=np.float32)
-        np.multiply(image[y0:y1, x0:x1], mask[:, :, None], out=stack[:, :, :3])
-        stack[:, :, 3] = mask
-        total = cv2.integral(stack, sdepth=cv2.CV_64F)
-        a0, a1 = np.clip(ty - y0 - half, 0, y1 - y0), np.clip(ty - y0 + half + 1, 0, y1 - y0)
-        b0, b1 = np.clip(tx - x0 - half, 0, x1 - x0), np.clip(tx - x0 + half + 1, 0, x1 - x0)
-        box = total[a1, b1] - total[a0, b1] - total[a1, b0] + total[a0, b0]
+        region = image[y0:y1, x0:x1]
+        stack = cv2.merge([region[:, :, c] * mask for c in range(3)] + [mask])
+        sums = cv2.boxFilter(stack, -1, (2 * half + 1, 2 * half + 1), normalize=False,
+                             borderType=cv2.BORDER_CONSTANT)
+        box = sums[ty - y0, tx - x0]
         ok = box[:, 3] > 1e-6
         out[at[ok]] = box[ok, :3] / box[ok, 3:4]
     return out
@@ -356,7 +354,8 @@ def _masked_box(image: np.ndarray, sel: np.ndarray, width_px: float, out: np.nda
     y0, y1 = max(rows[0] - half, 0), min(rows[-1] + half + 1, sel.shape[0])
     x0, x1 = max(cols[0] - half, 0), min(cols[-1] + half + 1, sel.shape[1])
     mask = src[y0:y1, x0:x1].astype(np.float32)
-    stack = np.dstack([image[y0:y1, x0:x1] * mask[:, :, None], mask])
+    region = image[y0:y1, x0:x1]
+    stack = cv2.merge([region[:, :, c] * mask for c in range(3)] + [mask])
     if width_px > 6.0:  # wide: running-sum box of the nearest odd width, O(1) per pixel
         size = 2 * int(round(width_px / 2)) + 1
         blurred = cv2.boxFilter(stack, -1, (size, size), normalize=False,
@@ -364,8 +363,9 @@ def _masked_box(image: np.ndarray, sel: np.ndarray, width_px: float, out: np.nda
     else:
         kern = _box_taps(width_px)
         blurred = cv2.sepFilter2D(stack, -1, kern, kern, borderType=cv2.BORDER_CONSTANT)
-    inside = sel[y0:y1, x0:x1] & (blurred[:, :, 3] > 1e-6)
-    out[y0:y1, x0:x1][inside] = blurred[inside, :3] / blurred[inside, 3:4]
+    ys, xs = np.nonzero(sel[y0:y1, x0:x1] & (blurred[:, :, 3] > 1e-6))
+    picked = blurred[ys, xs]
+    out[ys + y0, xs + x0] = picked[:, :3] / picked[:, 3:4]
 
 
 def _box_taps(width_px: float) -> np.ndarray:
