@@ -4,7 +4,8 @@ One procedural frame (scene engine, preset ``flying``) with the worst-case kerne
 paper's range (23 px); for the two synthesizers the time is a whole sample — defocus
 rendering, Poisson noise on the three images, writing the 16-bit triplet — and for the
 exact reference it is the defocus alone (light-field integration over the scene's layers,
-0.5 px view spacing). Median of ``--repeat`` runs, single process.
+0.5 px view spacing). Median of ``--repeat`` runs, single process; then one more virtual
+sample split into stages (render, Poisson noise, PNG writes, the rest).
 
     PYTHONPATH=. python bench/synth_speed.py [--size 960x540] [--repeat 3] [--kernel 23]
 
@@ -15,6 +16,7 @@ Target (issue 3): ≤ 1.0 s per sample on a 2-core CPU, so the 910-sample paper 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import platform
 import statistics
@@ -48,6 +50,43 @@ def time_sample(frame, renderer: str, kernel: int, out: Path,
     return statistics.median(walls), statistics.median(cpus)
 
 
+@contextlib.contextmanager
+def stage_timer(totals: dict[str, float]):
+    """Accumulate the CPU time of the sample's stages (patched module functions) in totals."""
+    from hdfd_cli import defocus
+
+    patched = [(defocus, "defocus_linear", "render"), (defocus, "add_poisson_noise", "noise"),
+               (io, "write_image", "PNG writes")]
+    originals = [getattr(mod, name) for mod, name, _ in patched]
+
+    def timed(fn, label):
+        def run(*args, **kwargs):
+            c0 = time.process_time()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                totals[label] = totals.get(label, 0.0) + time.process_time() - c0
+        return run
+
+    for (mod, name, label), fn in zip(patched, originals, strict=True):
+        setattr(mod, name, timed(fn, label))
+    try:
+        yield totals
+    finally:
+        for (mod, name, _), fn in zip(patched, originals, strict=True):
+            setattr(mod, name, fn)
+
+
+def stage_breakdown(frame, kernel: int, out: Path) -> dict[str, float]:
+    """CPU seconds of render / noise (3 images) / PNG writes / the rest, one more sample."""
+    totals: dict[str, float] = {}
+    c0 = time.process_time()
+    with stage_timer(totals):
+        time_sample(frame, "virtual", kernel, out, 1)
+    totals["rest (sRGB, PFM, JSON)"] = time.process_time() - c0 - sum(totals.values())
+    return totals
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="960x540")
@@ -65,6 +104,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         virtual = time_sample(frame, "virtual", args.kernel, Path(tmp), args.repeat)
         naive = time_sample(frame, "naive", args.kernel, Path(tmp), args.repeat)
+        stages = stage_breakdown(frame, args.kernel, Path(tmp))
     d = frame.disparity_px
     lo, hi = float(d.min()), float(d.max())
     focus = lo + 0.25 * (hi - lo)
@@ -78,6 +118,8 @@ def main() -> None:
                               ("naive gather (same)", naive),
                               ("exact light field (render)", exact)):
         print(f"{name:28s} {wall:7.2f} {cpu:7.2f} {exact[1] / cpu:12.1f}x")
+    print("virtual, one more sample, CPU s by stage: "
+          + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
     cpu = virtual[1]
     print(f"\n910 samples with --workers 2 on 2 free cores at {cpu:.2f} CPU-s/sample: "
           f"{910 * cpu / 2 / 60:.1f} min (target < 20 min); per-sample target <= 1.0 s: "

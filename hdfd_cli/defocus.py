@@ -208,7 +208,7 @@ def defocus_virtual(
 
 _BLURRED_FOOTPRINT_PX = 1.5  # cell footprints from here on are anti-aliased by the post-filter
 _POST_STEP_PX = 0.5  # post-filter width quantisation
-_FILL_FACTOR = 4.0  # background fill: local mean over FILL_FACTOR·|shift| px
+_FILL_FACTOR = 4.0  # hidden surfaces' prior mean: local mean over FILL_FACTOR·|shift| px
 
 
 def _sample_table(image: np.ndarray, shift_px: np.ndarray, cell: float) -> np.ndarray:
@@ -341,14 +341,9 @@ def _prefilter_footprint(image: np.ndarray, shift_px: np.ndarray, cell: float) -
     return out
 
 
-def _masked_box(image: np.ndarray, sel: np.ndarray, width_px: float, out: np.ndarray,
-                source: np.ndarray | None = None) -> None:
-    """Write into ``out[sel]`` the box-filtered ``image`` using only pixels of ``source``.
-
-    ``source`` defaults to ``sel``; pixels of ``sel`` with no source pixel in reach keep
-    ``out``'s value.
-    """
-    src = sel if source is None else source
+def _masked_box(image: np.ndarray, sel: np.ndarray, width_px: float, out: np.ndarray) -> None:
+    """Write into ``out[sel]`` the box-filtered ``image`` using only pixels of ``sel``."""
+    src = sel
     rows, cols = np.nonzero(sel.any(axis=1))[0], np.nonzero(sel.any(axis=0))[0]
     half = int(math.ceil(width_px / 2)) + 1
     y0, y1 = max(rows[0] - half, 0), min(rows[-1] + half + 1, sel.shape[0])
