@@ -40,8 +40,9 @@ Recipe per sample (seeded from ``SeedSequence([seed, split_id, index])``): focus
 uniform in the frame's valid disparity range; largest kernel diameter N uniform over the odd
 sizes 7…23 px, ``K = ((N − 1)/2) / max|d − d_f|``; Poisson noise (linear light) on the
 defocused image and on both stereo views with one photon peak per sample (log-uniform
-300–3000, 1000 for the ``paper`` preset), independent draws. Output bytes depend only on the
-seed, never on the number of workers or shards.
+300–3000, 1000 for the ``paper`` preset), independent draws (exact Poisson below 20 photons,
+the skew-corrected normal approximation above: `hdfd_cli.defocus.add_poisson_noise`). Output
+bytes depend only on the seed, never on the number of workers or shards.
 """
 
 from __future__ import annotations

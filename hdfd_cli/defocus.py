@@ -372,12 +372,19 @@ def _box_taps(width_px: float) -> np.ndarray:
     return (taps / taps.sum()).astype(np.float32)
 
 
+def _ordered_bits(values: np.ndarray) -> np.ndarray:
+    """Non-negative int64 (< 2³²) ordered exactly like the float32 ``values`` (−0 = +0)."""
+    bits = (np.asarray(values, dtype=np.float32) + np.float32(0.0)).view(np.int32)
+    return (bits ^ ((bits >> 31) & np.int32(0x7FFFFFFF))).astype(np.int64) + (1 << 31)
+
+
 class _Warper:
     """Forward warps of one image into lens views, with a z-test and background fill.
 
-    The z-buffer holds int64 keys ``rank << bits | pixel``: ``rank`` is the pixel's position
-    in ascending disparity order, so "nearest surface wins" is ``np.maximum.at`` on keys
-    (ties broken deterministically) and the winner's pixel index is the key's low bits.
+    The z-buffer holds int64 keys ``order << bits | pixel``: ``order`` is an integer that
+    grows with the pixel's disparity (its float32 bit pattern, `_ordered_bits`), so "nearest
+    surface wins" is ``np.maximum.at`` on keys (ties broken by pixel index) and the winner's
+    pixel index is the key's low bits.
     Targets land in a buffer padded by
     ``ceil(2·r_max) + 2`` px on every side, so neither a sample nor the hole march is ever
     out of range, and samples just outside the frame can fill border holes.
@@ -391,9 +398,7 @@ class _Warper:
         n = disp.size
         self.bits = max(1, int(n - 1).bit_length())
         self.mask = (1 << self.bits) - 1
-        rank = np.empty(n, dtype=np.int64)
-        rank[np.argsort(disp.ravel(), kind="stable")] = np.arange(n, dtype=np.int64)
-        self.key = (rank << self.bits) | np.arange(n, dtype=np.int64)
+        self.key = (_ordered_bits(disp.ravel()) << self.bits) | np.arange(n, dtype=np.int64)
         yy, xx = np.mgrid[0 : self.h, 0 : self.w]
         self.shift = shift_px.ravel().astype(np.float32)
         self.x = (xx.ravel() + self.pad + 0.5).astype(np.float32)  # +0.5: int() rounds

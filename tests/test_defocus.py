@@ -180,6 +180,16 @@ def test_mixed_edge_pixels_are_not_continued_into_the_hidden_background():
     assert wrong_light < 0.025
 
 
+def test_render_depends_on_disparity_relative_to_focus_only_negative_values_included():
+    img = _texture_linear(48, 64)
+    disp = np.full((48, 64), 4.0, np.float32)
+    disp[10:38, 20:44] = 30.0
+    disp[20:30, 5:15] = 17.5
+    out = defocus.defocus_virtual(img, disp, 17.5, 0.3)
+    shifted = defocus.defocus_virtual(img, disp - 40.0, 17.5 - 40.0, 0.3)  # all negative
+    assert np.array_equal(out, shifted)
+
+
 def test_aperture_from_max_kernel():
     disp = np.array([[10.0, 30.0], [np.inf, 20.0]], np.float32)
     assert defocus.aperture_from_max_kernel(disp, 15.0, 23) == pytest.approx(11.0 / 15.0)
