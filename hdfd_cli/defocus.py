@@ -21,7 +21,8 @@ Renderers (``RENDERERS``):
     kriging along the edge normal from that surface's visible pixels, with the texture's
     correlation estimated from the image (`_Continuation`): close to the edge it follows the
     visible texture, deeper it relaxes to the surface's local mean. (Against exact light-field
-    defocus this gains 2–4 dB in the depth-edge band over a plain local-mean fill.) Cracks
+    defocus, `bench/defocus_quality.py`, this gains 1.0–3.6 dB in the depth-edge band over
+    a plain local-mean fill.) Cracks
     inside a surface take the neighbour's own colour. Views are averaged on the fly, weighted
     by each cell's area
     inside the disk. Anti-aliasing: the cell spacing ``g`` is chosen so that neighbouring views
