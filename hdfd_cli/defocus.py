@@ -13,25 +13,23 @@ Renderers (``RENDERERS``):
     (Yang et al. 2016), without storing the light field. The aperture disk is cut into square
     cells; for each cell centre ``u`` (unit-disk coordinates) every source pixel ``q`` is
     forward-warped to ``q + K·(d_q − d_f)·u`` (nearest pixel) and a z-buffer keeps, per target
-    pixel, the nearest surface (largest disparity; ``np.maximum.at`` on the pixel's rank in
-    disparity order, so ties break deterministically). Disocclusion holes — target pixels no
-    source lands on, i.e. surfaces the single view never saw — are filled by *extending the
-    background*: along ±u the first warped sample on each side is found and the farther one
-    (smaller disparity) is continued behind its occluder. The hidden colour is predicted by
-    kriging along the edge normal from that surface's visible pixels, with the texture's
-    correlation estimated from the image (`_Continuation`): close to the edge it follows the
-    visible texture, deeper it relaxes to the surface's local mean. (Against exact light-field
-    defocus, `bench/defocus_quality.py`, this gains 1.0–3.6 dB in the depth-edge band over
-    a plain local-mean fill.) Cracks
-    inside a surface take the neighbour's own colour. Views are averaged on the fly, weighted
-    by each cell's area
-    inside the disk. Anti-aliasing: the cell spacing ``g`` is chosen so that neighbouring views
-    shift the most-blurred pixel by ``view_spacing_px``; each source pixel is pre-filtered by a
-    box the size of its own footprint of one cell (``g·K·|d − d_f|`` px), computed per
-    footprint level and normalised within the level so that colour never mixes across depth
-    edges (the MIP-map idea of Yu, Wang & Yu 2010). A pixel at the focus disparity has a
-    zero footprint and never moves, so it is returned unchanged unless a nearer blurred surface
-    covers it.
+    pixel, the nearest surface (largest disparity; ``np.maximum.at`` on keys ordered by
+    disparity, ties broken by pixel index). Disocclusion holes — target pixels no source lands
+    on, i.e. surfaces the single view never saw — are filled by *extending the background*:
+    along ±u the first warped sample on each side is found and the farther one (smaller
+    disparity) is continued behind its occluder. The hidden colour is predicted by kriging
+    along the edge normal from that surface's visible pixels, with the texture's correlation
+    estimated from the image (`_Continuation`): close to the edge it follows the visible
+    texture, deeper it relaxes to the surface's local mean (against exact light-field defocus,
+    `bench/defocus_quality.py`, this gains 1.0–3.6 dB in the depth-edge band over a plain
+    local-mean fill). Cracks inside a surface take the neighbour's own colour. Views are
+    averaged on the fly, weighted by each cell's area inside the disk. Anti-aliasing: the cell
+    spacing ``g`` is chosen so that neighbouring views shift the most-blurred pixel by
+    ``view_spacing_px``; each source pixel is pre-filtered by a box the size of its own
+    footprint of one cell (``g·K·|d − d_f|`` px), computed per footprint level and normalised
+    within the level so that colour never mixes across depth edges (the MIP-map idea of Yu,
+    Wang & Yu 2010). A pixel at the focus disparity has a zero footprint and never moves, so
+    it is returned unchanged unless a nearer blurred surface covers it.
 
 ``naive`` — per-pixel gather: each output pixel averages the input over its own blur disk
     (the brute-force blur-based synthesis the paper warns about: halos and sharp silhouettes).
@@ -344,12 +342,11 @@ def _prefilter_footprint(image: np.ndarray, shift_px: np.ndarray, cell: float) -
 
 def _masked_box(image: np.ndarray, sel: np.ndarray, width_px: float, out: np.ndarray) -> None:
     """Write into ``out[sel]`` the box-filtered ``image`` using only pixels of ``sel``."""
-    src = sel
     rows, cols = np.nonzero(sel.any(axis=1))[0], np.nonzero(sel.any(axis=0))[0]
     half = int(math.ceil(width_px / 2)) + 1
     y0, y1 = max(rows[0] - half, 0), min(rows[-1] + half + 1, sel.shape[0])
     x0, x1 = max(cols[0] - half, 0), min(cols[-1] + half + 1, sel.shape[1])
-    mask = src[y0:y1, x0:x1].astype(np.float32)
+    mask = sel[y0:y1, x0:x1].astype(np.float32)
     region = image[y0:y1, x0:x1]
     stack = cv2.merge([region[:, :, c] * mask for c in range(3)] + [mask])
     if width_px > 6.0:  # wide: running-sum box of the nearest odd width, O(1) per pixel
@@ -385,10 +382,9 @@ class _Warper:
     The z-buffer holds int64 keys ``order << bits | pixel``: ``order`` is an integer that
     grows with the pixel's disparity (its float32 bit pattern, `_ordered_bits`), so "nearest
     surface wins" is ``np.maximum.at`` on keys (ties broken by pixel index) and the winner's
-    pixel index is the key's low bits.
-    Targets land in a buffer padded by
-    ``ceil(2·r_max) + 2`` px on every side, so neither a sample nor the hole march is ever
-    out of range, and samples just outside the frame can fill border holes.
+    pixel index is the key's low bits. Targets land in a buffer padded by ``ceil(2·r_max) + 2``
+    px on every side, so neither a sample nor the hole march is ever out of range, and
+    samples just outside the frame can fill border holes.
     """
 
     def __init__(self, disp: np.ndarray, shift_px: np.ndarray, r_max: float):
