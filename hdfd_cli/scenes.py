@@ -384,6 +384,21 @@ def _colourise(rng: np.random.Generator, t: np.ndarray) -> np.ndarray:
 # Rendering
 
 
+_EDGE_ON = 0.05  # a plane whose view map shrinks it below this factor is seen edge-on
+
+
+def _faces_view(layer: Layer, ox: float, oy: float) -> bool:
+    """False when the view sees the layer's plane edge-on or from behind.
+
+    The view map scales the plane by ``1 − (a·ox + b·oy)`` along its slope; at or below
+    `_EDGE_ON` the plane folds over (a steep staircase tread seen from a far lens position,
+    say). Such a layer is not drawn in that view (back-face culling: the solid it bounds hides
+    it); stereo views of the built-in presets (``|a| ≤ 0.15``) never cull.
+    """
+    a, b, _ = layer.plane
+    return 1.0 - (a * ox + b * oy) > _EDGE_ON
+
+
 def _view_maps(
     layer: Layer, ox: float, oy: float, focus_px: float
 ) -> tuple[np.ndarray, tuple[float, float, float]]:
@@ -392,11 +407,14 @@ def _view_maps(
     The view shows the surface point (x, y) of disparity D at ``(x − ox·(D − f), y − oy·(D − f))``
     (f = focus_px; f = 0 for plain pinhole views). Returns the 2×3 affine matrix taking view pixel
     (x', y') to raster coordinates (u, v) and ``(pa, pb, pc)`` with ``D = pa·x' + pb·y' + pc``.
+
+    Raises:
+        InputError: the view sees the plane edge-on or from behind (see `_faces_view`).
     """
     a, b, c = layer.plane
     s = a * ox + b * oy
     den = 1.0 - s
-    if den <= 0.05:
+    if not _faces_view(layer, ox, oy):
         raise InputError(f"layer {layer.name}: view offset ({ox}, {oy}) folds the plane over")
     pa, pb, pc = a / den, b / den, (c - s * focus_px) / den
     x0, y0 = layer.origin
@@ -424,9 +442,12 @@ def _view_roi(layer: Layer, scene: Scene, ox: float, oy: float, focus_px: float)
 
 
 def _paint_layer(layer, scene, ox, oy, focus_px, colour, zbuf, first: bool) -> None:
-    """Composite one layer into ``colour`` (H, W, 3 linear) and ``zbuf`` (H, W px) in place."""
+    """Composite one layer into ``colour`` (H, W, 3 linear) and ``zbuf`` (H, W px) in place.
+
+    A layer seen edge-on or from behind (`_faces_view`) is skipped.
+    """
     roi = _view_roi(layer, scene, ox, oy, focus_px)
-    if roi is None:
+    if roi is None or not _faces_view(layer, ox, oy):
         return
     x0, y0, x1, y1 = roi
     mat, (pa, pb, pc) = _view_maps(layer, ox, oy, focus_px)
@@ -456,7 +477,8 @@ def _render_linear(
     shape = (scene.height, scene.width)
     colour = np.empty((*shape, 3), np.float32) if colour is None else colour
     zbuf = np.empty(shape, np.float32) if zbuf is None else zbuf
-    if not (scene.layers[0].extend and scene.layers[0].opaque):
+    base = scene.layers[0]
+    if not (base.extend and base.opaque and _faces_view(base, ox, oy)):
         colour.fill(0.0)
         zbuf.fill(-np.inf)
     for i, layer in enumerate(scene.layers):
@@ -497,7 +519,7 @@ def _occlusion_left(scene: Scene, disp_left: np.ndarray, tol_px: float = 0.01) -
     occluded = (xr < -0.5) | ~np.isfinite(d)
     for layer in scene.layers:
         r0, r1 = _layer_rows(layer, scene)
-        if r0 >= r1:
+        if r0 >= r1 or not _faces_view(layer, 1.0, 0.0):
             continue
         mat, (pa, pb, pc) = _view_maps(layer, 1.0, 0.0, 0.0)
         x, y = xr[r0:r1], ys[r0:r1]

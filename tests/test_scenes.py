@@ -292,3 +292,24 @@ def test_uniform_grey_world_stays_uniform_under_exact_defocus():
     scene = scenes.scene_from_layers(cfg.width, cfg.height, grey)
     out = scenes.render_defocus_exact(scene, 16.0, K=0.25, max_step_px=1.0)
     assert np.abs(out - 0.6).max() < 1e-4  # no holes, no dark or bright silhouettes
+
+
+@pytest.mark.parametrize("preset", scenes.PRESETS)
+def test_small_frames_never_fold_a_plane_in_the_stereo_views(preset):
+    """Every layer of the presets faces both stereo views, even in tiny frames."""
+    for seed in range(6):
+        scene = scenes.make_scene(seed, scenes.SceneConfig(preset=preset, width=48, height=32))
+        assert all(scenes._faces_view(layer, ox, 0.0) for layer in scene.layers for ox in (0, 1))
+
+
+def test_steep_staircase_treads_are_culled_not_refused_in_far_lens_views():
+    """At 64x32 the staircase's treads are steep (|b| up to ~5 px/px); lens positions that see
+    them edge-on or from behind skip them (the risers behind show) instead of failing."""
+    scene = scenes.make_scene(0, scenes.SceneConfig(preset="staircase-stripes", width=64,
+                                                    height=32))
+    assert not all(scenes._faces_view(layer, 0.0, 0.25) for layer in scene.layers)
+    _, disp = scenes.render_view(scene, 0.0, 0.0)
+    focus = float(np.nanmean(disp))
+    k = 11.0 / max(np.nanmax(disp) - focus, focus - np.nanmin(disp))
+    out = scenes.render_defocus_exact(scene, focus, k, max_step_px=2.0)
+    assert np.isfinite(out).all() and out.min() > 0.1  # no black holes where treads are culled
