@@ -425,6 +425,9 @@ def _parse_patch(ctx: click.Context, param: click.Parameter, value: str) -> tupl
               help="Validate every N epochs (0: only at the end).")
 @click.option("--val-limit", type=click.IntRange(min=1), default=None,
               help="Validate on the first N test images only.")
+@click.option("--holdout", type=click.IntRange(min=0), default=0,
+              help="Validate (and pick best.pt) on N training triplets set aside by seed, "
+                   "not on the test split.")
 @click.option("--save-every", type=click.IntRange(min=0), default=500,
               help="Also save last.pt every N steps (0: per epoch only).")
 @click.option("--log-every", type=click.IntRange(min=1), default=10,
@@ -514,8 +517,9 @@ def _parse_shard(value: str) -> tuple[int, int]:
 @click.option("--focus-disparity", type=float, default=None, help="Sharp disparity, px.")
 @click.option("--max-kernel", type=int, default=None,
               help="Largest kernel diameter N, px (r_max = (N-1)/2).")
-@click.option("--noise-peak", type=float, default=None,
-              help="--image: Poisson photon peak at white (default: no noise).")
+@click.option("--noise-peak", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Poisson photon peak at white: for --image (default: no noise), or one "
+                   "peak for every sample of a dataset (default: see --preset).")
 @click.option("--out", required=True, type=click.Path(), help="Dataset folder or image path.")
 @click.option("--train", "n_train", type=click.IntRange(min=0), default=750,
               help="Training samples (drawn from TRAIN).")
@@ -569,7 +573,8 @@ def synth_command(state: AppState, root, procedural, image, disparity, focus_dis
 
     config = SynthConfig(train=n_train, test=n_test, seed=seed, workers=workers,
                          shard=_parse_shard(shard), overwrite=overwrite, preset=preset,
-                         noise=not no_noise, renderer=renderer, max_disparity_px=max_disparity,
+                         noise=not no_noise, noise_peak=noise_peak, renderer=renderer,
+                         max_disparity_px=max_disparity,
                          frames_pass=frames_pass, scene_preset=scene_preset,
                          size=_parse_size(size))
     summary = synthesize(root, out, config, progress=state.show_progress)
