@@ -26,15 +26,17 @@ SIZE ?= 256x128
 # Procedural scenes get disparities up to 0.96 x this: 32 px at 256 px width keeps the
 # paper's ratio (FlyingThings3D: < 100 px at 960 px).  FT3D frames at/above it are skipped.
 MAX_DISPARITY ?= $(if $(strip $(FT3D)),100,32)
-PATCH ?= 256x128
-TRAIN_N ?= 200
-TEST_N ?= 40
+PATCH ?= 128x64
+TRAIN_N ?= 600
+TEST_N ?= 80
 STAIRS_N ?= 24
 SEED ?= 0
-STEPS ?= 1000
+STEPS ?= 3000
 EPOCHS ?=
-MAX_MINUTES ?= 8
-BATCH ?= 4
+MAX_MINUTES ?=
+BATCH ?= 8
+# Section 5.2 on harder inputs: the noisy test scenes again with a photon peak of HEAVY_PEAK.
+HEAVY_PEAK ?= 100
 THREADS ?=
 SYNTH_WORKERS ?= 2
 FIGURE_ROWS ?= 4
@@ -67,14 +69,18 @@ ckpt = $(foreach r,$(1),--model $(OUT)/runs/$(r)/last.pt)
 .PHONY: all data train tables ship clean-tables
 all: tables
 
-data: $(DATA)/noisy/manifest.json $(DATA)/clean/manifest.json $(DATA)/stairs/manifest.json
+data: $(DATA)/noisy/manifest.json $(DATA)/clean/manifest.json $(DATA)/stairs/manifest.json \
+      $(DATA)/heavy/manifest.json
 
 $(DATA)/noisy/manifest.json:
 	$(SYNTH) --train $(TRAIN_N) --test $(TEST_N) --out $(DATA)/noisy
 # The noise-free twin: same seed, same scenes and blur, no Poisson noise.
 $(DATA)/clean/manifest.json:
 	$(SYNTH) --train $(TRAIN_N) --test $(TEST_N) --no-noise --out $(DATA)/clean
-# Fig. 5b: staircase of vertical stripes (always procedural, test split only).
+# The noisy test split's scenes and blur (same seed) with a low photon peak for every sample.
+$(DATA)/heavy/manifest.json:
+	$(SYNTH) --train 0 --test $(TEST_N) --noise-peak $(HEAVY_PEAK) --out $(DATA)/heavy
+# Fig. 5b: staircase of horizontal stripes (always procedural, test split only).
 $(DATA)/stairs/manifest.json:
 	$(HDFD) synth --procedural --size $(or $(SIZE),960x540) --scene-preset staircase-stripes \
 	    --train 0 --test $(STAIRS_N) --seed 1 --workers $(SYNTH_WORKERS) \
@@ -95,8 +101,8 @@ $(OUT)/runs/fusion-clean/result.json: $(DATA)/clean/manifest.json
 .PHONY: table1 fig5b noise
 table1: $(TAB)/table1.md
 fig5b: $(TAB)/fig5b-stairs.md
-noise: $(TAB)/noise-noisy.md $(TAB)/noise-clean.md
-tables: $(TAB)/table1.md $(TAB)/fig5b-stairs.md $(TAB)/noise-noisy.md $(TAB)/noise-clean.md
+noise: $(TAB)/noise-noisy.md $(TAB)/noise-clean.md $(TAB)/noise-heavy.md
+tables: $(TAB)/table1.md $(TAB)/fig5b-stairs.md noise
 
 # Table 1: all six archs and SGBM on the noisy test split, with a Fig. 4-style grid.
 $(TAB)/table1.md: $(DATA)/noisy/manifest.json $(foreach r,$(ARCHS),$(OUT)/runs/$(r)/result.json)
@@ -110,7 +116,7 @@ $(TAB)/fig5b-stairs.md: $(DATA)/stairs/manifest.json $(foreach r,dfd stereo fusi
 	$(EVAL) $(DATA)/stairs $(call ckpt,dfd stereo fusion) --baseline sgbm \
 	    --figure $(FIG)/fig5b-grid.png > $@.tmp
 	mv $@.tmp $@
-# Section 5.2: Fusion trained with and without noise, scored on noisy and on clean inputs.
+# Section 5.2: Fusion trained with and without noise, scored on noisy, clean and heavy-noise inputs.
 $(TAB)/noise-%.md: $(DATA)/%/manifest.json $(foreach r,fusion fusion-clean,$(OUT)/runs/$(r)/result.json)
 	mkdir -p $(@D)
 	$(EVAL) $(DATA)/$* $(call ckpt,fusion fusion-clean) > $@.tmp
