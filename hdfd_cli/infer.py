@@ -152,6 +152,7 @@ class ModelMethod:
         device: torch device it runs on.
         precision: precision asked for (``auto``, ``fp32``, ``bf16``).
         precision_used: what ``auto`` resolved to on this device.
+        warmed: :meth:`warm_up` has run (it runs once per method, not once per run).
     """
 
     name: str
@@ -163,6 +164,7 @@ class ModelMethod:
     device: Any
     precision: str
     precision_used: str
+    warmed: bool = field(default=False, repr=False, compare=False)
 
     def describe(self) -> dict[str, Any]:
         """JSON-ready description, for sidecars and reports."""
@@ -179,10 +181,14 @@ class ModelMethod:
 
     def warm_up(self) -> None:
         """Build the cached inference copy (BN folded, precision cast) on a small input, so
-        that the first real batch's time is the forward pass only."""
+        that the first real batch's time is the forward pass only. Only the first call
+        does any work (``predict`` rebuilds the copy by itself if the weights change)."""
+        if self.warmed:
+            return
         side = int(getattr(self.model, "stride", 64))
         blank = np.zeros((side, side, 3), np.float32)
         self.predict_batch([dict.fromkeys(self.inputs, blank)])
+        self.warmed = True
 
     def predict(self, images: dict[str, np.ndarray]) -> np.ndarray:
         """One triplet: name → float32 (H, W, 3) sRGB in [0, 1]; returns float32 (H, W) px."""
@@ -196,8 +202,10 @@ class ModelMethod:
 
         tensors = {}
         for name in self.inputs:
-            stacked = torch.from_numpy(np.stack([images[name] for images in batch]))
-            tensor = stacked.permute(0, 3, 1, 2)
+            arrays = [images[name] for images in batch]
+            # one triplet: a view, not a copy (predict copies while padding anyway)
+            stacked = arrays[0][None] if len(arrays) == 1 else np.stack(arrays)
+            tensor = torch.from_numpy(np.ascontiguousarray(stacked)).permute(0, 3, 1, 2)
             if self.device.type == "cuda":
                 tensor = tensor.pin_memory().to(self.device, non_blocking=True)
             tensors[name] = tensor
@@ -331,7 +339,7 @@ class LoadedTriplet:
     Attributes:
         path: the triplet folder.
         images: name → float32 (H, W, 3) sRGB-encoded RGB in [0, 1].
-        ground_truth_px: float32 (H, W) or None.
+        ground_truth_px: float32 (H, W) when loaded with ``need_disparity``, else None.
         exposure: the exposure fit (JSON-ready) when ``match_exposure`` ran.
         linear_inputs: names of the images that were read linear (RAW).
     """
@@ -359,6 +367,7 @@ def load_triplet(
 
     With ``match_exposure_first`` and a defocused image among ``inputs``, the left image is
     read too (as the reference) and the defocused image is normalised to it in linear light.
+    The ground truth ``disparity.pfm`` is read (and checked) only with ``need_disparity``.
 
     Raises:
         InputError: missing image, sizes differ, missing ground truth when needed.
@@ -368,7 +377,8 @@ def load_triplet(
     matching = match_exposure_first and "defocus" in wanted
     if matching and "left" not in wanted:
         wanted.append("left")
-    triplet = io.read_triplet(folder, images=wanted, need_disparity=need_disparity)
+    triplet = io.read_triplet(folder, images=wanted, need_disparity=need_disparity,
+                              read_disparity=need_disparity)
     linear = tuple(n for n in wanted if _is_raw(folder, n))
     images = {n: triplet.image(n) for n in wanted}
     fit = None
@@ -550,17 +560,44 @@ def write_outputs(
     value_range: tuple[float, float] | None,
     sidecar: bool = True,
 ) -> list[Path]:
-    """Write disparity PFM + PNG, and (when ``value_range`` is known) preview and sidecar.
+    """Write disparity PFM + PNG, and (when ``sidecar``) the preview and the sidecar.
 
-    ``value_range`` None means "not known yet" (shared range): only PFM and PNG are written;
-    :func:`finish_outputs` writes the rest later.
+    ``value_range`` None shows the map's own finite min..max; ``sidecar`` False (shared range,
+    not known yet) writes only PFM and PNG, and :func:`finish_outputs` writes the rest later.
     """
+    return _write_triplet(folder, loaded, disparity_px, seconds, run, value_range, sidecar)[0]
+
+
+def _write_triplet(folder, loaded, disparity_px, seconds, run, value_range, sidecar):
+    """:func:`write_outputs`, also returning the map's own (min, max) px for a shared range."""
     folder.mkdir(parents=True, exist_ok=True)
+    stats = finite_stats(disparity_px)
     written = [io.write_pfm(folder / OUTPUT_FILES[0], disparity_px),
                io.write_disparity_png(folder / OUTPUT_FILES[1], disparity_px)]
     if sidecar:
-        written += finish_outputs(folder, loaded, disparity_px, seconds, run, value_range)
-    return written
+        written += finish_outputs(folder, loaded, disparity_px, seconds, run, value_range,
+                                  stats)
+    return written, own_range(stats)
+
+
+def finite_stats(disparity_px: np.ndarray) -> dict[str, float | None]:
+    """min, max, mean (px) over the finite pixels (None when there are none) and the
+    valid fraction of a (H, W) disparity map: the sidecar's ``disparity_px`` entry."""
+    finite = disparity_px[np.isfinite(disparity_px)]
+    return {
+        "min": float(finite.min()) if finite.size else None,
+        "max": float(finite.max()) if finite.size else None,
+        "mean": float(finite.mean()) if finite.size else None,
+        "valid_fraction": float(finite.size / disparity_px.size),
+    }
+
+
+def own_range(stats: dict[str, float | None]) -> tuple[float, float]:
+    """A map's preview range from :func:`finite_stats`: (min, max), (0, 1) when none is
+    finite (the same as ``io.disparity_range``)."""
+    if stats["min"] is None or stats["max"] is None:
+        return 0.0, 1.0
+    return stats["min"], stats["max"]
 
 
 def finish_outputs(
@@ -570,17 +607,22 @@ def finish_outputs(
     seconds: float,
     run: RunInfo,
     value_range: tuple[float, float] | None,
+    stats: dict[str, float | None] | None = None,
 ) -> list[Path]:
-    """Write the preview, then the sidecar (which marks the triplet done)."""
-    shown = value_range if value_range is not None else io.disparity_range(disparity_px)
+    """Write the preview, then the sidecar (which marks the triplet done).
+
+    ``stats``: :func:`finite_stats` of the map when the caller has it already.
+    """
+    stats = finite_stats(disparity_px) if stats is None else stats
+    shown = value_range if value_range is not None else own_range(stats)
     preview = io.write_disparity_preview(folder / OUTPUT_FILES[2], disparity_px, shown)
-    side = io.write_json(folder / SIDECAR, _sidecar(loaded, disparity_px, seconds, run, shown))
+    side = io.write_json(folder / SIDECAR,
+                         _sidecar(loaded, disparity_px.shape, seconds, run, shown, stats))
     return [preview, side]
 
 
-def _sidecar(loaded, disparity_px, seconds, run: RunInfo, shown) -> dict[str, Any]:
-    h, w = disparity_px.shape
-    finite = disparity_px[np.isfinite(disparity_px)]
+def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, Any]:
+    h, w = size_hw
     return {
         "hdfd_version": __version__,
         "triplet": str(loaded.path),
@@ -604,12 +646,7 @@ def _sidecar(loaded, disparity_px, seconds, run: RunInfo, shown) -> dict[str, An
                         "range_px": [float(shown[0]), float(shown[1])],
                         "range_mode": run.range_mode},
         },
-        "disparity_px": {
-            "min": float(finite.min()) if finite.size else None,
-            "max": float(finite.max()) if finite.size else None,
-            "mean": float(finite.mean()) if finite.size else None,
-            "valid_fraction": float(finite.size / disparity_px.size),
-        },
+        "disparity_px": dict(stats),
     }
 
 
@@ -656,7 +693,12 @@ def infer(
 
 
 def _run_pipeline(todo, method, folders, run, config: InferConfig, progress) -> list[Path]:
-    """Decode ahead, predict in same-size batches, encode behind; returns files in order."""
+    """Decode ahead, predict in same-size batches, encode behind; returns files in order.
+
+    The main thread only runs the forward passes; every decode and encode (and the map
+    statistics) happens in the pools. An error stops the run after the writes already
+    queued have finished, so every triplet folder is either complete or without sidecar.
+    """
     from tqdm import tqdm
 
     shared = config.value_range == "shared"
@@ -671,7 +713,8 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress) -> 
 
     def collect_one() -> None:
         item, seconds, future = pending.popleft()
-        written[item.path] = future.result()
+        written[item.path], own = future.result()
+        ranges.append(own)
         done.append((item, seconds))
 
     with (
@@ -687,9 +730,8 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress) -> 
             disparities = method_batch_predict(method, [item.images for item in batch])
             seconds = (time.perf_counter() - start) / len(batch)
             for item, disparity in zip(batch, disparities):
-                ranges.append(io.disparity_range(disparity))
                 light = dataclasses.replace(item, images=dict.fromkeys(item.images))
-                future = writers.submit(write_outputs, folders[item.path], light, disparity,
+                future = writers.submit(_write_triplet, folders[item.path], light, disparity,
                                         seconds, run, fixed, not shared)
                 pending.append((light, seconds, future))
             while len(pending) > 2 * config.workers + config.batch_size:
@@ -697,20 +739,25 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress) -> 
             bar.update(len(batch))
         while pending:
             collect_one()
-    if shared:
-        shared_range = (min(r[0] for r in ranges), max(r[1] for r in ranges))
-        _finish_shared(done, folders, run, written, shared_range)
+        if shared:
+            shared_range = (min(r[0] for r in ranges), max(r[1] for r in ranges))
+            _finish_shared(writers, done, folders, run, written, shared_range)
     return [path for folder in todo for path in written[folder]]
 
 
-def _finish_shared(done, folders, run: RunInfo, written, shared_range) -> None:
-    """Shared preview range (min..max over every map of the run): previews + sidecars."""
+def _finish_shared(pool, done, folders, run: RunInfo, written, shared_range) -> None:
+    """Shared preview range (min..max over every map of the run): previews + sidecars,
+    written by ``pool`` (the forward passes are over, so every core is free)."""
     logger.info("shared preview range %.3f..%.3f px", *shared_range)
-    for item, seconds in done:
+
+    def finish(item: LoadedTriplet, seconds: float) -> list[Path]:
         folder = folders[item.path]
         disparity = io.read_pfm(folder / OUTPUT_FILES[0])
-        written[item.path] += finish_outputs(folder, item, disparity, seconds, run,
-                                             shared_range)
+        return finish_outputs(folder, item, disparity, seconds, run, shared_range)
+
+    futures = [(item.path, pool.submit(finish, item, seconds)) for item, seconds in done]
+    for path, future in futures:
+        written[path] += future.result()
 
 
 # ----------------------------------------------------------------------------- evaluate

@@ -253,10 +253,8 @@ def to_float_rgb(pixels: np.ndarray) -> np.ndarray:
     Grey becomes three equal channels; an alpha channel is dropped.
     """
     a = np.asarray(pixels)
-    if a.dtype == np.uint8:
-        out = a.astype(np.float32) / 255.0
-    elif a.dtype == np.uint16:
-        out = a.astype(np.float32) / 65535.0
+    if a.dtype in (np.uint8, np.uint16):  # one pass, same float32 values as astype then /
+        out = np.divide(a, np.float32(np.iinfo(a.dtype).max), dtype=np.float32)
     elif np.issubdtype(a.dtype, np.floating):
         out = a.astype(np.float32)
     else:
@@ -359,11 +357,14 @@ def write_disparity_png(path: str | os.PathLike[str], disparity_px: np.ndarray) 
 
     Values above 65535/256 ≈ 256 px are clipped.
     """
-    d = np.asarray(disparity_px, dtype=np.float64)
+    d = np.asarray(disparity_px)
+    if d.dtype != np.float32:  # float32 × 256 and rint are exact in float32 (and faster)
+        d = d.astype(np.float64)
     if d.ndim != 2:
         raise TypeError(f"disparity must be (H, W), got shape {d.shape}")
     valid = np.isfinite(d) & (d > 0)
-    scaled = np.where(valid, np.rint(d * DISPARITY_PNG_SCALE), 0.0)
+    with np.errstate(over="ignore"):  # huge float32 values become inf, then 65535
+        scaled = np.where(valid, np.rint(d * DISPARITY_PNG_SCALE), 0.0)
     coded = np.clip(scaled, 0, 65535).astype(np.uint16)
     coded[valid & (coded == 0)] = 1  # a tiny valid disparity must not read back as invalid
     return write_png(path, coded)
@@ -506,6 +507,7 @@ def read_triplet(
     triplet_dir: str | os.PathLike[str],
     images: Iterable[str] = IMAGE_NAMES,
     need_disparity: bool = False,
+    read_disparity: bool = True,
 ) -> Triplet:
     """Read and validate a triplet folder.
 
@@ -513,6 +515,9 @@ def read_triplet(
         triplet_dir: the folder.
         images: which of ``left``, ``right``, ``defocus`` to load; each must exist.
         need_disparity: require ``disparity.pfm`` (otherwise it is loaded when present).
+        read_disparity: with False (and not ``need_disparity``) ``disparity.pfm`` is not
+            read even when present (``Triplet.disparity`` is None), for callers that never
+            use the ground truth.
 
     Raises:
         InputError: a required file is missing, the sizes differ, or the disparity is not a
@@ -525,7 +530,8 @@ def read_triplet(
     paths = _triplet_image_paths(folder, tuple(images))
     white_balance = _shared_raw_white_balance(paths)
     loaded = {name: read_image(p, raw_white_balance=white_balance) for name, p in paths.items()}
-    disparity = _read_triplet_disparity(folder, need_disparity)
+    wanted = read_disparity or need_disparity
+    disparity = _read_triplet_disparity(folder, need_disparity) if wanted else None
     meta_path = folder / "meta.json"
     meta = read_json(meta_path) if meta_path.is_file() else {}
     triplet = Triplet(disparity=disparity, meta=meta, path=folder, **loaded)

@@ -12,7 +12,7 @@ import pytest
 from click.testing import CliRunner
 
 from hdfd_cli import baselines, cli, infer, io, metrics
-from hdfd_cli.errors import InputError
+from hdfd_cli.errors import FormatError, InputError
 
 
 def _pair(h, w, seed, near=21.0, far=6.0):
@@ -247,3 +247,128 @@ def test_prefetch_keeps_order_and_starts_at_once():
             time.sleep(0.005)
         assert sorted(started) == [0, 1, 2]  # submitted before the first next(), no more
         assert list(results) == [0, 10, 20, 30, 40, 50, 60]
+
+
+class _Planes:
+    """A deterministic stand-in model: disparity from the left image, some pixels invalid.
+
+    ``fail_on``: the left image (float32 array) whose prediction raises.
+    """
+
+    name = "planes"
+    inputs = ("left", "right")
+
+    def __init__(self, fail_on: np.ndarray | None = None):
+        self.fail_on = fail_on
+
+    def describe(self):
+        return {"kind": "test", "precision": "fp32", "device": "cpu"}
+
+    def predict(self, images):
+        left = images["left"]
+        if self.fail_on is not None and np.array_equal(left, self.fail_on):
+            raise RuntimeError("forward failed")
+        d = (left.mean(axis=2) * 40.0 + images["right"][..., 1] * 3.0).astype(np.float32)
+        d[:2, :5] = np.nan
+        return d
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {p.relative_to(folder).as_posix(): p.read_bytes()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _sequential_reference(triplets, method, out, shared=False):
+    """The rule, one triplet after the other without any thread: read, predict, write."""
+    run = infer.RunInfo(method.describe(), 1, "shared" if shared else "auto")
+    loaded = [infer.load_triplet(t, method.inputs) for t in triplets]
+    maps = [method.predict(item.images) for item in loaded]
+    shown = None
+    if shared:
+        ranges = [io.disparity_range(d) for d in maps]
+        shown = (min(r[0] for r in ranges), max(r[1] for r in ranges))
+    for t, item, d in zip(triplets, loaded, maps):
+        infer.write_outputs(out / t.name, item, d, 0.0, run, shown)
+
+
+def _without_timing(files: dict[str, bytes]) -> dict[str, object]:
+    """Sidecars parsed, their timing (forward seconds, batch size, clock) removed."""
+    out: dict[str, object] = {}
+    for name, data in files.items():
+        if name.endswith(".json"):
+            side = json.loads(data)
+            side.pop("time")
+            out[name] = side
+        else:
+            out[name] = data
+    return out
+
+
+@pytest.mark.parametrize("batch_size,workers", [(1, 1), (2, 2), (4, 3)])
+@pytest.mark.parametrize("value_range", ["auto", "shared"])
+def test_pipelined_outputs_are_byte_identical_to_sequential_writes(
+        tmp_path, batch_size, workers, value_range):
+    triplets = [make_triplet(tmp_path / "in" / f"{i:04d}", h=40 + 8 * (i % 2), seed=i)
+                for i in range(5)]
+    _sequential_reference(triplets, _Planes(), tmp_path / "ref", value_range == "shared")
+    config = infer.InferConfig(batch_size=batch_size, workers=workers, value_range=value_range)
+    written = infer.infer(triplets, _Planes(), tmp_path / "out", config)
+    assert written == [tmp_path / "out" / t.name / f for t in triplets for f in infer.OUTPUT_FILES]
+    got, want = _files(tmp_path / "out"), _files(tmp_path / "ref")
+    assert got.keys() == want.keys()
+    assert _without_timing(got) == _without_timing(want)
+
+
+def _assert_complete_or_not_done(out: Path, triplets) -> set[str]:
+    """Each output folder holds all files with a valid sidecar, or no sidecar (then only
+    whole files written before it, in ``OUTPUT_FILES`` order); no temporary file anywhere.
+    Returns the complete ones."""
+    assert not [p for p in out.rglob("*") if ".tmp-" in p.name]
+    complete = set()
+    for t in triplets:
+        names = {p.name for p in (out / t.name).glob("*")} if (out / t.name).exists() else set()
+        assert names in [set(infer.OUTPUT_FILES[:k]) for k in (0, 1, 2, 3, 4)], (t.name, names)
+        if infer.SIDECAR in names:
+            assert io.read_json(out / t.name / infer.SIDECAR)["triplet"] == str(t)
+            complete.add(t.name)
+    return complete
+
+
+@pytest.mark.parametrize("where", ["decode", "forward", "encode"])
+def test_error_mid_run_leaves_no_half_written_triplet(tmp_path, monkeypatch, where):
+    triplets = [make_triplet(tmp_path / "in" / f"{i:04d}", seed=i) for i in range(7)]
+    bad = triplets[3]
+    method = _Planes()
+    if where == "decode":
+        (bad / "right.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 64)  # undecodable
+        error = FormatError
+    elif where == "forward":
+        method = _Planes(fail_on=infer.load_triplet(bad, ("left",)).images["left"])
+        error = RuntimeError
+    else:
+        real = io.write_disparity_preview
+
+        def failing_preview(path, disparity_px, value_range=None):
+            if Path(path).parent.name == bad.name:
+                raise OSError("disk full")
+            return real(path, disparity_px, value_range)
+
+        monkeypatch.setattr(io, "write_disparity_preview", failing_preview)
+        error = OSError
+    out = tmp_path / "out"
+    with pytest.raises(error):
+        infer.infer(triplets, method, out, infer.InferConfig(batch_size=2, workers=2))
+    complete = _assert_complete_or_not_done(out, triplets)
+    assert bad.name not in complete
+    if where == "encode":  # PFM and PNG written before the failing preview; no sidecar
+        assert {p.name for p in (out / bad.name).iterdir()} == set(infer.OUTPUT_FILES[:2])
+        monkeypatch.setattr(io, "write_disparity_preview", real)
+    else:
+        assert not (out / bad.name).exists()
+    assert {"0000", "0001"} <= complete  # predicted and queued before the failure: finished
+    if where == "decode":
+        make_triplet(bad, seed=3)
+    rerun = infer.infer(triplets, _Planes(), out, infer.InferConfig(batch_size=2))
+    assert {p.parent.name for p in rerun} == {t.name for t in triplets} - complete
+    _sequential_reference(triplets, _Planes(), tmp_path / "ref")
+    assert _without_timing(_files(out)) == _without_timing(_files(tmp_path / "ref"))

@@ -66,6 +66,24 @@ def test_infer_output_equals_the_model_prediction(ckpts, triplets, tmp_path):
             np.testing.assert_allclose(io.read_pfm(a), io.read_pfm(b), rtol=0, atol=1e-4 * scale)
 
 
+def test_warm_up_runs_once_per_method(ckpts, triplets, tmp_path):
+    method = infer.resolve_model(str(ckpts["dfd"]), device="cpu", precision="fp32")
+    sizes = []
+    real = method.predict_batch
+
+    def recording(batch):
+        sizes.append(next(iter(batch[0].values())).shape[:2])
+        return real(batch)
+
+    method.predict_batch = recording
+    config = infer.InferConfig(batch_size=1, overwrite=True)
+    infer.infer(triplets, method, tmp_path / "out", config)
+    infer.infer(triplets, method, tmp_path / "out", config)  # a second run: no warm-up
+    side = method.model.stride
+    assert sizes.count((side, side)) == 1 and method.warmed
+    assert sizes.count((40, 72)) == 4 and sizes.count((48, 72)) == 2
+
+
 def test_arch_decides_which_images_are_read(ckpts, tmp_path):
     no_defocus = make_triplet(tmp_path / "nd", seed=5)
     (no_defocus / "defocus.png").unlink()

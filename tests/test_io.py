@@ -197,6 +197,29 @@ def test_disparity_png_kitti_convention(tmp_path):
     assert back[0, 1] == 1.5 and back[1, 1] == 100.25
 
 
+def test_disparity_png_float32_and_float64_code_alike(tmp_path):
+    # float32 maps are coded in float32 (exact: × 256 is a power of two); same PNG as float64
+    d = RNG.uniform(0, 300, size=(64, 80)).astype(np.float32)
+    d[0, :8] = [np.nan, np.inf, -np.inf, -1.0, 0.0, 1e-4, 255.998, 3e38]
+    d[1, :4] = [0.5 / 256, 1.5 / 256, 2.5 / 256, 65535 / 256]  # rounding ties
+    a = cv2.imread(str(io.write_disparity_png(tmp_path / "a.png", d)), cv2.IMREAD_UNCHANGED)
+    b = cv2.imread(str(io.write_disparity_png(tmp_path / "b.png", d.astype(np.float64))),
+                   cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a[0, :8], [0, 0, 0, 0, 0, 1, 65535, 65535])
+    np.testing.assert_array_equal(a[1, :4], [1, 2, 2, 65535])  # 0.5 → 0 → kept valid as 1
+
+
+def test_to_float_rgb_values_are_exact_quotients():
+    for dtype, top in ((np.uint8, 255), (np.uint16, 65535)):
+        every = np.arange(top + 1, dtype=dtype)
+        pixels = np.stack([every, every[::-1], every], axis=-1)[None]  # (1, N, 3)
+        out = io.to_float_rgb(pixels)
+        assert out.dtype == np.float32 and out.flags.c_contiguous
+        np.testing.assert_array_equal(out, pixels.astype(np.float32) / np.float32(top))
+        assert out[0, 0, 0] == 0.0 and out[0, -1, 0] == 1.0
+
+
 def test_disparity_png_rejects_8bit(tmp_path):
     cv2.imwrite(str(tmp_path / "e.png"), np.zeros((2, 2), np.uint8))
     with pytest.raises(FormatError, match="16-bit"):
@@ -265,6 +288,15 @@ def test_triplet_disparity_checks(tmp_path):
     masked[0, :3] = np.inf  # Middlebury-style invalid pixels are kept, for masking later
     io.write_pfm(tmp_path / "t" / "disparity.pfm", masked)
     assert np.isinf(io.read_triplet(tmp_path / "t").disparity[0, 0])
+
+
+def test_triplet_ground_truth_skipped_when_not_wanted(tmp_path):
+    io.write_triplet(tmp_path / "t", _triplet())
+    io.write_pfm(tmp_path / "t" / "disparity.pfm", np.full((8, 10), -3.0, np.float32))
+    skipped = io.read_triplet(tmp_path / "t", read_disparity=False)  # not read, not checked
+    assert skipped.disparity is None and skipped.left.shape == (8, 10, 3)
+    with pytest.raises(InputError, match="negative"):  # needing it overrides
+        io.read_triplet(tmp_path / "t", need_disparity=True, read_disparity=False)
 
 
 def test_triplet_accepts_other_raster_formats(tmp_path):
