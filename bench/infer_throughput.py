@@ -3,17 +3,22 @@
 Generates N triplets (default 100 of 960×540, 8-bit PNG, random textures), saves a freshly
 initialised checkpoint (default: fusion, preset `small`), then measures
 
-1. bare forward: `predict` on pre-decoded, in-memory batches (no file I/O), N images;
+1. bare forward: `predict` on pre-decoded, in-memory inputs (no file I/O), one call per
+   batch — what `bench/infer_speed.py` times (its best/median of single calls are printed
+   too);
 2. `infer()` (the library call behind `hdfd infer`): decode, forward, encode and write every
-   output (PFM, 16-bit PNG, preview, sidecar) for the same N triplets — 1 and 2 alternate
-   in `--rounds` chunks, so drifting load from other processes hits both alike;
-3. optionally (`--cli`) the `hdfd infer` command as a subprocess (adds interpreter start-up,
-   torch import and checkpoint loading, amortised over N).
+   output (PFM, 16-bit PNG, preview, sidecar) for the same N triplets.
 
-and prints images/s, CPU time per image and the ratio infer/bare (target: ratio ≤ 1.10).
+1 and 2 alternate in `--rounds` chunks (default: one per 4 triplets, order flipped every
+round), so drifting load from other processes hits both alike. Each infer() chunk fills and
+drains its own pipeline, which counts against it. Optionally (`--cli`) the `hdfd infer`
+command runs once on all N triplets as a subprocess (adds interpreter start-up, torch import
+and checkpoint loading). Prints s/img of both, CPU s/img, the ratio infer/bare (target:
+≤ 1.10) and the median of the per-round ratios (less sensitive to load bursts).
 
-    .venv/bin/python bench/infer_throughput.py [--n 100] [--arch fusion] [--preset small]
-        [--batch-size 1] [--device auto] [--precision auto] [--rounds 4] [--threads 0] [--cli]
+    PYTHONPATH=. .venv/bin/python bench/infer_throughput.py [--n 100] [--arch fusion]
+        [--preset small] [--batch-size 1] [--device auto] [--precision auto] [--rounds 0]
+        [--threads 0] [--cli]
 """
 
 from __future__ import annotations
@@ -22,10 +27,12 @@ import argparse
 import os
 import platform
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -56,16 +63,16 @@ def make_triplets(root: Path, n: int, height: int, width: int, distinct: int = 4
     return folders
 
 
-def bare_forward_seconds(method: infer.ModelMethod, decoded: list[dict], n: int,
-                         batch: int) -> float:
-    """Forward time of `n` images from pre-decoded, in-memory inputs (no file I/O)."""
-    total = 0.0
+def bare_forward_calls(method: infer.ModelMethod, decoded: list[dict], n: int,
+                       batch: int) -> list[float]:
+    """Seconds of each forward call over `n` images from pre-decoded, in-memory inputs."""
+    calls = []
     for start in range(0, n, batch):
         items = [decoded[(start + k) % len(decoded)] for k in range(min(batch, n - start))]
         t0 = time.perf_counter()
         method.predict_batch(items)
-        total += time.perf_counter() - t0
-    return total
+        calls.append(time.perf_counter() - t0)
+    return calls
 
 
 def io_cpu_seconds(method, folders: list[Path], out: Path) -> float:
@@ -81,33 +88,51 @@ def io_cpu_seconds(method, folders: list[Path], out: Path) -> float:
     return (time.process_time() - c0) / min(4, len(folders))
 
 
-def interleaved(method, folders: list[Path], out: Path, config, rounds: int):
-    """Alternate bare-forward and infer() chunks so that drifting machine load hits both.
+@dataclass
+class Timings:
+    """Wall and CPU seconds of the interleaved rounds (one entry per round)."""
 
-    Returns (bare seconds, infer seconds, bare CPU seconds, infer CPU seconds) over all
-    folders. Each infer() chunk fills and drains its own pipeline, which counts against it.
-    """
+    bare_s: list[float] = field(default_factory=list)
+    infer_s: list[float] = field(default_factory=list)
+    bare_cpu_s: float = 0.0
+    infer_cpu_s: float = 0.0
+    bare_calls_s: list[float] = field(default_factory=list)
+    images_per_round: list[int] = field(default_factory=list)
+
+
+def interleaved(method, folders: list[Path], out: Path, config, rounds: int) -> Timings:
+    """Alternate bare-forward and infer() chunks (order flipped each round)."""
     decoded = [infer.load_triplet(f, method.inputs).images for f in folders[:4]]
-    method.predict_batch(decoded[: config.batch_size])  # warm-up
-    bare = pipe = bare_cpu = pipe_cpu = 0.0
+    method.predict_batch(decoded[: config.batch_size])  # warm-up at the real size
+    timings = Timings()
     chunk = -(-len(folders) // rounds)
-    for start in range(0, len(folders), chunk):
+    for index, start in enumerate(range(0, len(folders), chunk)):
         part = folders[start : start + chunk]
-        c0 = time.process_time()
-        bare += bare_forward_seconds(method, decoded, len(part), config.batch_size)
-        c1 = time.process_time()
-        t0 = time.perf_counter()
-        written = infer.infer(part, method, out, config, progress=True)
-        pipe += time.perf_counter() - t0
-        pipe_cpu += time.process_time() - c1
-        bare_cpu += c1 - c0
-        assert len(written) == 4 * len(part)
-    return bare, pipe, bare_cpu, pipe_cpu
+        steps = (_bare_step, _infer_step) if index % 2 == 0 else (_infer_step, _bare_step)
+        for step in steps:
+            step(method, decoded, part, out, config, timings)
+        timings.images_per_round.append(len(part))
+    return timings
+
+
+def _bare_step(method, decoded, part, out, config, timings: Timings) -> None:
+    c0, t0 = time.process_time(), time.perf_counter()
+    timings.bare_calls_s += bare_forward_calls(method, decoded, len(part), config.batch_size)
+    timings.bare_s.append(time.perf_counter() - t0)
+    timings.bare_cpu_s += time.process_time() - c0
+
+
+def _infer_step(method, decoded, part, out, config, timings: Timings) -> None:
+    c0, t0 = time.process_time(), time.perf_counter()
+    written = infer.infer(part, method, out, config, progress=True)
+    timings.infer_s.append(time.perf_counter() - t0)
+    timings.infer_cpu_s += time.process_time() - c0
+    assert len(written) == len(infer.OUTPUT_FILES) * len(part)
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--n", type=int, default=100)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=100, help="triplets (the issue's case: 100)")
     parser.add_argument("--width", type=int, default=960)
     parser.add_argument("--height", type=int, default=540)
     parser.add_argument("--arch", default="fusion")
@@ -116,14 +141,18 @@ def main() -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--precision", default="auto")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--rounds", type=int, default=4,
-                        help="alternations of bare forward and infer() chunks")
+    parser.add_argument("--rounds", type=int, default=0,
+                        help="alternations of bare forward and infer() chunks "
+                             "(0: one per 4 triplets)")
     parser.add_argument("--threads", type=int, default=0,
                         help="torch threads (0: torch's default)")
-    parser.add_argument("--cli", action="store_true", help="also time the hdfd infer command")
+    parser.add_argument("--cli", action="store_true",
+                        help="also time the hdfd infer command on all N triplets")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    rounds = args.rounds or max(1, args.n // 4)
+    load_before = os.getloadavg()
 
     with tempfile.TemporaryDirectory(prefix="hdfd-bench-") as tmp:
         root = Path(tmp)
@@ -133,11 +162,11 @@ def main() -> None:
         save_checkpoint(ckpt, model, args.arch, model.config)
         method = infer.resolve_model(str(ckpt), device=args.device, precision=args.precision)
         config = infer.InferConfig(batch_size=args.batch_size, workers=args.workers)
-        figures = interleaved(method, folders, root / "out", config, args.rounds)
-        figures += (io_cpu_seconds(method, folders, root / "io"),)
+        timings = interleaved(method, folders, root / "out", config, rounds)
+        io_cpu = io_cpu_seconds(method, folders, root / "io")
         cli_s = _time_cli(ckpt, root, args) if args.cli else None
 
-    _report(args, method, figures, cli_s)
+    _report(args, method, timings, io_cpu, cli_s, load_before)
 
 
 def _time_cli(ckpt: Path, root: Path, args) -> float:
@@ -149,26 +178,33 @@ def _time_cli(ckpt: Path, root: Path, args) -> float:
     return time.perf_counter() - t0
 
 
-def _report(args, method, figures, cli_s: float | None) -> None:
-    bare, pipe, bare_cpu, pipe_cpu, io_cpu = figures
+def _report(args, method, t: Timings, io_cpu: float, cli_s: float | None,
+            load_before) -> None:
     n = args.n
+    bare, pipe = sum(t.bare_s), sum(t.infer_s)
     device = (torch.cuda.get_device_name(method.device) if method.device.type == "cuda"
               else f"CPU {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                    f"torch threads {torch.get_num_threads()}")
-    print(f"machine: {device}; torch {torch.__version__}; load average "
-          f"{os.getloadavg()[0]:.1f} (other processes share the CPU when > cores)")
+    print(f"machine: {device}; torch {torch.__version__}; load average before "
+          f"{load_before[0]:.1f}, after {os.getloadavg()[0]:.1f} (other processes share "
+          f"the CPU when > cores)")
     print(f"model: {args.arch}/{args.preset}, precision {method.precision_used}, "
           f"batch {args.batch_size}, {n} triplets of {args.width}x{args.height}, "
-          f"{args.rounds} interleaved rounds")
-    print(f"bare forward      {bare:8.2f} s  {n / bare:7.3f} img/s  {bare / n * 1000:8.1f} ms/img"
-          f"  CPU {bare_cpu / n * 1000:7.1f} ms/img")
-    print(f"infer() pipeline  {pipe:8.2f} s  {n / pipe:7.3f} img/s  {pipe / n * 1000:8.1f} ms/img"
-          f"  CPU {pipe_cpu / n * 1000:7.1f} ms/img")
-    print(f"ratio infer/bare  {pipe / bare:.3f}  (target <= 1.10)")
-    print(f"CPU overhead of the pipeline {(pipe_cpu - bare_cpu) / n * 1000:.1f} ms/img vs decode + "
-          f"encode measured alone {io_cpu * 1000:.1f} ms/img (equal = no waste beyond the I/O)")
+          f"{len(t.bare_s)} interleaved rounds")
+    per_call = args.batch_size
+    print(f"bare forward (bench/infer_speed.py's measure: predict on in-memory images)   "
+          f"{bare / n:7.3f} s/img   CPU {t.bare_cpu_s / n:7.3f} s/img   "
+          f"single call best {min(t.bare_calls_s) / per_call:.3f}, "
+          f"median {statistics.median(t.bare_calls_s) / per_call:.3f} s/img")
+    print(f"hdfd infer pipeline (infer(): decode, forward, encode, write all 4 outputs) "
+          f"{pipe / n:7.3f} s/img   CPU {t.infer_cpu_s / n:7.3f} s/img")
+    ratios = [p / b for p, b in zip(t.infer_s, t.bare_s)]
+    print(f"ratio infer/bare {pipe / bare:.3f} (target <= 1.10); median of per-round ratios "
+          f"{statistics.median(ratios):.3f}")
+    print(f"CPU of the pipeline beyond the forward {(t.infer_cpu_s - t.bare_cpu_s) / n:.3f} "
+          f"s/img; decode + encode measured alone {io_cpu:.3f} s/img")
     if cli_s is not None:
-        print(f"hdfd infer (CLI)  {cli_s:8.2f} s  {n / cli_s:7.3f} img/s  "
+        print(f"hdfd infer command, one call on all {n} triplets: {cli_s / n:.3f} s/img, "
               f"ratio {cli_s / bare:.3f} (includes start-up and checkpoint loading)")
 
 

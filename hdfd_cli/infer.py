@@ -10,6 +10,9 @@ runs on the next batch, so that file I/O hides behind the forward pass. Per trip
     disparity_color.png  8-bit turbo preview (range in the sidecar)
     disparity.json       sidecar, written last: model, precision, device, time, size...
 
+Both PNGs are stored uncompressed (:data:`COMPRESS_PNG`): deflate would cost about 30 ms of
+CPU per 960×540 triplet, on the two cores the forward pass is using, to save 0.5–2.4 MB.
+
 A triplet whose sidecar exists is done and skipped unless ``overwrite``. Every file is
 written atomically, and the sidecar last, so an interrupted run never leaves a triplet that
 looks done.
@@ -50,6 +53,9 @@ logger = logging.getLogger(__name__)
 OUTPUT_FILES = ("disparity.pfm", "disparity.png", "disparity_color.png", "disparity.json")
 """Files written per triplet, in writing order (the sidecar last marks the triplet done)."""
 SIDECAR = OUTPUT_FILES[-1]
+COMPRESS_PNG = False
+"""Deflate-compress ``disparity.png`` and the preview (True: OpenCV's fastest setting, ~10×
+slower to write than stored; maps 1.5–10× smaller depending on how smooth they are)."""
 CHECKPOINT_SUFFIXES = (".pt", ".pth", ".safetensors")
 RANGE_MODES = ("auto", "shared")
 
@@ -573,7 +579,7 @@ def _write_triplet(folder, loaded, disparity_px, seconds, run, value_range, side
     folder.mkdir(parents=True, exist_ok=True)
     stats = finite_stats(disparity_px)
     written = [io.write_pfm(folder / OUTPUT_FILES[0], disparity_px),
-               io.write_disparity_png(folder / OUTPUT_FILES[1], disparity_px)]
+               io.write_disparity_png(folder / OUTPUT_FILES[1], disparity_px, COMPRESS_PNG)]
     if sidecar:
         written += finish_outputs(folder, loaded, disparity_px, seconds, run, value_range,
                                   stats)
@@ -615,7 +621,8 @@ def finish_outputs(
     """
     stats = finite_stats(disparity_px) if stats is None else stats
     shown = value_range if value_range is not None else own_range(stats)
-    preview = io.write_disparity_preview(folder / OUTPUT_FILES[2], disparity_px, shown)
+    preview = io.write_disparity_preview(folder / OUTPUT_FILES[2], disparity_px, shown,
+                                         COMPRESS_PNG)
     side = io.write_json(folder / SIDECAR,
                          _sidecar(loaded, disparity_px.shape, seconds, run, shown, stats))
     return [preview, side]

@@ -221,8 +221,12 @@ def read_png(path: str | os.PathLike[str]) -> np.ndarray:
     return image
 
 
-def write_png(path: str | os.PathLike[str], array: np.ndarray) -> Path:
+def write_png(path: str | os.PathLike[str], array: np.ndarray, compress: bool = True) -> Path:
     """Write a uint8 or uint16 grey/RGB/RGBA array as PNG (or by suffix), atomically.
+
+    ``compress`` False stores the PNG pixels without deflate compression or filtering: about
+    ten times faster to write (1.4 ms instead of 14 ms for 960×540 16-bit grey), files the
+    size of the raw pixels.
 
     Raises:
         TypeError: the array is not uint8/uint16 (floats are never quantised silently; use
@@ -241,10 +245,20 @@ def write_png(path: str | os.PathLike[str], array: np.ndarray) -> Path:
     elif a.ndim != 2:
         raise TypeError(f"write_png needs (H, W), (H, W, 3) or (H, W, 4), got {a.shape}")
     final = Path(path)
+    params = [] if compress else _png_stored_params(cv2)
     with atomic_path(final) as tmp:
-        if not cv2.imwrite(str(tmp), a):
+        if not cv2.imwrite(str(tmp), a, params):
             raise FormatError(f"{final}: OpenCV could not write the image")
     return final
+
+
+def _png_stored_params(cv2) -> list[int]:
+    """imwrite flags for an uncompressed PNG: zlib level 0 and no row filter (choosing the
+    filters costs as much as compressing; OpenCV builds without the filter flag keep it)."""
+    params = [cv2.IMWRITE_PNG_COMPRESSION, 0]
+    if hasattr(cv2, "IMWRITE_PNG_FILTER"):
+        params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+    return params
 
 
 def to_float_rgb(pixels: np.ndarray) -> np.ndarray:
@@ -352,10 +366,12 @@ def _open_raw(path: Path):
 # ----------------------------------------------------------------------------- disparity
 
 
-def write_disparity_png(path: str | os.PathLike[str], disparity_px: np.ndarray) -> Path:
+def write_disparity_png(
+    path: str | os.PathLike[str], disparity_px: np.ndarray, compress: bool = True
+) -> Path:
     """Write disparity as a 16-bit PNG holding round(d × 256); invalid (NaN, inf, ≤ 0) → 0.
 
-    Values above 65535/256 ≈ 256 px are clipped.
+    Values above 65535/256 ≈ 256 px are clipped. ``compress``: see :func:`write_png`.
     """
     d = np.asarray(disparity_px)
     if d.dtype != np.float32:  # float32 × 256 and rint are exact in float32 (and faster)
@@ -367,7 +383,7 @@ def write_disparity_png(path: str | os.PathLike[str], disparity_px: np.ndarray) 
         scaled = np.where(valid, np.rint(d * DISPARITY_PNG_SCALE), 0.0)
     coded = np.clip(scaled, 0, 65535).astype(np.uint16)
     coded[valid & (coded == 0)] = 1  # a tiny valid disparity must not read back as invalid
-    return write_png(path, coded)
+    return write_png(path, coded, compress)
 
 
 def read_disparity_png(path: str | os.PathLike[str]) -> np.ndarray:
@@ -421,9 +437,11 @@ def write_disparity_preview(
     path: str | os.PathLike[str],
     disparity_px: np.ndarray,
     value_range: tuple[float, float] | None = None,
+    compress: bool = True,
 ) -> Path:
-    """Write :func:`disparity_preview` as an 8-bit PNG, atomically."""
-    return write_png(path, disparity_preview(disparity_px, value_range))
+    """Write :func:`disparity_preview` as an 8-bit PNG, atomically (``compress``: see
+    :func:`write_png`)."""
+    return write_png(path, disparity_preview(disparity_px, value_range), compress)
 
 
 # ----------------------------------------------------------------------------- triplets

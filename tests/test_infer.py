@@ -348,10 +348,10 @@ def test_error_mid_run_leaves_no_half_written_triplet(tmp_path, monkeypatch, whe
     else:
         real = io.write_disparity_preview
 
-        def failing_preview(path, disparity_px, value_range=None):
+        def failing_preview(path, *args, **kwargs):
             if Path(path).parent.name == bad.name:
                 raise OSError("disk full")
-            return real(path, disparity_px, value_range)
+            return real(path, *args, **kwargs)
 
         monkeypatch.setattr(io, "write_disparity_preview", failing_preview)
         error = OSError

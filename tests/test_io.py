@@ -220,6 +220,18 @@ def test_to_float_rgb_values_are_exact_quotients():
         assert out[0, 0, 0] == 0.0 and out[0, -1, 0] == 1.0
 
 
+@pytest.mark.parametrize("dtype,channels", [(np.uint16, 1), (np.uint8, 3)])
+def test_uncompressed_png_is_lossless_and_raw_sized(tmp_path, dtype, channels):
+    ramp = np.linspace(0, np.iinfo(dtype).max, 200 * 120).reshape(120, 200)
+    image = np.stack([ramp] * channels, axis=-1).squeeze().astype(dtype)
+    small = io.write_png(tmp_path / "small.png", image)
+    stored = io.write_png(tmp_path / "stored.png", image, compress=False)
+    np.testing.assert_array_equal(io.read_png(stored), io.read_png(small))
+    np.testing.assert_array_equal(io.read_png(stored), image)
+    assert stored.stat().st_size >= image.nbytes > 4 * small.stat().st_size
+    assert not list(tmp_path.glob(".*"))
+
+
 def test_disparity_png_rejects_8bit(tmp_path):
     cv2.imwrite(str(tmp_path / "e.png"), np.zeros((2, 2), np.uint8))
     with pytest.raises(FormatError, match="16-bit"):
