@@ -9,15 +9,16 @@ initialised checkpoint (default: fusion, preset `small`), then measures
 2. `infer()` (the library call behind `hdfd infer`): decode, forward, encode and write every
    output (PFM, 16-bit PNG, preview, sidecar) for the same N triplets.
 
-1 and 2 alternate in `--rounds` chunks (default: one per 4 triplets, order flipped every
-round), so drifting load from other processes hits both alike. Each infer() chunk fills and
-drains its own pipeline, which counts against it. Optionally (`--cli`) the `hdfd infer`
+1 and 2 alternate in `--rounds` chunks (order flipped every round), so drifting load from
+other processes hits both alike. Each infer() chunk fills and drains its own pipeline (about
+one triplet's decode and one's encode), which counts against it: more rounds follow the load
+better but charge infer() more of that. Optionally (`--cli`) the `hdfd infer`
 command runs once on all N triplets as a subprocess (adds interpreter start-up, torch import
 and checkpoint loading). Prints s/img of both, CPU s/img, the ratio infer/bare (target:
 ≤ 1.10) and the median of the per-round ratios (less sensitive to load bursts).
 
     PYTHONPATH=. .venv/bin/python bench/infer_throughput.py [--n 100] [--arch fusion]
-        [--preset small] [--batch-size 1] [--device auto] [--precision auto] [--rounds 0]
+        [--preset small] [--batch-size 1] [--device auto] [--precision auto] [--rounds 4]
         [--threads 0] [--cli]
 """
 
@@ -141,9 +142,8 @@ def main() -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--precision", default="auto")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--rounds", type=int, default=0,
-                        help="alternations of bare forward and infer() chunks "
-                             "(0: one per 4 triplets)")
+    parser.add_argument("--rounds", type=int, default=4,
+                        help="alternations of bare forward and infer() chunks")
     parser.add_argument("--threads", type=int, default=0,
                         help="torch threads (0: torch's default)")
     parser.add_argument("--cli", action="store_true",
@@ -151,7 +151,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    rounds = args.rounds or max(1, args.n // 4)
+    rounds = max(1, min(args.rounds, args.n))
     load_before = os.getloadavg()
 
     with tempfile.TemporaryDirectory(prefix="hdfd-bench-") as tmp:

@@ -10,8 +10,8 @@ runs on the next batch, so that file I/O hides behind the forward pass. Per trip
     disparity_color.png  8-bit turbo preview (range in the sidecar)
     disparity.json       sidecar, written last: model, precision, device, time, size...
 
-Both PNGs are stored uncompressed (:data:`COMPRESS_PNG`): deflate would cost about 30 ms of
-CPU per 960×540 triplet, on the two cores the forward pass is using, to save 0.5–2.4 MB.
+Both PNGs are stored uncompressed (:data:`COMPRESS_PNG`): deflate would cost 10–30 ms of CPU
+per 960×540 triplet, taken from the cores the forward pass is using, to save 1.2–2.4 MB.
 
 A triplet whose sidecar exists is done and skipped unless ``overwrite``. Every file is
 written atomically, and the sidecar last, so an interrupted run never leaves a triplet that
@@ -54,8 +54,9 @@ OUTPUT_FILES = ("disparity.pfm", "disparity.png", "disparity_color.png", "dispar
 """Files written per triplet, in writing order (the sidecar last marks the triplet done)."""
 SIDECAR = OUTPUT_FILES[-1]
 COMPRESS_PNG = False
-"""Deflate-compress ``disparity.png`` and the preview (True: OpenCV's fastest setting, ~10×
-slower to write than stored; maps 1.5–10× smaller depending on how smooth they are)."""
+"""Deflate-compress ``disparity.png`` and the preview (True: OpenCV's default, its fastest
+compressing setting, ~10× slower to write than stored; files 2× (noisy maps) to 5–30×
+(smooth maps) smaller)."""
 CHECKPOINT_SUFFIXES = (".pt", ".pth", ".safetensors")
 RANGE_MODES = ("auto", "shared")
 
