@@ -12,13 +12,7 @@ from hdfd_cli.checkpoint import FORMAT_VERSION, load_checkpoint, save_checkpoint
 from hdfd_cli.errors import CheckpointError
 from hdfd_cli.models import INPUTS, build_model, predict
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def trained_tiny(arch: str = "fusion"):

@@ -13,14 +13,7 @@ from hdfd_cli.checkpoint import save_checkpoint
 from hdfd_cli.errors import CheckpointError, InputError
 from hdfd_cli.models import build_model, predict
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """Tiny nets on a shared 2-core machine: one thread avoids OpenMP oversubscription."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny_checkpoint(path, arch, seed=0):

@@ -27,13 +27,7 @@ from hdfd_cli.models.predict import cpu_has_fast_bf16, fold_batchnorm, pad_to_mu
 SIZES = [(64, 96), (67, 101)]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny networks: one thread is far faster than two on a shared 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def make_images(arch: str, height: int, width: int, batch: int = 1, seed: int = 0):

@@ -27,13 +27,7 @@ from hdfd_cli.train import TrainConfig, multi_output_loss, train
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: fast and reproducible on a shared 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _write_dataset(root: Path, n_train=3, n_test=1, height=64, width=128, seed=0, nan=True):
