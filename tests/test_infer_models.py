@@ -149,3 +149,19 @@ def test_evaluate_models_and_baseline(ckpts, tmp_path):
     grid = io.read_png(tmp_path / "grid.png")
     # defocus, left, right, ground truth, then (disparity, error) for 3 methods
     assert grid.shape[1] == 10 * 240
+
+
+def test_cli_infer_reads_a_dslr_raw_triplet(ckpts, tmp_path):
+    from dng import bayer, write_dng
+
+    folder = tmp_path / "raw" / "scene"
+    folder.mkdir(parents=True)
+    for name, counts in (("left", (1000, 2000, 1400)), ("right", (900, 1900, 1300)),
+                         ("defocus", (1100, 2100, 1500))):
+        write_dng(folder / f"{name}.dng", bayer(counts, height=70, width=90))
+    result = CliRunner().invoke(cli.cli, ["-q", "infer", str(folder), "--model",
+                                          str(ckpts["fusion"]), "--out", str(tmp_path / "out"),
+                                          "--precision", "fp32"])
+    assert result.exit_code == 0, result.output
+    disparity = io.read_pfm(tmp_path / "out" / "scene" / "disparity.pfm")
+    assert disparity.shape == (70, 90) and np.isfinite(disparity).all()

@@ -365,3 +365,32 @@ def test_unknown_image_suffix(tmp_path):
     (tmp_path / "x.xyz").write_bytes(b"")
     with pytest.raises(InputError, match="unsupported image type"):
         io.read_image(tmp_path / "x.xyz")
+
+
+def test_raw_is_developed_linear_with_the_camera_white_balance(tmp_path):
+    from dng import bayer, write_dng
+
+    dim = io.read_raw(write_dng(tmp_path / "a.dng", bayer((500, 1000, 700))))
+    bright = io.read_raw(write_dng(tmp_path / "b.dng", bayer((1000, 2000, 1400))))
+    assert dim.shape == (64, 96, 3) and dim.dtype == np.float32
+    centre = (slice(16, 48), slice(16, 80))
+    # As-shot neutral (0.5, 1, 0.7) makes these counts grey; no gamma: twice the light, twice
+    # the value (2000 of 4095 counts -> 0.488).
+    np.testing.assert_allclose(bright[centre], 2000 / 4095, atol=2e-3)
+    np.testing.assert_allclose(bright[centre], 2 * dim[centre], atol=2e-3)
+
+
+def test_raw_triplet_shares_one_white_balance(tmp_path):
+    from dng import bayer, write_dng
+
+    folder = tmp_path / "t"
+    folder.mkdir()
+    counts = bayer((1000, 2000, 1400))
+    write_dng(folder / "left.dng", counts, as_shot_neutral=(0.5, 1.0, 0.7))
+    write_dng(folder / "right.dng", counts, as_shot_neutral=(0.8, 1.0, 0.4))
+    write_dng(folder / "defocus.dng", counts, as_shot_neutral=(0.5, 1.0, 0.7))
+    alone = io.read_raw(folder / "right.dng")
+    triplet = io.read_triplet(folder)
+    np.testing.assert_array_equal(triplet.right, triplet.left)
+    np.testing.assert_array_equal(triplet.defocus, triplet.left)
+    assert np.abs(alone - triplet.right).max() > 0.05  # its own as-shot balance differs
