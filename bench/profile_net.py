@@ -44,7 +44,7 @@ def _workload(args: argparse.Namespace):
 
     from hdfd_cli.models import INPUTS, build_model
     from hdfd_cli.models.predict import pad_to_multiple, prepare_inference_model
-    from hdfd_cli.train import multi_output_loss, use_fast_prelu
+    from hdfd_cli.train import multi_output_loss
 
     torch.manual_seed(0)
     model = build_model(args.arch, args.preset)
@@ -60,7 +60,7 @@ def _workload(args: argparse.Namespace):
     if args.precision == "bf16":
         model = model.to(memory_format=torch.channels_last)
         images = {k: v.contiguous(memory_format=torch.channels_last) for k, v in images.items()}
-    model = use_fast_prelu(model.train())
+    model = model.train()
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3, weight_decay=0.002, fused=True)
     target = torch.rand(1, 1, *next(iter(images.values())).shape[-2:]) * 30
 

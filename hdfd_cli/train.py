@@ -63,7 +63,6 @@ from hdfd_cli.errors import HdfdError, InputError
 from hdfd_cli.io import atomic_path, find_triplets, write_json
 from hdfd_cli.metrics import image_errors, summarize
 from hdfd_cli.models import INPUTS, build_model, config_to_dict, predict, resolve_precision
-from hdfd_cli.models.blocks import FastPReLU
 from hdfd_cli.patches import (
     DISPARITY_KEY,
     EpochSampler,
@@ -747,7 +746,7 @@ def _new_run(config: TrainConfig, ctx: DistContext, run_dir: Path, model: nn.Mod
     precision = resolve_train_precision(config.precision, ctx.device)
     if precision != "fp32":
         model = model.to(memory_format=torch.channels_last)
-    model = _apply_batch_norm_mode(use_fast_prelu(model), config.batch_norm, ctx)
+    model = _apply_batch_norm_mode(model, config.batch_norm, ctx)
     net: nn.Module = model
     if ctx.world_size > 1:
         ids = [ctx.device.index] if ctx.device.type == "cuda" else None
@@ -761,20 +760,6 @@ def _new_run(config: TrainConfig, ctx: DistContext, run_dir: Path, model: nn.Mod
     scaler = torch.amp.GradScaler("cuda", enabled=precision == "fp16")
     return _Run(config, ctx, run_dir, model, net, optimizer, scheduler, scaler, precision,
                 steps_per_epoch, total)
-
-
-def use_fast_prelu(model: nn.Module) -> nn.Module:
-    """Replace every nn.PReLU by a :class:`FastPReLU` sharing its parameter (in place).
-
-    State-dict keys and values are unchanged, so checkpoints load into the plain network.
-    """
-    for parent in list(model.modules()):
-        for name, child in list(parent.named_children()):
-            if type(child) is nn.PReLU:
-                fast = FastPReLU(child.num_parameters)
-                fast.weight = child.weight
-                setattr(parent, name, fast)
-    return model
 
 
 READOUT_NAMES = ("head", "out")

@@ -181,6 +181,13 @@ def test_fast_prelu_equals_prelu_with_and_without_autograd(layout):
         torch.testing.assert_close(a, b)
 
 
+@pytest.mark.parametrize("arch", ARCHS)
+def test_built_networks_use_fast_prelu_only(arch):
+    model = build_model(arch, "tiny")
+    assert any(type(m) is FastPReLU for m in model.modules())
+    assert not any(type(m) is nn.PReLU for m in model.modules())
+
+
 def _images(arch: str, height: int, width: int) -> dict[str, torch.Tensor]:
     gen = torch.Generator().manual_seed(1)
     return {n: torch.rand(1, 3, height, width, generator=gen) for n in INPUTS[arch]}

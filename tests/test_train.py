@@ -292,26 +292,6 @@ def test_two_process_gloo_matches_one_process_with_doubled_batch(tmp_path):
     assert ddp_config["world_size"] == 2 and ddp_config["steps_per_epoch"] == 2
 
 
-def test_fast_prelu_matches_torch_prelu():
-    model = train_module.build_model("dfd", "tiny")
-    keys = list(model.state_dict())
-    x = torch.randn(2, 16, 8, 8, requires_grad=True)
-    plain = torch.nn.PReLU(16, init=0.25)
-    with torch.no_grad():
-        plain.weight.uniform_(0.1, 0.4)
-    fast = train_module.FastPReLU(16)
-    fast.weight = torch.nn.Parameter(plain.weight.detach().clone())
-    assert torch.equal(plain(x), fast(x))
-    grads_plain = torch.autograd.grad(plain(x).square().sum(), (x, plain.weight))
-    grads_fast = torch.autograd.grad(fast(x).square().sum(), (x, fast.weight))
-    for a, b in zip(grads_plain, grads_fast, strict=True):
-        torch.testing.assert_close(a, b)
-    train_module.use_fast_prelu(model)
-    assert list(model.state_dict()) == keys
-    assert any(type(m) is train_module.FastPReLU for m in model.modules())
-    assert not any(type(m) is torch.nn.PReLU for m in model.modules())
-
-
 @torch.no_grad()
 def test_readout_init_makes_every_output_the_training_mean():
     torch.manual_seed(0)
