@@ -696,8 +696,11 @@ def _prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite
             raise InputError(f"{run_dir}: last.pt without config.json; cannot resume")
         saved = json.loads((run_dir / "config.json").read_text(encoding="utf-8"))["train"]
         current = json.loads(json.dumps(dataclasses.asdict(config)))
+        # A key the saved config lacks is an option added since that run: it ran with the
+        # option's default, so only a non-default value counts as a change.
+        defaults = json.loads(json.dumps(dataclasses.asdict(TrainConfig(arch=config.arch))))
         changed = sorted(k for k in current if k not in RESUMABLE_CHANGES
-                         and saved.get(k) != current[k])
+                         and saved.get(k, defaults.get(k)) != current[k])
         if changed:
             raise InputError(f"{run_dir}: cannot resume with changed {', '.join(changed)} "
                              "(see config.json); use a new --out or --overwrite")

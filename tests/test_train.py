@@ -232,6 +232,19 @@ def test_existing_run_needs_resume_or_overwrite(tmp_path):
     assert fresh.steps == 1 and [r["kind"] for r in _records(tmp_path / "run")][0] == "baseline"
 
 
+def test_resume_a_run_from_before_an_option_existed(tmp_path):
+    """A config.json without a newer option resumes while that option keeps its default."""
+    data = _write_dataset(tmp_path / "data")
+    train([data], tmp_path / "run", _config(steps=1))
+    config_path = tmp_path / "run" / "config.json"
+    saved = json.loads(config_path.read_text(encoding="utf-8"))
+    del saved["train"]["holdout"]
+    config_path.write_text(json.dumps(saved), encoding="utf-8")
+    assert train([data], tmp_path / "run", _config(steps=2), resume=True).steps == 2
+    with pytest.raises(InputError, match="cannot resume with changed holdout"):
+        train([data], tmp_path / "run", _config(steps=3, holdout=1), resume=True)
+
+
 def test_bf16_autocast_trains_on_cpu(tmp_path):
     data = _write_dataset(tmp_path / "data")
     result = train([data], tmp_path / "run", _config(steps=2, precision="bf16", arch="dfd"))

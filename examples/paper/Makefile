@@ -98,6 +98,31 @@ $(OUT)/runs/fusion-clean/result.json: $(DATA)/clean/manifest.json
 	$(TRAIN) $(DATA)/clean --arch fusion --out $(@D) --resume --json > $@.tmp
 	mv $@.tmp $@
 
+# Seed repeats of the fusion-ablation rows: the same recipe and data with `train --seed N`
+# (initial weights, patch order, flips).  One seed change moves a tiny run by more than the
+# gaps between the fusion variants, so their order is read from means over seeds.
+SEEDS ?= 1
+SEED_ARCHS ?= fusion fusion-nointer fusion-less fusion-identity
+SEED_RUNS := $(foreach s,$(SEEDS),$(foreach a,$(SEED_ARCHS),$(a).s$(s)))
+.PHONY: seeds
+seeds: $(TAB)/seeds.md
+
+# Run folder seeds/ARCH.sN: ARCH = $(basename $*), N = $(suffix $*) less ".s".
+seed_of = $(patsubst .s%,%,$(suffix $*))
+$(OUT)/seeds/%/result.json: $(DATA)/noisy/manifest.json
+	mkdir -p $(@D)
+	$(TRAIN) $(DATA)/noisy --arch $(basename $*) --seed $(seed_of) --out $(@D) --resume --json > $@.tmp
+	mv $@.tmp $@
+$(TAB)/seeds.json: $(DATA)/noisy/manifest.json $(foreach r,$(SEED_ARCHS),$(OUT)/runs/$(r)/result.json) \
+                   $(foreach r,$(SEED_RUNS),$(OUT)/seeds/$(r)/result.json)
+	mkdir -p $(@D)
+	$(HDFD) evaluate --device $(DEVICE) --format json $(DATA)/noisy $(call ckpt,$(SEED_ARCHS)) \
+	    $(foreach r,$(SEED_RUNS),--model $(OUT)/seeds/$(r)/last.pt) > $@.tmp
+	mv $@.tmp $@
+$(TAB)/seeds.md: $(TAB)/seeds.json
+	PYTHONPATH=$(ROOT) $(PY) seed_table.py $< > $@.tmp
+	mv $@.tmp $@
+
 .PHONY: table1 fig5b noise
 table1: $(TAB)/table1.md
 fig5b: $(TAB)/fig5b-stairs.md
