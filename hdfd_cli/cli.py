@@ -515,9 +515,14 @@ def _parse_shard(value: str) -> tuple[int, int]:
               help="One all-focus image to defocus (with --disparity).")
 @click.option("--disparity", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Disparity of --image (PFM or 16-bit disparity PNG).")
-@click.option("--focus-disparity", type=float, default=None, help="Sharp disparity, px.")
-@click.option("--max-kernel", type=int, default=None,
-              help="Largest kernel diameter N, px (r_max = (N-1)/2).")
+@click.option("--focus-disparity", type=float, default=None,
+              help="Sharp disparity, px (a dataset: fixed for every sample instead of drawn).")
+@click.option("--max-kernel", type=click.IntRange(min=1), default=None,
+              help="Largest kernel diameter N, px (r_max = (N-1)/2; a dataset: fixed N "
+                   "instead of drawn from 7-23).")
+@click.option("--aperture-k", type=click.FloatRange(min=0), default=None,
+              help="A dataset with fixed optics: blur radius r = K x |d - focus| px "
+                   "(instead of K from N per sample).")
 @click.option("--noise-peak", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Poisson photon peak at white: for --image (default: no noise), or one "
                    "peak for every sample of a dataset (default: see --preset).")
@@ -547,7 +552,7 @@ def _parse_shard(value: str) -> tuple[int, int]:
 @click.option("--size", default="960x540", help="Procedural frame size WxH.")
 @pass_state
 def synth_command(state: AppState, root, procedural, image, disparity, focus_disparity,
-                  max_kernel, noise_peak, out, n_train, n_test, seed, workers, shard,
+                  max_kernel, aperture_k, noise_peak, out, n_train, n_test, seed, workers, shard,
                   overwrite, preset, no_noise, renderer, max_disparity, frames_pass,
                   scene_preset, size) -> None:
     """Synthesize defocused triplets (stereo pair + defocused left view + disparity).
@@ -555,6 +560,7 @@ def synth_command(state: AppState, root, procedural, image, disparity, focus_dis
     \b
     hdfd synth --root FlyingThings3D/ --out data/          # paper recipe, 750/160
     hdfd synth --procedural --out data/ --size 480x270     # built-in scenes
+    hdfd synth --procedural --out cam/ --focus-disparity 0 --aperture-k 0.25   # one camera
     hdfd synth --image L.png --disparity D.pfm --focus-disparity 30 --max-kernel 15 --out X.png
     """
     modes = sum([root is not None, procedural, image is not None])
@@ -563,6 +569,8 @@ def synth_command(state: AppState, root, procedural, image, disparity, focus_dis
     if image is not None:
         if disparity is None or focus_disparity is None or max_kernel is None:
             raise click.UsageError("--image needs --disparity, --focus-disparity, --max-kernel")
+        if aperture_k is not None:
+            raise click.UsageError("--aperture-k is for datasets; --image takes --max-kernel")
         from hdfd_cli.datasets import synthesize_image
 
         peak = None if no_noise else noise_peak
@@ -574,7 +582,9 @@ def synth_command(state: AppState, root, procedural, image, disparity, focus_dis
 
     config = SynthConfig(train=n_train, test=n_test, seed=seed, workers=workers,
                          shard=_parse_shard(shard), overwrite=overwrite, preset=preset,
-                         noise=not no_noise, noise_peak=noise_peak, renderer=renderer,
+                         noise=not no_noise, noise_peak=noise_peak,
+                         focus_disparity_px=focus_disparity, max_kernel_px=max_kernel,
+                         aperture_k=aperture_k, renderer=renderer,
                          max_disparity_px=max_disparity,
                          frames_pass=frames_pass, scene_preset=scene_preset,
                          size=_parse_size(size))

@@ -43,6 +43,12 @@ defocused image and on both stereo views with one photon peak per sample (log-un
 300–3000, 1000 for the ``paper`` preset), independent draws (exact Poisson below 20 photons,
 the skew-corrected normal approximation above: `hdfd_cli.defocus.add_poisson_noise`). Output
 bytes depend only on the seed, never on the number of workers or shards.
+
+Fixed optics (one camera instead of the paper's random focus and aperture per sample):
+``focus_disparity_px`` fixes d_f, ``max_kernel_px`` fixes N, ``aperture_k`` fixes K itself
+(the blur radius then follows the scene, ``r = K·|d − d_f|``, as it does in a real camera).
+The random draws are made all the same, so the noise and everything else of sample i match
+the default recipe with the same seed.
 """
 
 from __future__ import annotations
@@ -95,6 +101,10 @@ class SynthConfig:
         noise: False builds the clean set (no Poisson noise anywhere).
         noise_peak: one photon peak for every sample (overrides ``preset``; e.g. a low
             peak builds a harder, noisier test set).
+        focus_disparity_px: fixed focus disparity d_f, px (None: uniform per sample).
+        max_kernel_px: fixed largest kernel diameter N, px (None: drawn from 7…23).
+        aperture_k: fixed K, px of blur radius per px of |d − d_f| (None: from N); not
+            together with ``max_kernel_px``.
         renderer: `hdfd_cli.defocus.RENDERERS` name.
         view_spacing_px: lens-sample spacing of the virtual renderer.
         max_disparity_px: frames whose maximum disparity reaches this are skipped; None:
@@ -115,6 +125,9 @@ class SynthConfig:
     preset: str = "default"
     noise: bool = True
     noise_peak: float | None = None
+    focus_disparity_px: float | None = None
+    max_kernel_px: int | None = None
+    aperture_k: float | None = None
     renderer: str = "virtual"
     view_spacing_px: float = DEFAULT_VIEW_SPACING_PX
     max_disparity_px: float | None = None
@@ -500,7 +513,11 @@ def _screen(source, refs, want, config, split, counts) -> list[FrameRef]:
 
 def sample_parameters(config: SynthConfig, split: str, index: int,
                       disparity_filled: np.ndarray) -> dict[str, Any]:
-    """Draw focus, largest kernel, K and noise peak for one sample (deterministic)."""
+    """Draw focus, largest kernel, K and noise peak for one sample (deterministic).
+
+    Fixed optics in ``config`` replace the drawn values; the draws are made all the same, so
+    the rest of the sample (noise peak, noise) is that of the default recipe.
+    """
     seq = np.random.SeedSequence([config.seed, SPLIT_IDS[split], index])
     rng = np.random.default_rng(seq.spawn(1)[0])
     lo, hi = float(disparity_filled.min()), float(disparity_filled.max())
@@ -511,10 +528,20 @@ def sample_parameters(config: SynthConfig, split: str, index: int,
     if peak_range is not None:
         a, b = (math.log(v) for v in peak_range)
         peak = float(math.exp(rng.uniform(a, b))) if b > a else float(peak_range[0])
+    if config.focus_disparity_px is not None:
+        focus = float(config.focus_disparity_px)
+    if config.max_kernel_px is not None:
+        max_kernel = int(config.max_kernel_px)
     span = max(abs(hi - focus), abs(focus - lo))
-    aperture_k = (max_kernel - 1) / 2 / span if span > 1e-6 else 0.0
+    if config.aperture_k is not None:
+        aperture_k = float(config.aperture_k)
+        max_radius = aperture_k * span
+        max_kernel = 2 * math.ceil(max_radius) + 1  # the odd kernel that holds r_max
+    else:
+        aperture_k = (max_kernel - 1) / 2 / span if span > 1e-6 else 0.0
+        max_radius = (max_kernel - 1) / 2
     return {"focus_disparity_px": focus, "max_kernel_px": max_kernel,
-            "max_blur_radius_px": (max_kernel - 1) / 2, "K": aperture_k,
+            "max_blur_radius_px": max_radius, "K": aperture_k,
             "noise_peak_photons": peak, "seed": [config.seed, SPLIT_IDS[split], index]}
 
 
@@ -631,6 +658,12 @@ def _check_config(config: SynthConfig) -> None:
         raise InputError("train/test counts must be ≥ 0 and workers ≥ 1")
     if config.max_disparity_px is not None and not config.max_disparity_px > 0:
         raise InputError(f"max disparity must be positive, got {config.max_disparity_px}")
+    if config.max_kernel_px is not None and config.aperture_k is not None:
+        raise InputError("give a fixed largest kernel or a fixed aperture K, not both")
+    if config.max_kernel_px is not None and config.max_kernel_px < 1:
+        raise InputError(f"largest kernel must be at least 1 px, got {config.max_kernel_px}")
+    if config.aperture_k is not None and not config.aperture_k >= 0:
+        raise InputError(f"aperture K must be ≥ 0, got {config.aperture_k}")
 
 
 def _done(out_dir: Path, job: Job) -> bool:

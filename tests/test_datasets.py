@@ -287,3 +287,44 @@ def test_explicit_max_disparity_draws_the_same_scenes_as_before():
         views = scenes.render_stereo(scenes.make_scene(frame.meta["scene_seed"], scene_cfg))
         assert np.array_equal(views.left, frame.left)
         assert np.array_equal(views.disparity_left.astype(np.float32), frame.disparity_px)
+
+
+def test_fixed_optics_keep_focus_and_aperture_and_the_rest_of_each_sample(tmp_path):
+    """--focus-disparity / --aperture-k: one camera for every sample; noise draws unchanged."""
+    base = SynthConfig(train=3, test=1, seed=2, size=(96, 64))
+    fixed = SynthConfig(**{**base.__dict__, "focus_disparity_px": 0.0, "aperture_k": 0.25})
+    for split, index in (("train", 0), ("train", 2), ("test", 0)):
+        d = _disparity(index, lo=2.0, hi=10.0)
+        drawn = datasets.sample_parameters(base, split, index, d)
+        camera = datasets.sample_parameters(fixed, split, index, d)
+        assert camera["focus_disparity_px"] == 0.0 and camera["K"] == 0.25
+        assert camera["max_blur_radius_px"] == pytest.approx(0.25 * float(d.max()))
+        assert camera["max_kernel_px"] == 2 * int(np.ceil(0.25 * float(d.max()))) + 1
+        assert camera["noise_peak_photons"] == drawn["noise_peak_photons"]
+        assert drawn["focus_disparity_px"] != 0.0 and drawn["K"] != 0.25
+    kernel = SynthConfig(**{**base.__dict__, "focus_disparity_px": 5.0, "max_kernel_px": 9})
+    params = datasets.sample_parameters(kernel, "train", 1, _disparity(1, lo=2.0, hi=10.0))
+    assert params["max_kernel_px"] == 9 and params["max_blur_radius_px"] == 4.0
+    assert params["K"] == pytest.approx(4.0 / 5.0)  # the far end, 10 px, is 5 px from focus
+    both = SynthConfig(**{**base.__dict__, "max_kernel_px": 9, "aperture_k": 0.2})
+    with pytest.raises(InputError, match="not both"):
+        synthesize(None, tmp_path / "both", both)
+
+
+def test_cli_fixed_optics_dataset(tmp_path):
+    runner = CliRunner()
+    out = tmp_path / "cam"
+    args = ["-q", "synth", "--procedural", "--out", str(out), "--train", "2", "--test", "0",
+            "--size", "96x64", "--focus-disparity", "0", "--aperture-k", "0.3"]
+    result = runner.invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    for name in ("000000", "000001"):
+        meta = io.read_json(out / "train" / name / "meta.json")
+        assert meta["focus_disparity_px"] == 0.0 and meta["K"] == 0.3
+    manifest = io.read_json(out / "manifest.json")
+    assert manifest["parameters"]["aperture_k"] == 0.3
+    assert manifest["parameters"]["focus_disparity_px"] == 0.0
+    result = runner.invoke(cli, [*args[:-2], "--max-kernel", "9", "--aperture-k", "0.3"])
+    assert isinstance(result.exception, InputError) and "not both" in str(result.exception)
+    bad = runner.invoke(cli, ["synth", "--image", "x", "--aperture-k", "0.3", "--out", "y"])
+    assert bad.exit_code == 2
