@@ -2,6 +2,8 @@
 #
 #   make -C examples/paper                       # CPU scale: procedural scenes, tiny nets
 #   make -C examples/paper -j2 THREADS=1         # two trainings at a time, one thread each
+#   make -C examples/paper seeds SEEDS="1 2"     # the fusion ablations again with other seeds
+#   make -C examples/paper camera                # fixed optics instead of random focus/aperture
 #   make -C examples/paper FT3D=path/to/FlyingThings3D PRESET=paper DEVICE=cuda \
 #        SIZE= PATCH=512x256 STEPS= EPOCHS=10 MAX_MINUTES= TRAIN_N=750 TEST_N=160 BATCH=4
 #
@@ -123,11 +125,40 @@ $(TAB)/seeds.md: $(TAB)/seeds.json
 	PYTHONPATH=$(ROOT) $(PY) seed_table.py $< > $@.tmp
 	mv $@.tmp $@
 
-.PHONY: table1 fig5b noise
+# Fixed optics ("one camera"): the same scenes with every sample focused at CAMERA_FOCUS px
+# and a blur radius of CAMERA_K x |d - focus| px, instead of the paper's focus and aperture
+# drawn anew for each sample (which leave blur size alone ambiguous).  `make camera`.
+CAMERA_FOCUS ?= 0
+CAMERA_K ?= 0.25
+CAMERA_ARCHS ?= dfd stereo fusion fusion-nointer
+CAM := $(OUT)/camera
+.PHONY: camera
+camera: $(TAB)/camera.md $(TAB)/camera-cues.md
+
+$(CAM)/data/manifest.json:
+	$(SYNTH) --train $(TRAIN_N) --test $(TEST_N) --focus-disparity $(CAMERA_FOCUS) \
+	    --aperture-k $(CAMERA_K) --out $(@D)
+$(CAM)/runs/%/result.json: $(CAM)/data/manifest.json
+	mkdir -p $(@D)
+	$(TRAIN) $(CAM)/data --arch $* --out $(@D) --resume --json > $@.tmp
+	mv $@.tmp $@
+$(TAB)/camera.md: $(CAM)/data/manifest.json $(foreach r,$(CAMERA_ARCHS),$(CAM)/runs/$(r)/result.json)
+	mkdir -p $(@D) $(FIG)
+	$(EVAL) $(CAM)/data $(foreach r,$(CAMERA_ARCHS),--model $(CAM)/runs/$(r)/last.pt) \
+	    --baseline sgbm --figure $(FIG)/camera-grid.png > $@.tmp
+	mv $@.tmp $@
+$(TAB)/camera-cues.md: $(CAM)/data/manifest.json $(foreach r,$(CAMERA_ARCHS),$(CAM)/runs/$(r)/result.json)
+	mkdir -p $(@D)
+	PYTHONPATH=$(ROOT) $(PY) cue_ablation.py $(CAM)/data \
+	    $(foreach r,$(CAMERA_ARCHS),--model $(CAM)/runs/$(r)/last.pt) > $@.tmp
+	mv $@.tmp $@
+
+.PHONY: table1 fig5b noise cues
 table1: $(TAB)/table1.md
 fig5b: $(TAB)/fig5b-stairs.md
 noise: $(TAB)/noise-noisy.md $(TAB)/noise-clean.md $(TAB)/noise-heavy.md
-tables: $(TAB)/table1.md $(TAB)/fig5b-stairs.md noise
+cues: $(TAB)/cues.md
+tables: $(TAB)/table1.md $(TAB)/fig5b-stairs.md noise cues
 
 # Table 1: all six archs and SGBM on the noisy test split, with a Fig. 4-style grid.
 $(TAB)/table1.md: $(DATA)/noisy/manifest.json $(foreach r,$(ARCHS),$(OUT)/runs/$(r)/result.json)
@@ -140,6 +171,11 @@ $(TAB)/fig5b-stairs.md: $(DATA)/stairs/manifest.json $(foreach r,dfd stereo fusi
 	mkdir -p $(@D) $(FIG)
 	$(EVAL) $(DATA)/stairs $(call ckpt,dfd stereo fusion) --baseline sgbm \
 	    --figure $(FIG)/fig5b-grid.png > $@.tmp
+	mv $@.tmp $@
+# Which cues the Table 1 networks use: their MAE with the blur or the parallax removed.
+$(TAB)/cues.md: $(DATA)/noisy/manifest.json $(foreach r,$(ARCHS),$(OUT)/runs/$(r)/result.json)
+	mkdir -p $(@D)
+	PYTHONPATH=$(ROOT) $(PY) cue_ablation.py $(DATA)/noisy $(call ckpt,$(ARCHS)) > $@.tmp
 	mv $@.tmp $@
 # Section 5.2: Fusion trained with and without noise, scored on noisy, clean and heavy-noise inputs.
 $(TAB)/noise-%.md: $(DATA)/%/manifest.json $(foreach r,fusion fusion-clean,$(OUT)/runs/$(r)/result.json)
