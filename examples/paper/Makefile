@@ -130,7 +130,7 @@ $(TAB)/seeds.md: $(TAB)/seeds.json
 # drawn anew for each sample (which leave blur size alone ambiguous).  `make camera`.
 CAMERA_FOCUS ?= 0
 CAMERA_K ?= 0.25
-CAMERA_ARCHS ?= dfd stereo fusion fusion-nointer
+CAMERA_ARCHS ?= $(ARCHS)
 CAM := $(OUT)/camera
 .PHONY: camera
 camera: $(TAB)/camera.md $(TAB)/camera-cues.md
