@@ -4,6 +4,7 @@
 #   make -C examples/paper -j2 THREADS=1         # two trainings at a time, one thread each
 #   make -C examples/paper seeds SEEDS="1 2"     # the fusion ablations again with other seeds
 #   make -C examples/paper camera                # fixed optics instead of random focus/aperture
+#   make -C examples/paper camera-seeds SEEDS=1  # ... and its fusion ablations with other seeds
 #   make -C examples/paper FT3D=path/to/FlyingThings3D PRESET=paper DEVICE=cuda \
 #        SIZE= PATCH=512x256 STEPS= EPOCHS=10 MAX_MINUTES= TRAIN_N=750 TEST_N=160 BATCH=4
 #
@@ -151,6 +152,24 @@ $(TAB)/camera-cues.md: $(CAM)/data/manifest.json $(foreach r,$(CAMERA_ARCHS),$(C
 	mkdir -p $(@D)
 	PYTHONPATH=$(ROOT) $(PY) cue_ablation.py $(CAM)/data \
 	    $(foreach r,$(CAMERA_ARCHS),--model $(CAM)/runs/$(r)/last.pt) > $@.tmp
+	mv $@.tmp $@
+
+# The fusion ablations on the fixed-optics set again with other seeds: `make camera-seeds`.
+.PHONY: camera-seeds
+camera-seeds: $(TAB)/camera-seeds.md
+$(CAM)/seeds/%/result.json: $(CAM)/data/manifest.json
+	mkdir -p $(@D)
+	$(TRAIN) $(CAM)/data --arch $(basename $*) --seed $(seed_of) --out $(@D) --resume --json > $@.tmp
+	mv $@.tmp $@
+$(TAB)/camera-seeds.json: $(foreach r,$(SEED_ARCHS),$(CAM)/runs/$(r)/result.json) \
+                          $(foreach r,$(SEED_RUNS),$(CAM)/seeds/$(r)/result.json)
+	mkdir -p $(@D)
+	$(HDFD) evaluate --device $(DEVICE) --format json $(CAM)/data \
+	    $(foreach r,$(SEED_ARCHS),--model $(CAM)/runs/$(r)/last.pt) \
+	    $(foreach r,$(SEED_RUNS),--model $(CAM)/seeds/$(r)/last.pt) > $@.tmp
+	mv $@.tmp $@
+$(TAB)/camera-seeds.md: $(TAB)/camera-seeds.json
+	PYTHONPATH=$(ROOT) $(PY) seed_table.py $< > $@.tmp
 	mv $@.tmp $@
 
 .PHONY: table1 fig5b noise cues
