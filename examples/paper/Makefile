@@ -34,7 +34,7 @@ TRAIN_N ?= 600
 TEST_N ?= 80
 STAIRS_N ?= 24
 SEED ?= 0
-STEPS ?= 3000
+STEPS ?= 9000
 EPOCHS ?=
 MAX_MINUTES ?=
 BATCH ?= 8
@@ -62,8 +62,9 @@ SYNTH := $(HDFD) synth $(SOURCE) $(SYNTH_PRESET) --seed $(SEED) --workers $(SYNT
 LENGTH := $(if $(strip $(STEPS)),--steps $(STEPS),--epochs $(EPOCHS)) \
           $(if $(strip $(MAX_MINUTES)),--max-minutes $(MAX_MINUTES),)
 THREAD_ENV := $(if $(strip $(THREADS)),OMP_NUM_THREADS=$(THREADS) MKL_NUM_THREADS=$(THREADS),)
-TRAIN := $(THREAD_ENV) $(HDFD) train --preset $(PRESET) --device $(DEVICE) --patch $(PATCH) \
-         --batch-size $(BATCH) --workers 0 --val-every 0 --val-limit 8 --save-every 50 $(LENGTH)
+TRAIN_BASE := $(THREAD_ENV) $(HDFD) train --preset $(PRESET) --device $(DEVICE) --patch $(PATCH) \
+              --batch-size $(BATCH) --workers 0 --val-every 0 --val-limit 8 --save-every 50
+TRAIN := $(TRAIN_BASE) $(LENGTH)
 EVAL := $(HDFD) evaluate --device $(DEVICE) --format markdown --figure-rows $(FIGURE_ROWS)
 # last.pt = the model after the last step (best.pt may be an earlier one chosen on the
 # validation images, which are the test split: never used for the tables).
@@ -132,6 +133,8 @@ $(TAB)/seeds.md: $(TAB)/seeds.json
 CAMERA_FOCUS ?= 0
 CAMERA_K ?= 0.25
 CAMERA_ARCHS ?= $(ARCHS)
+CAMERA_STEPS ?= 3000
+CAMERA_TRAIN := $(TRAIN_BASE) --steps $(CAMERA_STEPS)
 CAM := $(OUT)/camera
 .PHONY: camera
 camera: $(TAB)/camera.md $(TAB)/camera-cues.md
@@ -141,7 +144,7 @@ $(CAM)/data/manifest.json:
 	    --aperture-k $(CAMERA_K) --out $(@D)
 $(CAM)/runs/%/result.json: $(CAM)/data/manifest.json
 	mkdir -p $(@D)
-	$(TRAIN) $(CAM)/data --arch $* --out $(@D) --resume --json > $@.tmp
+	$(CAMERA_TRAIN) $(CAM)/data --arch $* --out $(@D) --resume --json > $@.tmp
 	mv $@.tmp $@
 $(TAB)/camera.md: $(CAM)/data/manifest.json $(foreach r,$(CAMERA_ARCHS),$(CAM)/runs/$(r)/result.json)
 	mkdir -p $(@D) $(FIG)
@@ -159,7 +162,7 @@ $(TAB)/camera-cues.md: $(CAM)/data/manifest.json $(foreach r,$(CAMERA_ARCHS),$(C
 camera-seeds: $(TAB)/camera-seeds.md
 $(CAM)/seeds/%/result.json: $(CAM)/data/manifest.json
 	mkdir -p $(@D)
-	$(TRAIN) $(CAM)/data --arch $(basename $*) --seed $(seed_of) --out $(@D) --resume --json > $@.tmp
+	$(CAMERA_TRAIN) $(CAM)/data --arch $(basename $*) --seed $(seed_of) --out $(@D) --resume --json > $@.tmp
 	mv $@.tmp $@
 $(TAB)/camera-seeds.json: $(foreach r,$(SEED_ARCHS),$(CAM)/runs/$(r)/result.json) \
                           $(foreach r,$(SEED_RUNS),$(CAM)/seeds/$(r)/result.json)
