@@ -28,6 +28,7 @@ import dataclasses
 import datetime as _dt
 import hashlib
 import itertools
+import json
 import logging
 import os
 import struct
@@ -544,9 +545,20 @@ def prepare_output_folder(out: Path) -> Path:
     return out
 
 
-def is_done(folder: Path) -> bool:
-    """A triplet's outputs are complete when its sidecar (written last) exists."""
-    return (folder / SIDECAR).is_file()
+def is_done(folder: Path, method: dict[str, Any] | None = None) -> bool:
+    """A triplet's outputs are complete when its sidecar (written last) exists; with
+    ``method`` (a method's ``describe()``), only when that sidecar was written by the same
+    method (same checkpoint hash, precision, device...), so a new model redoes the work."""
+    path = folder / SIDECAR
+    if not path.is_file():
+        return False
+    if method is None:
+        return True
+    try:
+        written_by = json.loads(path.read_text(encoding="utf-8")).get("model")
+    except (OSError, ValueError, AttributeError):
+        return False  # unreadable sidecar: redo the triplet
+    return written_by == json.loads(json.dumps(method))
 
 
 @dataclass(frozen=True)
@@ -688,14 +700,18 @@ def infer(
                        model.name)
     out_dir = prepare_output_folder(Path(out))
     names = output_names(triplets)
-    todo = [t for t in triplets if config.overwrite or not is_done(out_dir / names[t])]
+    method = model.describe()
+    todo = [t for t in triplets if config.overwrite or not is_done(out_dir / names[t], method)]
     if len(todo) < len(triplets):
-        logger.info("skipping %d triplet(s) already done (use --overwrite to redo)",
-                    len(triplets) - len(todo))
+        logger.info("skipping %d triplet(s) already done with this model "
+                    "(use --overwrite to redo)", len(triplets) - len(todo))
+    stale = [t for t in todo if not config.overwrite and is_done(out_dir / names[t])]
+    if stale:
+        logger.info("redoing %d triplet(s) done with another model", len(stale))
     if not todo:
         return []
     range_mode = config.value_range if isinstance(config.value_range, str) else "fixed"
-    run = RunInfo(model.describe(), config.batch_size, range_mode)
+    run = RunInfo(method, config.batch_size, range_mode)
     return _run_pipeline(todo, model, {t: out_dir / names[t] for t in todo}, run, config,
                          progress)
 

@@ -86,6 +86,20 @@ def test_skips_done_unless_overwrite(dataset, tmp_path):
     assert redo == first
 
 
+def test_a_new_model_redoes_what_another_model_did(dataset, tmp_path):
+    out = tmp_path / "out"
+    infer.infer([dataset / "test"], sgbm(), out)
+    wider = baselines.SGBMBaseline(max_disparity_px=46.0)
+    assert wider.describe() != sgbm().describe()
+    redone = infer.infer([dataset / "test"], wider, out)
+    assert {p.parent.name for p in redone} == {"0002", "0003", "0004"}
+    side = io.read_json(out / "0003" / "disparity.json")
+    assert side["model"] == json.loads(json.dumps(wider.describe()))
+    assert infer.infer([dataset / "test"], wider, out) == []
+    (out / "0004" / "disparity.json").write_text("{trunc", encoding="utf-8")
+    assert {p.parent.name for p in infer.infer([dataset / "test"], wider, out)} == {"0004"}
+
+
 def test_preview_ranges_fixed_and_shared(dataset, tmp_path):
     config = infer.InferConfig(value_range=(0.0, 40.0))
     written = infer.infer([dataset / "test"], sgbm(), tmp_path / "fixed", config)
