@@ -68,3 +68,48 @@ def test_makefile_seed_runs_train_each_arch_with_its_seed(tmp_path):
     main_runs = {(option(t, "arch"), option(t, "out")) for t in trains if "--seed" not in t}
     assert main_runs == {(a, str(tmp_path / "runs" / a)) for a in ("fusion", "fusion-nointer")}
     assert "seed_table.py" in done.stdout
+
+
+def _load_script(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, PAPER / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+class _BlurMeter:
+    """A stand-in method: predicts 10 x mean |defocus - left| everywhere (0 without blur)."""
+
+    name = "blur-meter"
+    inputs = ("defocus", "left")
+
+    def predict(self, images):
+        import numpy as np
+
+        level = 10.0 * float(np.abs(images["defocus"] - images["left"]).mean())
+        return np.full(images["left"].shape[:2], level, np.float32)
+
+
+def test_cue_ablation_replaces_one_image_and_scores_each_condition(tmp_path):
+    import cv2
+    import numpy as np
+
+    from hdfd_cli import io
+
+    cues = _load_script("cue_ablation")
+    rng = np.random.default_rng(0)
+    for name in ("0000", "0001"):
+        left = rng.random((32, 64, 3)).astype(np.float32)
+        io.write_triplet(tmp_path / "data" / "test" / name, io.Triplet(
+            left=left, right=left, defocus=cv2.GaussianBlur(left, (0, 0), 2.0),
+            disparity=np.full((32, 64), 3.0, np.float32)), bits=16)
+    triplets = io.find_triplets([tmp_path / "data"], split="test")
+    maes = cues.cue_maes(_BlurMeter(), triplets)
+    assert maes["no blur"] == pytest.approx(3.0, abs=1e-6)  # predicts 0 px against 3 px
+    assert maes["no parallax"] is None  # the method reads no right view
+    assert abs(maes["all cues"] - 3.0) > 0.1
+    lines = cues.table({"blur-meter": maes}, len(triplets))
+    assert lines[2].startswith(f"| blur-meter | {maes['all cues']:.3f} | 3.000 (")
+    assert lines[2].endswith("| – |")
