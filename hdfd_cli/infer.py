@@ -545,20 +545,17 @@ def prepare_output_folder(out: Path) -> Path:
     return out
 
 
-def is_done(folder: Path, method: dict[str, Any] | None = None) -> bool:
-    """A triplet's outputs are complete when its sidecar (written last) exists; with
-    ``method`` (a method's ``describe()``), only when that sidecar was written by the same
-    method (same checkpoint hash, precision, device...), so a new model redoes the work."""
-    path = folder / SIDECAR
-    if not path.is_file():
-        return False
-    if method is None:
-        return True
+def done_by(folder: Path) -> dict[str, Any] | None:
+    """The method (its ``describe()``) that completed a triplet's outputs, or None.
+
+    Outputs are complete when the sidecar, written last, exists; it names the method that
+    wrote them (checkpoint hash, precision, device...). A missing or unreadable sidecar: None.
+    """
     try:
-        written_by = json.loads(path.read_text(encoding="utf-8")).get("model")
+        written_by = json.loads((folder / SIDECAR).read_text(encoding="utf-8")).get("model")
     except (OSError, ValueError, AttributeError):
-        return False  # unreadable sidecar: redo the triplet
-    return written_by == json.loads(json.dumps(method))
+        return None
+    return written_by if isinstance(written_by, dict) else None
 
 
 @dataclass(frozen=True)
@@ -701,13 +698,16 @@ def infer(
     out_dir = prepare_output_folder(Path(out))
     names = output_names(triplets)
     method = model.describe()
-    todo = [t for t in triplets if config.overwrite or not is_done(out_dir / names[t], method)]
+    # done = the sidecar names this very method; another model's outputs are redone
+    previous = {t: None if config.overwrite else done_by(out_dir / names[t]) for t in triplets}
+    wanted = json.loads(json.dumps(method))
+    todo = [t for t in triplets if previous[t] != wanted]
     if len(todo) < len(triplets):
         logger.info("skipping %d triplet(s) already done with this model "
                     "(use --overwrite to redo)", len(triplets) - len(todo))
-    stale = [t for t in todo if not config.overwrite and is_done(out_dir / names[t])]
+    stale = sum(previous[t] is not None for t in todo)
     if stale:
-        logger.info("redoing %d triplet(s) done with another model", len(stale))
+        logger.info("redoing %d triplet(s) done with another model", stale)
     if not todo:
         return []
     range_mode = config.value_range if isinstance(config.value_range, str) else "fixed"
