@@ -44,7 +44,7 @@ def main() -> None:
     pictures = {"demo-lytro.png": lytro_strip(args.demo),
                 "demo-grid.png": shrink(read_png(args.demo / "grid.png")[..., :3], args.width)}
     if args.paper is not None:
-        for name in ("fig5b-grid.png", "table1-grid.png"):
+        for name in ("fig5b-grid.png", "table1-grid.png", "camera-grid.png"):
             if (args.paper / "figures" / name).is_file():
                 grid = read_png(args.paper / "figures" / name)[..., :3]
                 pictures[f"paper-{name}"] = shrink(grid, args.width)
