@@ -117,13 +117,17 @@ $(OUT)/seeds/%/result.json: $(DATA)/noisy/manifest.json
 	mkdir -p $(@D)
 	$(TRAIN) $(DATA)/noisy --arch $(basename $*) --seed $(seed_of) --out $(@D) --resume --json > $@.tmp
 	mv $@.tmp $@
-$(TAB)/seeds.json: $(DATA)/noisy/manifest.json $(foreach r,$(SEED_ARCHS),$(OUT)/runs/$(r)/result.json) \
-                   $(foreach r,$(SEED_RUNS),$(OUT)/seeds/$(r)/result.json)
+# $(call seed_results,ROOT): result.json of seed 0 (ROOT/runs) and the repeats (ROOT/seeds)
+seed_results = $(foreach r,$(SEED_ARCHS),$(1)/runs/$(r)/result.json) \
+               $(foreach r,$(SEED_RUNS),$(1)/seeds/$(r)/result.json)
+# $(call seed_report,DATA,ROOT): evaluate those runs' last.pt on DATA's test split, as JSON
+seed_report = $(HDFD) evaluate --device $(DEVICE) --format json $(1) \
+              $(patsubst %/result.json,--model %/last.pt,$(call seed_results,$(2)))
+$(TAB)/seeds.json: $(DATA)/noisy/manifest.json $(call seed_results,$(OUT))
 	mkdir -p $(@D)
-	$(HDFD) evaluate --device $(DEVICE) --format json $(DATA)/noisy $(call ckpt,$(SEED_ARCHS)) \
-	    $(foreach r,$(SEED_RUNS),--model $(OUT)/seeds/$(r)/last.pt) > $@.tmp
+	$(call seed_report,$(DATA)/noisy,$(OUT)) > $@.tmp
 	mv $@.tmp $@
-$(TAB)/seeds.md: $(TAB)/seeds.json
+$(TAB)/seeds.md $(TAB)/camera-seeds.md: $(TAB)/%.md: $(TAB)/%.json
 	PYTHONPATH=$(ROOT) $(PY) seed_table.py $< > $@.tmp
 	mv $@.tmp $@
 
@@ -164,15 +168,9 @@ $(CAM)/seeds/%/result.json: $(CAM)/data/manifest.json
 	mkdir -p $(@D)
 	$(CAMERA_TRAIN) $(CAM)/data --arch $(basename $*) --seed $(seed_of) --out $(@D) --resume --json > $@.tmp
 	mv $@.tmp $@
-$(TAB)/camera-seeds.json: $(foreach r,$(SEED_ARCHS),$(CAM)/runs/$(r)/result.json) \
-                          $(foreach r,$(SEED_RUNS),$(CAM)/seeds/$(r)/result.json)
+$(TAB)/camera-seeds.json: $(CAM)/data/manifest.json $(call seed_results,$(CAM))
 	mkdir -p $(@D)
-	$(HDFD) evaluate --device $(DEVICE) --format json $(CAM)/data \
-	    $(foreach r,$(SEED_ARCHS),--model $(CAM)/runs/$(r)/last.pt) \
-	    $(foreach r,$(SEED_RUNS),--model $(CAM)/seeds/$(r)/last.pt) > $@.tmp
-	mv $@.tmp $@
-$(TAB)/camera-seeds.md: $(TAB)/camera-seeds.json
-	PYTHONPATH=$(ROOT) $(PY) seed_table.py $< > $@.tmp
+	$(call seed_report,$(CAM)/data,$(CAM)) > $@.tmp
 	mv $@.tmp $@
 
 .PHONY: table1 fig5b noise cues
