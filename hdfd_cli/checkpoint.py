@@ -71,13 +71,17 @@ def _clean_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
     return state
 
 
-def _config_dict(config: NetConfig | Mapping[str, Any]) -> dict[str, Any]:
-    """Model config as plain values (every NetConfig field, validated)."""
-    if isinstance(config, NetConfig):
+def _config_dict(config: Any, arch: str = "fusion") -> dict[str, Any]:
+    """Model config as plain values (every NetConfig / HybridConfig field, validated)."""
+    from hdfd_cli.models.hybrid import HybridConfig
+    from hdfd_cli.models.names import ARCH_SPECS
+
+    kind = HybridConfig if ARCH_SPECS[arch].family == "hybrid" else NetConfig
+    if isinstance(config, kind):
         return config_to_dict(config)
     try:
-        return config_to_dict(NetConfig(**dict(config)))
-    except TypeError as err:
+        return config_to_dict(kind(**dict(config)))
+    except (TypeError, ValueError) as err:
         raise CheckpointError(f"model config {dict(config)!r} is not valid: {err}") from None
 
 
@@ -115,7 +119,7 @@ def save_checkpoint(
         "hdfd_version": __version__,
         "arch": arch,
         "preset": str(getattr(model, "preset", "paper")),
-        "config": _config_dict(config),
+        "config": _config_dict(config, arch),
         "state_dict": _clean_state_dict(model),
     }
     if metrics is not None:
@@ -270,13 +274,15 @@ def _validate_payload(path: Path, payload: Any) -> None:
 def _build_from_payload(path: Path, payload: dict[str, Any]) -> nn.Module:
     """The network described by a validated payload, with its weights loaded."""
     from hdfd_cli.errors import InputError
+    from hdfd_cli.models.names import default_preset
 
-    preset = payload.get("preset", "paper")
+    preset = payload.get("preset")
+    arch = payload["arch"]
     try:
         model = build_model(
-            payload["arch"], preset if isinstance(preset, str) else "paper", **payload["config"]
+            arch, preset if isinstance(preset, str) else default_preset(arch), **payload["config"]
         )
-    except (InputError, TypeError) as err:
+    except (InputError, TypeError, ValueError) as err:
         raise CheckpointError(f"{path}: model config cannot be built ({err})") from None
     result = model.load_state_dict(payload["state_dict"], strict=False)
     problems = [

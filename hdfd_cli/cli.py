@@ -18,6 +18,7 @@ import click
 
 from hdfd_cli import __version__
 from hdfd_cli.errors import HdfdError
+from hdfd_cli.models import names
 from hdfd_cli.runtime import enable_huge_page_tensors
 
 CONTEXT_SETTINGS = {
@@ -368,8 +369,6 @@ def lf_extract(
 
 
 # --- train ---
-_TRAIN_ARCHS = ("dfd", "stereo", "fusion", "fusion-nointer", "fusion-less", "fusion-identity")
-_TRAIN_PRESETS = ("paper", "medium", "small", "tiny")
 
 _TRAIN_EPILOG = """\b
 Multi-GPU / multi-node (one process per GPU; --batch-size is per process):
@@ -393,11 +392,22 @@ def _parse_patch(ctx: click.Context, param: click.Parameter, value: str) -> tupl
     return width, height
 
 
+def _parse_scale_range(value: str) -> tuple[float, float]:
+    """'0.5:1' -> (0.5, 1.0)."""
+    try:
+        low, high = (float(v) for v in value.split(":"))
+    except ValueError:
+        raise click.BadParameter(f"expected MIN:MAX such as 0.5:1, got {value!r}",
+                                 param_hint="--scale-aug") from None
+    return low, high
+
+
 @cli.command("train", epilog=_TRAIN_EPILOG)
 @click.argument("data", nargs=-1, required=True, type=click.Path(exists=True))
-@click.option("--arch", type=click.Choice(_TRAIN_ARCHS), default="fusion", help="Network.")
-@click.option("--preset", type=click.Choice(_TRAIN_PRESETS), default="paper",
-              help="Widths: paper (as described) or smaller ones for CPU work.")
+@click.option("--arch", type=click.Choice(names.ARCHS), default="fusion", help="Network.")
+@click.option("--preset", type=click.Choice(names.PRESETS), default=None,
+              help="Widths [default: the arch's first]. Paper nets: paper (as described), "
+                   "medium, small, tiny; hybrid: base, small, tiny.")
 @click.option("--out", "run_dir", required=True, type=click.Path(file_okay=False),
               help="Run folder.")
 @click.option("--epochs", type=click.IntRange(min=1), default=10, help="Passes over the patches.")
@@ -417,7 +427,10 @@ def _parse_patch(ctx: click.Context, param: click.Parameter, value: str) -> tupl
 @click.option("--vflip/--no-vflip", default=True, help="Vertical flips.")
 @click.option("--workers", type=click.IntRange(min=0), default=2, help="DataLoader workers.")
 @click.option("--device", default="auto", help="auto, cpu, cuda or cuda:N.")
-@click.option("--precision", type=click.Choice(("auto", "fp32", "bf16", "fp16")),
+@click.option("--scale-aug", "scale_range", default=None, metavar="MIN:MAX",
+              help="Scale and crop augmentation: random crops resized by a factor in "
+                   "[MIN, MAX] (e.g. 0.5:1; default: the fixed patch grid).")
+@click.option("--precision", type=click.Choice(names.TRAIN_PRECISIONS),
               default="auto", help="auto: bf16 on CUDA and AMX/AVX512-BF16 CPUs, else fp32.")
 @click.option("--seed", type=int, default=0, help="Initialisation, patch order and flips.")
 @click.option("--val", "val_data", multiple=True, type=click.Path(exists=True),
@@ -461,6 +474,9 @@ def train_command(state: AppState, data, run_dir, patch_wh, val_data, resume, ov
 
     width, height = patch_wh
     options["patch_stride"] = options.pop("stride")
+    scale_range = options.pop("scale_range")
+    if scale_range is not None:
+        options["scale_min"], options["scale_max"] = _parse_scale_range(scale_range)
     config = TrainConfig(patch_width=width, patch_height=height, **options)
     result = train(list(data), run_dir, config, progress=state.show_progress,
                    val_data=list(val_data), resume=resume, overwrite=overwrite)

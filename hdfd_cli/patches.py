@@ -23,8 +23,18 @@ them horizontally and vertically on the fly.
   fits under a byte budget (forked DataLoader workers share them copy-on-write); otherwise
   a triplet is re-read when one of its patches is asked for.
 
-Tensors returned per sample: one ``(3, h, w)`` float32 [0, 1] RGB tensor per image name and
-``"disparity"`` ``(1, h, w)`` float32 px (NaN where there is no ground truth).
+* **Scale and crop augmentation** (``scale_range``, for HybridNet). Each item becomes a
+  random crop, anywhere in its image, of ``patch / s`` px resized to the patch by area
+  averaging, with ``s`` drawn from ``scale_range`` by ``(seed, epoch, index)``. Resizing an
+  image and its disparity by ``s`` scales every blur radius by ``s`` too, so the sample stays
+  physically consistent when the disparity and the focus disparity are scaled with it and
+  the aperture ``K`` (radius per px of disparity) is kept.
+* **Optics.** With ``optics=True`` the store also reads ``(focus_disparity_px, K)`` from each
+  triplet's ``meta.json`` (NaN when absent) as ``"optics"`` (2,).
+
+Tensors returned per sample: one ``(3, h, w)`` float32 [0, 1] RGB tensor per image name,
+``"disparity"`` ``(1, h, w)`` float32 px (NaN where there is no ground truth) and, when
+asked for, ``"optics"`` ``(2,)`` float32 (px, px/px).
 """
 
 from __future__ import annotations
@@ -34,6 +44,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset, DistributedSampler
@@ -44,6 +55,17 @@ from hdfd_cli.io import read_triplet
 logger = logging.getLogger(__name__)
 
 DISPARITY_KEY = "disparity"
+OPTICS_KEY = "optics"
+
+
+def triplet_optics(meta: dict) -> np.ndarray:
+    """(focus_disparity_px, K) of a triplet's meta.json as float32 (2,); NaN where absent."""
+    values = []
+    for key in ("focus_disparity_px", "K"):
+        value = meta.get(key)
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        values.append(float(value) if ok and np.isfinite(value) else np.nan)
+    return np.asarray(values, dtype=np.float32)
 
 
 @dataclass(frozen=True)
@@ -111,8 +133,10 @@ def patch_origins(
     return [(y, x) for y in ys for x in xs]
 
 
-def _triplet_arrays(folder: Path, image_names: Sequence[str]) -> dict[str, np.ndarray]:
-    """Decode one triplet into CHW float32 arrays (images (3,H,W), disparity (1,H,W))."""
+def _triplet_arrays(folder: Path, image_names: Sequence[str],
+                    optics: bool = False) -> dict[str, np.ndarray]:
+    """Decode one triplet into CHW float32 arrays (images (3,H,W), disparity (1,H,W)) and,
+    with ``optics``, its (2,) optics."""
     triplet = read_triplet(folder, images=tuple(image_names), need_disparity=True)
     arrays = {
         name: np.ascontiguousarray(triplet.image(name).transpose(2, 0, 1), dtype=np.float32)
@@ -121,6 +145,8 @@ def _triplet_arrays(folder: Path, image_names: Sequence[str]) -> dict[str, np.nd
     disparity = triplet.disparity.astype(np.float32, copy=False)
     disparity = np.where(np.isfinite(disparity), disparity, np.nan).astype(np.float32)
     arrays[DISPARITY_KEY] = disparity[None]
+    if optics:
+        arrays[OPTICS_KEY] = triplet_optics(triplet.meta if isinstance(triplet.meta, dict) else {})
     return arrays
 
 
@@ -134,20 +160,23 @@ class TripletStore:
         folders: triplet folders.
         image_names: the images to load (``INPUTS[arch]``); ground truth is always required.
         cache_bytes: keep decoded arrays when the whole set is at most this many bytes.
+        optics: also read each triplet's (focus disparity, K) from meta.json.
     """
 
     def __init__(
-        self, folders: Sequence[Path], image_names: Sequence[str], cache_bytes: int
+        self, folders: Sequence[Path], image_names: Sequence[str], cache_bytes: int,
+        optics: bool = False,
     ) -> None:
         if not folders:
             raise InputError("no triplets to train or validate on (empty dataset)")
         self.folders = [Path(f) for f in folders]
         self.image_names = tuple(image_names)
+        self.optics = optics
         self.sizes_hw: list[tuple[int, int]] = []
         self._cache: list[dict[str, np.ndarray]] | None = []
         total = 0
         for folder in self.folders:
-            arrays = _triplet_arrays(folder, self.image_names)
+            arrays = _triplet_arrays(folder, self.image_names, optics)
             self.sizes_hw.append(arrays[DISPARITY_KEY].shape[1:])
             total += sum(a.nbytes for a in arrays.values())
             if self._cache is not None:
@@ -167,7 +196,7 @@ class TripletStore:
         """CHW float32 arrays of triplet ``index`` (images and ``"disparity"``)."""
         if self._cache is not None:
             return self._cache[index]
-        return _triplet_arrays(self.folders[index], self.image_names)
+        return _triplet_arrays(self.folders[index], self.image_names, self.optics)
 
     def tensors(self, index: int) -> dict[str, torch.Tensor]:
         """Triplet ``index`` as (1, C, H, W) tensors (images and ``"disparity"``)."""
@@ -193,6 +222,8 @@ class PatchDataset(Dataset):
         stride: grid step, px.
         flips: which flips to draw.
         seed: seed of the flips.
+        scale_range: (min, max) resize factors of the scale and crop augmentation (None:
+            grid patches as they are).
 
     Raises:
         InputError: the patch is larger than one of the images.
@@ -200,9 +231,10 @@ class PatchDataset(Dataset):
 
     def __init__(
         self, store: TripletStore, patch_hw: tuple[int, int], stride: int, flips: FlipPolicy,
-        seed: int = 0,
+        seed: int = 0, scale_range: tuple[float, float] | None = None,
     ) -> None:
         self.store, self.patch_hw, self.flips, self.seed = store, tuple(patch_hw), flips, seed
+        self.scale_range = scale_range
         rows = []
         for i, size_hw in enumerate(store.sizes_hw):
             if size_hw[0] < patch_hw[0] or size_hw[1] < patch_hw[1]:
@@ -223,8 +255,14 @@ class PatchDataset(Dataset):
         flip_h &= self.flips.horizontal
         flip_v &= self.flips.vertical
         h, w = self.patch_hw
+        arrays = self.store.arrays(triplet)
+        if self.scale_range is not None:
+            return self._scaled_crop(arrays, epoch, int(index), flip_v)
         sample = {}
-        for name, array in self.store.arrays(triplet).items():
+        for name, array in arrays.items():
+            if name == OPTICS_KEY:
+                sample[name] = torch.from_numpy(array.copy())
+                continue
             patch = array[:, y:y + h, x:x + w]
             if flip_h:
                 patch = patch[:, :, ::-1]
@@ -232,6 +270,43 @@ class PatchDataset(Dataset):
                 patch = patch[:, ::-1, :]
             sample[name] = torch.from_numpy(np.ascontiguousarray(patch))
         return sample
+
+    def _scaled_crop(self, arrays: dict[str, np.ndarray], epoch: int, index: int,
+                     flip_v: bool) -> dict[str, torch.Tensor]:
+        """A random crop of patch/s px resized to the patch (see the module docstring)."""
+        h, w = self.patch_hw
+        full_h, full_w = arrays[DISPARITY_KEY].shape[1:]
+        rng = np.random.default_rng((self.seed, epoch, index, 1))
+        low = max(self.scale_range[0], h / full_h, w / full_w)
+        scale = float(rng.uniform(low, max(low, self.scale_range[1])))
+        src_h, src_w = min(full_h, round(h / scale)), min(full_w, round(w / scale))
+        y = int(rng.integers(0, full_h - src_h + 1))
+        x = int(rng.integers(0, full_w - src_w + 1))
+        scale_x = w / src_w
+        sample = {}
+        for name, array in arrays.items():
+            if name == OPTICS_KEY:
+                sample[name] = torch.from_numpy(array * np.float32([scale_x, 1.0]))
+                continue
+            region = array[:, y:y + src_h, x:x + src_w].transpose(1, 2, 0)
+            if name == DISPARITY_KEY:
+                region = _resize_disparity(region[..., 0], (h, w)) * np.float32(scale_x)
+                region = region[..., None]
+            elif (src_h, src_w) != (h, w):
+                region = cv2.resize(region, (w, h), interpolation=cv2.INTER_AREA)
+            patch = region.reshape(h, w, -1).transpose(2, 0, 1)
+            if flip_v:
+                patch = patch[:, ::-1, :]
+            sample[name] = torch.from_numpy(np.ascontiguousarray(patch, dtype=np.float32))
+        return sample
+
+
+def _resize_disparity(disparity_px: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
+    """Area-resize a disparity map (values unchanged); nearest where it has NaN."""
+    if disparity_px.shape == tuple(size_hw):
+        return disparity_px.copy()
+    interp = cv2.INTER_AREA if np.isfinite(disparity_px).all() else cv2.INTER_NEAREST
+    return cv2.resize(disparity_px, (size_hw[1], size_hw[0]), interpolation=interp)
 
 
 class EpochSampler(DistributedSampler):

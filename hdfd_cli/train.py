@@ -63,8 +63,11 @@ from hdfd_cli.errors import HdfdError, InputError
 from hdfd_cli.io import atomic_path, find_triplets, write_json
 from hdfd_cli.metrics import image_errors, summarize
 from hdfd_cli.models import INPUTS, build_model, config_to_dict, predict, resolve_precision
+from hdfd_cli.models.names import ARCH_SPECS, default_preset
+from hdfd_cli.models.names import TRAIN_PRECISIONS as TRAIN_PRECISIONS
 from hdfd_cli.patches import (
     DISPARITY_KEY,
+    OPTICS_KEY,
     EpochSampler,
     PatchDataset,
     TripletStore,
@@ -74,7 +77,6 @@ from hdfd_cli.patches import (
 
 logger = logging.getLogger(__name__)
 
-TRAIN_PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 LR_SCHEDULES = ("constant", "cosine")
 BN_MODES = ("batch", "sync", "frozen")
 READOUT_INITS = ("mean", "he")
@@ -118,10 +120,13 @@ class TrainConfig:
             networks' own He initialisation everywhere).
         max_minutes: stop (validate, save) after the first step that ends this many minutes
             after training started; ``--resume`` continues to ``steps``/``epochs`` later.
+        scale_min, scale_max: scale and crop augmentation (:mod:`hdfd_cli.patches`): each
+            patch is a random crop resized by a factor drawn from [scale_min, scale_max]
+            (None: the fixed patch grid, the paper's recipe).
     """
 
     arch: str = "fusion"
-    preset: str = "paper"
+    preset: str | None = None
     epochs: int = 10
     steps: int | None = None
     batch_size: int = 4
@@ -148,6 +153,8 @@ class TrainConfig:
     batch_norm: str = "batch"
     readout_init: str = "mean"
     max_minutes: float | None = None
+    scale_min: float | None = None
+    scale_max: float = 1.0
 
     def __post_init__(self) -> None:
         positive = {"epochs": self.epochs, "batch_size": self.batch_size,
@@ -159,6 +166,16 @@ class TrainConfig:
             raise InputError(f"holdout must be >= 0, got {self.holdout}")
         if self.steps is not None and self.steps < 1:
             raise InputError(f"steps must be >= 1, got {self.steps}")
+        if self.scale_min is not None and not 0.1 <= self.scale_min <= self.scale_max <= 4.0:
+            raise InputError(f"scale range must satisfy 0.1 <= min <= max <= 4, got "
+                             f"{self.scale_min}…{self.scale_max}")
+        if self.arch in ARCH_SPECS:
+            if self.preset is None:
+                object.__setattr__(self, "preset", default_preset(self.arch))
+            presets = ARCH_SPECS[self.arch].presets
+            if self.preset not in presets:
+                raise InputError(f"unknown preset {self.preset!r} for {self.arch}; choose from "
+                                 f"{', '.join(presets)}")
         choices = (
             ("precision", self.precision, TRAIN_PRECISIONS),
             ("lr schedule", self.lr_schedule, LR_SCHEDULES),
@@ -407,11 +424,18 @@ def multi_output_loss(
     return torch.stack(terms).sum(), terms[-1].detach()
 
 
+def network_inputs(model: nn.Module, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The images a network reads and the optional inputs (optics) it uses that are present."""
+    names = (*model.input_names, *getattr(model, "optional_inputs", ()))
+    return {name: tensors[name] for name in names if name in tensors}
+
+
 def _to_device(batch: dict[str, torch.Tensor], run: _Run) -> dict[str, torch.Tensor]:
     fmt = torch.channels_last if run.precision != "fp32" else torch.contiguous_format
     device = run.ctx.device
     out = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-    return {k: v if k == DISPARITY_KEY else v.contiguous(memory_format=fmt) for k, v in out.items()}
+    return {k: v if v.dim() != 4 or k == DISPARITY_KEY else v.contiguous(memory_format=fmt)
+            for k, v in out.items()}
 
 
 def _global_mean(value: torch.Tensor, ctx: DistContext) -> float:
@@ -430,7 +454,7 @@ def train_step(run: _Run, batch: dict[str, torch.Tensor]) -> tuple[float, float]
         HdfdError: the loss is NaN or inf (nothing is updated; last.pt stays as it was).
     """
     batch = _to_device(batch, run)
-    images = {name: batch[name] for name in run.model.input_names}
+    images = network_inputs(run.model, batch)
     device_type = run.ctx.device.type
     dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(run.precision)
     autocast = (torch.autocast(device_type, dtype=dtype) if dtype is not None
@@ -557,7 +581,7 @@ def validate(
     per_image = []
     for index in _shard(range(count), ctx):
         tensors = store.tensors(index)
-        images = {name: tensors[name] for name in model.input_names}
+        images = network_inputs(model, tensors)
         estimate = predict(model, images, precision=precision, device=ctx.device)
         per_image.append(image_errors(estimate[0, 0].numpy(), tensors[DISPARITY_KEY][0, 0].numpy()))
     return _summary_dict(_gather(per_image, ctx))
@@ -722,12 +746,15 @@ def _build_data(data, val_data, config: TrainConfig, stride: int):
     if config.holdout:
         train_dirs, test_dirs = hold_out(train_dirs, config.holdout, config.seed)
     names = INPUTS[config.arch]
+    optics = OPTICS_KEY in ARCH_SPECS[config.arch].optional_inputs
     flips = flip_policy(names, config.hflip, config.vflip)
     check_patch_size(config.patch_hw, config.patch_stride, stride)
     budget = int(config.cache_gib * 2**30)
-    train_store = TripletStore(train_dirs, names, budget)
-    dataset = PatchDataset(train_store, config.patch_hw, config.patch_stride, flips, config.seed)
-    test_store = TripletStore(test_dirs, names, budget) if test_dirs else None
+    train_store = TripletStore(train_dirs, names, budget, optics)
+    scale_range = None if config.scale_min is None else (config.scale_min, config.scale_max)
+    dataset = PatchDataset(train_store, config.patch_hw, config.patch_stride, flips, config.seed,
+                           scale_range)
+    test_store = TripletStore(test_dirs, names, budget, optics) if test_dirs else None
     return dataset, test_store
 
 
@@ -955,7 +982,8 @@ def _train(data, run_dir: Path, config: TrainConfig, progress: bool | None, val_
     _seed_everything(config.seed)
     model = build_model(config.arch, config.preset)
     dataset, test_store = _build_data(data, val_data, config, int(model.stride))
-    if config.readout_init == "mean" and not resuming:
+    family = ARCH_SPECS[config.arch].family
+    if config.readout_init == "mean" and not resuming and family == "paper":
         mean_px = mean_disparity(dataset.store)
         if not init_readouts_to_mean(model, mean_px, config.patch_hw):
             logger.warning("%s: no read-out convs found; kept the He initialisation", config.arch)

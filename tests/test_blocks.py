@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hdfd_cli.models import ARCHS, INPUTS, PRESETS, blocks, build_model
+from hdfd_cli.models import INPUTS, blocks, build_model
 from hdfd_cli.models.blocks import (
     FastPReLU,
     PhaseDeconv4x4,
@@ -25,6 +25,7 @@ from hdfd_cli.models.blocks import (
     phase_conv_transpose4x4,
     set_deconv_impl,
 )
+from hdfd_cli.models.names import PAPER_ARCHS, PAPER_PRESETS
 from hdfd_cli.models.predict import fold_batchnorm
 
 # sha256[:16] of "key:shape" lines, number of keys, number of elements: the state_dict layout
@@ -80,7 +81,7 @@ def deconv_impl(impl: str):
 
 
 def test_state_dict_layout_of_every_arch_and_preset_is_unchanged():
-    assert {(a, p) for a in ARCHS for p in PRESETS} == set(STATE_DICT_LAYOUT)
+    assert {(a, p) for a in PAPER_ARCHS for p in PAPER_PRESETS} == set(STATE_DICT_LAYOUT)
     for (arch, preset), expected in STATE_DICT_LAYOUT.items():
         with torch.device("meta"):
             state = build_model(arch, preset).state_dict()
@@ -181,7 +182,7 @@ def test_fast_prelu_equals_prelu_with_and_without_autograd(layout):
         torch.testing.assert_close(a, b)
 
 
-@pytest.mark.parametrize("arch", ARCHS)
+@pytest.mark.parametrize("arch", PAPER_ARCHS)
 def test_built_networks_use_fast_prelu_only(arch):
     model = build_model(arch, "tiny")
     assert any(type(m) is FastPReLU for m in model.modules())

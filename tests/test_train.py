@@ -271,7 +271,9 @@ def test_cli_train_and_resume(tmp_path):
 def test_cli_choices_match_the_model_registry():
     from hdfd_cli.models import ARCHS, PRESETS
 
-    assert cli._TRAIN_ARCHS == ARCHS and cli._TRAIN_PRESETS == PRESETS
+    params = {p.name: p for p in cli.train_command.params}
+    assert tuple(params["arch"].type.choices) == ARCHS
+    assert tuple(params["preset"].type.choices) == PRESETS
 
 
 def test_two_process_gloo_matches_one_process_with_doubled_batch(tmp_path):

@@ -1,33 +1,43 @@
-"""Hourglass networks for DfD, stereo and their fusion (Chen et al., ICCP 2018).
+"""Networks: the paper's hourglass nets (Chen et al., ICCP 2018) and HybridNet.
 
-Public API: `build_model`, `ARCHS`, `PRESETS`, `INPUTS`, `count_parameters`, `count_macs`,
-`predict`, `resolve_precision`. Module layout: `blocks` (conv/BN/PReLU, residual module),
-`hourglass`, `networks` (the six architectures), `_registry`, `counting`, `predict`.
+Public API: `build_model`, `ARCHS`, `PRESETS`, `INPUTS`, `ARCH_SPECS`, `count_parameters`,
+`count_macs`, `predict`, `resolve_precision`. Module layout: `names` (torch-free tables of
+arch, preset and precision names, inputs and outputs per arch), `blocks` (conv/BN/PReLU,
+residual module), `hourglass`, `networks` (the six paper architectures), `hybrid` (cost
+volume + defocus evidence volume), `_registry`, `counting`, `predict`.
+
+Attributes are loaded on first use, so `hdfd_cli.models.names` imports without torch.
 """
 
-from hdfd_cli.models._registry import (
-    ARCHS,
-    INPUTS,
-    PRESETS,
-    build_model,
-    config_to_dict,
-    preset_config,
-)
-from hdfd_cli.models.counting import count_macs, count_parameters
-from hdfd_cli.models.networks import NetConfig
-from hdfd_cli.models.predict import predict, prepare_inference_model, resolve_precision
+from __future__ import annotations
 
-__all__ = [
-    "ARCHS",
-    "INPUTS",
-    "PRESETS",
-    "NetConfig",
-    "build_model",
-    "config_to_dict",
-    "count_macs",
-    "count_parameters",
-    "predict",
-    "prepare_inference_model",
-    "preset_config",
-    "resolve_precision",
-]
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "ARCHS": "names",
+    "ARCH_SPECS": "names",
+    "INPUTS": "names",
+    "PRESETS": "names",
+    "PAPER_ARCHS": "names",
+    "build_model": "_registry",
+    "config_to_dict": "_registry",
+    "preset_config": "_registry",
+    "count_macs": "counting",
+    "count_parameters": "counting",
+    "NetConfig": "networks",
+    "HybridConfig": "hybrid",
+    "predict": "predict",
+    "prepare_inference_model": "predict",
+    "resolve_precision": "predict",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+    globals()[name] = value
+    return value

@@ -8,22 +8,12 @@ from typing import Any
 from torch import nn
 
 from hdfd_cli.errors import InputError
+from hdfd_cli.models.hybrid import STRIDE as HYBRID_STRIDE
+from hdfd_cli.models.hybrid import HybridConfig, HybridNetwork
+from hdfd_cli.models.names import ARCH_SPECS, ARCHS, INPUTS, PRESETS, default_preset
 from hdfd_cli.models.networks import FusionNetwork, NetConfig, SubNetwork
 
-ARCHS: tuple[str, ...] = (
-    "dfd",
-    "stereo",
-    "fusion",
-    "fusion-nointer",
-    "fusion-less",
-    "fusion-identity",
-)
-
-INPUTS: dict[str, tuple[str, ...]] = {
-    "dfd": ("defocus", "left"),
-    "stereo": ("left", "right"),
-    **{arch: ("defocus", "left", "right") for arch in ARCHS[2:]},
-}
+__all__ = ["ARCHS", "INPUTS", "PRESETS", "build_model", "config_to_dict", "preset_config"]
 
 _FUSION_MODE = {
     "fusion": "full",
@@ -39,32 +29,44 @@ _PRESET_CONFIGS: dict[str, NetConfig] = {
     "small": NetConfig(features=64, stem_channels=(16, 32), decoder_channels=(64, 32)),
     "tiny": NetConfig(features=16, stem_channels=(8, 8), decoder_channels=(16, 8)),
 }
-PRESETS: tuple[str, ...] = tuple(_PRESET_CONFIGS)
+# HybridNet widths: base is the shipped model; tiny is for tests.
+_HYBRID_CONFIGS: dict[str, HybridConfig] = {
+    "base": HybridConfig(),
+    "small": HybridConfig(features=24, volume_channels=8, refine_channels=12, full_channels=8),
+    "tiny": HybridConfig(features=16, volume_channels=4, refine_channels=8, full_channels=4),
+}
 
 
-def preset_config(preset: str, **overrides: Any) -> NetConfig:
-    """The NetConfig of a preset with some fields replaced.
+def preset_config(preset: str, arch: str = "fusion", **overrides: Any) -> Any:
+    """The config (NetConfig, or HybridConfig for hybrid) of a preset with fields replaced.
 
     Raises:
-        InputError: unknown preset or unknown field name.
+        InputError: unknown arch, unknown preset for the arch, or unknown field name.
     """
-    if preset not in _PRESET_CONFIGS:
-        raise InputError(f"unknown model preset {preset!r}; choose from {', '.join(PRESETS)}")
-    fields = {f.name for f in dataclasses.fields(NetConfig)}
+    if arch not in ARCH_SPECS:
+        raise InputError(f"unknown model arch {arch!r}; choose from {', '.join(ARCHS)}")
+    spec = ARCH_SPECS[arch]
+    table = _HYBRID_CONFIGS if spec.family == "hybrid" else _PRESET_CONFIGS
+    if preset not in spec.presets:
+        raise InputError(f"unknown model preset {preset!r} for {arch}; choose from "
+                         f"{', '.join(spec.presets)}")
+    base = table[preset]
+    fields = {f.name for f in dataclasses.fields(base)}
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise InputError(
             f"unknown model option(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}"
         )
-    return dataclasses.replace(_PRESET_CONFIGS[preset], **overrides)
+    return dataclasses.replace(base, **overrides)
 
 
-def build_model(arch: str, preset: str = "paper", **overrides: Any) -> nn.Module:
+def build_model(arch: str, preset: str | None = None, **overrides: Any) -> nn.Module:
     """A freshly initialised network (train mode) of one architecture.
 
     Args:
         arch: one of `ARCHS`.
-        preset: one of `PRESETS` (widths); `paper` is the network as described.
+        preset: one of the arch's presets (`names.ARCH_SPECS`; None: its default). For the
+            paper nets `paper` is the network as described.
         **overrides: NetConfig fields (features, stem_channels, decoder_channels,
             hourglass_depth, stacks).
 
@@ -78,7 +80,12 @@ def build_model(arch: str, preset: str = "paper", **overrides: Any) -> nn.Module
     """
     if arch not in ARCHS:
         raise InputError(f"unknown model arch {arch!r}; choose from {', '.join(ARCHS)}")
-    config = preset_config(preset, **overrides)
+    preset = preset or default_preset(arch)
+    config = preset_config(preset, arch, **overrides)
+    if ARCH_SPECS[arch].family == "hybrid":
+        model: nn.Module = HybridNetwork(config)
+        model.arch, model.preset, model.stride = arch, preset, HYBRID_STRIDE
+        return model
     if arch in _FUSION_MODE:
         model: nn.Module = FusionNetwork(config, _FUSION_MODE[arch])
     else:
@@ -89,8 +96,8 @@ def build_model(arch: str, preset: str = "paper", **overrides: Any) -> nn.Module
     return model
 
 
-def config_to_dict(config: NetConfig) -> dict[str, Any]:
-    """A NetConfig as plain JSON-able values (tuples become lists)."""
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """A NetConfig or HybridConfig as plain JSON-able values (tuples become lists)."""
     return {
         k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()
     }

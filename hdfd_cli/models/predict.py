@@ -82,6 +82,17 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
     return model
 
 
+def to_channels_last(model: nn.Module) -> nn.Module:
+    """4D weights to channels_last and 5D (Conv3d) weights to channels_last_3d, in place."""
+    with torch.no_grad():
+        for param in model.parameters():
+            if param.dim() == 4:
+                param.data = param.data.contiguous(memory_format=torch.channels_last)
+            elif param.dim() == 5:
+                param.data = param.data.contiguous(memory_format=torch.channels_last_3d)
+    return model
+
+
 def prepare_inference_model(
     model: nn.Module, precision: str = "auto", device: torch.device | str | None = None
 ) -> nn.Module:
@@ -99,7 +110,7 @@ def prepare_inference_model(
     device = torch.device(device) if device is not None else next(model.parameters()).device
     resolved = resolve_precision(precision, device)
     prepared = fold_batchnorm(copy.deepcopy(model).eval()).to(device)
-    prepared = prepared.to(memory_format=torch.channels_last)
+    prepared = to_channels_last(prepared)
     if resolved == "bf16":
         prepared = prepared.to(dtype=torch.bfloat16)
         for name, module in prepared.named_modules():
@@ -148,7 +159,10 @@ def predict(
     Args:
         model: a network from `build_model` / `load_checkpoint` (its training mode is kept).
         images: name -> (B, 3, H, W) float in [0, 1] RGB, the names in `INPUTS[arch]`
-            (extra names are ignored); any H, W.
+            (extra names are ignored); any H, W. HybridNet also takes ``optics`` (B, 2)
+            (d_f px, K; NaN rows: unknown, estimated); the estimate of the last call is
+            left in ``model.last_estimated_optics`` ((B, 2) or None), and the hypothesis
+            range is ``model.max_disparity_px``.
         precision: auto, fp32 or bf16 (see `resolve_precision`).
         pad_multiple: pad to this multiple (replicated edges); default the network stride
             (64 for the 4-level hourglass, as in training). Any value >= 1 runs.
@@ -177,6 +191,13 @@ def predict(
         )
         for name, t in zip(names, tensors)
     }
+    for name in getattr(model, "optional_inputs", ()):
+        if isinstance(images, Mapping) and images.get(name) is not None:
+            batch[name] = images[name].to(run_device, torch.float32)
+    if hasattr(model, "max_disparity_px"):
+        prepared.max_disparity_px = model.max_disparity_px
     with torch.inference_mode():
         disparity = prepared(batch)[-1][..., :height, :width]
+    model.last_estimated_optics = getattr(prepared, "last_estimated_optics", None)
+    prepared.last_estimated_optics = None
     return disparity.float().contiguous().to(out_device)

@@ -1,0 +1,59 @@
+"""Architecture, preset and precision names, and what each architecture reads and writes.
+
+Torch-free, so that `hdfd_cli.cli` can build its option choices without importing torch;
+`hdfd_cli.models._registry` builds the networks from the same tables. Adding an architecture
+means adding it here and to the registry's builders, nothing outside `models/`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ArchSpec:
+    """What one architecture is.
+
+    Attributes:
+        inputs: the images it reads, in its order (names of a triplet folder's files).
+        optional_inputs: per-sample values it uses when given (``optics``: (d_f px, K)).
+        outputs: disparity maps its forward returns (intermediate..., final).
+        presets: the width presets it can be built with (the first is its default).
+        family: ``paper`` (Chen et al. 2018) or ``hybrid`` (`hdfd_cli.models.hybrid`).
+    """
+
+    inputs: tuple[str, ...]
+    outputs: int
+    presets: tuple[str, ...]
+    family: str
+    optional_inputs: tuple[str, ...] = ()
+
+
+PAPER_PRESETS: tuple[str, ...] = ("paper", "medium", "small", "tiny")
+HYBRID_PRESETS: tuple[str, ...] = ("base", "small", "tiny")
+_STEREO_DFD = ("defocus", "left", "right")
+
+ARCH_SPECS: dict[str, ArchSpec] = {
+    "dfd": ArchSpec(("defocus", "left"), 3, PAPER_PRESETS, "paper"),
+    "stereo": ArchSpec(("left", "right"), 3, PAPER_PRESETS, "paper"),
+    "fusion": ArchSpec(_STEREO_DFD, 5, PAPER_PRESETS, "paper"),
+    "fusion-nointer": ArchSpec(_STEREO_DFD, 5, PAPER_PRESETS, "paper"),
+    "fusion-less": ArchSpec(_STEREO_DFD, 5, PAPER_PRESETS, "paper"),
+    "fusion-identity": ArchSpec(_STEREO_DFD, 5, PAPER_PRESETS, "paper"),
+    "hybrid": ArchSpec(_STEREO_DFD, 3, HYBRID_PRESETS, "hybrid", ("optics",)),
+}
+"""Every architecture; ``outputs`` of the paper nets is for their default 2 stacks."""
+
+ARCHS: tuple[str, ...] = tuple(ARCH_SPECS)
+PAPER_ARCHS: tuple[str, ...] = tuple(a for a, s in ARCH_SPECS.items() if s.family == "paper")
+PRESETS: tuple[str, ...] = tuple(dict.fromkeys(p for s in ARCH_SPECS.values() for p in s.presets))
+INPUTS: dict[str, tuple[str, ...]] = {arch: spec.inputs for arch, spec in ARCH_SPECS.items()}
+PRECISIONS: tuple[str, ...] = ("auto", "fp32", "bf16")
+TRAIN_PRECISIONS: tuple[str, ...] = ("auto", "fp32", "bf16", "fp16")
+DEFAULT_MODEL = "hybrid"
+"""The shipped model `hdfd infer` uses when --model is omitted."""
+
+
+def default_preset(arch: str) -> str:
+    """The preset an architecture is built with when none is named."""
+    return ARCH_SPECS[arch].presets[0]
