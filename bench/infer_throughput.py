@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 import torch
 
-from hdfd_cli import infer, io
+from hdfd_cli import infer, io, methods
 from hdfd_cli.checkpoint import save_checkpoint
 from hdfd_cli.models import build_model
 
@@ -64,7 +64,7 @@ def make_triplets(root: Path, n: int, height: int, width: int, distinct: int = 4
     return folders
 
 
-def bare_forward_calls(method: infer.ModelMethod, decoded: list[dict], n: int,
+def bare_forward_calls(method: methods.ModelMethod, decoded: list[dict], n: int,
                        batch: int) -> list[float]:
     """Seconds of each forward call over `n` images from pre-decoded, in-memory inputs."""
     calls = []
@@ -160,7 +160,7 @@ def main() -> None:
         ckpt = root / "model.pt"
         model = build_model(args.arch, preset=args.preset)
         save_checkpoint(ckpt, model, args.arch, model.config)
-        method = infer.resolve_model(str(ckpt), device=args.device, precision=args.precision)
+        method = methods.resolve_model(str(ckpt), device=args.device, precision=args.precision)
         config = infer.InferConfig(batch_size=args.batch_size, workers=args.workers)
         timings = interleaved(method, folders, root / "out", config, rounds)
         io_cpu = io_cpu_seconds(method, folders, root / "io")

@@ -148,12 +148,13 @@ def infer_command(
     resized. DfD reads defocus+left, stereo left+right, fusion all three.
     """
     from hdfd_cli import infer as infer_lib
+    from hdfd_cli.methods import resolve_model
 
     config = infer_lib.InferConfig(
         batch_size=batch_size, value_range=_parse_range(value_range), overwrite=overwrite,
         match_exposure=match_exposure, workers=workers,
     )
-    method = infer_lib.resolve_model(model_spec, device=device, precision=precision)
+    method = resolve_model(model_spec, device=device, precision=precision)
     written = infer_lib.infer(triplets, method, out, config, progress=state.show_progress)
     for path in written:
         click.echo(str(path))
@@ -217,18 +218,19 @@ def evaluate_command(
     from rich.console import Console
 
     from hdfd_cli import baselines as baselines_lib
-    from hdfd_cli import infer as infer_lib
+    from hdfd_cli import evaluate as evaluate_lib
     from hdfd_cli import report
+    from hdfd_cli.methods import resolve_model
 
     if not models and not baselines:
         raise click.UsageError("give at least one --model or --baseline")
-    config = infer_lib.EvaluateConfig(
+    config = evaluate_lib.EvaluateConfig(
         max_disparity_px=max_disparity, averaging=averaging, split=split, figure=figure,
         figure_rows=figure_rows, workers=workers,
     )
-    methods = [infer_lib.resolve_model(m, device=device, precision=precision) for m in models]
+    methods = [resolve_model(m, device=device, precision=precision) for m in models]
     methods += [baselines_lib.build_baseline(b) for b in baselines]
-    rep = infer_lib.evaluate(data, methods, config, progress=state.show_progress)
+    rep = evaluate_lib.evaluate(data, methods, config, progress=state.show_progress)
     if fmt == "table":
         _rich_table(rep, Console())
     else:

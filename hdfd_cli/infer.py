@@ -1,4 +1,4 @@
-"""`hdfd infer` and `hdfd evaluate`: run checkpoints (and baselines) on triplets.
+"""`hdfd infer`: run a method (checkpoint or baseline) on triplets and write disparity maps.
 
 Inference pipeline (:func:`infer`): triplets are decoded by a thread pool ahead of the model,
 same-size triplets are batched, and the outputs are encoded by a second pool while the model
@@ -20,34 +20,36 @@ looks done.
 Colour handling: the networks were trained on sRGB-encoded images. DSLR RAW inputs are read
 linear (one white balance for the triplet, see ``io.read_triplet``) and sRGB-encoded before
 the model; exposure matching (``hdfd_cli.exposure``) always works in linear light.
+
+The triplet loading and the I/O pools here are shared with ``hdfd_cli.evaluate``; models are
+resolved by ``hdfd_cli.methods``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
-import hashlib
 import itertools
 import json
 import logging
 import os
-import struct
 import tempfile
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from hdfd_cli import __version__, io, metrics, report
-from hdfd_cli.baselines import Method, SGBMBaseline
+from hdfd_cli import __version__, io
+from hdfd_cli.baselines import Method
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
-from hdfd_cli.errors import CheckpointError, HdfdError, InputError
+from hdfd_cli.errors import InputError
 from hdfd_cli.exposure import ExposureConfig, match_exposure
+from hdfd_cli.methods import method_batch_predict
 
 logger = logging.getLogger(__name__)
 
@@ -58,7 +60,6 @@ COMPRESS_PNG = False
 """Deflate-compress ``disparity.png`` and the preview (True: OpenCV's default, its fastest
 compressing setting, ~10× slower to write than stored; files 2× (noisy maps) to 5–30×
 (smooth maps) smaller)."""
-CHECKPOINT_SUFFIXES = (".pt", ".pth", ".safetensors")
 RANGE_MODES = ("auto", "shared")
 
 
@@ -95,248 +96,6 @@ class InferConfig:
             raise InputError(f"--range needs LOW < HIGH, got {self.value_range}")
 
 
-@dataclass(frozen=True)
-class EvaluateConfig:
-    """Options of :func:`evaluate`.
-
-    Attributes:
-        max_disparity_px: ground truth at or above this is not scored (None: no cap).
-        averaging: ``"image"`` or ``"pixel"`` (see ``hdfd_cli.metrics``).
-        split: dataset split to score; ``None`` = ``test`` when the folder has one.
-        figure: write a Fig. 4-style grid PNG here (None: no figure).
-        figure_rows: triplets shown in the figure (the first ones).
-        workers: decoding threads.
-    """
-
-    max_disparity_px: float | None = None
-    averaging: str = "image"
-    split: str | None = None
-    figure: Path | None = None
-    figure_rows: int = 4
-    workers: int = 2
-
-    def __post_init__(self) -> None:
-        if self.averaging not in metrics.AVERAGING_MODES:
-            raise InputError(f"averaging must be image or pixel, got {self.averaging!r}")
-        if self.max_disparity_px is not None and self.max_disparity_px <= 0:
-            raise InputError(f"--max-disparity must be positive, got {self.max_disparity_px}")
-
-
-# ----------------------------------------------------------------------------- models
-
-
-def resolve_device(device: str = "auto"):
-    """``auto`` → CUDA when available, else CPU; ``cpu`` / ``cuda`` / ``cuda:N`` as given.
-
-    Raises:
-        InputError: unknown device, or CUDA asked for but not available.
-    """
-    import torch
-
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        resolved = torch.device(device)
-    except (RuntimeError, ValueError):
-        raise InputError(f"unknown device {device!r}; use auto, cpu or cuda[:N]") from None
-    if resolved.type == "cuda" and not torch.cuda.is_available():
-        raise InputError(f"device {device!r} asked for, but CUDA is not available here")
-    if resolved.type not in ("cpu", "cuda"):
-        raise InputError(f"unsupported device {device!r}; use auto, cpu or cuda[:N]")
-    return resolved
-
-
-@dataclass
-class ModelMethod:
-    """A loaded checkpoint behind the method interface of ``hdfd_cli.baselines``.
-
-    Attributes:
-        name: display name (shipped name, file stem, or run folder for best/last.pt).
-        inputs: the images its arch reads (``models.INPUTS[arch]``).
-        model: the network, on ``device``, eval mode.
-        info: the checkpoint's info dict (arch, preset, config, metrics...).
-        source: the checkpoint path as given.
-        sha256: hash of the checkpoint file.
-        device: torch device it runs on.
-        precision: precision asked for (``auto``, ``fp32``, ``bf16``).
-        precision_used: what ``auto`` resolved to on this device.
-        warmed: :meth:`warm_up` has run (it runs once per method, not once per run).
-    """
-
-    name: str
-    inputs: tuple[str, ...]
-    model: Any
-    info: dict[str, Any]
-    source: str
-    sha256: str
-    device: Any
-    precision: str
-    precision_used: str
-    warmed: bool = field(default=False, repr=False, compare=False)
-
-    def describe(self) -> dict[str, Any]:
-        """JSON-ready description, for sidecars and reports."""
-        return {
-            "kind": "checkpoint",
-            "source": self.source,
-            "sha256": self.sha256,
-            "arch": self.info.get("arch"),
-            "preset": self.info.get("preset"),
-            "inputs": list(self.inputs),
-            "device": str(self.device),
-            "precision": self.precision_used,
-        }
-
-    def warm_up(self) -> None:
-        """Build the cached inference copy (BN folded, precision cast) on a small input, so
-        that the first real batch's time is the forward pass only. Only the first call
-        does any work (``predict`` rebuilds the copy by itself if the weights change)."""
-        if self.warmed:
-            return
-        side = int(getattr(self.model, "stride", 64))
-        blank = np.zeros((side, side, 3), np.float32)
-        self.predict_batch([dict.fromkeys(self.inputs, blank)])
-        self.warmed = True
-
-    def predict(self, images: dict[str, np.ndarray]) -> np.ndarray:
-        """One triplet: name → float32 (H, W, 3) sRGB in [0, 1]; returns float32 (H, W) px."""
-        return self.predict_batch([images])[0]
-
-    def predict_batch(self, batch: Sequence[dict[str, np.ndarray]]) -> list[np.ndarray]:
-        """Same-size triplets in one forward pass; returns float32 (H, W) px per triplet."""
-        import torch
-
-        from hdfd_cli.models import predict
-
-        tensors = {}
-        for name in self.inputs:
-            arrays = [images[name] for images in batch]
-            # one triplet: a view, not a copy (predict copies while padding anyway)
-            stacked = arrays[0][None] if len(arrays) == 1 else np.stack(arrays)
-            tensor = torch.from_numpy(np.ascontiguousarray(stacked)).permute(0, 3, 1, 2)
-            if self.device.type == "cuda":
-                tensor = tensor.pin_memory().to(self.device, non_blocking=True)
-            tensors[name] = tensor
-        disparity = predict(self.model, tensors, precision=self.precision_used)
-        out = disparity[:, 0].float().cpu().numpy()
-        return [np.ascontiguousarray(d) for d in out]
-
-
-PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
-PRETRAINED_INDEX = "models.json"
-DEFAULT_MODEL = "fusion"
-
-
-def shipped_models() -> dict[str, dict[str, Any]]:
-    """The models shipped in ``hdfd_cli/pretrained``: name -> entry of ``models.json``.
-
-    Each entry holds ``file`` (the safetensors file next to the index), ``arch``, ``preset``,
-    the training recipe and the metrics it reached. Empty when nothing is shipped.
-    """
-    index = PRETRAINED_DIR / PRETRAINED_INDEX
-    if not index.is_file():
-        return {}
-    return dict(io.read_json(index))
-
-
-def shipped_model_path(name: str) -> Path:
-    """Checkpoint file of the shipped model ``name``.
-
-    Raises:
-        InputError: no shipped model has that name (the message lists the names).
-    """
-    models = shipped_models()
-    if name not in models:
-        names = ", ".join(sorted(models)) or "none are installed"
-        raise InputError(f"{name}: no such checkpoint file or shipped model (shipped: {names})")
-    path = PRETRAINED_DIR / models[name]["file"]
-    if not path.is_file():
-        raise InputError(f"{path}: shipped model {name!r} is listed but its file is missing")
-    return path
-
-
-def _is_model_name(spec: str) -> bool:
-    """A bare word without a checkpoint suffix that is not an existing file is a name."""
-    path = Path(spec)
-    return (len(path.parts) == 1 and path.suffix.lower() not in CHECKPOINT_SUFFIXES
-            and not path.exists())
-
-
-def _display_name(spec: str, path: Path) -> str:
-    """Shipped name, else the file stem (the run folder's name for ``best``/``last``)."""
-    if _is_model_name(spec):
-        return spec
-    if path.stem in ("best", "last") and path.resolve().parent.name:
-        return path.resolve().parent.name
-    return path.stem
-
-
-def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
-                  precision: str = "auto") -> ModelMethod:
-    """Turn a ``--model`` value into a runnable method.
-
-    ``spec`` is a checkpoint path (``.pt``/``.pth``/``.safetensors``) or the name of a shipped
-    model (``shipped_models()``: dfd, stereo, fusion).
-
-    Raises:
-        InputError: no such file or shipped model, unknown suffix, bad device or precision.
-        CheckpointError: the file is not a loadable checkpoint (corrupt, truncated...).
-    """
-    from hdfd_cli.models import INPUTS, resolve_precision
-
-    path = shipped_model_path(spec) if _is_model_name(spec) else Path(spec)
-    if not path.is_file():
-        raise InputError(f"{spec}: no such checkpoint file")
-    if path.suffix.lower() not in CHECKPOINT_SUFFIXES:
-        raise InputError(f"{spec}: not a checkpoint (expected {', '.join(CHECKPOINT_SUFFIXES)})")
-    run_device = resolve_device(device)
-    model, info = _load_checkpoint(path, run_device)
-    arch = info.get("arch") or getattr(model, "arch", None)
-    if arch not in INPUTS:
-        raise CheckpointError(f"{spec}: checkpoint has unknown arch {arch!r}")
-    return ModelMethod(
-        name=_display_name(spec, path),
-        inputs=tuple(INPUTS[arch]),
-        model=model,
-        info={**info, "arch": arch},
-        source=str(spec),
-        sha256=_sha256(path),
-        device=run_device,
-        precision=precision,
-        precision_used=resolve_precision(precision, run_device),
-    )
-
-
-def _load_checkpoint(path: Path, device) -> tuple[Any, dict[str, Any]]:
-    from hdfd_cli.checkpoint import load_checkpoint
-
-    try:
-        model, info = load_checkpoint(path, map_location="cpu")
-    except HdfdError:
-        raise
-    except Exception as err:  # torch/safetensors raise many types on a damaged file
-        raise CheckpointError(f"{path}: cannot load checkpoint ({type(err).__name__}: "
-                              f"{str(err).splitlines()[0] if str(err) else 'no detail'})"
-                              ) from None
-    return model.to(device).eval(), dict(info)
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
-def method_batch_predict(method: Method, batch: Sequence[dict[str, np.ndarray]]):
-    """Run a method on same-size triplets (one forward pass when it supports batches)."""
-    batch_fn = getattr(method, "predict_batch", None)
-    if batch_fn is not None:
-        return batch_fn(batch)
-    return [method.predict(images) for images in batch]
-
-
 # ----------------------------------------------------------------------------- reading
 
 
@@ -370,12 +129,14 @@ def load_triplet(
     inputs: Sequence[str],
     match_exposure_first: bool = False,
     need_disparity: bool = False,
+    ground_truth_px: np.ndarray | None = None,
 ) -> LoadedTriplet:
     """Read the images ``inputs`` of a triplet, sRGB-encode RAW ones, match exposure.
 
     With ``match_exposure_first`` and a defocused image among ``inputs``, the left image is
     read too (as the reference) and the defocused image is normalised to it in linear light.
-    The ground truth ``disparity.pfm`` is read (and checked) only with ``need_disparity``.
+    The ground truth ``disparity.pfm`` is read (and checked) only with ``need_disparity``;
+    ``ground_truth_px``, when given, is that file already read (``io.read_ground_truth``).
 
     Raises:
         InputError: missing image, sizes differ, missing ground truth when needed.
@@ -386,7 +147,7 @@ def load_triplet(
     if matching and "left" not in wanted:
         wanted.append("left")
     triplet = io.read_triplet(folder, images=wanted, need_disparity=need_disparity,
-                              read_disparity=need_disparity)
+                              read_disparity=need_disparity, ground_truth_px=ground_truth_px)
     linear = tuple(n for n in wanted if _is_raw(folder, n))
     images = {n: triplet.image(n) for n in wanted}
     fit = None
@@ -431,7 +192,7 @@ def check_inputs_present(triplets: Sequence[Path], method: Method) -> None:
                 raise InputError(f"{folder}: missing {name} image, which {method.name} "
                                  f"({_arch_text(method)}) needs")
             paths[name] = found
-        sizes = {n: _png_size(p) for n, p in paths.items()}
+        sizes = {n: io.png_size(p) for n, p in paths.items()}
         known = {n: s for n, s in sizes.items() if s is not None}
         if len(set(known.values())) > 1:
             listing = ", ".join(f"{n} {w}×{h}" for n, (w, h) in known.items())
@@ -442,17 +203,6 @@ def _arch_text(method: Method) -> str:
     arch = getattr(method, "info", {}).get("arch")
     needs = "+".join(method.inputs)
     return f"arch {arch}, reads {needs}" if arch else f"reads {needs}"
-
-
-def _png_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from a PNG header, None for other or damaged files."""
-    if path.suffix.lower() != ".png":
-        return None
-    with path.open("rb") as fh:
-        head = fh.read(24)
-    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
-        return None
-    return struct.unpack(">II", head[16:24])
 
 
 IO_THREAD_NICENESS = 10
@@ -782,159 +532,3 @@ def _finish_shared(pool, done, folders, run: RunInfo, written, shared_range) -> 
     futures = [(item.path, pool.submit(finish, item, seconds)) for item, seconds in done]
     for path, future in futures:
         written[path] += future.result()
-
-
-# ----------------------------------------------------------------------------- evaluate
-
-TIMING_RULE = ("mean wall time of one prediction per image (batch 1, after one untimed "
-               "warm-up run; host-device copies included, file reading excluded)")
-
-
-def evaluate(
-    data: Iterable[str | os.PathLike[str]],
-    methods: Sequence[Method],
-    config: EvaluateConfig = EvaluateConfig(),
-    progress: bool | None = None,
-) -> report.EvaluationReport:
-    """Score methods on the test triplets of ``data`` (Table 1 columns).
-
-    Args:
-        data: dataset folders (their ``test/`` split when present), triplet folders or
-            parents of triplets; every triplet needs ``disparity.pfm``.
-        methods: models (:func:`resolve_model`) and baselines, scored in this order. An
-            SGBM baseline without a search range gets the largest ground truth of the set.
-        config: options.
-        progress: tqdm ``disable`` semantics.
-
-    Returns:
-        The report (rows, policy, per-image scores); the figure is written when asked.
-
-    Raises:
-        InputError: no method, missing images or ground truth, unwritable figure folder.
-    """
-    if not methods:
-        raise InputError("evaluate needs at least one --model or --baseline")
-    paths = [Path(p) for p in data]
-    split = config.split or ("test" if any((p / "test").is_dir() for p in paths) else None)
-    triplets = io.find_triplets(paths, split=split)
-    for method in methods:
-        check_inputs_present(triplets, method)
-    missing_gt = [t for t in triplets if not (t / "disparity.pfm").is_file()]
-    if missing_gt:
-        raise InputError(f"{missing_gt[0]}: missing ground truth disparity.pfm "
-                         f"({len(missing_gt)} of {len(triplets)} test triplets lack it)")
-    if config.figure is not None:
-        prepare_output_folder(Path(config.figure).parent)
-    methods = _with_data_range(_unique_names(methods), triplets, config.max_disparity_px)
-    scores, samples = _score_all(triplets, methods, config, progress)
-    policy = metrics.policy(config.max_disparity_px, config.averaging) | {
-        "timing": TIMING_RULE, "split": split}
-    results = [_method_result(m, scores[m.name], config.averaging) for m in methods]
-    rep = report.EvaluationReport([str(p) for p in paths], len(triplets), policy, results)
-    if config.figure is not None:
-        report.write_figure_grid(config.figure, samples)
-    return rep
-
-
-def _unique_names(methods: Sequence[Method]) -> list[Method]:
-    """Give methods sharing a name (two ``best.pt``) distinct names: best, best#2."""
-    seen: dict[str, int] = {}
-    unique = []
-    for method in methods:
-        count = seen.get(method.name, 0) + 1
-        seen[method.name] = count
-        if count > 1:
-            method = dataclasses.replace(method, name=f"{method.name}#{count}")
-        unique.append(method)
-    return unique
-
-
-def _with_data_range(methods, triplets, cap: float | None) -> list[Method]:
-    """Fill in the SGBM search range from the data: the largest finite ground truth."""
-    if not any(isinstance(m, SGBMBaseline) and m.max_disparity_px is None for m in methods):
-        return list(methods)
-    top = 0.0
-    for folder in triplets:
-        gt = io.read_pfm(folder / "disparity.pfm")
-        top = max(top, float(np.nanmax(np.where(np.isfinite(gt), gt, np.nan), initial=0.0)))
-    if cap is not None:
-        top = min(top, cap)
-    logger.info("SGBM search range from the data: 0..%.2f px", top)
-    return [dataclasses.replace(m, max_disparity_px=top)
-            if isinstance(m, SGBMBaseline) and m.max_disparity_px is None else m
-            for m in methods]
-
-
-@dataclass
-class _Scores:
-    errors: list[metrics.ImageErrors] = field(default_factory=list)
-    seconds: list[float] = field(default_factory=list)
-    per_image: list[dict[str, Any]] = field(default_factory=list)
-
-
-def _score_all(triplets, methods, config: EvaluateConfig, progress):
-    """Run every method on every triplet; returns scores per method and figure samples."""
-    from tqdm import tqdm
-
-    needed = tuple(n for n in ("defocus", "left", "right") if any(n in m.inputs for m in methods))
-    scores = {m.name: _Scores() for m in methods}
-    samples: list[report.FigureSample] = []
-
-    def load(folder: Path) -> LoadedTriplet:
-        return load_triplet(folder, needed, need_disparity=True)
-
-    with (
-        io_pool(config.workers, "hdfd-read") as readers,
-        tqdm(total=len(triplets), disable=progress, unit="triplet", desc="evaluate") as bar,
-    ):
-        for index, item in enumerate(prefetch(readers, triplets, load, config.workers + 1)):
-            if index == 0:
-                for method in methods:  # warm-up (lazy init, caches, cuDNN autotune)
-                    _predict_one(method, item)
-            estimates = {m.name: _score_one(m, item, scores[m.name], config) for m in methods}
-            if config.figure is not None and index < config.figure_rows:
-                samples.append(_figure_sample(item, estimates, config))
-            bar.update(1)
-    return scores, samples
-
-
-def _predict_one(method: Method, item: LoadedTriplet) -> tuple[np.ndarray, float]:
-    images = {n: item.images[n] for n in method.inputs}
-    start = time.perf_counter()
-    estimate = method_batch_predict(method, [images])[0]
-    return estimate, time.perf_counter() - start
-
-
-def _score_one(method, item: LoadedTriplet, scores: _Scores, config) -> np.ndarray:
-    estimate, seconds = _predict_one(method, item)
-    errors = metrics.image_errors(estimate, item.ground_truth_px, config.max_disparity_px)
-    scores.errors.append(errors)
-    scores.seconds.append(seconds)
-    bad = errors.bad_percent
-    scores.per_image.append({
-        "triplet": str(item.path), "valid_pixels": errors.valid_pixels,
-        "bad_1px_pct": bad[0], "bad_3px_pct": bad[1], "bad_5px_pct": bad[2],
-        "mae_px": errors.mae_px, "seconds": seconds,
-    })
-    return estimate
-
-
-def _figure_sample(item: LoadedTriplet, estimates, config) -> report.FigureSample:
-    return report.FigureSample(
-        name=item.path.name,
-        inputs=dict(item.images),
-        ground_truth_px=item.ground_truth_px,
-        estimates_px=estimates,
-        scored=metrics.evaluation_mask(item.ground_truth_px, config.max_disparity_px),
-    )
-
-
-def _method_result(method: Method, scores: _Scores, averaging: str) -> report.MethodResult:
-    return report.MethodResult(
-        name=method.name,
-        description=method.describe(),
-        summary=metrics.summarize(scores.errors, averaging),
-        pooled=metrics.summarize(scores.errors, "pixel"),
-        seconds_per_image=float(np.mean(scores.seconds)) if scores.seconds else float("nan"),
-        per_image=scores.per_image,
-    )

@@ -33,6 +33,7 @@ import json
 import os
 import re
 import secrets
+import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -250,6 +251,19 @@ def write_png(path: str | os.PathLike[str], array: np.ndarray, compress: bool = 
         if not cv2.imwrite(str(tmp), a, params):
             raise FormatError(f"{final}: OpenCV could not write the image")
     return final
+
+
+def png_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
+    """(width, height) px from a PNG file's header (no decoding); None for a file that is not
+    a ``.png`` or whose header is damaged."""
+    p = Path(path)
+    if p.suffix.lower() != ".png":
+        return None
+    with p.open("rb") as fh:
+        head = fh.read(24)
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        return None
+    return struct.unpack(">II", head[16:24])
 
 
 def _png_stored_params(cv2) -> list[int]:
@@ -526,6 +540,7 @@ def read_triplet(
     images: Iterable[str] = IMAGE_NAMES,
     need_disparity: bool = False,
     read_disparity: bool = True,
+    ground_truth_px: np.ndarray | None = None,
 ) -> Triplet:
     """Read and validate a triplet folder.
 
@@ -536,6 +551,9 @@ def read_triplet(
         read_disparity: with False (and not ``need_disparity``) ``disparity.pfm`` is not
             read even when present (``Triplet.disparity`` is None), for callers that never
             use the ground truth.
+        ground_truth_px: the folder's ``disparity.pfm`` already read (by
+            :func:`read_ground_truth`): used instead of reading the file again (its size is
+            still checked against the images).
 
     Raises:
         InputError: a required file is missing, the sizes differ, or the disparity is not a
@@ -549,7 +567,9 @@ def read_triplet(
     white_balance = _shared_raw_white_balance(paths)
     loaded = {name: read_image(p, raw_white_balance=white_balance) for name, p in paths.items()}
     wanted = read_disparity or need_disparity
-    disparity = _read_triplet_disparity(folder, need_disparity) if wanted else None
+    disparity = ground_truth_px
+    if disparity is None and wanted:
+        disparity = _read_triplet_disparity(folder, need_disparity)
     meta_path = folder / "meta.json"
     meta = read_json(meta_path) if meta_path.is_file() else {}
     triplet = Triplet(disparity=disparity, meta=meta, path=folder, **loaded)
@@ -573,6 +593,17 @@ def _shared_raw_white_balance(paths: dict[str, Path]) -> list[float] | None:
     """One white balance for all RAW images of a triplet: the first RAW image's as-shot one."""
     raws = [p for p in paths.values() if p.suffix.lower() in RAW_SUFFIXES]
     return raw_camera_white_balance(raws[0]) if raws else None
+
+
+def read_ground_truth(triplet_dir: str | os.PathLike[str]) -> np.ndarray:
+    """A triplet's ``disparity.pfm``, checked: float32 ``(H, W)`` px, NaN/inf where invalid.
+
+    Raises:
+        InputError: the file is missing, has several channels, no finite pixel or negative
+            values.
+        FormatError: it is not a readable PFM.
+    """
+    return _read_triplet_disparity(Path(triplet_dir), need_disparity=True)
 
 
 def _read_triplet_disparity(folder: Path, need_disparity: bool) -> np.ndarray | None:

@@ -61,6 +61,7 @@ from hdfd_cli import __version__
 from hdfd_cli.checkpoint import load_checkpoint, save_checkpoint
 from hdfd_cli.errors import HdfdError, InputError
 from hdfd_cli.io import atomic_path, find_triplets, write_json
+from hdfd_cli.methods import resolve_device
 from hdfd_cli.metrics import image_errors, summarize
 from hdfd_cli.models import INPUTS, build_model, config_to_dict, predict, resolve_precision
 from hdfd_cli.patches import (
@@ -234,27 +235,6 @@ class _Run:
 
 
 # ----------------------------------------------------------------------------- setup
-
-
-def resolve_device(name: str = "auto", local_rank: int = 0) -> torch.device:
-    """``auto`` → ``cuda:<local_rank>`` when CUDA is available, else CPU.
-
-    Raises:
-        InputError: CUDA asked for but unavailable, or an unknown device name.
-    """
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        name = f"cuda:{local_rank}"
-    try:
-        device = torch.device(name)
-    except RuntimeError as err:
-        raise InputError(f"unknown device {name!r}; use auto, cpu or cuda") from err
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise InputError("--device cuda asked for, but torch sees no CUDA device")
-    if device.type not in ("cpu", "cuda"):
-        raise InputError(f"unsupported device {name!r}; use auto, cpu or cuda")
-    return device
 
 
 def setup_distributed(device: str = "auto") -> DistContext:

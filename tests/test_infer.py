@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from hdfd_cli import baselines, cli, infer, io, metrics
+from hdfd_cli import baselines, cli, evaluate, infer, io, metrics
 from hdfd_cli.errors import FormatError, InputError
 
 
@@ -186,9 +186,9 @@ def test_exposure_matching_in_load_triplet(tmp_path):
 
 
 def test_evaluate_scores_the_test_split(dataset, tmp_path):
-    config = infer.EvaluateConfig(max_disparity_px=15.0, figure=tmp_path / "fig" / "grid.png",
+    config = evaluate.EvaluateConfig(max_disparity_px=15.0, figure=tmp_path / "fig" / "grid.png",
                                   figure_rows=2)
-    rep = infer.evaluate([dataset], [baselines.build_baseline("sgbm")], config)
+    rep = evaluate.evaluate([dataset], [baselines.build_baseline("sgbm")], config)
     assert rep.triplets == 3 and rep.policy["split"] == "test"
     (result,) = rep.methods
     assert result.description["max_disparity_px"] == 15.0  # from the data, capped
@@ -203,12 +203,27 @@ def test_evaluate_scores_the_test_split(dataset, tmp_path):
     assert grid.shape[1] == 5 * 240  # left, right, ground truth, sgbm, sgbm error
 
 
+def test_evaluate_reads_each_ground_truth_once(dataset, monkeypatch):
+    reads = []
+    real_read_pfm = io.read_pfm
+
+    def counting_read_pfm(path):
+        reads.append(Path(path))
+        return real_read_pfm(path)
+
+    monkeypatch.setattr(io, "read_pfm", counting_read_pfm)
+    rep = evaluate.evaluate([dataset], [baselines.build_baseline("sgbm")])  # range from the data
+    assert rep.methods[0].description["max_disparity_px"] == pytest.approx(21.0)
+    assert sorted(reads) == sorted(dataset / "test" / n / "disparity.pfm"
+                                   for n in ("0002", "0003", "0004"))
+
+
 def test_evaluate_errors(dataset, tmp_path):
     with pytest.raises(InputError, match="at least one"):
-        infer.evaluate([dataset], [])
+        evaluate.evaluate([dataset], [])
     make_triplet(dataset / "test" / "0009", seed=9, gt=False)
     with pytest.raises(InputError, match="missing ground truth"):
-        infer.evaluate([dataset], [sgbm()])
+        evaluate.evaluate([dataset], [sgbm()])
 
 
 def test_cli_evaluate_formats(dataset):

@@ -8,7 +8,7 @@ import torch
 from click.testing import CliRunner
 from test_infer import make_triplet
 
-from hdfd_cli import cli, infer, io
+from hdfd_cli import cli, infer, io, methods
 from hdfd_cli.checkpoint import save_checkpoint
 from hdfd_cli.errors import CheckpointError, InputError
 from hdfd_cli.models import build_model, predict
@@ -39,7 +39,7 @@ def triplets(tmp_path):
 
 
 def test_infer_output_equals_the_model_prediction(ckpts, triplets, tmp_path):
-    method = infer.resolve_model(str(ckpts["fusion"]), device="cpu", precision="fp32")
+    method = methods.resolve_model(str(ckpts["fusion"]), device="cpu", precision="fp32")
     assert method.inputs == ("defocus", "left", "right") and method.info["arch"] == "fusion"
     written = infer.infer(triplets, method, tmp_path / "out", infer.InferConfig(batch_size=2))
     assert len(written) == 12
@@ -60,7 +60,7 @@ def test_infer_output_equals_the_model_prediction(ckpts, triplets, tmp_path):
 
 
 def test_warm_up_runs_once_per_method(ckpts, triplets, tmp_path):
-    method = infer.resolve_model(str(ckpts["dfd"]), device="cpu", precision="fp32")
+    method = methods.resolve_model(str(ckpts["dfd"]), device="cpu", precision="fp32")
     sizes = []
     real = method.predict_batch
 
@@ -82,12 +82,12 @@ def test_arch_decides_which_images_are_read(ckpts, tmp_path):
     (no_defocus / "defocus.png").unlink()
     no_right = make_triplet(tmp_path / "nr", seed=6)
     (no_right / "right.png").unlink()
-    stereo = infer.resolve_model(str(ckpts["stereo"]), device="cpu")
-    dfd = infer.resolve_model(str(ckpts["dfd"]), device="cpu")
+    stereo = methods.resolve_model(str(ckpts["stereo"]), device="cpu")
+    dfd = methods.resolve_model(str(ckpts["dfd"]), device="cpu")
     assert stereo.inputs == ("left", "right") and dfd.inputs == ("defocus", "left")
     assert len(infer.infer([no_defocus], stereo, tmp_path / "o1")) == 4
     assert len(infer.infer([no_right], dfd, tmp_path / "o2")) == 4
-    fusion = infer.resolve_model(str(ckpts["fusion"]), device="cpu")
+    fusion = methods.resolve_model(str(ckpts["fusion"]), device="cpu")
     with pytest.raises(InputError, match=r"nr: missing right image, which fusion \(arch fusion"):
         infer.infer([no_right], fusion, tmp_path / "o3")
     assert not (tmp_path / "o3" / "nr").exists()
@@ -98,18 +98,32 @@ def test_bad_checkpoints_are_clear(tmp_path):
     good = tiny_checkpoint(tmp_path / "good.pt", "stereo")
     truncated.write_bytes(good.read_bytes()[:2000])
     with pytest.raises(CheckpointError, match="cut.pt"):
-        infer.resolve_model(str(truncated), device="cpu")
+        methods.resolve_model(str(truncated), device="cpu")
     garbage = tmp_path / "garbage.safetensors"
     garbage.write_bytes(b"\x00garbage" * 100)
     with pytest.raises(CheckpointError, match="garbage.safetensors"):
-        infer.resolve_model(str(garbage), device="cpu")
+        methods.resolve_model(str(garbage), device="cpu")
     with pytest.raises(InputError, match="no such checkpoint"):
-        infer.resolve_model(str(tmp_path / "missing.pt"))
+        methods.resolve_model(str(tmp_path / "missing.pt"))
     (tmp_path / "weights.bin").write_bytes(b"x")
     with pytest.raises(InputError, match="not a checkpoint"):
-        infer.resolve_model(str(tmp_path / "weights.bin"))
+        methods.resolve_model(str(tmp_path / "weights.bin"))
     with pytest.raises(InputError, match="unknown device"):
-        infer.resolve_model(str(good), device="tpu")
+        methods.resolve_model(str(good), device="tpu")
+
+
+def test_one_device_resolution_for_infer_and_train(monkeypatch):
+    from hdfd_cli import train
+
+    assert train.resolve_device is methods.resolve_device
+    assert methods.resolve_device("cpu", local_rank=3) == torch.device("cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert methods.resolve_device("auto", local_rank=1) == torch.device("cpu")
+    with pytest.raises(InputError, match="CUDA is not available"):
+        methods.resolve_device("cuda")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert methods.resolve_device("auto", local_rank=1) == torch.device("cuda:1")
+    assert methods.resolve_device("cuda") == torch.device("cuda")  # infer: no rank, no index
 
 
 def test_cli_infer_prints_paths_and_maps_errors(ckpts, triplets, tmp_path, monkeypatch, capsys):

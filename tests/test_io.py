@@ -311,6 +311,24 @@ def test_triplet_ground_truth_skipped_when_not_wanted(tmp_path):
         io.read_triplet(tmp_path / "t", need_disparity=True, read_disparity=False)
 
 
+def test_png_size_reads_the_header_only(tmp_path):
+    io.write_png(tmp_path / "a.png", np.zeros((7, 13, 3), np.uint16))
+    assert io.png_size(tmp_path / "a.png") == (13, 7)  # (width, height)
+    (tmp_path / "bad.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 4)  # truncated
+    assert io.png_size(tmp_path / "bad.png") is None
+    cv2.imwrite(str(tmp_path / "a.tif"), np.zeros((5, 4), np.uint8))
+    assert io.png_size(tmp_path / "a.tif") is None
+
+
+def test_triplet_takes_a_ground_truth_already_read(tmp_path):
+    io.write_triplet(tmp_path / "t", _triplet())
+    gt = io.read_ground_truth(tmp_path / "t")
+    given = io.read_triplet(tmp_path / "t", need_disparity=True, ground_truth_px=gt)
+    assert given.disparity is gt
+    with pytest.raises(InputError, match="differ in size"):
+        io.read_triplet(tmp_path / "t", ground_truth_px=np.ones((3, 3), np.float32))
+
+
 def test_triplet_accepts_other_raster_formats(tmp_path):
     folder = tmp_path / "capture"
     folder.mkdir()

@@ -7,7 +7,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from hdfd_cli import cli, io
+from hdfd_cli import cli, io, methods
 from hdfd_cli import infer as infer_lib
 from hdfd_cli.checkpoint import save_checkpoint
 from hdfd_cli.errors import InputError
@@ -31,12 +31,12 @@ def _triplet(path, seed: int = 0, height: int = 64, width: int = 128):
 
 
 def test_index_lists_the_three_models_with_metrics_and_size():
-    models = infer_lib.shipped_models()
+    models = methods.shipped_models()
     assert set(NAMES) <= set(models)
     total = 0
     for name in NAMES:
         entry = models[name]
-        path = infer_lib.PRETRAINED_DIR / entry["file"]
+        path = methods.PRETRAINED_DIR / entry["file"]
         assert path.suffix == ".safetensors" and path.stat().st_size == entry["bytes"]
         assert entry["arch"] == name
         assert np.isfinite(entry["test_metrics"]["mae_px"])
@@ -46,7 +46,7 @@ def test_index_lists_the_three_models_with_metrics_and_size():
 
 @pytest.mark.parametrize("name", NAMES)
 def test_shipped_name_loads_and_runs(tmp_path, name):
-    method = infer_lib.resolve_model(name, device="cpu", precision="fp32")
+    method = methods.resolve_model(name, device="cpu", precision="fp32")
     assert method.name == name and method.info["arch"] == name
     assert method.inputs == tuple(INPUTS[name])
     _triplet(tmp_path / "t" / "0000")
@@ -60,7 +60,7 @@ def test_shipped_name_loads_and_runs(tmp_path, name):
 
 def test_unknown_name_lists_the_shipped_names():
     with pytest.raises(InputError, match=r"nosuch: .*shipped: dfd, fusion, stereo"):
-        infer_lib.resolve_model("nosuch", device="cpu")
+        methods.resolve_model("nosuch", device="cpu")
 
 
 def test_paths_still_resolve_and_best_pt_is_named_after_its_run(tmp_path):
@@ -69,10 +69,10 @@ def test_paths_still_resolve_and_best_pt_is_named_after_its_run(tmp_path):
     run = tmp_path / "stereo-run"
     run.mkdir()
     save_checkpoint(run / "best.pt", model, "stereo", model.config)
-    method = infer_lib.resolve_model(str(run / "best.pt"), device="cpu")
+    method = methods.resolve_model(str(run / "best.pt"), device="cpu")
     assert method.name == "stereo-run" and method.info["arch"] == "stereo"
     with pytest.raises(InputError, match="no such checkpoint file"):
-        infer_lib.resolve_model(str(tmp_path / "missing.pt"), device="cpu")
+        methods.resolve_model(str(tmp_path / "missing.pt"), device="cpu")
 
 
 def test_infer_cli_uses_shipped_fusion_by_default(tmp_path):

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hdfd_cli import infer, io, metrics
+from hdfd_cli import io, methods, metrics
 
 # condition name -> (image replaced, image put in its place)
 CONDITIONS = {"all cues": None, "no blur": ("defocus", "left"), "no parallax": ("right", "left")}
@@ -72,7 +72,7 @@ def main() -> None:
     triplets = io.find_triplets([args.data], split="test")
     rows = {}
     for spec in args.model:
-        method = infer.resolve_model(spec, device=args.device, precision="fp32")
+        method = methods.resolve_model(spec, device=args.device, precision="fp32")
         rows[method.name] = cue_maes(method, triplets)
     print("\n".join(table(rows, len(triplets))))
 

@@ -1,0 +1,246 @@
+"""Methods: checkpoints and shipped models resolved into runnable predictors, and devices.
+
+A *method* is anything with ``name``, ``inputs``, ``describe()`` and ``predict(images)``
+(the interface of ``hdfd_cli.baselines``). :func:`resolve_model` turns a ``--model`` value
+into a :class:`ModelMethod`:
+
+- a checkpoint path (``.pt``/``.pth``/``.safetensors``), or
+- the name of a shipped model, looked up in ``hdfd_cli/pretrained/models.json``
+  (:func:`shipped_models`); :data:`DEFAULT_MODEL` is the one ``infer`` uses by default.
+
+:func:`resolve_device` is the one device resolution of the package (``infer``, ``evaluate``
+and ``train``). Nothing here reads images or writes files.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hdfd_cli import io
+from hdfd_cli.baselines import Method
+from hdfd_cli.errors import CheckpointError, HdfdError, InputError
+
+CHECKPOINT_SUFFIXES = (".pt", ".pth", ".safetensors")
+PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
+PRETRAINED_INDEX = "models.json"
+DEFAULT_MODEL = "fusion"
+
+
+def resolve_device(device: str = "auto", local_rank: int | None = None):
+    """Turn a ``--device`` value into a ``torch.device``.
+
+    ``auto`` → CUDA when available, else CPU; ``cpu`` / ``cuda`` / ``cuda:N`` as given. With
+    ``local_rank`` (a torchrun process), ``auto`` and a bare ``cuda`` become
+    ``cuda:<local_rank>``.
+
+    Raises:
+        InputError: unknown device, or CUDA asked for but not available.
+    """
+    import torch
+
+    name = device
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and local_rank is not None:
+        name = f"cuda:{local_rank}"
+    try:
+        resolved = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise InputError(f"unknown device {device!r}; use auto, cpu or cuda[:N]") from None
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise InputError(f"device {device!r} asked for, but CUDA is not available here")
+    if resolved.type not in ("cpu", "cuda"):
+        raise InputError(f"unsupported device {device!r}; use auto, cpu or cuda[:N]")
+    return resolved
+
+
+@dataclass
+class ModelMethod:
+    """A loaded checkpoint behind the method interface of ``hdfd_cli.baselines``.
+
+    Attributes:
+        name: display name (shipped name, file stem, or run folder for best/last.pt).
+        inputs: the images its arch reads (``models.INPUTS[arch]``).
+        model: the network, on ``device``, eval mode.
+        info: the checkpoint's info dict (arch, preset, config, metrics...).
+        source: the checkpoint path as given.
+        sha256: hash of the checkpoint file.
+        device: torch device it runs on.
+        precision: precision asked for (``auto``, ``fp32``, ``bf16``).
+        precision_used: what ``auto`` resolved to on this device.
+        warmed: :meth:`warm_up` has run (it runs once per method, not once per run).
+    """
+
+    name: str
+    inputs: tuple[str, ...]
+    model: Any
+    info: dict[str, Any]
+    source: str
+    sha256: str
+    device: Any
+    precision: str
+    precision_used: str
+    warmed: bool = field(default=False, repr=False, compare=False)
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-ready description, for sidecars and reports."""
+        return {
+            "kind": "checkpoint",
+            "source": self.source,
+            "sha256": self.sha256,
+            "arch": self.info.get("arch"),
+            "preset": self.info.get("preset"),
+            "inputs": list(self.inputs),
+            "device": str(self.device),
+            "precision": self.precision_used,
+        }
+
+    def warm_up(self) -> None:
+        """Build the cached inference copy (BN folded, precision cast) on a small input, so
+        that the first real batch's time is the forward pass only. Only the first call
+        does any work (``predict`` rebuilds the copy by itself if the weights change)."""
+        if self.warmed:
+            return
+        side = int(getattr(self.model, "stride", 64))
+        blank = np.zeros((side, side, 3), np.float32)
+        self.predict_batch([dict.fromkeys(self.inputs, blank)])
+        self.warmed = True
+
+    def predict(self, images: dict[str, np.ndarray]) -> np.ndarray:
+        """One triplet: name → float32 (H, W, 3) sRGB in [0, 1]; returns float32 (H, W) px."""
+        return self.predict_batch([images])[0]
+
+    def predict_batch(self, batch: Sequence[dict[str, np.ndarray]]) -> list[np.ndarray]:
+        """Same-size triplets in one forward pass; returns float32 (H, W) px per triplet."""
+        import torch
+
+        from hdfd_cli.models import predict
+
+        tensors = {}
+        for name in self.inputs:
+            arrays = [images[name] for images in batch]
+            # one triplet: a view, not a copy (predict copies while padding anyway)
+            stacked = arrays[0][None] if len(arrays) == 1 else np.stack(arrays)
+            tensor = torch.from_numpy(np.ascontiguousarray(stacked)).permute(0, 3, 1, 2)
+            if self.device.type == "cuda":
+                tensor = tensor.pin_memory().to(self.device, non_blocking=True)
+            tensors[name] = tensor
+        disparity = predict(self.model, tensors, precision=self.precision_used)
+        out = disparity[:, 0].float().cpu().numpy()
+        return [np.ascontiguousarray(d) for d in out]
+
+
+def shipped_models() -> dict[str, dict[str, Any]]:
+    """The models shipped in ``hdfd_cli/pretrained``: name -> entry of ``models.json``.
+
+    Each entry holds ``file`` (the safetensors file next to the index), ``arch``, ``preset``,
+    the training recipe and the metrics it reached. Empty when nothing is shipped.
+    """
+    index = PRETRAINED_DIR / PRETRAINED_INDEX
+    if not index.is_file():
+        return {}
+    return dict(io.read_json(index))
+
+
+def shipped_model_path(name: str) -> Path:
+    """Checkpoint file of the shipped model ``name``.
+
+    Raises:
+        InputError: no shipped model has that name (the message lists the names).
+    """
+    models = shipped_models()
+    if name not in models:
+        names = ", ".join(sorted(models)) or "none are installed"
+        raise InputError(f"{name}: no such checkpoint file or shipped model (shipped: {names})")
+    path = PRETRAINED_DIR / models[name]["file"]
+    if not path.is_file():
+        raise InputError(f"{path}: shipped model {name!r} is listed but its file is missing")
+    return path
+
+
+def _is_model_name(spec: str) -> bool:
+    """A bare word without a checkpoint suffix that is not an existing file is a name."""
+    path = Path(spec)
+    return (len(path.parts) == 1 and path.suffix.lower() not in CHECKPOINT_SUFFIXES
+            and not path.exists())
+
+
+def _display_name(spec: str, path: Path) -> str:
+    """Shipped name, else the file stem (the run folder's name for ``best``/``last``)."""
+    if _is_model_name(spec):
+        return spec
+    if path.stem in ("best", "last") and path.resolve().parent.name:
+        return path.resolve().parent.name
+    return path.stem
+
+
+def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
+                  precision: str = "auto") -> ModelMethod:
+    """Turn a ``--model`` value into a runnable method.
+
+    ``spec`` is a checkpoint path (``.pt``/``.pth``/``.safetensors``) or the name of a shipped
+    model (``shipped_models()``: dfd, stereo, fusion).
+
+    Raises:
+        InputError: no such file or shipped model, unknown suffix, bad device or precision.
+        CheckpointError: the file is not a loadable checkpoint (corrupt, truncated...).
+    """
+    from hdfd_cli.models import INPUTS, resolve_precision
+
+    path = shipped_model_path(spec) if _is_model_name(spec) else Path(spec)
+    if not path.is_file():
+        raise InputError(f"{spec}: no such checkpoint file")
+    if path.suffix.lower() not in CHECKPOINT_SUFFIXES:
+        raise InputError(f"{spec}: not a checkpoint (expected {', '.join(CHECKPOINT_SUFFIXES)})")
+    run_device = resolve_device(device)
+    model, info = _load_checkpoint(path, run_device)
+    arch = info.get("arch") or getattr(model, "arch", None)
+    if arch not in INPUTS:
+        raise CheckpointError(f"{spec}: checkpoint has unknown arch {arch!r}")
+    return ModelMethod(
+        name=_display_name(spec, path),
+        inputs=tuple(INPUTS[arch]),
+        model=model,
+        info={**info, "arch": arch},
+        source=str(spec),
+        sha256=_sha256(path),
+        device=run_device,
+        precision=precision,
+        precision_used=resolve_precision(precision, run_device),
+    )
+
+
+def _load_checkpoint(path: Path, device) -> tuple[Any, dict[str, Any]]:
+    from hdfd_cli.checkpoint import load_checkpoint
+
+    try:
+        model, info = load_checkpoint(path, map_location="cpu")
+    except HdfdError:
+        raise
+    except Exception as err:  # torch/safetensors raise many types on a damaged file
+        raise CheckpointError(f"{path}: cannot load checkpoint ({type(err).__name__}: "
+                              f"{str(err).splitlines()[0] if str(err) else 'no detail'})"
+                              ) from None
+    return model.to(device).eval(), dict(info)
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def method_batch_predict(method: Method, batch: Sequence[dict[str, np.ndarray]]):
+    """Run a method on same-size triplets (one forward pass when it supports batches)."""
+    batch_fn = getattr(method, "predict_batch", None)
+    if batch_fn is not None:
+        return batch_fn(batch)
+    return [method.predict(images) for images in batch]
