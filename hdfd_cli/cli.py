@@ -22,10 +22,18 @@ from hdfd_cli.runtime import enable_huge_page_tensors
 
 CONTEXT_SETTINGS = {
     "help_option_names": ["-h", "--help"],
-    "auto_envvar_prefix": "HDFD",
     "show_default": True,
     "max_content_width": 100,
 }
+
+ENVIRONMENT = {
+    "HDFD_MODEL": "infer --model: checkpoint or shipped model",
+    "HDFD_DEVICE": "--device of infer, evaluate and train: auto, cpu, cuda, cuda:N",
+    "HDFD_PRECISION": "--precision of infer, evaluate and train: auto, fp32, bf16 (train: fp16)",
+    "HDFD_WORKERS": "--workers of infer and evaluate: decoding/encoding threads",
+}
+"""The environment variables hdfd reads (each the default of the options named; a flag on
+the command line wins). Listed in the README and in each option's --help."""
 
 logger = logging.getLogger("hdfd_cli")
 
@@ -87,16 +95,22 @@ def cli(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
 
 def _device_option(func):
     return click.option(
-        "--device", default="auto", metavar="auto|cpu|cuda[:N]",
-        help="Where the networks run (auto: CUDA when available).",
+        "--device", default="auto", metavar="auto|cpu|cuda[:N]", envvar="HDFD_DEVICE",
+        show_envvar=True, help="Where the networks run (auto: CUDA when available).",
     )(func)
 
 
 def _precision_option(func):
     return click.option(
         "--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto",
+        envvar="HDFD_PRECISION", show_envvar=True,
         help="Network precision (auto: bf16 on CUDA and AMX/AVX512-BF16 CPUs, else fp32).",
     )(func)
+
+
+def _workers_option(help_text: str):
+    return click.option("--workers", type=click.IntRange(min=1), default=2,
+                        envvar="HDFD_WORKERS", show_envvar=True, help=help_text)
 
 
 def _parse_range(value: str) -> str | tuple[float, float]:
@@ -114,6 +128,7 @@ def _parse_range(value: str) -> str | tuple[float, float]:
 @cli.command("infer")
 @click.argument("triplets", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--model", "model_spec", default="fusion", show_default=True, metavar="CKPT|NAME",
+              envvar="HDFD_MODEL", show_envvar=True,
               help="Checkpoint (.pt or .safetensors) or shipped model (dfd, stereo, fusion); "
                    "its arch decides which images are read.")
 @click.option("--out", required=True, type=click.Path(path_type=Path),
@@ -128,15 +143,19 @@ def _parse_range(value: str) -> str | tuple[float, float]:
 @click.option("--match-exposure", is_flag=True,
               help="Normalise the defocused image's brightness to the all-focus image "
                    "(DSLR captures with a changed aperture).")
-@click.option("--workers", type=click.IntRange(min=1), default=2,
-              help="Threads decoding inputs and encoding outputs (each).")
+@_workers_option("Threads decoding inputs and encoding outputs (each).")
+@click.option("--keep-going", is_flag=True,
+              help="Log a triplet that cannot be read or written, go on with the others, and "
+                   "exit 1 at the end with the count.")
 @pass_state
 def infer_command(
     state: AppState, triplets: tuple[Path, ...], model_spec: str, out: Path, overwrite: bool,
     batch_size: int, device: str, precision: str, value_range: str, match_exposure: bool,
-    workers: int,
+    workers: int, keep_going: bool,
 ) -> None:
     """Predict disparity for triplet folders, dataset folders or globs of them.
+
+    Quoted globs ('data/j*') are expanded by hdfd, unquoted ones by the shell.
 
     \b
     Writes, per triplet, OUT/<triplet>/:
@@ -144,20 +163,26 @@ def infer_command(
       disparity.png        16-bit, value = disparity x 256, 0 = invalid
       disparity_color.png  turbo preview
       disparity.json       sidecar: model, precision, device, time, size, range
-    Prints the written files on stdout, one per line. Images of any size are padded, never
-    resized. DfD reads defocus+left, stereo left+right, fusion all three.
+    Prints each triplet's files on stdout, one per line, as soon as they are written;
+    a triplet done by an earlier run is skipped and its files are printed too, so a rerun
+    prints the same list. Images of any size are padded, never resized. DfD reads
+    defocus+left, stereo left+right, fusion all three.
     """
     from hdfd_cli import infer as infer_lib
     from hdfd_cli.methods import resolve_model
 
     config = infer_lib.InferConfig(
         batch_size=batch_size, value_range=_parse_range(value_range), overwrite=overwrite,
-        match_exposure=match_exposure, workers=workers,
+        match_exposure=match_exposure, workers=workers, keep_going=keep_going,
     )
     method = resolve_model(model_spec, device=device, precision=precision)
-    written = infer_lib.infer(triplets, method, out, config, progress=state.show_progress)
-    for path in written:
-        click.echo(str(path))
+
+    def echo_files(outcome) -> None:
+        for path in outcome.files:
+            click.echo(str(path))  # click.echo flushes: a pipe gets each line at once
+
+    infer_lib.infer(triplets, method, out, config, progress=state.show_progress,
+                    on_triplet=echo_files)
 
 
 # --- end infer ---
@@ -202,7 +227,7 @@ def _rich_table(rep, console) -> None:
               help="Triplets shown in the figure.")
 @_device_option
 @_precision_option
-@click.option("--workers", type=click.IntRange(min=1), default=2, help="Decoding threads.")
+@_workers_option("Decoding threads.")
 @pass_state
 def evaluate_command(
     state: AppState, data: tuple[Path, ...], models: tuple[str, ...],
@@ -418,9 +443,11 @@ def _parse_patch(ctx: click.Context, param: click.Parameter, value: str) -> tupl
               help="Horizontal flips [default: on for dfd, off when the right image is used].")
 @click.option("--vflip/--no-vflip", default=True, help="Vertical flips.")
 @click.option("--workers", type=click.IntRange(min=0), default=2, help="DataLoader workers.")
-@click.option("--device", default="auto", help="auto, cpu, cuda or cuda:N.")
+@click.option("--device", default="auto", envvar="HDFD_DEVICE", show_envvar=True,
+              help="auto, cpu, cuda or cuda:N.")
 @click.option("--precision", type=click.Choice(("auto", "fp32", "bf16", "fp16")),
-              default="auto", help="auto: bf16 on CUDA and AMX/AVX512-BF16 CPUs, else fp32.")
+              default="auto", envvar="HDFD_PRECISION", show_envvar=True,
+              help="auto: bf16 on CUDA and AMX/AVX512-BF16 CPUs, else fp32.")
 @click.option("--seed", type=int, default=0, help="Initialisation, patch order and flips.")
 @click.option("--val", "val_data", multiple=True, type=click.Path(exists=True),
               help="Extra test triplets (a dataset's test/ split is used anyway).")

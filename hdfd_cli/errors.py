@@ -20,3 +20,19 @@ class FormatError(HdfdError):
 
 class CheckpointError(HdfdError):
     """A checkpoint cannot be loaded safely (pickled objects, unknown arch, truncated...)."""
+
+
+class IncompleteRunError(HdfdError):
+    """A run that went on past failed items (``--keep-going``) and finished without them.
+
+    Attributes:
+        failed: (item, one-line reason) per failed item, in the order they failed.
+        total: items the run was given.
+    """
+
+    def __init__(self, failed: list[tuple[object, str]], total: int, what: str = "triplets"):
+        self.failed = list(failed)
+        self.total = total
+        done = total - len(self.failed)
+        super().__init__(f"{len(self.failed)} of {total} {what} failed (named above); "
+                         f"the other {done} are done")

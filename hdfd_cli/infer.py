@@ -47,7 +47,7 @@ import numpy as np
 from hdfd_cli import __version__, io
 from hdfd_cli.baselines import Method
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
-from hdfd_cli.errors import InputError
+from hdfd_cli.errors import HdfdError, IncompleteRunError, InputError
 from hdfd_cli.exposure import ExposureConfig, match_exposure
 from hdfd_cli.methods import method_batch_predict
 
@@ -77,6 +77,9 @@ class InferConfig:
         overwrite: redo triplets whose outputs exist.
         match_exposure: normalise the defocused image to the all-focus one first.
         workers: threads for decoding and for encoding (each pool).
+        keep_going: a triplet that cannot be read or written is logged and left out, the
+            run goes on, and :class:`IncompleteRunError` is raised at the end (instead of
+            stopping at the first bad triplet).
     """
 
     batch_size: int = 4
@@ -84,6 +87,7 @@ class InferConfig:
     overwrite: bool = False
     match_exposure: bool = False
     workers: int = 2
+    keep_going: bool = False
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.workers < 1:
@@ -309,6 +313,24 @@ def done_by(folder: Path) -> dict[str, Any] | None:
 
 
 @dataclass(frozen=True)
+class TripletOutcome:
+    """What :func:`infer` reports per triplet (``on_triplet``), as soon as it is known.
+
+    Attributes:
+        triplet: the input triplet folder.
+        files: its output files, in writing order: just written, or (``skipped``) those an
+            earlier run left; empty when it failed.
+        skipped: done by an earlier run with the same method, not redone.
+        error: with ``keep_going``, the one-line reason it failed (else None).
+    """
+
+    triplet: Path
+    files: tuple[Path, ...] = ()
+    skipped: bool = False
+    error: str | None = None
+
+
+@dataclass(frozen=True)
 class RunInfo:
     """What every sidecar of a run shares."""
 
@@ -423,15 +445,19 @@ def infer(
     out: str | os.PathLike[str],
     config: InferConfig = InferConfig(),
     progress: bool | None = None,
+    on_triplet: Callable[[TripletOutcome], None] | None = None,
 ) -> list[Path]:
     """Predict disparity for every triplet under ``paths`` and write it under ``out``.
 
     Args:
-        paths: triplet folders, dataset folders or parents of triplets.
-        model: a :class:`ModelMethod` (or any method, e.g. a baseline).
+        paths: triplet folders, dataset folders, parents of triplets, or glob patterns.
+        model: a ``methods.ModelMethod`` (or any method, e.g. a baseline).
         out: output folder; one sub-folder per triplet.
         config: options.
         progress: tqdm ``disable`` semantics (None: only on a terminal; True: silent).
+        on_triplet: called (in the calling thread) with each triplet's
+            :class:`TripletOutcome`: skipped ones first, then each as soon as its files are
+            written (with a shared preview range, once the range is known at the end).
 
     Returns:
         The files written, per triplet in ``OUTPUT_FILES`` order (skipped triplets absent).
@@ -439,9 +465,14 @@ def infer(
     Raises:
         InputError: bad inputs (before anything is written where detectable up front).
         FormatError: an image cannot be decoded.
+        IncompleteRunError: with ``keep_going``, at the end, when some triplets failed.
     """
+    report = on_triplet or (lambda outcome: None)
     triplets = io.find_triplets(paths)
-    check_inputs_present(triplets, model)
+    triplets, failed = _checked_inputs(triplets, model, config.keep_going)
+    for folder, reason in failed:
+        _log_failure(folder, reason)
+    total = len(triplets) + len(failed)
     if config.match_exposure and "defocus" not in model.inputs:
         logger.warning("--match-exposure ignored: %s does not read the defocused image",
                        model.name)
@@ -455,23 +486,59 @@ def infer(
     if len(todo) < len(triplets):
         logger.info("skipping %d triplet(s) already done with this model "
                     "(use --overwrite to redo)", len(triplets) - len(todo))
+    for folder in (t for t in triplets if previous[t] == wanted):
+        report(TripletOutcome(folder, _existing_outputs(out_dir / names[folder]), skipped=True))
     stale = sum(previous[t] is not None for t in todo)
     if stale:
         logger.info("redoing %d triplet(s) done with another model", stale)
-    if not todo:
-        return []
-    range_mode = config.value_range if isinstance(config.value_range, str) else "fixed"
-    run = RunInfo(method, config.batch_size, range_mode)
-    return _run_pipeline(todo, model, {t: out_dir / names[t] for t in todo}, run, config,
-                         progress)
+    written: list[Path] = []
+    if todo:
+        range_mode = config.value_range if isinstance(config.value_range, str) else "fixed"
+        run = RunInfo(method, config.batch_size, range_mode)
+        written = _run_pipeline(todo, model, {t: out_dir / names[t] for t in todo}, run,
+                                config, progress, report, failed)
+    if failed:
+        raise IncompleteRunError(failed, total)
+    return written
 
 
-def _run_pipeline(todo, method, folders, run, config: InferConfig, progress) -> list[Path]:
+def _checked_inputs(triplets: list[Path], method: Method, keep_going: bool):
+    """:func:`check_inputs_present` per triplet: (good triplets, [(bad triplet, reason)]);
+    without ``keep_going`` the first bad triplet raises."""
+    if not keep_going:
+        check_inputs_present(triplets, method)
+        return triplets, []
+    good, failed = [], []
+    for folder in triplets:
+        try:
+            check_inputs_present([folder], method)
+        except InputError as err:
+            failed.append((folder, str(err)))
+        else:
+            good.append(folder)
+    return good, failed
+
+
+def _log_failure(folder: Path, reason: str) -> None:
+    """One error line naming the triplet (``--keep-going`` goes on after it)."""
+    named = reason if str(folder) in reason else f"{folder}: {reason}"
+    logger.error("%s (left out, going on)", named)
+
+
+def _existing_outputs(folder: Path) -> tuple[Path, ...]:
+    """The output files a finished triplet folder holds, in writing order."""
+    return tuple(folder / name for name in OUTPUT_FILES if (folder / name).is_file())
+
+
+def _run_pipeline(todo, method, folders, run, config: InferConfig, progress, report,
+                  failed: list[tuple[Path, str]]) -> list[Path]:
     """Decode ahead, predict in same-size batches, encode behind; returns files in order.
 
-    The main thread only runs the forward passes; every decode and encode (and the map
-    statistics) happens in the pools. An error stops the run after the writes already
-    queued have finished, so every triplet folder is either complete or without sidecar.
+    The main thread only runs the forward passes (and ``report``); every decode and encode
+    (and the map statistics) happens in the pools. An error stops the run after the writes
+    already queued have finished, so every triplet folder is either complete or without
+    sidecar; with ``config.keep_going`` a triplet that fails to decode or write (an
+    ``HdfdError``) is appended to ``failed`` instead, and the run goes on.
     """
     from tqdm import tqdm
 
@@ -482,14 +549,40 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress) -> 
     done: list[tuple[LoadedTriplet, float]] = []
     ranges: list[tuple[float, float]] = []
 
-    def load(folder: Path) -> LoadedTriplet:
-        return load_triplet(folder, method.inputs, config.match_exposure)
+    def fail(folder: Path, err: HdfdError) -> None:
+        if not config.keep_going:
+            raise err
+        failed.append((folder, str(err)))
+        _log_failure(folder, str(err))
+        report(TripletOutcome(folder, error=str(err)))
+
+    def load(folder: Path) -> LoadedTriplet | tuple[Path, HdfdError]:
+        try:
+            return load_triplet(folder, method.inputs, config.match_exposure)
+        except HdfdError as err:
+            if not config.keep_going:
+                raise
+            return folder, err
+
+    def decoded(items):
+        for item in items:
+            if isinstance(item, tuple):
+                fail(*item)
+                bar.update(1)
+            else:
+                yield item
 
     def collect_one() -> None:
         item, seconds, future = pending.popleft()
-        written[item.path], own = future.result()
+        try:
+            written[item.path], own = future.result()
+        except HdfdError as err:
+            fail(item.path, err)
+            return
         ranges.append(own)
         done.append((item, seconds))
+        if not shared:
+            report(TripletOutcome(item.path, tuple(written[item.path])))
 
     with (
         io_pool(config.workers, "hdfd-read") as readers,
@@ -499,7 +592,7 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress) -> 
         loaded = prefetch(readers, todo, load, depth=config.batch_size + config.workers)
         if hasattr(method, "warm_up"):
             method.warm_up()  # overlaps with the first reads
-        for batch in batches_by_size(loaded, config.batch_size):
+        for batch in batches_by_size(decoded(loaded), config.batch_size):
             start = time.perf_counter()
             disparities = method_batch_predict(method, [item.images for item in batch])
             seconds = (time.perf_counter() - start) / len(batch)
@@ -508,20 +601,22 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress) -> 
                 future = writers.submit(_write_triplet, folders[item.path], light, disparity,
                                         seconds, run, fixed, not shared)
                 pending.append((light, seconds, future))
-            while len(pending) > 2 * config.workers + config.batch_size:
-                collect_one()
+            while pending and (pending[0][2].done()
+                               or len(pending) > 2 * config.workers + config.batch_size):
+                collect_one()  # finished writes are reported at once, in order
             bar.update(len(batch))
         while pending:
             collect_one()
-        if shared:
+        if shared and done:
             shared_range = (min(r[0] for r in ranges), max(r[1] for r in ranges))
-            _finish_shared(writers, done, folders, run, written, shared_range)
-    return [path for folder in todo for path in written[folder]]
+            _finish_shared(writers, done, folders, run, written, shared_range, report)
+    return [path for folder in todo if folder in written for path in written[folder]]
 
 
-def _finish_shared(pool, done, folders, run: RunInfo, written, shared_range) -> None:
+def _finish_shared(pool, done, folders, run: RunInfo, written, shared_range, report) -> None:
     """Shared preview range (min..max over every map of the run): previews + sidecars,
-    written by ``pool`` (the forward passes are over, so every core is free)."""
+    written by ``pool`` (the forward passes are over, so every core is free); each triplet
+    is reported once its sidecar is written."""
     logger.info("shared preview range %.3f..%.3f px", *shared_range)
 
     def finish(item: LoadedTriplet, seconds: float) -> list[Path]:
@@ -532,3 +627,4 @@ def _finish_shared(pool, done, folders, run: RunInfo, written, shared_range) -> 
     futures = [(item.path, pool.submit(finish, item, seconds)) for item, seconds in done]
     for path, future in futures:
         written[path] += future.result()
+        report(TripletOutcome(path, tuple(written[path])))

@@ -641,18 +641,19 @@ def find_triplets(paths: Iterable[str | os.PathLike[str]], split: str | None = N
 
     Args:
         paths: triplet folders, dataset folders (``train/`` and ``test/`` inside) or folders
-            whose sub-folders are triplets (shell globs are expanded by the shell).
+            whose sub-folders are triplets; glob patterns among them (quoted, so the shell
+            left them alone) are expanded here (:func:`expand_globs`).
         split: with a dataset folder, only this split (``"train"`` or ``"test"``).
 
     Returns:
         Sorted, de-duplicated triplet folders.
 
     Raises:
-        InputError: a path does not exist or holds no triplet.
+        InputError: a path does not exist, a pattern matches nothing, or a path holds no
+            triplet.
     """
     found: set[Path] = set()
-    for raw_path in paths:
-        path = Path(raw_path)
+    for path in expand_globs(paths):
         if not path.exists():
             raise InputError(f"{path}: no such file or folder")
         triplets = _triplets_under(path, split)
@@ -666,6 +667,32 @@ def find_triplets(paths: Iterable[str | os.PathLike[str]], split: str | None = N
     if not found:
         raise InputError("no input triplets given")
     return sorted(found)
+
+
+GLOB_CHARACTERS = "*?["
+
+
+def expand_globs(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
+    """Replace each glob pattern (``data/j*``, ``runs/*/test``) by its matches, sorted.
+
+    A path that exists as written is never treated as a pattern (a folder named ``[1]``).
+
+    Raises:
+        InputError: a pattern matches nothing.
+    """
+    import glob
+
+    expanded: list[Path] = []
+    for raw_path in paths:
+        text = os.fspath(raw_path)
+        if not any(c in text for c in GLOB_CHARACTERS) or Path(text).exists():
+            expanded.append(Path(text))
+            continue
+        matches = sorted(glob.glob(text))
+        if not matches:
+            raise InputError(f"{text}: no file or folder matches this pattern")
+        expanded += [Path(m) for m in matches]
+    return expanded
 
 
 def _triplets_under(path: Path, split: str | None) -> list[Path]:

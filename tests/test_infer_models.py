@@ -135,7 +135,7 @@ def test_cli_infer_prints_paths_and_maps_errors(ckpts, triplets, tmp_path, monke
     assert result.exit_code == 0, result.output
     lines = result.stdout.splitlines()
     assert len(lines) == 12 and all(__import__("os").path.isfile(p) for p in lines)
-    assert runner.invoke(cli.cli, args).stdout == ""  # all done: nothing written
+    assert runner.invoke(cli.cli, args).stdout == result.stdout  # all done: the same list
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
     monkeypatch.setattr("sys.argv", ["hdfd", "infer", str(triplets[0]), "--model", str(bad),
