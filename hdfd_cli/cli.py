@@ -208,7 +208,11 @@ def _rich_table(rep, console) -> None:
 @click.argument("data", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--model", "models", multiple=True, metavar="CKPT|NAME",
               help="Checkpoint or shipped model (dfd, stereo, fusion) to score (repeat for "
-                   "several).")
+                   "several). Rows are labelled by run folder (best/last.pt) or file stem, "
+                   "or by the shipped name.")
+@click.option("--label", "labels", multiple=True, metavar="NAME",
+              help="Row label of the --model at the same position (give one per --model, "
+                   "in order, or none).")
 @click.option("--baseline", "baselines", multiple=True, type=click.Choice(["sgbm"]),
               help="Classical baseline to score (repeat for several).")
 @click.option("--max-disparity", type=click.FloatRange(min=0, min_open=True), default=None,
@@ -230,7 +234,7 @@ def _rich_table(rep, console) -> None:
 @_workers_option("Decoding threads.")
 @pass_state
 def evaluate_command(
-    state: AppState, data: tuple[Path, ...], models: tuple[str, ...],
+    state: AppState, data: tuple[Path, ...], models: tuple[str, ...], labels: tuple[str, ...],
     baselines: tuple[str, ...], max_disparity: float | None, averaging: str,
     split: str | None, fmt: str, figure: Path | None, figure_rows: int, device: str,
     precision: str, workers: int,
@@ -249,11 +253,15 @@ def evaluate_command(
 
     if not models and not baselines:
         raise click.UsageError("give at least one --model or --baseline")
+    if labels and len(labels) != len(models):
+        raise click.UsageError(f"give one --label per --model (in order) or none; got "
+                               f"{len(labels)} for {len(models)}")
     config = evaluate_lib.EvaluateConfig(
         max_disparity_px=max_disparity, averaging=averaging, split=split, figure=figure,
         figure_rows=figure_rows, workers=workers,
     )
-    methods = [resolve_model(m, device=device, precision=precision) for m in models]
+    methods = [resolve_model(m, device=device, precision=precision, label=label)
+               for m, label in zip(models, labels or [None] * len(models))]
     methods += [baselines_lib.build_baseline(b) for b in baselines]
     rep = evaluate_lib.evaluate(data, methods, config, progress=state.show_progress)
     if fmt == "table":

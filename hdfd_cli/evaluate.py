@@ -30,7 +30,7 @@ from hdfd_cli.infer import (
     prefetch,
     prepare_output_folder,
 )
-from hdfd_cli.methods import method_batch_predict
+from hdfd_cli.methods import distinct_names, method_batch_predict
 
 logger = logging.getLogger(__name__)
 
@@ -101,7 +101,7 @@ def evaluate(
                          f"({len(missing_gt)} of {len(triplets)} test triplets lack it)")
     if config.figure is not None:
         prepare_output_folder(Path(config.figure).parent)
-    methods, ground_truths = _with_data_range(_unique_names(methods), triplets,
+    methods, ground_truths = _with_data_range(distinct_names(methods), triplets,
                                               config.max_disparity_px)
     scores, samples = _score_all(triplets, methods, config, progress, ground_truths)
     policy = metrics.policy(config.max_disparity_px, config.averaging) | {
@@ -111,19 +111,6 @@ def evaluate(
     if config.figure is not None:
         report.write_figure_grid(config.figure, samples)
     return rep
-
-
-def _unique_names(methods: Sequence[Method]) -> list[Method]:
-    """Give methods sharing a name (two ``best.pt``) distinct names: best, best#2."""
-    seen: dict[str, int] = {}
-    unique = []
-    for method in methods:
-        count = seen.get(method.name, 0) + 1
-        seen[method.name] = count
-        if count > 1:
-            method = dataclasses.replace(method, name=f"{method.name}#{count}")
-        unique.append(method)
-    return unique
 
 
 def _with_data_range(methods, triplets, cap: float | None):

@@ -14,7 +14,9 @@ and ``train``). Nothing here reads images or writes files.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -74,6 +76,8 @@ class ModelMethod:
         device: torch device it runs on.
         precision: precision asked for (``auto``, ``fp32``, ``bf16``).
         precision_used: what ``auto`` resolved to on this device.
+        shipped: a shipped model (``spec`` was its name), not a file given by path.
+        labelled: ``name`` was given by the user (``--label``), not derived.
         warmed: :meth:`warm_up` has run (it runs once per method, not once per run).
     """
 
@@ -86,6 +90,8 @@ class ModelMethod:
     device: Any
     precision: str
     precision_used: str
+    shipped: bool = False
+    labelled: bool = False
     warmed: bool = field(default=False, repr=False, compare=False)
 
     def describe(self) -> dict[str, Any]:
@@ -181,11 +187,12 @@ def _display_name(spec: str, path: Path) -> str:
 
 
 def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
-                  precision: str = "auto") -> ModelMethod:
+                  precision: str = "auto", label: str | None = None) -> ModelMethod:
     """Turn a ``--model`` value into a runnable method.
 
     ``spec`` is a checkpoint path (``.pt``/``.pth``/``.safetensors``) or the name of a shipped
-    model (``shipped_models()``: dfd, stereo, fusion).
+    model (``shipped_models()``: dfd, stereo, fusion). Its ``name`` (the label of report rows)
+    is ``label`` when given, else derived from ``spec`` (:func:`_display_name`).
 
     Raises:
         InputError: no such file or shipped model, unknown suffix, bad device or precision.
@@ -193,7 +200,8 @@ def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
     """
     from hdfd_cli.models import INPUTS, resolve_precision
 
-    path = shipped_model_path(spec) if _is_model_name(spec) else Path(spec)
+    shipped = _is_model_name(spec)
+    path = shipped_model_path(spec) if shipped else Path(spec)
     if not path.is_file():
         raise InputError(f"{spec}: no such checkpoint file")
     if path.suffix.lower() not in CHECKPOINT_SUFFIXES:
@@ -204,7 +212,7 @@ def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
     if arch not in INPUTS:
         raise CheckpointError(f"{spec}: checkpoint has unknown arch {arch!r}")
     return ModelMethod(
-        name=_display_name(spec, path),
+        name=label or _display_name(spec, path),
         inputs=tuple(INPUTS[arch]),
         model=model,
         info={**info, "arch": arch},
@@ -213,6 +221,8 @@ def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
         device=run_device,
         precision=precision,
         precision_used=resolve_precision(precision, run_device),
+        shipped=shipped,
+        labelled=bool(label),
     )
 
 
@@ -236,6 +246,33 @@ def _sha256(path: Path) -> str:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             digest.update(chunk)
     return digest.hexdigest()
+
+
+def distinct_names(methods: Sequence[Method]) -> list[Method]:
+    """Give methods that share a derived name distinct ones, so report rows can be told apart.
+
+    Among methods sharing a name, a shipped model becomes ``NAME (shipped)`` and a checkpoint
+    file its path as given (``runs/fusion/best.pt``); names the user gave (``--label``) and
+    baselines are kept. Names still shared (the same file twice) get ``#2``, ``#3``...
+    """
+    counts = Counter(m.name for m in methods)
+    renamed = [_qualified(m) if counts[m.name] > 1 else m for m in methods]
+    seen: Counter[str] = Counter()
+    unique = []
+    for method in renamed:
+        seen[method.name] += 1
+        if seen[method.name] > 1:
+            method = dataclasses.replace(method, name=f"{method.name}#{seen[method.name]}")
+        unique.append(method)
+    return unique
+
+
+def _qualified(method: Method) -> Method:
+    """A clashing derived name made explicit (see :func:`distinct_names`)."""
+    if not isinstance(method, ModelMethod) or method.labelled:
+        return method
+    name = f"{method.name} (shipped)" if method.shipped else method.source
+    return dataclasses.replace(method, name=name)
 
 
 def method_batch_predict(method: Method, batch: Sequence[dict[str, np.ndarray]]):
