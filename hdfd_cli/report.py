@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from hdfd_cli import io, metrics
+from hdfd_cli import io, metrics, pictures
 
 COLUMNS = (
     ("method", "Method"),
@@ -195,9 +195,11 @@ class FigureSample:
 def figure_grid(samples: list[FigureSample], tile_width: int = 240) -> np.ndarray:
     """Draw the Fig. 4-style grid: inputs, ground truth, then per method disparity and error.
 
-    Each row is one triplet; its disparity tiles share the ground truth's range (turbo
-    colours); error tiles show |estimate − gt| from 0 (black) to ``ERROR_MAP_MAX_PX`` px
-    (white, inferno colours), unscored pixels blue-grey. A legend strip closes the picture.
+    Each row is one triplet. Every disparity tile of the grid shares one range, the scored
+    ground truth's min..max over all rows (turbo colours); error tiles show |estimate − gt|
+    from 0 (black) to ``ERROR_MAP_MAX_PX`` px (white, inferno colours), unscored pixels
+    blue-grey. A legend closes the picture: the disparity colour bar and the error colour
+    bar, each with ticks in px. Labels are white on a translucent dark plate.
 
     Returns:
         uint8 (H, W, 3) RGB.
@@ -207,10 +209,20 @@ def figure_grid(samples: list[FigureSample], tile_width: int = 240) -> np.ndarra
     h0, w0 = samples[0].ground_truth_px.shape
     tile_h = max(1, round(tile_width * h0 / w0))
     headings = _figure_headings(samples[0])
+    value_range = _shared_range(samples)
     rows = [_header_strip(headings, tile_width)]
-    rows += [_figure_row(s, tile_width, tile_h) for s in samples]
-    rows.append(_legend_strip(len(headings) * tile_width))
+    rows += [_figure_row(s, tile_width, tile_h, value_range) for s in samples]
+    rows.append(_legend_strip(len(headings) * tile_width, value_range))
     return np.concatenate(rows, axis=0)
+
+
+def _shared_range(samples: list[FigureSample]) -> tuple[float, float]:
+    """min..max px of the scored ground truth over every sample (one colour bar for all)."""
+    ranges = [io.disparity_range(np.where(s.scored, s.ground_truth_px, np.nan))
+              for s in samples if s.scored.any()]
+    if not ranges:
+        return 0.0, 1.0
+    return min(r[0] for r in ranges), max(r[1] for r in ranges)
 
 
 def write_figure_grid(path: str | Path, samples: list[FigureSample], tile_width: int = 240):
@@ -225,14 +237,13 @@ def _figure_headings(sample: FigureSample) -> list[str]:
     return names
 
 
-def _figure_row(sample: FigureSample, tile_w: int, tile_h: int) -> np.ndarray:
-    value_range = io.disparity_range(np.where(sample.scored, sample.ground_truth_px, np.nan))
+def _figure_row(sample: FigureSample, tile_w: int, tile_h: int,
+                value_range: tuple[float, float]) -> np.ndarray:
     tiles = [_to_uint8(image) for image in sample.inputs.values()]
     gt_shown = np.where(sample.scored, sample.ground_truth_px, np.nan)
     tiles.append(io.disparity_preview(gt_shown, value_range))
     captions = [""] * len(tiles)
     captions[0] = sample.name
-    captions[-1] = f"{value_range[0]:.1f}-{value_range[1]:.1f} px"
     for estimate in sample.estimates_px.values():
         err = metrics.absolute_error_px(estimate, sample.ground_truth_px)
         mae = float(err[sample.scored].mean()) if sample.scored.any() else float("nan")
@@ -240,7 +251,7 @@ def _figure_row(sample: FigureSample, tile_w: int, tile_h: int) -> np.ndarray:
         captions += ["", f"MAE {mae:.2f} px"]
     resized = [_fit_tile(t, tile_w, tile_h) for t in tiles]
     for tile, caption in zip(resized, captions):
-        _put_text(tile, caption, (4, tile_h - 6))
+        pictures.draw_label(tile, caption, (5, tile_h - 6))
     return np.concatenate(resized, axis=1)
 
 
@@ -265,40 +276,35 @@ def _fit_tile(image: np.ndarray, tile_w: int, tile_h: int) -> np.ndarray:
     return np.ascontiguousarray(cv2.resize(image, (tile_w, tile_h), interpolation=interp))
 
 
-def _put_text(image: np.ndarray, text: str, origin: tuple[int, int], scale: float = 0.45):
-    """Draw white text with a black outline in place (ASCII only)."""
-    import cv2
-
-    if not text:
-        return
-    text = text.encode("ascii", "replace").decode("ascii")
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    cv2.putText(image, text, origin, font, scale, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(image, text, origin, font, scale, (255, 255, 255), 1, cv2.LINE_AA)
-
-
 def _header_strip(headings: list[str], tile_w: int) -> np.ndarray:
     strip = np.full((24, tile_w * len(headings), 3), 255, np.uint8)
-    import cv2
-
     for i, heading in enumerate(headings):
-        cv2.putText(strip, heading.encode("ascii", "replace").decode("ascii"),
-                    (i * tile_w + 4, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
-                    cv2.LINE_AA)
+        pictures.draw_text(strip, heading, (i * tile_w + 4, 17))
     return strip
 
 
-def _legend_strip(width: int) -> np.ndarray:
-    """Error colour bar 0 → ERROR_MAP_MAX_PX px with labels, on white."""
-    import cv2
+def _legend_strip(width: int, value_range: tuple[float, float]) -> np.ndarray:
+    """The disparity colour bar (the grid's shared range) and the error colour bar, side by
+    side on white when both fit, else one above the other; ticks in px."""
+    low, high = value_range
+    bars = [(f"disparity {low:.1f}-{high:.1f} px",
+             lambda n: pictures.disparity_bar(value_range, n), value_range, None),
+            ("|error|", lambda n: pictures.error_bar(ERROR_MAP_MAX_PX, n),
+             (0.0, ERROR_MAP_MAX_PX), f"{ERROR_MAP_MAX_PX:g}+")]
+    half = width // 2
+    side_by_side = all(_bar_room(title, half) >= MIN_BAR_PX for title, *_ in bars)
+    widths = [half, width - half] if side_by_side else [width, width]
+    strips = []
+    for (title, draw, bar_range, top_label), strip_w in zip(bars, widths):
+        length = max(MIN_BAR_PX // 2, min(320, _bar_room(title, strip_w)))
+        strips.append(pictures.colorbar_strip(draw(length), bar_range, title, width_px=strip_w,
+                                              top_label=top_label))
+    return np.concatenate(strips, axis=1 if side_by_side else 0)
 
-    strip = np.full((28, width, 3), 255, np.uint8)
-    bar_w = min(256, max(16, width - 200))
-    ramp = np.tile(np.linspace(0, 255, bar_w).astype(np.uint8), (12, 1))
-    bar = cv2.cvtColor(cv2.applyColorMap(ramp, cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
-    strip[8:20, 90 : 90 + bar_w] = bar[:, : max(0, min(bar_w, width - 90))]
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    cv2.putText(strip, "|error| 0 px", (4, 19), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(strip, f"{ERROR_MAP_MAX_PX:g}+ px", (94 + bar_w, 19), font, 0.4, (0, 0, 0), 1,
-                cv2.LINE_AA)
-    return strip
+
+MIN_BAR_PX = 64
+
+
+def _bar_room(title: str, strip_w: int) -> int:
+    """Bar length that fits in a strip after the title and the last tick's label."""
+    return strip_w - pictures.text_width(title) - 14 - 40

@@ -71,7 +71,7 @@ def test_figure_grid_layout_and_error_tiles(tmp_path):
     grid = report.figure_grid([sample, sample], tile_width=80)
     tile_h = 60
     # 2 inputs + gt + 2 × (disparity, error) = 7 columns; header, 2 rows, legend
-    assert grid.shape == (24 + 2 * tile_h + 28, 7 * 80, 3) and grid.dtype == np.uint8
+    assert grid.shape == (24 + 2 * tile_h + 36, 7 * 80, 3) and grid.dtype == np.uint8
     row0 = grid[24 : 24 + tile_h]
     perfect_err = row0[20:40, 4 * 80 + 10 : 4 * 80 + 70]
     off_err = row0[20:40, 6 * 80 + 10 : 6 * 80 + 70]
@@ -81,3 +81,25 @@ def test_figure_grid_layout_and_error_tiles(tmp_path):
     assert io.read_png(path).shape[1] == 7 * 240
     with pytest.raises(ValueError):
         report.figure_grid([])
+
+
+def test_figure_grid_shares_one_disparity_range_with_a_colour_bar():
+    h, w = 30, 40
+    near = np.tile(np.linspace(5, 45, w, dtype=np.float32), (h, 1))
+    far = np.clip(near, None, 25.0)
+    rgb = np.full((h, w, 3), 0.95, np.float32)  # a bright tile: labels must stay readable
+    samples = [report.FigureSample(name=f"row{i}", inputs={"left": rgb}, ground_truth_px=gt,
+                                   estimates_px={"m": gt}, scored=np.isfinite(gt))
+               for i, gt in enumerate((far, near))]
+    grid = report.figure_grid(samples, tile_width=80)
+    tile_h, top = 60, 24
+    far_gt = grid[top : top + tile_h, 80:160]
+    near_gt = grid[top + tile_h : top + 2 * tile_h, 80:160]
+    # one range for the grid: 25 px is not drawn as the top colour in the far row
+    assert not np.array_equal(far_gt[30, -2], near_gt[30, -2])
+    np.testing.assert_array_equal(far_gt[30, 2], near_gt[30, 2])
+    legend = grid[top + 2 * tile_h :]
+    top_colour = io.disparity_preview(np.full((1, 1), 45.0, np.float32), (5.0, 45.0))[0, 0]
+    assert (legend == top_colour).all(axis=2).any()  # the bar reaches the top colour
+    label = grid[top + tile_h - 16 : top + tile_h - 4, 2:40]  # "row0" on the bright tile
+    assert label.mean() < 0.6 * 0.95 * 255  # on a dark plate
