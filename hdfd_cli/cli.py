@@ -147,11 +147,23 @@ def _parse_range(value: str) -> str | tuple[float, float]:
 @click.option("--keep-going", is_flag=True,
               help="Log a triplet that cannot be read or written, go on with the others, and "
                    "exit 1 at the end with the count.")
+@click.option("--legend", is_flag=True,
+              help="Also write disparity_legend.png: the preview's colour bar, in px.")
+@click.option("--depth", is_flag=True,
+              help="Also write depth.pfm (metres) and points.ply (coloured point cloud); "
+                   "needs the focal length and baseline (flags or meta.json).")
+@click.option("--focal-length", "focal_length_px", type=click.FloatRange(min=0, min_open=True),
+              default=None, metavar="PX",
+              help="Rectified focal length for --depth, px [default: meta.json].")
+@click.option("--baseline", "baseline_m", type=click.FloatRange(min=0, min_open=True),
+              default=None, metavar="M",
+              help="Baseline for --depth, metres [default: meta.json].")
 @pass_state
 def infer_command(
     state: AppState, triplets: tuple[Path, ...], model_spec: str, out: Path, overwrite: bool,
     batch_size: int, device: str, precision: str, value_range: str, match_exposure: bool,
-    workers: int, keep_going: bool,
+    workers: int, keep_going: bool, legend: bool, depth: bool, focal_length_px: float | None,
+    baseline_m: float | None,
 ) -> None:
     """Predict disparity for triplet folders, dataset folders or globs of them.
 
@@ -163,6 +175,7 @@ def infer_command(
       disparity.png        16-bit, value = disparity x 256, 0 = invalid
       disparity_color.png  turbo preview
       disparity.json       sidecar: model, precision, device, time, size, range
+    and with --legend disparity_legend.png, with --depth depth.pfm and points.ply.
     Prints each triplet's files on stdout, one per line, as soon as they are written;
     a triplet done by an earlier run is skipped and its files are printed too, so a rerun
     prints the same list. Images of any size are padded, never resized. DfD reads
@@ -174,6 +187,7 @@ def infer_command(
     config = infer_lib.InferConfig(
         batch_size=batch_size, value_range=_parse_range(value_range), overwrite=overwrite,
         match_exposure=match_exposure, workers=workers, keep_going=keep_going,
+        legend=legend, depth=depth, focal_length_px=focal_length_px, baseline_m=baseline_m,
     )
     method = resolve_model(model_spec, device=device, precision=precision)
 
@@ -186,6 +200,47 @@ def infer_command(
 
 
 # --- end infer ---
+
+# --- rectify ---
+
+
+@cli.command("rectify")
+@click.argument("calibration", type=click.Path(path_type=Path, dir_okay=False))
+@click.argument("left", type=click.Path(path_type=Path, dir_okay=False))
+@click.argument("right", type=click.Path(path_type=Path, dir_okay=False))
+@click.argument("defocus", type=click.Path(path_type=Path, dir_okay=False))
+@click.option("--out", required=True, type=click.Path(path_type=Path, file_okay=False),
+              help="The triplet folder to write.")
+@click.option("--unit", type=click.Choice(["m", "cm", "mm"]), default="m",
+              help="Unit of the calibration's T (the square size's unit when calibrating).")
+@click.option("--alpha", type=click.FloatRange(0, 1), default=0.0,
+              help="0: crop to valid pixels (no black border); 1: keep every pixel.")
+@click.option("--bits", type=click.Choice(["8", "16"]), default="16", help="PNG bits per channel.")
+@click.option("--overwrite", is_flag=True, help="Redo a finished triplet folder.")
+def rectify_command(calibration: Path, left: Path, right: Path, defocus: Path, out: Path,
+                    unit: str, alpha: float, bits: str, overwrite: bool) -> None:
+    """Rectify a calibrated DSLR pair (plus the defocused left shot) into a triplet.
+
+    CALIBRATION is an OpenCV stereo calibration, YAML/XML (cv2.FileStorage) or JSON, with
+    K1, D1, K2, D2, R, T (X2 = R X1 + T). LEFT and DEFOCUS are shot from camera 1's position
+    and both warped by its map; RIGHT by camera 2's. meta.json records the rectified focal
+    length (px), baseline (m) and principal point, which infer --depth uses.
+
+    \b
+    Example:
+      hdfd rectify stereo.yml L.jpg R.jpg L_f2.8.jpg --out real/0001 --unit mm
+      hdfd infer real/0001 --out pred --depth
+    """
+    from hdfd_cli.rig import RectifyConfig, rectify_triplet
+
+    config = RectifyConfig(translation_unit=unit, alpha=alpha, bits=int(bits),
+                           overwrite=overwrite)
+    folder, camera = rectify_triplet(calibration, left, right, defocus, out, config)
+    click.echo(f"{folder}\tfocal_length={camera.focal_length_px:.2f}px"
+               f"\tbaseline={camera.baseline_m:.5g}m")
+
+
+# --- end rectify ---
 
 # --- evaluate ---
 

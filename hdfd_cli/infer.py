@@ -10,6 +10,15 @@ runs on the next batch, so that file I/O hides behind the forward pass. Per trip
     disparity_color.png  8-bit turbo preview (range in the sidecar)
     disparity.json       sidecar, written last: model, precision, device, time, size...
 
+and on request (``legend``, ``depth``)::
+
+    disparity_legend.png the preview's colour bar, ticks in px, with the range used
+    depth.pfm            float32 metres, Z = f·B/d (NaN where d is invalid)
+    points.ply           coloured point cloud, metres, left camera frame (x right, y down)
+
+Depth needs the rectified focal length (px) and baseline (m): from the flags, else from the
+triplet's ``meta.json`` (``"camera"``, written by ``hdfd rectify``).
+
 Both PNGs are stored uncompressed (:data:`COMPRESS_PNG`): deflate would cost 10–30 ms of CPU
 per 960×540 triplet, taken from the cores the forward pass is using, to save 1.2–2.4 MB.
 
@@ -56,6 +65,10 @@ logger = logging.getLogger(__name__)
 OUTPUT_FILES = ("disparity.pfm", "disparity.png", "disparity_color.png", "disparity.json")
 """Files written per triplet, in writing order (the sidecar last marks the triplet done)."""
 SIDECAR = OUTPUT_FILES[-1]
+LEGEND_FILE = "disparity_legend.png"
+DEPTH_FILES = ("depth.pfm", "points.ply")
+ALL_OUTPUT_FILES = (*OUTPUT_FILES[:2], *DEPTH_FILES, OUTPUT_FILES[2], LEGEND_FILE, SIDECAR)
+"""Every file a triplet can get, in writing order (the optional ones when asked for)."""
 COMPRESS_PNG = False
 """Deflate-compress ``disparity.png`` and the preview (True: OpenCV's default, its fastest
 compressing setting, ~10× slower to write than stored; files 2× (noisy maps) to 5–30×
@@ -80,6 +93,10 @@ class InferConfig:
         keep_going: a triplet that cannot be read or written is logged and left out, the
             run goes on, and :class:`IncompleteRunError` is raised at the end (instead of
             stopping at the first bad triplet).
+        legend: also write ``disparity_legend.png`` (the preview's colour bar).
+        depth: also write ``depth.pfm`` (m) and ``points.ply``.
+        focal_length_px: rectified focal length for ``depth`` (None: from ``meta.json``).
+        baseline_m: baseline for ``depth`` (None: from ``meta.json``).
     """
 
     batch_size: int = 4
@@ -88,10 +105,25 @@ class InferConfig:
     match_exposure: bool = False
     workers: int = 2
     keep_going: bool = False
+    legend: bool = False
+    depth: bool = False
+    focal_length_px: float | None = None
+    baseline_m: float | None = None
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.workers < 1:
             raise InputError("batch size and workers must be at least 1")
+        for name in ("focal_length_px", "baseline_m"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise InputError(f"{name} must be positive, got {value}")
+
+    @property
+    def outputs(self) -> tuple[str, ...]:
+        """The files each triplet gets with these options, in writing order."""
+        wanted = set(OUTPUT_FILES) | ({LEGEND_FILE} if self.legend else set())
+        wanted |= set(DEPTH_FILES) if self.depth else set()
+        return tuple(name for name in ALL_OUTPUT_FILES if name in wanted)
         if isinstance(self.value_range, str):
             if self.value_range not in RANGE_MODES:
                 raise InputError(f"--range must be auto, shared or LOW:HIGH, "
@@ -113,6 +145,7 @@ class LoadedTriplet:
         ground_truth_px: float32 (H, W) when loaded with ``need_disparity``, else None.
         exposure: the exposure fit (JSON-ready) when ``match_exposure`` ran.
         linear_inputs: names of the images that were read linear (RAW).
+        camera: the rectified camera (``rig.RectifiedCamera``) when depth is written.
     """
 
     path: Path
@@ -120,6 +153,7 @@ class LoadedTriplet:
     ground_truth_px: np.ndarray | None = None
     exposure: dict[str, Any] | None = None
     linear_inputs: tuple[str, ...] = ()
+    camera: Any = None
 
     @property
     def size_hw(self) -> tuple[int, int]:
@@ -337,6 +371,7 @@ class RunInfo:
     method: dict[str, Any]
     batch_size: int
     range_mode: str
+    legend: bool = False
 
 
 def write_outputs(
@@ -362,10 +397,25 @@ def _write_triplet(folder, loaded, disparity_px, seconds, run, value_range, side
     stats = finite_stats(disparity_px)
     written = [io.write_pfm(folder / OUTPUT_FILES[0], disparity_px),
                io.write_disparity_png(folder / OUTPUT_FILES[1], disparity_px, COMPRESS_PNG)]
+    if loaded.camera is not None:
+        written += write_depth(folder, disparity_px, loaded.images["left"], loaded.camera)
     if sidecar:
         written += finish_outputs(folder, loaded, disparity_px, seconds, run, value_range,
                                   stats)
     return written, own_range(stats)
+
+
+def write_depth(folder: Path, disparity_px: np.ndarray, left_srgb: np.ndarray,
+                camera) -> list[Path]:
+    """Write ``depth.pfm`` (float32 m) and ``points.ply`` (one point per valid pixel,
+    coloured by the left image, float32 (H, W, 3) sRGB in [0, 1])."""
+    from hdfd_cli import rig
+
+    depth_m = rig.depth_from_disparity(disparity_px, camera.focal_length_px, camera.baseline_m)
+    colours = np.rint(np.clip(left_srgb, 0.0, 1.0) * 255.0).astype(np.uint8)
+    xyz, rgb = rig.point_cloud(depth_m, colours, camera)
+    return [io.write_pfm(folder / DEPTH_FILES[0], depth_m),
+            io.write_ply(folder / DEPTH_FILES[1], xyz, rgb)]
 
 
 def finite_stats(disparity_px: np.ndarray) -> dict[str, float | None]:
@@ -403,11 +453,15 @@ def finish_outputs(
     """
     stats = finite_stats(disparity_px) if stats is None else stats
     shown = value_range if value_range is not None else own_range(stats)
-    preview = io.write_disparity_preview(folder / OUTPUT_FILES[2], disparity_px, shown,
-                                         COMPRESS_PNG)
+    written = [io.write_disparity_preview(folder / OUTPUT_FILES[2], disparity_px, shown,
+                                          COMPRESS_PNG)]
+    if run.legend:
+        from hdfd_cli import pictures
+
+        written.append(io.write_png(folder / LEGEND_FILE, pictures.disparity_legend(shown)))
     side = io.write_json(folder / SIDECAR,
                          _sidecar(loaded, disparity_px.shape, seconds, run, shown, stats))
-    return [preview, side]
+    return [*written, side]
 
 
 def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, Any]:
@@ -434,9 +488,23 @@ def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, 
             "preview": {"file": OUTPUT_FILES[2], "colormap": "turbo",
                         "range_px": [float(shown[0]), float(shown[1])],
                         "range_mode": run.range_mode},
+            **_optional_outputs(loaded, run),
         },
         "disparity_px": dict(stats),
     }
+
+
+def _optional_outputs(loaded: LoadedTriplet, run: RunInfo) -> dict[str, Any]:
+    """Sidecar entries of the legend and depth files, when written."""
+    entries: dict[str, Any] = {}
+    if run.legend:
+        entries["legend"] = {"file": LEGEND_FILE, "unit": "px"}
+    if loaded.camera is not None:
+        entries["depth_pfm"] = {"file": DEPTH_FILES[0], "unit": "m", "invalid": "NaN",
+                                "camera": loaded.camera.as_dict()}
+        entries["points_ply"] = {"file": DEPTH_FILES[1], "unit": "m",
+                                 "frame": "left camera: x right, y down, z forward"}
+    return entries
 
 
 def infer(
@@ -469,7 +537,7 @@ def infer(
     """
     report = on_triplet or (lambda outcome: None)
     triplets = io.find_triplets(paths)
-    triplets, failed = _checked_inputs(triplets, model, config.keep_going)
+    triplets, failed = _checked_inputs(triplets, model, config)
     for folder, reason in failed:
         _log_failure(folder, reason)
     total = len(triplets) + len(failed)
@@ -482,19 +550,22 @@ def infer(
     # done = the sidecar names this very method; another model's outputs are redone
     previous = {t: None if config.overwrite else done_by(out_dir / names[t]) for t in triplets}
     wanted = json.loads(json.dumps(method))
-    todo = [t for t in triplets if previous[t] != wanted]
-    if len(todo) < len(triplets):
+    finished = [t for t in triplets if previous[t] == wanted
+                and all((out_dir / names[t] / f).is_file() for f in config.outputs)]
+    todo = [t for t in triplets if t not in set(finished)]
+    if finished:
         logger.info("skipping %d triplet(s) already done with this model "
-                    "(use --overwrite to redo)", len(triplets) - len(todo))
-    for folder in (t for t in triplets if previous[t] == wanted):
-        report(TripletOutcome(folder, _existing_outputs(out_dir / names[folder]), skipped=True))
+                    "(use --overwrite to redo)", len(finished))
+    for folder in finished:
+        report(TripletOutcome(folder, _existing_outputs(out_dir / names[folder], config),
+                              skipped=True))
     stale = sum(previous[t] is not None for t in todo)
     if stale:
         logger.info("redoing %d triplet(s) done with another model", stale)
     written: list[Path] = []
     if todo:
         range_mode = config.value_range if isinstance(config.value_range, str) else "fixed"
-        run = RunInfo(method, config.batch_size, range_mode)
+        run = RunInfo(method, config.batch_size, range_mode, config.legend)
         written = _run_pipeline(todo, model, {t: out_dir / names[t] for t in todo}, run,
                                 config, progress, report, failed)
     if failed:
@@ -502,16 +573,21 @@ def infer(
     return written
 
 
-def _checked_inputs(triplets: list[Path], method: Method, keep_going: bool):
-    """:func:`check_inputs_present` per triplet: (good triplets, [(bad triplet, reason)]);
-    without ``keep_going`` the first bad triplet raises."""
-    if not keep_going:
+def _checked_inputs(triplets: list[Path], method: Method, config: InferConfig):
+    """:func:`check_inputs_present` (and, for depth, :func:`triplet_camera`) per triplet:
+    (good triplets, [(bad triplet, reason)]); without ``keep_going`` the first bad one
+    raises."""
+    if not config.keep_going:
         check_inputs_present(triplets, method)
+        for folder in triplets if config.depth else ():
+            triplet_camera(folder, config)
         return triplets, []
     good, failed = [], []
     for folder in triplets:
         try:
             check_inputs_present([folder], method)
+            if config.depth:
+                triplet_camera(folder, config)
         except InputError as err:
             failed.append((folder, str(err)))
         else:
@@ -525,9 +601,33 @@ def _log_failure(folder: Path, reason: str) -> None:
     logger.error("%s (left out, going on)", named)
 
 
-def _existing_outputs(folder: Path) -> tuple[Path, ...]:
-    """The output files a finished triplet folder holds, in writing order."""
-    return tuple(folder / name for name in OUTPUT_FILES if (folder / name).is_file())
+def _existing_outputs(folder: Path, config: InferConfig) -> tuple[Path, ...]:
+    """The output files of a finished triplet folder these options ask for, in writing
+    order."""
+    return tuple(folder / name for name in config.outputs if (folder / name).is_file())
+
+
+def triplet_camera(folder: Path, config: InferConfig):
+    """The rectified camera for depth: flags first, then ``meta.json``'s ``"camera"``.
+
+    Returns:
+        ``rig.RectifiedCamera`` (principal point from ``meta.json``, else the image centre).
+
+    Raises:
+        InputError: the focal length or the baseline is known from neither.
+    """
+    from hdfd_cli import rig
+
+    meta_path = folder / "meta.json"
+    recorded = rig.camera_from_meta(io.read_json(meta_path)) if meta_path.is_file() else None
+    focal = config.focal_length_px or (recorded.focal_length_px if recorded else None)
+    baseline = config.baseline_m or (recorded.baseline_m if recorded else None)
+    if focal is None or baseline is None:
+        raise InputError(f"{folder}: depth needs the focal length (px) and the baseline (m): "
+                         "give --focal-length and --baseline, or rectify the photos with "
+                         "hdfd rectify (it records them in meta.json)")
+    principal = recorded.principal_point_px if recorded else None
+    return rig.RectifiedCamera(float(focal), float(baseline), principal)
 
 
 def _run_pipeline(todo, method, folders, run, config: InferConfig, progress, report,
@@ -558,7 +658,10 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress, rep
 
     def load(folder: Path) -> LoadedTriplet | tuple[Path, HdfdError]:
         try:
-            return load_triplet(folder, method.inputs, config.match_exposure)
+            item = load_triplet(folder, method.inputs, config.match_exposure)
+            if config.depth:
+                item = dataclasses.replace(item, camera=triplet_camera(folder, config))
+            return item
         except HdfdError as err:
             if not config.keep_going:
                 raise
@@ -580,7 +683,7 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress, rep
             fail(item.path, err)
             return
         ranges.append(own)
-        done.append((item, seconds))
+        done.append((dataclasses.replace(item, images=dict.fromkeys(item.images)), seconds))
         if not shared:
             report(TripletOutcome(item.path, tuple(written[item.path])))
 
@@ -597,7 +700,7 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress, rep
             disparities = method_batch_predict(method, [item.images for item in batch])
             seconds = (time.perf_counter() - start) / len(batch)
             for item, disparity in zip(batch, disparities):
-                light = dataclasses.replace(item, images=dict.fromkeys(item.images))
+                light = dataclasses.replace(item, images=_kept_images(item, config))
                 future = writers.submit(_write_triplet, folders[item.path], light, disparity,
                                         seconds, run, fixed, not shared)
                 pending.append((light, seconds, future))
@@ -611,6 +714,13 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress, rep
             shared_range = (min(r[0] for r in ranges), max(r[1] for r in ranges))
             _finish_shared(writers, done, folders, run, written, shared_range, report)
     return [path for folder in todo if folder in written for path in written[folder]]
+
+
+def _kept_images(item: LoadedTriplet, config: InferConfig) -> dict[str, Any]:
+    """The images the writer still needs (the left one for the point cloud's colours); the
+    others are dropped (names kept, for the sidecar) so decoded batches are freed early."""
+    keep = {"left"} if config.depth else set()
+    return {name: (image if name in keep else None) for name, image in item.images.items()}
 
 
 def _finish_shared(pool, done, folders, run: RunInfo, written, shared_range, report) -> None:

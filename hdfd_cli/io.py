@@ -195,6 +195,39 @@ def write_pfm(path: str | os.PathLike[str], array: np.ndarray) -> Path:
     return write_bytes(path, header + body)
 
 
+# ----------------------------------------------------------------------------- PLY
+
+PLY_VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                       ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+"""One vertex of :func:`write_ply`: float32 x, y, z then uint8 red, green, blue."""
+
+
+def write_ply(path: str | os.PathLike[str], xyz: np.ndarray, rgb_u8: np.ndarray) -> Path:
+    """Write a coloured point cloud as binary little-endian PLY, atomically.
+
+    Args:
+        path: the ``.ply`` file.
+        xyz: (N, 3) positions (float, written as float32; hdfd uses metres).
+        rgb_u8: (N, 3) uint8 colours.
+    """
+    xyz = np.asarray(xyz)
+    rgb = np.asarray(rgb_u8)
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or rgb.shape != xyz.shape or rgb.dtype != np.uint8:
+        raise TypeError(f"need (N, 3) points and (N, 3) uint8 colours, got {xyz.shape} and "
+                        f"{rgb.shape} {rgb.dtype}")
+    vertices = np.empty(len(xyz), PLY_VERTEX)
+    for i, axis in enumerate("xyz"):
+        vertices[axis] = xyz[:, i]
+    for i, channel in enumerate(("red", "green", "blue")):
+        vertices[channel] = rgb[:, i]
+    header = ("ply\nformat binary_little_endian 1.0\ncomment written by hdfd\n"
+              f"element vertex {len(xyz)}\n"
+              "property float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+              "end_header\n")
+    return write_bytes(path, header.encode("ascii") + vertices.tobytes())
+
+
 # ----------------------------------------------------------------------------- PNG and images
 
 
