@@ -536,8 +536,9 @@ def infer(
         IncompleteRunError: with ``keep_going``, at the end, when some triplets failed.
     """
     report = on_triplet or (lambda outcome: None)
-    triplets = io.find_triplets(paths)
-    triplets, failed = _checked_inputs(triplets, model, config)
+    found = io.find_triplets(paths)
+    names = output_names(found)  # from every triplet: the same folders whatever fails
+    triplets, failed = _checked_inputs(found, model, config)
     for folder, reason in failed:
         _log_failure(folder, reason)
     total = len(triplets) + len(failed)
@@ -545,23 +546,9 @@ def infer(
         logger.warning("--match-exposure ignored: %s does not read the defocused image",
                        model.name)
     out_dir = prepare_output_folder(Path(out))
-    names = output_names(triplets)
     method = model.describe()
-    # done = the sidecar names this very method; another model's outputs are redone
-    previous = {t: None if config.overwrite else done_by(out_dir / names[t]) for t in triplets}
-    wanted = json.loads(json.dumps(method))
-    finished = [t for t in triplets if previous[t] == wanted
-                and all((out_dir / names[t] / f).is_file() for f in config.outputs)]
-    todo = [t for t in triplets if t not in set(finished)]
-    if finished:
-        logger.info("skipping %d triplet(s) already done with this model "
-                    "(use --overwrite to redo)", len(finished))
-    for folder in finished:
-        report(TripletOutcome(folder, _existing_outputs(out_dir / names[folder], config),
-                              skipped=True))
-    stale = sum(previous[t] is not None for t in todo)
-    if stale:
-        logger.info("redoing %d triplet(s) done with another model", stale)
+    todo = _not_done(triplets, {t: out_dir / names[t] for t in triplets}, method, config,
+                     report)
     written: list[Path] = []
     if todo:
         range_mode = config.value_range if isinstance(config.value_range, str) else "fixed"
@@ -571,6 +558,29 @@ def infer(
     if failed:
         raise IncompleteRunError(failed, total)
     return written
+
+
+def _not_done(triplets, folders, method: dict[str, Any], config: InferConfig,
+              report) -> list[Path]:
+    """The triplets to (re)do; the others are reported as skipped with their files.
+
+    Done = the sidecar names this very method and every file asked for exists; another
+    model's outputs (or a run without ``--depth``/``--legend``) are redone.
+    """
+    previous = {t: None if config.overwrite else done_by(folders[t]) for t in triplets}
+    wanted = json.loads(json.dumps(method))
+    finished = {t for t in triplets if previous[t] == wanted
+                and all((folders[t] / f).is_file() for f in config.outputs)}
+    if finished:
+        logger.info("skipping %d triplet(s) already done with this model "
+                    "(use --overwrite to redo)", len(finished))
+    for folder in (t for t in triplets if t in finished):
+        report(TripletOutcome(folder, _existing_outputs(folders[folder], config), skipped=True))
+    todo = [t for t in triplets if t not in finished]
+    stale = sum(previous[t] is not None for t in todo)
+    if stale:
+        logger.info("redoing %d triplet(s) done with another model", stale)
+    return todo
 
 
 def _checked_inputs(triplets: list[Path], method: Method, config: InferConfig):

@@ -225,9 +225,13 @@ def rectify_maps(calibration: StereoCalibration, size_wh: tuple[int, int],
     import cv2
 
     c = calibration
-    r1, r2, p1, p2, _q, _roi1, _roi2 = cv2.stereoRectify(
-        c.K1, c.D1, c.K2, c.D2, size_wh, c.R, c.T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY,
-        alpha=config.alpha)
+    try:
+        r1, r2, p1, p2, _q, _roi1, _roi2 = cv2.stereoRectify(
+            c.K1, c.D1, c.K2, c.D2, size_wh, c.R, c.T.reshape(3, 1),
+            flags=cv2.CALIB_ZERO_DISPARITY, alpha=config.alpha)
+    except cv2.error as err:
+        raise InputError(f"{c.source}: OpenCV cannot rectify with this calibration "
+                         f"({err.msg.strip()})") from None
     if abs(p2[1, 3]) > abs(p2[0, 3]):
         raise InputError(f"{c.source}: a vertical rig (T mostly along y); hdfd needs the "
                          "right camera beside the left one")
@@ -304,16 +308,18 @@ def _read_photos(paths: dict[str, str | os.PathLike[str]]) -> dict[str, np.ndarr
     """float32 (H, W, 3) sRGB-encoded RGB per name; RAW ones share the left's white balance."""
     raws = [Path(p) for p in paths.values() if Path(p).suffix.lower() in io.RAW_SUFFIXES]
     balance = io.raw_camera_white_balance(raws[0]) if raws else None
-    images = {}
+    images, files = {}, {}
     for name, p in paths.items():
+        files[name] = Path(p).name
         image = io.read_image(p, raw_white_balance=balance)
         if Path(p).suffix.lower() in io.RAW_SUFFIXES:
             image = np.clip(linear_to_srgb(image), 0.0, 1.0).astype(np.float32)
         images[name] = image
     sizes = {name: image.shape[:2] for name, image in images.items()}
     if len(set(sizes.values())) > 1:
-        listing = ", ".join(f"{n} {w}x{h}" for n, (h, w) in sizes.items())
-        raise InputError(f"photos differ in size ({listing})")
+        listing = ", ".join(f"{n} {files[n]} {w}x{h}" for n, (h, w) in sizes.items())
+        raise InputError(f"photos differ in size ({listing}); rectify needs all three at the "
+                         "calibration's resolution")
     return images
 
 
