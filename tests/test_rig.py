@@ -143,7 +143,7 @@ def test_calibration_json_forms_and_errors(tmp_path):
 def _tilted_plane_triplet(folder, f_px=200.0, baseline_m=0.1):
     """A tilted wall n·P = h (left camera frame) rendered by the scene engine from the
     disparity plane it implies; returns the metric depth Z(x, y) computed from the wall."""
-    h_px, w_px, cx, cy = 96, 160, 79.5, 47.5
+    h_px, w_px, cx, cy = 96, 160, 74.0, 51.0  # off-centre: the cloud must use meta.json's
     n, wall_m = np.array([0.2, -0.1, 1.0]), 2.0
     a, b = baseline_m * n[0] / wall_m, baseline_m * n[1] / wall_m
     c = baseline_m / wall_m * (n[2] * f_px - n[0] * cx - n[1] * cy)
@@ -196,7 +196,7 @@ def test_depth_and_point_cloud_match_the_scene(tmp_path):
     assert np.nanmax(relative) < 0.01
     xyz, vertices = _read_ply(out / "wall" / "points.ply")
     assert len(xyz) == np.isfinite(depth).sum()
-    assert np.abs(xyz @ normal - wall_m).max() < 0.01 * wall_m  # on the wall
+    assert np.abs(xyz @ normal - wall_m).max() < 1e-4 * wall_m  # on the wall (float32)
     left = io.read_png(tmp_path / "in" / "wall" / "left.png")
     assert vertices["red"][0] == np.rint(left[0, 0, 0] / 257)  # the left view's colours
     side = io.read_json(out / "wall" / "disparity.json")
