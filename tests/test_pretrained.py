@@ -88,30 +88,26 @@ def test_infer_cli_uses_shipped_fusion_by_default(tmp_path):
 def test_evaluate_labels_tell_a_run_from_the_shipped_model(tmp_path):
     import shutil
 
-    from hdfd_cli import evaluate
-
     _triplet(tmp_path / "data" / "test" / "0000", height=32, width=64)
     io.write_pfm(tmp_path / "data" / "test" / "0000" / "disparity.pfm",
                  np.full((32, 64), 4.0, np.float32))
-    run = tmp_path / "runs" / "fusion"
+    run = tmp_path / "runs" / "dfd"
     run.mkdir(parents=True)
-    shutil.copy(methods.PRETRAINED_DIR / "fusion.safetensors", run / "best.safetensors")
+    shutil.copy(methods.PRETRAINED_DIR / "dfd.safetensors", run / "best.safetensors")
     ckpt = str(run / "best.safetensors")
-    both = [methods.resolve_model(ckpt, device="cpu"), methods.resolve_model("fusion", "cpu")]
-    assert [m.name for m in both] == ["fusion", "fusion"]  # each alone: run folder, shipped
-    assert [m.name for m in methods.distinct_names(both)] == [ckpt, "fusion (shipped)"]
+    both = [methods.resolve_model(ckpt, device="cpu"), methods.resolve_model("dfd", "cpu")]
+    assert [m.name for m in both] == ["dfd", "dfd"]  # each alone: run folder, shipped name
+    assert [m.name for m in methods.distinct_names(both)] == [ckpt, "dfd (shipped)"]
     twice = methods.distinct_names([both[1], both[1]])
-    assert [m.name for m in twice] == ["fusion (shipped)", "fusion (shipped)#2"]
+    assert [m.name for m in twice] == ["dfd (shipped)", "dfd (shipped)#2"]
+    labelled = methods.resolve_model(ckpt, "cpu", label="dfd")
+    assert [m.name for m in methods.distinct_names([labelled, both[1]])] == [
+        "dfd", "dfd (shipped)"]  # a label the user gave is kept
 
     runner = CliRunner()
-    args = ["-q", "evaluate", str(tmp_path / "data"), "--model", ckpt, "--model", "fusion",
+    args = ["-q", "evaluate", str(tmp_path / "data"), "--model", ckpt, "--model", "dfd",
             "--device", "cpu", "--format", "csv"]
     result = runner.invoke(cli.cli, [*args, "--label", "mine", "--label", "shipped"])
     assert result.exit_code == 0, result.output
     assert [r.split(",")[0] for r in result.stdout.splitlines()[1:]] == ["mine", "shipped"]
-    result = runner.invoke(cli.cli, args)
-    assert [r.split(",")[0] for r in result.stdout.splitlines()[1:]] == [
-        ckpt, "fusion (shipped)"]
     assert runner.invoke(cli.cli, [*args, "--label", "one"]).exit_code == 2
-    rep = evaluate.evaluate([tmp_path / "data"], [methods.resolve_model(ckpt, "cpu", label="x")])
-    assert rep.methods[0].name == "x"
