@@ -29,6 +29,7 @@ A *dataset* is a folder with ``train/`` and ``test/`` folders of triplets and a
 from __future__ import annotations
 
 import contextlib
+import glob
 import json
 import os
 import re
@@ -713,8 +714,6 @@ def expand_globs(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
     Raises:
         InputError: a pattern matches nothing.
     """
-    import glob
-
     expanded: list[Path] = []
     for raw_path in paths:
         text = os.fspath(raw_path)
