@@ -23,10 +23,18 @@ from hdfd_cli.runtime import enable_huge_page_tensors
 
 CONTEXT_SETTINGS = {
     "help_option_names": ["-h", "--help"],
-    "auto_envvar_prefix": "HDFD",
     "show_default": True,
     "max_content_width": 100,
 }
+
+ENVIRONMENT = {
+    "HDFD_MODEL": "infer --model: checkpoint or shipped model",
+    "HDFD_DEVICE": "--device of infer, evaluate and train: auto, cpu, cuda, cuda:N",
+    "HDFD_PRECISION": "--precision of infer, evaluate and train: auto, fp32, bf16 (train: fp16)",
+    "HDFD_WORKERS": "--workers of infer and evaluate: decoding/encoding threads",
+}
+"""The environment variables hdfd reads (each the default of the options named; a flag on
+the command line wins). Listed in the README and in each option's --help."""
 
 logger = logging.getLogger("hdfd_cli")
 
@@ -88,16 +96,22 @@ def cli(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
 
 def _device_option(func):
     return click.option(
-        "--device", default="auto", metavar="auto|cpu|cuda[:N]",
-        help="Where the networks run (auto: CUDA when available).",
+        "--device", default="auto", metavar="auto|cpu|cuda[:N]", envvar="HDFD_DEVICE",
+        show_envvar=True, help="Where the networks run (auto: CUDA when available).",
     )(func)
 
 
 def _precision_option(func):
     return click.option(
         "--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto",
+        envvar="HDFD_PRECISION", show_envvar=True,
         help="Network precision (auto: bf16 on CUDA and AMX/AVX512-BF16 CPUs, else fp32).",
     )(func)
+
+
+def _workers_option(help_text: str):
+    return click.option("--workers", type=click.IntRange(min=1), default=2,
+                        envvar="HDFD_WORKERS", show_envvar=True, help=help_text)
 
 
 def _parse_range(value: str) -> str | tuple[float, float]:
@@ -115,6 +129,7 @@ def _parse_range(value: str) -> str | tuple[float, float]:
 @cli.command("infer")
 @click.argument("triplets", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--model", "model_spec", default="fusion", show_default=True, metavar="CKPT|NAME",
+              envvar="HDFD_MODEL", show_envvar=True,
               help="Checkpoint (.pt or .safetensors) or shipped model (dfd, stereo, fusion); "
                    "its arch decides which images are read.")
 @click.option("--out", required=True, type=click.Path(path_type=Path),
@@ -129,15 +144,31 @@ def _parse_range(value: str) -> str | tuple[float, float]:
 @click.option("--match-exposure", is_flag=True,
               help="Normalise the defocused image's brightness to the all-focus image "
                    "(DSLR captures with a changed aperture).")
-@click.option("--workers", type=click.IntRange(min=1), default=2,
-              help="Threads decoding inputs and encoding outputs (each).")
+@_workers_option("Threads decoding inputs and encoding outputs (each).")
+@click.option("--keep-going", is_flag=True,
+              help="Log a triplet that cannot be read or written, go on with the others, and "
+                   "exit 1 at the end with the count.")
+@click.option("--legend", is_flag=True,
+              help="Also write disparity_legend.png: the preview's colour bar, in px.")
+@click.option("--depth", is_flag=True,
+              help="Also write depth.pfm (metres) and points.ply (coloured point cloud); "
+                   "needs the focal length and baseline (flags or meta.json).")
+@click.option("--focal-length", "focal_length_px", type=click.FloatRange(min=0, min_open=True),
+              default=None, metavar="PX",
+              help="Rectified focal length for --depth, px [default: meta.json].")
+@click.option("--baseline", "baseline_m", type=click.FloatRange(min=0, min_open=True),
+              default=None, metavar="M",
+              help="Baseline for --depth, metres [default: meta.json].")
 @pass_state
 def infer_command(
     state: AppState, triplets: tuple[Path, ...], model_spec: str, out: Path, overwrite: bool,
     batch_size: int, device: str, precision: str, value_range: str, match_exposure: bool,
-    workers: int,
+    workers: int, keep_going: bool, legend: bool, depth: bool, focal_length_px: float | None,
+    baseline_m: float | None,
 ) -> None:
     """Predict disparity for triplet folders, dataset folders or globs of them.
+
+    Quoted globs ('data/j*') are expanded by hdfd, unquoted ones by the shell.
 
     \b
     Writes, per triplet, OUT/<triplet>/:
@@ -145,22 +176,72 @@ def infer_command(
       disparity.png        16-bit, value = disparity x 256, 0 = invalid
       disparity_color.png  turbo preview
       disparity.json       sidecar: model, precision, device, time, size, range
-    Prints the written files on stdout, one per line. Images of any size are padded, never
-    resized. DfD reads defocus+left, stereo left+right, fusion all three.
+    and with --legend disparity_legend.png, with --depth depth.pfm and points.ply.
+    Prints each triplet's files on stdout, one per line, as soon as they are written;
+    a triplet done by an earlier run is skipped and its files are printed too, so a rerun
+    prints the same list. Images of any size are padded, never resized. DfD reads
+    defocus+left, stereo left+right, fusion all three.
     """
     from hdfd_cli import infer as infer_lib
+    from hdfd_cli.methods import resolve_model
 
     config = infer_lib.InferConfig(
         batch_size=batch_size, value_range=_parse_range(value_range), overwrite=overwrite,
-        match_exposure=match_exposure, workers=workers,
+        match_exposure=match_exposure, workers=workers, keep_going=keep_going,
+        legend=legend, depth=depth, focal_length_px=focal_length_px, baseline_m=baseline_m,
     )
-    method = infer_lib.resolve_model(model_spec, device=device, precision=precision)
-    written = infer_lib.infer(triplets, method, out, config, progress=state.show_progress)
-    for path in written:
-        click.echo(str(path))
+    method = resolve_model(model_spec, device=device, precision=precision)
+
+    def echo_files(outcome) -> None:
+        for path in outcome.files:
+            click.echo(str(path))  # click.echo flushes: a pipe gets each line at once
+
+    infer_lib.infer(triplets, method, out, config, progress=state.show_progress,
+                    on_triplet=echo_files)
 
 
 # --- end infer ---
+
+# --- rectify ---
+
+
+@cli.command("rectify")
+@click.argument("calibration", type=click.Path(path_type=Path, dir_okay=False))
+@click.argument("left", type=click.Path(path_type=Path, dir_okay=False))
+@click.argument("right", type=click.Path(path_type=Path, dir_okay=False))
+@click.argument("defocus", type=click.Path(path_type=Path, dir_okay=False))
+@click.option("--out", required=True, type=click.Path(path_type=Path, file_okay=False),
+              help="The triplet folder to write.")
+@click.option("--unit", type=click.Choice(["m", "cm", "mm"]), default="m",
+              help="Unit of the calibration's T (the square size's unit when calibrating).")
+@click.option("--alpha", type=click.FloatRange(0, 1), default=0.0,
+              help="0: crop to valid pixels (no black border); 1: keep every pixel.")
+@click.option("--bits", type=click.Choice(["8", "16"]), default="16", help="PNG bits per channel.")
+@click.option("--overwrite", is_flag=True, help="Redo a finished triplet folder.")
+def rectify_command(calibration: Path, left: Path, right: Path, defocus: Path, out: Path,
+                    unit: str, alpha: float, bits: str, overwrite: bool) -> None:
+    """Rectify a calibrated DSLR pair (plus the defocused left shot) into a triplet.
+
+    CALIBRATION is an OpenCV stereo calibration, YAML/XML (cv2.FileStorage) or JSON, with
+    K1, D1, K2, D2, R, T (X2 = R X1 + T). LEFT and DEFOCUS are shot from camera 1's position
+    and both warped by its map; RIGHT by camera 2's. meta.json records the rectified focal
+    length (px), baseline (m) and principal point, which infer --depth uses.
+
+    \b
+    Example:
+      hdfd rectify stereo.yml L.jpg R.jpg L_f2.8.jpg --out real/0001 --unit mm
+      hdfd infer real/0001 --out pred --depth
+    """
+    from hdfd_cli.rig import RectifyConfig, rectify_triplet
+
+    config = RectifyConfig(translation_unit=unit, alpha=alpha, bits=int(bits),
+                           overwrite=overwrite)
+    folder, camera = rectify_triplet(calibration, left, right, defocus, out, config)
+    click.echo(f"{folder}\tfocal_length={camera.focal_length_px:.2f}px"
+               f"\tbaseline={camera.baseline_m:.5g}m")
+
+
+# --- end rectify ---
 
 # --- evaluate ---
 
@@ -183,7 +264,11 @@ def _rich_table(rep, console) -> None:
 @click.argument("data", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--model", "models", multiple=True, metavar="CKPT|NAME",
               help="Checkpoint or shipped model (dfd, stereo, fusion) to score (repeat for "
-                   "several).")
+                   "several). Rows are labelled by run folder (best/last.pt) or file stem, "
+                   "or by the shipped name.")
+@click.option("--label", "labels", multiple=True, metavar="NAME",
+              help="Row label of the --model at the same position (give one per --model, "
+                   "in order, or none).")
 @click.option("--baseline", "baselines", multiple=True, type=click.Choice(["sgbm"]),
               help="Classical baseline to score (repeat for several).")
 @click.option("--max-disparity", type=click.FloatRange(min=0, min_open=True), default=None,
@@ -202,10 +287,10 @@ def _rich_table(rep, console) -> None:
               help="Triplets shown in the figure.")
 @_device_option
 @_precision_option
-@click.option("--workers", type=click.IntRange(min=1), default=2, help="Decoding threads.")
+@_workers_option("Decoding threads.")
 @pass_state
 def evaluate_command(
-    state: AppState, data: tuple[Path, ...], models: tuple[str, ...],
+    state: AppState, data: tuple[Path, ...], models: tuple[str, ...], labels: tuple[str, ...],
     baselines: tuple[str, ...], max_disparity: float | None, averaging: str,
     split: str | None, fmt: str, figure: Path | None, figure_rows: int, device: str,
     precision: str, workers: int,
@@ -218,18 +303,23 @@ def evaluate_command(
     from rich.console import Console
 
     from hdfd_cli import baselines as baselines_lib
-    from hdfd_cli import infer as infer_lib
+    from hdfd_cli import evaluate as evaluate_lib
     from hdfd_cli import report
+    from hdfd_cli.methods import resolve_model
 
     if not models and not baselines:
         raise click.UsageError("give at least one --model or --baseline")
-    config = infer_lib.EvaluateConfig(
+    if labels and len(labels) != len(models):
+        raise click.UsageError(f"give one --label per --model (in order) or none; got "
+                               f"{len(labels)} for {len(models)}")
+    config = evaluate_lib.EvaluateConfig(
         max_disparity_px=max_disparity, averaging=averaging, split=split, figure=figure,
         figure_rows=figure_rows, workers=workers,
     )
-    methods = [infer_lib.resolve_model(m, device=device, precision=precision) for m in models]
+    methods = [resolve_model(m, device=device, precision=precision, label=label)
+               for m, label in zip(models, labels or [None] * len(models))]
     methods += [baselines_lib.build_baseline(b) for b in baselines]
-    rep = infer_lib.evaluate(data, methods, config, progress=state.show_progress)
+    rep = evaluate_lib.evaluate(data, methods, config, progress=state.show_progress)
     if fmt == "table":
         _rich_table(rep, Console())
     else:
@@ -426,12 +516,14 @@ def _parse_scale_range(value: str) -> tuple[float, float]:
               help="Horizontal flips [default: on for dfd, off when the right image is used].")
 @click.option("--vflip/--no-vflip", default=True, help="Vertical flips.")
 @click.option("--workers", type=click.IntRange(min=0), default=2, help="DataLoader workers.")
-@click.option("--device", default="auto", help="auto, cpu, cuda or cuda:N.")
+@click.option("--device", default="auto", envvar="HDFD_DEVICE", show_envvar=True,
+              help="auto, cpu, cuda or cuda:N.")
 @click.option("--scale-aug", "scale_range", default=None, metavar="MIN:MAX",
               help="Scale and crop augmentation: random crops resized by a factor in "
                    "[MIN, MAX] (e.g. 0.5:1; default: the fixed patch grid).")
 @click.option("--precision", type=click.Choice(names.TRAIN_PRECISIONS),
-              default="auto", help="auto: bf16 on CUDA and AMX/AVX512-BF16 CPUs, else fp32.")
+              default="auto", envvar="HDFD_PRECISION", show_envvar=True,
+              help="auto: bf16 on CUDA and AMX/AVX512-BF16 CPUs, else fp32.")
 @click.option("--seed", type=int, default=0, help="Initialisation, patch order and flips.")
 @click.option("--val", "val_data", multiple=True, type=click.Path(exists=True),
               help="Extra test triplets (a dataset's test/ split is used anyway).")

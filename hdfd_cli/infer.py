@@ -1,4 +1,4 @@
-"""`hdfd infer` and `hdfd evaluate`: run checkpoints (and baselines) on triplets.
+"""`hdfd infer`: run a method (checkpoint or baseline) on triplets and write disparity maps.
 
 Inference pipeline (:func:`infer`): triplets are decoded by a thread pool ahead of the model,
 same-size triplets are batched, and the outputs are encoded by a second pool while the model
@@ -10,6 +10,15 @@ runs on the next batch, so that file I/O hides behind the forward pass. Per trip
     disparity_color.png  8-bit turbo preview (range in the sidecar)
     disparity.json       sidecar, written last: model, precision, device, time, size...
 
+and on request (``legend``, ``depth``)::
+
+    disparity_legend.png the preview's colour bar, ticks in px, with the range used
+    depth.pfm            float32 metres, Z = f·B/d (NaN where d is invalid)
+    points.ply           coloured point cloud, metres, left camera frame (x right, y down)
+
+Depth needs the rectified focal length (px) and baseline (m): from the flags, else from the
+triplet's ``meta.json`` (``"camera"``, written by ``hdfd rectify``).
+
 Both PNGs are stored uncompressed (:data:`COMPRESS_PNG`): deflate would cost 10–30 ms of CPU
 per 960×540 triplet, taken from the cores the forward pass is using, to save 1.2–2.4 MB.
 
@@ -20,45 +29,50 @@ looks done.
 Colour handling: the networks were trained on sRGB-encoded images. DSLR RAW inputs are read
 linear (one white balance for the triplet, see ``io.read_triplet``) and sRGB-encoded before
 the model; exposure matching (``hdfd_cli.exposure``) always works in linear light.
+
+The triplet loading and the I/O pools here are shared with ``hdfd_cli.evaluate``; models are
+resolved by ``hdfd_cli.methods``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
-import hashlib
 import itertools
 import json
 import logging
 import os
-import struct
 import tempfile
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from hdfd_cli import __version__, io, metrics, report
-from hdfd_cli.baselines import Method, SGBMBaseline
+from hdfd_cli import __version__, io
+from hdfd_cli.baselines import Method
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
-from hdfd_cli.errors import CheckpointError, HdfdError, InputError
+from hdfd_cli.errors import HdfdError, IncompleteRunError, InputError
 from hdfd_cli.exposure import ExposureConfig, match_exposure
+from hdfd_cli.methods import method_batch_predict
 
 logger = logging.getLogger(__name__)
 
 OUTPUT_FILES = ("disparity.pfm", "disparity.png", "disparity_color.png", "disparity.json")
 """Files written per triplet, in writing order (the sidecar last marks the triplet done)."""
 SIDECAR = OUTPUT_FILES[-1]
+LEGEND_FILE = "disparity_legend.png"
+DEPTH_FILES = ("depth.pfm", "points.ply")
+ALL_OUTPUT_FILES = (*OUTPUT_FILES[:2], *DEPTH_FILES, OUTPUT_FILES[2], LEGEND_FILE, SIDECAR)
+"""Every file a triplet can get, in writing order (the optional ones when asked for)."""
 COMPRESS_PNG = False
 """Deflate-compress ``disparity.png`` and the preview (True: OpenCV's default, its fastest
 compressing setting, ~10× slower to write than stored; files 2× (noisy maps) to 5–30×
 (smooth maps) smaller)."""
-CHECKPOINT_SUFFIXES = (".pt", ".pth", ".safetensors")
 RANGE_MODES = ("auto", "shared")
 
 
@@ -76,6 +90,13 @@ class InferConfig:
         overwrite: redo triplets whose outputs exist.
         match_exposure: normalise the defocused image to the all-focus one first.
         workers: threads for decoding and for encoding (each pool).
+        keep_going: a triplet that cannot be read or written is logged and left out, the
+            run goes on, and :class:`IncompleteRunError` is raised at the end (instead of
+            stopping at the first bad triplet).
+        legend: also write ``disparity_legend.png`` (the preview's colour bar).
+        depth: also write ``depth.pfm`` (m) and ``points.ply``.
+        focal_length_px: rectified focal length for ``depth`` (None: from ``meta.json``).
+        baseline_m: baseline for ``depth`` (None: from ``meta.json``).
     """
 
     batch_size: int = 4
@@ -83,258 +104,32 @@ class InferConfig:
     overwrite: bool = False
     match_exposure: bool = False
     workers: int = 2
+    keep_going: bool = False
+    legend: bool = False
+    depth: bool = False
+    focal_length_px: float | None = None
+    baseline_m: float | None = None
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.workers < 1:
             raise InputError("batch size and workers must be at least 1")
+        for name in ("focal_length_px", "baseline_m"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise InputError(f"{name} must be positive, got {value}")
+
+    @property
+    def outputs(self) -> tuple[str, ...]:
+        """The files each triplet gets with these options, in writing order."""
+        wanted = set(OUTPUT_FILES) | ({LEGEND_FILE} if self.legend else set())
+        wanted |= set(DEPTH_FILES) if self.depth else set()
+        return tuple(name for name in ALL_OUTPUT_FILES if name in wanted)
         if isinstance(self.value_range, str):
             if self.value_range not in RANGE_MODES:
                 raise InputError(f"--range must be auto, shared or LOW:HIGH, "
                                  f"got {self.value_range!r}")
         elif not self.value_range[0] < self.value_range[1]:
             raise InputError(f"--range needs LOW < HIGH, got {self.value_range}")
-
-
-@dataclass(frozen=True)
-class EvaluateConfig:
-    """Options of :func:`evaluate`.
-
-    Attributes:
-        max_disparity_px: ground truth at or above this is not scored (None: no cap).
-        averaging: ``"image"`` or ``"pixel"`` (see ``hdfd_cli.metrics``).
-        split: dataset split to score; ``None`` = ``test`` when the folder has one.
-        figure: write a Fig. 4-style grid PNG here (None: no figure).
-        figure_rows: triplets shown in the figure (the first ones).
-        workers: decoding threads.
-    """
-
-    max_disparity_px: float | None = None
-    averaging: str = "image"
-    split: str | None = None
-    figure: Path | None = None
-    figure_rows: int = 4
-    workers: int = 2
-
-    def __post_init__(self) -> None:
-        if self.averaging not in metrics.AVERAGING_MODES:
-            raise InputError(f"averaging must be image or pixel, got {self.averaging!r}")
-        if self.max_disparity_px is not None and self.max_disparity_px <= 0:
-            raise InputError(f"--max-disparity must be positive, got {self.max_disparity_px}")
-
-
-# ----------------------------------------------------------------------------- models
-
-
-def resolve_device(device: str = "auto"):
-    """``auto`` → CUDA when available, else CPU; ``cpu`` / ``cuda`` / ``cuda:N`` as given.
-
-    Raises:
-        InputError: unknown device, or CUDA asked for but not available.
-    """
-    import torch
-
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        resolved = torch.device(device)
-    except (RuntimeError, ValueError):
-        raise InputError(f"unknown device {device!r}; use auto, cpu or cuda[:N]") from None
-    if resolved.type == "cuda" and not torch.cuda.is_available():
-        raise InputError(f"device {device!r} asked for, but CUDA is not available here")
-    if resolved.type not in ("cpu", "cuda"):
-        raise InputError(f"unsupported device {device!r}; use auto, cpu or cuda[:N]")
-    return resolved
-
-
-@dataclass
-class ModelMethod:
-    """A loaded checkpoint behind the method interface of ``hdfd_cli.baselines``.
-
-    Attributes:
-        name: display name (shipped name, file stem, or run folder for best/last.pt).
-        inputs: the images its arch reads (``models.INPUTS[arch]``).
-        model: the network, on ``device``, eval mode.
-        info: the checkpoint's info dict (arch, preset, config, metrics...).
-        source: the checkpoint path as given.
-        sha256: hash of the checkpoint file.
-        device: torch device it runs on.
-        precision: precision asked for (``auto``, ``fp32``, ``bf16``).
-        precision_used: what ``auto`` resolved to on this device.
-        warmed: :meth:`warm_up` has run (it runs once per method, not once per run).
-    """
-
-    name: str
-    inputs: tuple[str, ...]
-    model: Any
-    info: dict[str, Any]
-    source: str
-    sha256: str
-    device: Any
-    precision: str
-    precision_used: str
-    warmed: bool = field(default=False, repr=False, compare=False)
-
-    def describe(self) -> dict[str, Any]:
-        """JSON-ready description, for sidecars and reports."""
-        return {
-            "kind": "checkpoint",
-            "source": self.source,
-            "sha256": self.sha256,
-            "arch": self.info.get("arch"),
-            "preset": self.info.get("preset"),
-            "inputs": list(self.inputs),
-            "device": str(self.device),
-            "precision": self.precision_used,
-        }
-
-    def warm_up(self) -> None:
-        """Build the cached inference copy (BN folded, precision cast) on a small input, so
-        that the first real batch's time is the forward pass only. Only the first call
-        does any work (``predict`` rebuilds the copy by itself if the weights change)."""
-        if self.warmed:
-            return
-        side = int(getattr(self.model, "stride", 64))
-        blank = np.zeros((side, side, 3), np.float32)
-        self.predict_batch([dict.fromkeys(self.inputs, blank)])
-        self.warmed = True
-
-    def predict(self, images: dict[str, np.ndarray]) -> np.ndarray:
-        """One triplet: name → float32 (H, W, 3) sRGB in [0, 1]; returns float32 (H, W) px."""
-        return self.predict_batch([images])[0]
-
-    def predict_batch(self, batch: Sequence[dict[str, np.ndarray]]) -> list[np.ndarray]:
-        """Same-size triplets in one forward pass; returns float32 (H, W) px per triplet."""
-        import torch
-
-        from hdfd_cli.models import predict
-
-        tensors = {}
-        for name in self.inputs:
-            arrays = [images[name] for images in batch]
-            # one triplet: a view, not a copy (predict copies while padding anyway)
-            stacked = arrays[0][None] if len(arrays) == 1 else np.stack(arrays)
-            tensor = torch.from_numpy(np.ascontiguousarray(stacked)).permute(0, 3, 1, 2)
-            if self.device.type == "cuda":
-                tensor = tensor.pin_memory().to(self.device, non_blocking=True)
-            tensors[name] = tensor
-        disparity = predict(self.model, tensors, precision=self.precision_used)
-        out = disparity[:, 0].float().cpu().numpy()
-        return [np.ascontiguousarray(d) for d in out]
-
-
-PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
-PRETRAINED_INDEX = "models.json"
-DEFAULT_MODEL = "fusion"
-
-
-def shipped_models() -> dict[str, dict[str, Any]]:
-    """The models shipped in ``hdfd_cli/pretrained``: name -> entry of ``models.json``.
-
-    Each entry holds ``file`` (the safetensors file next to the index), ``arch``, ``preset``,
-    the training recipe and the metrics it reached. Empty when nothing is shipped.
-    """
-    index = PRETRAINED_DIR / PRETRAINED_INDEX
-    if not index.is_file():
-        return {}
-    return dict(io.read_json(index))
-
-
-def shipped_model_path(name: str) -> Path:
-    """Checkpoint file of the shipped model ``name``.
-
-    Raises:
-        InputError: no shipped model has that name (the message lists the names).
-    """
-    models = shipped_models()
-    if name not in models:
-        names = ", ".join(sorted(models)) or "none are installed"
-        raise InputError(f"{name}: no such checkpoint file or shipped model (shipped: {names})")
-    path = PRETRAINED_DIR / models[name]["file"]
-    if not path.is_file():
-        raise InputError(f"{path}: shipped model {name!r} is listed but its file is missing")
-    return path
-
-
-def _is_model_name(spec: str) -> bool:
-    """A bare word without a checkpoint suffix that is not an existing file is a name."""
-    path = Path(spec)
-    return (len(path.parts) == 1 and path.suffix.lower() not in CHECKPOINT_SUFFIXES
-            and not path.exists())
-
-
-def _display_name(spec: str, path: Path) -> str:
-    """Shipped name, else the file stem (the run folder's name for ``best``/``last``)."""
-    if _is_model_name(spec):
-        return spec
-    if path.stem in ("best", "last") and path.resolve().parent.name:
-        return path.resolve().parent.name
-    return path.stem
-
-
-def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
-                  precision: str = "auto") -> ModelMethod:
-    """Turn a ``--model`` value into a runnable method.
-
-    ``spec`` is a checkpoint path (``.pt``/``.pth``/``.safetensors``) or the name of a shipped
-    model (``shipped_models()``: dfd, stereo, fusion).
-
-    Raises:
-        InputError: no such file or shipped model, unknown suffix, bad device or precision.
-        CheckpointError: the file is not a loadable checkpoint (corrupt, truncated...).
-    """
-    from hdfd_cli.models import INPUTS, resolve_precision
-
-    path = shipped_model_path(spec) if _is_model_name(spec) else Path(spec)
-    if not path.is_file():
-        raise InputError(f"{spec}: no such checkpoint file")
-    if path.suffix.lower() not in CHECKPOINT_SUFFIXES:
-        raise InputError(f"{spec}: not a checkpoint (expected {', '.join(CHECKPOINT_SUFFIXES)})")
-    run_device = resolve_device(device)
-    model, info = _load_checkpoint(path, run_device)
-    arch = info.get("arch") or getattr(model, "arch", None)
-    if arch not in INPUTS:
-        raise CheckpointError(f"{spec}: checkpoint has unknown arch {arch!r}")
-    return ModelMethod(
-        name=_display_name(spec, path),
-        inputs=tuple(INPUTS[arch]),
-        model=model,
-        info={**info, "arch": arch},
-        source=str(spec),
-        sha256=_sha256(path),
-        device=run_device,
-        precision=precision,
-        precision_used=resolve_precision(precision, run_device),
-    )
-
-
-def _load_checkpoint(path: Path, device) -> tuple[Any, dict[str, Any]]:
-    from hdfd_cli.checkpoint import load_checkpoint
-
-    try:
-        model, info = load_checkpoint(path, map_location="cpu")
-    except HdfdError:
-        raise
-    except Exception as err:  # torch/safetensors raise many types on a damaged file
-        raise CheckpointError(f"{path}: cannot load checkpoint ({type(err).__name__}: "
-                              f"{str(err).splitlines()[0] if str(err) else 'no detail'})"
-                              ) from None
-    return model.to(device).eval(), dict(info)
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
-def method_batch_predict(method: Method, batch: Sequence[dict[str, np.ndarray]]):
-    """Run a method on same-size triplets (one forward pass when it supports batches)."""
-    batch_fn = getattr(method, "predict_batch", None)
-    if batch_fn is not None:
-        return batch_fn(batch)
-    return [method.predict(images) for images in batch]
 
 
 # ----------------------------------------------------------------------------- reading
@@ -350,6 +145,7 @@ class LoadedTriplet:
         ground_truth_px: float32 (H, W) when loaded with ``need_disparity``, else None.
         exposure: the exposure fit (JSON-ready) when ``match_exposure`` ran.
         linear_inputs: names of the images that were read linear (RAW).
+        camera: the rectified camera (``rig.RectifiedCamera``) when depth is written.
     """
 
     path: Path
@@ -357,6 +153,7 @@ class LoadedTriplet:
     ground_truth_px: np.ndarray | None = None
     exposure: dict[str, Any] | None = None
     linear_inputs: tuple[str, ...] = ()
+    camera: Any = None
 
     @property
     def size_hw(self) -> tuple[int, int]:
@@ -370,12 +167,14 @@ def load_triplet(
     inputs: Sequence[str],
     match_exposure_first: bool = False,
     need_disparity: bool = False,
+    ground_truth_px: np.ndarray | None = None,
 ) -> LoadedTriplet:
     """Read the images ``inputs`` of a triplet, sRGB-encode RAW ones, match exposure.
 
     With ``match_exposure_first`` and a defocused image among ``inputs``, the left image is
     read too (as the reference) and the defocused image is normalised to it in linear light.
-    The ground truth ``disparity.pfm`` is read (and checked) only with ``need_disparity``.
+    The ground truth ``disparity.pfm`` is read (and checked) only with ``need_disparity``;
+    ``ground_truth_px``, when given, is that file already read (``io.read_ground_truth``).
 
     Raises:
         InputError: missing image, sizes differ, missing ground truth when needed.
@@ -386,7 +185,7 @@ def load_triplet(
     if matching and "left" not in wanted:
         wanted.append("left")
     triplet = io.read_triplet(folder, images=wanted, need_disparity=need_disparity,
-                              read_disparity=need_disparity)
+                              read_disparity=need_disparity, ground_truth_px=ground_truth_px)
     linear = tuple(n for n in wanted if _is_raw(folder, n))
     images = {n: triplet.image(n) for n in wanted}
     fit = None
@@ -431,7 +230,7 @@ def check_inputs_present(triplets: Sequence[Path], method: Method) -> None:
                 raise InputError(f"{folder}: missing {name} image, which {method.name} "
                                  f"({_arch_text(method)}) needs")
             paths[name] = found
-        sizes = {n: _png_size(p) for n, p in paths.items()}
+        sizes = {n: io.png_size(p) for n, p in paths.items()}
         known = {n: s for n, s in sizes.items() if s is not None}
         if len(set(known.values())) > 1:
             listing = ", ".join(f"{n} {w}×{h}" for n, (w, h) in known.items())
@@ -442,17 +241,6 @@ def _arch_text(method: Method) -> str:
     arch = getattr(method, "info", {}).get("arch")
     needs = "+".join(method.inputs)
     return f"arch {arch}, reads {needs}" if arch else f"reads {needs}"
-
-
-def _png_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) from a PNG header, None for other or damaged files."""
-    if path.suffix.lower() != ".png":
-        return None
-    with path.open("rb") as fh:
-        head = fh.read(24)
-    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
-        return None
-    return struct.unpack(">II", head[16:24])
 
 
 IO_THREAD_NICENESS = 10
@@ -559,12 +347,31 @@ def done_by(folder: Path) -> dict[str, Any] | None:
 
 
 @dataclass(frozen=True)
+class TripletOutcome:
+    """What :func:`infer` reports per triplet (``on_triplet``), as soon as it is known.
+
+    Attributes:
+        triplet: the input triplet folder.
+        files: its output files, in writing order: just written, or (``skipped``) those an
+            earlier run left; empty when it failed.
+        skipped: done by an earlier run with the same method, not redone.
+        error: with ``keep_going``, the one-line reason it failed (else None).
+    """
+
+    triplet: Path
+    files: tuple[Path, ...] = ()
+    skipped: bool = False
+    error: str | None = None
+
+
+@dataclass(frozen=True)
 class RunInfo:
     """What every sidecar of a run shares."""
 
     method: dict[str, Any]
     batch_size: int
     range_mode: str
+    legend: bool = False
 
 
 def write_outputs(
@@ -590,10 +397,25 @@ def _write_triplet(folder, loaded, disparity_px, seconds, run, value_range, side
     stats = finite_stats(disparity_px)
     written = [io.write_pfm(folder / OUTPUT_FILES[0], disparity_px),
                io.write_disparity_png(folder / OUTPUT_FILES[1], disparity_px, COMPRESS_PNG)]
+    if loaded.camera is not None:
+        written += write_depth(folder, disparity_px, loaded.images["left"], loaded.camera)
     if sidecar:
         written += finish_outputs(folder, loaded, disparity_px, seconds, run, value_range,
                                   stats)
     return written, own_range(stats)
+
+
+def write_depth(folder: Path, disparity_px: np.ndarray, left_srgb: np.ndarray,
+                camera) -> list[Path]:
+    """Write ``depth.pfm`` (float32 m) and ``points.ply`` (one point per valid pixel,
+    coloured by the left image, float32 (H, W, 3) sRGB in [0, 1])."""
+    from hdfd_cli import rig
+
+    depth_m = rig.depth_from_disparity(disparity_px, camera.focal_length_px, camera.baseline_m)
+    colours = np.rint(np.clip(left_srgb, 0.0, 1.0) * 255.0).astype(np.uint8)
+    xyz, rgb = rig.point_cloud(depth_m, colours, camera)
+    return [io.write_pfm(folder / DEPTH_FILES[0], depth_m),
+            io.write_ply(folder / DEPTH_FILES[1], xyz, rgb)]
 
 
 def finite_stats(disparity_px: np.ndarray) -> dict[str, float | None]:
@@ -631,11 +453,15 @@ def finish_outputs(
     """
     stats = finite_stats(disparity_px) if stats is None else stats
     shown = value_range if value_range is not None else own_range(stats)
-    preview = io.write_disparity_preview(folder / OUTPUT_FILES[2], disparity_px, shown,
-                                         COMPRESS_PNG)
+    written = [io.write_disparity_preview(folder / OUTPUT_FILES[2], disparity_px, shown,
+                                          COMPRESS_PNG)]
+    if run.legend:
+        from hdfd_cli import pictures
+
+        written.append(io.write_png(folder / LEGEND_FILE, pictures.disparity_legend(shown)))
     side = io.write_json(folder / SIDECAR,
                          _sidecar(loaded, disparity_px.shape, seconds, run, shown, stats))
-    return [preview, side]
+    return [*written, side]
 
 
 def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, Any]:
@@ -662,9 +488,23 @@ def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, 
             "preview": {"file": OUTPUT_FILES[2], "colormap": "turbo",
                         "range_px": [float(shown[0]), float(shown[1])],
                         "range_mode": run.range_mode},
+            **_optional_outputs(loaded, run),
         },
         "disparity_px": dict(stats),
     }
+
+
+def _optional_outputs(loaded: LoadedTriplet, run: RunInfo) -> dict[str, Any]:
+    """Sidecar entries of the legend and depth files, when written."""
+    entries: dict[str, Any] = {}
+    if run.legend:
+        entries["legend"] = {"file": LEGEND_FILE, "unit": "px"}
+    if loaded.camera is not None:
+        entries["depth_pfm"] = {"file": DEPTH_FILES[0], "unit": "m", "invalid": "NaN",
+                                "camera": loaded.camera.as_dict()}
+        entries["points_ply"] = {"file": DEPTH_FILES[1], "unit": "m",
+                                 "frame": "left camera: x right, y down, z forward"}
+    return entries
 
 
 def infer(
@@ -673,15 +513,19 @@ def infer(
     out: str | os.PathLike[str],
     config: InferConfig = InferConfig(),
     progress: bool | None = None,
+    on_triplet: Callable[[TripletOutcome], None] | None = None,
 ) -> list[Path]:
     """Predict disparity for every triplet under ``paths`` and write it under ``out``.
 
     Args:
-        paths: triplet folders, dataset folders or parents of triplets.
-        model: a :class:`ModelMethod` (or any method, e.g. a baseline).
+        paths: triplet folders, dataset folders, parents of triplets, or glob patterns.
+        model: a ``methods.ModelMethod`` (or any method, e.g. a baseline).
         out: output folder; one sub-folder per triplet.
         config: options.
         progress: tqdm ``disable`` semantics (None: only on a terminal; True: silent).
+        on_triplet: called (in the calling thread) with each triplet's
+            :class:`TripletOutcome`: skipped ones first, then each as soon as its files are
+            written (with a shared preview range, once the range is known at the end).
 
     Returns:
         The files written, per triplet in ``OUTPUT_FILES`` order (skipped triplets absent).
@@ -689,39 +533,122 @@ def infer(
     Raises:
         InputError: bad inputs (before anything is written where detectable up front).
         FormatError: an image cannot be decoded.
+        IncompleteRunError: with ``keep_going``, at the end, when some triplets failed.
     """
-    triplets = io.find_triplets(paths)
-    check_inputs_present(triplets, model)
+    report = on_triplet or (lambda outcome: None)
+    found = io.find_triplets(paths)
+    names = output_names(found)  # from every triplet: the same folders whatever fails
+    triplets, failed = _checked_inputs(found, model, config)
+    for folder, reason in failed:
+        _log_failure(folder, reason)
+    total = len(triplets) + len(failed)
     if config.match_exposure and "defocus" not in model.inputs:
         logger.warning("--match-exposure ignored: %s does not read the defocused image",
                        model.name)
     out_dir = prepare_output_folder(Path(out))
-    names = output_names(triplets)
     method = model.describe()
-    # done = the sidecar names this very method; another model's outputs are redone
-    previous = {t: None if config.overwrite else done_by(out_dir / names[t]) for t in triplets}
+    todo = _not_done(triplets, {t: out_dir / names[t] for t in triplets}, method, config,
+                     report)
+    written: list[Path] = []
+    if todo:
+        range_mode = config.value_range if isinstance(config.value_range, str) else "fixed"
+        run = RunInfo(method, config.batch_size, range_mode, config.legend)
+        written = _run_pipeline(todo, model, {t: out_dir / names[t] for t in todo}, run,
+                                config, progress, report, failed)
+    if failed:
+        raise IncompleteRunError(failed, total)
+    return written
+
+
+def _not_done(triplets, folders, method: dict[str, Any], config: InferConfig,
+              report) -> list[Path]:
+    """The triplets to (re)do; the others are reported as skipped with their files.
+
+    Done = the sidecar names this very method and every file asked for exists; another
+    model's outputs (or a run without ``--depth``/``--legend``) are redone.
+    """
+    previous = {t: None if config.overwrite else done_by(folders[t]) for t in triplets}
     wanted = json.loads(json.dumps(method))
-    todo = [t for t in triplets if previous[t] != wanted]
-    if len(todo) < len(triplets):
+    finished = {t for t in triplets if previous[t] == wanted
+                and all((folders[t] / f).is_file() for f in config.outputs)}
+    if finished:
         logger.info("skipping %d triplet(s) already done with this model "
-                    "(use --overwrite to redo)", len(triplets) - len(todo))
+                    "(use --overwrite to redo)", len(finished))
+    for folder in (t for t in triplets if t in finished):
+        report(TripletOutcome(folder, _existing_outputs(folders[folder], config), skipped=True))
+    todo = [t for t in triplets if t not in finished]
     stale = sum(previous[t] is not None for t in todo)
     if stale:
         logger.info("redoing %d triplet(s) done with another model", stale)
-    if not todo:
-        return []
-    range_mode = config.value_range if isinstance(config.value_range, str) else "fixed"
-    run = RunInfo(method, config.batch_size, range_mode)
-    return _run_pipeline(todo, model, {t: out_dir / names[t] for t in todo}, run, config,
-                         progress)
+    return todo
 
 
-def _run_pipeline(todo, method, folders, run, config: InferConfig, progress) -> list[Path]:
+def _checked_inputs(triplets: list[Path], method: Method, config: InferConfig):
+    """:func:`check_inputs_present` (and, for depth, :func:`triplet_camera`) per triplet:
+    (good triplets, [(bad triplet, reason)]); without ``keep_going`` the first bad one
+    raises."""
+    if not config.keep_going:
+        check_inputs_present(triplets, method)
+        for folder in triplets if config.depth else ():
+            triplet_camera(folder, config)
+        return triplets, []
+    good, failed = [], []
+    for folder in triplets:
+        try:
+            check_inputs_present([folder], method)
+            if config.depth:
+                triplet_camera(folder, config)
+        except InputError as err:
+            failed.append((folder, str(err)))
+        else:
+            good.append(folder)
+    return good, failed
+
+
+def _log_failure(folder: Path, reason: str) -> None:
+    """One error line naming the triplet (``--keep-going`` goes on after it)."""
+    named = reason if str(folder) in reason else f"{folder}: {reason}"
+    logger.error("%s (left out, going on)", named)
+
+
+def _existing_outputs(folder: Path, config: InferConfig) -> tuple[Path, ...]:
+    """The output files of a finished triplet folder these options ask for, in writing
+    order."""
+    return tuple(folder / name for name in config.outputs if (folder / name).is_file())
+
+
+def triplet_camera(folder: Path, config: InferConfig):
+    """The rectified camera for depth: flags first, then ``meta.json``'s ``"camera"``.
+
+    Returns:
+        ``rig.RectifiedCamera`` (principal point from ``meta.json``, else the image centre).
+
+    Raises:
+        InputError: the focal length or the baseline is known from neither.
+    """
+    from hdfd_cli import rig
+
+    meta_path = folder / "meta.json"
+    recorded = rig.camera_from_meta(io.read_json(meta_path)) if meta_path.is_file() else None
+    focal = config.focal_length_px or (recorded.focal_length_px if recorded else None)
+    baseline = config.baseline_m or (recorded.baseline_m if recorded else None)
+    if focal is None or baseline is None:
+        raise InputError(f"{folder}: depth needs the focal length (px) and the baseline (m): "
+                         "give --focal-length and --baseline, or rectify the photos with "
+                         "hdfd rectify (it records them in meta.json)")
+    principal = recorded.principal_point_px if recorded else None
+    return rig.RectifiedCamera(float(focal), float(baseline), principal)
+
+
+def _run_pipeline(todo, method, folders, run, config: InferConfig, progress, report,
+                  failed: list[tuple[Path, str]]) -> list[Path]:
     """Decode ahead, predict in same-size batches, encode behind; returns files in order.
 
-    The main thread only runs the forward passes; every decode and encode (and the map
-    statistics) happens in the pools. An error stops the run after the writes already
-    queued have finished, so every triplet folder is either complete or without sidecar.
+    The main thread only runs the forward passes (and ``report``); every decode and encode
+    (and the map statistics) happens in the pools. An error stops the run after the writes
+    already queued have finished, so every triplet folder is either complete or without
+    sidecar; with ``config.keep_going`` a triplet that fails to decode or write (an
+    ``HdfdError``) is appended to ``failed`` instead, and the run goes on.
     """
     from tqdm import tqdm
 
@@ -732,14 +659,43 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress) -> 
     done: list[tuple[LoadedTriplet, float]] = []
     ranges: list[tuple[float, float]] = []
 
-    def load(folder: Path) -> LoadedTriplet:
-        return load_triplet(folder, method.inputs, config.match_exposure)
+    def fail(folder: Path, err: HdfdError) -> None:
+        if not config.keep_going:
+            raise err
+        failed.append((folder, str(err)))
+        _log_failure(folder, str(err))
+        report(TripletOutcome(folder, error=str(err)))
+
+    def load(folder: Path) -> LoadedTriplet | tuple[Path, HdfdError]:
+        try:
+            item = load_triplet(folder, method.inputs, config.match_exposure)
+            if config.depth:
+                item = dataclasses.replace(item, camera=triplet_camera(folder, config))
+            return item
+        except HdfdError as err:
+            if not config.keep_going:
+                raise
+            return folder, err
+
+    def decoded(items):
+        for item in items:
+            if isinstance(item, tuple):
+                fail(*item)
+                bar.update(1)
+            else:
+                yield item
 
     def collect_one() -> None:
         item, seconds, future = pending.popleft()
-        written[item.path], own = future.result()
+        try:
+            written[item.path], own = future.result()
+        except HdfdError as err:
+            fail(item.path, err)
+            return
         ranges.append(own)
-        done.append((item, seconds))
+        done.append((dataclasses.replace(item, images=dict.fromkeys(item.images)), seconds))
+        if not shared:
+            report(TripletOutcome(item.path, tuple(written[item.path])))
 
     with (
         io_pool(config.workers, "hdfd-read") as readers,
@@ -749,29 +705,38 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress) -> 
         loaded = prefetch(readers, todo, load, depth=config.batch_size + config.workers)
         if hasattr(method, "warm_up"):
             method.warm_up()  # overlaps with the first reads
-        for batch in batches_by_size(loaded, config.batch_size):
+        for batch in batches_by_size(decoded(loaded), config.batch_size):
             start = time.perf_counter()
             disparities = method_batch_predict(method, [item.images for item in batch])
             seconds = (time.perf_counter() - start) / len(batch)
             for item, disparity in zip(batch, disparities):
-                light = dataclasses.replace(item, images=dict.fromkeys(item.images))
+                light = dataclasses.replace(item, images=_kept_images(item, config))
                 future = writers.submit(_write_triplet, folders[item.path], light, disparity,
                                         seconds, run, fixed, not shared)
                 pending.append((light, seconds, future))
-            while len(pending) > 2 * config.workers + config.batch_size:
-                collect_one()
+            while pending and (pending[0][2].done()
+                               or len(pending) > 2 * config.workers + config.batch_size):
+                collect_one()  # finished writes are reported at once, in order
             bar.update(len(batch))
         while pending:
             collect_one()
-        if shared:
+        if shared and done:
             shared_range = (min(r[0] for r in ranges), max(r[1] for r in ranges))
-            _finish_shared(writers, done, folders, run, written, shared_range)
-    return [path for folder in todo for path in written[folder]]
+            _finish_shared(writers, done, folders, run, written, shared_range, report)
+    return [path for folder in todo if folder in written for path in written[folder]]
 
 
-def _finish_shared(pool, done, folders, run: RunInfo, written, shared_range) -> None:
+def _kept_images(item: LoadedTriplet, config: InferConfig) -> dict[str, Any]:
+    """The images the writer still needs (the left one for the point cloud's colours); the
+    others are dropped (names kept, for the sidecar) so decoded batches are freed early."""
+    keep = {"left"} if config.depth else set()
+    return {name: (image if name in keep else None) for name, image in item.images.items()}
+
+
+def _finish_shared(pool, done, folders, run: RunInfo, written, shared_range, report) -> None:
     """Shared preview range (min..max over every map of the run): previews + sidecars,
-    written by ``pool`` (the forward passes are over, so every core is free)."""
+    written by ``pool`` (the forward passes are over, so every core is free); each triplet
+    is reported once its sidecar is written."""
     logger.info("shared preview range %.3f..%.3f px", *shared_range)
 
     def finish(item: LoadedTriplet, seconds: float) -> list[Path]:
@@ -782,159 +747,4 @@ def _finish_shared(pool, done, folders, run: RunInfo, written, shared_range) -> 
     futures = [(item.path, pool.submit(finish, item, seconds)) for item, seconds in done]
     for path, future in futures:
         written[path] += future.result()
-
-
-# ----------------------------------------------------------------------------- evaluate
-
-TIMING_RULE = ("mean wall time of one prediction per image (batch 1, after one untimed "
-               "warm-up run; host-device copies included, file reading excluded)")
-
-
-def evaluate(
-    data: Iterable[str | os.PathLike[str]],
-    methods: Sequence[Method],
-    config: EvaluateConfig = EvaluateConfig(),
-    progress: bool | None = None,
-) -> report.EvaluationReport:
-    """Score methods on the test triplets of ``data`` (Table 1 columns).
-
-    Args:
-        data: dataset folders (their ``test/`` split when present), triplet folders or
-            parents of triplets; every triplet needs ``disparity.pfm``.
-        methods: models (:func:`resolve_model`) and baselines, scored in this order. An
-            SGBM baseline without a search range gets the largest ground truth of the set.
-        config: options.
-        progress: tqdm ``disable`` semantics.
-
-    Returns:
-        The report (rows, policy, per-image scores); the figure is written when asked.
-
-    Raises:
-        InputError: no method, missing images or ground truth, unwritable figure folder.
-    """
-    if not methods:
-        raise InputError("evaluate needs at least one --model or --baseline")
-    paths = [Path(p) for p in data]
-    split = config.split or ("test" if any((p / "test").is_dir() for p in paths) else None)
-    triplets = io.find_triplets(paths, split=split)
-    for method in methods:
-        check_inputs_present(triplets, method)
-    missing_gt = [t for t in triplets if not (t / "disparity.pfm").is_file()]
-    if missing_gt:
-        raise InputError(f"{missing_gt[0]}: missing ground truth disparity.pfm "
-                         f"({len(missing_gt)} of {len(triplets)} test triplets lack it)")
-    if config.figure is not None:
-        prepare_output_folder(Path(config.figure).parent)
-    methods = _with_data_range(_unique_names(methods), triplets, config.max_disparity_px)
-    scores, samples = _score_all(triplets, methods, config, progress)
-    policy = metrics.policy(config.max_disparity_px, config.averaging) | {
-        "timing": TIMING_RULE, "split": split}
-    results = [_method_result(m, scores[m.name], config.averaging) for m in methods]
-    rep = report.EvaluationReport([str(p) for p in paths], len(triplets), policy, results)
-    if config.figure is not None:
-        report.write_figure_grid(config.figure, samples)
-    return rep
-
-
-def _unique_names(methods: Sequence[Method]) -> list[Method]:
-    """Give methods sharing a name (two ``best.pt``) distinct names: best, best#2."""
-    seen: dict[str, int] = {}
-    unique = []
-    for method in methods:
-        count = seen.get(method.name, 0) + 1
-        seen[method.name] = count
-        if count > 1:
-            method = dataclasses.replace(method, name=f"{method.name}#{count}")
-        unique.append(method)
-    return unique
-
-
-def _with_data_range(methods, triplets, cap: float | None) -> list[Method]:
-    """Fill in the SGBM search range from the data: the largest finite ground truth."""
-    if not any(isinstance(m, SGBMBaseline) and m.max_disparity_px is None for m in methods):
-        return list(methods)
-    top = 0.0
-    for folder in triplets:
-        gt = io.read_pfm(folder / "disparity.pfm")
-        top = max(top, float(np.nanmax(np.where(np.isfinite(gt), gt, np.nan), initial=0.0)))
-    if cap is not None:
-        top = min(top, cap)
-    logger.info("SGBM search range from the data: 0..%.2f px", top)
-    return [dataclasses.replace(m, max_disparity_px=top)
-            if isinstance(m, SGBMBaseline) and m.max_disparity_px is None else m
-            for m in methods]
-
-
-@dataclass
-class _Scores:
-    errors: list[metrics.ImageErrors] = field(default_factory=list)
-    seconds: list[float] = field(default_factory=list)
-    per_image: list[dict[str, Any]] = field(default_factory=list)
-
-
-def _score_all(triplets, methods, config: EvaluateConfig, progress):
-    """Run every method on every triplet; returns scores per method and figure samples."""
-    from tqdm import tqdm
-
-    needed = tuple(n for n in ("defocus", "left", "right") if any(n in m.inputs for m in methods))
-    scores = {m.name: _Scores() for m in methods}
-    samples: list[report.FigureSample] = []
-
-    def load(folder: Path) -> LoadedTriplet:
-        return load_triplet(folder, needed, need_disparity=True)
-
-    with (
-        io_pool(config.workers, "hdfd-read") as readers,
-        tqdm(total=len(triplets), disable=progress, unit="triplet", desc="evaluate") as bar,
-    ):
-        for index, item in enumerate(prefetch(readers, triplets, load, config.workers + 1)):
-            if index == 0:
-                for method in methods:  # warm-up (lazy init, caches, cuDNN autotune)
-                    _predict_one(method, item)
-            estimates = {m.name: _score_one(m, item, scores[m.name], config) for m in methods}
-            if config.figure is not None and index < config.figure_rows:
-                samples.append(_figure_sample(item, estimates, config))
-            bar.update(1)
-    return scores, samples
-
-
-def _predict_one(method: Method, item: LoadedTriplet) -> tuple[np.ndarray, float]:
-    images = {n: item.images[n] for n in method.inputs}
-    start = time.perf_counter()
-    estimate = method_batch_predict(method, [images])[0]
-    return estimate, time.perf_counter() - start
-
-
-def _score_one(method, item: LoadedTriplet, scores: _Scores, config) -> np.ndarray:
-    estimate, seconds = _predict_one(method, item)
-    errors = metrics.image_errors(estimate, item.ground_truth_px, config.max_disparity_px)
-    scores.errors.append(errors)
-    scores.seconds.append(seconds)
-    bad = errors.bad_percent
-    scores.per_image.append({
-        "triplet": str(item.path), "valid_pixels": errors.valid_pixels,
-        "bad_1px_pct": bad[0], "bad_3px_pct": bad[1], "bad_5px_pct": bad[2],
-        "mae_px": errors.mae_px, "seconds": seconds,
-    })
-    return estimate
-
-
-def _figure_sample(item: LoadedTriplet, estimates, config) -> report.FigureSample:
-    return report.FigureSample(
-        name=item.path.name,
-        inputs=dict(item.images),
-        ground_truth_px=item.ground_truth_px,
-        estimates_px=estimates,
-        scored=metrics.evaluation_mask(item.ground_truth_px, config.max_disparity_px),
-    )
-
-
-def _method_result(method: Method, scores: _Scores, averaging: str) -> report.MethodResult:
-    return report.MethodResult(
-        name=method.name,
-        description=method.describe(),
-        summary=metrics.summarize(scores.errors, averaging),
-        pooled=metrics.summarize(scores.errors, "pixel"),
-        seconds_per_image=float(np.mean(scores.seconds)) if scores.seconds else float("nan"),
-        per_image=scores.per_image,
-    )
+        report(TripletOutcome(path, tuple(written[path])))

@@ -29,10 +29,12 @@ A *dataset* is a folder with ``train/`` and ``test/`` folders of triplets and a
 from __future__ import annotations
 
 import contextlib
+import glob
 import json
 import os
 import re
 import secrets
+import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -194,6 +196,39 @@ def write_pfm(path: str | os.PathLike[str], array: np.ndarray) -> Path:
     return write_bytes(path, header + body)
 
 
+# ----------------------------------------------------------------------------- PLY
+
+PLY_VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                       ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+"""One vertex of :func:`write_ply`: float32 x, y, z then uint8 red, green, blue."""
+
+
+def write_ply(path: str | os.PathLike[str], xyz: np.ndarray, rgb_u8: np.ndarray) -> Path:
+    """Write a coloured point cloud as binary little-endian PLY, atomically.
+
+    Args:
+        path: the ``.ply`` file.
+        xyz: (N, 3) positions (float, written as float32; hdfd uses metres).
+        rgb_u8: (N, 3) uint8 colours.
+    """
+    xyz = np.asarray(xyz)
+    rgb = np.asarray(rgb_u8)
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or rgb.shape != xyz.shape or rgb.dtype != np.uint8:
+        raise TypeError(f"need (N, 3) points and (N, 3) uint8 colours, got {xyz.shape} and "
+                        f"{rgb.shape} {rgb.dtype}")
+    vertices = np.empty(len(xyz), PLY_VERTEX)
+    for i, axis in enumerate("xyz"):
+        vertices[axis] = xyz[:, i]
+    for i, channel in enumerate(("red", "green", "blue")):
+        vertices[channel] = rgb[:, i]
+    header = ("ply\nformat binary_little_endian 1.0\ncomment written by hdfd\n"
+              f"element vertex {len(xyz)}\n"
+              "property float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+              "end_header\n")
+    return write_bytes(path, header.encode("ascii") + vertices.tobytes())
+
+
 # ----------------------------------------------------------------------------- PNG and images
 
 
@@ -250,6 +285,19 @@ def write_png(path: str | os.PathLike[str], array: np.ndarray, compress: bool = 
         if not cv2.imwrite(str(tmp), a, params):
             raise FormatError(f"{final}: OpenCV could not write the image")
     return final
+
+
+def png_size(path: str | os.PathLike[str]) -> tuple[int, int] | None:
+    """(width, height) px from a PNG file's header (no decoding); None for a file that is not
+    a ``.png`` or whose header is damaged."""
+    p = Path(path)
+    if p.suffix.lower() != ".png":
+        return None
+    with p.open("rb") as fh:
+        head = fh.read(24)
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        return None
+    return struct.unpack(">II", head[16:24])
 
 
 def _png_stored_params(cv2) -> list[int]:
@@ -526,6 +574,7 @@ def read_triplet(
     images: Iterable[str] = IMAGE_NAMES,
     need_disparity: bool = False,
     read_disparity: bool = True,
+    ground_truth_px: np.ndarray | None = None,
 ) -> Triplet:
     """Read and validate a triplet folder.
 
@@ -536,6 +585,9 @@ def read_triplet(
         read_disparity: with False (and not ``need_disparity``) ``disparity.pfm`` is not
             read even when present (``Triplet.disparity`` is None), for callers that never
             use the ground truth.
+        ground_truth_px: the folder's ``disparity.pfm`` already read (by
+            :func:`read_ground_truth`): used instead of reading the file again (its size is
+            still checked against the images).
 
     Raises:
         InputError: a required file is missing, the sizes differ, or the disparity is not a
@@ -549,7 +601,9 @@ def read_triplet(
     white_balance = _shared_raw_white_balance(paths)
     loaded = {name: read_image(p, raw_white_balance=white_balance) for name, p in paths.items()}
     wanted = read_disparity or need_disparity
-    disparity = _read_triplet_disparity(folder, need_disparity) if wanted else None
+    disparity = ground_truth_px
+    if disparity is None and wanted:
+        disparity = _read_triplet_disparity(folder, need_disparity)
     meta_path = folder / "meta.json"
     meta = read_json(meta_path) if meta_path.is_file() else {}
     triplet = Triplet(disparity=disparity, meta=meta, path=folder, **loaded)
@@ -573,6 +627,17 @@ def _shared_raw_white_balance(paths: dict[str, Path]) -> list[float] | None:
     """One white balance for all RAW images of a triplet: the first RAW image's as-shot one."""
     raws = [p for p in paths.values() if p.suffix.lower() in RAW_SUFFIXES]
     return raw_camera_white_balance(raws[0]) if raws else None
+
+
+def read_ground_truth(triplet_dir: str | os.PathLike[str]) -> np.ndarray:
+    """A triplet's ``disparity.pfm``, checked: float32 ``(H, W)`` px, NaN/inf where invalid.
+
+    Raises:
+        InputError: the file is missing, has several channels, no finite pixel or negative
+            values.
+        FormatError: it is not a readable PFM.
+    """
+    return _read_triplet_disparity(Path(triplet_dir), need_disparity=True)
 
 
 def _read_triplet_disparity(folder: Path, need_disparity: bool) -> np.ndarray | None:
@@ -610,18 +675,19 @@ def find_triplets(paths: Iterable[str | os.PathLike[str]], split: str | None = N
 
     Args:
         paths: triplet folders, dataset folders (``train/`` and ``test/`` inside) or folders
-            whose sub-folders are triplets (shell globs are expanded by the shell).
+            whose sub-folders are triplets; glob patterns among them (quoted, so the shell
+            left them alone) are expanded here (:func:`expand_globs`).
         split: with a dataset folder, only this split (``"train"`` or ``"test"``).
 
     Returns:
         Sorted, de-duplicated triplet folders.
 
     Raises:
-        InputError: a path does not exist or holds no triplet.
+        InputError: a path does not exist, a pattern matches nothing, or a path holds no
+            triplet.
     """
     found: set[Path] = set()
-    for raw_path in paths:
-        path = Path(raw_path)
+    for path in expand_globs(paths):
         if not path.exists():
             raise InputError(f"{path}: no such file or folder")
         triplets = _triplets_under(path, split)
@@ -635,6 +701,30 @@ def find_triplets(paths: Iterable[str | os.PathLike[str]], split: str | None = N
     if not found:
         raise InputError("no input triplets given")
     return sorted(found)
+
+
+GLOB_CHARACTERS = "*?["
+
+
+def expand_globs(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
+    """Replace each glob pattern (``data/j*``, ``runs/*/test``) by its matches, sorted.
+
+    A path that exists as written is never treated as a pattern (a folder named ``[1]``).
+
+    Raises:
+        InputError: a pattern matches nothing.
+    """
+    expanded: list[Path] = []
+    for raw_path in paths:
+        text = os.fspath(raw_path)
+        if not any(c in text for c in GLOB_CHARACTERS) or Path(text).exists():
+            expanded.append(Path(text))
+            continue
+        matches = sorted(glob.glob(text))
+        if not matches:
+            raise InputError(f"{text}: no file or folder matches this pattern")
+        expanded += [Path(m) for m in matches]
+    return expanded
 
 
 def _triplets_under(path: Path, split: str | None) -> list[Path]:

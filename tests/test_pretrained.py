@@ -7,7 +7,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from hdfd_cli import cli, io
+from hdfd_cli import cli, io, methods
 from hdfd_cli import infer as infer_lib
 from hdfd_cli.checkpoint import save_checkpoint
 from hdfd_cli.errors import InputError
@@ -31,12 +31,12 @@ def _triplet(path, seed: int = 0, height: int = 64, width: int = 128):
 
 
 def test_index_lists_the_three_models_with_metrics_and_size():
-    models = infer_lib.shipped_models()
+    models = methods.shipped_models()
     assert set(NAMES) <= set(models)
     total = 0
     for name in NAMES:
         entry = models[name]
-        path = infer_lib.PRETRAINED_DIR / entry["file"]
+        path = methods.PRETRAINED_DIR / entry["file"]
         assert path.suffix == ".safetensors" and path.stat().st_size == entry["bytes"]
         assert entry["arch"] == name
         assert np.isfinite(entry["test_metrics"]["mae_px"])
@@ -46,7 +46,7 @@ def test_index_lists_the_three_models_with_metrics_and_size():
 
 @pytest.mark.parametrize("name", NAMES)
 def test_shipped_name_loads_and_runs(tmp_path, name):
-    method = infer_lib.resolve_model(name, device="cpu", precision="fp32")
+    method = methods.resolve_model(name, device="cpu", precision="fp32")
     assert method.name == name and method.info["arch"] == name
     assert method.inputs == tuple(INPUTS[name])
     _triplet(tmp_path / "t" / "0000")
@@ -60,7 +60,7 @@ def test_shipped_name_loads_and_runs(tmp_path, name):
 
 def test_unknown_name_lists_the_shipped_names():
     with pytest.raises(InputError, match=r"nosuch: .*shipped: dfd, fusion, stereo"):
-        infer_lib.resolve_model("nosuch", device="cpu")
+        methods.resolve_model("nosuch", device="cpu")
 
 
 def test_paths_still_resolve_and_best_pt_is_named_after_its_run(tmp_path):
@@ -69,10 +69,10 @@ def test_paths_still_resolve_and_best_pt_is_named_after_its_run(tmp_path):
     run = tmp_path / "stereo-run"
     run.mkdir()
     save_checkpoint(run / "best.pt", model, "stereo", model.config)
-    method = infer_lib.resolve_model(str(run / "best.pt"), device="cpu")
+    method = methods.resolve_model(str(run / "best.pt"), device="cpu")
     assert method.name == "stereo-run" and method.info["arch"] == "stereo"
     with pytest.raises(InputError, match="no such checkpoint file"):
-        infer_lib.resolve_model(str(tmp_path / "missing.pt"), device="cpu")
+        methods.resolve_model(str(tmp_path / "missing.pt"), device="cpu")
 
 
 def test_infer_cli_uses_shipped_fusion_by_default(tmp_path):
@@ -83,3 +83,31 @@ def test_infer_cli_uses_shipped_fusion_by_default(tmp_path):
     assert result.exit_code == 0, result.output
     sidecar = io.read_json(tmp_path / "out" / "0000" / "disparity.json")
     assert sidecar["model"]["source"] == "fusion" and sidecar["model"]["arch"] == "fusion"
+
+
+def test_evaluate_labels_tell_a_run_from_the_shipped_model(tmp_path):
+    import shutil
+
+    _triplet(tmp_path / "data" / "test" / "0000", height=32, width=64)
+    io.write_pfm(tmp_path / "data" / "test" / "0000" / "disparity.pfm",
+                 np.full((32, 64), 4.0, np.float32))
+    run = tmp_path / "runs" / "dfd"
+    run.mkdir(parents=True)
+    shutil.copy(methods.PRETRAINED_DIR / "dfd.safetensors", run / "best.safetensors")
+    ckpt = str(run / "best.safetensors")
+    both = [methods.resolve_model(ckpt, device="cpu"), methods.resolve_model("dfd", "cpu")]
+    assert [m.name for m in both] == ["dfd", "dfd"]  # each alone: run folder, shipped name
+    assert [m.name for m in methods.distinct_names(both)] == [ckpt, "dfd (shipped)"]
+    twice = methods.distinct_names([both[1], both[1]])
+    assert [m.name for m in twice] == ["dfd (shipped)", "dfd (shipped)#2"]
+    labelled = methods.resolve_model(ckpt, "cpu", label="dfd")
+    assert [m.name for m in methods.distinct_names([labelled, both[1]])] == [
+        "dfd", "dfd (shipped)"]  # a label the user gave is kept
+
+    runner = CliRunner()
+    args = ["-q", "evaluate", str(tmp_path / "data"), "--model", ckpt, "--model", "dfd",
+            "--device", "cpu", "--format", "csv"]
+    result = runner.invoke(cli.cli, [*args, "--label", "mine", "--label", "shipped"])
+    assert result.exit_code == 0, result.output
+    assert [r.split(",")[0] for r in result.stdout.splitlines()[1:]] == ["mine", "shipped"]
+    assert runner.invoke(cli.cli, [*args, "--label", "one"]).exit_code == 2
