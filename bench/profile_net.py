@@ -43,7 +43,7 @@ def _workload(args: argparse.Namespace):
     import torch
 
     from hdfd_cli.models import INPUTS, build_model
-    from hdfd_cli.models.predict import pad_to_multiple, prepare_inference_model
+    from hdfd_cli.models.inference import pad_to_multiple, prepare_inference_model
     from hdfd_cli.train import multi_output_loss
 
     torch.manual_seed(0)

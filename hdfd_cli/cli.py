@@ -94,6 +94,49 @@ def cli(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
 # --- infer ---
 
 
+def _optics_options(func):
+    """--focus-disparity, --aperture-k and the DSLR lens options (K = f / (2·N·B))."""
+    options = [
+        click.option("--focus-disparity", "focus_disparity_px", type=float, default=None,
+                     metavar="PX", help="In-focus disparity of defocus.png, px of left-right "
+                     "disparity [default: meta.json, else estimated]."),
+        click.option("--aperture-k", type=click.FloatRange(min=0), default=None, metavar="K",
+                     help="Blur radius per px of |d - focus| [default: meta.json, else "
+                     "estimated]."),
+        click.option("--focal-length-mm", type=click.FloatRange(min=0, min_open=True),
+                     default=None, metavar="MM", help="DSLR lens focal length: with "
+                     "--f-number and --baseline-mm gives K = f / (2 N B)."),
+        click.option("--f-number", type=click.FloatRange(min=0, min_open=True), default=None,
+                     metavar="N", help="f-number of the defocused shot."),
+        click.option("--baseline-mm", type=click.FloatRange(min=0, min_open=True),
+                     default=None, metavar="MM", help="Stereo baseline of the pair, mm."),
+        click.option("--optics", "optics_mode", type=click.Choice(("auto", "estimate", "off")),
+                     default="auto", show_default=True, help="auto: flags, else meta.json, "
+                     "else estimated from the triplet; estimate: always estimated; off: no "
+                     "optics (hybrid then ignores the blur)."),
+    ]
+    for option in reversed(options):
+        func = option(func)
+    return func
+
+
+def _optics_override(focus_disparity_px, aperture_k, focal_length_mm, f_number, baseline_mm,
+                     optics_mode="auto"):
+    """The OpticsOverride of the optics options (K from the lens when all three are given)."""
+    from hdfd_cli.optics import OpticsOverride, aperture_k_from_lens
+
+    lens = (focal_length_mm, f_number, baseline_mm)
+    if any(v is not None for v in lens):
+        if any(v is None for v in lens):
+            raise click.UsageError("K from a lens needs all of --focal-length-mm, --f-number "
+                                   "and --baseline-mm")
+        if aperture_k is not None:
+            raise click.UsageError("give --aperture-k or the lens (--focal-length-mm, "
+                                   "--f-number, --baseline-mm), not both")
+        aperture_k = aperture_k_from_lens(*lens)
+    return OpticsOverride(focus_disparity_px, aperture_k, optics_mode)
+
+
 def _device_option(func):
     return click.option(
         "--device", default="auto", metavar="auto|cpu|cuda[:N]", envvar="HDFD_DEVICE",
@@ -128,10 +171,10 @@ def _parse_range(value: str) -> str | tuple[float, float]:
 
 @cli.command("infer")
 @click.argument("triplets", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("--model", "model_spec", default="fusion", show_default=True, metavar="CKPT|NAME",
-              envvar="HDFD_MODEL", show_envvar=True,
-              help="Checkpoint (.pt or .safetensors) or shipped model (dfd, stereo, fusion); "
-                   "its arch decides which images are read.")
+@click.option("--model", "model_spec", default=names.DEFAULT_MODEL, show_default=True,
+              metavar="CKPT|NAME", envvar="HDFD_MODEL", show_envvar=True,
+              help="Checkpoint (.pt or .safetensors) or shipped model (hybrid, dfd, stereo, "
+                   "fusion); its arch decides which images are read.")
 @click.option("--out", required=True, type=click.Path(path_type=Path),
               help="Output folder; one sub-folder per triplet.")
 @click.option("--overwrite", is_flag=True, help="Redo triplets whose outputs exist.")
@@ -159,12 +202,16 @@ def _parse_range(value: str) -> str | tuple[float, float]:
 @click.option("--baseline", "baseline_m", type=click.FloatRange(min=0, min_open=True),
               default=None, metavar="M",
               help="Baseline for --depth, metres [default: meta.json].")
+@click.option("--max-disparity", "max_disparity_px", type=click.FloatRange(min=0, min_open=True),
+              default=None, metavar="PX", help="Disparity range searched by cost-volume models "
+              "(hybrid) [default: 20 %% of the width, at least 96 px].")
+@_optics_options
 @pass_state
 def infer_command(
     state: AppState, triplets: tuple[Path, ...], model_spec: str, out: Path, overwrite: bool,
     batch_size: int, device: str, precision: str, value_range: str, match_exposure: bool,
     workers: int, keep_going: bool, legend: bool, depth: bool, focal_length_px: float | None,
-    baseline_m: float | None,
+    baseline_m: float | None, max_disparity_px: float | None, **optics,
 ) -> None:
     """Predict disparity for triplet folders, dataset folders or globs of them.
 
@@ -179,8 +226,8 @@ def infer_command(
     and with --legend disparity_legend.png, with --depth depth.pfm and points.ply.
     Prints each triplet's files on stdout, one per line, as soon as they are written;
     a triplet done by an earlier run is skipped and its files are printed too, so a rerun
-    prints the same list. Images of any size are padded, never resized. DfD reads
-    defocus+left, stereo left+right, fusion all three.
+    prints the same list. DfD reads defocus+left, stereo left+right, fusion and hybrid all
+    three; hybrid also uses the optics (flags, else meta.json, else estimated and said so).
     """
     from hdfd_cli import infer as infer_lib
     from hdfd_cli.methods import resolve_model
@@ -189,8 +236,11 @@ def infer_command(
         batch_size=batch_size, value_range=_parse_range(value_range), overwrite=overwrite,
         match_exposure=match_exposure, workers=workers, keep_going=keep_going,
         legend=legend, depth=depth, focal_length_px=focal_length_px, baseline_m=baseline_m,
+        optics=_optics_override(**optics),
     )
-    method = resolve_model(model_spec, device=device, precision=precision)
+    method = resolve_model(model_spec, device=device, precision=precision,
+                           max_disparity_px=max_disparity_px,
+                           estimate_optics=config.optics.mode != "off")
 
     def echo_files(outcome) -> None:
         for path in outcome.files:
@@ -263,8 +313,8 @@ def _rich_table(rep, console) -> None:
 @cli.command("evaluate")
 @click.argument("data", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--model", "models", multiple=True, metavar="CKPT|NAME",
-              help="Checkpoint or shipped model (dfd, stereo, fusion) to score (repeat for "
-                   "several). Rows are labelled by run folder (best/last.pt) or file stem, "
+              help="Checkpoint or shipped model (hybrid, dfd, stereo, fusion) to score (repeat "
+                   "for several). Rows are labelled by run folder (best/last.pt) or file stem, "
                    "or by the shipped name.")
 @click.option("--label", "labels", multiple=True, metavar="NAME",
               help="Row label of the --model at the same position (give one per --model, "
@@ -272,7 +322,8 @@ def _rich_table(rep, console) -> None:
 @click.option("--baseline", "baselines", multiple=True, type=click.Choice(["sgbm"]),
               help="Classical baseline to score (repeat for several).")
 @click.option("--max-disparity", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="Do not score ground truth at or above this many px.")
+              help="Do not score ground truth at or above this many px (also the range "
+                   "cost-volume models search; default there: 20 %% of the width).")
 @click.option("--averaging", type=click.Choice(["image", "pixel"]), default="image",
               help="Mean of per-image metrics (paper style) or pooled over all pixels.")
 @click.option("--split", type=click.Choice(["train", "test"]), default=None,
@@ -288,12 +339,13 @@ def _rich_table(rep, console) -> None:
 @_device_option
 @_precision_option
 @_workers_option("Decoding threads.")
+@_optics_options
 @pass_state
 def evaluate_command(
     state: AppState, data: tuple[Path, ...], models: tuple[str, ...], labels: tuple[str, ...],
     baselines: tuple[str, ...], max_disparity: float | None, averaging: str,
     split: str | None, fmt: str, figure: Path | None, figure_rows: int, device: str,
-    precision: str, workers: int,
+    precision: str, workers: int, **optics,
 ) -> None:
     """Score checkpoints and baselines on test triplets: >1/>3/>5 px, MAE, time per image.
 
@@ -314,9 +366,11 @@ def evaluate_command(
                                f"{len(labels)} for {len(models)}")
     config = evaluate_lib.EvaluateConfig(
         max_disparity_px=max_disparity, averaging=averaging, split=split, figure=figure,
-        figure_rows=figure_rows, workers=workers,
+        figure_rows=figure_rows, workers=workers, optics=_optics_override(**optics),
     )
-    methods = [resolve_model(m, device=device, precision=precision, label=label)
+    methods = [resolve_model(m, device=device, precision=precision, label=label,
+                             max_disparity_px=max_disparity,
+                             estimate_optics=config.optics.mode != "off")
                for m, label in zip(models, labels or [None] * len(models))]
     methods += [baselines_lib.build_baseline(b) for b in baselines]
     rep = evaluate_lib.evaluate(data, methods, config, progress=state.show_progress)

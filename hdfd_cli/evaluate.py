@@ -30,7 +30,8 @@ from hdfd_cli.infer import (
     prefetch,
     prepare_output_folder,
 )
-from hdfd_cli.methods import distinct_names, method_batch_predict
+from hdfd_cli.methods import OPTICS_KEY, distinct_names, method_batch_predict
+from hdfd_cli.optics import OpticsOverride, triplet_optics
 
 logger = logging.getLogger(__name__)
 
@@ -46,6 +47,8 @@ class EvaluateConfig:
         figure: write a Fig. 4-style grid PNG here (None: no figure).
         figure_rows: triplets shown in the figure (the first ones).
         workers: decoding threads.
+        optics: optics given on the command line (models that use them; see
+            ``hdfd_cli.optics``).
     """
 
     max_disparity_px: float | None = None
@@ -54,6 +57,7 @@ class EvaluateConfig:
     figure: Path | None = None
     figure_rows: int = 4
     workers: int = 2
+    optics: OpticsOverride = field(default_factory=OpticsOverride)
 
     def __post_init__(self) -> None:
         if self.averaging not in metrics.AVERAGING_MODES:
@@ -165,7 +169,7 @@ def _score_all(triplets, methods, config: EvaluateConfig, progress, ground_truth
         for index, item in enumerate(prefetch(readers, triplets, load, config.workers + 1)):
             if index == 0:
                 for method in methods:  # warm-up (lazy init, caches, cuDNN autotune)
-                    _predict_one(method, item)
+                    _predict_one(method, item, config.optics)
             estimates = {m.name: _score_one(m, item, scores[m.name], config) for m in methods}
             if config.figure is not None and index < config.figure_rows:
                 samples.append(_figure_sample(item, estimates, config))
@@ -173,15 +177,20 @@ def _score_all(triplets, methods, config: EvaluateConfig, progress, ground_truth
     return scores, samples
 
 
-def _predict_one(method: Method, item: LoadedTriplet) -> tuple[np.ndarray, float]:
+def _predict_one(method: Method, item: LoadedTriplet,
+                 optics: OpticsOverride | None = None) -> tuple[np.ndarray, float]:
     images = {n: item.images[n] for n in method.inputs}
+    if getattr(method, "uses_optics", False):
+        images[OPTICS_KEY] = triplet_optics(item.path, optics)
     start = time.perf_counter()
     estimate = method_batch_predict(method, [images])[0]
     return estimate, time.perf_counter() - start
 
 
 def _score_one(method, item: LoadedTriplet, scores: _Scores, config) -> np.ndarray:
-    estimate, seconds = _predict_one(method, item)
+    estimate, seconds = _predict_one(method, item, config.optics)
+    if hasattr(method, "check_range"):
+        method.check_range(item.ground_truth_px)
     errors = metrics.image_errors(estimate, item.ground_truth_px, config.max_disparity_px)
     scores.errors.append(errors)
     scores.seconds.append(seconds)

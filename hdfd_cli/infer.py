@@ -47,7 +47,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -58,7 +58,8 @@ from hdfd_cli.baselines import Method
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 from hdfd_cli.errors import HdfdError, IncompleteRunError, InputError
 from hdfd_cli.exposure import ExposureConfig, match_exposure
-from hdfd_cli.methods import method_batch_predict
+from hdfd_cli.methods import OPTICS_KEY, method_batch_predict
+from hdfd_cli.optics import OpticsOverride, triplet_optics
 
 logger = logging.getLogger(__name__)
 
@@ -97,6 +98,8 @@ class InferConfig:
         depth: also write ``depth.pfm`` (m) and ``points.ply``.
         focal_length_px: rectified focal length for ``depth`` (None: from ``meta.json``).
         baseline_m: baseline for ``depth`` (None: from ``meta.json``).
+        optics: optics given on the command line, for models that use them (see
+            ``hdfd_cli.optics``).
     """
 
     batch_size: int = 4
@@ -109,6 +112,7 @@ class InferConfig:
     depth: bool = False
     focal_length_px: float | None = None
     baseline_m: float | None = None
+    optics: OpticsOverride = field(default_factory=OpticsOverride)
 
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.workers < 1:
@@ -146,6 +150,7 @@ class LoadedTriplet:
         exposure: the exposure fit (JSON-ready) when ``match_exposure`` ran.
         linear_inputs: names of the images that were read linear (RAW).
         camera: the rectified camera (``rig.RectifiedCamera``) when depth is written.
+        optics: (d_f px, K) float32 (2,) for models that use optics (NaN: unknown).
     """
 
     path: Path
@@ -154,6 +159,13 @@ class LoadedTriplet:
     exposure: dict[str, Any] | None = None
     linear_inputs: tuple[str, ...] = ()
     camera: Any = None
+    optics: np.ndarray | None = None
+
+    def method_inputs(self) -> dict[str, np.ndarray]:
+        """What a method's ``predict`` takes: the images, and the optics when known."""
+        if self.optics is None:
+            return self.images
+        return {**self.images, OPTICS_KEY: self.optics}
 
     @property
     def size_hw(self) -> tuple[int, int]:
@@ -480,6 +492,9 @@ def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, 
         "size": {"height": h, "width": w},
         "inputs": {n: io.find_image(loaded.path, n).name for n in loaded.images},
         "linear_inputs_srgb_encoded": list(loaded.linear_inputs),
+        "optics": None if loaded.optics is None else {
+            "focus_disparity_px": _finite_or_none(loaded.optics[0]),
+            "K": _finite_or_none(loaded.optics[1])},
         "exposure_match": loaded.exposure,
         "outputs": {
             "disparity_pfm": {"file": OUTPUT_FILES[0], "unit": "px", "view": "left"},
@@ -492,6 +507,10 @@ def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, 
         },
         "disparity_px": dict(stats),
     }
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
 
 
 def _optional_outputs(loaded: LoadedTriplet, run: RunInfo) -> dict[str, Any]:
@@ -669,6 +688,8 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress, rep
     def load(folder: Path) -> LoadedTriplet | tuple[Path, HdfdError]:
         try:
             item = load_triplet(folder, method.inputs, config.match_exposure)
+            if getattr(method, "uses_optics", False):
+                item.optics = triplet_optics(folder, config.optics)
             if config.depth:
                 item = dataclasses.replace(item, camera=triplet_camera(folder, config))
             return item
@@ -707,7 +728,7 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress, rep
             method.warm_up()  # overlaps with the first reads
         for batch in batches_by_size(decoded(loaded), config.batch_size):
             start = time.perf_counter()
-            disparities = method_batch_predict(method, [item.images for item in batch])
+            disparities = method_batch_predict(method, [item.method_inputs() for item in batch])
             seconds = (time.perf_counter() - start) / len(batch)
             for item, disparity in zip(batch, disparities):
                 light = dataclasses.replace(item, images=_kept_images(item, config))

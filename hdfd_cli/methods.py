@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import logging
+import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -27,11 +29,22 @@ import numpy as np
 from hdfd_cli import io
 from hdfd_cli.baselines import Method
 from hdfd_cli.errors import CheckpointError, HdfdError, InputError
+from hdfd_cli.models.names import DEFAULT_MODEL as DEFAULT_MODEL
+
+logger = logging.getLogger(__name__)
 
 CHECKPOINT_SUFFIXES = (".pt", ".pth", ".safetensors")
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 PRETRAINED_INDEX = "models.json"
-DEFAULT_MODEL = "fusion"
+OPTICS_KEY = "optics"
+SATURATION_FRACTION = 0.005
+"""Share of pixels within the top 5 % of a model's range that makes `infer` warn."""
+
+
+def default_max_disparity_px(width_px: int) -> float:
+    """The hypothesis range a cost-volume model searches when none is given: 20 % of the
+    image width (192 px at 960 px), at least 96 px, rounded up to a multiple of 8."""
+    return float(max(96, 8 * math.ceil(0.2 * width_px / 8)))
 
 
 def resolve_device(device: str = "auto", local_rank: int | None = None):
@@ -78,7 +91,12 @@ class ModelMethod:
         precision_used: what ``auto`` resolved to on this device.
         shipped: a shipped model (``spec`` was its name), not a file given by path.
         labelled: ``name`` was given by the user (``--label``), not derived.
+        max_disparity_px: hypothesis range of a cost-volume model (None: 20 % of each
+            image's width, see :func:`default_max_disparity_px`); others have a fixed range.
+        estimate_optics: a model that uses optics estimates missing ones from the triplet
+            (False: it runs without the defocus evidence instead).
         warmed: :meth:`warm_up` has run (it runs once per method, not once per run).
+        warned: the warnings already given (each kind once per run).
     """
 
     name: str
@@ -92,7 +110,20 @@ class ModelMethod:
     precision_used: str
     shipped: bool = False
     labelled: bool = False
+    max_disparity_px: float | None = None
+    estimate_optics: bool = True
     warmed: bool = field(default=False, repr=False, compare=False)
+    warned: set = field(default_factory=set, repr=False, compare=False)
+
+    @property
+    def uses_optics(self) -> bool:
+        """The network reads (d_f, K) besides its images (HybridNet)."""
+        return OPTICS_KEY in getattr(self.model, "optional_inputs", ())
+
+    @property
+    def representable_px(self) -> float | None:
+        """The largest disparity the network can output for a width (None: per width)."""
+        return self.max_disparity_px
 
     def describe(self) -> dict[str, Any]:
         """JSON-ready description, for sidecars and reports."""
@@ -137,9 +168,56 @@ class ModelMethod:
             if self.device.type == "cuda":
                 tensor = tensor.pin_memory().to(self.device, non_blocking=True)
             tensors[name] = tensor
+        width_px = batch[0][self.inputs[0]].shape[1]
+        range_px = self.max_disparity_px or default_max_disparity_px(width_px)
+        if self.uses_optics:
+            nan = np.full(2, np.nan, np.float32)
+            optics = np.stack([np.asarray(images.get(OPTICS_KEY, nan), np.float32)
+                               for images in batch])
+            tensors[OPTICS_KEY] = torch.from_numpy(optics).to(self.device)
+            self.model.max_disparity_px = range_px
+            self.model.estimate_missing_optics = self.estimate_optics
         disparity = predict(self.model, tensors, precision=self.precision_used)
         out = disparity[:, 0].float().cpu().numpy()
+        if self.uses_optics:
+            self._warn_estimated(getattr(self.model, "last_estimated_optics", None))
+            self._warn_saturated(out, range_px)
         return [np.ascontiguousarray(d) for d in out]
+
+    def check_range(self, ground_truth_px: np.ndarray | None) -> None:
+        """Warn (once) when a ground truth reaches beyond the range the model searches."""
+        if ground_truth_px is None or not self.uses_optics:
+            return
+        finite = ground_truth_px[np.isfinite(ground_truth_px)]
+        range_px = self.max_disparity_px or default_max_disparity_px(ground_truth_px.shape[1])
+        if finite.size and float(finite.max()) > range_px:
+            self._warn_once("gt-range", "%s: ground truth reaches %.0f px, beyond the %.0f px "
+                            "this model searches (pass --max-disparity)", self.name,
+                            float(finite.max()), range_px)
+
+    def _warn_once(self, kind: str, message: str, *args: Any) -> None:
+        if kind not in self.warned:
+            self.warned.add(kind)
+            logger.warning(message, *args)
+
+    def _warn_estimated(self, estimated) -> None:
+        """Optics that were missing and were estimated from the triplet: say so, once."""
+        if estimated is None:
+            return
+        rows = [row for row in estimated.tolist() if all(math.isfinite(v) for v in row)]
+        if rows:
+            focus_px, k = rows[0]
+            self._warn_once("optics", "%s: optics missing (no focus_disparity_px/K in meta.json "
+                            "and no --focus-disparity/--aperture-k); estimated from the "
+                            "triplet: focus disparity %.1f px, K %.3f", self.name, focus_px, k)
+
+    def _warn_saturated(self, disparities: np.ndarray, range_px: float) -> None:
+        """Predictions piling up at the top of the range: the scene may exceed it."""
+        top = disparities >= 0.95 * range_px
+        if top.size and float(top.mean()) > SATURATION_FRACTION:
+            self._warn_once("range", "%s: %.1f %% of the pixels are at the top of the %.0f px "
+                            "disparity range; the scene may reach beyond it (raise "
+                            "--max-disparity)", self.name, 100.0 * float(top.mean()), range_px)
 
 
 def shipped_models() -> dict[str, dict[str, Any]]:
@@ -187,7 +265,9 @@ def _display_name(spec: str, path: Path) -> str:
 
 
 def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
-                  precision: str = "auto", label: str | None = None) -> ModelMethod:
+                  precision: str = "auto", label: str | None = None,
+                  max_disparity_px: float | None = None,
+                  estimate_optics: bool = True) -> ModelMethod:
     """Turn a ``--model`` value into a runnable method.
 
     ``spec`` is a checkpoint path (``.pt``/``.pth``/``.safetensors``) or the name of a shipped
@@ -223,6 +303,8 @@ def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
         precision_used=resolve_precision(precision, run_device),
         shipped=shipped,
         labelled=bool(label),
+        max_disparity_px=max_disparity_px,
+        estimate_optics=estimate_optics,
     )
 
 

@@ -64,6 +64,7 @@ from hdfd_cli.io import atomic_path, find_triplets, write_json
 from hdfd_cli.methods import resolve_device
 from hdfd_cli.metrics import image_errors, summarize
 from hdfd_cli.models import INPUTS, build_model, config_to_dict, predict, resolve_precision
+from hdfd_cli.models.inference import forget_inference_model
 from hdfd_cli.models.names import ARCH_SPECS, default_preset
 from hdfd_cli.models.names import TRAIN_PRECISIONS as TRAIN_PRECISIONS
 from hdfd_cli.patches import (
@@ -558,6 +559,7 @@ def validate(
         mae_px, bad1/3/5_percent (per-image averaging), pooled_mae_px, images, valid_pixels.
     """
     count = len(store) if limit is None else min(limit, len(store))
+    forget_inference_model(model)  # fused Adam steps leave the tensor versions unchanged
     per_image = []
     for index in _shard(range(count), ctx):
         tensors = store.tensors(index)

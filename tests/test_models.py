@@ -24,7 +24,7 @@ from hdfd_cli.models import (
     resolve_precision,
 )
 from hdfd_cli.models.export import export_onnx
-from hdfd_cli.models.predict import cpu_has_fast_bf16, fold_batchnorm, pad_to_multiple
+from hdfd_cli.models.inference import cpu_has_fast_bf16, fold_batchnorm, pad_to_multiple
 
 SIZES = [(64, 96), (67, 101)]
 

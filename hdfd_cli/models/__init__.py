@@ -4,7 +4,7 @@ Public API: `build_model`, `ARCHS`, `PRESETS`, `INPUTS`, `ARCH_SPECS`, `count_pa
 `count_macs`, `predict`, `resolve_precision`. Module layout: `names` (torch-free tables of
 arch, preset and precision names, inputs and outputs per arch), `blocks` (conv/BN/PReLU,
 residual module), `hourglass`, `networks` (the six paper architectures), `hybrid` (cost
-volume + defocus evidence volume), `_registry`, `counting`, `predict`.
+volume + defocus evidence volume), `_registry`, `counting`, `inference` (`predict`).
 
 Attributes are loaded on first use, so `hdfd_cli.models.names` imports without torch.
 """
@@ -27,9 +27,9 @@ _EXPORTS = {
     "count_parameters": "counting",
     "NetConfig": "networks",
     "HybridConfig": "hybrid",
-    "predict": "predict",
-    "prepare_inference_model": "predict",
-    "resolve_precision": "predict",
+    "predict": "inference",
+    "prepare_inference_model": "inference",
+    "resolve_precision": "inference",
 }
 
 __all__ = sorted(_EXPORTS)

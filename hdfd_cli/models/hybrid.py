@@ -352,12 +352,13 @@ def best_radius(evidence: BlurEvidence) -> tuple[torch.Tensor, torch.Tensor]:
 
 @torch.no_grad()
 def estimate_optics(evidence: BlurEvidence, disparity_px: torch.Tensor,
-                    candidates: int = 97) -> torch.Tensor:
+                    known: torch.Tensor | None = None, candidates: int = 97) -> torch.Tensor:
     """Fit ``r = K·|d − d_f|`` per sample from blur radii and a stereo disparity.
 
     Args:
         evidence: from `blur_evidence` (half input resolution).
         disparity_px: (B, 1, H, W) stereo estimate, input px.
+        known: (B, 2) optics with NaN where unknown; a known K is kept fixed in the fit.
         candidates: focus disparities tried over each sample's disparity range.
 
     Returns:
@@ -374,13 +375,17 @@ def estimate_optics(evidence: BlurEvidence, disparity_px: torch.Tensor,
         if r.numel() > 20000:
             pick = torch.linspace(0, r.numel() - 1, 20000).long()
             r, d = r[pick], d[pick]
-        out[b] = _fit_focus_and_slope(r, d, candidates)
+        fixed_k = None
+        if known is not None and bool(torch.isfinite(known[b, 1])):
+            fixed_k = float(known[b, 1])
+        out[b] = _fit_focus_and_slope(r, d, candidates, fixed_k)
     return out
 
 
 def _fit_focus_and_slope(radius_px: torch.Tensor, disparity_px: torch.Tensor,
-                         candidates: int) -> torch.Tensor:
-    """Grid search over d_f; for each, K by an iteratively reweighted (Huber) slope."""
+                         candidates: int, fixed_k: float | None = None) -> torch.Tensor:
+    """Grid search over d_f; for each, K by an iteratively reweighted (Huber) slope (or the
+    given K)."""
     lo, hi = torch.quantile(disparity_px, 0.01), torch.quantile(disparity_px, 0.99)
     focus = torch.linspace(float(lo), float(hi), candidates)[:, None]  # (F, 1)
     x = (disparity_px[None, :] - focus).abs()  # (F, N)
@@ -388,7 +393,10 @@ def _fit_focus_and_slope(radius_px: torch.Tensor, disparity_px: torch.Tensor,
     weight = torch.ones_like(x)
     slope = torch.zeros(candidates, 1)
     for _ in range(4):
-        slope = (weight * x * r).sum(1, keepdim=True) / (weight * x * x).sum(1, keepdim=True)
+        if fixed_k is None:
+            slope = (weight * x * r).sum(1, keepdim=True) / (weight * x * x).sum(1, keepdim=True)
+        else:
+            slope = torch.full((candidates, 1), fixed_k)
         residual = (r - slope * x).abs()
         scale = 1.4826 * residual.median(dim=1, keepdim=True).values + 0.25
         weight = (1.5 * scale / residual.clamp(min=1e-6)).clamp(max=1.0)
@@ -410,6 +418,7 @@ class HybridNetwork(nn.Module):
 
     input_names = ("defocus", "left", "right")
     optional_inputs = ("optics",)
+    estimate_missing_optics = True
 
     def __init__(self, config: HybridConfig) -> None:
         super().__init__()
@@ -447,11 +456,13 @@ class HybridNetwork(nn.Module):
         evidence = blur_evidence(left, defocus)
         stages = _Stages(self, left, right)
         outputs = stages.run(evidence, optics)
+        self.last_estimated_optics = None
         missing = ~torch.isfinite(optics).all(dim=1)
-        if not self.training and bool(missing.any()):
-            estimate = estimate_optics(evidence, outputs[-1].detach()).to(optics)
-            self.last_estimated_optics = estimate
-            filled = torch.where(missing[:, None], estimate, optics)
+        if not self.training and self.estimate_missing_optics and bool(missing.any()):
+            estimate = estimate_optics(evidence, outputs[-1].detach(), optics.cpu()).to(optics)
+            filled = torch.where(torch.isfinite(optics), optics, estimate)
+            filled[~missing] = optics[~missing]
+            self.last_estimated_optics = torch.where(missing[:, None], filled, torch.nan)
             if bool(torch.isfinite(filled[missing]).all(dim=1).any()):
                 outputs = stages.run(evidence, filled)
         return outputs

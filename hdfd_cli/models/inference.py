@@ -137,6 +137,15 @@ def _cached_inference_model(model: nn.Module, precision: str, device: torch.devi
     return prepared
 
 
+def forget_inference_model(model: nn.Module) -> None:
+    """Drop the cached inference copy of a model.
+
+    The cache notices in-place updates through tensor versions, but fused optimizers (Adam
+    with ``fused=True``) update parameters without bumping them; call this after such steps.
+    """
+    _CACHE.pop(model, None)
+
+
 def pad_to_multiple(image: torch.Tensor, multiple: int) -> torch.Tensor:
     """Replicate-pad (B, C, H, W) at the bottom and right to multiples of `multiple`."""
     pad_h = -image.shape[-2] % multiple
@@ -194,8 +203,9 @@ def predict(
     for name in getattr(model, "optional_inputs", ()):
         if isinstance(images, Mapping) and images.get(name) is not None:
             batch[name] = images[name].to(run_device, torch.float32)
-    if hasattr(model, "max_disparity_px"):
-        prepared.max_disparity_px = model.max_disparity_px
+    for name in ("max_disparity_px", "estimate_missing_optics"):
+        if hasattr(model, name):
+            setattr(prepared, name, getattr(model, name))
     with torch.inference_mode():
         disparity = prepared(batch)[-1][..., :height, :width]
     model.last_estimated_optics = getattr(prepared, "last_estimated_optics", None)

@@ -1,0 +1,111 @@
+# The shipped HybridNet (`hdfd_cli/pretrained/hybrid.safetensors`) from zero, and its tables.
+#
+#   make -C examples/hybrid            # = data train   (about 2 h on a 2-core CPU)
+#   make -C examples/hybrid MINUTES=40 # one 40-minute slice; run again to continue
+#   make -C examples/hybrid eval       # fresh-seed test sets, SGBM, the paper nets -> tables/
+#   make -C examples/hybrid ablation   # blur / optics ablations of the trained model
+#   make -C examples/hybrid ship       # -> hdfd_cli/pretrained/hybrid.safetensors + models.json
+#
+# Training data (seeds 101-109, never used for evaluation): procedural scenes over a range of
+# sizes (256x128 .. 512x256) and disparity-to-width ratios (0.09 .. 0.2), the four scene
+# presets, random optics per sample (focus uniform in the scene's range, largest blur radius
+# 3-11 px; recorded in meta.json and given to the network), Poisson noise (peak log-uniform
+# 300-3000 photons). Training adds scale and crop augmentation (x0.5 .. x1), vertical flips and
+# withholds the optics of 25 % of the samples (so one network serves triplets without optics).
+# best.pt is chosen on 30 held-out training triplets, never on a test split.
+#
+# Every target is a file written at the end of its step (a synth manifest, result.json, a
+# table), so an interrupted make continues; training resumes from last.pt (--resume, exact).
+SHELL := bash
+.SHELLFLAGS := -eu -o pipefail -c
+.DELETE_ON_ERROR:
+.SUFFIXES:
+
+ROOT := $(abspath ../..)
+PY ?= $(ROOT)/.venv/bin/python
+HDFD := $(PY) -m hdfd_cli
+OUT ?= $(ROOT)/build/hybrid
+DATA := $(OUT)/data
+RUN := $(OUT)/runs/hybrid
+TAB := $(OUT)/tables
+PRETRAINED ?= $(ROOT)/hdfd_cli/pretrained
+SYNTH_WORKERS ?= 2
+STEPS ?= 5000
+BATCH ?= 4
+MINUTES ?=
+THREADS ?=
+
+# name:count:size:max-disparity:preset:seed
+SETS := fly384-77:300:384x192:77:flying:101 stripes384-77:100:384x192:77:staircase-stripes:102 \
+        rep384-77:100:384x192:77:repetitive:103 fly256-32:150:256x128:32:flying:104 \
+        fly384-36:150:384x192:36:flying:105 thin384-60:60:384x192:60:thin:106 \
+        fly512-100:120:512x256:100:flying:107 stripes512-100:60:512x256:100:staircase-stripes:108 \
+        rep512-100:60:512x256:100:repetitive:109
+field = $(word $(2),$(subst :, ,$(1)))
+SET_NAMES := $(foreach s,$(SETS),$(call field,$(s),1))
+MANIFESTS := $(foreach n,$(SET_NAMES),$(DATA)/$(n)/manifest.json)
+
+.PHONY: all data train eval ablation ship
+all: data train
+data: $(MANIFESTS)
+train: $(RUN)/result.json
+
+define SET_RULE
+$(DATA)/$(call field,$(1),1)/manifest.json:
+	$(HDFD) --quiet synth --procedural --train $(call field,$(1),2) --test 0 \
+	    --size $(call field,$(1),3) --max-disparity $(call field,$(1),4) \
+	    --scene-preset $(call field,$(1),5) --seed $(call field,$(1),6) \
+	    --workers $(SYNTH_WORKERS) --out $(DATA)/$(call field,$(1),1) > /dev/null
+endef
+$(foreach s,$(SETS),$(eval $(call SET_RULE,$(s))))
+
+TRAIN_ARGS := --arch hybrid --preset base --patch 256x128 --stride 64 --batch-size $(BATCH) \
+    --steps $(STEPS) --lr 1e-3 --weight-decay 0 --lr-schedule cosine --warmup-steps 150 \
+    --workers 0 --holdout 30 --val-limit 30 --scale-aug 0.5:1 --save-every 100 --seed 0 \
+    $(if $(MINUTES),--max-minutes $(MINUTES))
+
+# result.json is written only when the run has reached STEPS; a slice stops early and the
+# next make resumes it.
+$(RUN)/result.json: $(MANIFESTS)
+	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS)) $(HDFD) --quiet train \
+	    $(foreach n,$(SET_NAMES),$(DATA)/$(n)/train) --out $(RUN) $(TRAIN_ARGS) \
+	    $(if $(wildcard $(RUN)/last.pt),--resume) --json > $(RUN).partial.json
+	$(PY) -c "import json,sys; r=json.load(open('$(RUN).partial.json')); \
+	    sys.exit(0 if r['steps'] >= $(STEPS) else 'run stopped at step %d of $(STEPS); make again to continue' % r['steps'])"
+	mv $(RUN).partial.json $@
+
+# --- evaluation on fresh seeds (never used in training or for choosing best.pt) -----------
+# big: the issue's 960x540 set (max disparity 120, seed 3); table1: the CPU-scale Table 1
+# test split (examples/paper, seed 0); stripes / repetitive: stereo-ambiguous presets, 480x270.
+EVAL_SETS := big:20:960x540:120:flying:3 table1:80:256x128:32:flying:0 \
+             stripes:20:480x270:100:staircase-stripes:5 repetitive:20:480x270:100:repetitive:6 \
+             thin:20:480x270:100:thin:7
+EVAL_NAMES := $(foreach s,$(EVAL_SETS),$(call field,$(s),1))
+
+define EVAL_RULE
+$(OUT)/eval/$(call field,$(1),1)/manifest.json:
+	$(HDFD) --quiet synth --procedural --train 0 --test $(call field,$(1),2) \
+	    --size $(call field,$(1),3) --max-disparity $(call field,$(1),4) \
+	    --scene-preset $(call field,$(1),5) --seed $(call field,$(1),6) \
+	    --workers $(SYNTH_WORKERS) --out $(OUT)/eval/$(call field,$(1),1) > /dev/null
+endef
+$(foreach s,$(EVAL_SETS),$(eval $(call EVAL_RULE,$(s))))
+
+MODEL ?= $(RUN)/last.pt
+eval: $(foreach n,$(EVAL_NAMES),$(TAB)/$(n).json)
+$(TAB)/%.json: $(OUT)/eval/%/manifest.json
+	mkdir -p $(TAB)
+	$(HDFD) --quiet evaluate $(OUT)/eval/$* --model $(MODEL) --label hybrid --model fusion \
+	    --model stereo --baseline sgbm --format json > $@.tmp
+	mv $@.tmp $@
+
+ablation: $(TAB)/ablation.md
+$(TAB)/ablation.md: $(foreach n,$(EVAL_NAMES),$(OUT)/eval/$(n)/manifest.json)
+	mkdir -p $(TAB)
+	$(PY) $(ROOT)/examples/hybrid/ablation.py --model $(MODEL) \
+	    $(foreach n,$(EVAL_NAMES),$(OUT)/eval/$(n)) --out $@.tmp
+	mv $@.tmp $@
+
+ship: $(RUN)/result.json $(TAB)/big.json $(TAB)/table1.json
+	$(PY) $(ROOT)/examples/hybrid/ship_hybrid.py --run $(RUN) --tables $(TAB) \
+	    --out $(PRETRAINED)
