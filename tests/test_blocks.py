@@ -25,8 +25,8 @@ from hdfd_cli.models.blocks import (
     phase_conv_transpose4x4,
     set_deconv_impl,
 )
-from hdfd_cli.models.names import PAPER_ARCHS, PAPER_PRESETS
 from hdfd_cli.models.inference import fold_batchnorm
+from hdfd_cli.models.names import PAPER_ARCHS, PAPER_PRESETS
 
 # sha256[:16] of "key:shape" lines, number of keys, number of elements: the state_dict layout
 # of every arch/preset as built by main at 1c82664 (before the fast paths). Never update these

@@ -59,6 +59,8 @@ _EVIDENCE_WINDOW = 5  # window of the squared-difference sums, half-resolution p
 _LUMA = (0.2126, 0.7152, 0.0722)
 _NOISE_FLOOR = 1e-4  # texture energy floor (linear luminance squared)
 _REFINE_SCALE_PX = 32.0  # disparity feature scale of the refinement inputs
+_FIT_TRUNCATION_PX = 2.0  # radius residual beyond which a pixel counts as an outlier
+_FIT_PIXELS = 4000  # reliable pixels used by the optics fit (evenly subsampled)
 
 
 @dataclass(frozen=True)
@@ -372,9 +374,6 @@ def estimate_optics(evidence: BlurEvidence, disparity_px: torch.Tensor,
         r, d = radius[b, 0][keep], d_half[b, 0][keep]
         if r.numel() < 64:
             continue
-        if r.numel() > 20000:
-            pick = torch.linspace(0, r.numel() - 1, 20000).long()
-            r, d = r[pick], d[pick]
         fixed_k = None
         if known is not None and bool(torch.isfinite(known[b, 1])):
             fixed_k = float(known[b, 1])
@@ -382,27 +381,42 @@ def estimate_optics(evidence: BlurEvidence, disparity_px: torch.Tensor,
     return out
 
 
+def _depth_balance(disparity_px: torch.Tensor, lo: float, span: float, bins: int = 24):
+    """Per-pixel weights (summing to 1) of 1/sqrt(pixels in the disparity bin), so that a
+    dominant plane does not fit the two-parameter model on its own (one depth fixes
+    nothing) while a few stray pixels at a rare depth do not either."""
+    index = ((disparity_px - lo) / span * bins).long().clamp(0, bins - 1)
+    counts = torch.bincount(index, minlength=bins).float()
+    weight = counts[index].rsqrt()
+    return weight / weight.sum()
+
+
 def _fit_focus_and_slope(radius_px: torch.Tensor, disparity_px: torch.Tensor,
                          candidates: int, fixed_k: float | None = None) -> torch.Tensor:
-    """Grid search over d_f; for each, K by an iteratively reweighted (Huber) slope (or the
-    given K)."""
-    lo, hi = torch.quantile(disparity_px, 0.01), torch.quantile(disparity_px, 0.99)
-    focus = torch.linspace(float(lo), float(hi), candidates)[:, None]  # (F, 1)
-    x = (disparity_px[None, :] - focus).abs()  # (F, N)
-    r = radius_px[None, :].expand_as(x)
-    weight = torch.ones_like(x)
-    slope = torch.zeros(candidates, 1)
-    for _ in range(4):
-        if fixed_k is None:
-            slope = (weight * x * r).sum(1, keepdim=True) / (weight * x * x).sum(1, keepdim=True)
-        else:
-            slope = torch.full((candidates, 1), fixed_k)
-        residual = (r - slope * x).abs()
-        scale = 1.4826 * residual.median(dim=1, keepdim=True).values + 0.25
-        weight = (1.5 * scale / residual.clamp(min=1e-6)).clamp(max=1.0)
-    cost = torch.minimum(residual / scale, torch.full_like(residual, 3.0)).mean(dim=1)
+    """A grid search over (d_f, K) of the truncated-L1 radius residual (one scale for every
+    candidate, so a flat, wrong fit cannot win by being loose), then a local least-squares
+    polish of K on the inliers. A known K stays fixed."""
+    if radius_px.numel() > _FIT_PIXELS:
+        pick = torch.linspace(0, radius_px.numel() - 1, _FIT_PIXELS).long()
+        radius_px, disparity_px = radius_px[pick], disparity_px[pick]
+    lo, hi = float(torch.quantile(disparity_px, 0.01)), float(torch.quantile(disparity_px, 0.99))
+    span = max(hi - lo, 1.0)  # the focus plane may lie outside the scene (e.g. at infinity)
+    focus = torch.linspace(max(0.0, lo - 0.5 * span), hi + 0.5 * span, candidates)
+    slopes = (torch.tensor([fixed_k]) if fixed_k is not None
+              else torch.logspace(math.log10(0.01), math.log10(1.5), 64))
+    x = (disparity_px[None, :] - focus[:, None]).abs()  # (F, N)
+    residual = (radius_px[None, None, :] - slopes[None, :, None] * x[:, None, :]).abs()
+    weight = _depth_balance(disparity_px, lo, span)
+    cost = (residual.clamp(max=_FIT_TRUNCATION_PX) * weight).sum(dim=2)  # (F, S)
     best = int(cost.argmin())
-    return torch.tensor([float(focus[best, 0]), max(float(slope[best, 0]), 0.0)])
+    f_best, s_best = divmod(best, len(slopes))
+    slope = float(slopes[s_best])
+    if fixed_k is None:
+        xb = x[f_best]
+        inlier = residual[f_best, s_best] < 0.5 * _FIT_TRUNCATION_PX
+        if int(inlier.sum()) > 16:
+            slope = float((xb[inlier] * radius_px[inlier]).sum() / (xb[inlier] ** 2).sum())
+    return torch.tensor([float(focus[f_best]), max(slope, 0.0)])
 
 
 # ------------------------------------------------------------------------ the network
