@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import resource
@@ -108,21 +109,32 @@ def worker(args: argparse.Namespace) -> dict[str, object]:
     import torch
 
     torch.set_num_threads(args.threads)
-    from hdfd_cli.models import INPUTS, build_model, count_macs, count_parameters, predict
+    from hdfd_cli.models import INPUTS, build_model, count_parameters, predict
 
     arch, device, precision = args.worker
     if args.model:
         from hdfd_cli.checkpoint import load_checkpoint
+        from hdfd_cli.methods import shipped_model_path
 
-        model, _ = load_checkpoint(args.model, map_location=device)
+        path = args.model if Path(args.model).exists() else shipped_model_path(args.model)
+        model, _ = load_checkpoint(path, map_location=device)
+        model = model.eval()
         arch = model.arch
     else:
+        from hdfd_cli.models.names import ARCH_SPECS
+
         torch.manual_seed(0)
-        model = build_model(arch, args.preset).eval().to(device)
+        preset = args.preset if args.preset in ARCH_SPECS[arch].presets else None
+        model = build_model(arch, preset).eval().to(device)
     images_np = make_inputs(args.height, args.width)
     images = {
         k: torch.from_numpy(images_np[k]).permute(2, 0, 1)[None].to(device) for k in INPUTS[arch]
     }
+    if "optics" in getattr(model, "optional_inputs", ()):  # HybridNet: optics given, and the
+        from hdfd_cli.methods import default_max_disparity_px  # default range (192 px at 960)
+
+        images["optics"] = torch.tensor([[24.0, 0.1]], device=device)
+        model.max_disparity_px = default_max_disparity_px(args.width)
 
     def run():
         out = predict(model, images, precision)
@@ -141,7 +153,7 @@ def worker(args: argparse.Namespace) -> dict[str, object]:
         "median_s": median,
         "best_cpu_s": cpu,
         "params": count_parameters(model),
-        "gmac": count_macs(model, *padded(args.height, args.width, model.stride)) / 1e9,
+        "gmac": _gmac(model, args),
         "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
     }
     if device == "cuda":
@@ -150,6 +162,16 @@ def worker(args: argparse.Namespace) -> dict[str, object]:
         diff = (run() - predict(model, images, "fp32").to(device)).abs()
         record["bf16_vs_fp32_mae_px"] = float(diff.mean())
     return record
+
+
+def _gmac(model, args: argparse.Namespace) -> float | None:
+    """Multiply-accumulates of one forward pass (None where the counter has no rule: the
+    hybrid's 3D convolutions and volumes)."""
+    from hdfd_cli.models import count_macs
+
+    if getattr(model, "arch", "") == "hybrid":
+        return None
+    return count_macs(model, *padded(args.height, args.width, model.stride)) / 1e9
 
 
 def padded(height: int, width: int, stride: int) -> tuple[int, int]:
@@ -246,7 +268,8 @@ def print_table(records: list[dict], sgbm_s: float) -> None:
             continue
         mae = r.get("bf16_vs_fp32_mae_px")
         print(
-            f"{head} {r.get('params', 0):>10,} {r.get('gmac', 0):>7.1f} {r['best_s']:>7.3f} "
+            f"{head} {r.get('params', 0):>10,} {r.get('gmac') or math.nan:>7.1f} "
+            f"{r['best_s']:>7.3f} "
             f"{r['median_s']:>8.3f} {r['best_cpu_s']:>7.2f} {r['best_s'] / sgbm_s:>7.1f} "
             f"{r.get('peak_rss_gib', 0):>12.2f} {'' if mae is None else f'{mae:.4f}':>16}"
         )
