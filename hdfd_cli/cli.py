@@ -267,9 +267,11 @@ def evaluate_command(
 )
 @click.option(
     "--calibration",
+    multiple=True,
     type=click.Path(exists=True),
-    help="Calibration folder, data.C.0 archive or caldata-<serial>.tar; the white image "
-    "matching each capture is chosen.",
+    help="Calibration folder (or a folder of them / of tars), data.C.0 archive or "
+    "caldata-<serial>.tar; repeat for one per camera. The white image matching each "
+    "capture's serial, zoom and focus is chosen.",
 )
 @click.option(
     "--refocus-disparity",
@@ -291,6 +293,21 @@ def evaluate_command(
     default=None,
     help="Views per axis [default: 11 on the F01, 15 on the Illum].",
 )
+@click.option(
+    "--view-disparity-ratio",
+    type=click.FloatRange(min=0, min_open=True),
+    default=None,
+    help="Per-view disparity per px of stereo disparity of the rig (view baseline / stereo "
+    "baseline) [default: fitted on the pair].",
+)
+@click.option(
+    "--color",
+    type=click.Choice(["srgb", "linear"]),
+    default="srgb",
+    show_default=True,
+    help="srgb: clipped, sRGB-encoded PNGs. linear: 16-bit linear PNGs (value/65535*4), "
+    "highlights kept, for your own grading.",
+)
 @click.option("--save-lightfield", is_flag=True, help="Also write views.png and lightfield.npy.")
 @click.option("--bits", type=click.Choice(["8", "16"]), default="16", help="PNG bits per channel.")
 @click.option("--overwrite", is_flag=True, help="Redo a complete output folder.")
@@ -306,6 +323,8 @@ def lf_extract(
     refocus_disparity: str,
     aperture_views,
     n_views,
+    view_disparity_ratio,
+    color: str,
     save_lightfield: bool,
     bits: str,
     overwrite: bool,
@@ -343,10 +362,12 @@ def lf_extract(
     config = LfConfig(
         white_left=opt_path(white_left),
         white_right=opt_path(white_right),
-        calibration=opt_path(calibration),
+        calibration=tuple(Path(p) for p in calibration),
         refocus_disparity_px_per_view=focus,
         aperture_views=aperture_views,
         n_views=n_views,
+        view_disparity_ratio=view_disparity_ratio,
+        color=color,
         save_lightfield=save_lightfield,
         overwrite=overwrite,
         bits=int(bits),
@@ -361,6 +382,7 @@ def lf_extract(
         f"{out_dir}\tsize={result.meta['size_hw'][1]}x{result.meta['size_hw'][0]}"
         f"\tviews={result.meta['n_views']}\trefocus={refocus['disparity_px_per_view']}"
         f"px/view\taperture={refocus['aperture_views']}"
+        f"\tK={result.meta['K']}\tfocus_disparity={result.meta['focus_disparity_px']}px"
     )
 
 

@@ -33,6 +33,13 @@ from hdfd_cli.lightfield import LensletGrid, Prepared, RefocusAccumulator
 
 logger = logging.getLogger(__name__)
 
+#: --color linear: PNG value 65535 is this linear level (1 = the white image's level)
+LINEAR_PNG_RANGE = 4.0
+#: per-view disparity per px of stereo disparity assumed when the pair cannot measure it
+#: (the simulated rig of examples/lytro_demo.py; pass --view-disparity-ratio for a real rig)
+ASSUMED_VIEW_DISPARITY_RATIO = 0.015
+COLOR_MODES = ("srgb", "linear")
+
 
 @dataclass(frozen=True)
 class LfConfig:
@@ -40,11 +47,16 @@ class LfConfig:
 
     Attributes:
         white_left, white_right: white-image source per capture (see `hdfd_cli.lfwhite`).
-        calibration: calibration folder/archive/tar used for captures without a white image.
+        calibration: calibration folders/archives/tars (one per camera, or a folder of them)
+            used for captures without a white image.
         refocus_disparity_px_per_view: in-focus per-view disparity of the refocused image;
             None = auto (5th percentile of the scene's per-view disparities: the far end).
-        aperture_views: radius of the disk of views averaged (views); None = the largest disk
-            of valid views.
+        aperture_views: radius of the disk of views averaged (views); None = every valid view.
+            Invalid views (see `LensletGrid.view_valid`) are never averaged.
+        view_disparity_ratio: per-view disparity per px of stereo disparity of the rig (view
+            baseline / stereo baseline); None = fitted on the pair (see `optics`).
+        color: "srgb" (clipped, sRGB-encoded PNGs) or "linear" (linear, not clipped, scaled by
+            1 / `LINEAR_PNG_RANGE`).
         n_views: views per axis (None: 11 on the F01, 15 on the Illum).
         save_lightfield: also write views.png and lightfield.npy.
         overwrite: redo a complete output folder.
@@ -54,9 +66,11 @@ class LfConfig:
 
     white_left: Path | None = None
     white_right: Path | None = None
-    calibration: Path | None = None
+    calibration: tuple[Path, ...] = ()
     refocus_disparity_px_per_view: float | None = None
     aperture_views: float | None = None
+    view_disparity_ratio: float | None = None
+    color: str = "srgb"
     n_views: int | None = None
     save_lightfield: bool = False
     overwrite: bool = False
@@ -136,12 +150,13 @@ def _check_pair(caps: list[lytro.Capture]) -> None:
 
 
 def _resolve_white(
-    cap: lytro.Capture, white: Path | None, calibration: Path | None
+    cap: lytro.Capture, white: Path | None, calibration: tuple[Path, ...]
 ) -> lfwhite.WhiteImage | None:
     if white is not None:
         w = lfwhite.load_white(white, cap)
-    elif calibration is not None:
-        w = lfwhite.select_white(lfwhite.calibration_candidates(calibration), cap, str(calibration))
+    elif calibration:
+        cands = [c for path in calibration for c in lfwhite.calibration_candidates(path)]
+        w = lfwhite.select_white(cands, cap, ", ".join(map(str, calibration)))
     elif cap.white is not None:
         w = lfwhite.WhiteImage(cap.white, cap.white_info, f"{cap.path} (modulationDataRef)")
     else:
@@ -200,30 +215,61 @@ class LeftResult:
     delta_map: np.ndarray | None = None
 
 
-def max_valid_aperture(grid: LensletGrid, n_views: int) -> float:
-    """Largest disk radius (views, in steps of 0.5) whose views are all valid."""
-    best = 0.0
-    for r2 in np.arange(0.0, n_views / 2 + 0.01, 0.5):
-        if all(grid.view_valid(n_views, v, u) for v, u in lightfield.aperture_views(n_views, r2)):
-            best = float(r2)
-        else:
-            break
-    return best
+def refocus_views(
+    grid: LensletGrid, n_views: int, aperture_views: float | None
+) -> tuple[list[tuple[int, int]], float]:
+    """The views to average: every valid view inside the disk of radius `aperture_views`.
+
+    None takes every valid view (the valid views form a disk: validity depends only on the
+    sample's distance from the lenslet centre).
+
+    Returns:
+        (views (v, u), radius in views of the disk actually used: its farthest view).
+
+    Raises:
+        InputError: no valid view inside the requested disk.
+    """
+    radius = float(n_views) if aperture_views is None else float(aperture_views)
+    disk = lightfield.aperture_views(n_views, radius)
+    views = [(v, u) for v, u in disk if grid.view_valid(n_views, v, u)]
+    if not views:
+        raise InputError(f"no valid view within an aperture of {radius} views")
+    if aperture_views is not None and len(views) < len(disk):
+        logger.warning(
+            "aperture %.2f views: %d of its %d views are invalid (outside the lit "
+            "micro-image) and are left out",
+            radius,
+            len(disk) - len(views),
+            len(disk),
+        )
+    c = (n_views - 1) / 2
+    used = max(math.hypot(u - c, v - c) for v, u in views)
+    return views, round(used, 4)
+
+
+def blur_radius_views(n_views_averaged: int) -> float:
+    """Radius (view steps) of the continuous disk equivalent to a disk of averaged views.
+
+    The views sit on a unit grid, so N of them cover an area of N: radius √(N/π) (6.00 for
+    the 113 views within radius 6). A point of per-view disparity δ in a refocus at δ_f is
+    blurred over a disk of radius ``blur_radius_views · |δ − δ_f|`` px.
+    """
+    return math.sqrt(n_views_averaged / math.pi)
 
 
 def _decode_left(prep: Prepared, n_views: int, config: LfConfig, stereo: bool) -> LeftResult:
     c = n_views // 2
-    aperture = config.aperture_views
-    if aperture is None:
-        aperture = max_valid_aperture(prep.grid, n_views)
+    views, aperture = refocus_views(prep.grid, n_views, config.aperture_views)
     need_all = config.save_lightfield or not stereo
     lf = lightfield.decode_lightfield(prep, n_views) if need_all else None
     k = max(1, min(int(aperture), c))
+    while k > 1 and not prep.grid.view_valid(n_views, c, c - k):
+        k -= 1
 
     def view(u: int) -> np.ndarray:
         if lf is not None:
             return lf.views[c, u]
-        return np.clip(lightfield.sample_view(prep, n_views, c, u), 0, 1)
+        return lightfield.sample_view(prep, n_views, c, u)
 
     central = view(c)
     delta_map = view_disparity_map(view(c - k), view(c + k), k)
@@ -231,7 +277,6 @@ def _decode_left(prep: Prepared, n_views: int, config: LfConfig, stereo: bool) -
     if delta is None:
         delta, auto_range = auto_focus(delta_map)
     acc = RefocusAccumulator(n_views, delta)
-    views = lightfield.aperture_views(n_views, aperture)
     if lf is not None:
         for v, u in tqdm(views, desc="refocus", disable=config.progress_disable, leave=False):
             acc.add(v, u, lf.views[v, u])
@@ -240,9 +285,9 @@ def _decode_left(prep: Prepared, n_views: int, config: LfConfig, stereo: bool) -
         for v, u, img in tqdm(
             stream, total=len(views), desc="views", leave=False, disable=config.progress_disable
         ):
-            acc.add(v, u, np.clip(img, 0, 1, out=img))
+            acc.add(v, u, img)
     return LeftResult(
-        central, acc.result(), float(delta), auto_range, float(aperture), len(views), lf, delta_map
+        central, acc.result(), float(delta), auto_range, aperture, len(views), lf, delta_map
     )
 
 
@@ -300,23 +345,33 @@ def auto_focus(delta_map: np.ndarray) -> tuple[float, tuple[float, float] | None
     return lo, (lo, hi)
 
 
-def stereo_relation(left: np.ndarray, right: np.ndarray, delta_map: np.ndarray) -> dict | None:
-    """Fit per-view disparity δ = a·d + b against the stereo disparity d of the pair.
+def stereo_matches(
+    left: np.ndarray, right: np.ndarray, delta_map: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Stereo disparity d (px, x_right = x_left − d) and per-view disparity δ where both match.
 
-    Then the defocused image's blur radius is ``K·|d − d_f|`` px with ``K = aperture·a`` and
-    ``d_f = (δ_f − b)/a`` — the convention of the rest of hdfd. None when the fit is unusable.
+    Returns:
+        (d, δ): float64 (N,) arrays over the pixels matched in both maps.
     """
     w = left.shape[1]
     num = int(min(256, max(16, 16 * math.ceil(w / 4 / 16))))
     d = _sgbm(_gray8(left), _gray8(right), 0, num)
     ok = np.isfinite(d) & np.isfinite(delta_map) & (d > 0.5)
-    if ok.sum() < 200 or np.ptp(d[ok]) < 2.0:
+    return d[ok].astype(np.float64), delta_map[ok].astype(np.float64)
+
+
+def stereo_relation(d: np.ndarray, delta: np.ndarray) -> dict | None:
+    """Robust line fit δ = a·d + b of per-view against stereo disparity (matched pixels).
+
+    None when fewer than 200 pixels match, the stereo disparities span less than 2 px (one
+    depth: the slope is not measurable) or the slope is not positive.
+    """
+    if len(d) < 200 or np.ptp(d) < 2.0:
         return None
-    x, y = d[ok].astype(np.float64), delta_map[ok].astype(np.float64)
-    keep = np.ones(len(x), bool)
+    keep = np.ones(len(d), bool)
     for _ in range(4):
-        a, b = np.polyfit(x[keep], y[keep], 1)
-        res = np.abs(a * x + b - y)
+        a, b = np.polyfit(d[keep], delta[keep], 1)
+        res = np.abs(a * d + b - delta)
         keep = res <= max(3.0 * np.median(res[keep]), 1e-3)
     if a <= 0:
         return None
@@ -328,12 +383,129 @@ def stereo_relation(left: np.ndarray, right: np.ndarray, delta_map: np.ndarray) 
     }
 
 
+def optics(
+    d: np.ndarray,
+    delta: np.ndarray,
+    focus_px_per_view: float,
+    blur_radius_views: float,
+    ratio_given: float | None,
+) -> dict:
+    """The defocused image's optics in stereo px: blur radius ``K·|d − focus_disparity_px|``.
+
+    With δ = a·d + b (per-view disparity δ of a point of stereo disparity d), a refocus at δ_f
+    over a disk of views of radius A blurs by ``A·|δ − δ_f| = A·a·|d − (δ_f − b)/a|``, so
+    ``K = A·a`` and ``focus_disparity_px = (δ_f − b)/a``. The slope a comes from, in order:
+    the rig (`ratio_given`), a line fit over the pair (several depths), or
+    `ASSUMED_VIEW_DISPARITY_RATIO` (a single depth: then any slope gives that depth's blur
+    right); b from the fit, else the median of δ − a·d, else 0 (nothing matched).
+
+    Returns:
+        {"focus_disparity_px", "K", "source", "relation"}: always numbers.
+    """
+    relation = stereo_relation(d, delta) if ratio_given is None else None
+    if relation is not None:
+        a, b, source = relation["px_per_view_per_stereo_px"], relation["offset_px_per_view"], "fit"
+    else:
+        a = ASSUMED_VIEW_DISPARITY_RATIO if ratio_given is None else float(ratio_given)
+        source = "given ratio" if ratio_given is not None else "assumed ratio"
+        if len(d) >= 200:
+            b = float(np.median(delta - a * d))
+            source += ", measured offset"
+        else:
+            b = 0.0
+            source += ", no stereo match: offset 0"
+        if ratio_given is None:
+            logger.warning(
+                "optics: the pair cannot measure the ratio of per-view to stereo disparity "
+                "(%s); K assumes %.4f (pass --view-disparity-ratio)",
+                "one depth only" if len(d) >= 200 else "too little texture",
+                a,
+            )
+    return {
+        "focus_disparity_px": round((focus_px_per_view - b) / a, 4),
+        "K": round(blur_radius_views * a, 6),
+        "source": source,
+        "px_per_view_per_stereo_px": round(a, 6),
+        "offset_px_per_view": round(b, 5),
+        "relation": relation,
+    }
+
+
 # ---------------------------------------------------------------------------------------------
 # output
 
 
 def _display(linear: np.ndarray) -> np.ndarray:
     return linear_to_srgb(np.clip(linear, 0.0, 1.0)).astype(np.float32)
+
+
+def _encode(linear: np.ndarray, color: str) -> np.ndarray:
+    """Float image for `write_triplet`: sRGB-encoded and clipped, or linear / range."""
+    if color == "linear":
+        return np.clip(linear / LINEAR_PNG_RANGE, 0.0, 1.0).astype(np.float32)
+    return _display(linear)
+
+
+def clip_fractions(linear: np.ndarray) -> dict:
+    """Fractions of values below 0, above 1 (sRGB clip) and above `LINEAR_PNG_RANGE`."""
+    n = max(linear.size, 1)
+    return {
+        "below_0": round(float((linear < 0).sum()) / n, 6),
+        "above_1": round(float((linear > 1).sum()) / n, 6),
+        "above_linear_range": round(float((linear > LINEAR_PNG_RANGE).sum()) / n, 6),
+    }
+
+
+@dataclass(frozen=True)
+class PairWindow:
+    """The common scene window of two cameras' views (view pixels, (y, x) order).
+
+    Attributes:
+        left_yx, right_yx: top-left of the window in each camera's views.
+        size_hw: window size.
+        right_shift_xy: sub-pixel shift applied to the right view first (px).
+    """
+
+    left_yx: tuple[int, int]
+    right_yx: tuple[int, int]
+    size_hw: tuple[int, int]
+    right_shift_xy: tuple[float, float]
+
+
+def pair_window(
+    left: LensletGrid, right: LensletGrid, left_hw: tuple[int, int], right_hw: tuple[int, int]
+) -> PairWindow:
+    """Crop both cameras' views to the same sensor window (so the same scene window).
+
+    The right camera's view pixel (0, 0) lies at left view pixel (dx, dy) (same sensor
+    position, `lightfield.view_offset_between`); its integer part moves the crops, its
+    fraction is removed by resampling the right view.
+    """
+    dx, dy = lightfield.view_offset_between(left, right)
+    nx, ny = round(dx), round(dy)
+    ly, lx = max(0, ny), max(0, nx)
+    ry, rx = max(0, -ny), max(0, -nx)
+    h = min(left_hw[0] - ly, right_hw[0] - ry)
+    w = min(left_hw[1] - lx, right_hw[1] - rx)
+    if h < 8 or w < 8:
+        raise InputError(
+            f"the two cameras' lenslet grids overlap on only {max(h, 0)}x{max(w, 0)} px"
+        )
+    return PairWindow((ly, lx), (ry, rx), (h, w), (round(dx - nx, 4), round(dy - ny, 4)))
+
+
+def _shift_subpixel(img: np.ndarray, shift_xy: tuple[float, float]) -> np.ndarray:
+    """img(x − fx, y − fy) (bilinear, edges replicated); the identity for a zero shift."""
+    if shift_xy == (0.0, 0.0):
+        return img
+    m = np.array([[1, 0, -shift_xy[0]], [0, 1, -shift_xy[1]]], np.float32)
+    h, w = img.shape[:2]
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    return cv2.warpAffine(img, m, (w, h), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _crop(img: np.ndarray, yx: tuple[int, int], hw: tuple[int, int]) -> np.ndarray:
+    return img[yx[0] : yx[0] + hw[0], yx[1] : yx[1] + hw[1]]
 
 
 def _camera_meta(
@@ -368,47 +540,91 @@ def _write(
     res: LeftResult,
     right_view: np.ndarray | None,
 ) -> ExtractResult:
-    left, defocus = res.central, res.defocus
-    right = None if right_view is None else np.clip(right_view, 0, 1)
+    left, defocus, delta_map = res.central, res.defocus, res.delta_map
+    right, window = None, None
+    if right_view is not None:
+        window = pair_window(grids[0], grids[1], left.shape[:2], right_view.shape[:2])
+        right = _crop(
+            _shift_subpixel(right_view, window.right_shift_xy), window.right_yx, window.size_hw
+        )
+        left, defocus, delta_map = (
+            _crop(a, window.left_yx, window.size_hw) for a in (left, defocus, delta_map)
+        )
+    d, delta = (np.empty(0), np.empty(0))
     if right is not None:
-        h = min(left.shape[0], right.shape[0])
-        w = min(left.shape[1], right.shape[1])
-        left, defocus, right = left[:h, :w], defocus[:h, :w], right[:h, :w]
-    relation = None
-    if right is not None and res.delta_map is not None:
-        relation = stereo_relation(left, right, res.delta_map[: left.shape[0], : left.shape[1]])
-    meta = _meta(caps, whites, grids, n_views, res, left.shape, relation)
+        d, delta = stereo_matches(left, right, delta_map)
+    opt = optics(
+        d,
+        delta,
+        res.disparity_px_per_view,
+        blur_radius_views(res.views_used),
+        config.view_disparity_ratio,
+    )
+    meta = _meta(caps, whites, grids, n_views, res, left, opt, window, config.color)
     out.mkdir(parents=True, exist_ok=True)
     files = []
     if res.lightfield is not None:
         files += _write_lightfield(out, res.lightfield, config.bits)
     triplet = Triplet(
-        left=_display(left),
-        right=None if right is None else _display(right),
-        defocus=_display(defocus),
+        left=_encode(left, config.color),
+        right=None if right is None else _encode(right, config.color),
+        defocus=_encode(defocus, config.color),
         meta=meta,
     )
-    write_triplet(out, triplet, bits=config.bits)
+    write_triplet(out, triplet, bits=16 if config.color == "linear" else config.bits)
     names = ["left.png", "defocus.png"] + (["right.png"] if right is not None else [])
     return ExtractResult(out, False, files + [out / n for n in names] + [out / "meta.json"], meta)
 
 
-def _meta(caps, whites, grids, n_views, res: LeftResult, hw, relation: dict | None) -> dict:
-    cams = [_camera_meta(c, w, g, n_views) for c, w, g in zip(caps, whites, grids, strict=True)]
-    focus_px = k_blur = None
-    if relation is not None:
-        a, b = relation["px_per_view_per_stereo_px"], relation["offset_px_per_view"]
-        focus_px = round((res.disparity_px_per_view - b) / a, 4)
-        k_blur = round(res.aperture_views * a, 6)
+def _window_meta(window: PairWindow | None) -> dict | None:
+    if window is None:
+        return None
     return {
-        "focus_disparity_px": focus_px,
-        "K": k_blur,
-        "stereo_relation": relation,
+        "left_origin_yx": list(window.left_yx),
+        "right_origin_yx": list(window.right_yx),
+        "size_hw": list(window.size_hw),
+        "right_subpixel_shift_xy": list(window.right_shift_xy),
+        "meaning": "both views cropped to the same sensor window: the only offset between "
+        "left.png and right.png is the stereo disparity",
+    }
+
+
+def _color_meta(color: str, left: np.ndarray) -> dict:
+    encoding = (
+        f"16-bit linear: value = PNG / 65535 * {LINEAR_PNG_RANGE} (1 = white-image level), "
+        "only negatives and values above the range clipped"
+        if color == "linear"
+        else "sRGB-encoded, clipped to [0, 1]"
+    )
+    return {
+        "mode": color,
+        "encoding": encoding,
+        "linear_png_range": LINEAR_PNG_RANGE if color == "linear" else None,
+        "pipeline": "(raw - black) / (white - black) per demosaiced channel, times the white "
+        "image's channel response (r, b relative to g), then ccm @ diag(white-balance gains)",
+        "left_clipped": clip_fractions(left),
+    }
+
+
+def _meta(caps, whites, grids, n_views, res: LeftResult, left, opt, window, color) -> dict:
+    cams = [_camera_meta(c, w, g, n_views) for c, w, g in zip(caps, whites, grids, strict=True)]
+    return {
+        "focus_disparity_px": opt["focus_disparity_px"],
+        "K": opt["K"],
+        "optics": {
+            "source": opt["source"],
+            "px_per_view_per_stereo_px": opt["px_per_view_per_stereo_px"],
+            "offset_px_per_view": opt["offset_px_per_view"],
+            "blur_radius_px": "K * |d - focus_disparity_px|, d = stereo disparity in px "
+            "between left.png and right.png (x_right = x_left - d)",
+        },
+        "stereo_relation": opt["relation"],
         "source": "lf-extract",
         "hdfd_version": __version__,
         "generation": caps[0].info.generation,
         "cameras": {"left": cams[0], **({"right": cams[1]} if len(cams) > 1 else {})},
-        "size_hw": [int(hw[0]), int(hw[1])],
+        "size_hw": [int(left.shape[0]), int(left.shape[1])],
+        "window": _window_meta(window),
         "n_views": n_views,
         "refocus": {
             "disparity_px_per_view": round(res.disparity_px_per_view, 5),
@@ -418,7 +634,8 @@ def _meta(caps, whites, grids, n_views, res: LeftResult, hw, relation: dict | No
             else [round(x, 4) for x in res.auto_range],
             "aperture_views": res.aperture_views,
             "views_averaged": res.views_used,
-            "blur_radius_px": "aperture_views * |disparity_px_per_view(point) - "
+            "blur_radius_views": round(blur_radius_views(res.views_used), 4),
+            "blur_radius_px": "blur_radius_views * |disparity_px_per_view(point) - "
             "refocus.disparity_px_per_view| = K * |d - focus_disparity_px| (d: stereo px)",
         },
         "images": {
@@ -426,7 +643,7 @@ def _meta(caps, whites, grids, n_views, res: LeftResult, hw, relation: dict | No
             "right": "central view of right capture",
             "defocus": "shift-and-add refocus of the left light field",
         },
-        "color": "raw/white ratio, ccm @ diag(white-balance gains), clipped, sRGB-encoded",
+        "color": _color_meta(color, left),
     }
 
 

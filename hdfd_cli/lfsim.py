@@ -7,8 +7,11 @@ record them: every lenslet (k, r) integrates the light field at its own spatial 
 sensor pixel under it sees the direction given by its offset from the lenslet centre
 (``step = pitch / n_views`` px per view), micro-images are disks with soft rims, the main lens
 vignettes towards the corners, the sensor has a Bayer mosaic, per-channel response, shot and
-read noise, black level and 10- or 12-bit quantisation. The camera colour model is the inverse
-of the decoder's (``ccm @ diag(wb)``) and the white image is the same optics without a scene.
+read noise, black level and 10- or 12-bit quantisation. Colour is physical: the raw holds the
+sensor's values ``inv(ccm @ diag(wb)) · scene`` (the white-balance gains neutralise the scene
+light), while the white image, the same optics without a scene, carries the channel levels
+``response`` of the calibration light; the decoder must divide by the white image and put
+that response back before the gains (see `hdfd_cli.lightfield.ratio_matrix`).
 
 `write_capture_file` stores the result in any of the real layouts (F01 ``.lfp``, Illum ``.lfr``,
 Desktop-exported Illum ``.lfp`` with the white image, white LFP, ``MOD_*.RAW``/``.TXT`` pairs,
@@ -30,8 +33,15 @@ import numpy as np
 
 from hdfd_cli import lytro
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+from hdfd_cli.errors import InputError
 from hdfd_cli.io import write_bytes
-from hdfd_cli.lightfield import EDGE_MARGIN_PITCH, LensletGrid, color_matrix, lattice_coords
+from hdfd_cli.lightfield import (
+    EDGE_MARGIN_PITCH,
+    LensletGrid,
+    color_matrix,
+    frame_grid,
+    lattice_coords,
+)
 from hdfd_cli.lytro import ColorInfo, FrameInfo, MlaModel, RawFormat
 
 PIXEL_PITCH_M = 1.4e-6
@@ -55,7 +65,7 @@ class CameraSpec:
     fill: float = 0.97
     rim_px: float = 1.5
     vignetting: float = 0.25
-    response: tuple[float, float, float] = (0.78, 1.0, 0.74)
+    response: tuple[float, float, float] = (0.78, 1.0, 0.74)  # white image's r, g, b levels
     read_noise: float = 0.0015
     shot_noise: float = 0.004
     white_level: float = 0.85
@@ -145,16 +155,22 @@ def plan_capture(
     spec: CameraSpec,
     lenslets: tuple[int, int] | None = None,
     sensor_wh: tuple[int, int] | None = None,
+    offset_px: tuple[float, float] = (0.0, 0.0),
 ) -> CapturePlan:
-    """Place the lattice on a sensor: give (cols, rows) of lenslets or a (width, height) sensor."""
+    """Place the lattice on a sensor: give (cols, rows) of lenslets or a (width, height) sensor.
+
+    The truth lattice is framed exactly as the decoder frames it (`frame_grid`: the largest
+    rectangle of lenslets inside the sensor), so truth and decoded light fields share their
+    pixel grid. `offset_px` moves the lattice on the sensor (sensor px).
+    """
     a, rs = spec.pitch_px, spec.row_spacing_px
     m = EDGE_MARGIN_PITCH * a
-    ox = m + 0.25 * a
+    ox = m + 0.25 * a + offset_px[0]
     if lenslets is not None:
         n_cols, n_rows = lenslets
         tilt = abs(math.sin(spec.rotation_rad)) * n_cols * a
         oy = m + 0.3 * rs + tilt
-        width = _round_up(ox + (n_cols - 0.5) * a + m + 0.3 * a, 4)
+        width = _round_up(ox + (n_cols + 1) * a + m + 0.3 * a, 4)
         height = _round_up(oy + (n_rows - 1) * rs + m + 0.3 * rs + tilt, 2)
     elif sensor_wh is not None:
         width, height = sensor_wh
@@ -164,7 +180,12 @@ def plan_capture(
         n_rows = int((height - 1 - m - oy - tilt) // rs) + 1
     else:
         raise ValueError("plan_capture needs lenslets or sensor_wh")
-    grid = replace(_truth_grid(spec, (ox, oy)), n_rows=n_rows, n_cols=n_cols)
+    oy += offset_px[1]
+    grid = _truth_grid(spec, (ox, oy))
+    try:
+        grid = frame_grid(grid, int(width), int(height))
+    except InputError:  # a sensor too small for any lenslet: metadata-only tests
+        pass
     return CapturePlan(grid, int(width), int(height))
 
 
@@ -314,22 +335,21 @@ def _render_rows(samples, spec: CameraSpec, plan: CapturePlan, y0: int, y1: int,
             (1, 1, fu * fv),
         )
     )
-    light = _optics(spec, plan, xx, yy, dist, ch)
+    light = _optics(spec, plan, xx, yy, dist)
     span = spec.white - spec.black
     raw = _quantise(light * scene, spec, span, rng, 1.0)
-    white = _quantise(light, spec, span, rng, 0.25)
+    white = _quantise(light * np.asarray(spec.response, np.float32)[ch], spec, span, rng, 0.25)
     return raw, white
 
 
-def _optics(spec: CameraSpec, plan: CapturePlan, xx, yy, dist, ch) -> np.ndarray:
-    """Relative white-image level: micro-image disk × main-lens vignetting × channel response."""
+def _optics(spec: CameraSpec, plan: CapturePlan, xx, yy, dist) -> np.ndarray:
+    """Relative light level: white level × micro-image disk × main-lens vignetting."""
     radius = spec.fill * spec.pitch_px / 2
     t = np.clip((radius - dist) / spec.rim_px + 0.5, 0.0, 1.0)
     disk = t * t * (3 - 2 * t)
     cx, cy = (plan.width - 1) / 2, (plan.height - 1) / 2
     rad2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / (cx**2 + cy**2)
-    resp = np.asarray(spec.response)[ch]
-    return spec.white_level * disk * (1 - spec.vignetting * rad2) * resp
+    return spec.white_level * disk * (1 - spec.vignetting * rad2)
 
 
 def _quantise(

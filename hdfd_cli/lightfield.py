@@ -5,17 +5,21 @@ is an affine lattice::
 
     centre(k, r) = origin + (k + s·(r mod 2))·col_step + r·row_step,   s = ½ (hex) or 0 (square)
 
-Row 0 is the topmost row of lenslets lying inside the sensor (by half a pitch), lenslet (0, 0)
-its leftmost. Views are sampled at ``centre + ((u − c)·â + (v − c)·n̂)·step`` where â is the
-row direction, n̂ its normal (pointing down), ``step = pitch / n_views`` and c = (n − 1)/2.
+The decoder uses the largest rectangle of lenslets (rows × lenslets per row, in lattice
+coordinates) whose disks lie inside the sensor (`frame_grid`); row 0 is its top row, lenslet
+(0, 0) its top-left. Views are sampled at ``centre + ((u − c)·â + (v − c)·n̂)·step`` where â
+is the row direction, n̂ its normal (pointing down), ``step = pitch / n_views`` and c = (n − 1)/2.
 
 Spatial resampling ("dehex"): output pixels are square with the size of one lenslet row
 spacing; pixel (X, r) lies at lattice abscissa ``X·w`` (w = row spacing / pitch ≈ √3/2 on a
 hexagonal grid, 1 on a square grid); each row is interpolated along x only (cubic).
 
 Radiometry: raw and white image are demosaiced separately (OpenCV bilinear Bayer) and every
-sample is the ratio (raw − black) / (white − black) of the two, which devignets and cancels the
-per-channel sensor response; camera RGB → linear sRGB primaries is ``ccm @ diag(wb_gains)``.
+sample is the ratio (raw − black) / (white − black) of the two, which devignets. The division
+also cancels the sensor's per-channel response, which the metadata's white-balance gains
+assume is still there, so the white image's channel levels are put back first (as LFToolbox
+does with ``SensorNormalizeRBGains``); then camera RGB → linear sRGB primaries is
+``ccm @ diag(wb_gains)`` (`ratio_matrix`).
 Light fields are float32 (V, U, H, W, 3) *linear* RGB; display images are sRGB-encoded.
 
 No torch here (numpy + OpenCV only).
@@ -69,6 +73,9 @@ class LensletGrid:
         n_rows, n_cols: rows used and lenslets used per row.
         residual_px: median distance of measured centres from the fitted lattice (NaN if none).
         source: how it was obtained ("white", "metadata", "metadata+raw").
+        lit_radius_px: radius where the white image's micro-image profile falls to one half.
+        profile: that radial profile (steps of `PROFILE_STEP_PX`), 1 at the centre.
+        lenslets_inside: lenslets whose disk lies inside the sensor (0 if not framed).
     """
 
     origin_xy: tuple[float, float]
@@ -81,6 +88,7 @@ class LensletGrid:
     source: str = ""
     lit_radius_px: float = float("nan")
     profile: tuple[float, ...] = ()
+    lenslets_inside: int = 0
 
     @property
     def pitch_px(self) -> float:
@@ -98,6 +106,13 @@ class LensletGrid:
     def width_units(self) -> float:
         """Output pixel width in pitches (row spacing / pitch on hex grids, 1 on square grids)."""
         return self.row_spacing_px / self.pitch_px if self.hexagonal else 1.0
+
+    @property
+    def coverage(self) -> float:
+        """Fraction of the lenslets inside the sensor that the rectangle decodes (NaN unframed)."""
+        if not self.lenslets_inside:
+            return float("nan")
+        return self.n_rows * self.n_cols / self.lenslets_inside
 
     @property
     def out_size_hw(self) -> tuple[int, int]:
@@ -121,6 +136,8 @@ class LensletGrid:
             "rotation_rad": round(self.rotation_rad, 7),
             "hexagonal": self.hexagonal,
             "lenslets_rows_cols": [self.n_rows, self.n_cols],
+            "lenslets_inside_sensor": self.lenslets_inside,
+            "coverage": None if math.isnan(self.coverage) else round(self.coverage, 5),
             "fit_residual_px": None if math.isnan(self.residual_px) else round(self.residual_px, 4),
             "source": self.source,
             "lit_radius_px": None
@@ -191,41 +208,105 @@ def _lattice_points(grid: LensletGrid, width: int, height: int, pad: int = 2):
     return np.meshgrid(k, r)
 
 
-def frame_grid(grid: LensletGrid, width: int, height: int) -> LensletGrid:
-    """Re-base a lattice on the top-left inside lenslet and count usable rows and columns."""
+def lenslets_inside(grid: LensletGrid, width: int, height: int):
+    """Lattice indices and centres of every lenslet whose disk lies inside the sensor.
+
+    "Inside" means the centre is at least `EDGE_MARGIN_PITCH` pitches from every edge.
+
+    Returns:
+        (k, r, inside): int64 (R, C) index grids covering the sensor and bool (R, C) mask.
+    """
     k, r = _lattice_points(grid, width, height)
     x, y = grid.centres(k, r)
     m = EDGE_MARGIN_PITCH * grid.pitch_px
     inside = (x >= m) & (x <= width - 1 - m) & (y >= m) & (y <= height - 1 - m)
+    return k, r, inside
+
+
+def _row_extents(grid: LensletGrid, k: np.ndarray, r: np.ndarray, inside: np.ndarray):
+    """Per lattice row with inside lenslets: its index and the inside run's first/last abscissa.
+
+    Abscissae are kk = k + half shift (lattice units along the row). Rows are convex runs
+    (the sensor is convex), so first/last describe them fully.
+    """
+    kk = k + (0.5 * np.mod(r, 2) if grid.hexagonal else 0.0)
+    rows = np.nonzero(inside.any(axis=1))[0]
+    lo = np.array([kk[i][inside[i]].min() for i in rows])
+    hi = np.array([kk[i][inside[i]].max() for i in rows])
+    return r[rows, 0], lo, hi
+
+
+def _best_rectangle(lo: np.ndarray, hi: np.ndarray) -> tuple[int, int, float, float]:
+    """Rows [i0, i1] and abscissae [L, H] of the largest rectangle inside every row's run.
+
+    The area counts lattice units: (rows) × (H − L + 1). O(rows²) with numpy, ≈10 ms for the
+    Illum's 434 rows.
+    """
+    best = (-1.0, 0, 0, 0.0, 0.0)
+    n = len(lo)
+    for i0 in range(n):
+        lmax = np.maximum.accumulate(lo[i0:])
+        hmin = np.minimum.accumulate(hi[i0:])
+        area = (np.arange(1, n - i0 + 1)) * np.maximum(hmin - lmax + 1, 0)
+        j = int(np.argmax(area))
+        if area[j] > best[0]:
+            best = (float(area[j]), i0, i0 + j, float(lmax[j]), float(hmin[j]))
+    return best[1], best[2], best[3], best[4]
+
+
+def frame_grid(grid: LensletGrid, width: int, height: int) -> LensletGrid:
+    """Re-base a lattice on the largest rectangle of lenslets inside the sensor.
+
+    The rectangle is taken in lattice coordinates (rows × lenslets per row), so a rotated
+    lattice loses only the thin wedges at the sensor edges that no rectangle of whole rows can
+    hold (≈1–2 % of the lenslets at 0.5°). Lenslet (0, 0) is the rectangle's top-left; the
+    counts `n_rows`, `n_cols` and the coverage are recorded.
+
+    Raises:
+        InputError: fewer than 4 lenslets fit on the sensor.
+    """
+    k, r, inside = lenslets_inside(grid, width, height)
     if inside.sum() < 4:
         raise InputError(
             f"lenslet grid (pitch {grid.pitch_px:.2f} px) leaves no lenslet on the sensor"
         )
-    rows_in = np.nonzero(inside.any(axis=1))[0]
-    r0 = rows_in[0]
-    k0 = np.nonzero(inside[r0])[0][0]
-    ox, oy = x[r0, k0], y[r0, k0]
-    based = replace(grid, origin_xy=(float(ox), float(oy)))
-    k2, r2 = _lattice_points(based, width, height)
-    x2, y2 = based.centres(k2, r2)
-    in2 = (x2 >= m) & (x2 <= width - 1 - m) & (y2 >= m) & (y2 <= height - 1 - m)
-    n_rows, n_cols = _count_rows_cols(in2, k2[0], r2[:, 0])
-    return replace(based, n_rows=n_rows, n_cols=n_cols)
+    rows, lo, hi = _row_extents(grid, k, r, inside)
+    i0, i1, left, right = _best_rectangle(lo, hi)
+    r0 = int(rows[i0])
+    half = 0.5 * (r0 % 2) if grid.hexagonal else 0.0
+    k0 = math.ceil(left - half - 1e-9)  # first lenslet of row r0 at or after `left`
+    kk0 = k0 + half
+    shifted = grid.hexagonal and i1 > i0  # some rows carry the half shift in the new frame
+    n_cols = int(math.floor(right - kk0 - (0.5 if shifted else 0.0) + 1e-9)) + 1
+    ox, oy = grid.centres(np.array(k0), np.array(r0))
+    return replace(
+        grid,
+        origin_xy=(float(ox), float(oy)),
+        n_rows=i1 - i0 + 1,
+        n_cols=max(n_cols, 1),
+        lenslets_inside=int(inside.sum()),
+    )
 
 
-def _count_rows_cols(inside: np.ndarray, ks: np.ndarray, rs: np.ndarray) -> tuple[int, int]:
-    """Consecutive rows from r = 0 whose lenslet k = 0 is inside; min run of inside k ≥ 0."""
-    r_start = int(np.nonzero(rs == 0)[0][0])
-    k_start = int(np.nonzero(ks == 0)[0][0])
-    n_rows, n_cols = 0, 10**9
-    for ri in range(r_start, len(rs)):
-        row = inside[ri, k_start:]
-        if not row[0]:
-            break
-        run = int(np.argmin(row)) if not row.all() else len(row)
-        n_cols = min(n_cols, run)
-        n_rows += 1
-    return n_rows, n_cols
+def output_to_sensor(grid: LensletGrid) -> np.ndarray:
+    """2×3 affine map from decoded-view pixels (X, Y) to sensor px: x = A @ (X, Y, 1).
+
+    Pixel (X, Y) lies at lattice abscissa X·`width_units` of row Y (see module docstring).
+    """
+    col = np.asarray(grid.col_step_xy, np.float64) * grid.width_units
+    row = np.asarray(grid.row_step_xy, np.float64)
+    return np.stack([col, row, np.asarray(grid.origin_xy, np.float64)], axis=1)
+
+
+def view_offset_between(ref: LensletGrid, other: LensletGrid) -> tuple[float, float]:
+    """Where `other`'s view pixel (0, 0) lies in `ref`'s view pixels (X, Y), same sensor point.
+
+    Two cameras of one model image the scene onto their sensors alike, so equal sensor
+    positions are equal scene windows (up to the stereo disparity).
+    """
+    a = output_to_sensor(ref)
+    d = np.linalg.solve(a[:, :2], np.asarray(other.origin_xy) - a[:, 2])
+    return float(d[0]), float(d[1])
 
 
 def fit_lattice(
@@ -557,6 +638,37 @@ def demosaic(dn: np.ndarray, fmt: RawFormat) -> tuple[np.ndarray, np.ndarray, np
     return cv2.cvtColor(scaled, code), black * mul, span * mul
 
 
+def white_response(white_dn: np.ndarray, fmt: RawFormat) -> np.ndarray:
+    """Per-channel level (r, g, b) of a white image relative to green, from its mean per site.
+
+    Every channel of a white image has the same shape (micro-image disks × vignetting), so
+    the ratio of the means is the sensor's channel response to the calibration light.
+    """
+    level = {}
+    for (dy, dx), site in zip(
+        ((0, 0), (0, 1), (1, 0), (1, 1)), _site_names(fmt.bayer), strict=True
+    ):
+        b, w = fmt.black[site], fmt.white[site]
+        mean = float(white_dn[dy::2, dx::2][::2, ::2].mean())  # every other site: ample
+        level[site] = (mean - b) / max(w - b, 1.0)
+    g = max(0.5 * (level["gr"] + level["gb"]), 1e-6)
+    return np.array([level["r"] / g, 1.0, level["b"] / g], np.float32).clip(1e-3, None)
+
+
+def ratio_matrix(info: FrameInfo, white_info: FrameInfo, response: np.ndarray) -> np.ndarray:
+    """3×3 matrix turning ``(raw − b_r) / (white − b_w)`` (digital numbers) into linear sRGB.
+
+    ``color_matrix(info) · diag(response) · diag(s_w / s_r)``: the level spans s make both
+    images relative to their white levels, and `response` puts the sensor's channel
+    response back, which the division by the white image removed, so that the metadata's
+    white-balance gains (made for raw sensor values) are applied exactly once.
+    """
+    _, s_r = _levels_rgb(info.raw)
+    _, s_w = _levels_rgb(white_info.raw)
+    scale = np.diag(np.asarray(response, np.float32) * s_w / s_r)
+    return (color_matrix(info) @ scale).astype(np.float32)
+
+
 def devignetted(
     raw_dn: np.ndarray,
     info: FrameInfo,
@@ -564,17 +676,14 @@ def devignetted(
     white_info: FrameInfo,
     band_rows: int = 512,
 ) -> np.ndarray:
-    """Linear RGB (H, W, 3) float32: colour matrix applied to demosaiced raw / white.
+    """Linear RGB (H, W, 3) float32, not clipped: `ratio_matrix` applied to raw / white.
 
-    ``M · ((raw − b_r) / s_r) / ((white − b_w) / s_w)`` is computed as
-    ``(M · diag(s_w / s_r)) · (raw − b_r) / (white − b_w)``; white samples below 2 % of their
+    ``(raw − b_r) / (white − b_w)`` per demosaiced channel; white samples below 2 % of their
     range give 0. Works in bands of rows (demosaiced with a 2-row overlap) to bound memory.
     """
     h, w = raw_dn.shape
     out = np.empty((h, w, 3), np.float32)
-    _, s_r = _levels_rgb(info.raw)
-    _, s_w = _levels_rgb(white_info.raw)
-    m = color_matrix(info) @ np.diag(s_w / s_r).astype(np.float32)
+    m = ratio_matrix(info, white_info, white_response(white_dn, white_info.raw))
     for y0 in range(0, h, band_rows):
         y1 = min(h, y0 + band_rows)
         p0, p1 = max(0, y0 - 2), min(h, y1 + 2)
@@ -674,22 +783,22 @@ def sample_views_direct(
     Returns:
         (v, u) → linear RGB float32 (H, W, 3), not clipped.
     """
-    raw_rgb, b_r, s_r = demosaic(raw_dn, info.raw)
+    raw_rgb, b_r, _ = demosaic(raw_dn, info.raw)
     white_rgb, b_w, s_w = demosaic(white_dn, white_info.raw)
     k = np.arange(-2, grid.n_cols + 2)
     kg, rg = np.meshgrid(k, np.arange(grid.n_rows))
     bx, by = (a.astype(np.float32) for a in grid.centres(kg, rg))
     dehex = _dehex_maps(grid)
-    m = color_matrix(info)
+    m = ratio_matrix(info, white_info, white_response(white_dn, white_info.raw))
     out = {}
     for v, u in views:
         dx, dy = view_offset_px(grid, n_views, v, u)
         mx, my = bx + np.float32(dx), by + np.float32(dy)
         num = cv2.remap(raw_rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         den = cv2.remap(white_rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        num = (num.astype(np.float32) - b_r) / s_r
-        den = (den.astype(np.float32) - b_w) / s_w
-        ratio = np.divide(num, den, out=np.zeros_like(num), where=den > 0.02)
+        num = num.astype(np.float32) - b_r
+        den = den.astype(np.float32) - b_w
+        ratio = np.divide(num, den, out=np.zeros_like(num), where=den > 0.02 * s_w)
         rows = cv2.transform(ratio, m)
         out[(v, u)] = cv2.remap(rows, *dehex, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
     return out

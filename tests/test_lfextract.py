@@ -291,7 +291,7 @@ def test_view_disparity_and_stereo_relation_recover_known_geometry():
     left = tex[:, 30:190]
     shifts = d_true[:, 0].astype(int)
     right = np.stack([tex[y, 30 + shifts[y] : 190 + shifts[y]] for y in range(96)])
-    rel = lfextract.stereo_relation(left, right, 0.02 * d_true + 0.1)
+    rel = lfextract.stereo_relation(*lfextract.stereo_matches(left, right, 0.02 * d_true + 0.1))
     assert rel is not None
     assert rel["px_per_view_per_stereo_px"] == pytest.approx(0.02, rel=0.05)
     assert rel["offset_px_per_view"] == pytest.approx(0.1, abs=0.02)

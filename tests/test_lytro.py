@@ -396,7 +396,10 @@ def test_real_illum_metadata_parses_and_gives_the_paper_view_size():
     assert grid.pitch_px == pytest.approx(14.2912, abs=1e-3)  # 20 µm / 1.4 µm, pupil-projected
     assert grid.row_spacing_px == pytest.approx(14.2912 * 1.000343 * 3**0.5 / 2, abs=1e-3)
     h, w = grid.out_size_hw
-    assert abs(h - 433) <= 2 and abs(w - 625) <= 3  # the paper's Illum views: 625×433
+    # the paper's Illum views: 625×433 (LFToolbox keeps the lenslets the sensor edge cuts; we
+    # keep only whole disks: 2–3 fewer lenslets per row)
+    assert abs(h - 433) <= 2 and abs(w - 625) <= 6
+    assert grid.coverage >= 0.99
     # round trip through our writer keeps every parsed field
     meta, private = lytro.build_frame_metadata(info)
     assert lytro.parse_frame_info(meta, private, "x") == info
