@@ -262,9 +262,8 @@ def _decode_left(prep: Prepared, n_views: int, config: LfConfig, stereo: bool) -
     views, aperture = refocus_views(prep.grid, n_views, config.aperture_views)
     need_all = config.save_lightfield or not stereo
     lf = lightfield.decode_lightfield(prep, n_views) if need_all else None
-    k = max(1, min(int(aperture), c))
-    while k > 1 and not prep.grid.view_valid(n_views, c, c - k):
-        k -= 1
+    # the outermost valid views are the least accurate (near the micro-image rim)
+    k = max(1, min(round(0.7 * aperture), c))
 
     def view(u: int) -> np.ndarray:
         if lf is not None:
@@ -327,7 +326,69 @@ def view_disparity_map(view_minus: np.ndarray, view_plus: np.ndarray, k: int) ->
         return cv2.resize(_gray8(img), None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
 
     disp = _sgbm(up(view_minus), up(view_plus), -half, 2 * half)
-    return disp[::scale, ::scale] / (2 * k * scale)
+    shift = refine_disparity(_gray(view_minus), _gray(view_plus), disp[::scale, ::scale] / scale)
+    return shift / (2 * k)
+
+
+def _gray(linear: np.ndarray) -> np.ndarray:
+    """Float32 (H, W) sRGB-encoded luminance in [0, 1] (what SGBM matches, unquantised)."""
+    return linear_to_srgb(np.clip(linear, 0, 1)).mean(axis=2).astype(np.float32)
+
+
+def refine_disparity(
+    ref: np.ndarray, other: np.ndarray, disp_px: np.ndarray, window_px: int = 9, iters: int = 3
+) -> np.ndarray:
+    """Sub-pixel refinement of a disparity map (``other(x − d) = ref(x)``) by 1-D Lucas–Kanade.
+
+    SGBM's sub-pixel estimates lock towards whole pixels (a 10–20 % bias at the fractions of a
+    pixel that views of one capture see). Each iteration warps `other` by the current map and
+    solves for the remaining shift by windowed least squares on the horizontal gradient.
+
+    Args:
+        ref, other: float32 (H, W) grey images.
+        disp_px: float32 (H, W) initial disparities, NaN where unmatched (kept NaN).
+
+    Returns:
+        float32 (H, W) refined disparities.
+    """
+    known = np.isfinite(disp_px)
+    d = np.where(known, disp_px, 0.0).astype(np.float32)
+    box = (window_px, window_px)
+    for _ in range(iters):
+        warped = _shift_rows_cubic(other, -d)
+        g = cv2.Sobel(warped, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+        num = cv2.boxFilter((warped - ref) * g, -1, box)
+        den = cv2.boxFilter(g * g, -1, box)
+        step = np.where(den > 1e-6, num / np.maximum(den, 1e-6), 0.0)
+        d += np.clip(step, -0.5, 0.5).astype(np.float32)
+    start = np.where(known, disp_px, 0.0)
+    moved = np.abs(d - start)
+    # keep refinements that stayed near SGBM's answer and converged (last step small)
+    ok = known & (moved <= 0.75) & (np.abs(step) < 0.05) & (den > 1e-6)
+    return np.where(ok, d, np.where(known, disp_px, np.nan)).astype(np.float32)
+
+
+def _shift_rows_cubic(img: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
+    """img(x + shift(x), y) by Catmull–Rom interpolation along x, in float (edges clamped).
+
+    OpenCV's remap quantises positions to 1/32 px, which biases sub-pixel refinement.
+    """
+    h, w = img.shape
+    x = np.arange(w, dtype=np.float32)[None, :] + shift_px
+    x0 = np.floor(x)
+    t = x - x0
+    x0 = x0.astype(np.int64)
+    rows = np.arange(h)[:, None]
+    taps = (
+        (-1, ((-0.5 * t + 1.0) * t - 0.5) * t),
+        (0, (1.5 * t - 2.5) * t * t + 1.0),
+        (1, ((-1.5 * t + 2.0) * t + 0.5) * t),
+        (2, (0.5 * t - 0.5) * t * t),
+    )
+    out = np.zeros_like(img, dtype=np.float32)
+    for off, wgt in taps:
+        out += wgt * img[rows, np.clip(x0 + off, 0, w - 1)]
+    return out
 
 
 def auto_focus(delta_map: np.ndarray) -> tuple[float, tuple[float, float] | None]:
@@ -355,7 +416,7 @@ def stereo_matches(
     """
     w = left.shape[1]
     num = int(min(256, max(16, 16 * math.ceil(w / 4 / 16))))
-    d = _sgbm(_gray8(left), _gray8(right), 0, num)
+    d = refine_disparity(_gray(left), _gray(right), _sgbm(_gray8(left), _gray8(right), 0, num))
     ok = np.isfinite(d) & np.isfinite(delta_map) & (d > 0.5)
     return d[ok].astype(np.float64), delta_map[ok].astype(np.float64)
 

@@ -21,6 +21,7 @@ Desktop-exported Illum ``.lfp`` with the white image, white LFP, ``MOD_*.RAW``/`
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -182,10 +183,8 @@ def plan_capture(
         raise ValueError("plan_capture needs lenslets or sensor_wh")
     oy += offset_px[1]
     grid = _truth_grid(spec, (ox, oy))
-    try:
+    with contextlib.suppress(InputError):  # a sensor too small for any lenslet: metadata tests
         grid = frame_grid(grid, int(width), int(height))
-    except InputError:  # a sensor too small for any lenslet: metadata-only tests
-        pass
     return CapturePlan(grid, int(width), int(height))
 
 
@@ -380,11 +379,18 @@ def bandlimited_texture(h: int, w: int, seed: int, f_max: float = 0.15) -> np.nd
 
 
 def plane_lightfield(
-    h: int, w: int, n_views: int, disparity_px_per_view: float, seed: int = 0, f_max: float = 0.15
+    h: int,
+    w: int,
+    n_views: int,
+    disparity_px_per_view: float,
+    seed: int = 0,
+    f_max: float = 0.15,
+    shift_x_px: float = 0.0,
 ) -> np.ndarray:
-    """Fronto-parallel textured plane: view (v, u) = T(x + (u−c)δ, y + (v−c)δ), (V,U,H,W,3) sRGB.
+    """Fronto-parallel textured plane: view (v, u) = T(x + s + (u−c)δ, y + (v−c)δ), sRGB.
 
-    Exact for the periodic band-limited texture T (shifts applied as Fourier phases).
+    Returns (V, U, H, W, 3). Exact for the periodic band-limited texture T (shifts applied as
+    Fourier phases); `shift_x_px` s moves the whole plane (a second camera's view).
     """
     tex = bandlimited_texture(h, w, seed, f_max)
     spec = np.fft.rfft2(tex, axes=(0, 1))
@@ -395,7 +401,9 @@ def plane_lightfield(
     for v in range(n_views):
         row_phase = np.exp(2j * np.pi * fy * (v - c) * disparity_px_per_view)
         for u in range(n_views):
-            phase = row_phase * np.exp(2j * np.pi * fx * (u - c) * disparity_px_per_view)
+            phase = row_phase * np.exp(
+                2j * np.pi * fx * ((u - c) * disparity_px_per_view + shift_x_px)
+            )
             out[v, u] = np.fft.irfft2(spec * phase, s=(h, w), axes=(0, 1))
     return np.clip(out, 0, 1, out=out)
 
@@ -424,6 +432,60 @@ def two_plane_lightfield(
             lin = srgb_to_linear(front[v, u]) * alpha + srgb_to_linear(back[v, u]) * (1 - alpha)
             back[v, u] = linear_to_srgb(lin)
     return back
+
+
+@dataclass(frozen=True)
+class StereoRig:
+    """Two captures of one scene from a translation stage (the paper's real-scene rig).
+
+    A point of stereo disparity d px (between the two central views, x_right = x_left − d)
+    has the per-view disparity ``δ = view_disparity_ratio · d + offset_px_per_view`` inside
+    each capture: the ratio is the view baseline over the stereo baseline, the offset the
+    per-view disparity at infinity (set by the main lens's focus).
+    """
+
+    view_disparity_ratio: float = 0.02
+    offset_px_per_view: float = -0.2
+
+    def per_view_px(self, stereo_px: float) -> float:
+        return self.view_disparity_ratio * stereo_px + self.offset_px_per_view
+
+    def optics(self, focus_px_per_view: float, blur_radius_views: float) -> tuple[float, float]:
+        """Exact (focus_disparity_px, K) of a refocus at δ_f over a disk of that radius.
+
+        The blur radius ``R·|δ − δ_f|`` equals ``K·|d − d_f|`` with K = R·ratio and
+        d_f = (δ_f − offset) / ratio.
+        """
+        a = self.view_disparity_ratio
+        return (focus_px_per_view - self.offset_px_per_view) / a, blur_radius_views * a
+
+
+def stereo_band_lightfields(
+    h: int,
+    w: int,
+    n_views: int,
+    rig: StereoRig,
+    stereo_px: tuple[float, ...] = (6.0, 12.0, 18.0),
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right light fields of fronto-parallel bands, one per stereo disparity.
+
+    Band i (rows i·h/n … (i+1)·h/n) is a textured plane at stereo disparity ``stereo_px[i]``
+    with the rig's per-view disparity; the right camera sees it shifted: right(x) = left(x + d).
+
+    Returns:
+        (left, right): float32 (V, U, H, W, 3) sRGB each.
+    """
+    left = np.empty((n_views, n_views, h, w, 3), np.float32)
+    right = np.empty_like(left)
+    edges = np.linspace(0, h, len(stereo_px) + 1).round().astype(int)
+    for i, d in enumerate(stereo_px):
+        y0, y1 = edges[i], edges[i + 1]
+        delta = rig.per_view_px(d)
+        left[:, :, y0:y1] = plane_lightfield(h, w, n_views, delta, seed + i)[:, :, y0:y1]
+        shifted = plane_lightfield(h, w, n_views, delta, seed + i, shift_x_px=d)
+        right[:, :, y0:y1] = shifted[:, :, y0:y1]
+    return left, right
 
 
 # ---------------------------------------------------------------------------------------------

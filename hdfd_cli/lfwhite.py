@@ -7,11 +7,13 @@ Accepted white-image sources (``--white-left/--white-right``):
 * a Desktop-exported Illum ``.lfp`` that carries the white image (``modulationDataRef``),
 * anything ``--calibration`` accepts (then the matching white image is chosen).
 
-Calibration sets (``--calibration``): a camera's calibration folder (``MOD_*`` pairs, possibly in
-sub-folders), a ``data.C.0`` archive (following ``nextFile`` volumes), a folder holding such
-archives, or ``caldata-<serial>.tar``. The choice follows the reference tools: the capture's
-geometry-correction hash when a ``cal_file_manifest.json`` maps it to a file, else same camera
-serial → same sensor size → nearest zoomStep → nearest focusStep → brightest exposure.
+Calibration sets (``--calibration``, repeatable: one per camera): a camera's calibration folder
+(``MOD_*`` pairs, possibly in sub-folders), a ``data.C.0`` archive (following ``nextFile``
+volumes), ``caldata-<serial>.tar``, or a folder holding any of these (several cameras' tars).
+A white image is never used for a capture from another unit (`check_white`). The choice
+follows the reference tools: the capture's geometry-correction hash when a
+``cal_file_manifest.json`` maps it to a file, else same camera serial → same sensor size →
+nearest zoomStep → nearest focusStep → brightest exposure.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import json
 import logging
 import tarfile
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -115,7 +117,7 @@ def calibration_candidates(path: str | Path) -> list[WhiteCandidate]:
         raise InputError(f"{path}: no such calibration file or folder")
     if path.is_dir():
         cands = _pair_candidates(_pair_files_in(path), str(path))
-        for sub in sorted(path.rglob("data.C.0")) + sorted(path.rglob("caldata-*.tar")):
+        for sub in sorted(path.rglob("data.C.0")) + sorted(path.rglob("*.tar")):
             cands += calibration_candidates(sub)
         mods = [p for p in path.rglob("*") if p.suffix.upper() == ".RAW"]
         if not cands and not mods:
@@ -202,8 +204,11 @@ def load_white(path: str | Path, capture: Capture) -> WhiteImage:
     if "files" in cont.toc:
         return select_white(calibration_candidates(path), capture, str(path))
     white_cap = lytro.read_capture(path)
-    if white_cap.white is not None:
-        return WhiteImage(white_cap.white, white_cap.white_info, f"{path} (modulationDataRef)")
+    if white_cap.white is not None:  # a Desktop export: its white is its own camera's
+        winfo = white_cap.white_info
+        if winfo is not None and not winfo.serial:
+            winfo = replace(winfo, serial=white_cap.info.serial)
+        return WhiteImage(white_cap.white, winfo, f"{path} (modulationDataRef)")
     return WhiteImage(white_cap.raw, white_cap.info, str(path))
 
 
@@ -220,7 +225,17 @@ def _load_pair(path: Path) -> WhiteImage:
 
 
 def check_white(white: WhiteImage, capture: Capture) -> None:
-    """Raise InputError when the white image cannot serve this capture (size, generation)."""
+    """Raise InputError when the white image cannot serve this capture.
+
+    Refused: another size, camera generation or mosaic, and a white image of another unit
+    (both serials known and different: each unit's microlens array sits differently).
+    """
+    ws, cs = white.info.serial, capture.info.serial
+    if ws and cs and ws != cs:
+        raise InputError(
+            f"{white.source}: white image is from camera {ws} but {capture.path} is from "
+            f"camera {cs}: use that camera's own white image or calibration"
+        )
     wr, cr = white.info.raw, capture.info.raw
     if (wr.width, wr.height) != (cr.width, cr.height):
         raise InputError(

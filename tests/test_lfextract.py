@@ -295,3 +295,179 @@ def test_view_disparity_and_stereo_relation_recover_known_geometry():
     assert rel is not None
     assert rel["px_per_view_per_stereo_px"] == pytest.approx(0.02, rel=0.05)
     assert rel["offset_px_per_view"] == pytest.approx(0.1, abs=0.02)
+
+
+# ---------------------------------------------------------------------------------------------
+# full-sensor geometry, aligned cameras, optics, white images of other units, colour
+
+RIG = lfsim.StereoRig(view_disparity_ratio=0.02, offset_px_per_view=-0.2)
+
+
+@pytest.fixture(scope="module")
+def stereo_rig(tmp_path_factory):
+    """An F01 pair of one scene from two positions (bands at stereo disparities 6, 12, 18 px)."""
+    root = tmp_path_factory.mktemp("stereo")
+    out = {}
+    lfs = None
+    for side, serial in (("L", "A303100001"), ("R", "A303100002")):
+        spec = lfsim.camera_spec("F01", serial=serial)
+        plan = lfsim.plan_capture(spec, lenslets=(110, 40))
+        if lfs is None:
+            lfs = lfsim.stereo_band_lightfields(*plan.lf_hw, spec.n_views, RIG, seed=3)
+        raw, white = lfsim.render_capture(lfs[side == "R"], spec, plan, seed=5)
+        out[side] = lfsim.write_capture_file(root / f"{side}.lfp", spec, plan, raw)
+        out[side + "_white"] = lfsim.write_white_lfp(root / f"{side}_w.lfp", spec, plan, white)
+    return out
+
+
+def test_optics_match_lfsim_exact_values(stereo_rig, tmp_path, monkeypatch):
+    """focus_disparity_px and K, in stereo px between left.png and right.png, vs the rig."""
+    r = stereo_rig
+    args = ["lf-extract", r["L"], r["R"], "--white-left", r["L_white"], "--white-right"]
+    assert _run(monkeypatch, *args, r["R_white"], "--out", tmp_path / "a") == 0
+    meta = read_json(tmp_path / "a" / "meta.json")
+    assert meta["optics"]["source"] == "fit"
+    assert meta["window"]["left_origin_yx"] == meta["window"]["right_origin_yx"] == [0, 0]
+    refocus = meta["refocus"]
+    focus_px, k_blur = RIG.optics(refocus["disparity_px_per_view"], refocus["blur_radius_views"])
+    assert meta["K"] == pytest.approx(k_blur, rel=0.08)
+    assert meta["focus_disparity_px"] == pytest.approx(focus_px, abs=1.0)
+    # the rig's ratio given: K is exact, the offset is measured
+    out = tmp_path / "b"
+    assert _run(monkeypatch, *args, r["R_white"], "--out", out, "--view-disparity-ratio", 0.02) == 0
+    meta = read_json(out / "meta.json")
+    focus_px, k_blur = RIG.optics(
+        meta["refocus"]["disparity_px_per_view"], meta["refocus"]["blur_radius_views"]
+    )
+    assert meta["optics"]["source"] == "given ratio, measured offset"
+    assert meta["K"] == pytest.approx(k_blur, rel=1e-3)
+    assert meta["focus_disparity_px"] == pytest.approx(focus_px, abs=1.0)
+
+
+def test_optics_written_even_when_the_pair_cannot_measure_them(rig, tmp_path, monkeypatch):
+    """One capture, or a pair with no stereo match: numbers all the same, and where from."""
+    out = tmp_path / "s"
+    assert _run(monkeypatch, "lf-extract", rig["L"], "--out", out, "--aperture", "4") == 0
+    meta = read_json(out / "meta.json")
+    assert isinstance(meta["K"], float) and isinstance(meta["focus_disparity_px"], float)
+    assert meta["optics"]["source"].startswith("assumed ratio")
+    assert meta["K"] == pytest.approx(
+        meta["refocus"]["blur_radius_views"] * lfextract.ASSUMED_VIEW_DISPARITY_RATIO, abs=1e-6
+    )
+
+
+from hdfd_cli import lfextract  # noqa: E402
+
+
+@pytest.mark.parametrize(
+    ("generation", "sensor_wh", "rotation_deg"),
+    [("ILLUM", (7728, 240), 0.5), ("F01", (3280, 200), -0.5)],
+)
+def test_full_width_rotated_strip_pair(tmp_path, monkeypatch, generation, sensor_wh, rotation_deg):
+    """Full sensor width, lattice rotated 0.5°: the whole width is decoded, both cameras on
+    the same window, and the central view matches the truth."""
+    import math
+
+    files = {}
+    for side, serial in (("L", "X0000001"), ("R", "X0000002")):
+        spec = lfsim.camera_spec(
+            generation, rotation_rad=math.radians(rotation_deg), n_views=5, serial=serial
+        )
+        plan = lfsim.plan_capture(spec, sensor_wh=sensor_wh)
+        gt = lfsim.plane_lightfield(*plan.lf_hw, 5, 0.2, seed=1, shift_x_px=3.0 * (side == "R"))
+        raw, white = lfsim.render_capture(gt, spec, plan, seed=2)
+        files[side] = lfsim.write_capture_file(tmp_path / f"{side}.lfx", spec, plan, raw)
+        files[side + "w"] = lfsim.write_white_lfp(tmp_path / f"{side}w.lfp", spec, plan, white)
+        files[side + "gt"] = gt[2, 2]
+    out = tmp_path / "o"
+    assert (
+        _run(
+            monkeypatch,
+            "lf-extract",
+            files["L"],
+            files["R"],
+            "--out",
+            out,
+            "--views",
+            5,
+            "--white-left",
+            files["Lw"],
+            "--white-right",
+            files["Rw"],
+        )
+        == 0
+    )
+    meta = read_json(out / "meta.json")
+    for side in ("left", "right"):
+        cal = meta["cameras"][side]["calibration"]
+        assert cal["lenslets_rows_cols"] == [plan.grid.n_rows, plan.grid.n_cols]
+        assert cal["origin_xy_px"] == pytest.approx(plan.grid.origin_xy, abs=0.1)
+    assert plan.grid.n_cols * plan.grid.pitch_px > 0.8 * sensor_wh[0]  # not cut mid-frame
+    assert meta["size_hw"] == list(plan.lf_hw)
+    trip = read_triplet(out)
+    for img, truth in ((trip.left, files["Lgt"]), (trip.right, files["Rgt"])):
+        err = img[2:-2, 3:-3] - truth[2:-2, 3:-3]
+        assert 10 * np.log10(1 / np.mean(err**2)) >= 35.0
+
+
+def test_white_image_of_another_unit_refused_in_every_form(rig, tmp_path, monkeypatch, capsys):
+    """Camera B5100000002's white image offered for B5100000001's capture, in every form."""
+    spec, plan, _raw, white, _gt = rig["R_parts"]
+    files = lfsim.white_files(spec, plan, white)
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+    tar = lfsim.write_caldata_tar(tmp_path / f"caldata-{spec.serial}.tar", spec.serial, files)
+    forms = [
+        ("--white-left", rig["R_white"]),
+        ("--white-left", tmp_path / "MOD_0000.RAW"),
+        ("--white-left", rig["R_desktop"]),
+        ("--white-left", tar),
+        ("--calibration", tar),
+    ]
+    for opt, src in forms:
+        out = tmp_path / "x"
+        assert _run(monkeypatch, "lf-extract", rig["L"], "--out", out, opt, src) == 1, src
+        err = capsys.readouterr().err.strip()
+        assert "B5100000001" in err and "B5100000002" in err and "\n" not in err, err
+        assert not out.exists()
+
+
+def test_calibration_repeatable_and_folder_of_tars(rig, tmp_path, monkeypatch):
+    """A pair from two units with one caldata tar each: --calibration twice, or their folder."""
+    tars = {}
+    (tmp_path / "cal").mkdir()
+    for side in ("L", "R"):
+        spec, plan, _raw, white, _gt = rig[side + "_parts"]
+        files = lfsim.white_files(spec, plan, white)
+        tars[side] = lfsim.write_caldata_tar(
+            tmp_path / "cal" / f"caldata-{spec.serial}.tar", spec.serial, files
+        )
+    for i, opts in enumerate(
+        (
+            ["--calibration", tars["L"], "--calibration", tars["R"]],
+            ["--calibration", tmp_path / "cal"],
+        )
+    ):
+        out = tmp_path / f"o{i}"
+        assert _run(monkeypatch, "lf-extract", rig["L"], rig["R"], "--out", out, *opts) == 0
+        cams = read_json(out / "meta.json")["cameras"]
+        assert "caldata-B5100000001.tar" in cams["left"]["white_image"]
+        assert "caldata-B5100000002.tar" in cams["right"]["white_image"]
+
+
+def test_color_linear_keeps_what_the_srgb_clip_drops(rig, tmp_path, monkeypatch):
+    base = ["lf-extract", rig["L"], "--white-left", rig["L_white"], "--aperture", "3"]
+    assert _run(monkeypatch, *base, "--out", tmp_path / "s") == 0
+    assert _run(monkeypatch, *base, "--out", tmp_path / "l", "--color", "linear") == 0
+    meta = read_json(tmp_path / "l" / "meta.json")["color"]
+    assert meta["mode"] == "linear" and meta["linear_png_range"] == lfextract.LINEAR_PNG_RANGE
+    png = read_png(tmp_path / "l" / "left.png")
+    assert png.dtype == np.uint16
+    linear = png.astype(np.float64) / 65535 * lfextract.LINEAR_PNG_RANGE
+    srgb = read_png(tmp_path / "s" / "left.png").astype(np.float64) / 65535
+    inside = linear < 0.98
+    from hdfd_cli.color import srgb_to_linear
+
+    np.testing.assert_allclose(srgb_to_linear(srgb)[inside], linear[inside], atol=2e-3)
+    above = (linear > 1.0).mean()  # what the sRGB output clips at 1 survives here
+    assert above == pytest.approx(meta["left_clipped"]["above_1"], abs=1e-3)

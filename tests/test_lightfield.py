@@ -229,3 +229,43 @@ def test_scene_engine_light_field_end_to_end():
     got = lf.refocus(field.views[:, :, : hw[0], : hw[1]], spacing * focus_px, aperture)
     exact = scenes.render_defocus_exact(scene, focus_px, aperture * spacing)[: hw[0], : hw[1]]
     assert _psnr(linear_to_srgb(_crop(got, hw)), _crop(exact, hw)) >= 30.0
+
+
+@pytest.mark.parametrize("generation", ["ILLUM", "F01"])
+@pytest.mark.parametrize(
+    ("rotation_deg", "offset_px"), [(0.5, (0.0, 0.0)), (-0.5, (4.3, -6.1)), (0.03, (-2.2, 5.0))]
+)
+def test_full_sensor_rotated_lattice_decodes_97_percent(generation, rotation_deg, offset_px):
+    """Full-size sensors, lattices rotated up to 0.5°: the decoded rectangle of lenslets holds
+    ≥ 97 % of those inside the sensor, starts at the top-left (not mid-frame) and the decoder
+    frames the metadata lattice exactly like the truth."""
+    import math
+
+    wh = (7728, 5368) if generation == "ILLUM" else (3280, 3280)
+    spec = lfsim.camera_spec(generation, rotation_rad=math.radians(rotation_deg))
+    plan = lfsim.plan_capture(spec, sensor_wh=wh, offset_px=offset_px)
+    grid = plan.grid
+    assert grid.coverage >= 0.97, grid.coverage
+    k, r = np.meshgrid(np.arange(grid.n_cols), np.arange(grid.n_rows))
+    x, y = grid.centres(k, r)
+    m = lf.EDGE_MARGIN_PITCH * grid.pitch_px
+    assert (x >= m).all() and (x <= wh[0] - 1 - m).all()
+    assert (y >= m).all() and (y <= wh[1] - 1 - m).all()
+    # the rectangle spans the sensor: within a few pitches of every edge
+    tilt = abs(math.sin(spec.rotation_rad)) * wh[0] + 3 * grid.pitch_px
+    assert x.min() < tilt and x.max() > wh[0] - tilt and y.min() < tilt and y.max() > wh[1] - tilt
+    info = lfsim.frame_info(spec, plan)
+    meta = lf.frame_grid(lf.grid_from_metadata(info.mla, *wh), *wh)
+    err, origin = _centre_errors(grid, meta)
+    assert origin == (0, 0) and err.max() < 1e-6
+    assert (meta.n_rows, meta.n_cols) == (grid.n_rows, grid.n_cols)
+
+
+def test_view_offset_between_grids_in_view_pixels():
+    spec = lfsim.camera_spec("ILLUM")
+    grid = lfsim.plan_capture(spec, lenslets=LENSLETS).grid
+    x, y = grid.centres(np.array(3), np.array(2))  # 3 lenslets right, 2 rows down
+    other = replace(grid, origin_xy=(float(x) + 0.3, float(y)))
+    dx, dy = lf.view_offset_between(grid, other)
+    assert dy == pytest.approx(2.0, abs=1e-4)
+    assert dx == pytest.approx((3 + 0.3 / grid.pitch_px) / grid.width_units, abs=1e-4)
