@@ -60,8 +60,8 @@ def _pair_candidates(
     by_upper = {n.upper(): n for n in files}
     hashes: dict[str, list[str]] = {}
     for entry in (manifest or {}).get("calibrationFiles", []):
-        stem = str(entry.get("name", "")).rsplit(".", 1)[0].upper()
-        hashes.setdefault(stem, []).append(str(entry.get("hash", "")))
+        stem = entry["name"].rsplit(".", 1)[0].upper()
+        hashes.setdefault(stem, []).append(entry["hash"])
     out = []
     for upper, name in sorted(by_upper.items()):
         base = upper.replace("\\", "/").rsplit("/", 1)[-1]
@@ -106,8 +106,28 @@ def _tar_files(path: Path) -> tuple[dict[str, bytes], dict | None]:
         raise FormatError(f"{path}: not a readable calibration tar ({err})") from None
     manifest = None
     if "cal_file_manifest.json" in files:
-        manifest = json.loads(files.pop("cal_file_manifest.json").decode("utf-8"))
+        manifest = _manifest(files.pop("cal_file_manifest.json"), path)
     return files, manifest
+
+
+def _manifest(raw: bytes, path: Path) -> dict:
+    """``cal_file_manifest.json``: ``{"calibrationFiles": [{"name", "hash"}, …]}``.
+
+    Raises:
+        FormatError: not JSON, or not that structure (naming the tar and the field).
+    """
+    where = f"{path}: cal_file_manifest.json"
+    try:
+        obj = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise FormatError(f"{where} is not valid JSON ({err})") from None
+    entries = obj.get("calibrationFiles", []) if isinstance(obj, dict) else None
+    if not isinstance(entries, list) or not all(
+        isinstance(e, dict) and isinstance(e.get("name"), str) and isinstance(e.get("hash"), str)
+        for e in entries
+    ):
+        raise FormatError(f"{where}: calibrationFiles is not a list of {{name, hash}} strings")
+    return {"calibrationFiles": entries}
 
 
 def calibration_candidates(path: str | Path) -> list[WhiteCandidate]:
@@ -182,7 +202,8 @@ def _load(c: WhiteCandidate) -> WhiteImage:
 
 def capture_geometry_ref(capture: Capture) -> str | None:
     """The Illum frame's ``geometryCorrectionRef`` (hash of its calibration file), if any."""
-    return capture.frame_refs.get("geometryCorrectionRef") if capture.frame_refs else None
+    ref = capture.frame_refs.get("geometryCorrectionRef") if capture.frame_refs else None
+    return ref if isinstance(ref, str) else None
 
 
 def load_white(path: str | Path, capture: Capture) -> WhiteImage:

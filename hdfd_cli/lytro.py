@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import math
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -378,9 +379,20 @@ class FrameInfo:
 
 
 def _get(d: dict, dotted: str, where: str, default: Any = ...) -> Any:
+    """The value at a dotted path; `default` when absent (FormatError when none is given).
+
+    Raises:
+        FormatError: a required field is missing, or a step of the path is not an object.
+    """
     cur: Any = d
+    walked = []
     for key in dotted.split("."):
-        if not isinstance(cur, dict) or key not in cur:
+        if not isinstance(cur, dict):
+            raise FormatError(
+                f"{where}: metadata field {'.'.join(walked)} is {_show(cur)}, expected an object"
+            )
+        walked.append(key)
+        if key not in cur or cur[key] is None:
             if default is ...:
                 raise FormatError(f"{where}: metadata lacks required field {dotted}")
             return default
@@ -388,9 +400,75 @@ def _get(d: dict, dotted: str, where: str, default: Any = ...) -> Any:
     return cur
 
 
-def bayer_pattern(tile: str, upper_left: str, where: str) -> str:
+def _show(value: Any) -> str:
+    """A short description of a JSON value for error messages."""
+    text = json.dumps(value)[:40] if not isinstance(value, float) else repr(value)
+    return f"{type(value).__name__} {text}"
+
+
+def _number(
+    value: Any, where: str, name: str, lo: float = -math.inf, hi: float = math.inf
+) -> float:
+    """A finite JSON number within [lo, hi] (booleans are not numbers).
+
+    Raises:
+        FormatError: naming the file and the field.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise FormatError(f"{where}: metadata field {name} is {_show(value)}, expected a number")
+    out = float(value)
+    if not math.isfinite(out) or not lo <= out <= hi:
+        raise FormatError(f"{where}: metadata field {name} is {value!r}, expected {lo:g}…{hi:g}")
+    return out
+
+
+def _integer(value: Any, where: str, name: str, lo: int, hi: int) -> int:
+    """A whole JSON number within [lo, hi] (3280 and 3280.0 both accepted)."""
+    out = _number(value, where, name, lo, hi)
+    if out != int(out):
+        raise FormatError(f"{where}: metadata field {name} is {value!r}, expected a whole number")
+    return int(out)
+
+
+def _text(value: Any, where: str, name: str) -> str:
+    if not isinstance(value, str):
+        raise FormatError(f"{where}: metadata field {name} is {_show(value)}, expected a string")
+    return value
+
+
+def _object(value: Any, where: str, name: str) -> dict:
+    if not isinstance(value, dict):
+        raise FormatError(f"{where}: metadata field {name} is {_show(value)}, expected an object")
+    return value
+
+
+_ABSENT = object()
+
+
+def _get_number(
+    d: dict, dotted: str, where: str, default: Any = ..., lo=-math.inf, hi=math.inf
+) -> Any:
+    """`_get` then `_number` (the default, if given, is returned unchecked when absent)."""
+    value = _get(d, dotted, where, ... if default is ... else _ABSENT)
+    if value is _ABSENT:
+        return default
+    return _number(value, where, dotted, lo, hi)
+
+
+def _serial(value: Any, where: str, name: str) -> str | None:
+    """A serial number: a string, or a number (firmware-1 Illums), or absent."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (str, int)):
+        raise FormatError(f"{where}: metadata field {name} is {_show(value)}, expected a string")
+    return str(value)
+
+
+def bayer_pattern(tile: Any, upper_left: Any, where: str) -> str:
     """The 2×2 pattern at pixel (0, 0), e.g. "BGGR", from a mosaic ``tile`` + ``upperLeftPixel``."""
-    rows = [r.split(",") for r in str(tile).split(":")]
+    tile = _text(tile, where, "mosaic.tile")
+    upper_left = _text(upper_left, where, "mosaic.upperLeftPixel")
+    rows = [r.split(",") for r in tile.split(":")]
     if (
         len(rows) != 2
         or any(len(r) != 2 for r in rows)
@@ -407,11 +485,12 @@ def bayer_pattern(tile: str, upper_left: str, where: str) -> str:
 
 
 def _levels(d: Any, where: str, name: str) -> dict:
-    if isinstance(d, (int, float)):
-        return dict.fromkeys(_BAYER_CODES, float(d))
-    if not isinstance(d, dict) or not all(k in d for k in _BAYER_CODES):
+    """Levels per Bayer site ("r", "gr", "gb", "b"), digital numbers (one number: all sites)."""
+    if not isinstance(d, dict):
+        return dict.fromkeys(_BAYER_CODES, _number(d, where, name, 0, 65535))
+    if not all(k in d for k in _BAYER_CODES):
         raise FormatError(f"{where}: metadata field {name} lacks r/gr/gb/b levels")
-    return {k: float(d[k]) for k in _BAYER_CODES}
+    return {k: _number(d[k], where, f"{name}.{k}", 0, 65535) for k in _BAYER_CODES}
 
 
 def parse_frame_info(
@@ -419,96 +498,130 @@ def parse_frame_info(
 ) -> FrameInfo:
     """Read a frame's metadata (and private metadata) by camera generation.
 
+    Every value is checked for its type and a plausible range, so that nothing downstream
+    meets a string where a number belongs.
+
     Raises:
-        FormatError: unknown camera model or a missing required field (named in the message).
+        FormatError: unknown camera model, a missing required field, or a field of the wrong
+            type, structure or range (the file and the field are named).
     """
-    model = str(_get(meta, "camera.model", where))
+    meta = _object(meta, where, "(metadata)")
+    model = _text(_get(meta, "camera.model", where), where, "camera.model")
     if model.upper() not in CAMERA_MODELS:
         known = ", ".join(CAMERA_MODELS)
         raise FormatError(f"{where}: unknown camera model {model!r} (known: {known})")
     generation, style = CAMERA_MODELS[model.upper()]
     raw = _parse_raw_format(meta, style, generation, where)
     mla = _parse_mla(meta, where)
-    private = private or {}
+    private = _object(private or {}, where, "(private metadata)")
     sensor_serial = _get(private, "devices.sensor.sensorSerial", where, None)
     if sensor_serial is None:
         sensor_serial = _get(private, "devices.sensor.serialNumber", where, None)
     serial = _get(private, "camera.serialNumber", where, None)
+    steps = {
+        k: _get_number(meta, f"devices.lens.{k}", where, None) for k in ("zoomStep", "focusStep")
+    }
     return FrameInfo(
         model=model.upper(),
         generation=generation,
         raw=raw,
         mla=mla,
         color=_parse_color(meta, where),
-        serial=None if serial is None else str(serial),
-        sensor_serial=None if sensor_serial is None else str(sensor_serial),
-        zoom_step=_get(meta, "devices.lens.zoomStep", where, None),
-        focus_step=_get(meta, "devices.lens.focusStep", where, None),
+        serial=_serial(serial, where, "camera.serialNumber"),
+        sensor_serial=_serial(sensor_serial, where, "devices.sensor serial"),
+        zoom_step=steps["zoomStep"],
+        focus_step=steps["focusStep"],
         modulation=modulation,
     )
 
 
+#: largest raw size accepted (px per side): the Illum is 7728 wide
+MAX_SENSOR_PX = 1 << 15
+
+
 def _parse_raw_format(meta: dict, style: str, generation: str, where: str) -> RawFormat:
     base = "image.rawDetails." if style == "rawDetails" else "image."
-    width = int(_get(meta, "image.width", where))
-    height = int(_get(meta, "image.height", where))
-    if width <= 0 or height <= 0:
-        raise FormatError(f"{where}: metadata gives a non-positive image size {width}x{height}")
-    bits = int(_get(meta, base + "pixelPacking.bitsPerPixel", where))
-    endian = str(_get(meta, base + "pixelPacking.endianness", where))
+    width = _integer(_get(meta, "image.width", where), where, "image.width", 1, MAX_SENSOR_PX)
+    height = _integer(_get(meta, "image.height", where), where, "image.height", 1, MAX_SENSOR_PX)
+    name = base + "pixelPacking.bitsPerPixel"
+    bits = _integer(_get(meta, name, where), where, name, 1, 16)
+    name = base + "pixelPacking.endianness"
+    endian = _text(_get(meta, name, where), where, name)
     black = _levels(
         _get(meta, base + "pixelFormat.black", where), where, base + "pixelFormat.black"
     )
     white = _levels(
         _get(meta, base + "pixelFormat.white", where), where, base + "pixelFormat.white"
     )
+    if any(white[k] <= black[k] for k in _BAYER_CODES):
+        raise FormatError(f"{where}: metadata white level {white} is not above black {black}")
     default_ul = "b" if generation == "F01" else "gr"
     tile = _get(meta, base + "mosaic.tile", where, "r,gr:gb,b")
     upper_left = _get(meta, base + "mosaic.upperLeftPixel", where, default_ul)
-    origin = _get(meta, "image.originOnSensor", where, {"x": 0, "y": 0})
+    origin = _object(
+        _get(meta, "image.originOnSensor", where, {"x": 0, "y": 0}), where, "image.originOnSensor"
+    )
+    ox, oy = (
+        _integer(origin.get(k, 0), where, f"image.originOnSensor.{k}", 0, MAX_SENSOR_PX)
+        for k in ("x", "y")
+    )
     return RawFormat(
-        width,
-        height,
-        bits,
-        endian,
-        black,
-        white,
-        bayer_pattern(tile, upper_left, where),
-        (int(origin.get("x", 0)), int(origin.get("y", 0))),
+        width, height, bits, endian, black, white, bayer_pattern(tile, upper_left, where), (ox, oy)
     )
 
 
 def _parse_mla(meta: dict, where: str) -> MlaModel:
-    mla = _get(meta, "devices.mla", where)
-    scale = mla.get("scaleFactor", {"x": 1.0, "y": 1.0})
-    off = mla.get("sensorOffset", {"x": 0.0, "y": 0.0, "z": 0.0})
+    """The microlens array; ranges bound what real cameras write (µm pitches, mrad rotations)."""
+    _object(_get(meta, "devices.mla", where), where, "devices.mla")
+    lens = _get_number(meta, "devices.mla.lensPitch", where, lo=1e-7, hi=1e-3)
+    pixel = _get_number(meta, "devices.sensor.pixelPitch", where, lo=1e-8, hi=1e-4)
+    if not 2.0 <= lens / pixel <= 200.0:
+        raise FormatError(
+            f"{where}: metadata lensPitch / pixelPitch = {lens / pixel:.3g} px, expected 2…200"
+        )
+
+    def num(key: str, default: float, lo: float, hi: float) -> float:
+        return _get_number(meta, "devices.mla." + key, where, default, lo, hi)
+
+    pupil = _get_number(meta, "devices.lens.exitPupilOffset.z", where, None, 1e-4, 100.0)
     return MlaModel(
-        tiling=str(mla.get("tiling", "hexUniformRowMajor")),
-        lens_pitch_m=float(_get(meta, "devices.mla.lensPitch", where)),
-        pixel_pitch_m=float(_get(meta, "devices.sensor.pixelPitch", where)),
-        rotation_rad=float(mla.get("rotation", 0.0)),
-        scale_xy=(float(scale.get("x", 1.0)), float(scale.get("y", 1.0))),
-        sensor_offset_m=(
-            float(off.get("x", 0.0)),
-            float(off.get("y", 0.0)),
-            float(off.get("z", 0.0)),
+        tiling=_text(
+            _get(meta, "devices.mla.tiling", where, "hexUniformRowMajor"), where, "tiling"
         ),
-        exit_pupil_z_m=_get(meta, "devices.lens.exitPupilOffset.z", where, None),
+        lens_pitch_m=lens,
+        pixel_pitch_m=pixel,
+        rotation_rad=num("rotation", 0.0, -0.1, 0.1),
+        scale_xy=(num("scaleFactor.x", 1.0, 0.5, 2.0), num("scaleFactor.y", 1.0, 0.5, 2.0)),
+        sensor_offset_m=(
+            num("sensorOffset.x", 0.0, -1e-2, 1e-2),
+            num("sensorOffset.y", 0.0, -1e-2, 1e-2),
+            num("sensorOffset.z", 0.0, 0.0, 1e-2),
+        ),
+        exit_pupil_z_m=pupil,
     )
 
 
 def _parse_color(meta: dict, where: str) -> ColorInfo:
-    color = _get(meta, "image.color", where, {})
-    gains = color.get("whiteBalanceGain", {})
-    g = 0.5 * (float(gains.get("gr", 1.0)) + float(gains.get("gb", 1.0)))
-    wb = (float(gains.get("r", 1.0)), g, float(gains.get("b", 1.0)))
-    ccm = color.get("ccmRgbToSrgbArray", color.get("ccm"))
+    color = _object(_get(meta, "image.color", where, {}), where, "image.color")
+    gains = _object(color.get("whiteBalanceGain", {}), where, "image.color.whiteBalanceGain")
+
+    def gain(key: str) -> float:
+        value = gains.get(key, 1.0)
+        return _number(value, where, f"image.color.whiteBalanceGain.{key}", 1e-3, 1e3)
+
+    wb = (gain("r"), 0.5 * (gain("gr") + gain("gb")), gain("b"))
+    name = "ccmRgbToSrgbArray" if "ccmRgbToSrgbArray" in color else "ccm"
+    ccm = color.get(name)
     if ccm is None:
         ccm = ColorInfo().ccm
-    if len(ccm) != 9:
-        raise FormatError(f"{where}: colour matrix has {len(ccm)} values, expected 9")
+    if not isinstance(ccm, list) or len(ccm) != 9:
+        raise FormatError(
+            f"{where}: metadata field image.color.{name} is {_show(ccm)}, expected 9 numbers"
+        )
+    ccm = tuple(_number(c, where, f"image.color.{name}[{i}]", -100, 100) for i, c in enumerate(ccm))
     gamma = color.get("gamma")
-    return ColorInfo(wb, tuple(float(c) for c in ccm), None if gamma is None else float(gamma))
+    gamma = None if gamma is None else _number(gamma, where, "image.color.gamma", 0.01, 10.0)
+    return ColorInfo(wb, ccm, gamma)
 
 
 def build_frame_metadata(info: FrameInfo) -> tuple[dict, dict]:
@@ -630,10 +743,11 @@ def frame_refs(toc: dict, where: str) -> dict:
 
 
 def _is_modulation(toc: dict) -> bool:
+    """The F01 TOC's ``modulationFrame`` tag (False when absent or malformed)."""
     try:
         tags = toc["picture"]["frameArray"][0]["parameters"]["vendorContent"]["com.lytro.tags"]
-        return bool(tags.get("modulationFrame", False))
-    except (KeyError, IndexError, TypeError):
+        return tags.get("modulationFrame", False) is True
+    except (KeyError, IndexError, TypeError, AttributeError):
         return False
 
 
@@ -651,7 +765,7 @@ def read_capture(path: str | Path, verify: bool = True) -> Capture:
     meta = cont.json_chunk(frame.get("metadataRef"), "metadataRef")
     private = (
         cont.json_chunk(frame["privateMetadataRef"], "privateMetadataRef")
-        if ("privateMetadataRef" in frame)
+        if frame.get("privateMetadataRef") is not None
         else {}
     )
     info = parse_frame_info(meta, private, where, modulation=_is_modulation(cont.toc))
@@ -665,7 +779,7 @@ def read_capture(path: str | Path, verify: bool = True) -> Capture:
         f"{where}: imageRef",
     )
     cap = Capture(cont.path, info, raw, metadata=meta, private=private, frame_refs=dict(frame))
-    if "modulationDataRef" in frame:
+    if frame.get("modulationDataRef") is not None:
         cap.white, cap.white_info = _embedded_white(cont, frame, info, where)
     return cap
 
@@ -822,10 +936,14 @@ def read_calibration_archive(path: str | Path) -> dict[str, bytes]:
             raise FormatError(
                 f"{path}: table of contents has no 'files' list (not a calibration archive)"
             )
-        for entry in entries:
-            name = str(entry.get("name", "")).replace("\\", "/").rsplit("/", 1)[-1]
+        for i, entry in enumerate(entries):
+            if not isinstance(entry, dict) or not isinstance(entry.get("name"), str):
+                raise FormatError(f"{path}: table of contents files[{i}] has no name")
+            name = entry["name"].replace("\\", "/").rsplit("/", 1)[-1]
             files[name] = bytes(cont.chunk(entry.get("dataRef"), f"file {name}"))
         nxt = cont.toc.get("nextFile")
+        if nxt is not None and (not isinstance(nxt, str) or "/" in nxt or "\\" in nxt):
+            raise FormatError(f"{path}: table of contents nextFile is {nxt!r}, not a file name")
         path = path.with_name(nxt) if nxt and path.with_name(nxt).exists() else None
     return files
 
@@ -840,15 +958,21 @@ def white_txt_json(info: FrameInfo) -> bytes:
 def parse_white_txt(raw: bytes, where: str) -> FrameInfo:
     """Frame info of a white image from its ``MOD_xxxx.TXT`` (or a bare metadata JSON)."""
     obj = _parse_json(raw, where)
-    frame = obj
-    try:
-        frame = obj["master"]["picture"]["frameArray"][0]["frame"]
-    except (KeyError, IndexError, TypeError):
+    if "master" not in obj:
         frame = {"metadata": obj, "privateMetadata": {}}
+    else:
+        try:
+            frame = obj["master"]["picture"]["frameArray"][0]["frame"]
+        except (KeyError, IndexError, TypeError):
+            raise FormatError(
+                f"{where}: white-image metadata lacks master.picture.frameArray[0].frame"
+            ) from None
+    frame = _object(frame, where, "master.picture.frameArray[0].frame")
     meta = frame.get("metadata")
     if not isinstance(meta, dict):
         raise FormatError(f"{where}: white-image metadata lacks frame.metadata")
-    return parse_frame_info(meta, frame.get("privateMetadata") or {}, where, modulation=True)
+    private = frame.get("privateMetadata") or {}
+    return parse_frame_info(meta, private, where, modulation=True)
 
 
 def read_white_pair(raw_bytes: bytes, txt_bytes: bytes, where: str) -> tuple[FrameInfo, np.ndarray]:
