@@ -189,6 +189,11 @@ def read_container(path: str | Path, verify: bool = True) -> Container:
         raise InputError(f"{path}: no such file") from None
     except IsADirectoryError:
         raise InputError(f"{path}: is a folder, not a Lytro file") from None
+    return parse_container(data, path, verify)
+
+
+def parse_container(data: bytes, path: Path, verify: bool = True) -> Container:
+    """A container from its bytes (`path` names it in errors); see `read_container`."""
     sections = scan_sections(data, path, verify)
     tocs = [s for s in sections if s.kind == "LFM"]
     if not tocs:
@@ -757,7 +762,11 @@ def read_capture(path: str | Path, verify: bool = True) -> Capture:
     Raises:
         FormatError: container problems, missing chunk or field, unknown model, raw size mismatch.
     """
-    cont = read_container(path, verify)
+    return capture_from_container(read_container(path, verify))
+
+
+def capture_from_container(cont: Container) -> Capture:
+    """The picture of a parsed container (see `read_capture`)."""
     where = str(cont.path)
     if "files" in cont.toc and "picture" not in cont.toc and "frames" not in cont.toc:
         raise FormatError(f"{where}: is a calibration archive, not a picture")
