@@ -42,6 +42,7 @@ from hdfd_cli.lightfield import (
     color_matrix,
     frame_grid,
     lattice_coords,
+    output_to_sensor,
 )
 from hdfd_cli.lytro import ColorInfo, FrameInfo, MlaModel, RawFormat
 
@@ -235,15 +236,29 @@ def frame_info(spec: CameraSpec, plan: CapturePlan, modulation: bool = False) ->
 # rendering
 
 
-def _lenslet_samples(lf_cam: np.ndarray, grid: LensletGrid) -> np.ndarray:
-    """Light field at every lenslet position: (rows + 2, cols + 4, V, U, 3) for r ≥ −1, k ≥ −2."""
+def _lenslet_samples(
+    lf_cam: np.ndarray, grid: LensletGrid, scene_grid: LensletGrid | None = None
+) -> np.ndarray:
+    """Light field at every lenslet position: (rows + 2, cols + 4, V, U, 3) for r ≥ −1, k ≥ −2.
+
+    Light-field pixel (X, Y) lies where `scene_grid`'s view pixel (X, Y) lies on the sensor
+    (default: `grid` itself, so the light field is on the decoder's pixel grid).
+    """
     n_v, n_u, h, w = lf_cam.shape[:4]
     k = np.arange(-2, grid.n_cols + 2)
     r = np.arange(-1, grid.n_rows + 1)
     kg, rg = np.meshgrid(k, r)
-    shift = 0.5 * np.mod(rg, 2) if grid.hexagonal else 0.0
-    mapx = ((kg + shift) / grid.width_units).astype(np.float32)
-    mapy = np.clip(rg, 0, h - 1).astype(np.float32)
+    if scene_grid is None:
+        shift = 0.5 * np.mod(rg, 2) if grid.hexagonal else 0.0
+        mapx = ((kg + shift) / grid.width_units).astype(np.float32)
+        mapy = np.clip(rg, 0, h - 1).astype(np.float32)
+    else:
+        a = output_to_sensor(scene_grid)
+        x, y = grid.centres(kg, rg)
+        inv = np.linalg.inv(a[:, :2])
+        dx, dy = x - a[0, 2], y - a[1, 2]
+        mapx = (inv[0, 0] * dx + inv[0, 1] * dy).astype(np.float32)
+        mapy = np.clip(inv[1, 0] * dx + inv[1, 1] * dy, 0, h - 1).astype(np.float32)
     out = np.empty((len(r), len(k), n_v, n_u, 3), np.float32)
     for v in range(n_v):
         for u in range(n_u):
@@ -285,23 +300,30 @@ def render_capture(
     plan: CapturePlan,
     seed: int = 0,
     rows_per_chunk: int = 256,
+    scene_grid: LensletGrid | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Render the raw lenslet image and the white image of a light field.
 
     Args:
-        lf_srgb: float32 (V, U, H, W, 3) sRGB in [0, 1], V = U = spec.n_views, (H, W) = plan.lf_hw.
+        lf_srgb: float32 (V, U, H, W, 3) sRGB in [0, 1], V = U = spec.n_views, (H, W) = plan.lf_hw
+            (or `scene_grid`'s view size).
         seed: noise seed (same seed → same bytes).
+        scene_grid: the lattice whose view pixels the light field's pixels are (another unit
+            of a rig, whose lattice sits elsewhere on its sensor); default `plan.grid`.
 
     Returns:
         (raw, white): uint16 (height, width) digital numbers including the black level.
     """
     n = spec.n_views
-    if lf_srgb.shape[:2] != (n, n) or lf_srgb.shape[2:4] != plan.lf_hw or lf_srgb.shape[4] != 3:
-        raise ValueError(f"light field {lf_srgb.shape} does not match plan {plan.lf_hw}, {n} views")
+    hw = plan.lf_hw if scene_grid is None else scene_grid.out_size_hw
+    if lf_srgb.shape[:2] != (n, n) or lf_srgb.shape[2:4] != hw or lf_srgb.shape[4] != 3:
+        raise ValueError(f"light field {lf_srgb.shape} does not match plan {hw}, {n} views")
     info = frame_info(spec, plan)
     minv = np.linalg.inv(color_matrix(info)).astype(np.float32)
     lf_cam = srgb_to_linear(lf_srgb.astype(np.float32)).reshape(-1, 3) @ minv.T
-    samples = _lenslet_samples(lf_cam.reshape(lf_srgb.shape).astype(np.float32), plan.grid)
+    samples = _lenslet_samples(
+        lf_cam.reshape(lf_srgb.shape).astype(np.float32), plan.grid, scene_grid
+    )
     raw = np.empty((plan.height, plan.width), np.uint16)
     white = np.empty_like(raw)
     rng = np.random.default_rng(seed)

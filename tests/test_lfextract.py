@@ -471,3 +471,54 @@ def test_color_linear_keeps_what_the_srgb_clip_drops(rig, tmp_path, monkeypatch)
     np.testing.assert_allclose(srgb_to_linear(srgb)[inside], linear[inside], atol=2e-3)
     above = (linear > 1.0).mean()  # what the sRGB output clips at 1 survives here
     assert above == pytest.approx(meta["left_clipped"]["above_1"], abs=1e-3)
+
+
+def test_two_units_with_offset_lattices_are_cropped_to_one_scene_window(tmp_path, monkeypatch):
+    """The right unit's lattice sits 2.3 lenslets right and 0.8 rows up on its sensor: after
+    lf-extract the only offset between left.png and right.png is the stereo disparity."""
+    specs, plans = {}, {}
+    for side, serial, offset in (("L", "A1", (0.0, 0.0)), ("R", "A2", (23.3, -7.0))):
+        specs[side] = lfsim.camera_spec("F01", serial=serial, n_views=7)
+        plans[side] = lfsim.plan_capture(specs[side], lenslets=(80, 40), offset_px=offset)
+    scene = plans["L"].grid
+    truth, files = {}, {}
+    for side, shift in (("L", 0.0), ("R", 4.0)):
+        gt = lfsim.plane_lightfield(*scene.out_size_hw, 7, 0.1, seed=2, shift_x_px=shift)
+        raw, white = lfsim.render_capture(gt, specs[side], plans[side], seed=3, scene_grid=scene)
+        files[side] = lfsim.write_capture_file(
+            tmp_path / f"{side}.lfp", specs[side], plans[side], raw
+        )
+        files[side + "w"] = lfsim.write_white_lfp(
+            tmp_path / f"{side}w.lfp", specs[side], plans[side], white
+        )
+        truth[side] = gt[3, 3]
+    out = tmp_path / "o"
+    assert (
+        _run(
+            monkeypatch,
+            "lf-extract",
+            files["L"],
+            files["R"],
+            "--out",
+            out,
+            "--views",
+            7,
+            "--white-left",
+            files["Lw"],
+            "--white-right",
+            files["Rw"],
+        )
+        == 0
+    )
+    meta = read_json(out / "meta.json")
+    window = meta["window"]
+    (ly, lx), (h, w) = window["left_origin_yx"], window["size_hw"]
+    # the sensors are alike, so both rectangles start at the top-left lenslet: the offset is
+    # the fraction of a lenslet by which the lattices differ, removed by resampling
+    assert np.abs(window["right_subpixel_shift_xy"]).max() > 0.1
+    trip = read_triplet(out)
+    for img, side in ((trip.left, "L"), (trip.right, "R")):
+        expected = truth[side][ly : ly + h, lx : lx + w]
+        err = img[2:-2, 3:-3] - expected[2:-2, 3:-3]
+        # 45–47 dB; 36 dB without the sub-pixel alignment of the right view
+        assert 10 * np.log10(1 / np.mean(err**2)) >= 40.0, side
