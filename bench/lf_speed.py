@@ -1,14 +1,20 @@
-"""Speed and memory of `hdfd lf-extract` on full-size synthetic Lytro pairs.
+"""Speed, memory, coverage and accuracy of `hdfd lf-extract` on full-size synthetic Lytro pairs.
 
 Generates (no files shipped) a full-size Illum pair (7728×5368, 10-bit, camera .lfr, 11 chunks)
-and/or a full-size F01 pair (3280×3280, 12-bit .lfp), each with its own white-image LFP, then
+and/or a full-size F01 pair (3280×3280, 12-bit .lfp): two units (two serials, each with its own
+white-image LFP) of a stereo rig (`lfsim.StereoRig`: bands at stereo disparities 10, 25, 40 px)
+with lattices rotated by `--rotation-deg` (0.5° by default, the worst the issue names). Then
 times ``hdfd lf-extract LEFT RIGHT --out DIR --white-left W --white-right W`` in a fresh
-process (wall clock including interpreter start and imports; CPU time and peak RSS of that process —
-on a shared machine the CPU time is the figure that does not depend on the other load).
-Baseline measured in the same run: imageio's Lytro plugin merely reading both raw images
-(bit unpacking to float64, no decoding). Targets: Illum ≤ 15 s, F01 ≤ 5 s, ≤ 4 GiB.
+process (wall clock including interpreter start and imports; CPU time and peak RSS of that
+process — on a shared machine the CPU time is the figure that does not depend on the other
+load; the 1-minute load average before and after each run is printed). Reported besides:
+lenslet coverage of both cameras (decoded / inside the sensor), central-view PSNR of left.png
+and right.png against the truth, and K / focus_disparity_px against the rig's exact values.
+Baseline measured in the same run: imageio's Lytro plugin merely reading both raw images.
+Targets: Illum ≤ 15 s, F01 ≤ 5 s, ≤ 4 GiB, coverage ≥ 97 %, central views ≥ 35 dB.
 
     PYTHONPATH=. .venv/bin/python bench/lf_speed.py [--generation illum|f01|both] [--repeat N]
+        [--workdir DIR [--reuse]] [--rotation-deg 0.5]
 """
 
 from __future__ import annotations
@@ -46,26 +52,38 @@ print("BENCH", code, time.perf_counter() - t0, hwm, ru.ru_utime + ru.ru_stime)
 """
 
 
-def make_pair(generation: str, folder: Path) -> dict:
-    """Render and write a full-size synthetic pair with white images; returns paths."""
+RIG_DISPARITIES_PX = (10.0, 25.0, 40.0)
+
+
+def make_pair(generation: str, folder: Path, rotation_deg: float) -> dict:
+    """Render and write a full-size synthetic stereo pair with white images; returns paths."""
+    import math
+
     from hdfd_cli import lfsim
 
-    spec = lfsim.camera_spec(generation)
-    plan = lfsim.plan_capture(spec, sensor_wh=SENSORS[generation])
+    rig = lfsim.StereoRig(view_disparity_ratio=0.01, offset_px_per_view=-0.15)
     t0 = time.perf_counter()
-    lf = lfsim.plane_lightfield(*plan.lf_hw, spec.n_views, 0.3, seed=1)
     ext = ".lfr" if generation == "ILLUM" else ".lfp"
     paths = {}
     for i, side in enumerate(("L", "R")):
+        spec = lfsim.camera_spec(
+            generation, rotation_rad=math.radians(rotation_deg), serial=f"{generation[0]}51000{i}"
+        )
+        plan = lfsim.plan_capture(spec, sensor_wh=SENSORS[generation])
+        lf = lfsim.stereo_band_lightfields(
+            *plan.lf_hw, spec.n_views, rig, RIG_DISPARITIES_PX, seed=1
+        )[i]
         raw, white = lfsim.render_capture(lf, spec, plan, seed=10 + i)
+        c = spec.n_views // 2
+        np.save(folder / f"truth_central_{side}.npy", lf[c, c])
+        del lf
         paths[side] = lfsim.write_capture_file(
             folder / f"{side}{ext}", spec, plan, raw, toc_pad_to=11 if ext == ".lfp" else None
         )
         paths[side + "w"] = lfsim.write_white_lfp(folder / f"{side}_white.lfp", spec, plan, white)
         del raw, white
-    c = spec.n_views // 2
-    np.save(folder / "truth_central.npy", lf[c, c])
-    return {"paths": paths, "gen_s": time.perf_counter() - t0, "lf_hw": plan.lf_hw}
+    (folder / "rig.json").write_text(json.dumps(rig.__dict__))
+    return {"paths": paths, "gen_s": time.perf_counter() - t0}
 
 
 def reuse(generation: str, folder: Path) -> dict | None:
@@ -77,7 +95,8 @@ def reuse(generation: str, folder: Path) -> dict | None:
         "Lw": folder / "L_white.lfp",
         "Rw": folder / "R_white.lfp",
     }
-    if all(p.exists() for p in paths.values()) and (folder / "truth_central.npy").exists():
+    truth = [folder / f"truth_central_{s}.npy" for s in "LR"] + [folder / "rig.json"]
+    if all(p.exists() for p in [*paths.values(), *truth]):
         return {"paths": paths, "gen_s": 0.0}
     return None
 
@@ -130,14 +149,65 @@ def imageio_baseline(generation: str, paths: dict) -> float:
     return time.perf_counter() - t0
 
 
-def central_psnr(out: Path, folder: Path) -> float:
+def central_psnr(out: Path, folder: Path, meta: dict) -> tuple[float, float]:
+    """PSNR (dB) of left.png and right.png against the truth's central views, same window."""
     from hdfd_cli.io import read_image
 
-    left = read_image(out / "left.png")
-    truth = np.load(folder / "truth_central.npy")
-    h, w = min(left.shape[0], truth.shape[0]), min(left.shape[1], truth.shape[1])
-    err = left[4 : h - 4, 4 : w - 4] - truth[4 : h - 4, 4 : w - 4]
-    return float(10 * np.log10(1 / np.mean(err.astype(np.float64) ** 2)))
+    win = meta["window"]
+    (y0, x0), (h, w) = win["left_origin_yx"], win["size_hw"]
+    out_db = []
+    for side, name in (("L", "left.png"), ("R", "right.png")):
+        img = read_image(out / name)
+        truth = np.load(folder / f"truth_central_{side}.npy")[y0 : y0 + h, x0 : x0 + w]
+        err = img[4 : h - 4, 4 : w - 4] - truth[4 : h - 4, 4 : w - 4]
+        out_db.append(float(10 * np.log10(1 / np.mean(err.astype(np.float64) ** 2))))
+    return out_db[0], out_db[1]
+
+
+def exact_optics(folder: Path, meta: dict) -> tuple[float, float]:
+    """The rig's exact (focus_disparity_px, K) for the refocus lf-extract chose."""
+    from hdfd_cli import lfsim
+
+    rig = lfsim.StereoRig(**json.loads((folder / "rig.json").read_text()))
+    ref = meta["refocus"]
+    return rig.optics(ref["disparity_px_per_view"], ref["blur_radius_views"])
+
+
+def _row(gen: str, made: dict, folder: Path, args) -> dict:
+    load_before = os.getloadavg()[0]
+    runs = [run_extract(made["paths"], folder / "out") for _ in range(args.repeat)]
+    load_after = os.getloadavg()[0]
+    wall, inner, gib, cpu = min(runs)
+    baseline = imageio_baseline(gen, made["paths"])
+    meta = json.loads((folder / "out" / "meta.json").read_text())
+    cams = meta["cameras"]
+    psnr_l, psnr_r = central_psnr(folder / "out", folder, meta)
+    d_f, k_blur = exact_optics(folder, meta)
+    return {
+        "generation": gen,
+        "sensor": "x".join(map(str, SENSORS[gen])),
+        "rotation_deg": args.rotation_deg,
+        "views": f"{meta['n_views']}x{meta['n_views']}",
+        "size_hw": meta["size_hw"],
+        "coverage_left": cams["left"]["calibration"]["coverage"],
+        "coverage_right": cams["right"]["calibration"]["coverage"],
+        "views_averaged": meta["refocus"]["views_averaged"],
+        "wall_s": round(wall, 2),
+        "in_process_s": round(inner, 2),
+        "cpu_s": round(cpu, 2),
+        "load_average_1min_before_after": [round(load_before, 1), round(load_after, 1)],
+        "target_s": TARGET_S[gen],
+        "peak_gib": round(gib, 2),
+        "target_gib": TARGET_GIB,
+        "imageio_read_s": round(baseline, 2),
+        "ratio_vs_imageio_read": round(wall / baseline, 2),
+        "central_psnr_db_left_right": [round(psnr_l, 2), round(psnr_r, 2)],
+        "K_got_exact": [meta["K"], round(k_blur, 5)],
+        "focus_disparity_px_got_exact": [meta["focus_disparity_px"], round(d_f, 3)],
+        "optics_source": meta["optics"]["source"],
+        "left_clipped": meta["color"]["left_clipped"],
+        "generation_s": round(made["gen_s"], 1),
+    }
 
 
 def main() -> None:
@@ -146,12 +216,12 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=1, help="extractions per generation (best kept)")
     ap.add_argument("--workdir", type=Path, default=None, help="keep files here")
     ap.add_argument("--reuse", action="store_true", help="reuse captures already in --workdir")
+    ap.add_argument("--rotation-deg", type=float, default=0.5, help="lattice rotation of both")
     args = ap.parse_args()
     gens = ["ILLUM", "F01"] if args.generation == "both" else [args.generation.upper()]
     print(
-        f"machine: {platform.node()} {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} "
-        f"(timings include other work sharing the CPU)"
+        f"machine: {platform.node()} {_cpu_model()}, {os.cpu_count()} CPUs, load average "
+        f"{os.getloadavg()[0]:.1f} (timings include other work sharing the CPU)"
     )
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -160,48 +230,37 @@ def main() -> None:
             folder = base / gen.lower()
             folder.mkdir(parents=True, exist_ok=True)
             made = reuse(gen, folder) if args.reuse else None
-            made = made or make_pair(gen, folder)
-            runs = [run_extract(made["paths"], folder / "out") for _ in range(args.repeat)]
-            wall, inner, gib, cpu = min(runs)
-            baseline = imageio_baseline(gen, made["paths"])
-            meta = json.loads((folder / "out" / "meta.json").read_text())
-            rows.append(
-                {
-                    "generation": gen,
-                    "sensor": "x".join(map(str, SENSORS[gen])),
-                    "views": f"{meta['n_views']}x{meta['n_views']}",
-                    "size_hw": meta["size_hw"],
-                    "views_averaged": meta["refocus"]["views_averaged"],
-                    "wall_s": round(wall, 2),
-                    "in_process_s": round(inner, 2),
-                    "cpu_s": round(cpu, 2),
-                    "load_average_1min": round(os.getloadavg()[0], 1),
-                    "target_s": TARGET_S[gen],
-                    "peak_gib": round(gib, 2),
-                    "target_gib": TARGET_GIB,
-                    "imageio_read_s": round(baseline, 2),
-                    "ratio_vs_imageio_read": round(wall / baseline, 2),
-                    "central_psnr_db": round(central_psnr(folder / "out", folder), 2),
-                    "generation_s": round(made["gen_s"], 1),
-                }
-            )
+            made = made or make_pair(gen, folder, args.rotation_deg)
+            rows.append(_row(gen, made, folder, args))
             print(json.dumps(rows[-1]), flush=True)
     print()
     print(
-        f"{'camera':7} {'sensor':10} {'views':6} {'out HxW':9} {'wall s':>7} {'CPU s':>6} "
-        f"{'target':>7} {'peak GiB':>9} {'imageio read s':>15} {'ratio':>6} {'central dB':>11}"
+        f"{'camera':7} {'out HxW':9} {'coverage L/R':>13} {'wall s':>7} {'CPU s':>6} "
+        f"{'target':>7} {'peak GiB':>9} {'load':>9} {'central dB L/R':>15}"
     )
     for r in rows:
         fits = r["peak_gib"] <= TARGET_GIB
         ok = "ok" if r["wall_s"] <= r["target_s"] and fits else "MISS"
         if ok == "MISS" and r["cpu_s"] <= r["target_s"] and fits:
             ok = "wall clock over target, CPU time within (CPU shared: see load average)"
+        load = "/".join(str(x) for x in r["load_average_1min_before_after"])
+        cov = f"{r['coverage_left']:.3f}/{r['coverage_right']:.3f}"
+        db = "/".join(f"{x:.1f}" for x in r["central_psnr_db_left_right"])
         print(
-            f"{r['generation']:7} {r['sensor']:10} {r['views']:6} "
-            f"{r['size_hw'][0]}x{r['size_hw'][1]:<5} {r['wall_s']:7.2f} {r['cpu_s']:6.2f} "
-            f"{r['target_s']:7.1f} {r['peak_gib']:9.2f} {r['imageio_read_s']:15.2f} "
-            f"{r['ratio_vs_imageio_read']:6.2f} {r['central_psnr_db']:11.2f}  {ok}"
+            f"{r['generation']:7} {r['size_hw'][0]}x{r['size_hw'][1]:<5} {cov:>13} "
+            f"{r['wall_s']:7.2f} {r['cpu_s']:6.2f} {r['target_s']:7.1f} {r['peak_gib']:9.2f} "
+            f"{load:>9} {db:>15}  {ok}"
         )
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 if __name__ == "__main__":

@@ -492,8 +492,9 @@ def stereo_band_lightfields(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Left and right light fields of fronto-parallel bands, one per stereo disparity.
 
-    Band i (rows i·h/n … (i+1)·h/n) is a textured plane at stereo disparity ``stereo_px[i]``
-    with the rig's per-view disparity; the right camera sees it shifted: right(x) = left(x + d).
+    Band i (rows i·h/n … (i+1)·h/n) is a textured plane (its own texture, periodic over the
+    band) at stereo disparity ``stereo_px[i]`` with the rig's per-view disparity; the right
+    camera sees it shifted: right(x) = left(x + d).
 
     Returns:
         (left, right): float32 (V, U, H, W, 3) sRGB each.
@@ -504,9 +505,8 @@ def stereo_band_lightfields(
     for i, d in enumerate(stereo_px):
         y0, y1 = edges[i], edges[i + 1]
         delta = rig.per_view_px(d)
-        left[:, :, y0:y1] = plane_lightfield(h, w, n_views, delta, seed + i)[:, :, y0:y1]
-        shifted = plane_lightfield(h, w, n_views, delta, seed + i, shift_x_px=d)
-        right[:, :, y0:y1] = shifted[:, :, y0:y1]
+        left[:, :, y0:y1] = plane_lightfield(y1 - y0, w, n_views, delta, seed + i)
+        right[:, :, y0:y1] = plane_lightfield(y1 - y0, w, n_views, delta, seed + i, shift_x_px=d)
     return left, right
 
 
