@@ -84,9 +84,9 @@ def main() -> None:
     ]
     subprocess.run([str(c) for c in cmd], check=True)
     meta = read_json(triplet / "meta.json")
-    aperture = meta["refocus"]["aperture_views"]
+    radius = meta["refocus"]["blur_radius_views"]  # the disk the averaged views cover
     stereo = scenes.render_stereo(scene)
-    exact = scenes.render_defocus_exact(scene, focus_px, aperture * SPACING)
+    exact = scenes.render_defocus_exact(scene, focus_px, radius * SPACING)
     print(
         f"left  vs exact left view : {psnr(read_image(triplet / 'left.png'), stereo.left):.2f} dB"
     )
@@ -94,10 +94,13 @@ def main() -> None:
         f"right vs exact right view: {psnr(read_image(triplet / 'right.png'), stereo.right):.2f} dB"
     )
     print(
-        f"defocus vs exact defocus (d_f = {focus_px} px, K = {aperture * SPACING:.3f}): "
+        f"defocus vs exact defocus (d_f = {focus_px} px, K = {radius * SPACING:.4f}): "
         f"{psnr(read_image(triplet / 'defocus.png'), exact):.2f} dB"
     )
-    print(f"blur radius = {aperture * SPACING:.3f} × |d − {focus_px}| px of stereo disparity")
+    print(
+        f"meta.json: K = {meta['K']} (exact {radius * SPACING:.4f}), focus_disparity_px = "
+        f"{meta['focus_disparity_px']} (exact {focus_px}), from {meta['optics']['source']}"
+    )
 
 
 if __name__ == "__main__":
