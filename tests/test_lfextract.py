@@ -522,3 +522,25 @@ def test_two_units_with_offset_lattices_are_cropped_to_one_scene_window(tmp_path
         err = img[2:-2, 3:-3] - expected[2:-2, 3:-3]
         # 45–47 dB; 36 dB without the sub-pixel alignment of the right view
         assert 10 * np.log10(1 / np.mean(err**2)) >= 40.0, side
+
+
+def test_malformed_metadata_value_exits_1_with_one_line(rig, tmp_path, monkeypatch, capsys):
+    spec, plan, raw, _white, _gt = rig["L_parts"]
+    info = lfsim.frame_info(spec, plan)
+    meta, private = lytro.build_frame_metadata(info)
+    meta["devices"]["mla"]["rotation"] = "0.001"  # a string where a number belongs
+    raw_b = lytro.pack_raw(raw, info.raw.bits, info.raw.endianness)
+    meta_b, priv_b = lytro.json_bytes(meta), lytro.json_bytes(private)
+    frame = {
+        "imageRef": lytro.sha1_ref(raw_b),
+        "metadataRef": lytro.sha1_ref(meta_b),
+        "privateMetadataRef": lytro.sha1_ref(priv_b),
+    }
+    toc = {"frames": [{"frame": frame}]}
+    bad = tmp_path / "bad.lfr"
+    bad.write_bytes(lytro.encode_container(toc, [raw_b, meta_b, priv_b], toc_first=False))
+    out = tmp_path / "x"
+    assert _run(monkeypatch, "lf-extract", bad, "--out", out) == 1
+    err = capsys.readouterr().err.strip()
+    assert "bad.lfr" in err and "devices.mla.rotation" in err and "\n" not in err
+    assert "Traceback" not in err and not out.exists()
