@@ -597,7 +597,7 @@ class Prepared:
 
     Attributes:
         linear: float32 (H, W, 3) devignetted linear RGB of the whole lenslet image:
-            ``color_matrix @ (demosaic(raw) − black) / (demosaic(white) − black)``, 0 where the
+            ``ratio_matrix @ (demosaic(raw) − black) / (demosaic(white) − black)``, 0 where the
             white image is dark (below 2 % of its range).
         info, grid: capture metadata and lenslet grid.
         base_x, base_y: float32 (n_rows, n_cols + 4) sensor centres of lenslets k = −2 … n_cols+1.
