@@ -349,7 +349,7 @@ def refine_disparity(
         disp_px: float32 (H, W) initial disparities, NaN where unmatched (kept NaN).
 
     Returns:
-        float32 (H, W) refined disparities.
+        float32 (H, W) refined disparities, NaN where unmatched or not converged.
     """
     known = np.isfinite(disp_px)
     d = np.where(known, disp_px, 0.0).astype(np.float32)
@@ -363,9 +363,10 @@ def refine_disparity(
         d += np.clip(step, -0.5, 0.5).astype(np.float32)
     start = np.where(known, disp_px, 0.0)
     moved = np.abs(d - start)
-    # keep refinements that stayed near SGBM's answer and converged (last step small)
+    # keep refinements that stayed near SGBM's answer and converged (last step small); the
+    # others would fall back to SGBM's pixel-locked values, which bias the optics fit
     ok = known & (moved <= 0.75) & (np.abs(step) < 0.05) & (den > 1e-6)
-    return np.where(ok, d, np.where(known, disp_px, np.nan)).astype(np.float32)
+    return np.where(ok, d, np.nan).astype(np.float32)
 
 
 def _shift_rows_cubic(img: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
