@@ -7,8 +7,11 @@ record them: every lenslet (k, r) integrates the light field at its own spatial 
 sensor pixel under it sees the direction given by its offset from the lenslet centre
 (``step = pitch / n_views`` px per view), micro-images are disks with soft rims, the main lens
 vignettes towards the corners, the sensor has a Bayer mosaic, per-channel response, shot and
-read noise, black level and 10- or 12-bit quantisation. The camera colour model is the inverse
-of the decoder's (``ccm @ diag(wb)``) and the white image is the same optics without a scene.
+read noise, black level and 10- or 12-bit quantisation. Colour is physical: the raw holds the
+sensor's values ``inv(ccm @ diag(wb)) · scene`` (the white-balance gains neutralise the scene
+light), while the white image, the same optics without a scene, carries the channel levels
+``response`` of the calibration light; the decoder must divide by the white image and put
+that response back before the gains (see `hdfd_cli.lightfield.ratio_matrix`).
 
 `write_capture_file` stores the result in any of the real layouts (F01 ``.lfp``, Illum ``.lfr``,
 Desktop-exported Illum ``.lfp`` with the white image, white LFP, ``MOD_*.RAW``/``.TXT`` pairs,
@@ -18,6 +21,7 @@ Desktop-exported Illum ``.lfp`` with the white image, white LFP, ``MOD_*.RAW``/`
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -30,8 +34,16 @@ import numpy as np
 
 from hdfd_cli import lytro
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+from hdfd_cli.errors import InputError
 from hdfd_cli.io import write_bytes
-from hdfd_cli.lightfield import EDGE_MARGIN_PITCH, LensletGrid, color_matrix, lattice_coords
+from hdfd_cli.lightfield import (
+    EDGE_MARGIN_PITCH,
+    LensletGrid,
+    color_matrix,
+    frame_grid,
+    lattice_coords,
+    output_to_sensor,
+)
 from hdfd_cli.lytro import ColorInfo, FrameInfo, MlaModel, RawFormat
 
 PIXEL_PITCH_M = 1.4e-6
@@ -55,7 +67,7 @@ class CameraSpec:
     fill: float = 0.97
     rim_px: float = 1.5
     vignetting: float = 0.25
-    response: tuple[float, float, float] = (0.78, 1.0, 0.74)
+    response: tuple[float, float, float] = (0.78, 1.0, 0.74)  # white image's r, g, b levels
     read_noise: float = 0.0015
     shot_noise: float = 0.004
     white_level: float = 0.85
@@ -145,16 +157,22 @@ def plan_capture(
     spec: CameraSpec,
     lenslets: tuple[int, int] | None = None,
     sensor_wh: tuple[int, int] | None = None,
+    offset_px: tuple[float, float] = (0.0, 0.0),
 ) -> CapturePlan:
-    """Place the lattice on a sensor: give (cols, rows) of lenslets or a (width, height) sensor."""
+    """Place the lattice on a sensor: give (cols, rows) of lenslets or a (width, height) sensor.
+
+    The truth lattice is framed exactly as the decoder frames it (`frame_grid`: the largest
+    rectangle of lenslets inside the sensor), so truth and decoded light fields share their
+    pixel grid. `offset_px` moves the lattice on the sensor (sensor px).
+    """
     a, rs = spec.pitch_px, spec.row_spacing_px
     m = EDGE_MARGIN_PITCH * a
-    ox = m + 0.25 * a
+    ox = m + 0.25 * a + offset_px[0]
     if lenslets is not None:
         n_cols, n_rows = lenslets
         tilt = abs(math.sin(spec.rotation_rad)) * n_cols * a
         oy = m + 0.3 * rs + tilt
-        width = _round_up(ox + (n_cols - 0.5) * a + m + 0.3 * a, 4)
+        width = _round_up(ox + (n_cols + 1) * a + m + 0.3 * a, 4)
         height = _round_up(oy + (n_rows - 1) * rs + m + 0.3 * rs + tilt, 2)
     elif sensor_wh is not None:
         width, height = sensor_wh
@@ -164,7 +182,10 @@ def plan_capture(
         n_rows = int((height - 1 - m - oy - tilt) // rs) + 1
     else:
         raise ValueError("plan_capture needs lenslets or sensor_wh")
-    grid = replace(_truth_grid(spec, (ox, oy)), n_rows=n_rows, n_cols=n_cols)
+    oy += offset_px[1]
+    grid = _truth_grid(spec, (ox, oy))
+    with contextlib.suppress(InputError):  # a sensor too small for any lenslet: metadata tests
+        grid = frame_grid(grid, int(width), int(height))
     return CapturePlan(grid, int(width), int(height))
 
 
@@ -215,15 +236,29 @@ def frame_info(spec: CameraSpec, plan: CapturePlan, modulation: bool = False) ->
 # rendering
 
 
-def _lenslet_samples(lf_cam: np.ndarray, grid: LensletGrid) -> np.ndarray:
-    """Light field at every lenslet position: (rows + 2, cols + 4, V, U, 3) for r ≥ −1, k ≥ −2."""
+def _lenslet_samples(
+    lf_cam: np.ndarray, grid: LensletGrid, scene_grid: LensletGrid | None = None
+) -> np.ndarray:
+    """Light field at every lenslet position: (rows + 2, cols + 4, V, U, 3) for r ≥ −1, k ≥ −2.
+
+    Light-field pixel (X, Y) lies where `scene_grid`'s view pixel (X, Y) lies on the sensor
+    (default: `grid` itself, so the light field is on the decoder's pixel grid).
+    """
     n_v, n_u, h, w = lf_cam.shape[:4]
     k = np.arange(-2, grid.n_cols + 2)
     r = np.arange(-1, grid.n_rows + 1)
     kg, rg = np.meshgrid(k, r)
-    shift = 0.5 * np.mod(rg, 2) if grid.hexagonal else 0.0
-    mapx = ((kg + shift) / grid.width_units).astype(np.float32)
-    mapy = np.clip(rg, 0, h - 1).astype(np.float32)
+    if scene_grid is None:
+        shift = 0.5 * np.mod(rg, 2) if grid.hexagonal else 0.0
+        mapx = ((kg + shift) / grid.width_units).astype(np.float32)
+        mapy = np.clip(rg, 0, h - 1).astype(np.float32)
+    else:
+        a = output_to_sensor(scene_grid)
+        x, y = grid.centres(kg, rg)
+        inv = np.linalg.inv(a[:, :2])
+        dx, dy = x - a[0, 2], y - a[1, 2]
+        mapx = (inv[0, 0] * dx + inv[0, 1] * dy).astype(np.float32)
+        mapy = np.clip(inv[1, 0] * dx + inv[1, 1] * dy, 0, h - 1).astype(np.float32)
     out = np.empty((len(r), len(k), n_v, n_u, 3), np.float32)
     for v in range(n_v):
         for u in range(n_u):
@@ -265,23 +300,30 @@ def render_capture(
     plan: CapturePlan,
     seed: int = 0,
     rows_per_chunk: int = 256,
+    scene_grid: LensletGrid | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Render the raw lenslet image and the white image of a light field.
 
     Args:
-        lf_srgb: float32 (V, U, H, W, 3) sRGB in [0, 1], V = U = spec.n_views, (H, W) = plan.lf_hw.
+        lf_srgb: float32 (V, U, H, W, 3) sRGB in [0, 1], V = U = spec.n_views, (H, W) = plan.lf_hw
+            (or `scene_grid`'s view size).
         seed: noise seed (same seed → same bytes).
+        scene_grid: the lattice whose view pixels the light field's pixels are (another unit
+            of a rig, whose lattice sits elsewhere on its sensor); default `plan.grid`.
 
     Returns:
         (raw, white): uint16 (height, width) digital numbers including the black level.
     """
     n = spec.n_views
-    if lf_srgb.shape[:2] != (n, n) or lf_srgb.shape[2:4] != plan.lf_hw or lf_srgb.shape[4] != 3:
-        raise ValueError(f"light field {lf_srgb.shape} does not match plan {plan.lf_hw}, {n} views")
+    hw = plan.lf_hw if scene_grid is None else scene_grid.out_size_hw
+    if lf_srgb.shape[:2] != (n, n) or lf_srgb.shape[2:4] != hw or lf_srgb.shape[4] != 3:
+        raise ValueError(f"light field {lf_srgb.shape} does not match plan {hw}, {n} views")
     info = frame_info(spec, plan)
     minv = np.linalg.inv(color_matrix(info)).astype(np.float32)
     lf_cam = srgb_to_linear(lf_srgb.astype(np.float32)).reshape(-1, 3) @ minv.T
-    samples = _lenslet_samples(lf_cam.reshape(lf_srgb.shape).astype(np.float32), plan.grid)
+    samples = _lenslet_samples(
+        lf_cam.reshape(lf_srgb.shape).astype(np.float32), plan.grid, scene_grid
+    )
     raw = np.empty((plan.height, plan.width), np.uint16)
     white = np.empty_like(raw)
     rng = np.random.default_rng(seed)
@@ -314,22 +356,21 @@ def _render_rows(samples, spec: CameraSpec, plan: CapturePlan, y0: int, y1: int,
             (1, 1, fu * fv),
         )
     )
-    light = _optics(spec, plan, xx, yy, dist, ch)
+    light = _optics(spec, plan, xx, yy, dist)
     span = spec.white - spec.black
     raw = _quantise(light * scene, spec, span, rng, 1.0)
-    white = _quantise(light, spec, span, rng, 0.25)
+    white = _quantise(light * np.asarray(spec.response, np.float32)[ch], spec, span, rng, 0.25)
     return raw, white
 
 
-def _optics(spec: CameraSpec, plan: CapturePlan, xx, yy, dist, ch) -> np.ndarray:
-    """Relative white-image level: micro-image disk × main-lens vignetting × channel response."""
+def _optics(spec: CameraSpec, plan: CapturePlan, xx, yy, dist) -> np.ndarray:
+    """Relative light level: white level × micro-image disk × main-lens vignetting."""
     radius = spec.fill * spec.pitch_px / 2
     t = np.clip((radius - dist) / spec.rim_px + 0.5, 0.0, 1.0)
     disk = t * t * (3 - 2 * t)
     cx, cy = (plan.width - 1) / 2, (plan.height - 1) / 2
     rad2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / (cx**2 + cy**2)
-    resp = np.asarray(spec.response)[ch]
-    return spec.white_level * disk * (1 - spec.vignetting * rad2) * resp
+    return spec.white_level * disk * (1 - spec.vignetting * rad2)
 
 
 def _quantise(
@@ -360,11 +401,18 @@ def bandlimited_texture(h: int, w: int, seed: int, f_max: float = 0.15) -> np.nd
 
 
 def plane_lightfield(
-    h: int, w: int, n_views: int, disparity_px_per_view: float, seed: int = 0, f_max: float = 0.15
+    h: int,
+    w: int,
+    n_views: int,
+    disparity_px_per_view: float,
+    seed: int = 0,
+    f_max: float = 0.15,
+    shift_x_px: float = 0.0,
 ) -> np.ndarray:
-    """Fronto-parallel textured plane: view (v, u) = T(x + (u−c)δ, y + (v−c)δ), (V,U,H,W,3) sRGB.
+    """Fronto-parallel textured plane: view (v, u) = T(x + s + (u−c)δ, y + (v−c)δ), sRGB.
 
-    Exact for the periodic band-limited texture T (shifts applied as Fourier phases).
+    Returns (V, U, H, W, 3). Exact for the periodic band-limited texture T (shifts applied as
+    Fourier phases); `shift_x_px` s moves the whole plane (a second camera's view).
     """
     tex = bandlimited_texture(h, w, seed, f_max)
     spec = np.fft.rfft2(tex, axes=(0, 1))
@@ -375,7 +423,9 @@ def plane_lightfield(
     for v in range(n_views):
         row_phase = np.exp(2j * np.pi * fy * (v - c) * disparity_px_per_view)
         for u in range(n_views):
-            phase = row_phase * np.exp(2j * np.pi * fx * (u - c) * disparity_px_per_view)
+            phase = row_phase * np.exp(
+                2j * np.pi * fx * ((u - c) * disparity_px_per_view + shift_x_px)
+            )
             out[v, u] = np.fft.irfft2(spec * phase, s=(h, w), axes=(0, 1))
     return np.clip(out, 0, 1, out=out)
 
@@ -404,6 +454,60 @@ def two_plane_lightfield(
             lin = srgb_to_linear(front[v, u]) * alpha + srgb_to_linear(back[v, u]) * (1 - alpha)
             back[v, u] = linear_to_srgb(lin)
     return back
+
+
+@dataclass(frozen=True)
+class StereoRig:
+    """Two captures of one scene from a translation stage (the paper's real-scene rig).
+
+    A point of stereo disparity d px (between the two central views, x_right = x_left − d)
+    has the per-view disparity ``δ = view_disparity_ratio · d + offset_px_per_view`` inside
+    each capture: the ratio is the view baseline over the stereo baseline, the offset the
+    per-view disparity at infinity (set by the main lens's focus).
+    """
+
+    view_disparity_ratio: float = 0.02
+    offset_px_per_view: float = -0.2
+
+    def per_view_px(self, stereo_px: float) -> float:
+        return self.view_disparity_ratio * stereo_px + self.offset_px_per_view
+
+    def optics(self, focus_px_per_view: float, blur_radius_views: float) -> tuple[float, float]:
+        """Exact (focus_disparity_px, K) of a refocus at δ_f over a disk of that radius.
+
+        The blur radius ``R·|δ − δ_f|`` equals ``K·|d − d_f|`` with K = R·ratio and
+        d_f = (δ_f − offset) / ratio.
+        """
+        a = self.view_disparity_ratio
+        return (focus_px_per_view - self.offset_px_per_view) / a, blur_radius_views * a
+
+
+def stereo_band_lightfields(
+    h: int,
+    w: int,
+    n_views: int,
+    rig: StereoRig,
+    stereo_px: tuple[float, ...] = (6.0, 12.0, 18.0),
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Left and right light fields of fronto-parallel bands, one per stereo disparity.
+
+    Band i (rows i·h/n … (i+1)·h/n) is a textured plane (its own texture, periodic over the
+    band) at stereo disparity ``stereo_px[i]`` with the rig's per-view disparity; the right
+    camera sees it shifted: right(x) = left(x + d).
+
+    Returns:
+        (left, right): float32 (V, U, H, W, 3) sRGB each.
+    """
+    left = np.empty((n_views, n_views, h, w, 3), np.float32)
+    right = np.empty_like(left)
+    edges = np.linspace(0, h, len(stereo_px) + 1).round().astype(int)
+    for i, d in enumerate(stereo_px):
+        y0, y1 = edges[i], edges[i + 1]
+        delta = rig.per_view_px(d)
+        left[:, :, y0:y1] = plane_lightfield(y1 - y0, w, n_views, delta, seed + i)
+        right[:, :, y0:y1] = plane_lightfield(y1 - y0, w, n_views, delta, seed + i, shift_x_px=d)
+    return left, right
 
 
 # ---------------------------------------------------------------------------------------------
