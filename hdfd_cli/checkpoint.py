@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import pickle
+import warnings
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -187,13 +188,23 @@ def _write_safetensors(path: Path, payload: dict[str, Any]) -> None:
 def _torch_load(path: Path, map_location: Any) -> Any:
     """torch.load with weights_only=True, every failure turned into a one-line CheckpointError."""
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():  # e.g. "Detected pickle protocol 4": one line only
+            warnings.simplefilter("ignore")
+            return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
         text = str(err)
         if "Weights only load failed" in text and ("GLOBAL" in text or "global" in text):
             raise CheckpointError(
                 f"{path}: holds pickled Python objects, not plain tensors and values; refusing "
                 "to load it (unpickling could run code)"
+            ) from None
+        if "Weights only load failed" in text:
+            detail = text.split("WeightsUnpickler error:", 1)[-1] if "WeightsUnpickler" in \
+                text else ""
+            raise CheckpointError(
+                f"{path}: not an hdfd checkpoint: a pickle that torch's safe loader refuses "
+                f"({_first_line(detail) if detail.strip() else 'unsupported content'}); "
+                "hdfd never unpickles code, save the checkpoint with hdfd instead"
             ) from None
         raise CheckpointError(f"{path}: not a readable checkpoint ({_first_line(text)})") from None
     except (RuntimeError, EOFError, ValueError, zipfile.BadZipFile, OSError) as err:

@@ -58,6 +58,8 @@ import logging
 import math
 import multiprocessing
 import os
+import re
+import shutil
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, replace
@@ -69,6 +71,7 @@ import numpy as np
 from hdfd_cli import __version__, io
 from hdfd_cli.defocus import DEFAULT_VIEW_SPACING_PX
 from hdfd_cli.errors import InputError
+from hdfd_cli.lock import LOCK_NAME, folder_lock, remove_orphans
 
 log = logging.getLogger(__name__)
 
@@ -460,6 +463,9 @@ def select_jobs(source: Source, config: SynthConfig) -> tuple[list[Job], dict]:
     File sources: the split's frames in a seeded random order are screened one after another
     (disparity read and checked) until ``train``/``test`` usable frames are found; rejected
     frames are counted by reason. Procedural frames are always usable.
+
+    Raises:
+        InputError: a split has fewer usable frames than asked for (nothing is written).
     """
     jobs, skipped = [], {}
     for split in SPLITS:
@@ -471,8 +477,10 @@ def select_jobs(source: Source, config: SynthConfig) -> tuple[list[Job], dict]:
             counts["listed in all_unused_files.txt"] = extra
         chosen = _screen(source, refs, want, config, split, counts)
         if len(chosen) < want:
-            log.warning("%s: only %d usable frames for %s (asked for %d)",
-                        source.name, len(chosen), split, want)
+            reasons = "; ".join(f"{n} {r}" for r, n in sorted(counts.items())) or "none"
+            raise InputError(
+                f"{source.root}: only {len(chosen)} usable {split} frames, asked for {want} "
+                f"(skipped: {reasons}); ask for at most {len(chosen)}")
         jobs += [Job(split, i, ref) for i, ref in enumerate(chosen)]
         skipped[split] = dict(sorted(counts.items()))
     return jobs, skipped
@@ -623,14 +631,25 @@ def synthesize(root: str | os.PathLike[str] | None, out: str | os.PathLike[str],
     Raises:
         InputError: unknown layout, bad shard, or no usable frame.
     """
-    _check_config(config)
+    _check_config(config, procedural=root is None)
     config = replace(config, max_disparity_px=resolved_max_disparity_px(config, root is None))
     out_dir = Path(out)
     source = detect_source(Path(root) if root is not None else None, config)
     jobs, skipped = select_jobs(source, config)
-    if not jobs:
-        raise InputError(f"{root}: no usable frame (skipped: {skipped})")
+    with folder_lock(out_dir, _lock_name(config.shard)):
+        return _synthesize_locked(source, jobs, skipped, out_dir, config, progress)
+
+
+def _lock_name(shard: tuple[int, int]) -> str:
+    """One lock per shard: the shards of one dataset write side by side."""
+    return LOCK_NAME if shard == (0, 1) else f".hdfd.shard-{shard[0]}-of-{shard[1]}.lock"
+
+
+def _synthesize_locked(source, jobs, skipped, out_dir: Path, config: SynthConfig,
+                       progress) -> SynthSummary:
+    """`synthesize` once the output folder's (shard's) lock is held."""
     mine = [j for j in jobs if j.index % config.shard[1] == config.shard[0]]
+    _remove_leftovers(out_dir, jobs, mine, config.shard)
     if config.overwrite:
         (out_dir / "manifest.json").unlink(missing_ok=True)
     todo = [j for j in mine if config.overwrite or not _done(out_dir, j)]
@@ -646,7 +665,34 @@ def synthesize(root: str | os.PathLike[str] | None, out: str | os.PathLike[str],
     return SynthSummary(out_dir, len(todo), len(mine) - len(todo), counts, skipped, manifest)
 
 
-def _check_config(config: SynthConfig) -> None:
+def _remove_leftovers(out_dir: Path, jobs: list[Job], mine: list[Job],
+                      shard: tuple[int, int]) -> None:
+    """Delete what killed runs left (temp files) and samples this dataset no longer has.
+
+    Temporary files go from the folders this shard writes (everywhere for an unsharded run).
+    A sample folder ``<split>/NNNNNN`` that is not one of ``jobs`` (an earlier run asked for
+    more samples) is removed, so the folder holds exactly the manifest's samples.
+    """
+    if shard == (0, 1):
+        orphans = remove_orphans(out_dir)
+    else:
+        orphans = [p for j in mine for p in remove_orphans(out_dir / j.split / j.name)]
+    for orphan in orphans:
+        log.info("removed %s (left by a killed run)", orphan)
+    names = {(j.split, j.name) for j in jobs}
+    for split in SPLITS:
+        folder = out_dir / split
+        stale = [c for c in sorted(folder.iterdir()) if c.is_dir() and (split, c.name) not in names
+                 and re.fullmatch(r"\d{6}", c.name)] if folder.is_dir() else []
+        for sample in stale:
+            shutil.rmtree(sample, ignore_errors=True)
+        if stale:
+            log.warning("%s: removed %d samples beyond the %d asked for (%s ... %s)", folder,
+                        len(stale), sum(j.split == split for j in jobs), stale[0].name,
+                        stale[-1].name)
+
+
+def _check_config(config: SynthConfig, procedural: bool = False) -> None:
     i, n = config.shard
     if n < 1 or not 0 <= i < n:
         raise InputError(f"bad shard {i}/{n}: need 0 ≤ i < n")
@@ -656,6 +702,14 @@ def _check_config(config: SynthConfig) -> None:
         raise InputError(f"unknown pass {config.frames_pass!r}; expected clean or final")
     if config.train < 0 or config.test < 0 or config.workers < 1:
         raise InputError("train/test counts must be ≥ 0 and workers ≥ 1")
+    if config.train == 0 and config.test == 0:
+        raise InputError("nothing to synthesize: the train and test counts are both 0")
+    if procedural:
+        from hdfd_cli.scenes import PRESETS as SCENE_PRESETS
+
+        if config.scene_preset not in SCENE_PRESETS:
+            raise InputError(f"unknown scene preset {config.scene_preset!r}; choose from "
+                             f"{', '.join(SCENE_PRESETS)}")
     if config.max_disparity_px is not None and not config.max_disparity_px > 0:
         raise InputError(f"max disparity must be positive, got {config.max_disparity_px}")
     if config.max_kernel_px is not None and config.aperture_k is not None:
@@ -749,6 +803,7 @@ def synthesize_image(image: str | os.PathLike[str], disparity: str | os.PathLike
     if d.shape != rgb.shape[:2]:
         raise InputError(f"{dpath}: disparity {d.shape[1]}×{d.shape[0]} does not match "
                          f"{image} ({rgb.shape[1]}×{rgb.shape[0]})")
+    _check_image_disparity(dpath, d)
     filled = fill_invalid_disparity(d)
     aperture_k = defocus.aperture_from_max_kernel(filled, focus_disparity_px, max_kernel_px)
     lin = defocus.defocus_linear(srgb_to_linear(rgb), filled, focus_disparity_px, aperture_k,
@@ -757,3 +812,17 @@ def synthesize_image(image: str | os.PathLike[str], disparity: str | os.PathLike
     if noise_peak is not None:
         lin = defocus.add_poisson_noise(lin, noise_peak, np.random.default_rng(seed))
     return io.write_image(out, linear_to_srgb(lin).astype(np.float32), bits=bits)
+
+
+def _check_image_disparity(path: Path, disparity_px: np.ndarray) -> None:
+    """The rule of ``evaluate`` and ``train`` (`hdfd_cli.io.read_triplet`): finite values
+    positive, at least one finite pixel.
+
+    Raises:
+        InputError: no finite pixel, or a negative one.
+    """
+    finite = np.isfinite(disparity_px)
+    if not finite.any():
+        raise InputError(f"{path}: disparity has no valid (finite) pixel")
+    if (disparity_px[finite] < 0).any():
+        raise InputError(f"{path}: disparity has negative values (expected positive px)")

@@ -48,6 +48,7 @@ from hdfd_cli.baselines import Method, SGBMBaseline
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 from hdfd_cli.errors import CheckpointError, HdfdError, InputError
 from hdfd_cli.exposure import ExposureConfig, match_exposure
+from hdfd_cli.lock import writes_folder
 
 logger = logging.getLogger(__name__)
 
@@ -667,6 +668,7 @@ def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, 
     }
 
 
+@writes_folder("out")  # one writer per output folder; orphans of a killed run removed
 def infer(
     paths: Iterable[str | os.PathLike[str]],
     model: Method,

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import re
 import secrets
@@ -41,6 +42,8 @@ from typing import Any
 import numpy as np
 
 from hdfd_cli.errors import FormatError, InputError
+
+logger = logging.getLogger(__name__)
 
 IMAGE_NAMES = ("left", "right", "defocus")
 """The three images of a triplet, by file stem."""
@@ -547,7 +550,10 @@ def read_triplet(
         raise InputError(f"{folder}: no such triplet folder")
     paths = _triplet_image_paths(folder, tuple(images))
     white_balance = _shared_raw_white_balance(paths)
-    loaded = {name: read_image(p, raw_white_balance=white_balance) for name, p in paths.items()}
+    loaded, depths = {}, {}
+    for name, p in paths.items():
+        loaded[name], depths[name] = _read_with_depth(p, white_balance)
+    _check_bit_depths(folder, paths, depths)
     wanted = read_disparity or need_disparity
     disparity = _read_triplet_disparity(folder, need_disparity) if wanted else None
     meta_path = folder / "meta.json"
@@ -567,6 +573,34 @@ def _triplet_image_paths(folder: Path, names: tuple[str, ...]) -> dict[str, Path
             raise InputError(f"{folder}: missing {name} image ({name}.png or similar)")
         paths[name] = found
     return paths
+
+
+def _read_with_depth(path: Path, white_balance: list[float] | None) -> tuple[np.ndarray, str]:
+    """`read_image` plus the stored sample type (``uint8``, ``uint16``...; ``raw`` for RAW)."""
+    if path.suffix.lower() in RAW_SUFFIXES:
+        return read_raw(path, white_balance=white_balance), "raw"
+    if path.suffix.lower() not in RASTER_SUFFIXES:
+        raise InputError(f"{path}: unsupported image type {path.suffix.lower()!r}")
+    pixels = read_png(path)
+    return to_float_rgb(pixels), str(pixels.dtype)
+
+
+def _check_bit_depths(folder: Path, paths: dict[str, Path], depths: dict[str, str]) -> None:
+    """Warn when the stereo pair was stored at different bit depths (8- beside 16-bit).
+
+    The views are then quantised differently (a 16-bit left view beside an 8-bit right one
+    usually means one was re-saved); the defocused image may differ (exposure matching and
+    DSLR captures make that common). RAW images (developed to 16 bits) are not compared.
+    """
+    pair = {n: depths[n] for n in ("left", "right") if n in depths and depths[n] != "raw"}
+    if len(set(pair.values())) > 1:
+        listing = ", ".join(f"{paths[n].name} {_depth_text(d)}" for n, d in pair.items())
+        logger.warning("%s: the stereo pair differs in bit depth (%s); the views are "
+                       "quantised differently", folder, listing)
+
+
+def _depth_text(dtype: str) -> str:
+    return {"uint8": "8-bit", "uint16": "16-bit"}.get(dtype, dtype)
 
 
 def _shared_raw_white_balance(paths: dict[str, Path]) -> list[float] | None:

@@ -60,7 +60,8 @@ from torch.utils.data import DataLoader
 from hdfd_cli import __version__
 from hdfd_cli.checkpoint import load_checkpoint, save_checkpoint
 from hdfd_cli.errors import HdfdError, InputError
-from hdfd_cli.io import atomic_path, find_triplets, write_json
+from hdfd_cli.io import atomic_path, find_triplets, read_json, write_json
+from hdfd_cli.lock import folder_lock, remove_orphans
 from hdfd_cli.metrics import image_errors, summarize
 from hdfd_cli.models import INPUTS, build_model, config_to_dict, predict, resolve_precision
 from hdfd_cli.patches import (
@@ -681,10 +682,60 @@ def _truncate_metrics(run_dir: Path, step: int) -> None:
     path = run_dir / "metrics.jsonl"
     if not path.exists():
         return
-    lines = path.read_text(encoding="utf-8").splitlines()
-    keep = [line for line in lines if line.strip() and json.loads(line).get("step", 0) <= step]
+    lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    records = [(line, _parse_record(line)) for line in lines if line.strip()]
+    torn = sum(record is None for _, record in records)
+    if torn:
+        logger.warning("%s: dropped %d damaged line(s) (torn by a crash or a full disk)",
+                       path, torn)
+    keep = [line for line, record in records
+            if record is not None and _record_step(record) <= step]
     with atomic_path(path) as tmp:
         tmp.write_text("".join(line + "\n" for line in keep), encoding="utf-8")
+
+
+def _parse_record(line: str) -> dict[str, Any] | None:
+    """One metrics.jsonl record, or None when the line is not a JSON object (torn)."""
+    try:
+        record = json.loads(line)
+    except ValueError:
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def _record_step(record: dict[str, Any]) -> float:
+    step = record.get("step", 0)
+    return step if isinstance(step, int | float) and not isinstance(step, bool) else math.inf
+
+
+def _saved_train_config(run_dir: Path) -> dict[str, Any]:
+    """The ``train`` settings of the run in ``run_dir``: config.json, else last.pt's copy.
+
+    A damaged config.json (torn by a crash or a full disk; it is rewritten on resume) falls
+    back to the settings stored in last.pt.
+
+    Raises:
+        InputError: neither holds readable settings.
+    """
+    path = run_dir / "config.json"
+    try:
+        saved = read_json(path).get("train")
+        if isinstance(saved, dict):
+            return saved
+        problem = "has no train settings"
+    except HdfdError as err:
+        problem = str(err).removeprefix(f"{path}: ")
+    except AttributeError:
+        problem = "is not a JSON object"
+    try:
+        _, info = load_checkpoint(run_dir / "last.pt")
+        saved = json.loads(info["train_state"]["train_config"])
+    except (HdfdError, KeyError, TypeError, ValueError):
+        raise InputError(f"{path}: {problem}, and last.pt holds no readable settings; "
+                         "cannot resume (use --overwrite to start again)") from None
+    logger.warning("%s: %s; using the settings saved in last.pt (config.json is rewritten)",
+                   path, problem)
+    return saved
 
 
 def _prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite: bool,
@@ -692,9 +743,7 @@ def _prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite
     """Check or clear the run folder; True when last.pt should be resumed from."""
     last = run_dir / "last.pt"
     if resume and last.exists():
-        if not (run_dir / "config.json").is_file():
-            raise InputError(f"{run_dir}: last.pt without config.json; cannot resume")
-        saved = json.loads((run_dir / "config.json").read_text(encoding="utf-8"))["train"]
+        saved = _saved_train_config(run_dir)
         current = json.loads(json.dumps(dataclasses.asdict(config)))
         # A key the saved config lacks is an option added since that run: it ran with the
         # option's default, so only a non-default value counts as a change.
@@ -951,9 +1000,43 @@ def train(
 def _train(data, run_dir: Path, config: TrainConfig, progress: bool | None, val_data,
            resume: bool, overwrite: bool, ctx: DistContext) -> TrainResult:
     run_dir.mkdir(parents=True, exist_ok=True)
-    resuming = _prepare_run_dir(run_dir, config, resume, overwrite, ctx)
+    with folder_lock(run_dir) if ctx.is_main else contextlib.nullcontext():
+        if ctx.is_main:
+            for orphan in remove_orphans(run_dir, recursive=False):
+                logger.info("removed %s (left by a killed run)", orphan)
+        resuming = _prepare_run_dir(run_dir, config, resume, overwrite, ctx)
+        try:
+            return _train_in(data, run_dir, config, progress, val_data, resuming, ctx)
+        except BaseException:
+            if ctx.is_main and not resuming and not (run_dir / "last.pt").exists():
+                for name in RUN_FILES:  # nothing to resume: leave no half-started run
+                    (run_dir / name).unlink(missing_ok=True)
+            raise
+
+
+def check_batch_norm_batch(config: TrainConfig, stride: int) -> None:
+    """Refuse a batch whose deepest feature map gives BatchNorm one value per channel.
+
+    At the network's coarsest level (1/``stride`` of the patch) a batch holds
+    ``batch_size · (H/stride) · (W/stride)`` values per channel; training-mode BatchNorm
+    needs at least 2.
+
+    Raises:
+        InputError: fewer than 2 values (with ``batch_norm`` ``batch`` or ``sync``).
+    """
+    cells = (config.patch_height // stride) * (config.patch_width // stride)
+    if config.batch_norm != "frozen" and config.batch_size * max(cells, 1) < 2:
+        raise InputError(
+            f"batch size {config.batch_size} with {config.patch_width}x{config.patch_height} "
+            f"patches leaves BatchNorm one value per channel at the network's 1/{stride} "
+            "level; use --batch-size 2 or more, a larger --patch, or --batch-norm frozen")
+
+
+def _train_in(data, run_dir: Path, config: TrainConfig, progress: bool | None, val_data,
+              resuming: bool, ctx: DistContext) -> TrainResult:
     _seed_everything(config.seed)
     model = build_model(config.arch, config.preset)
+    check_batch_norm_batch(config, int(model.stride))
     dataset, test_store = _build_data(data, val_data, config, int(model.stride))
     if config.readout_init == "mean" and not resuming:
         mean_px = mean_disparity(dataset.store)

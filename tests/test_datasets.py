@@ -166,15 +166,18 @@ def test_flyingthings_full_tree_ingests_and_counts_skips(tmp_path):
 
 def test_flyingthings_bad_frames_are_counted_by_reason(tmp_path):
     _make_ft3d_full(tmp_path / "ft3d")
+    with pytest.raises(InputError) as info:  # 20 asked, 6 usable: refused, nothing written
+        synthesize(tmp_path / "ft3d", tmp_path / "out",
+                   SynthConfig(train=20, test=0, noise=False), progress=True)
+    assert "only 6 usable train frames, asked for 20" in str(info.value)
+    for reason in ("1 listed in all_unused_files.txt", "1 max disparity >= 100 px",
+                   "1 negative disparity", "1 non-finite disparity", "at most 6"):
+        assert reason in str(info.value)
+    assert not (tmp_path / "out").exists()
     summary = synthesize(tmp_path / "ft3d", tmp_path / "out",
-                         SynthConfig(train=20, test=0, noise=False), progress=True)
+                         SynthConfig(train=6, test=0, noise=False), progress=True)
     assert summary.counts["train"] == 6
-    assert summary.skipped["train"] == {
-        "listed in all_unused_files.txt": 1,
-        "max disparity >= 100 px": 1,
-        "negative disparity": 1,
-        "non-finite disparity": 1,
-    }
+    assert summary.skipped["train"]["listed in all_unused_files.txt"] == 1
 
 
 def test_flyingthings_subset_negative_disparity_made_positive(tmp_path):

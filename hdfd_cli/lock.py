@@ -1,0 +1,157 @@
+"""One writer per output folder: a lock file holding the writer's PID.
+
+``synth``, ``train`` and ``infer`` hold :func:`folder_lock` on their output folder while they
+write. The lock is an advisory ``flock`` on ``<folder>/.hdfd.lock`` (or a name of the
+caller's choosing, e.g. one per ``synth`` shard), and the file holds the holder's PID and
+command for the refusal message. The kernel drops a ``flock`` when its process dies, even by
+SIGKILL, so a lock file left by a dead process (a *stale* lock) is simply taken over; a live
+holder makes a second writer refuse at once with one line naming the folder and the PID.
+
+Holding the lock is also what makes it safe to delete a folder's orphaned temporary files
+(:func:`remove_orphans`): no other writer can be half-way through one.
+
+Layer 0: standard library only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import functools
+import inspect
+import logging
+import os
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+from hdfd_cli.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+LOCK_NAME = ".hdfd.lock"
+"""Default lock file name inside the locked folder."""
+
+ORPHAN_PATTERNS = (".*.tmp-*", ".hdfd-write-test-*")
+"""Temporary names of `hdfd_cli.io.atomic_path` and of the infer write test: never results."""
+
+
+def lock_holder(path: str | os.PathLike[str]) -> int | None:
+    """The PID written in a lock file (None when absent, empty or unreadable)."""
+    try:
+        first = Path(path).read_text(encoding="utf-8", errors="replace").split()[:1]
+    except OSError:
+        return None
+    return int(first[0]) if first and first[0].isdigit() else None
+
+
+@contextlib.contextmanager
+def folder_lock(folder: str | os.PathLike[str], name: str = LOCK_NAME) -> Iterator[Path]:
+    """Hold the write lock of ``folder`` (created when missing) for the ``with`` block.
+
+    Yields the lock file's path. The file is removed when the block ends, and so is the
+    folder when this call created it and it is still empty (a run refused for bad input
+    leaves nothing behind).
+
+    Raises:
+        InputError: another live process holds the lock, or the folder cannot be written.
+    """
+    path = Path(folder) / name
+    created = not path.parent.exists()
+    fd = _acquire(path)
+    try:
+        yield path
+    finally:
+        with contextlib.suppress(OSError):
+            path.unlink()
+        os.close(fd)
+        if created:
+            with contextlib.suppress(OSError):
+                path.parent.rmdir()
+
+
+def _acquire(path: Path) -> int:
+    """Open, ``flock`` and stamp the lock file; returns its descriptor (kept open)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"{path.parent}: output folder is not writable "
+                         f"({err.strerror or err})") from None
+    while True:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            raise InputError(f"{path.parent}: output folder is not writable (lock file: "
+                             f"{err.strerror or err})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            os.close(fd)
+            if err.errno not in (errno.EAGAIN, errno.EACCES):
+                raise InputError(f"{path}: cannot lock ({err.strerror or err})") from None
+            raise InputError(_busy_message(path)) from None
+        if _same_file(fd, path):  # not unlinked by a holder releasing it meanwhile
+            break
+        os.close(fd)
+    stamp = f"{os.getpid()} {' '.join(sys.argv)[:400]}\n".encode()
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, stamp, 0)
+    return fd
+
+
+def _same_file(fd: int, path: Path) -> bool:
+    try:
+        return os.fstat(fd).st_ino == os.stat(path).st_ino
+    except FileNotFoundError:
+        return False
+
+
+def _busy_message(path: Path) -> str:
+    pid = lock_holder(path)
+    who = f"process {pid}" if pid is not None else "another process"
+    return (f"{path.parent}: {who} is writing this folder (lock {path.name}); wait for it "
+            "to finish or choose another output folder")
+
+
+def remove_orphans(folder: str | os.PathLike[str], recursive: bool = True) -> list[Path]:
+    """Delete temporary files a killed writer left in ``folder`` (hold its lock first).
+
+    Matches `ORPHAN_PATTERNS` in ``folder`` (and, with ``recursive``, in every sub-folder).
+
+    Returns:
+        The removed paths, sorted.
+    """
+    root = Path(folder)
+    if not root.is_dir():
+        return []
+    removed = []
+    for pattern in ORPHAN_PATTERNS:
+        for path in root.rglob(pattern) if recursive else root.glob(pattern):
+            if path.is_file() and not path.is_symlink():
+                with contextlib.suppress(FileNotFoundError):
+                    path.unlink()
+                    removed.append(path)
+    return sorted(removed)
+
+
+def writes_folder(parameter: str) -> Callable:
+    """Decorator: hold the lock of the folder passed as ``parameter`` during the call, and
+    first remove the orphaned temporary files a killed writer left in it.
+
+    For entry points whose whole body writes one output folder (``infer``).
+    """
+    def wrap(func: Callable) -> Callable:
+        signature = inspect.signature(func)
+
+        @functools.wraps(func)
+        def locked(*args, **kwargs):
+            folder = Path(signature.bind(*args, **kwargs).arguments[parameter])
+            with folder_lock(folder):
+                for orphan in remove_orphans(folder):
+                    logger.info("removed %s (left by a killed run)", orphan)
+                return func(*args, **kwargs)
+
+        return locked
+
+    return wrap
