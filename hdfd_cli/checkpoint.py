@@ -211,6 +211,10 @@ def _torch_load(path: Path, map_location: Any) -> Any:
         raise CheckpointError(
             f"{path}: not a readable checkpoint (truncated or corrupt: {_first_line(str(err))})"
         ) from None
+    except Exception as err:  # a damaged pickle trips the safe unpickler in any way (IndexError...)
+        raise CheckpointError(
+            f"{path}: not a readable checkpoint (damaged: {type(err).__name__})"
+        ) from None
 
 
 def _first_line(text: str) -> str:
@@ -232,6 +236,10 @@ def _read_safetensors(path: Path, map_location: Any) -> dict[str, Any]:
         raise CheckpointError(
             f"{path}: not a readable safetensors checkpoint ({_first_line(str(err))})"
         ) from None
+    except Exception as err:  # any other failure of the parser on a damaged file
+        raise CheckpointError(
+            f"{path}: not a readable safetensors checkpoint (damaged: {type(err).__name__})"
+        ) from None
     try:
         payload: dict[str, Any] = {
             "format_version": int(metadata["format_version"]),
@@ -244,9 +252,9 @@ def _read_safetensors(path: Path, map_location: Any) -> dict[str, Any]:
             payload["metrics"] = json.loads(metadata["metrics"])
         if "train_state" in metadata:
             payload["train_state"] = _restore_tensors(json.loads(metadata["train_state"]), tensors)
-    except (KeyError, ValueError, TypeError) as err:
+    except (KeyError, ValueError, TypeError, RecursionError) as err:
         raise CheckpointError(
-            f"{path}: safetensors metadata is not an hdfd checkpoint ({err})"
+            f"{path}: safetensors metadata is not an hdfd checkpoint ({_first_line(str(err))})"
         ) from None
     payload["state_dict"] = {k: v for k, v in tensors.items() if not k.startswith(_TS_PREFIX)}
     return payload

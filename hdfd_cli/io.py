@@ -104,6 +104,8 @@ def read_json(path: str | os.PathLike[str]) -> Any:
         return json.loads(p.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise FormatError(f"{p}: not valid JSON ({err})") from None
+    except RecursionError:
+        raise FormatError(f"{p}: not valid JSON (nested too deeply)") from None
 
 
 def write_json(path: str | os.PathLike[str], obj: Any) -> Path:
@@ -214,7 +216,7 @@ def read_png(path: str | os.PathLike[str]) -> np.ndarray:
 
     p = Path(path)
     _require_file(p)
-    image = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    image = _imread_quietly(cv2, p)
     if image is None:
         raise FormatError(f"{p}: cannot decode image (corrupt file or unsupported format)")
     if image.ndim == 3 and image.shape[2] == 3:
@@ -222,6 +224,20 @@ def read_png(path: str | os.PathLike[str]) -> np.ndarray:
     elif image.ndim == 3 and image.shape[2] == 4:
         image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGBA)
     return image
+
+
+def _imread_quietly(cv2, path: Path) -> np.ndarray | None:
+    """``cv2.imread`` (unchanged depth and channels) with OpenCV's own logging silenced: a
+    damaged file would otherwise print codec warnings on stderr beside hdfd's one line."""
+    log = cv2.utils.logging
+    before = log.getLogLevel()
+    log.setLogLevel(log.LOG_LEVEL_SILENT)
+    try:
+        return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    except cv2.error:
+        return None
+    finally:
+        log.setLogLevel(before)
 
 
 def write_png(path: str | os.PathLike[str], array: np.ndarray, compress: bool = True) -> Path:
@@ -558,6 +574,8 @@ def read_triplet(
     disparity = _read_triplet_disparity(folder, need_disparity) if wanted else None
     meta_path = folder / "meta.json"
     meta = read_json(meta_path) if meta_path.is_file() else {}
+    if not isinstance(meta, dict):
+        raise FormatError(f"{meta_path}: must hold a JSON object, got {type(meta).__name__}")
     triplet = Triplet(disparity=disparity, meta=meta, path=folder, **loaded)
     _check_triplet_sizes(triplet)
     return triplet
@@ -679,8 +697,37 @@ def _triplets_under(path: Path, split: str | None) -> list[Path]:
     splits = [s for s in ("train", "test") if (path / s).is_dir()]
     if splits:
         chosen = [split] if split else splits
-        return [t for s in chosen if (path / s).is_dir() for t in _child_triplets(path / s)]
+        listed = manifest_samples(path)
+        found = [t for s in chosen if (path / s).is_dir() for t in _child_triplets(path / s)]
+        if listed is None:
+            return found
+        kept = [t for t in found if t.name in listed.get(t.parent.name, ())]
+        if len(kept) < len(found):
+            logger.warning("%s: %d triplet folder(s) not in manifest.json ignored", path,
+                           len(found) - len(kept))
+        return kept
     return _child_triplets(path)
+
+
+def manifest_samples(dataset: Path) -> dict[str, set[str]] | None:
+    """Sample names per split listed in ``dataset/manifest.json`` (None without a manifest).
+
+    A dataset is what its manifest says: folders it does not list (left by an earlier run
+    that asked for more samples) are not part of it.
+
+    Raises:
+        FormatError: the manifest is not valid JSON or has no ``samples`` listing.
+    """
+    path = dataset / "manifest.json"
+    if not path.is_file():
+        return None
+    manifest = read_json(path)
+    samples = manifest.get("samples") if isinstance(manifest, dict) else None
+    if not isinstance(samples, dict) or not all(
+        isinstance(entries, list) and all(isinstance(e, dict) and isinstance(e.get("name"), str)
+                                          for e in entries) for entries in samples.values()):
+        raise FormatError(f"{path}: not an hdfd manifest (no samples listing of names per split)")
+    return {str(split): {e["name"] for e in entries} for split, entries in samples.items()}
 
 
 def _child_triplets(folder: Path) -> list[Path]:

@@ -698,7 +698,7 @@ def _parse_record(line: str) -> dict[str, Any] | None:
     """One metrics.jsonl record, or None when the line is not a JSON object (torn)."""
     try:
         record = json.loads(line)
-    except ValueError:
+    except (ValueError, RecursionError):
         return None
     return record if isinstance(record, dict) else None
 

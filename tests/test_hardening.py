@@ -294,3 +294,13 @@ def test_smaller_rerun_removes_the_samples_beyond_the_manifest(tmp_path):
     found = io.find_triplets([out])
     assert [f"{p.parent.name}/{p.name}" for p in found] == [
         "test/000000", "train/000000", "train/000001"]
+
+
+def test_folders_the_manifest_does_not_list_are_not_part_of_the_dataset(tmp_path, caplog):
+    out = tmp_path / "ds"
+    synthesize(None, out, SYNTH, progress=True)
+    stray = out / "train" / "000009"  # e.g. left by an older hdfd or copied in by hand
+    write_triplet(stray, Triplet(left=np.full((32, 48, 3), 0.5, np.float32), meta={}))
+    assert stray not in io.find_triplets([out])
+    assert len(io.find_triplets([out])) == 2
+    assert "1 triplet folder(s) not in manifest.json ignored" in caplog.text
