@@ -3,7 +3,11 @@
 Scene (scene engine, band-limited textures): a slanted background (d = 8 + 0.01·(x − W/2)),
 a slanted disc (d = 30 + 0.05·(x − x_c)) and a foreground bar plus a 6 px thin bar at d = 50.
 Three regimes, each with a largest kernel of 23 px: occluder in focus (d_f = 50), occluder
-blurred over a sharp background (d_f = 8), both sides blurred (d_f = 30).
+blurred over a sharp background (d_f = 8), both sides blurred (d_f = 30). Second scene
+(issue 15), a stripe staircase: full-width fronto-parallel steps textured with horizontal
+stripes, d = 14 (top, background), 27 and 40 (bottom, nearest), each continuing behind the
+nearer step below it; regimes near step in focus (d_f = 40), far step in focus (d_f = 14),
+both blurred (d_f = 33.5).
 
 Reported per renderer: PSNR (sRGB, peak 1) over all pixels / the band within r_max + 1 px of
 a disparity edge / the interior, and the band's colour-bleeding (attribution) error: the same
@@ -11,7 +15,8 @@ scene is rendered with one-hot layer textures through the reference and the rend
 half the L1 difference (linear light) is the fraction of a pixel's light given to the wrong
 layer. A border of r_max + 2 px is excluded. Targets (issue 3): band PSNR / attribution
 ≥ 39 dB / ≤ 0.005, ≥ 29 dB / ≤ 0.005, ≥ 31 dB / ≤ 0.03, and ≥ 2 dB above naive gather and
-normalised scatter in every band.
+normalised scatter in every band; issue 15 adds, for every regime of both scenes, band PSNR
+≥ naive gather − 0.5 dB.
 
     PYTHONPATH=. python bench/defocus_quality.py [--size 480x270] [--step 0.5] [--json out.json]
 """
@@ -31,10 +36,16 @@ from hdfd_cli import defocus, scenes
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 
 REGIMES = (("occluder in focus", 50.0), ("occluder blurred", 8.0), ("both blurred", 30.0))
+STAIR_REGIMES = (("stairs: near in focus", 40.0), ("stairs: far in focus", 14.0),
+                 ("stairs: both blurred", 33.5))
 RENDERERS = ("virtual", "naive", "scatter")
 MAX_KERNEL_PX = 23
 TARGETS = {"occluder in focus": (39.0, 0.005), "occluder blurred": (29.0, 0.005),
            "both blurred": (31.0, 0.03)}
+GATHER_SLACK_DB = 0.5  # issue 15: in every band virtual >= naive gather - 0.5 dB
+STAIR_STEPS = ((None, 14.0, 9.0), (1 / 3, 27.0, 13.0), (2 / 3, 40.0, 7.0))
+"""Stripe staircase: (top as a fraction of the height or None for the background, d px,
+stripe period px); every step continues down behind the nearer ones."""
 
 
 def _disc(radius: float) -> np.ndarray:
@@ -93,6 +104,46 @@ def build_layers(width: int, height: int, onehot: bool) -> list:
     return [bg, disc, fg]
 
 
+def stripes_texture(seed: int, h: int, w: int, period_px: float) -> np.ndarray:
+    """Horizontal stripes (constant along every row): soft square wave between two random
+    sRGB colours, ``(h, w, 3)``."""
+    rng = np.random.default_rng(seed)
+    y = np.arange(h, dtype=np.float64)[:, None]
+    wave = 0.5 + 0.5 * np.tanh(2.0 * np.sin(2 * np.pi * y / period_px + rng.uniform(0, 6.3)))
+    c0, c1 = rng.uniform(0.1, 0.9, (2, 3))
+    rows = np.clip(c0 + wave[..., None] * (c1 - c0), 0.0, 1.0).astype(np.float32)
+    return np.repeat(rows, w, axis=1)
+
+
+def build_stairs(width: int, height: int, onehot: bool) -> list:
+    """The stripe staircase of issue 15: fronto-parallel full-width steps, nearest at the
+    bottom, each in front of the step above it (an occlusion edge across the whole width)."""
+    m = 40  # hidden rows below each step and margin around the frame, px
+    layers = []
+    for i, (top, d, period) in enumerate(STAIR_STEPS):
+        if top is None:
+            h, w, y0 = height + 2 * m, width + 2 * m, -m
+        else:
+            y_top = top * height
+            y0 = int(math.floor(y_top)) - 2
+            h, w = height + m - y0, width + 2 * m
+        if onehot:
+            tex = np.zeros((h, w, 3), np.float32)
+            tex[:, :, i] = 1.0
+        else:
+            tex = stripes_texture(31 + i, h, w, period)
+        if top is None:
+            layers.append(scenes.make_layer(tex, (0.0, 0.0, d), origin=(-m, y0), extend=True,
+                                            name="stairs background"))
+            continue
+        yy = y0 + np.arange(h, dtype=np.float64)
+        cov = np.clip(np.minimum(yy + 0.5, height + m) - np.maximum(yy - 0.5, y_top), 0, 1)
+        cov = np.repeat(cov[:, None], w, axis=1).astype(np.float32)
+        layers.append(scenes.make_layer(tex, (0.0, 0.0, d), origin=(-m, y0), coverage=cov,
+                                        name=f"step {i}"))
+    return layers
+
+
 def regions(disparity: np.ndarray, r_max: float) -> tuple[np.ndarray, np.ndarray]:
     """Band (within r_max + 1 px of a disparity edge) and interior masks, border excluded."""
     gy, gx = np.gradient(disparity)
@@ -111,10 +162,11 @@ def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
     return 10.0 * math.log10(1.0 / max(err, 1e-12))
 
 
-def run_regime(size, focus, step, spacing):
+def run_regime(size, focus, step, spacing, build=None):
     w, h = size
-    scene = scenes.scene_from_layers(w, h, build_layers(w, h, False))
-    onehot = scenes.scene_from_layers(w, h, build_layers(w, h, True))
+    build = build or build_layers
+    scene = scenes.scene_from_layers(w, h, build(w, h, False))
+    onehot = scenes.scene_from_layers(w, h, build(w, h, True))
     aif, disp = scenes.render_view(scene, 0.0, 0.0)
     aif_1h, _ = scenes.render_view(onehot, 0.0, 0.0)
     K = defocus.aperture_from_max_kernel(disp, focus, MAX_KERNEL_PX)
@@ -152,6 +204,7 @@ def main() -> None:
                     help="texture low-pass sigma, px (band limit)")
     ap.add_argument("--contrast", type=float, default=TEXTURE["contrast"],
                     help="texture standard deviation")
+    ap.add_argument("--only", default=None, help="run the regimes whose name holds this")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     size = tuple(int(v) for v in args.size.lower().split("x"))
@@ -161,8 +214,11 @@ def main() -> None:
           f"numpy {np.__version__}; size {size[0]}x{size[1]}, reference step {args.step} px, "
           f"virtual view spacing {args.spacing} px; texture {args.texture} {TEXTURE}")
     results, ok = {}, True
-    for regime, focus in REGIMES:
-        res = run_regime(size, focus, args.step, args.spacing)
+    chosen = [(r, f, None) for r, f in REGIMES] + [(r, f, build_stairs) for r, f in STAIR_REGIMES]
+    if args.only:
+        chosen = [c for c in chosen if args.only in c[0]]
+    for regime, focus, build in chosen:
+        res = run_regime(size, focus, args.step, args.spacing, build)
         results[regime] = res
         print(f"\n{regime} (d_f = {focus:g}, K = {res['K']:.4f}, reference "
               f"{res['reference_seconds']:.1f} s)")
@@ -171,13 +227,19 @@ def main() -> None:
             print(f"  {name:8s} {r['psnr_all']:6.1f} {r['psnr_band']:6.1f} "
                   f"{r['psnr_interior']:6.1f} {r['attribution_band']:7.4f} {r['seconds']:6.2f}")
         v = res["renderers"]["virtual"]
-        t_psnr, t_att = TARGETS[regime]
-        margin = v["psnr_band"] - max(res["renderers"][n]["psnr_band"] for n in ("naive",
-                                                                                   "scatter"))
-        met = v["psnr_band"] >= t_psnr and v["attribution_band"] <= t_att and margin >= 2.0
+        gather = v["psnr_band"] - res["renderers"]["naive"]["psnr_band"]
+        met = gather >= -GATHER_SLACK_DB
+        if regime in TARGETS:
+            t_psnr, t_att = TARGETS[regime]
+            margin = v["psnr_band"] - max(res["renderers"][n]["psnr_band"]
+                                          for n in ("naive", "scatter"))
+            met &= v["psnr_band"] >= t_psnr and v["attribution_band"] <= t_att and margin >= 2
+            print(f"  target band ≥ {t_psnr} dB, attribution ≤ {t_att}, ≥ 2 dB over "
+                  f"baselines: {'met' if met else 'NOT met'} (margin {margin:+.1f} dB)")
+        else:
+            print(f"  target band ≥ naive gather − {GATHER_SLACK_DB} dB: "
+                  f"{'met' if met else 'NOT met'} ({gather:+.1f} dB)")
         ok &= met
-        print(f"  target band ≥ {t_psnr} dB, attribution ≤ {t_att}, ≥ 2 dB over baselines: "
-              f"{'met' if met else 'NOT met'} (margin {margin:+.1f} dB)")
     print(f"\nall targets {'met' if ok else 'NOT met'}")
     if args.json:
         with open(args.json, "w") as fh:
