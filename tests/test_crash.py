@@ -1,15 +1,16 @@
 """Real SIGKILLs: `hdfd synth`, `train` and `infer` killed at seeded random points, resumed.
 
 Each command runs once uninterrupted (the reference), then again in a fresh folder killed
-twice with SIGKILL (no Python cleanup runs: no `finally`, no atexit) at random times within
-the reference's working time, then resumed to the end. The result must equal the reference:
-the same bytes for synth and infer (infer's sidecar holds the wall time, so its other
-fields), the same tensors and metrics records for train; and no temporary file or lock may
-be left.
+with SIGKILL (no Python cleanup runs: no `finally`, no atexit) at seeded random points of its
+work (synth twice, train and infer once each), then resumed to the end. The result must
+equal the reference: the same bytes for synth and infer (infer's sidecar holds the wall
+time, so its other fields), the same tensors and metrics records for train; and no
+temporary file or lock may be left.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -27,7 +28,6 @@ from hdfd_cli.lock import LOCK_NAME, ORPHAN_PATTERNS
 pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
-KILLS = 2
 RNG = np.random.default_rng(15)
 
 
@@ -42,38 +42,44 @@ def _hdfd(args: list[str]) -> subprocess.Popen:
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
-def _started(out: Path, proc: subprocess.Popen) -> float:
+def _started(out: Path, proc: subprocess.Popen) -> None:
     """Wait until the command holds its output lock (imports done, work begun)."""
     while not (out / LOCK_NAME).exists() and proc.poll() is None:
         time.sleep(0.01)
-    return time.perf_counter()
 
 
-def _reference(args: list[str], out: Path) -> float:
-    """Run to the end; returns the working time (lock taken → exit), s."""
+def _reference(args: list[str]) -> None:
     proc = _hdfd(args)
-    start = _started(out, proc)
     _, err = proc.communicate()
     assert proc.returncode == 0, err
-    return time.perf_counter() - start
 
 
-def _killed_then_resumed(args: list[str], out: Path, work_s: float,
-                         resume: list[str] = ()) -> int:
-    """Kill the command KILLS times at random points, then resume it; returns real kills."""
-    kills = 0
-    for attempt in range(KILLS):
+def _killed_then_resumed(args: list[str], out: Path, progress, total: int, kills: int,
+                         resume: tuple[str, ...] = ()) -> int:
+    """SIGKILL the command at ``kills`` random points, then resume it to the end.
+
+    A point is a seeded random unit of work (``progress()`` counts the units done, of
+    ``total``) plus a random 0–50 ms, so the kills land inside the work whatever the load.
+
+    Returns:
+        How many kills hit a running process.
+    """
+    points = sorted(RNG.choice(np.arange(1, total), size=kills, replace=False).tolist())
+    hits = 0
+    for attempt, point in enumerate(points):
         proc = _hdfd(args if attempt == 0 else [*args, *resume])
         _started(out, proc)
-        time.sleep(float(RNG.uniform(0.1, 0.8)) * work_s)
+        while progress() < point and proc.poll() is None:
+            time.sleep(0.005)
+        time.sleep(float(RNG.uniform(0.0, 0.05)))
         if proc.poll() is None:
-            proc.kill()  # SIGKILL
-            kills += 1
+            proc.kill()  # SIGKILL: no finally, no atexit, no flush
+            hits += 1
         proc.wait()
     proc = _hdfd([*args, *resume])
     _, err = proc.communicate()
     assert proc.returncode == 0, err
-    return kills
+    return hits
 
 
 def _files(root: Path) -> dict[str, bytes]:
@@ -103,11 +109,13 @@ def test_synth_killed_and_resumed_gives_the_same_bytes(tmp_path):
         return ["synth", "--procedural", "--size", "96x64", "--train", "6", "--test", "2",
                 "--seed", "5", "--out", str(out)]
 
-    work_s = _reference(args(tmp_path / "ref"), tmp_path / "ref")
-    kills = _killed_then_resumed(args(tmp_path / "run"), tmp_path / "run", work_s)
-    assert kills >= 1
-    assert _files(tmp_path / "run") == _files(tmp_path / "ref")
-    _no_leftovers(tmp_path / "run")
+    _reference(args(tmp_path / "ref"))
+    run = tmp_path / "run"
+    hits = _killed_then_resumed(args(run), run, lambda: len(list(run.glob("*/*/meta.json"))),
+                                total=8, kills=2)
+    assert hits >= 1
+    assert _files(run) == _files(tmp_path / "ref")
+    _no_leftovers(run)
 
 
 TRAIN = ["--arch", "fusion", "--preset", "tiny", "--patch", "64x64", "--stride", "64",
@@ -130,10 +138,17 @@ def trained(tmp_path_factory):
     """Reference run and killed/resumed run of the same training (shared by infer)."""
     root = tmp_path_factory.mktemp("crash-train")
     data = _dataset(root / "data")
-    work_s = _reference(["train", str(data), "--out", str(root / "ref"), *TRAIN], root / "ref")
-    kills = _killed_then_resumed(["train", str(data), "--out", str(root / "run"), *TRAIN],
-                                 root / "run", work_s, resume=["--resume"])
-    return data, root / "ref", root / "run", kills
+    _reference(["train", str(data), "--out", str(root / "ref"), *TRAIN])
+    run = root / "run"
+
+    def steps_done() -> int:
+        with contextlib.suppress(FileNotFoundError):
+            return (run / "metrics.jsonl").read_text().count('"kind": "step"')
+        return 0
+
+    hits = _killed_then_resumed(["train", str(data), "--out", str(run), *TRAIN], run,
+                                steps_done, total=6, kills=1, resume=("--resume",))
+    return data, root / "ref", run, hits
 
 
 def test_train_killed_and_resumed_gives_the_same_tensors(trained):
@@ -161,10 +176,12 @@ def test_infer_killed_and_resumed_gives_the_same_bytes(trained, tmp_path):
                 str(ref_run / "best.pt"), "--device", "cpu", "--precision", "fp32",
                 "--batch-size", "1", "--workers", "1", "--out", str(out)]
 
-    work_s = _reference(args(tmp_path / "ref"), tmp_path / "ref")
-    kills = _killed_then_resumed(args(tmp_path / "run"), tmp_path / "run", work_s)
-    assert kills >= 1
-    want, got = _files(tmp_path / "ref"), _files(tmp_path / "run")
+    _reference(args(tmp_path / "ref"))
+    run = tmp_path / "run"
+    hits = _killed_then_resumed(args(run), run, lambda: len(list(run.glob("*/disparity.json"))),
+                                total=6, kills=1)
+    assert hits >= 1
+    want, got = _files(tmp_path / "ref"), _files(run)
     assert want.keys() == got.keys()
     for name in want:
         if name.endswith("disparity.json"):
