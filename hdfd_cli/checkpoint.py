@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import pickle
+import warnings
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -191,7 +192,9 @@ def _write_safetensors(path: Path, payload: dict[str, Any]) -> None:
 def _torch_load(path: Path, map_location: Any) -> Any:
     """torch.load with weights_only=True, every failure turned into a one-line CheckpointError."""
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():  # e.g. "Detected pickle protocol 4": one line only
+            warnings.simplefilter("ignore")
+            return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
         text = str(err)
         if "Weights only load failed" in text and ("GLOBAL" in text or "global" in text):
@@ -199,10 +202,22 @@ def _torch_load(path: Path, map_location: Any) -> Any:
                 f"{path}: holds pickled Python objects, not plain tensors and values; refusing "
                 "to load it (unpickling could run code)"
             ) from None
+        if "Weights only load failed" in text:
+            detail = text.split("WeightsUnpickler error:", 1)[-1] if "WeightsUnpickler" in \
+                text else ""
+            raise CheckpointError(
+                f"{path}: not an hdfd checkpoint: a pickle that torch's safe loader refuses "
+                f"({_first_line(detail) if detail.strip() else 'unsupported content'}); "
+                "hdfd never unpickles code, save the checkpoint with hdfd instead"
+            ) from None
         raise CheckpointError(f"{path}: not a readable checkpoint ({_first_line(text)})") from None
     except (RuntimeError, EOFError, ValueError, zipfile.BadZipFile, OSError) as err:
         raise CheckpointError(
             f"{path}: not a readable checkpoint (truncated or corrupt: {_first_line(str(err))})"
+        ) from None
+    except Exception as err:  # a damaged pickle trips the safe unpickler in any way (IndexError...)
+        raise CheckpointError(
+            f"{path}: not a readable checkpoint (damaged: {type(err).__name__})"
         ) from None
 
 
@@ -225,6 +240,10 @@ def _read_safetensors(path: Path, map_location: Any) -> dict[str, Any]:
         raise CheckpointError(
             f"{path}: not a readable safetensors checkpoint ({_first_line(str(err))})"
         ) from None
+    except Exception as err:  # any other failure of the parser on a damaged file
+        raise CheckpointError(
+            f"{path}: not a readable safetensors checkpoint (damaged: {type(err).__name__})"
+        ) from None
     try:
         payload: dict[str, Any] = {
             "format_version": int(metadata["format_version"]),
@@ -237,9 +256,9 @@ def _read_safetensors(path: Path, map_location: Any) -> dict[str, Any]:
             payload["metrics"] = json.loads(metadata["metrics"])
         if "train_state" in metadata:
             payload["train_state"] = _restore_tensors(json.loads(metadata["train_state"]), tensors)
-    except (KeyError, ValueError, TypeError) as err:
+    except (KeyError, ValueError, TypeError, RecursionError) as err:
         raise CheckpointError(
-            f"{path}: safetensors metadata is not an hdfd checkpoint ({err})"
+            f"{path}: safetensors metadata is not an hdfd checkpoint ({_first_line(str(err))})"
         ) from None
     payload["state_dict"] = {k: v for k, v in tensors.items() if not k.startswith(_TS_PREFIX)}
     return payload

@@ -58,6 +58,7 @@ from hdfd_cli.baselines import Method
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 from hdfd_cli.errors import HdfdError, IncompleteRunError, InputError
 from hdfd_cli.exposure import ExposureConfig, match_exposure
+from hdfd_cli.lock import writes_folder
 from hdfd_cli.methods import OPTICS_KEY, method_batch_predict
 from hdfd_cli.optics import OpticsOverride, triplet_optics
 
@@ -526,6 +527,7 @@ def _optional_outputs(loaded: LoadedTriplet, run: RunInfo) -> dict[str, Any]:
     return entries
 
 
+@writes_folder("out")  # one writer per output folder; orphans of a killed run removed
 def infer(
     paths: Iterable[str | os.PathLike[str]],
     model: Method,
