@@ -1045,7 +1045,8 @@ def _train_in(data, run_dir: Path, config: TrainConfig, progress: bool | None, v
               resuming: bool, ctx: DistContext) -> TrainResult:
     _seed_everything(config.seed)
     model = build_model(config.arch, config.preset)
-    check_batch_norm_batch(config, int(model.stride))
+    if any(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in model.modules()):
+        check_batch_norm_batch(config, int(model.stride))  # HybridNet has no BatchNorm
     dataset, test_store = _build_data(data, val_data, config, int(model.stride))
     family = ARCH_SPECS[config.arch].family
     if config.readout_init == "mean" and not resuming and family == "paper":
