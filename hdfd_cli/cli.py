@@ -787,9 +787,10 @@ def synth_command(state: AppState, root, procedural, image, disparity, focus_dis
 # --- models ---
 @cli.command("models")
 @click.option("--arch", "archs", multiple=True, metavar="ARCH",
-              help="Architecture(s) to list (repeatable; default: all six).")
+              help="Architecture(s) to list (repeatable; default: all).")
 @click.option("--preset", "presets", multiple=True, metavar="PRESET",
-              help="Width preset(s): paper, medium, small, tiny, or 'all'.  [default: paper]")
+              help="Width preset(s): paper, medium, small, tiny (paper nets), base, small, "
+                   "tiny (hybrid), or 'all'.  [default: paper and base]")
 @click.option("--size", default="960x540", metavar="WxH",
               help="Input size for the MAC count (padded to the network stride, as predict does).")
 @click.option("--format", "fmt", type=click.Choice(["table", "json"]), default="table")
@@ -798,7 +799,7 @@ def models_command(archs: tuple[str, ...], presets: tuple[str, ...], size: str, 
 
     \b
     Examples:
-      hdfd models                              # the six architectures, paper widths
+      hdfd models                              # paper nets at paper widths, hybrid base
       hdfd models --preset all --size 512x256 --format json
     """
     import json
@@ -810,7 +811,7 @@ def models_command(archs: tuple[str, ...], presets: tuple[str, ...], size: str, 
         width, height = (int(v) for v in size.lower().split("x"))
     except ValueError:
         raise click.BadParameter(f"expected WxH, got {size!r}", param_hint="--size") from None
-    chosen_presets = PRESETS if "all" in presets else (presets or ("paper",))
+    chosen_presets = PRESETS if "all" in presets else (presets or ("paper", "base"))
     for name, value, known in (("--arch", archs, ARCHS), ("--preset", chosen_presets, PRESETS)):
         unknown = [v for v in value if v not in known]
         if unknown:

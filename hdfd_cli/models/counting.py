@@ -1,14 +1,17 @@
 """Parameter and multiply-accumulate (MAC) counts, with a hook-based counter of our own.
 
-MACs count the multiplies of Conv2d, ConvTranspose2d and Linear layers only (BN, PReLU, adds,
-pooling and resampling are ignored, as is usual). The count runs the network on the `meta`
-device, so it is instant and allocates nothing even for the paper preset at 960x540.
+MACs count the multiplies of Conv2d, Conv3d, ConvTranspose2d and Linear layers only (BN,
+PReLU, adds, pooling, resampling, correlation and the fixed blur stack are ignored, as is
+usual). The count runs the paper networks on the `meta` device, so it is instant and allocates
+nothing even for the paper preset at 960x540; HybridNet (whose forward looks at its data:
+hypothesis ranges, optics) runs once on zeros on the CPU.
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 
 import torch
 from torch import nn
@@ -19,7 +22,7 @@ def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only)
 
 
-_COUNTED = (nn.Conv2d, nn.ConvTranspose2d, nn.Linear)
+_COUNTED = (nn.Conv2d, nn.Conv3d, nn.ConvTranspose2d, nn.Linear)
 
 
 def _layer_macs(module: nn.Module, in_numel_per_channel: int, out_numel_per_channel: int) -> int:
@@ -39,9 +42,8 @@ def _layer_macs(module: nn.Module, in_numel_per_channel: int, out_numel_per_chan
             // module.groups
             * (k_h * k_w)
         )
-    if isinstance(module, nn.Conv2d):
-        k_h, k_w = module.kernel_size
-        per_output = module.in_channels // module.groups * k_h * k_w
+    if isinstance(module, nn.Conv2d | nn.Conv3d):
+        per_output = module.in_channels // module.groups * math.prod(module.kernel_size)
         return out_numel_per_channel * module.out_channels * per_output
     if isinstance(module, nn.Linear):
         return out_numel_per_channel * module.out_features * module.in_features
@@ -91,8 +93,10 @@ def _probe_calls(model: nn.Module, height: int, width: int, batch: int) -> list 
     milliseconds. Only the `merge` residual's skip depends on widths; it is kept alike.
     Returns None for modules not built by `build_model`.
     """
+    from hdfd_cli.models.networks import NetConfig
+
     arch, config = getattr(model, "arch", None), getattr(model, "config", None)
-    if arch is None or config is None:
+    if arch is None or not isinstance(config, NetConfig):
         return None
     from hdfd_cli.models._registry import build_model
 
@@ -120,8 +124,10 @@ def _probe_calls(model: nn.Module, height: int, width: int, batch: int) -> list 
 
 
 def _meta_calls(model: nn.Module, height: int, width: int, batch: int) -> list:
-    """(name, in numel/ch, out numel/ch) per counted call, running a meta-device copy."""
-    meta = copy.deepcopy(model).to("meta").eval()
+    """(name, in numel/ch, out numel/ch) per counted call, running a meta-device copy (a CPU
+    copy on zeros, with optics given, for networks that take optics)."""
+    takes_optics = "optics" in getattr(model, "optional_inputs", ())
+    meta = copy.deepcopy(model).to("cpu" if takes_optics else "meta").eval()
     calls: list[tuple[str, int, int]] = []
 
     def hook_for(name: str):
@@ -136,7 +142,10 @@ def _meta_calls(model: nn.Module, height: int, width: int, batch: int) -> list:
         for n, m in meta.named_modules()
         if isinstance(m, _COUNTED)
     ]
-    images = {n: torch.zeros(batch, 3, height, width, device="meta") for n in meta.input_names}
+    device = "cpu" if takes_optics else "meta"
+    images = {n: torch.zeros(batch, 3, height, width, device=device) for n in meta.input_names}
+    if takes_optics:
+        images["optics"] = torch.tensor([[0.0, 0.1]] * batch)
     try:
         with torch.no_grad():
             meta(images)

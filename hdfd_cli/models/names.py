@@ -28,6 +28,14 @@ class ArchSpec:
     family: str
     optional_inputs: tuple[str, ...] = ()
 
+    def output_count(self, stacks: int | None = None) -> int:
+        """Outputs of a network built with ``stacks`` hourglasses per stream (paper nets: one
+        per hourglass and stream, plus the final map); None: the default build."""
+        if stacks is None or self.family != "paper":
+            return self.outputs
+        streams = (self.outputs - 1) // 2
+        return streams * stacks + 1
+
 
 PAPER_PRESETS: tuple[str, ...] = ("paper", "medium", "small", "tiny")
 HYBRID_PRESETS: tuple[str, ...] = ("base", "small", "tiny")

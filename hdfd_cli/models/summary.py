@@ -10,6 +10,7 @@ import torch
 from hdfd_cli.errors import InputError
 from hdfd_cli.models._registry import ARCHS, INPUTS, PRESETS, build_model, config_to_dict
 from hdfd_cli.models.counting import count_macs, count_parameters
+from hdfd_cli.models.names import ARCH_SPECS
 
 
 @dataclass(frozen=True)
@@ -26,6 +27,7 @@ def summarize_models(config: SummaryConfig) -> list[dict[str, object]]:
     """One row per (preset, arch): inputs, parameters, outputs and MACs at the padded size.
 
     MACs are those of `predict`, which pads to the network stride by edge replication.
+    Presets an arch does not have are left out (hybrid: base, small, tiny).
 
     Raises:
         InputError: unknown arch or preset, or a non-positive size.
@@ -35,16 +37,20 @@ def summarize_models(config: SummaryConfig) -> list[dict[str, object]]:
     rows = []
     for preset in config.presets:
         for arch in config.archs:
+            spec = ARCH_SPECS[arch] if arch in ARCH_SPECS else None
+            if spec is not None and preset not in spec.presets:
+                continue
             with torch.device("meta"):  # shapes only: instant, no memory
                 model = build_model(arch, preset)
+            if spec is not None and spec.family == "hybrid":
+                model = build_model(arch, preset)  # its MAC count runs on the CPU
             stride = model.stride
             height = -(-config.height // stride) * stride
             width = -(-config.width // stride) * stride
             rows.append({
                 "arch": arch, "preset": preset, "inputs": list(INPUTS[arch]),
                 "parameters": count_parameters(model),
-                "outputs": 2 * model.config.stacks + 1 if arch.startswith("fusion")
-                else model.config.stacks + 1,
+                "outputs": ARCH_SPECS[arch].output_count(getattr(model.config, "stacks", None)),
                 "size": f"{config.width}x{config.height}", "padded_size": f"{width}x{height}",
                 "macs": count_macs(model, height, width), "config": config_to_dict(model.config),
             })
