@@ -37,7 +37,7 @@ def summarize_models(config: SummaryConfig) -> list[dict[str, object]]:
     rows = []
     for preset in config.presets:
         for arch in config.archs:
-            spec = ARCH_SPECS[arch] if arch in ARCH_SPECS else None
+            spec = ARCH_SPECS.get(arch)
             if spec is not None and preset not in spec.presets:
                 continue
             with torch.device("meta"):  # shapes only: instant, no memory
