@@ -36,7 +36,8 @@ test: lint
 
 # The whole path on generated data with the shipped models (< 3 min on a 2-core CPU):
 # a simulated Lytro capture pair -> lf-extract -> triplet, a rendered test set with ground
-# truth -> infer (shipped fusion) -> disparity maps and previews -> evaluation table + grid.
+# truth -> infer (shipped hybrid, the default) -> disparity maps and previews -> evaluation
+# table + grid (hybrid against the paper's dfd, stereo, fusion and SGBM).
 DEMO ?= build/demo
 HDFD := $(PY) -m hdfd_cli
 demo: $(STAMP)
@@ -44,7 +45,8 @@ demo: $(STAMP)
 	$(HDFD) synth --procedural --size 256x128 --max-disparity 32 --train 0 --test 4 --seed 7 \
 	    --workers 2 --out $(DEMO)/data
 	$(HDFD) infer $(DEMO)/lytro/triplet $(DEMO)/data --out $(DEMO)/infer
-	$(HDFD) evaluate $(DEMO)/data --model dfd --model stereo --model fusion --baseline sgbm \
+	$(HDFD) evaluate $(DEMO)/data --model hybrid --model dfd --model stereo --model fusion \
+	    --baseline sgbm \
 	    --format markdown --figure $(DEMO)/grid.png > $(DEMO)/table.md
 	cat $(DEMO)/table.md
 	@echo "demo outputs: $(DEMO)/infer/*/disparity_color.png, $(DEMO)/grid.png, $(DEMO)/table.md"
