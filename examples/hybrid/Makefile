@@ -42,7 +42,13 @@ SETS := fly384-77:300:384x192:77:flying:101 stripes384-77:100:384x192:77:stairca
         fly512-100:120:512x256:100:flying:107 stripes512-100:60:512x256:100:staircase-stripes:108 \
         rep512-100:60:512x256:100:repetitive:109
 field = $(word $(2),$(subst :, ,$(1)))
-SET_NAMES := $(foreach s,$(SETS),$(call field,$(s),1))
+# Real trees join the same recipe (random optics recorded in meta.json, noise, the same
+# augmentation): make FT3D=path/to/FlyingThings3D MIDDLEBURY=path/to/middlebury-2014
+FT3D ?=
+MIDDLEBURY ?=
+TREE_N ?= 750
+TREES := $(if $(FT3D),ft3d:$(FT3D):110) $(if $(MIDDLEBURY),middlebury:$(MIDDLEBURY):111)
+SET_NAMES := $(foreach s,$(SETS),$(call field,$(s),1)) $(foreach t,$(TREES),$(call field,$(t),1))
 MANIFESTS := $(foreach n,$(SET_NAMES),$(DATA)/$(n)/manifest.json)
 
 .PHONY: all data train eval ablation ship
@@ -58,6 +64,14 @@ $(DATA)/$(call field,$(1),1)/manifest.json:
 	    --workers $(SYNTH_WORKERS) --out $(DATA)/$(call field,$(1),1) > /dev/null
 endef
 $(foreach s,$(SETS),$(eval $(call SET_RULE,$(s))))
+
+define TREE_RULE
+$(DATA)/$(call field,$(1),1)/manifest.json:
+	$(HDFD) --quiet synth --root $(call field,$(1),2) --train $(TREE_N) --test 0 \
+	    --seed $(call field,$(1),3) --workers $(SYNTH_WORKERS) \
+	    --out $(DATA)/$(call field,$(1),1) > /dev/null
+endef
+$(foreach t,$(TREES),$(eval $(call TREE_RULE,$(t))))
 
 TRAIN_ARGS := --arch hybrid --preset base --patch 256x128 --stride 64 --batch-size $(BATCH) \
     --steps $(STEPS) --lr 1e-3 --weight-decay 0 --lr-schedule cosine --warmup-steps 150 \

@@ -8,7 +8,9 @@ Each test triplet is predicted under five conditions:
   (the stereo cost volume alone);
 * ``no blur``: the defocused image replaced by the all-focus left (the blur says "all in
   focus"), optics given;
-* and SGBM (OpenCV, disparity range from the ground truth as in ``hdfd evaluate``).
+* SGBM (OpenCV, disparity range from the ground truth as in ``hdfd evaluate``);
+* and a constant: the median ground-truth disparity of the whole set everywhere (an oracle
+  constant, a sanity floor that any method must beat).
 
 Scores as ``hdfd evaluate`` (per image, then mean over images): MAE px and > 3 px %.
 
@@ -46,7 +48,9 @@ def score_set(model_path: str, data: Path) -> dict[str, metrics.Summary]:
     """Summary per condition (and ``sgbm``) over a set's test triplets."""
     method = resolve_model(model_path)
     triplets = io.find_triplets([data], split="test")
-    errors: dict[str, list] = {c: [] for c in (*CONDITIONS, "sgbm")}
+    errors: dict[str, list] = {c: [] for c in (*CONDITIONS, "sgbm", "constant")}
+    truths = [io.read_triplet(f, (), need_disparity=True).disparity for f in triplets]
+    constant_px = float(np.median(np.concatenate([t[np.isfinite(t)] for t in truths])))
     for folder in triplets:
         triplet = io.read_triplet(folder, ("defocus", "left", "right"), need_disparity=True)
         images = {n: triplet.image(n) for n in ("defocus", "left", "right")}
@@ -58,11 +62,12 @@ def score_set(model_path: str, data: Path) -> dict[str, metrics.Summary]:
         finite = truth[np.isfinite(truth)]
         sgbm = baselines.build_baseline("sgbm", float(finite.max()) + 1.0)
         errors["sgbm"].append(metrics.image_errors(sgbm.predict(images), truth))
+        errors["constant"].append(metrics.image_errors(np.full_like(truth, constant_px), truth))
     return {name: metrics.summarize(e) for name, e in errors.items()}
 
 
 def table(results: dict[str, dict[str, metrics.Summary]]) -> list[str]:
-    columns = (*CONDITIONS, "sgbm")
+    columns = (*CONDITIONS, "sgbm", "constant")
     lines = ["| set | " + " | ".join(columns) + " |", "|:---|" + "---:|" * len(columns)]
     for name, summaries in results.items():
         cells = []
