@@ -30,7 +30,7 @@ from torch import nn
 from hdfd_cli import __version__
 from hdfd_cli.errors import CheckpointError
 from hdfd_cli.io import atomic_path
-from hdfd_cli.models import ARCHS, NetConfig, build_model, config_to_dict
+from hdfd_cli.models import ARCHS, build_model, config_to_dict
 
 logger = logging.getLogger(__name__)
 
@@ -74,10 +74,9 @@ def _clean_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
 
 def _config_dict(config: Any, arch: str = "fusion") -> dict[str, Any]:
     """Model config as plain values (every NetConfig / HybridConfig field, validated)."""
-    from hdfd_cli.models.hybrid import HybridConfig
-    from hdfd_cli.models.names import ARCH_SPECS
+    from hdfd_cli.models._registry import config_type
 
-    kind = HybridConfig if ARCH_SPECS[arch].family == "hybrid" else NetConfig
+    kind = config_type(arch)
     if isinstance(config, kind):
         return config_to_dict(config)
     try:
@@ -90,7 +89,7 @@ def save_checkpoint(
     path: str | Path,
     model: nn.Module,
     arch: str,
-    config: NetConfig | Mapping[str, Any],
+    config: Any,
     metrics: Mapping[str, Any] | None = None,
     train_state: Mapping[str, Any] | None = None,
 ) -> Path:
@@ -100,7 +99,7 @@ def save_checkpoint(
         path: destination file.
         model: the network (a DDP / compiled wrapper is fine: prefixes are stripped).
         arch: one of `ARCHS`.
-        config: its NetConfig (or a dict of NetConfig fields).
+        config: its NetConfig or HybridConfig (or a dict of its fields).
         metrics: optional plain dict (e.g. validation MAE).
         train_state: optional plain dict (optimizer state_dict, epoch, step, RNG tensors...).
 

@@ -13,7 +13,8 @@ from hdfd_cli.models.hybrid import HybridConfig, HybridNetwork
 from hdfd_cli.models.names import ARCH_SPECS, ARCHS, INPUTS, PRESETS, default_preset
 from hdfd_cli.models.networks import FusionNetwork, NetConfig, SubNetwork
 
-__all__ = ["ARCHS", "INPUTS", "PRESETS", "build_model", "config_to_dict", "preset_config"]
+__all__ = ["ARCHS", "INPUTS", "PRESETS", "build_model", "config_to_dict", "config_type",
+           "preset_config"]
 
 _FUSION_MODE = {
     "fusion": "full",
@@ -35,6 +36,11 @@ _HYBRID_CONFIGS: dict[str, HybridConfig] = {
     "small": HybridConfig(features=24, volume_channels=8, refine_channels=12, full_channels=8),
     "tiny": HybridConfig(features=16, volume_channels=4, refine_channels=8, full_channels=4),
 }
+
+
+def config_type(arch: str) -> type:
+    """The config dataclass of an arch's family (NetConfig or HybridConfig)."""
+    return HybridConfig if ARCH_SPECS[arch].family == "hybrid" else NetConfig
 
 
 def preset_config(preset: str, arch: str = "fusion", **overrides: Any) -> Any:
