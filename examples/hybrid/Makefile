@@ -110,7 +110,7 @@ eval: $(foreach n,$(EVAL_NAMES),$(TAB)/$(n).json)
 $(TAB)/%.json: $(OUT)/eval/%/manifest.json
 	mkdir -p $(TAB)
 	$(HDFD) --quiet evaluate $(OUT)/eval/$* --model $(MODEL) --label hybrid --model fusion \
-	    --model stereo --baseline sgbm --format json > $@.tmp
+	    --label fusion --model stereo --label stereo --baseline sgbm --format json > $@.tmp
 	mv $@.tmp $@
 
 ablation: $(TAB)/ablation.md
