@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io as stdio
 import json
+import logging
 import sys
 import tempfile
 from pathlib import Path
@@ -273,9 +274,15 @@ def test_fuzz_metrics_jsonl(data, step):
 
 
 def _main(monkeypatch, capfd, args: list[str]) -> tuple[int, str]:
+    root = logging.getLogger()
+    saved = root.handlers[:], root.level
     monkeypatch.setattr(sys, "argv", ["hdfd", "-q", *args])
-    with pytest.raises(SystemExit) as info:
-        cli.main()
+    try:
+        with pytest.raises(SystemExit) as info:
+            cli.main()
+    finally:  # the CLI configures the root logger; leave it as the other tests expect
+        root.handlers[:], root.level = saved[0], saved[1]
+        logging.captureWarnings(False)
     return info.value.code, capfd.readouterr().err
 
 

@@ -5,6 +5,7 @@ not what was asked. (Fuzzing: test_fuzz.py; real SIGKILLs: test_crash.py.)"""
 from __future__ import annotations
 
 import json
+import logging
 import os
 import pickle
 import subprocess
@@ -97,6 +98,7 @@ def _copy_run(run: Path, to: Path) -> Path:
 
 
 def test_resume_with_a_truncated_config_json_uses_last_pt(stopped_run, tmp_path, caplog):
+    caplog.set_level(logging.WARNING)  # another test may have run the CLI with -q
     data, run = stopped_run
     run = _copy_run(run, tmp_path / "run")
     text = (run / "config.json").read_text()
@@ -117,6 +119,7 @@ def test_resume_with_damaged_config_and_checkpoint_is_one_clear_error(stopped_ru
 
 
 def test_resume_with_a_torn_metrics_line_drops_it(stopped_run, tmp_path, caplog):
+    caplog.set_level(logging.WARNING)  # another test may have run the CLI with -q
     data, run = stopped_run
     run = _copy_run(run, tmp_path / "run")
     with open(run / "metrics.jsonl", "a") as fh:
@@ -256,6 +259,7 @@ def test_synth_image_refuses_negative_disparity(tmp_path):
 
 
 def test_mixed_bit_depth_stereo_pair_is_reported(tmp_path, caplog):
+    caplog.set_level(logging.WARNING)  # another test may have run the CLI with -q
     rgb = np.random.default_rng(0).random((16, 16, 3), dtype=np.float32)
     folder = tmp_path / "t"
     write_triplet(folder, Triplet(left=rgb, right=rgb, defocus=rgb, meta={}), bits=16)
@@ -297,6 +301,7 @@ def test_smaller_rerun_removes_the_samples_beyond_the_manifest(tmp_path):
 
 
 def test_folders_the_manifest_does_not_list_are_not_part_of_the_dataset(tmp_path, caplog):
+    caplog.set_level(logging.WARNING)  # another test may have run the CLI with -q
     out = tmp_path / "ds"
     synthesize(None, out, SYNTH, progress=True)
     stray = out / "train" / "000009"  # e.g. left by an older hdfd or copied in by hand
