@@ -5,8 +5,12 @@ The paper's real-scene rig: two captures from a translation stage. Each capture 
 field, and the triplet is
 
 * ``left.png`` / ``right.png``: the central sub-aperture views (pinhole aperture: all in focus),
-* ``defocus.png``: shift-and-add refocus of the left light field over a disk of views,
-* ``meta.json``: calibration figures, refocus parameters, cameras' serials (written last).
+  cropped to the same sensor window (`pair_window`),
+* ``defocus.png``: shift-and-add refocus of the left light field over its valid views,
+* ``meta.json`` (written last): the optics ``focus_disparity_px`` (stereo px between left.png
+  and right.png of the points in focus in defocus.png) and ``K`` (blur radius px per px of
+  that disparity), always numbers (`optics`), calibration figures and coverage, the window,
+  refocus parameters, colour encoding, cameras' serials.
 
 No ``disparity.pfm`` (real captures have no ground truth). ``save_lightfield`` also writes
 ``views.png`` (all views tiled, row v, column u) and ``lightfield.npy`` (float16 sRGB
