@@ -15,3 +15,16 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(autouse=True)
+def _restore_root_logging():
+    """The CLI configures the root logger (its handler, its level: `-q` sets ERROR); restore
+    it after each test, so a CLI test cannot hide the next test's warnings from caplog."""
+    import logging
+
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    yield
+    root.handlers[:] = handlers
+    root.setLevel(level)

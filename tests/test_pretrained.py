@@ -59,7 +59,7 @@ def test_shipped_name_loads_and_runs(tmp_path, name):
 
 
 def test_unknown_name_lists_the_shipped_names():
-    with pytest.raises(InputError, match=r"nosuch: .*shipped: dfd, fusion, stereo"):
+    with pytest.raises(InputError, match=r"nosuch: .*shipped: dfd, fusion, hybrid, stereo"):
         methods.resolve_model("nosuch", device="cpu")
 
 
@@ -75,14 +75,14 @@ def test_paths_still_resolve_and_best_pt_is_named_after_its_run(tmp_path):
         methods.resolve_model(str(tmp_path / "missing.pt"), device="cpu")
 
 
-def test_infer_cli_uses_shipped_fusion_by_default(tmp_path):
+def test_infer_cli_uses_shipped_hybrid_by_default(tmp_path):
     _triplet(tmp_path / "t" / "0000")
     result = CliRunner().invoke(cli.cli, ["-q", "infer", str(tmp_path / "t"), "--out",
                                           str(tmp_path / "out"), "--device", "cpu",
                                           "--workers", "1"])
     assert result.exit_code == 0, result.output
     sidecar = io.read_json(tmp_path / "out" / "0000" / "disparity.json")
-    assert sidecar["model"]["source"] == "fusion" and sidecar["model"]["arch"] == "fusion"
+    assert sidecar["model"]["source"] == "hybrid" and sidecar["model"]["arch"] == "hybrid"
 
 
 def test_evaluate_labels_tell_a_run_from_the_shipped_model(tmp_path):
