@@ -206,7 +206,8 @@ def test_missing_optics_are_estimated_and_said_once(scenes, caplog):
     with caplog.at_level("WARNING"):
         for _ in range(2):
             estimate = method.predict(images)
-    said = [r.getMessage() for r in caplog.records if "estimated from the triplet" in r.getMessage()]
+    messages = [r.getMessage() for r in caplog.records]
+    said = [m for m in messages if "estimated from the triplet" in m]
     assert len(said) == 1 and np.isfinite(estimate).all()
     focus_px, k = (float(v) for v in method.model.last_estimated_optics[0])
-    assert 0 <= focus_px and 0 < k and f"K {k:.3f}" in said[0]
+    assert focus_px >= 0 and k > 0 and f"K {k:.3f}" in said[0]
