@@ -3,7 +3,8 @@
 For each name, ``RUNS/<name>/last.pt`` (the model after the last step) is re-saved as
 ``OUT/<name>.safetensors`` (weights, arch and net config only; no optimizer state) with the
 metrics it reached on the test split
-(the rows of an ``hdfd evaluate --format json`` report), and ``OUT/models.json`` indexes them:
+(the rows of an ``hdfd evaluate --format json`` report), and ``OUT/models.json`` indexes them
+(entries of other shipped models, such as ``hybrid``, are kept):
 
     python examples/paper/ship_models.py --runs build/paper/runs \
         --report build/paper/tables/shipped.json --out hdfd_cli/pretrained
@@ -58,7 +59,8 @@ def main() -> None:
     args = ap.parse_args()
     report = read_json(args.report)
     args.out.mkdir(parents=True, exist_ok=True)
-    index = {}
+    index_path = args.out / "models.json"  # other shipped models' entries (hybrid) are kept
+    index = read_json(index_path) if index_path.is_file() else {}
     for name in args.names:
         run = args.runs / name
         model, info = load_checkpoint(run / "last.pt")
