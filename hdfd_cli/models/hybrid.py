@@ -33,8 +33,9 @@ to ignore it. HybridNet measures both cues explicitly over one set of disparity 
    of the network stride (32 working px) and cropped back.
 6. **Unknown optics.** With no optics (NaN), the network first runs without evidence; where
    the images are textured, the best-fitting blur radius per pixel is then fit against that
-   stereo disparity with ``r = K·|d − d_f|`` (`estimate_optics`: a search over ``d_f``, a
-   robust slope for each), and the network runs again with the estimate.
+   stereo disparity with ``r = K·|d − d_f|`` (`estimate_optics`: a grid search over
+   (d_f, K) of a truncated-L1 residual with depth-balanced weights), and the network runs
+   again with the estimate.
 
 Inputs: ``defocus``, ``left``, ``right`` (B, 3, H, W) sRGB in [0, 1], and optionally
 ``optics`` (B, 2) = (d_f px, K px/px) with NaN rows for unknown optics. Output: a list of
