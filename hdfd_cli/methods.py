@@ -180,7 +180,7 @@ class ModelMethod:
         disparity = predict(self.model, tensors, precision=self.precision_used)
         out = disparity[:, 0].float().cpu().numpy()
         if self.uses_optics:
-            self._warn_estimated(getattr(self.model, "last_estimated_optics", None))
+            self._warn_estimated(getattr(self.model, "last_estimated_optics", None), optics)
             self._warn_saturated(out, range_px)
         return [np.ascontiguousarray(d) for d in out]
 
@@ -200,16 +200,20 @@ class ModelMethod:
             self.warned.add(kind)
             logger.warning(message, *args)
 
-    def _warn_estimated(self, estimated) -> None:
+    def _warn_estimated(self, estimated, given: np.ndarray) -> None:
         """Optics that were missing and were estimated from the triplet: say so, once."""
         if estimated is None:
             return
-        rows = [row for row in estimated.tolist() if all(math.isfinite(v) for v in row)]
-        if rows:
-            focus_px, k = rows[0]
+        for row, known in zip(estimated.tolist(), given.tolist()):
+            if not all(math.isfinite(v) for v in row):
+                continue
+            parts = [text for text, ok in ((f"focus disparity {row[0]:.1f} px", known[0]),
+                                           (f"K {row[1]:.3f}", known[1]))
+                     if not math.isfinite(ok)]
             self._warn_once("optics", "%s: optics missing (no focus_disparity_px/K in meta.json "
-                            "and no --focus-disparity/--aperture-k); estimated from the "
-                            "triplet: focus disparity %.1f px, K %.3f", self.name, focus_px, k)
+                            "or on the command line); estimated from the triplet: %s", self.name,
+                            ", ".join(parts) or "none")
+            return
 
     def _warn_saturated(self, disparities: np.ndarray, range_px: float) -> None:
         """Predictions piling up at the top of the range: the scene may exceed it."""
