@@ -158,9 +158,14 @@ def _score_all(triplets, methods, config: EvaluateConfig, progress, ground_truth
     scores = {m.name: _Scores() for m in methods}
     samples: list[report.FigureSample] = []
 
+    uses_optics = any(getattr(m, "uses_optics", False) for m in methods)
+
     def load(folder: Path) -> LoadedTriplet:
-        return load_triplet(folder, needed, need_disparity=True,
+        item = load_triplet(folder, needed, need_disparity=True,
                             ground_truth_px=ground_truths.pop(folder, None))
+        if uses_optics:
+            item.optics = triplet_optics(folder, config.optics)
+        return item
 
     with (
         io_pool(config.workers, "hdfd-read") as readers,
@@ -169,7 +174,7 @@ def _score_all(triplets, methods, config: EvaluateConfig, progress, ground_truth
         for index, item in enumerate(prefetch(readers, triplets, load, config.workers + 1)):
             if index == 0:
                 for method in methods:  # warm-up (lazy init, caches, cuDNN autotune)
-                    _predict_one(method, item, config.optics)
+                    _predict_one(method, item)
             estimates = {m.name: _score_one(m, item, scores[m.name], config) for m in methods}
             if config.figure is not None and index < config.figure_rows:
                 samples.append(_figure_sample(item, estimates, config))
@@ -177,18 +182,17 @@ def _score_all(triplets, methods, config: EvaluateConfig, progress, ground_truth
     return scores, samples
 
 
-def _predict_one(method: Method, item: LoadedTriplet,
-                 optics: OpticsOverride | None = None) -> tuple[np.ndarray, float]:
+def _predict_one(method: Method, item: LoadedTriplet) -> tuple[np.ndarray, float]:
     images = {n: item.images[n] for n in method.inputs}
-    if getattr(method, "uses_optics", False):
-        images[OPTICS_KEY] = triplet_optics(item.path, optics)
+    if getattr(method, "uses_optics", False) and item.optics is not None:
+        images[OPTICS_KEY] = item.optics
     start = time.perf_counter()
     estimate = method_batch_predict(method, [images])[0]
     return estimate, time.perf_counter() - start
 
 
 def _score_one(method, item: LoadedTriplet, scores: _Scores, config) -> np.ndarray:
-    estimate, seconds = _predict_one(method, item, config.optics)
+    estimate, seconds = _predict_one(method, item)
     if hasattr(method, "check_range"):
         method.check_range(item.ground_truth_px)
     errors = metrics.image_errors(estimate, item.ground_truth_px, config.max_disparity_px)

@@ -120,11 +120,6 @@ class ModelMethod:
         """The network reads (d_f, K) besides its images (HybridNet)."""
         return OPTICS_KEY in getattr(self.model, "optional_inputs", ())
 
-    @property
-    def representable_px(self) -> float | None:
-        """The largest disparity the network can output for a width (None: per width)."""
-        return self.max_disparity_px
-
     def describe(self) -> dict[str, Any]:
         """JSON-ready description, for sidecars and reports."""
         return {

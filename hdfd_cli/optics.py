@@ -83,6 +83,11 @@ def _meta_value(meta: object, key: str) -> float:
     return float(value) if math.isfinite(value) else math.nan
 
 
+def optics_from_meta(meta: object) -> np.ndarray:
+    """(d_f px, K) recorded in a parsed ``meta.json`` as float32 (2,); NaN where absent."""
+    return np.asarray([_meta_value(meta, key) for key in META_KEYS], dtype=np.float32)
+
+
 def triplet_optics(folder: Path, override: OpticsOverride | None = None) -> np.ndarray:
     """(d_f px, K) of a triplet as float32 (2,): flags, else ``meta.json``, else NaN.
 
@@ -94,6 +99,7 @@ def triplet_optics(folder: Path, override: OpticsOverride | None = None) -> np.n
         return np.full(2, np.nan, dtype=np.float32)
     meta_path = Path(folder) / "meta.json"
     meta = io.read_json(meta_path) if meta_path.is_file() else {}
+    recorded = optics_from_meta(meta)
     given = (override.focus_disparity_px, override.aperture_k)
-    values = [g if g is not None else _meta_value(meta, k) for g, k in zip(given, META_KEYS)]
-    return np.asarray(values, dtype=np.float32)
+    return np.asarray([g if g is not None else r for g, r in zip(given, recorded)],
+                      dtype=np.float32)

@@ -51,21 +51,12 @@ from torch.utils.data import Dataset, DistributedSampler
 
 from hdfd_cli.errors import InputError
 from hdfd_cli.io import read_triplet
+from hdfd_cli.optics import optics_from_meta
 
 logger = logging.getLogger(__name__)
 
 DISPARITY_KEY = "disparity"
 OPTICS_KEY = "optics"
-
-
-def triplet_optics(meta: dict) -> np.ndarray:
-    """(focus_disparity_px, K) of a triplet's meta.json as float32 (2,); NaN where absent."""
-    values = []
-    for key in ("focus_disparity_px", "K"):
-        value = meta.get(key)
-        ok = isinstance(value, int | float) and not isinstance(value, bool)
-        values.append(float(value) if ok and np.isfinite(value) else np.nan)
-    return np.asarray(values, dtype=np.float32)
 
 
 @dataclass(frozen=True)
@@ -146,7 +137,7 @@ def _triplet_arrays(folder: Path, image_names: Sequence[str],
     disparity = np.where(np.isfinite(disparity), disparity, np.nan).astype(np.float32)
     arrays[DISPARITY_KEY] = disparity[None]
     if optics:
-        arrays[OPTICS_KEY] = triplet_optics(triplet.meta if isinstance(triplet.meta, dict) else {})
+        arrays[OPTICS_KEY] = optics_from_meta(triplet.meta)
     return arrays
 
 

@@ -21,6 +21,12 @@ def _run(monkeypatch, *argv) -> int:
     return info.value.code
 
 
+def _extract_white_pair(monkeypatch, files: dict, out, views: int) -> int:
+    """lf-extract a left/right pair with their own white images (files L, R, Lw, Rw)."""
+    return _run(monkeypatch, "lf-extract", files["L"], files["R"], "--out", out, "--views",
+                views, "--white-left", files["Lw"], "--white-right", files["Rw"])
+
+
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
     """An Illum pair (two serials), their white images in several forms, and an F01 capture."""
@@ -380,23 +386,7 @@ def test_full_width_rotated_strip_pair(tmp_path, monkeypatch, generation, sensor
         files[side + "w"] = lfsim.write_white_lfp(tmp_path / f"{side}w.lfp", spec, plan, white)
         files[side + "gt"] = gt[2, 2]
     out = tmp_path / "o"
-    assert (
-        _run(
-            monkeypatch,
-            "lf-extract",
-            files["L"],
-            files["R"],
-            "--out",
-            out,
-            "--views",
-            5,
-            "--white-left",
-            files["Lw"],
-            "--white-right",
-            files["Rw"],
-        )
-        == 0
-    )
+    assert _extract_white_pair(monkeypatch, files, out, views=5) == 0
     meta = read_json(out / "meta.json")
     for side in ("left", "right"):
         cal = meta["cameras"][side]["calibration"]
@@ -493,23 +483,7 @@ def test_two_units_with_offset_lattices_are_cropped_to_one_scene_window(tmp_path
         )
         truth[side] = gt[3, 3]
     out = tmp_path / "o"
-    assert (
-        _run(
-            monkeypatch,
-            "lf-extract",
-            files["L"],
-            files["R"],
-            "--out",
-            out,
-            "--views",
-            7,
-            "--white-left",
-            files["Lw"],
-            "--white-right",
-            files["Rw"],
-        )
-        == 0
-    )
+    assert _extract_white_pair(monkeypatch, files, out, views=7) == 0
     meta = read_json(out / "meta.json")
     window = meta["window"]
     (ly, lx), (h, w) = window["left_origin_yx"], window["size_hw"]

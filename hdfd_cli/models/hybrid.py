@@ -476,7 +476,6 @@ class HybridNetwork(nn.Module):
         if not self.training and self.estimate_missing_optics and bool(missing.any()):
             estimate = estimate_optics(evidence, outputs[-1].detach(), optics.cpu()).to(optics)
             filled = torch.where(torch.isfinite(optics), optics, estimate)
-            filled[~missing] = optics[~missing]
             self.last_estimated_optics = torch.where(missing[:, None], filled, torch.nan)
             if bool(torch.isfinite(filled[missing]).all(dim=1).any()):
                 outputs = stages.run(evidence, filled)
