@@ -103,7 +103,7 @@ class SGBMBaseline:
             InputError: the left or right image is missing or their sizes differ.
         """
         left, right = _stereo_pair(images)
-        raw = _run_sgbm(_to_uint8(left), _to_uint8(right), self.num_disparities, self.block_size)
+        raw = run_sgbm(to_uint8(left), to_uint8(right), self.num_disparities, self.block_size)
         valid = raw >= 0
         self.last_valid_fraction = float(valid.mean())
         disparity = raw.astype(np.float32) / 16.0
@@ -131,12 +131,14 @@ def _stereo_pair(images: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]
     return left, right
 
 
-def _to_uint8(rgb01: np.ndarray) -> np.ndarray:
+def to_uint8(rgb01: np.ndarray) -> np.ndarray:
+    """Float image in [0, 1] (clipped) -> uint8, rounded to nearest."""
     return np.rint(np.clip(rgb01, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
-def _run_sgbm(left: np.ndarray, right: np.ndarray, num_disp: int, block: int) -> np.ndarray:
-    """Raw SGBM output as int16 ×16 fixed point, negative where invalid, (H, W)."""
+def run_sgbm(left: np.ndarray, right: np.ndarray, num_disp: int, block: int = 5) -> np.ndarray:
+    """Raw SGBM output of uint8 (H, W, 3) views: int16 ×16 fixed point, negative where
+    invalid, (H, W). ``num_disp`` is a multiple of 16; the parameters are `describe`'s."""
     import cv2
 
     matcher = cv2.StereoSGBM_create(

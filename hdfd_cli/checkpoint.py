@@ -289,6 +289,20 @@ def _validate_payload(path: Path, payload: Any) -> None:
         raise CheckpointError(f"{path}: config is not a dict")
 
 
+def _stored_config(arch: str, stored: Mapping[str, Any]) -> dict[str, Any]:
+    """A checkpoint's config with every field it lacks at the dataclass default.
+
+    A field added to a config after a checkpoint was written defaults to the layout that
+    checkpoint has, whatever today's preset says (e.g. HybridConfig.stereo_hint)."""
+    import dataclasses
+
+    from hdfd_cli.models._registry import config_type
+
+    defaults = {f.name: f.default for f in dataclasses.fields(config_type(arch))
+                if f.default is not dataclasses.MISSING}
+    return {**defaults, **stored}
+
+
 def _build_from_payload(path: Path, payload: dict[str, Any]) -> nn.Module:
     """The network described by a validated payload, with its weights loaded."""
     from hdfd_cli.errors import InputError
@@ -297,9 +311,8 @@ def _build_from_payload(path: Path, payload: dict[str, Any]) -> nn.Module:
     preset = payload.get("preset")
     arch = payload["arch"]
     try:
-        model = build_model(
-            arch, preset if isinstance(preset, str) else default_preset(arch), **payload["config"]
-        )
+        model = build_model(arch, preset if isinstance(preset, str) else default_preset(arch),
+                            **_stored_config(arch, payload["config"]))
     except (InputError, TypeError, ValueError) as err:
         raise CheckpointError(f"{path}: model config cannot be built ({err})") from None
     result = model.load_state_dict(payload["state_dict"], strict=False)
@@ -351,3 +364,56 @@ def load_checkpoint(
     info = {k: v for k, v in payload.items() if k != "state_dict"}
     info["path"] = str(path)
     return model.eval(), info
+
+
+def _widened(source: torch.Tensor, target: torch.Tensor) -> bool:
+    """Whether ``target`` is ``source`` with more input channels (dim 1), all else equal."""
+    return (source.ndim == target.ndim >= 2 and source.shape[0] == target.shape[0]
+            and source.shape[2:] == target.shape[2:] and source.shape[1] < target.shape[1])
+
+
+def warm_start(model: nn.Module, path: str | Path) -> dict[str, list[str]]:
+    """Start ``model`` from a checkpoint of the same arch whose layout may be older.
+
+    Tensors of equal shape are copied. A weight that gained input channels (an input appended
+    to a layer, e.g. HybridConfig.stereo_hint's) gets the old weights in its leading channels
+    and zeros in the new ones, so the network computes what the checkpoint's did until
+    training uses the new inputs. Anything else keeps its fresh initialisation.
+
+    Returns:
+        names per outcome: ``copied``, ``widened``, ``fresh`` (in the model, not usable from
+        the checkpoint) and ``dropped`` (in the checkpoint only).
+
+    Raises:
+        CheckpointError: unreadable checkpoint, or one of another arch than ``model.arch``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    if path.suffix.lower() == SAFETENSORS_SUFFIX:
+        payload = _read_safetensors(path, "cpu")
+    else:
+        payload = _torch_load(path, "cpu")
+    _validate_payload(path, payload)
+    arch = getattr(model, "arch", None)
+    if payload["arch"] != arch:
+        raise CheckpointError(f"{path}: a {payload['arch']} checkpoint cannot start a {arch} "
+                              "network")
+    source = payload["state_dict"]
+    state = model.state_dict()
+    report: dict[str, list[str]] = {"copied": [], "widened": [], "fresh": [], "dropped": []}
+    for name, target in state.items():
+        found = source.get(name)
+        if found is not None and found.shape == target.shape:
+            state[name] = found.to(target.dtype)
+            report["copied"].append(name)
+        elif found is not None and _widened(found, target):
+            grown = torch.zeros_like(target)
+            grown[:, : found.shape[1]] = found.to(target.dtype)
+            state[name] = grown
+            report["widened"].append(name)
+        else:
+            report["fresh"].append(name)
+    report["dropped"] = sorted(set(source) - set(state))
+    model.load_state_dict(state)
+    return report

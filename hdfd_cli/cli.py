@@ -558,6 +558,29 @@ def _parse_patch(ctx: click.Context, param: click.Parameter, value: str) -> tupl
     return width, height
 
 
+def _parse_model_options(ctx: click.Context, param: click.Parameter,
+                         values: tuple[str, ...]) -> dict:
+    """('stereo_hint=false', 'features=24') -> {'stereo_hint': False, 'features': 24}."""
+    options = {}
+    for item in values:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise click.BadParameter(f"expected NAME=VALUE, got {item!r}")
+        lowered = text.strip().lower()
+        if lowered in ("true", "false"):
+            value: object = lowered == "true"
+        else:
+            try:
+                value = int(text)
+            except ValueError:
+                try:
+                    value = float(text)
+                except ValueError:
+                    value = text
+        options[key.strip()] = value
+    return options
+
+
 def _parse_scale_range(value: str) -> tuple[float, float]:
     """'0.5:1' -> (0.5, 1.0)."""
     try:
@@ -622,6 +645,13 @@ def _parse_scale_range(value: str) -> tuple[float, float]:
               help="Start the disparity read-outs at the training mean (or He init).")
 @click.option("--max-minutes", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Stop (validate, save) after this much training time; --resume goes on.")
+@click.option("--model-option", "model_options", multiple=True, metavar="NAME=VALUE",
+              callback=_parse_model_options,
+              help="Replace a field of the preset's network config (repeatable), e.g. "
+                   "stereo_hint=false.")
+@click.option("--init-from", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Start from this checkpoint of the same arch (an older layout's layers that "
+                   "gained inputs start with zero weights for them).")
 @click.option("--resume", is_flag=True, help="Continue the run in --out exactly where it stopped.")
 @click.option("--overwrite", is_flag=True, help="Delete the run in --out and start again.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")

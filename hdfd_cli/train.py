@@ -58,13 +58,14 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from hdfd_cli import __version__
-from hdfd_cli.checkpoint import load_checkpoint, save_checkpoint
+from hdfd_cli.checkpoint import load_checkpoint, save_checkpoint, warm_start
 from hdfd_cli.errors import HdfdError, InputError
 from hdfd_cli.io import atomic_path, find_triplets, read_json, write_json
 from hdfd_cli.lock import folder_lock, remove_orphans
 from hdfd_cli.methods import resolve_device
 from hdfd_cli.metrics import image_errors, summarize
-from hdfd_cli.models import INPUTS, build_model, config_to_dict, predict, resolve_precision
+from hdfd_cli.models import (INPUTS, build_model, config_to_dict, predict, preset_config,
+                             resolve_precision)
 from hdfd_cli.models.inference import forget_inference_model
 from hdfd_cli.models.names import ARCH_SPECS, default_preset
 from hdfd_cli.models.names import TRAIN_PRECISIONS as TRAIN_PRECISIONS
@@ -126,6 +127,11 @@ class TrainConfig:
         scale_min, scale_max: scale and crop augmentation (:mod:`hdfd_cli.patches`): each
             patch is a random crop resized by a factor drawn from [scale_min, scale_max]
             (None: the fixed patch grid, the paper's recipe).
+        init_from: checkpoint of the same arch to start from instead of a fresh
+            initialisation (`checkpoint.warm_start`: equal tensors copied, layers that gained
+            inputs widened with zeros); ignored on resume, where last.pt holds the weights.
+        model_options: config fields of the network replaced in its preset (e.g.
+            ``{"stereo_hint": False}``, ``{"evidence_dropout": 0.5}``).
     """
 
     arch: str = "fusion"
@@ -158,6 +164,8 @@ class TrainConfig:
     max_minutes: float | None = None
     scale_min: float | None = None
     scale_max: float = 1.0
+    init_from: str | None = None
+    model_options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         positive = {"epochs": self.epochs, "batch_size": self.batch_size,
@@ -179,6 +187,10 @@ class TrainConfig:
             if self.preset not in presets:
                 raise InputError(f"unknown preset {self.preset!r} for {self.arch}; choose from "
                                  f"{', '.join(presets)}")
+            try:
+                preset_config(self.preset, self.arch, **self.model_options)
+            except (TypeError, ValueError) as err:
+                raise InputError(f"model options {self.model_options}: {err}") from None
         choices = (
             ("precision", self.precision, TRAIN_PRECISIONS),
             ("lr schedule", self.lr_schedule, LR_SCHEDULES),
@@ -1044,9 +1056,14 @@ def check_batch_norm_batch(config: TrainConfig, stride: int) -> None:
 def _train_in(data, run_dir: Path, config: TrainConfig, progress: bool | None, val_data,
               resuming: bool, ctx: DistContext) -> TrainResult:
     _seed_everything(config.seed)
-    model = build_model(config.arch, config.preset)
+    model = build_model(config.arch, config.preset, **config.model_options)
     if any(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in model.modules()):
         check_batch_norm_batch(config, int(model.stride))  # HybridNet has no BatchNorm
+    if config.init_from is not None and not resuming:
+        report = warm_start(model, config.init_from)
+        logger.info("started from %s: %d tensors copied, %d widened, %d fresh, %d dropped",
+                    config.init_from, *(len(report[k]) for k in
+                                        ("copied", "widened", "fresh", "dropped")))
     dataset, test_store = _build_data(data, val_data, config, int(model.stride))
     family = ARCH_SPECS[config.arch].family
     if config.readout_init == "mean" and not resuming and family == "paper":

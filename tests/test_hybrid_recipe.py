@@ -32,7 +32,7 @@ def test_training_sets_never_share_a_seed_with_the_test_sets(tmp_path):
 def test_a_stopped_run_is_resumed(tmp_path):
     text = _dry_run(tmp_path, "train")
     assert "--arch hybrid" in text and "--resume" not in text and "--scale-aug 0.5:1" in text
-    run = tmp_path / "runs" / "hybrid"
+    run = tmp_path / "runs" / "hybrid-stage1"
     run.mkdir(parents=True)
     (run / "last.pt").write_bytes(b"")
     for name in ("data",):
@@ -43,3 +43,11 @@ def test_a_stopped_run_is_resumed(tmp_path):
                 manifest.write_text(json.dumps({}))
     assert "--resume" in _dry_run(tmp_path, "train", "MINUTES=30")
     assert "--max-minutes 30" in _dry_run(tmp_path, "train", "MINUTES=30")
+
+
+def test_stage_two_starts_the_hint_layout_from_stage_one(tmp_path):
+    lines = [line for line in _dry_run(tmp_path, "train").splitlines() if " train " in line]
+    stage1, stage2 = lines
+    assert "--model-option stereo_hint=false" in stage1 and "--init-from" not in stage1
+    assert f"--init-from {tmp_path}/runs/hybrid-stage1/last.pt" in stage2
+    assert "stereo_hint" not in stage2 and f"--out {tmp_path}/runs/hybrid " in stage2

@@ -1,6 +1,6 @@
 # The shipped HybridNet (`hdfd_cli/pretrained/hybrid.safetensors`) from zero, and its tables.
 #
-#   make -C examples/hybrid            # = data train   (about 2 h on a 2-core CPU)
+#   make -C examples/hybrid            # = data train   (about 2.5 h on a 2-core CPU)
 #   make -C examples/hybrid MINUTES=40 # one 40-minute slice; run again to continue
 #   make -C examples/hybrid eval       # fresh-seed test sets, SGBM, the paper nets -> tables/
 #   make -C examples/hybrid ablation   # blur / optics ablations of the trained model
@@ -14,6 +14,11 @@
 # withholds the optics of 25 % of the samples (so one network serves triplets without optics).
 # best.pt is chosen on 30 held-out training triplets, never on a test split.
 #
+# Two stages: stage 1 trains the network without the SGBM hint (STEPS1, lr 1e-3); stage 2
+# starts the full layout from it (`train --init-from`: the layers that gain the hint's inputs
+# start with zero weights for them, so step 0 computes what stage 1 did) and trains STEPS2
+# more at lr 5e-4. The shipped model is stage 2's last.pt.
+#
 # Every target is a file written at the end of its step (a synth manifest, result.json, a
 # table), so an interrupted make continues; training resumes from last.pt (--resume, exact).
 SHELL := bash
@@ -26,11 +31,13 @@ PY ?= $(ROOT)/.venv/bin/python
 HDFD := $(PY) -m hdfd_cli
 OUT ?= $(ROOT)/build/hybrid
 DATA := $(OUT)/data
+RUN1 := $(OUT)/runs/hybrid-stage1
 RUN := $(OUT)/runs/hybrid
 TAB := $(OUT)/tables
 PRETRAINED ?= $(ROOT)/hdfd_cli/pretrained
 SYNTH_WORKERS ?= 2
-STEPS ?= 5000
+STEPS1 ?= 5000
+STEPS2 ?= 3500
 BATCH ?= 4
 MINUTES ?=
 THREADS ?=
@@ -73,20 +80,28 @@ $(DATA)/$(call field,$(1),1)/manifest.json:
 endef
 $(foreach t,$(TREES),$(eval $(call TREE_RULE,$(t))))
 
-TRAIN_ARGS := --arch hybrid --preset base --patch 256x128 --stride 64 --batch-size $(BATCH) \
-    --steps $(STEPS) --lr 1e-3 --weight-decay 0 --lr-schedule cosine --warmup-steps 150 \
-    --workers 0 --holdout 30 --val-limit 30 --scale-aug 0.5:1 --save-every 100 --seed 0 \
-    $(if $(MINUTES),--max-minutes $(MINUTES))
+COMMON_ARGS := --arch hybrid --preset base --patch 256x128 --stride 64 --batch-size $(BATCH) \
+    --weight-decay 0 --lr-schedule cosine --workers 0 --holdout 30 --val-limit 30 \
+    --scale-aug 0.5:1 --save-every 100 $(if $(MINUTES),--max-minutes $(MINUTES))
+STAGE1_ARGS := $(COMMON_ARGS) --steps $(STEPS1) --lr 1e-3 --warmup-steps 150 --seed 0 \
+    --model-option stereo_hint=false
+STAGE2_ARGS := $(COMMON_ARGS) --steps $(STEPS2) --lr 5e-4 --warmup-steps 100 --seed 1 \
+    --init-from $(RUN1)/last.pt
 
-# result.json is written only when the run has reached STEPS; a slice stops early and the
+# result.json is written only when a run has reached its steps; a slice stops early and the
 # next make resumes it.
-$(RUN)/result.json: $(MANIFESTS)
+define TRAIN_RULE
+$(1)/result.json: $(3)
+	mkdir -p $(dir $(1))
 	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS)) $(HDFD) --quiet train \
-	    $(foreach n,$(SET_NAMES),$(DATA)/$(n)/train) --out $(RUN) $(TRAIN_ARGS) \
-	    $(if $(wildcard $(RUN)/last.pt),--resume) --json > $(RUN).partial.json
-	$(PY) -c "import json,sys; r=json.load(open('$(RUN).partial.json')); \
-	    sys.exit(0 if r['steps'] >= $(STEPS) else 'run stopped at step %d of $(STEPS); make again to continue' % r['steps'])"
-	mv $(RUN).partial.json $@
+	    $(foreach n,$(SET_NAMES),$(DATA)/$(n)/train) --out $(1) $(2) \
+	    $$(if $$(wildcard $(1)/last.pt),--resume) --json > $(1).partial.json
+	$(PY) -c "import json,sys; r=json.load(open('$(1).partial.json')); \
+	    sys.exit(0 if r['steps'] >= $(4) else 'run stopped at step %d of $(4); make again to continue' % r['steps'])"
+	mv $(1).partial.json $$@
+endef
+$(eval $(call TRAIN_RULE,$(RUN1),$(STAGE1_ARGS),$(MANIFESTS),$(STEPS1)))
+$(eval $(call TRAIN_RULE,$(RUN),$(STAGE2_ARGS),$(MANIFESTS) $(RUN1)/result.json,$(STEPS2)))
 
 # --- evaluation on fresh seeds (never used in training or for choosing best.pt) -----------
 # big: the issue's 960x540 set (max disparity 120, seed 3); table1: the CPU-scale Table 1

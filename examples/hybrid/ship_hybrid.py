@@ -24,7 +24,20 @@ from hdfd_cli.io import read_json, write_json
 NAME = "hybrid"
 TRAIN_KEYS = ("arch", "preset", "steps", "batch_size", "lr", "lr_schedule", "warmup_steps",
               "weight_decay", "patch_width", "patch_height", "scale_min", "scale_max", "seed",
-              "holdout")
+              "holdout", "model_options")
+
+
+def train_recipe(run_config: dict) -> dict:
+    """The run's training settings, and those of the run it started from (``init_from``:
+    the stages of the recipe, first stage first under ``started_from``)."""
+    train = run_config["train"]
+    recipe = {k: train.get(k) for k in TRAIN_KEYS}
+    start = train.get("init_from")
+    if start:
+        parent = Path(start).parent / "config.json"
+        recipe["started_from"] = (train_recipe(read_json(parent)) if parent.is_file()
+                                  else {"checkpoint": Path(start).name})
+    return recipe
 
 
 def data_recipe(train_dirs: list[str]) -> dict:
@@ -80,7 +93,7 @@ def main() -> None:
         "arch": info["arch"],
         "preset": info.get("preset"),
         "config": info["config"],
-        "train": {k: config["train"].get(k) for k in TRAIN_KEYS},
+        "train": train_recipe(config),
         "data": data_recipe(config["data"]["train"]),
         "test_metrics": figures,
         "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),

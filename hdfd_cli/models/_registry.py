@@ -32,9 +32,11 @@ _PRESET_CONFIGS: dict[str, NetConfig] = {
 }
 # HybridNet widths: base is the shipped model; tiny is for tests.
 _HYBRID_CONFIGS: dict[str, HybridConfig] = {
-    "base": HybridConfig(),
-    "small": HybridConfig(features=24, volume_channels=8, refine_channels=12, full_channels=8),
-    "tiny": HybridConfig(features=16, volume_channels=4, refine_channels=8, full_channels=4),
+    "base": HybridConfig(stereo_hint=True),
+    "small": HybridConfig(features=24, volume_channels=8, refine_channels=12, full_channels=8,
+                          stereo_hint=True),
+    "tiny": HybridConfig(features=16, volume_channels=4, refine_channels=8, full_channels=4,
+                         stereo_hint=True),
 }
 
 
@@ -63,7 +65,28 @@ def preset_config(preset: str, arch: str = "fusion", **overrides: Any) -> Any:
         raise InputError(
             f"unknown model option(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}"
         )
+    for name, value in overrides.items():
+        _check_option_type(name, value, getattr(base, name))
     return dataclasses.replace(base, **overrides)
+
+
+def _check_option_type(name: str, value: Any, default: Any) -> None:
+    """An override must have its field's type (an int for a float field is fine).
+
+    Raises:
+        InputError: e.g. ``stereo_hint="yes"`` or ``features=2.5``.
+    """
+    if isinstance(default, bool) or isinstance(value, bool):
+        ok = isinstance(value, bool) and isinstance(default, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float))
+    elif isinstance(default, tuple):
+        ok = isinstance(value, (tuple, list))
+    else:
+        ok = isinstance(value, type(default))
+    if not ok:
+        raise InputError(f"model option {name}={value!r}: expected a "
+                         f"{type(default).__name__} like {default!r}")
 
 
 def build_model(arch: str, preset: str | None = None, **overrides: Any) -> nn.Module:

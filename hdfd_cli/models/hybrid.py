@@ -76,6 +76,10 @@ class HybridConfig:
         full_channels: width of the full-resolution refinement.
         work_max_disparity_px: largest disparity matched at the working scale.
         evidence_dropout: fraction of training samples whose evidence is withheld.
+        stereo_hint: also match with OpenCV SGBM at the working scale: its disparities vote
+            in the volume (one channel) and guide both refinements, and a learned gate at
+            full resolution decides per pixel how far to trust them (False: the layout of
+            the first shipped hybrid, kept so its checkpoints load).
     """
 
     features: int = 32
@@ -85,6 +89,7 @@ class HybridConfig:
     full_channels: int = 8
     work_max_disparity_px: float = 96.0
     evidence_dropout: float = 0.25
+    stereo_hint: bool = False
 
     def __post_init__(self) -> None:
         if self.features % self.groups or min(self.features, self.groups) < 1:
@@ -201,6 +206,32 @@ class Refinement(nn.Module):
         return disparity_px + _REFINE_SCALE_PX * self.residual(self.blocks(self.enter(x)))
 
 
+class GatedRefinement(Refinement):
+    """Refinement that may also take a hint disparity where a learned gate trusts it.
+
+    ``out = r + σ(g)·valid·(hint − r)`` with ``r`` the refined disparity and ``g`` a 3×3 conv
+    of the refinement's features (zero weights, bias −2 at initialisation: the hint is
+    nearly ignored until training says otherwise).
+    """
+
+    def __init__(self, c_guide: int, channels: int, dilations: tuple[int, ...]) -> None:
+        super().__init__(c_guide, channels, dilations)
+        self.gate = nn.Conv2d(channels, 1, 3, padding=1)
+        nn.init.zeros_(self.gate.weight)
+        nn.init.constant_(self.gate.bias, -2.0)
+
+    def forward(self, disparity_px: torch.Tensor, guide: torch.Tensor,  # noqa: D102
+                hint_px: torch.Tensor | None = None,
+                valid: torch.Tensor | None = None) -> torch.Tensor:
+        x = torch.cat([disparity_px / _REFINE_SCALE_PX, guide], dim=1)
+        features = self.blocks(self.enter(x))
+        refined = disparity_px + _REFINE_SCALE_PX * self.residual(features)
+        if hint_px is None:
+            return refined
+        trust = torch.sigmoid(self.gate(features)) * valid
+        return refined + trust * (hint_px - refined)
+
+
 # ------------------------------------------------------------------ the two volumes
 
 
@@ -217,6 +248,52 @@ def correlation_volume(left: torch.Tensor, right: torch.Tensor, hypotheses: int,
     for i in range(min(hypotheses, w)):
         volume[:, :, i, :, i:] = (lg[..., i:] * rg[..., : w - i]).mean(dim=2)
     return volume
+
+
+@dataclass
+class StereoHint:
+    """OpenCV SGBM's disparity of the working-scale left view.
+
+    Attributes:
+        disparity_px: (B, 1, h, w) in working px (0 where invalid).
+        valid: (B, 1, h, w) 1 where SGBM found a unique, left-right consistent match.
+    """
+
+    disparity_px: torch.Tensor
+    valid: torch.Tensor
+
+
+@torch.no_grad()
+def stereo_hint(left: torch.Tensor, right: torch.Tensor, max_disparity_px: float) -> StereoHint:
+    """SGBM (the `baselines` parameters, no hole filling) on each item of a batch.
+
+    Args:
+        left, right: (B, 3, h, w) sRGB [0, 1] at the working scale.
+        max_disparity_px: largest disparity searched, px of these images.
+    """
+    import numpy as np
+
+    from hdfd_cli.baselines import run_sgbm, to_uint8
+
+    num_disparities = max(16, 16 * (math.floor(max_disparity_px / 16.0) + 1))
+    raws = []
+    for lv, rv in zip(left.detach().float().cpu(), right.detach().float().cpu()):
+        pair = (to_uint8(view.permute(1, 2, 0).numpy()) for view in (lv, rv))
+        raws.append(run_sgbm(*(np.ascontiguousarray(x) for x in pair), num_disparities))
+    raw = torch.from_numpy(np.stack(raws)[:, None].astype(np.float32)).to(left.device)
+    valid = (raw >= 0).to(torch.float32)
+    return StereoHint(raw.clamp(min=0.0) / 16.0 * valid, valid)
+
+
+def hint_volume(hint: StereoHint, hypotheses: int) -> torch.Tensor:
+    """SGBM's votes per hypothesis at 1/4 resolution: (B, 1, D, h/4, w/4) in [0, 1].
+
+    Hypothesis i (4·i working px) gets each valid pixel's tent weight
+    ``max(0, 1 − |d/4 − i|)``, averaged over the 4×4 block (h, w multiples of 4).
+    """
+    steps = torch.arange(hypotheses, dtype=torch.float32, device=hint.valid.device)
+    tent = (1.0 - (hint.disparity_px / 4.0 - steps.view(1, -1, 1, 1)).abs()).clamp(min=0.0)
+    return F.avg_pool2d(tent * hint.valid, 4)[:, None]
 
 
 def linear_luminance(srgb: torch.Tensor) -> torch.Tensor:
@@ -440,10 +517,14 @@ class HybridNetwork(nn.Module):
         self.config = config
         self.max_disparity_px = float(config.work_max_disparity_px)
         self.extractor = FeatureExtractor(config.features)
-        self.aggregation = Aggregation(config.groups + 4, config.volume_channels)
+        hint = 1 if config.stereo_hint else 0
+        self.aggregation = Aggregation(config.groups + 4 + hint, config.volume_channels)
         half = config.features // 2
-        self.refine_half = Refinement(half + 1, config.refine_channels, (1, 4))
-        self.refine_full = Refinement(3, config.full_channels, (1,))
+        self.refine_half = Refinement(half + 1 + 2 * hint, config.refine_channels, (1, 4))
+        if config.stereo_hint:
+            self.refine_full: Refinement = GatedRefinement(3 + 3, config.full_channels, (1,))
+        else:
+            self.refine_full = Refinement(3, config.full_channels, (1,))
 
     # -- helpers ---------------------------------------------------------------------
 
@@ -500,6 +581,11 @@ class _Stages:
         self.work_hw = work_left.shape[-2:]
         hypotheses = torch.arange(net.config.hypotheses, dtype=torch.float32, device=left.device)
         self.disparities_px = hypotheses * 4.0 / self.scale
+        self.hint: StereoHint | None = None
+        if net.config.stereo_hint:
+            found = stereo_hint(work_left, work_right, net.config.work_max_disparity_px)
+            self.hint = StereoHint(F.pad(found.disparity_px, pad), F.pad(found.valid, pad))
+            self.hint_votes = hint_volume(self.hint, net.config.hypotheses).to(self.correlation)
 
     def _to_working(self, image: torch.Tensor) -> torch.Tensor:
         if self.scale >= 1.0:
@@ -510,9 +596,12 @@ class _Stages:
     def run(self, evidence: BlurEvidence, optics: torch.Tensor) -> list[torch.Tensor]:
         net = self.net
         qh, qw = self.correlation.shape[-2:]
-        volume = torch.cat([self.correlation,
-                            evidence_volume(evidence, self.disparities_px, optics, (qh, qw))
-                            .to(self.correlation)], dim=1)
+        parts = [self.correlation,
+                 evidence_volume(evidence, self.disparities_px, optics, (qh, qw))
+                 .to(self.correlation)]
+        if self.hint is not None:
+            parts.append(self.hint_votes)
+        volume = torch.cat(parts, dim=1)
         probability = torch.softmax(net.aggregation(volume), dim=1)
         steps = torch.arange(probability.shape[1], device=probability.device,
                              dtype=probability.dtype).view(1, -1, 1, 1)
@@ -521,14 +610,39 @@ class _Stages:
         up = F.interpolate(coarse_work, size=half_hw, mode="bilinear", align_corners=False)
         confidence = F.interpolate(probability.amax(dim=1, keepdim=True), size=half_hw,
                                    mode="bilinear", align_corners=False)
-        middle_half = net.refine_half(up / 2.0, torch.cat([self.half, confidence], dim=1))
+        guide_half = [self.half, confidence]
+        if self.hint is not None:
+            guide_half += self._hint_half()
+        middle_half = net.refine_half(up / 2.0, torch.cat(guide_half, dim=1))
         work_h, work_w = self.work_hw
         ratio = 1.0 / self.scale
         coarse = self._to_input(coarse_work[..., : (work_h + 3) // 4, : (work_w + 3) // 4], ratio)
         middle = self._to_input(middle_half[..., : (work_h + 1) // 2, : (work_w + 1) // 2] * 2.0,
                                 ratio)
-        final = net.refine_full(middle, self.left.float())
-        return [coarse, middle, final]
+        if self.hint is None:
+            return [coarse, middle, net.refine_full(middle, self.left.float())]
+        hint_px, valid = self._hint_full(ratio)
+        discrepancy = ((hint_px - middle).abs() / 4.0).clamp(max=4.0) * valid
+        guide = torch.cat([self.left.float(), hint_px / _REFINE_SCALE_PX, valid, discrepancy],
+                          dim=1)
+        return [coarse, middle, net.refine_full(middle, guide, hint_px, valid)]
+
+    def _hint_half(self) -> list[torch.Tensor]:
+        """The hint at 1/2 working resolution: [disparity (half-res px) / 32, valid]."""
+        votes = F.avg_pool2d(self.hint.disparity_px * self.hint.valid, 2)
+        valid = F.avg_pool2d(self.hint.valid, 2)
+        disparity = votes / valid.clamp(min=1e-6) / 2.0
+        return [(disparity / _REFINE_SCALE_PX).to(self.half), valid.to(self.half)]
+
+    def _hint_full(self, ratio: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """The hint at the input's resolution: (disparity in input px, valid in {0, 1})."""
+        work_h, work_w = self.work_hw
+        disparity = self.hint.disparity_px[..., :work_h, :work_w]
+        valid = self.hint.valid[..., :work_h, :work_w]
+        if self.scale >= 1.0:
+            return disparity, valid
+        up = F.interpolate(disparity, size=self.size_hw, mode="nearest") * ratio
+        return up, F.interpolate(valid, size=self.size_hw, mode="nearest")
 
     def _to_input(self, disparity_work_px: torch.Tensor, ratio: float) -> torch.Tensor:
         """Working-scale disparity map -> (B, 1, H, W) in input px (bilinear)."""
