@@ -204,7 +204,7 @@ def _parse_range(value: str) -> str | tuple[float, float]:
               help="Baseline for --depth, metres [default: meta.json].")
 @click.option("--max-disparity", "max_disparity_px", type=click.FloatRange(min=0, min_open=True),
               default=None, metavar="PX", help="Disparity range searched by cost-volume models "
-              "(hybrid) [default: 20 %% of the width, at least 96 px].")
+              "(hybrid) [default: 20 %% of the width, at least 32 px].")
 @_optics_options
 @pass_state
 def infer_command(

@@ -43,8 +43,10 @@ SATURATION_FRACTION = 0.005
 
 def default_max_disparity_px(width_px: int) -> float:
     """The hypothesis range a cost-volume model searches when none is given: 20 % of the
-    image width (192 px at 960 px), at least 96 px, rounded up to a multiple of 8."""
-    return float(max(96, 8 * math.ceil(0.2 * width_px / 8)))
+    image width (192 px at 960 px, 56 px at 256 px), at least 32 px, rounded up to a
+    multiple of 8. (A range below the network's matched 96 px is matched on an enlarged
+    image, up to its ``max_upscale``, with finer hypotheses.)"""
+    return float(max(32, 8 * math.ceil(0.2 * width_px / 8)))
 
 
 def resolve_device(device: str = "auto", local_rank: int | None = None):

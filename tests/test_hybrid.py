@@ -127,7 +127,9 @@ def test_any_size_and_batches_agree():
 def test_range_is_set_by_the_caller_not_the_training_data():
     model = build_model("hybrid", "tiny").eval()
     assert model.working_scale(96) == 1.0 and model.working_scale(192) == 0.5
-    assert default_max_disparity_px(960) == 192 and default_max_disparity_px(256) == 96
+    assert model.working_scale(32) == 2.0 and model.working_scale(64) == 1.5  # max_upscale 2
+    assert build_model("hybrid", "tiny", max_upscale=1.0).working_scale(32) == 1.0
+    assert default_max_disparity_px(960) == 192 and default_max_disparity_px(256) == 56
 
 
 def test_lens_k_and_command_line_override(tmp_path):
@@ -173,20 +175,27 @@ def far_scenes(tmp_path_factory):
 
 
 def test_beyond_the_paper_range_the_hybrid_follows_and_fusion_does_not(far_scenes, hybrid):
-    """The hybrid's output range is the hypothesis range, not the training set's: over
-    three scenes its 99th percentile reaches most of the truth's; fusion's stays near its
-    training range (2-31 px). (Its MAE is not yet within 2x SGBM's here; see the README.)"""
+    """On three held-out scenes whose disparities exceed the paper nets' training range
+    (2-31 px), the hybrid's MAE is within 2x SGBM's and fusion's is not; the hybrid's 99th
+    percentile reaches most of the truth's, fusion's stays near its training range."""
     fusion = resolve_model("fusion")
-    truth_p99, ours_p99, fusion_p99 = [], [], []
+    truth_p99, ours_p99, fusion_p99, ours_mae, fusion_mae, sgbm_mae = ([] for _ in range(6))
     for folder in far_scenes:
         images, truth = _arrays(folder)
         truth_p99.append(np.nanpercentile(truth, 99))
         ours = hybrid.predict({**images, OPTICS_KEY: triplet_optics(folder)})
+        theirs = fusion.predict(images)
         ours_p99.append(np.percentile(ours, 99))
-        fusion_p99.append(np.percentile(fusion.predict(images), 99))
+        fusion_p99.append(np.percentile(theirs, 99))
+        sgbm = build_baseline("sgbm", float(np.nanmax(truth)) + 1).predict(images)
+        ours_mae.append(_mae(ours, truth))
+        fusion_mae.append(_mae(theirs, truth))
+        sgbm_mae.append(_mae(sgbm, truth))
     assert min(truth_p99) > 45
     assert sum(ours_p99) > 0.6 * sum(truth_p99), (ours_p99, truth_p99)
     assert sum(fusion_p99) < 0.35 * sum(truth_p99), (fusion_p99, truth_p99)
+    assert sum(ours_mae) <= 2 * sum(sgbm_mae), (ours_mae, sgbm_mae)
+    assert sum(fusion_mae) > 2 * sum(sgbm_mae), (fusion_mae, sgbm_mae)
 
 
 def test_the_blur_carries_information_on_stripes(scenes, hybrid, caplog):

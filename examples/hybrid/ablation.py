@@ -8,6 +8,8 @@ Each test triplet is predicted under five conditions:
   (the stereo cost volume alone);
 * ``no blur``: the defocused image replaced by the all-focus left (the blur says "all in
   focus"), optics given;
+* ``no SGBM hint``: a network with the stereo hint (``stereo_hint``) run with an empty one,
+  optics given (how much it leans on SGBM; it never trained that way);
 * SGBM (OpenCV, disparity range from the ground truth as in ``hdfd evaluate``);
 * and a constant: the median ground-truth disparity of the whole set everywhere (an oracle
   constant, a sanity floor that any method must beat).
@@ -30,7 +32,8 @@ from hdfd_cli import baselines, io, metrics
 from hdfd_cli.methods import OPTICS_KEY, resolve_model
 from hdfd_cli.optics import OpticsOverride, triplet_optics
 
-CONDITIONS = ("optics given", "optics estimated", "no defocus volume", "no blur")
+CONDITIONS = ("optics given", "optics estimated", "no defocus volume", "no blur",
+              "no SGBM hint")
 
 
 def condition_inputs(images: dict[str, np.ndarray], folder: Path, condition: str):
@@ -41,24 +44,30 @@ def condition_inputs(images: dict[str, np.ndarray], folder: Path, condition: str
         return {**images, OPTICS_KEY: triplet_optics(folder, OpticsOverride(mode="estimate"))}, True
     if condition == "no defocus volume":
         return {**images, OPTICS_KEY: np.full(2, np.nan, np.float32)}, False
+    if condition == "no SGBM hint":
+        return {**images, OPTICS_KEY: triplet_optics(folder)}, True
     return {**images, "defocus": images["left"], OPTICS_KEY: triplet_optics(folder)}, True
 
 
 def score_set(model_path: str, data: Path) -> dict[str, metrics.Summary]:
     """Summary per condition (and ``sgbm``) over a set's test triplets."""
     method = resolve_model(model_path)
+    hinted = bool(getattr(method.model.config, "stereo_hint", False))
+    conditions = [c for c in CONDITIONS if hinted or c != "no SGBM hint"]
     triplets = io.find_triplets([data], split="test")
-    errors: dict[str, list] = {c: [] for c in (*CONDITIONS, "sgbm", "constant")}
+    errors: dict[str, list] = {c: [] for c in (*conditions, "sgbm", "constant")}
     truths = [io.read_triplet(f, (), need_disparity=True).disparity for f in triplets]
     constant_px = float(np.median(np.concatenate([t[np.isfinite(t)] for t in truths])))
     for folder in triplets:
         triplet = io.read_triplet(folder, ("defocus", "left", "right"), need_disparity=True)
         images = {n: triplet.image(n) for n in ("defocus", "left", "right")}
         truth = triplet.disparity
-        for condition in CONDITIONS:
+        for condition in conditions:
             inputs, estimate = condition_inputs(images, folder, condition)
             method.estimate_optics = estimate
+            method.model.use_stereo_hint = condition != "no SGBM hint"
             errors[condition].append(metrics.image_errors(method.predict(inputs), truth))
+        method.model.use_stereo_hint = True
         finite = truth[np.isfinite(truth)]
         sgbm = baselines.build_baseline("sgbm", float(finite.max()) + 1.0)
         errors["sgbm"].append(metrics.image_errors(sgbm.predict(images), truth))
@@ -67,7 +76,8 @@ def score_set(model_path: str, data: Path) -> dict[str, metrics.Summary]:
 
 
 def table(results: dict[str, dict[str, metrics.Summary]]) -> list[str]:
-    columns = (*CONDITIONS, "sgbm", "constant")
+    first = next(iter(results.values()))
+    columns = (*(c for c in CONDITIONS if c in first), "sgbm", "constant")
     lines = ["| set | " + " | ".join(columns) + " |", "|:---|" + "---:|" * len(columns)]
     for name, summaries in results.items():
         cells = []
@@ -85,7 +95,10 @@ def table(results: dict[str, dict[str, metrics.Summary]]) -> list[str]:
                          f"{100 * (blurless / given - 1):+.0f} %; without the defocus volume by "
                          f"{100 * (novolume / given - 1):+.0f} %; estimated optics "
                          f"{100 * (summaries['optics estimated'].mae_px / given - 1):+.0f} %; "
-                         f"MAE / SGBM {given / summaries['sgbm'].mae_px:.2f}.")
+                         f"MAE / SGBM {given / summaries['sgbm'].mae_px:.2f}"
+                         + (f"; an empty SGBM hint "
+                            f"{100 * (summaries['no SGBM hint'].mae_px / given - 1):+.0f} %"
+                            if "no SGBM hint" in summaries else "") + ".")
     return lines
 
 

@@ -14,6 +14,7 @@ sizes, disparity ranges, optics ranges, scene presets; read from the training tr
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 from collections import Counter
 from pathlib import Path
@@ -78,8 +79,14 @@ def main() -> None:
     ap.add_argument("--run", type=Path, required=True)
     ap.add_argument("--tables", type=Path, required=True)
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--max-upscale", type=float, default=None,
+                    help="inference setting to store in the shipped config (HybridConfig."
+                         "max_upscale; choose it on a validation set, never a test split)")
     args = ap.parse_args()
     model, info = load_checkpoint(args.run / "last.pt")
+    if args.max_upscale is not None:
+        model.config = dataclasses.replace(model.config, max_upscale=args.max_upscale)
+        info["config"] = {**info["config"], "max_upscale": args.max_upscale}
     config = read_json(args.run / "config.json")
     figures = test_figures(args.tables)
     headline = {name: f["methods"].get(NAME, {}).get("mae_px") for name, f in figures.items()}

@@ -32,11 +32,11 @@ _PRESET_CONFIGS: dict[str, NetConfig] = {
 }
 # HybridNet widths: base is the shipped model; tiny is for tests.
 _HYBRID_CONFIGS: dict[str, HybridConfig] = {
-    "base": HybridConfig(stereo_hint=True),
+    "base": HybridConfig(stereo_hint=True, max_upscale=2.0),
     "small": HybridConfig(features=24, volume_channels=8, refine_channels=12, full_channels=8,
-                          stereo_hint=True),
+                          stereo_hint=True, max_upscale=2.0),
     "tiny": HybridConfig(features=16, volume_channels=4, refine_channels=8, full_channels=4,
-                         stereo_hint=True),
+                         stereo_hint=True, max_upscale=2.0),
 }
 
 

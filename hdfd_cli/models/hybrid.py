@@ -23,6 +23,18 @@ to ignore it. HybridNet measures both cues explicitly over one set of disparity 
    stereo volume. A mask channel says whether optics (and so the evidence) are present; in
    training the evidence is withheld from 25 % of the samples, so one network serves
    triplets with and without optics.
+3b. **Stereo hint** (``stereo_hint``, no learned weights). OpenCV's SGBM (the `baselines`
+   parameters, at the working scale) is a strong, precise matcher wherever a scene is
+   textured across the baseline, and wrong in a way the volumes can see elsewhere (stripes
+   parallel to it, repetition, occlusions). Its disparities enter three times: as one
+   volume channel (each valid pixel's tent vote ``max(0, 1 − |d/4 − i|)`` for hypothesis
+   ``i``, averaged over the 4×4 block), as guide channels of both refinements, and through
+   a gate at full resolution, ``out = r + σ(g)·valid·(hint − r)``, whose logit ``g`` the
+   last refinement computes from the image, its own estimate and their discrepancy. The
+   gate keeps SGBM's sub-pixel precision where it is right, which the 4-px hypothesis grid
+   and the small refinements did not reach on their own (the first shipped hybrid had
+   57 % of pixels > 3 px off at 960×540, SGBM 20 %). Training starts this layout from one
+   trained without it (`checkpoint.warm_start`: the hint's new weights start at zero).
 4. **Aggregation and soft-argmin.** A small 3D hourglass over (hypothesis, y, x) mixes the
    two volumes (its weights are shared across hypotheses, so nothing ties the output to the
    training range); ``softmax`` over hypotheses and the expected disparity give sub-pixel
@@ -76,6 +88,9 @@ class HybridConfig:
         full_channels: width of the full-resolution refinement.
         work_max_disparity_px: largest disparity matched at the working scale.
         evidence_dropout: fraction of training samples whose evidence is withheld.
+        max_upscale: largest working scale s: a requested range below
+            ``work_max_disparity_px`` is matched on images enlarged up to this factor
+            (finer hypotheses in input px); 1: never enlarge.
         stereo_hint: also match with OpenCV SGBM at the working scale: its disparities vote
             in the volume (one channel) and guide both refinements, and a learned gate at
             full resolution decides per pixel how far to trust them (False: the layout of
@@ -89,6 +104,7 @@ class HybridConfig:
     full_channels: int = 8
     work_max_disparity_px: float = 96.0
     evidence_dropout: float = 0.25
+    max_upscale: float = 1.0
     stereo_hint: bool = False
 
     def __post_init__(self) -> None:
@@ -101,6 +117,8 @@ class HybridConfig:
             raise InputError("hybrid config: work_max_disparity_px must be in 8…1024")
         if not 0.0 <= self.evidence_dropout < 1.0:
             raise InputError("hybrid config: evidence_dropout must be in [0, 1)")
+        if not 1.0 <= self.max_upscale <= 4.0:
+            raise InputError("hybrid config: max_upscale must be in 1…4")
 
     @property
     def hypotheses(self) -> int:
@@ -511,6 +529,8 @@ class HybridNetwork(nn.Module):
     input_names = ("defocus", "left", "right")
     optional_inputs = ("optics",)
     estimate_missing_optics = True
+    use_stereo_hint = True
+    """False: a network built with the hint runs with an empty one (ablations only)."""
 
     def __init__(self, config: HybridConfig) -> None:
         super().__init__()
@@ -529,8 +549,9 @@ class HybridNetwork(nn.Module):
     # -- helpers ---------------------------------------------------------------------
 
     def working_scale(self, max_disparity_px: float) -> float:
-        """Resize factor s (≤ 1) that brings a disparity range into the matched range."""
-        return min(1.0, self.config.work_max_disparity_px / max(float(max_disparity_px), 1.0))
+        """Resize factor s (≤ max_upscale) that brings a disparity range to the matched one."""
+        return min(self.config.max_upscale,
+                   self.config.work_max_disparity_px / max(float(max_disparity_px), 1.0))
 
     def _draw_evidence_mask(self, optics: torch.Tensor) -> torch.Tensor:
         """Training only: withhold the optics of a random fraction of the samples."""
@@ -584,14 +605,19 @@ class _Stages:
         self.hint: StereoHint | None = None
         if net.config.stereo_hint:
             found = stereo_hint(work_left, work_right, net.config.work_max_disparity_px)
+            if not net.use_stereo_hint:
+                found = StereoHint(torch.zeros_like(found.disparity_px),
+                                   torch.zeros_like(found.valid))
             self.hint = StereoHint(F.pad(found.disparity_px, pad), F.pad(found.valid, pad))
             self.hint_votes = hint_volume(self.hint, net.config.hypotheses).to(self.correlation)
 
     def _to_working(self, image: torch.Tensor) -> torch.Tensor:
-        if self.scale >= 1.0:
+        if self.scale == 1.0:
             return image
         h, w = (max(1, round(n * self.scale)) for n in image.shape[-2:])
-        return F.interpolate(image, size=(h, w), mode="area")
+        if self.scale < 1.0:
+            return F.interpolate(image, size=(h, w), mode="area")
+        return F.interpolate(image, size=(h, w), mode="bilinear", align_corners=False)
 
     def run(self, evidence: BlurEvidence, optics: torch.Tensor) -> list[torch.Tensor]:
         net = self.net
@@ -639,7 +665,7 @@ class _Stages:
         work_h, work_w = self.work_hw
         disparity = self.hint.disparity_px[..., :work_h, :work_w]
         valid = self.hint.valid[..., :work_h, :work_w]
-        if self.scale >= 1.0:
+        if self.scale == 1.0:
             return disparity, valid
         up = F.interpolate(disparity, size=self.size_hw, mode="nearest") * ratio
         return up, F.interpolate(valid, size=self.size_hw, mode="nearest")
