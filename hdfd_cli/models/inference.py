@@ -137,6 +137,10 @@ def _cached_inference_model(model: nn.Module, precision: str, device: torch.devi
     return prepared
 
 
+RUNTIME_ATTRIBUTES = ("max_disparity_px", "estimate_missing_optics", "use_stereo_hint")
+"""Settings of a network read at each forward; copied onto the cached inference copy."""
+
+
 def forget_inference_model(model: nn.Module) -> None:
     """Drop the cached inference copy of a model.
 
@@ -203,7 +207,7 @@ def predict(
     for name in getattr(model, "optional_inputs", ()):
         if isinstance(images, Mapping) and images.get(name) is not None:
             batch[name] = images[name].to(run_device, torch.float32)
-    for name in ("max_disparity_px", "estimate_missing_optics"):
+    for name in RUNTIME_ATTRIBUTES:
         if hasattr(model, name):
             setattr(prepared, name, getattr(model, name))
     with torch.inference_mode():
