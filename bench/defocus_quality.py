@@ -7,7 +7,9 @@ blurred over a sharp background (d_f = 8), both sides blurred (d_f = 30). Second
 (issue 15), a stripe staircase: full-width fronto-parallel steps textured with horizontal
 stripes, d = 14 (top, background), 27 and 40 (bottom, nearest), each continuing behind the
 nearer step below it; regimes near step in focus (d_f = 40), far step in focus (d_f = 14),
-both blurred (d_f = 33.5).
+both blurred (d_f = 33.5). The same staircase with hard-edged stripes (a 0/1 square wave, no
+anti-aliasing: the case where an extrapolating continuation overshoots behind the edge) gives
+three more regimes at the same focus disparities.
 
 Reported per renderer: PSNR (sRGB, peak 1) over all pixels / the band within r_max + 1 px of
 a disparity edge / the interior, and the band's colour-bleeding (attribution) error: the same
@@ -38,6 +40,8 @@ from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 REGIMES = (("occluder in focus", 50.0), ("occluder blurred", 8.0), ("both blurred", 30.0))
 STAIR_REGIMES = (("stairs: near in focus", 40.0), ("stairs: far in focus", 14.0),
                  ("stairs: both blurred", 33.5))
+HARD_STAIR_REGIMES = (("hard stairs: near in focus", 40.0), ("hard stairs: far in focus", 14.0),
+                      ("hard stairs: both blurred", 33.5))
 RENDERERS = ("virtual", "naive", "scatter")
 MAX_KERNEL_PX = 23
 TARGETS = {"occluder in focus": (39.0, 0.005), "occluder blurred": (29.0, 0.005),
@@ -104,20 +108,23 @@ def build_layers(width: int, height: int, onehot: bool) -> list:
     return [bg, disc, fg]
 
 
-def stripes_texture(seed: int, h: int, w: int, period_px: float) -> np.ndarray:
-    """Horizontal stripes (constant along every row): soft square wave between two random
-    sRGB colours, ``(h, w, 3)``."""
+def stripes_texture(seed: int, h: int, w: int, period_px: float,
+                    hard: bool = False) -> np.ndarray:
+    """Horizontal stripes (constant along every row) between two random sRGB colours,
+    ``(h, w, 3)``: a soft square wave, or with ``hard`` a 0/1 one (no anti-aliasing)."""
     rng = np.random.default_rng(seed)
     y = np.arange(h, dtype=np.float64)[:, None]
-    wave = 0.5 + 0.5 * np.tanh(2.0 * np.sin(2 * np.pi * y / period_px + rng.uniform(0, 6.3)))
+    arg = np.sin(2 * np.pi * y / period_px + rng.uniform(0, 6.3))
+    wave = (arg > 0).astype(np.float64) if hard else 0.5 + 0.5 * np.tanh(2.0 * arg)
     c0, c1 = rng.uniform(0.1, 0.9, (2, 3))
     rows = np.clip(c0 + wave[..., None] * (c1 - c0), 0.0, 1.0).astype(np.float32)
     return np.repeat(rows, w, axis=1)
 
 
-def build_stairs(width: int, height: int, onehot: bool) -> list:
+def build_stairs(width: int, height: int, onehot: bool, hard: bool = False) -> list:
     """The stripe staircase of issue 15: fronto-parallel full-width steps, nearest at the
-    bottom, each in front of the step above it (an occlusion edge across the whole width)."""
+    bottom, each in front of the step above it (an occlusion edge across the whole width);
+    ``hard``: hard-edged stripes."""
     m = 40  # hidden rows below each step and margin around the frame, px
     layers = []
     for i, (top, d, period) in enumerate(STAIR_STEPS):
@@ -131,7 +138,7 @@ def build_stairs(width: int, height: int, onehot: bool) -> list:
             tex = np.zeros((h, w, 3), np.float32)
             tex[:, :, i] = 1.0
         else:
-            tex = stripes_texture(31 + i, h, w, period)
+            tex = stripes_texture(31 + i, h, w, period, hard)
         if top is None:
             layers.append(scenes.make_layer(tex, (0.0, 0.0, d), origin=(-m, y0), extend=True,
                                             name="stairs background"))
@@ -142,6 +149,10 @@ def build_stairs(width: int, height: int, onehot: bool) -> list:
         layers.append(scenes.make_layer(tex, (0.0, 0.0, d), origin=(-m, y0), coverage=cov,
                                         name=f"step {i}"))
     return layers
+
+
+def build_hard_stairs(width: int, height: int, onehot: bool) -> list:
+    return build_stairs(width, height, onehot, hard=True)
 
 
 def regions(disparity: np.ndarray, r_max: float) -> tuple[np.ndarray, np.ndarray]:
@@ -191,6 +202,18 @@ def run_regime(size, focus, step, spacing, build=None):
     return {"focus_disparity_px": focus, "K": K, "reference_seconds": t_ref, "renderers": rows}
 
 
+def cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo (Linux), else the platform's processor."""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="480x270")
@@ -210,11 +233,13 @@ def main() -> None:
     size = tuple(int(v) for v in args.size.lower().split("x"))
     TEXTURE.update(sigma_px=args.texture_sigma, contrast=args.contrast)
     TEXTURE_KIND["kind"] = args.texture
-    print(f"machine: {platform.node()} {platform.processor() or platform.machine()}, "
+    print(f"machine: {platform.node()} {cpu_model()}, "
           f"numpy {np.__version__}; size {size[0]}x{size[1]}, reference step {args.step} px, "
           f"virtual view spacing {args.spacing} px; texture {args.texture} {TEXTURE}")
     results, ok = {}, True
-    chosen = [(r, f, None) for r, f in REGIMES] + [(r, f, build_stairs) for r, f in STAIR_REGIMES]
+    chosen = [(r, f, None) for r, f in REGIMES] + \
+        [(r, f, build_stairs) for r, f in STAIR_REGIMES] + \
+        [(r, f, build_hard_stairs) for r, f in HARD_STAIR_REGIMES]
     if args.only:
         chosen = [c for c in chosen if args.only in c[0]]
     for regime, focus, build in chosen:
