@@ -19,7 +19,7 @@ Renderers (``RENDERERS``):
     along ±u the first warped sample on each side is found and the farther one (smaller
     disparity) is continued behind its occluder. The hidden colour is predicted by kriging
     along the edge normal from that surface's visible pixels, with the texture's correlation
-    estimated from the image (`_Continuation`): close to the edge it follows the visible
+    estimated from the image along the image axis nearer that normal (`_Continuation`): close to the edge it follows the visible
     texture, deeper it relaxes to the surface's local mean (against exact light-field defocus,
     `bench/defocus_quality.py`, this gains 1.0–3.6 dB in the depth-edge band over a plain
     local-mean fill). Cracks inside a surface take the neighbour's own colour. Views are
@@ -491,7 +491,9 @@ class _Continuation:
     surface). Its colour is predicted from the visible samples on the line ``e + k·n``
     (``e`` itself unless it looks mixed with the occluder, then up to `_LINE_SAMPLES` interior
     pixels of the same surface) by simple kriging around the surface's local mean, with the
-    texture correlation estimated from the image itself. Near the edge the prediction follows
+    texture correlation estimated from the image itself along the image axis (x or y)
+    nearer ``n`` (pooled over both, stripes along the edge look smooth across it and their
+    last stripe was extrapolated far behind the edge). Near the edge the prediction follows
     the visible texture (gradients, oscillations); deeper it relaxes to the local mean, which
     is the best guess when nothing is known.
 
@@ -508,14 +510,19 @@ class _Continuation:
         self.normal = _edge_normals(disp, edge)
         self.mean = _edge_means(image, shift_px, cell, interior)
         reach = min(_CORRELATION_LAGS, max_depth_px + _LINE_START_PX + _LINE_SAMPLES + 2)
+        # the correlation along the image axis nearer the edge normal (x, y): pooled over both,
+        # a texture that is constant along the edge (stripes) looks smooth across it and the
+        # continuation extrapolates its last stripe far behind the edge (issue 15)
         rho = _texture_correlation(image, disp, interior, reach)
-        tables = _kriging_tables(rho, max_depth_px + 2)
-        self.depths = tables.shape[3]
-        self.weights = tables.reshape(-1, tables.shape[4])  # row: config · depths + depth
+        tables = np.stack([_kriging_tables(r, max_depth_px + 2) for r in rho])
+        axis = (np.abs(self.normal[:, 1]) > np.abs(self.normal[:, 0])).astype(np.int64)
+        self.depths = tables.shape[4]
+        self.weights = tables.reshape(-1, tables.shape[5])  # row: config · depths + depth
         resid, config = self._lines(image.reshape(-1, 3), disp.ravel(), interior.ravel(), edge,
-                                    tables)
+                                    tables, axis)
         self.resid = resid
-        self.row0 = np.ravel_multi_index(config.T, tables.shape[:3]) * self.depths
+        self.row0 = np.ravel_multi_index(np.column_stack([axis, config]).T,
+                                         tables.shape[:4]) * self.depths
         # depth of a hole behind e = (e + s·u − hole)·n: the view-independent parts, in steps
         ey, ex = np.divmod(edge, self.w)
         nx, ny = self.normal[:, 0], self.normal[:, 1]
@@ -526,7 +533,7 @@ class _Continuation:
         self.nx = (nx / _DEPTH_STEP_PX).astype(np.float32)
         self.ny = (ny / _DEPTH_STEP_PX).astype(np.float32)
 
-    def _lines(self, rgb, disp, interior, edge, tables):
+    def _lines(self, rgb, disp, interior, edge, tables, axis):
         """Residual samples ``(E, 1 + M, 3)`` (slot 0: the edge pixel) and table configs."""
         m = _LINE_SAMPLES
         ey, ex = np.divmod(edge, self.w)
@@ -552,7 +559,7 @@ class _Continuation:
         resid[:, 1:] = (values - self.mean[:, None, :]) * used
         own = rgb[edge] - self.mean
         lag = np.maximum(start, 1) - 1
-        predicted = np.einsum("ns,nsc->nc", tables[0, lag, count, 0], resid)
+        predicted = np.einsum("ns,nsc->nc", tables[axis, 0, lag, count, 0], resid)
         steps = np.diff(values, axis=1) * used[:, 1:]
         rms_step = np.sqrt((steps**2).sum(axis=1) / np.maximum(count - 1, 1)[:, None])
         clean = (np.abs(own - predicted) <= _MIXED_KAPPA * rms_step + _MIXED_TOLERANCE).all(1)
@@ -592,13 +599,14 @@ def _edge_normals(disp: np.ndarray, edge: np.ndarray) -> np.ndarray:
 
 def _texture_correlation(image: np.ndarray, disp: np.ndarray, interior: np.ndarray,
                          lags: int) -> np.ndarray:
-    """Correlation ``ρ(τ)``, τ = 0…lags px, of the image texture within surfaces.
+    """Correlations ``ρ_x(τ), ρ_y(τ)`` ``(2, lags + 1)``, τ = 0…lags px, of the image texture
+    within surfaces, along x and along y.
 
     From interior anchor pixels on a regular grid (about `_CORRELATION_ANCHORS` of them),
-    pairs at horizontal and vertical lag τ count when both pixels are interior and their
-    disparities agree to within ``0.5 + 0.15·τ`` px; colour residuals are taken from the
-    anchors' mean. Tapered by ``cos²(π/2 · τ / _CORRELATION_LAGS)``. An untextured image
-    gives ``ρ = δ(τ)``.
+    pairs at horizontal (row 0) or vertical (row 1) lag τ count when both pixels are interior
+    and their disparities agree to within ``0.5 + 0.15·τ`` px; colour residuals are taken from
+    the anchors' mean. Tapered by ``cos²(π/2 · τ / _CORRELATION_LAGS)``. An untextured image
+    (or axis) gives ``ρ = δ(τ)``.
     """
     h, w = disp.shape
     stride = max(1, int(math.sqrt(h * w / _CORRELATION_ANCHORS)))
@@ -611,20 +619,22 @@ def _texture_correlation(image: np.ndarray, disp: np.ndarray, interior: np.ndarr
     mean = a_rgb.mean(axis=(0, 1)) if a_rgb.size else np.zeros(3, np.float32)
     a_resid = a_rgb - mean
     tau = np.arange(lags + 1)
-    num, den = np.zeros(lags + 1), np.zeros(lags + 1)
-    for py, px in ((anchor_y + 0 * tau, anchor_x + tau), (anchor_y + tau, anchor_x + 0 * tau)):
+    num, den = np.zeros((2, lags + 1)), np.zeros((2, lags + 1))
+    for axis, (py, px) in enumerate(((anchor_y + 0 * tau, anchor_x + tau),
+                                     (anchor_y + tau, anchor_x + 0 * tau))):
         inside = (px < w) & (py < h)
         partner = np.minimum(py, h - 1) * w + np.minimum(px, w - 1)
         pair = inside & flat_int[partner]
         pair &= np.abs(flat_disp[partner] - a_disp) <= 0.5 + 0.15 * tau
         prod = ((rgb[partner] - mean) * a_resid).sum(axis=2)
-        num += np.where(pair, prod, 0.0).sum(axis=0)
-        den += pair.sum(axis=0)
+        num[axis] = np.where(pair, prod, 0.0).sum(axis=0)
+        den[axis] = pair.sum(axis=0)
     cov = num / np.maximum(den, 1.0)
-    rho = np.zeros(lags + 1)
-    rho[0] = 1.0
-    if cov[0] > 1e-12:
-        rho = np.clip(cov / cov[0], -1.0, 1.0)
+    rho = np.zeros((2, lags + 1))
+    rho[:, 0] = 1.0
+    for axis in range(2):
+        if cov[axis, 0] > 1e-12:
+            rho[axis] = np.clip(cov[axis] / cov[axis, 0], -1.0, 1.0)
     return rho * np.cos(np.minimum(np.arange(lags + 1) / _CORRELATION_LAGS, 1.0) * math.pi / 2) ** 2
 
 

@@ -245,3 +245,59 @@ def test_shot_noise_matches_poisson_moments_on_both_sides_of_the_exact_split(mea
     assert abs(var / mu - 1.0) < 4 * math.sqrt((2.0 + 1.0 / mu) / n) + 0.01
     skew = float(((counts - counts.mean()) ** 3).mean() / var**1.5)
     assert abs(skew - 1.0 / math.sqrt(mu)) < 4 * math.sqrt(6.0 / n) + 0.01
+
+
+def _hard_stripe_edge_scene(w: int, h: int, edge: float, shared: bool):
+    """Issue 15: a far step (d = 27, hard horizontal stripes, period 12 px, light just above
+    the edge, dark just below it) continuing behind an in-focus near step (d = 40) whose top
+    edge is at row ``edge``; ``shared``: the near step carries the same stripes."""
+    m = 40
+    dark, light = np.array([0.05, 0.06, 0.07]), np.array([0.55, 0.60, 0.50])
+
+    def stripes(y0: int, n: int, period: float, phase: float, c0, c1):
+        y = np.arange(n, dtype=np.float64) + y0 - edge + phase
+        wave = ((y % period) < period / 2).astype(np.float64)[:, None]
+        rows = c0 + wave * (c1 - c0)
+        return np.repeat(rows[:, None, :], w + 2 * m, axis=1).astype(np.float32)
+
+    def step(top, bottom, d, tex):
+        y0 = -m if top is None else int(math.floor(top)) - 2
+        n = int(math.ceil(bottom)) + 3 - y0
+        y = y0 + np.arange(n, dtype=np.float64)
+        cov = np.clip(np.minimum(y + 0.5, bottom) - np.maximum(y - 0.5, -1e9 if top is None
+                                                               else top), 0.0, 1.0)
+        cov = np.repeat(cov[:, None], w + 2 * m, axis=1).astype(np.float32)
+        return scenes.make_layer(tex(y0, n), (0.0, 0.0, d), origin=(-m, y0), coverage=cov)
+
+    def far(y0, n):
+        return stripes(y0, n, 12.0, 6.0, dark, light)
+
+    def near(y0, n):
+        return far(y0, n) if shared else stripes(y0, n, 9.0, 0.0, light, dark)
+
+    return scenes.scene_from_layers(w, h, [step(None, edge + m, 27.0, far),
+                                           step(edge, h + m, 40.0, near)])
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_hidden_stripes_behind_an_in_focus_edge_are_not_extrapolated(shared):
+    """A hard-edged stripe staircase with the near step in focus: in the blurred far step's
+    rows above the edge, the virtual renderer is no worse than naive gather − 0.5 dB (with
+    shared stripes naive gather is exact there, and the virtual renderer must reach 40 dB).
+
+    (Kriging with the correlation pooled over x and y — stripes are constant along x, so the
+    texture looks smooth — continued the light stripe far behind the edge: 30.0 / 37.6 dB
+    against naive gather's 35.1 / exact; with the correlation along y, 47.1 / 46.9 dB.)
+    """
+    w, h, edge = 120, 80, 44.5
+    scene = _hard_stripe_edge_scene(w, h, edge, shared)
+    aif, disp = scenes.render_view(scene, 0.0, 0.0)
+    k = defocus.aperture_from_max_kernel(disp, 40.0, 23)
+    ref = scenes.render_defocus_exact(scene, 40.0, k, max_step_px=1.0)
+    band = np.zeros((h, w), bool)
+    band[int(edge) - 12 : int(edge) + 1, 13:-13] = True  # the far step's rows within r_max + 1
+    score = {}
+    for name in ("virtual", "naive"):
+        out = defocus.defocus_linear(srgb_to_linear(aif), disp, 40.0, k, name)
+        score[name] = _psnr(linear_to_srgb(np.clip(out, 0, 1))[band], ref[band])
+    assert score["virtual"] >= min(score["naive"] - 0.5, 40.0), score
