@@ -19,11 +19,12 @@ Renderers (``RENDERERS``):
     along ±u the first warped sample on each side is found and the farther one (smaller
     disparity) is continued behind its occluder. The hidden colour is predicted by kriging
     along the edge normal from that surface's visible pixels, with the texture's correlation
-    estimated from the image along the image axis nearer that normal (`_Continuation`): close to the edge it follows the visible
-    texture, deeper it relaxes to the surface's local mean (against exact light-field defocus,
-    `bench/defocus_quality.py`, this gains 1.0–3.6 dB in the depth-edge band over a plain
-    local-mean fill). Cracks inside a surface take the neighbour's own colour. Views are
-    averaged on the fly, weighted by each cell's area inside the disk. Anti-aliasing: the cell
+    estimated from the image along the image axis (x or y) nearer that normal
+    (`_Continuation`): close to the edge it follows the visible texture, deeper it relaxes to
+    the surface's local mean (against exact light-field defocus, `bench/defocus_quality.py`,
+    this gains 1.0–3.6 dB in the depth-edge band over a plain local-mean fill). Cracks inside
+    a surface take the neighbour's own colour. Views are averaged on the fly, weighted by each
+    cell's area inside the disk. Anti-aliasing: the cell
     spacing ``g`` is chosen so that neighbouring views shift the most-blurred pixel by
     ``view_spacing_px``; each source pixel is pre-filtered by a box the size of its own
     footprint of one cell (``g·K·|d − d_f|`` px), computed per footprint level and normalised
