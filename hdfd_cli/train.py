@@ -64,8 +64,14 @@ from hdfd_cli.io import atomic_path, find_triplets, read_json, write_json
 from hdfd_cli.lock import folder_lock, remove_orphans
 from hdfd_cli.methods import resolve_device
 from hdfd_cli.metrics import image_errors, summarize
-from hdfd_cli.models import (INPUTS, build_model, config_to_dict, predict, preset_config,
-                             resolve_precision)
+from hdfd_cli.models import (
+    INPUTS,
+    build_model,
+    config_to_dict,
+    predict,
+    preset_config,
+    resolve_precision,
+)
 from hdfd_cli.models.inference import forget_inference_model
 from hdfd_cli.models.names import ARCH_SPECS, default_preset
 from hdfd_cli.models.names import TRAIN_PRECISIONS as TRAIN_PRECISIONS

@@ -52,7 +52,8 @@ def test_the_gate_takes_the_hint_only_where_it_is_valid_and_trusted():
     with torch.no_grad():
         refine.gate.bias.fill_(30.0)  # trust fully
         out = refine(disparity, guide, hint, valid)
-    assert torch.allclose(out[..., :4], hint[..., :4]) and torch.allclose(out[..., 4:], disparity[..., 4:])
+    assert torch.allclose(out[..., :4], hint[..., :4])
+    assert torch.allclose(out[..., 4:], disparity[..., 4:])
     with torch.no_grad():
         refine.gate.bias.fill_(-30.0)
         assert torch.allclose(refine(disparity, guide, hint, valid), disparity)
