@@ -328,6 +328,18 @@ def _build_from_payload(path: Path, payload: dict[str, Any]) -> nn.Module:
     return model
 
 
+def _read_payload(path: Path, map_location: Any) -> dict[str, Any]:
+    """A checkpoint file's validated payload (either format), weights not yet in a model."""
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    if path.suffix.lower() == SAFETENSORS_SUFFIX:
+        payload = _read_safetensors(path, map_location)
+    else:
+        payload = _torch_load(path, map_location)
+    _validate_payload(path, payload)
+    return payload
+
+
 def load_checkpoint(
     path: str | Path, map_location: Any = "cpu"
 ) -> tuple[nn.Module, dict[str, Any]]:
@@ -346,13 +358,7 @@ def load_checkpoint(
             format version, weights that do not fit the arch.
     """
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
-    if path.suffix.lower() == SAFETENSORS_SUFFIX:
-        payload = _read_safetensors(path, map_location)
-    else:
-        payload = _torch_load(path, map_location)
-    _validate_payload(path, payload)
+    payload = _read_payload(path, map_location)
     try:
         model = _build_from_payload(path, payload)
     except RuntimeError as err:  # shape mismatch inside load_state_dict
@@ -388,13 +394,7 @@ def warm_start(model: nn.Module, path: str | Path) -> dict[str, list[str]]:
         CheckpointError: unreadable checkpoint, or one of another arch than ``model.arch``.
     """
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
-    if path.suffix.lower() == SAFETENSORS_SUFFIX:
-        payload = _read_safetensors(path, "cpu")
-    else:
-        payload = _torch_load(path, "cpu")
-    _validate_payload(path, payload)
+    payload = _read_payload(path, "cpu")
     arch = getattr(model, "arch", None)
     if payload["arch"] != arch:
         raise CheckpointError(f"{path}: a {payload['arch']} checkpoint cannot start a {arch} "

@@ -5,11 +5,12 @@ the training disparities look like, not how to measure them, and with the paper'
 unstated optics the blur only says ``K·|d − d_f|`` with scale and zero unknown, so they learn
 to ignore it. HybridNet measures both cues explicitly over one set of disparity hypotheses:
 
-1. **Working scale.** The network matches at most ``work_max_disparity_px`` (96 px) of
-   disparity: an input whose requested range ``max_disparity_px`` is larger is resized by
-   ``s = 96 / max_disparity_px`` (disparities, and blur radii, scale by ``s`` too; ``K`` does
-   not), so the cost of a run is bounded whatever the image size. The refinement (5) runs at
-   the input's full resolution, so the output keeps every pixel.
+1. **Working scale.** The network matches ``work_max_disparity_px`` (96 px) of disparity:
+   an input is resized by ``s = 96 / max_disparity_px`` (its requested range), at most
+   ``max_upscale`` (disparities scale by ``s``; ``K`` does not). A large range is matched on
+   a shrunk image, so the cost of a run is bounded whatever the image size; a small one on
+   an enlarged image, so its hypotheses are finer than 4 input px. The refinement (5) runs
+   at the input's full resolution, so the output keeps every pixel.
 2. **Stereo cost volume** (GwcNet-style group-wise correlation, cheap on a CPU): a shared
    feature extractor to 1/4 of the working resolution, then for every hypothesis
    ``d_i = 4·i`` working px (``i = 0 … D−1``, ``D = 96/4 + 1``) the per-group mean of
@@ -78,7 +79,7 @@ _FIT_PIXELS = 4000  # reliable pixels used by the optics fit (evenly subsampled)
 
 @dataclass(frozen=True)
 class HybridConfig:
-    """Widths of HybridNet.
+    """Widths and settings of HybridNet.
 
     Attributes:
         features: extractor width at 1/4 working resolution (1/2: half of it).
