@@ -75,7 +75,7 @@ class SGBMBaseline:
     def num_disparities(self) -> int:
         """Smallest multiple of 16 strictly above ``max_disparity_px`` (at least 16)."""
         top = DEFAULT_MAX_DISPARITY_PX if self.max_disparity_px is None else self.max_disparity_px
-        return max(16, 16 * (math.floor(top / 16.0) + 1))
+        return sgbm_num_disparities(top)
 
     def describe(self) -> dict[str, Any]:
         """Parameters as run, for reports."""
@@ -129,6 +129,12 @@ def _stereo_pair(images: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]
     if left.shape != right.shape:
         raise InputError(f"SGBM: left {left.shape} and right {right.shape} differ in size")
     return left, right
+
+
+def sgbm_num_disparities(max_disparity_px: float) -> int:
+    """SGBM's search width for a range: the smallest multiple of 16 strictly above
+    ``max_disparity_px`` (at least 16)."""
+    return max(16, 16 * (math.floor(max_disparity_px / 16.0) + 1))
 
 
 def to_uint8(rgb01: np.ndarray) -> np.ndarray:

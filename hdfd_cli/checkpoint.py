@@ -15,6 +15,7 @@ from the JSON as {"__tensor__": "train_state/<n>"}.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import pickle
@@ -294,8 +295,6 @@ def _stored_config(arch: str, stored: Mapping[str, Any]) -> dict[str, Any]:
 
     A field added to a config after a checkpoint was written defaults to the layout that
     checkpoint has, whatever today's preset says (e.g. HybridConfig.stereo_hint)."""
-    import dataclasses
-
     from hdfd_cli.models._registry import config_type
 
     defaults = {f.name: f.default for f in dataclasses.fields(config_type(arch))

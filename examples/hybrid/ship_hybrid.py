@@ -14,7 +14,6 @@ sizes, disparity ranges, optics ranges, scene presets; read from the training tr
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import hashlib
 from collections import Counter
 from pathlib import Path
@@ -84,8 +83,7 @@ def main() -> None:
                          "max_upscale; choose it on a validation set, never a test split)")
     args = ap.parse_args()
     model, info = load_checkpoint(args.run / "last.pt")
-    if args.max_upscale is not None:
-        model.config = dataclasses.replace(model.config, max_upscale=args.max_upscale)
+    if args.max_upscale is not None:  # save_checkpoint writes this config, not model.config
         info["config"] = {**info["config"], "max_upscale": args.max_upscale}
     config = read_json(args.run / "config.json")
     figures = test_figures(args.tables)

@@ -221,8 +221,14 @@ class Refinement(nn.Module):
         nn.init.zeros_(self.residual.bias)
 
     def forward(self, disparity_px: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        return self._refine(disparity_px, guide)[0]
+
+    def _refine(self, disparity_px: torch.Tensor,
+                guide: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(refined disparity px, the features it was computed from)."""
         x = torch.cat([disparity_px / _REFINE_SCALE_PX, guide], dim=1)
-        return disparity_px + _REFINE_SCALE_PX * self.residual(self.blocks(self.enter(x)))
+        features = self.blocks(self.enter(x))
+        return disparity_px + _REFINE_SCALE_PX * self.residual(features), features
 
 
 class GatedRefinement(Refinement):
@@ -242,9 +248,7 @@ class GatedRefinement(Refinement):
     def forward(self, disparity_px: torch.Tensor, guide: torch.Tensor,  # noqa: D102
                 hint_px: torch.Tensor | None = None,
                 valid: torch.Tensor | None = None) -> torch.Tensor:
-        x = torch.cat([disparity_px / _REFINE_SCALE_PX, guide], dim=1)
-        features = self.blocks(self.enter(x))
-        refined = disparity_px + _REFINE_SCALE_PX * self.residual(features)
+        refined, features = self._refine(disparity_px, guide)
         if hint_px is None:
             return refined
         trust = torch.sigmoid(self.gate(features)) * valid
@@ -292,9 +296,9 @@ def stereo_hint(left: torch.Tensor, right: torch.Tensor, max_disparity_px: float
     """
     import numpy as np
 
-    from hdfd_cli.baselines import run_sgbm, to_uint8
+    from hdfd_cli.baselines import run_sgbm, sgbm_num_disparities, to_uint8
 
-    num_disparities = max(16, 16 * (math.floor(max_disparity_px / 16.0) + 1))
+    num_disparities = sgbm_num_disparities(max_disparity_px)
     raws = []
     for lv, rv in zip(left.detach().float().cpu(), right.detach().float().cpu()):
         pair = (to_uint8(view.permute(1, 2, 0).numpy()) for view in (lv, rv))
@@ -605,12 +609,16 @@ class _Stages:
         self.disparities_px = hypotheses * 4.0 / self.scale
         self.hint: StereoHint | None = None
         if net.config.stereo_hint:
-            found = stereo_hint(work_left, work_right, net.config.work_max_disparity_px)
-            if not net.use_stereo_hint:
-                found = StereoHint(torch.zeros_like(found.disparity_px),
-                                   torch.zeros_like(found.valid))
+            if net.use_stereo_hint:
+                found = stereo_hint(work_left, work_right, net.config.work_max_disparity_px)
+            else:
+                empty = work_left.new_zeros(work_left.shape[0], 1, *work_left.shape[-2:])
+                found = StereoHint(empty, empty)
             self.hint = StereoHint(F.pad(found.disparity_px, pad), F.pad(found.valid, pad))
+            # independent of the optics: built once, used by every volume run
             self.hint_votes = hint_volume(self.hint, net.config.hypotheses).to(self.correlation)
+            self.hint_half = self._hint_half()
+            self.hint_full = self._hint_full(1.0 / self.scale)
 
     def _to_working(self, image: torch.Tensor) -> torch.Tensor:
         if self.scale == 1.0:
@@ -639,7 +647,7 @@ class _Stages:
                                    mode="bilinear", align_corners=False)
         guide_half = [self.half, confidence]
         if self.hint is not None:
-            guide_half += self._hint_half()
+            guide_half += self.hint_half
         middle_half = net.refine_half(up / 2.0, torch.cat(guide_half, dim=1))
         work_h, work_w = self.work_hw
         ratio = 1.0 / self.scale
@@ -648,7 +656,7 @@ class _Stages:
                                 ratio)
         if self.hint is None:
             return [coarse, middle, net.refine_full(middle, self.left.float())]
-        hint_px, valid = self._hint_full(ratio)
+        hint_px, valid = self.hint_full
         discrepancy = ((hint_px - middle).abs() / 4.0).clamp(max=4.0) * valid
         guide = torch.cat([self.left.float(), hint_px / _REFINE_SCALE_PX, valid, discrepancy],
                           dim=1)
