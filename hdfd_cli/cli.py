@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -148,7 +149,8 @@ def _precision_option(func):
     return click.option(
         "--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto",
         envvar="HDFD_PRECISION", show_envvar=True,
-        help="Network precision (auto: bf16 on CUDA and AMX/AVX512-BF16 CPUs, else fp32).",
+        help="Network precision (auto: bf16 on CUDA and AMX/AVX512-BF16 CPUs for a model "
+        "whose bf16 output was verified against fp32, else fp32).",
     )(func)
 
 
@@ -622,7 +624,8 @@ def _parse_scale_range(value: str) -> tuple[float, float]:
                    "[MIN, MAX] (e.g. 0.5:1; default: the fixed patch grid).")
 @click.option("--precision", type=click.Choice(names.TRAIN_PRECISIONS),
               default="auto", envvar="HDFD_PRECISION", show_envvar=True,
-              help="auto: bf16 on CUDA and AMX/AVX512-BF16 CPUs, else fp32.")
+              help="auto: bf16 on CUDA and AMX/AVX512-BF16 CPUs for an arch whose bf16 "
+              "output was verified against fp32, else fp32.")
 @click.option("--seed", type=int, default=0, help="Initialisation, patch order and flips.")
 @click.option("--val", "val_data", multiple=True, type=click.Path(exists=True),
               help="Extra test triplets (a dataset's test/ split is used anyway).")
@@ -864,14 +867,28 @@ def models_command(archs: tuple[str, ...], presets: tuple[str, ...], size: str, 
 # --- end models ---
 
 
+INTERNAL_ERROR_EXIT = 70
+"""Exit status of an error no check anticipated (sysexits' EX_SOFTWARE): a bug to report."""
+
+
 def main() -> None:
     """Console-script entry point: runs the group and maps library errors to exit codes."""
     enable_huge_page_tensors()
+    run_guarded(lambda: cli.main(prog_name="hdfd", standalone_mode=False), "hdfd")
+
+
+def run_guarded(func: Callable[[], object], prog: str) -> None:
+    """Run an entry point; every failure becomes one line on stderr and an exit status.
+
+    0 success, 1 an error the library names (bad input, bad file, OS error), 2 usage
+    (Click), 70 an error no check anticipated, 130 interrupted. ``--debug`` among the
+    arguments re-raises with the traceback. Also used by the ``examples/`` scripts.
+    """
     debug = "--debug" in sys.argv[1:]
     try:
-        cli.main(prog_name="hdfd", standalone_mode=False)
+        func()
     except click.exceptions.Abort:
-        click.echo("hdfd: interrupted", err=True)
+        click.echo(f"{prog}: interrupted", err=True)
         sys.exit(130)
     except click.ClickException as err:
         err.show()
@@ -879,16 +896,18 @@ def main() -> None:
     except click.exceptions.Exit as err:
         sys.exit(err.exit_code)
     except KeyboardInterrupt:
-        click.echo("hdfd: interrupted", err=True)
+        click.echo(f"{prog}: interrupted", err=True)
         sys.exit(130)
-    except HdfdError as err:
+    except (HdfdError, OSError) as err:
         if debug:
             raise
-        click.echo(f"hdfd: error: {err}", err=True)
+        click.echo(f"{prog}: error: {err}", err=True)
         sys.exit(1)
-    except OSError as err:
+    except Exception as err:  # the last line of defence: one line, no traceback
         if debug:
             raise
-        click.echo(f"hdfd: error: {err}", err=True)
-        sys.exit(1)
+        first = (str(err).strip().splitlines() or [""])[0][:300]
+        click.echo(f"{prog}: internal error: {type(err).__name__}: {first} "
+                   "(run with --debug for the traceback)", err=True)
+        sys.exit(INTERNAL_ERROR_EXIT)
     sys.exit(0)

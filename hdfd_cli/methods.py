@@ -292,6 +292,9 @@ def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
     arch = info.get("arch") or getattr(model, "arch", None)
     if arch not in INPUTS:
         raise CheckpointError(f"{spec}: checkpoint has unknown arch {arch!r}")
+    precision_used = resolve_precision(precision, run_device, arch)
+    logger.info("%s: %s on %s, precision %s%s", label or _display_name(spec, path), arch,
+                run_device, precision_used, _precision_reason(precision, arch, run_device))
     return ModelMethod(
         name=label or _display_name(spec, path),
         inputs=tuple(INPUTS[arch]),
@@ -301,12 +304,26 @@ def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
         sha256=_sha256(path),
         device=run_device,
         precision=precision,
-        precision_used=resolve_precision(precision, run_device),
+        precision_used=precision_used,
         shipped=shipped,
         labelled=bool(label),
         max_disparity_px=max_disparity_px,
         estimate_optics=estimate_optics,
     )
+
+
+def _precision_reason(precision: str, arch: str, device) -> str:
+    """Why ``auto`` chose what it chose (empty for an explicit precision)."""
+    from hdfd_cli.models.inference import device_has_fast_bf16
+    from hdfd_cli.models.names import bf16_verified_archs
+
+    if precision != "auto":
+        return ""
+    if not device_has_fast_bf16(device):
+        return " (auto: no fast bf16 on this device)"
+    if arch not in bf16_verified_archs():
+        return f" (auto: {arch}'s bf16 output is not verified against fp32)"
+    return f" (auto: {arch}'s bf16 output verified against fp32, fast bf16 here)"
 
 
 def _load_checkpoint(path: Path, device) -> tuple[Any, dict[str, Any]]:

@@ -29,8 +29,8 @@ done in the current epoch and continues bit for bit (on CPU) where an uninterrup
 would be.
 
 Devices and precision: ``auto`` uses CUDA when available; bf16 autocast with channels_last
-on CUDA and on CPUs with AMX/AVX512-BF16, fp32 elsewhere; fp16 (CUDA only) adds a grad
-scaler. Under ``torchrun`` every process trains on its shard of each epoch
+on CUDA and on CPUs with AMX/AVX512-BF16 for an arch whose bf16 output is verified against
+fp32 (`names.bf16_verified_archs`), fp32 elsewhere; fp16 (CUDA only) adds a grad scaler. Under ``torchrun`` every process trains on its shard of each epoch
 (:class:`~hdfd_cli.patches.EpochSampler`, a DistributedSampler) with DistributedDataParallel
 (gloo on CPU, NCCL on CUDA); ``batch_size`` is per process; only rank 0 writes files and shows
 progress.
@@ -72,8 +72,8 @@ from hdfd_cli.models import (
     preset_config,
     resolve_precision,
 )
-from hdfd_cli.models.inference import forget_inference_model
-from hdfd_cli.models.names import ARCH_SPECS, default_preset
+from hdfd_cli.models.inference import forget_inference_model, to_channels_last
+from hdfd_cli.models.names import ARCH_SPECS, bf16_verified_archs, default_preset
 from hdfd_cli.models.names import TRAIN_PRECISIONS as TRAIN_PRECISIONS
 from hdfd_cli.patches import (
     DISPARITY_KEY,
@@ -292,8 +292,9 @@ def setup_distributed(device: str = "auto") -> DistContext:
     return DistContext(rank, world_size, local_rank, resolved, owns)
 
 
-def resolve_train_precision(precision: str, device: torch.device) -> str:
-    """``fp32``, ``bf16`` or ``fp16`` for a device (auto: see module docstring).
+def resolve_train_precision(precision: str, device: torch.device, arch: str | None = None) -> str:
+    """``fp32``, ``bf16`` or ``fp16`` for a device (auto: see module docstring; an arch whose
+    bf16 output is not verified against fp32 trains in fp32 under ``auto``).
 
     Raises:
         InputError: fp16 on CPU, or bf16 on a CUDA device without bf16 support.
@@ -302,13 +303,15 @@ def resolve_train_precision(precision: str, device: torch.device) -> str:
         if device.type != "cuda":
             raise InputError("fp16 training needs CUDA; use --precision bf16 or fp32 on CPU")
         return "fp16"
+    if precision == "auto" and arch not in bf16_verified_archs():
+        return "fp32"
     if device.type == "cuda" and precision in ("auto", "bf16"):
         if torch.cuda.is_bf16_supported():
             return "bf16"
         if precision == "bf16":
             raise InputError(f"{torch.cuda.get_device_name(device)} has no bf16 support")
         return "fp16"
-    return resolve_precision(precision, device)
+    return resolve_precision(precision, device, arch)
 
 
 def split_data(
@@ -822,9 +825,9 @@ def _make_loader(dataset: PatchDataset, run: _Run, sampler: EpochSampler) -> Dat
 def _new_run(config: TrainConfig, ctx: DistContext, run_dir: Path, model: nn.Module,
              dataset: PatchDataset, sampler: EpochSampler) -> _Run:
     model = model.to(ctx.device)
-    precision = resolve_train_precision(config.precision, ctx.device)
-    if precision != "fp32":
-        model = model.to(memory_format=torch.channels_last)
+    precision = resolve_train_precision(config.precision, ctx.device, getattr(model, "arch", None))
+    if precision != "fp32":  # 4-D weights channels_last, 5-D (Conv3d) channels_last_3d
+        model = to_channels_last(model)
     model = _apply_batch_norm_mode(model, config.batch_norm, ctx)
     net: nn.Module = model
     if ctx.world_size > 1:
@@ -1026,7 +1029,30 @@ def train(
 
 def _train(data, run_dir: Path, config: TrainConfig, progress: bool | None, val_data,
            resume: bool, overwrite: bool, ctx: DistContext) -> TrainResult:
+    created = _make_run_dir(run_dir)
+    try:
+        return _train_locked(data, run_dir, config, progress, val_data, resume, overwrite, ctx)
+    except BaseException:
+        if created and ctx.is_main:
+            _remove_if_empty(run_dir)
+        raise
+
+
+def _make_run_dir(run_dir: Path) -> bool:
+    """Create the run folder (and parents); True when this call created it."""
+    existed = run_dir.is_dir()
     run_dir.mkdir(parents=True, exist_ok=True)
+    return not existed
+
+
+def _remove_if_empty(run_dir: Path) -> None:
+    """A failed start leaves no empty run folder behind (a folder with files stays)."""
+    with contextlib.suppress(OSError):
+        run_dir.rmdir()
+
+
+def _train_locked(data, run_dir: Path, config: TrainConfig, progress: bool | None, val_data,
+                  resume: bool, overwrite: bool, ctx: DistContext) -> TrainResult:
     with folder_lock(run_dir) if ctx.is_main else contextlib.nullcontext():
         if ctx.is_main:
             for orphan in remove_orphans(run_dir, recursive=False):

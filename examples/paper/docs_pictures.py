@@ -55,4 +55,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from hdfd_cli.cli import run_guarded
+
+    run_guarded(main, "docs_pictures.py")

@@ -84,4 +84,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from hdfd_cli.cli import run_guarded
+
+    run_guarded(main, "ship_models.py")

@@ -57,6 +57,7 @@ Inputs: ``defocus``, ``left``, ``right`` (B, 3, H, W) sRGB in [0, 1], and option
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -65,6 +66,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from hdfd_cli.errors import InputError
+from hdfd_cli.models.networks import fp32_readout, no_autocast
 
 BLUR_LEVELS_PX: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0,
                                      12.0, 14.0, 16.0)
@@ -129,6 +131,33 @@ class HybridConfig:
 
 STRIDE = 32  # working-resolution pad multiple: 1/4 volume, two 3D stride-2 levels
 
+READOUT_NAMES: tuple[str, ...] = ("score", "residual", "gate")
+"""Module names of the read-out convs: kept in fp32 in a bf16 inference copy and applied
+outside autocast, so scores, residuals and the gate keep fp32 precision (bf16 steps are
+0.25 px at 32-64 px of disparity)."""
+
+
+def _outside_autocast(func):
+    """Run a measurement (no learned weights) in fp32 whatever autocast region calls it."""
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        with no_autocast("cpu"), no_autocast("cuda"):
+            return func(*args, **kwargs)
+
+    return wrapper
+
+
+def _in_dtype_of(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """`x` in the dtype of the module's first weight (bf16 copy or fp32), else unchanged.
+
+    Under autocast the weights stay fp32 and autocast casts per op, so nothing is changed.
+    """
+    if torch.is_autocast_enabled(x.device.type):
+        return x
+    weight = next(module.parameters())
+    return x if x.dtype == weight.dtype else x.to(weight.dtype)
+
 
 # ------------------------------------------------------------------------------ layers
 
@@ -178,7 +207,7 @@ class FeatureExtractor(nn.Module):
         self.match = nn.Conv2d(features, features, 3, padding=1)
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # noqa: D102
-        half = self.stem(image)
+        half = self.stem(_in_dtype_of(self, image))
         return half, self.match(self.down(half))
 
 
@@ -200,13 +229,14 @@ class Aggregation(nn.Module):
         self.score = nn.Conv3d(c, 1, 3, padding=1)
 
     def forward(self, volume: torch.Tensor) -> torch.Tensor:  # noqa: D102
+        volume = _in_dtype_of(self.enter, volume)
         x0 = self.enter(volume.contiguous(memory_format=torch.channels_last_3d))
         x1 = self.down1(x0)
         x2 = self.down2(x1)
         x1 = x1 + self.up2(F.interpolate(x2, size=x1.shape[-3:], mode="trilinear"))
         x0 = F.leaky_relu(x0 + self.up1(F.interpolate(x1, size=x0.shape[-3:], mode="trilinear")),
                           0.1)
-        return self.score(x0)[:, 0]
+        return fp32_readout(self.score, x0)[:, 0]
 
 
 class Refinement(nn.Module):
@@ -226,9 +256,10 @@ class Refinement(nn.Module):
     def _refine(self, disparity_px: torch.Tensor,
                 guide: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(refined disparity px, the features it was computed from)."""
-        x = torch.cat([disparity_px / _REFINE_SCALE_PX, guide], dim=1)
-        features = self.blocks(self.enter(x))
-        return disparity_px + _REFINE_SCALE_PX * self.residual(features), features
+        x = torch.cat([disparity_px.float() / _REFINE_SCALE_PX, guide.float()], dim=1)
+        features = self.blocks(self.enter(_in_dtype_of(self.enter, x)))
+        residual = fp32_readout(self.residual, features)
+        return disparity_px.float() + _REFINE_SCALE_PX * residual, features
 
 
 class GatedRefinement(Refinement):
@@ -251,7 +282,7 @@ class GatedRefinement(Refinement):
         refined, features = self._refine(disparity_px, guide)
         if hint_px is None:
             return refined
-        trust = torch.sigmoid(self.gate(features)) * valid
+        trust = torch.sigmoid(fp32_readout(self.gate, features)) * valid.float()
         return refined + trust * (hint_px - refined)
 
 
@@ -286,6 +317,7 @@ class StereoHint:
     valid: torch.Tensor
 
 
+@_outside_autocast
 @torch.no_grad()
 def stereo_hint(left: torch.Tensor, right: torch.Tensor, max_disparity_px: float) -> StereoHint:
     """SGBM (the `baselines` parameters, no hole filling) on each item of a batch.
@@ -308,6 +340,7 @@ def stereo_hint(left: torch.Tensor, right: torch.Tensor, max_disparity_px: float
     return StereoHint(raw.clamp(min=0.0) / 16.0 * valid, valid)
 
 
+@_outside_autocast
 def hint_volume(hint: StereoHint, hypotheses: int) -> torch.Tensor:
     """SGBM's votes per hypothesis at 1/4 resolution: (B, 1, D, h/4, w/4) in [0, 1].
 
@@ -362,6 +395,7 @@ class BlurEvidence:
     texture: torch.Tensor
 
 
+@_outside_autocast
 @torch.no_grad()
 def blur_evidence(left: torch.Tensor, defocus: torch.Tensor) -> BlurEvidence:
     """How well each disk radius explains the defocused image, per pixel.
@@ -394,6 +428,7 @@ def level_positions(radius_px: torch.Tensor) -> torch.Tensor:
     return (upper - 1).to(r.dtype) + (r - lo) / (hi - lo)
 
 
+@_outside_autocast
 def evidence_volume(evidence: BlurEvidence, disparities_px: torch.Tensor, optics: torch.Tensor,
                     size_hw: tuple[int, int]) -> torch.Tensor:
     """The evidence at each hypothesis's predicted radius: (B, 3, D, h, w).
@@ -428,6 +463,7 @@ def evidence_volume(evidence: BlurEvidence, disparities_px: torch.Tensor, optics
 # ----------------------------------------------------------------------- optics fit
 
 
+@_outside_autocast
 @torch.no_grad()
 def best_radius(evidence: BlurEvidence) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-pixel best-fitting blur radius and its reliability at half input resolution.
@@ -453,6 +489,7 @@ def best_radius(evidence: BlurEvidence) -> tuple[torch.Tensor, torch.Tensor]:
     return radius, sharp & textured & inner & (index < last)
 
 
+@_outside_autocast
 @torch.no_grad()
 def estimate_optics(evidence: BlurEvidence, disparity_px: torch.Tensor,
                     known: torch.Tensor | None = None, candidates: int = 97) -> torch.Tensor:
@@ -533,6 +570,10 @@ class HybridNetwork(nn.Module):
 
     input_names = ("defocus", "left", "right")
     optional_inputs = ("optics",)
+    readout_names = READOUT_NAMES
+    fp32_inputs = True
+    """Images stay fp32 in a bf16 copy: the blur evidence and SGBM measure them in fp32,
+    and each learned stage casts its own input (`_in_dtype_of`)."""
     estimate_missing_optics = True
     use_stereo_hint = True
     """False: a network built with the hint runs with an empty one (ablations only)."""

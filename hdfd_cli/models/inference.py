@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from hdfd_cli.errors import InputError
+from hdfd_cli.models.names import bf16_verified_archs
 from hdfd_cli.models.networks import split_inputs
 
 logger = logging.getLogger(__name__)
@@ -25,6 +26,7 @@ logger = logging.getLogger(__name__)
 PRECISIONS = ("auto", "fp32", "bf16")
 _BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 _READOUT_NAMES = ("head", "out")  # read-out convs kept in fp32 (see networks.py)
+"""Default read-out module names; a network may name its own (``readout_names``)."""
 
 
 @functools.cache
@@ -41,10 +43,19 @@ def cpu_has_fast_bf16() -> bool:
     return False
 
 
-def resolve_precision(precision: str = "auto", device: torch.device | str = "cpu") -> str:
+def device_has_fast_bf16(device: torch.device | str = "cpu") -> bool:
+    """CUDA, or a CPU with AMX-BF16 / AVX512-BF16: where bf16 can be faster than fp32."""
+    kind = torch.device(device).type
+    return kind == "cuda" or (kind == "cpu" and cpu_has_fast_bf16())
+
+
+def resolve_precision(precision: str = "auto", device: torch.device | str = "cpu",
+                      arch: str | None = None) -> str:
     """'fp32' or 'bf16' for a requested precision on a device.
 
-    auto: bf16 on CUDA and on CPUs with AMX-BF16 / AVX512-BF16, else fp32.
+    auto: bf16 where the device has fast bf16 (`device_has_fast_bf16`) *and* the arch's
+    bf16 output was measured to agree with fp32 (`names.bf16_verified_archs`, recorded in
+    ``models.json``); fp32 otherwise, and always for an unnamed arch.
 
     Raises:
         InputError: precision is not one of auto, fp32, bf16.
@@ -53,8 +64,8 @@ def resolve_precision(precision: str = "auto", device: torch.device | str = "cpu
         raise InputError(f"unknown precision {precision!r}; choose from {', '.join(PRECISIONS)}")
     if precision != "auto":
         return precision
-    kind = torch.device(device).type
-    return "bf16" if kind == "cuda" or (kind == "cpu" and cpu_has_fast_bf16()) else "fp32"
+    verified = arch is not None and arch in bf16_verified_archs()
+    return "bf16" if verified and device_has_fast_bf16(device) else "fp32"
 
 
 def _fold_bn(conv: nn.Conv2d | nn.ConvTranspose2d, bn: nn.BatchNorm2d) -> None:
@@ -108,13 +119,14 @@ def prepare_inference_model(
         device: target device; default: where the model's parameters are.
     """
     device = torch.device(device) if device is not None else next(model.parameters()).device
-    resolved = resolve_precision(precision, device)
+    resolved = resolve_precision(precision, device, getattr(model, "arch", None))
     prepared = fold_batchnorm(copy.deepcopy(model).eval()).to(device)
     prepared = to_channels_last(prepared)
     if resolved == "bf16":
         prepared = prepared.to(dtype=torch.bfloat16)
+        readouts = getattr(model, "readout_names", _READOUT_NAMES)
         for name, module in prepared.named_modules():
-            if name.rsplit(".", 1)[-1] in _READOUT_NAMES:
+            if name.rsplit(".", 1)[-1] in readouts:
                 module.float()
     prepared.precision = resolved
     for p in prepared.parameters():
@@ -191,13 +203,14 @@ def predict(
     tensors = split_inputs(images, names)
     out_device = tensors[0].device
     run_device = torch.device(device) if device is not None else next(model.parameters()).device
-    resolved = resolve_precision(precision, run_device)
+    resolved = resolve_precision(precision, run_device, getattr(model, "arch", None))
     prepared = _cached_inference_model(model, resolved, run_device)
     multiple = int(pad_multiple or getattr(model, "stride", 1))
     if multiple < 1:
         raise InputError(f"pad_multiple must be >= 1, got {pad_multiple}")
     height, width = tensors[0].shape[-2:]
-    dtype = torch.bfloat16 if resolved == "bf16" else torch.float32
+    low = resolved == "bf16" and not getattr(model, "fp32_inputs", False)
+    dtype = torch.bfloat16 if low else torch.float32
     batch = {
         name: pad_to_multiple(t.to(run_device, torch.float32), multiple).to(
             dtype=dtype, memory_format=torch.channels_last

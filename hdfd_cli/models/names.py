@@ -7,7 +7,10 @@ means adding it here and to the registry's builders, nothing outside `models/`.
 
 from __future__ import annotations
 
+import functools
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 
 @dataclass(frozen=True)
@@ -65,3 +68,33 @@ DEFAULT_MODEL = "hybrid"
 def default_preset(arch: str) -> str:
     """The preset an architecture is built with when none is named."""
     return ARCH_SPECS[arch].presets[0]
+
+
+SHIPPED_INDEX = Path(__file__).resolve().parent.parent / "pretrained" / "models.json"
+"""The shipped models' index (name -> entry); each entry may hold a ``bf16`` record."""
+
+BF16_TOLERANCE_PX = 0.05
+"""A bf16 run agrees with fp32 when its MAE against ground truth is within this of fp32's."""
+
+
+@functools.cache
+def bf16_verified_archs() -> frozenset[str]:
+    """Archs whose shipped model's bf16 output was measured to agree with its fp32 output.
+
+    An entry of ``models.json`` counts when its ``bf16`` record (written by
+    ``bench/bf16_agreement.py --record``) says ``agrees`` and was measured on the weights
+    the entry ships (the same ``sha256``): retrained weights are unverified until measured.
+    """
+    try:
+        entries = json.loads(SHIPPED_INDEX.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return frozenset()
+    if not isinstance(entries, dict):
+        return frozenset()
+    verified = set()
+    for entry in entries.values():
+        record = entry.get("bf16") if isinstance(entry, dict) else None
+        if (isinstance(record, dict) and record.get("agrees") is True
+                and record.get("sha256") == entry.get("sha256")):
+            verified.add(entry.get("arch"))
+    return frozenset(a for a in verified if isinstance(a, str))
