@@ -133,11 +133,13 @@ def worker(args: argparse.Namespace) -> dict[str, object]:
     if "optics" in getattr(model, "optional_inputs", ()):  # HybridNet: optics given, and the
         from hdfd_cli.methods import default_max_disparity_px  # default range (192 px at 960)
 
-        images["optics"] = torch.tensor([[24.0, 0.1]], device=device)
-        model.max_disparity_px = default_max_disparity_px(args.width)
+        settings = {"optics": torch.tensor([[24.0, 0.1]], device=device),
+                    "search_range_px": default_max_disparity_px(args.width)}
+    else:
+        settings = {}
 
     def run():
-        out = predict(model, images, precision)
+        out = predict(model, images, precision, **settings)
         if device == "cuda":
             torch.cuda.synchronize()
         return out
@@ -159,7 +161,7 @@ def worker(args: argparse.Namespace) -> dict[str, object]:
     if device == "cuda":
         record["peak_cuda_gib"] = torch.cuda.max_memory_allocated() / 2**30
     if args.compare_fp32 and precision == "bf16":
-        diff = (run() - predict(model, images, "fp32").to(device)).abs()
+        diff = (run() - predict(model, images, "fp32", **settings).to(device)).abs()
         record["bf16_vs_fp32_mae_px"] = float(diff.mean())
     return record
 

@@ -241,7 +241,7 @@ def infer_command(
         optics=_optics_override(**optics),
     )
     method = resolve_model(model_spec, device=device, precision=precision,
-                           max_disparity_px=max_disparity_px,
+                           search_range_px=max_disparity_px,
                            estimate_optics=config.optics.mode != "off")
 
     def echo_files(outcome) -> None:
@@ -371,7 +371,7 @@ def evaluate_command(
         figure_rows=figure_rows, workers=workers, optics=_optics_override(**optics),
     )
     methods = [resolve_model(m, device=device, precision=precision, label=label,
-                             max_disparity_px=max_disparity,
+                             search_range_px=max_disparity,
                              estimate_optics=config.optics.mode != "off")
                for m, label in zip(models, labels or [None] * len(models))]
     methods += [baselines_lib.build_baseline(b) for b in baselines]

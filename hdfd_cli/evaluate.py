@@ -31,7 +31,7 @@ from hdfd_cli.infer import (
     prepare_output_folder,
 )
 from hdfd_cli.methods import OPTICS_KEY, distinct_names, method_batch_predict
-from hdfd_cli.optics import OpticsOverride, triplet_optics
+from hdfd_cli.optics import OpticsOverride
 
 logger = logging.getLogger(__name__)
 
@@ -163,9 +163,7 @@ def _score_all(triplets, methods, config: EvaluateConfig, progress, ground_truth
     def load(folder: Path) -> LoadedTriplet:
         item = load_triplet(folder, needed, need_disparity=True,
                             ground_truth_px=ground_truths.pop(folder, None))
-        if uses_optics:
-            item.optics = triplet_optics(folder, config.optics)
-        return item
+        return item.with_optics(config.optics) if uses_optics else item
 
     with (
         io_pool(config.workers, "hdfd-read") as readers,

@@ -59,8 +59,8 @@ from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 from hdfd_cli.errors import HdfdError, IncompleteRunError, InputError
 from hdfd_cli.exposure import ExposureConfig, match_exposure
 from hdfd_cli.lock import writes_folder
-from hdfd_cli.methods import OPTICS_KEY, method_batch_predict
-from hdfd_cli.optics import OpticsOverride, triplet_optics
+from hdfd_cli.methods import OPTICS_KEY, method_predict_with_optics
+from hdfd_cli.optics import Optics, OpticsOverride, resolve_optics
 
 logger = logging.getLogger(__name__)
 
@@ -151,7 +151,9 @@ class LoadedTriplet:
         exposure: the exposure fit (JSON-ready) when ``match_exposure`` ran.
         linear_inputs: names of the images that were read linear (RAW).
         camera: the rectified camera (``rig.RectifiedCamera``) when depth is written.
-        optics: (d_f px, K) float32 (2,) for models that use optics (NaN: unknown).
+        optics: for models that use optics: the optics known before the run (flags, else
+            ``meta.json``), and after it the optics the model used (estimates filled in).
+        meta: the parsed ``meta.json`` ({} when absent), read once with the images.
     """
 
     path: Path
@@ -160,13 +162,18 @@ class LoadedTriplet:
     exposure: dict[str, Any] | None = None
     linear_inputs: tuple[str, ...] = ()
     camera: Any = None
-    optics: np.ndarray | None = None
+    optics: Optics | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
 
-    def method_inputs(self) -> dict[str, np.ndarray]:
+    def method_inputs(self) -> dict[str, Any]:
         """What a method's ``predict`` takes: the images, and the optics when known."""
         if self.optics is None:
             return self.images
         return {**self.images, OPTICS_KEY: self.optics}
+
+    def with_optics(self, override: OpticsOverride | None) -> LoadedTriplet:
+        """This triplet with its optics from the flags and its ``meta.json``."""
+        return dataclasses.replace(self, optics=resolve_optics(self.meta, override))
 
     @property
     def size_hw(self) -> tuple[int, int]:
@@ -207,7 +214,7 @@ def load_triplet(
     for name in linear:
         images[name] = np.clip(linear_to_srgb(images[name]), 0, 1).astype(np.float32)
     selected = {n: np.ascontiguousarray(images[n], dtype=np.float32) for n in inputs}
-    return LoadedTriplet(folder, selected, triplet.disparity, fit, linear)
+    return LoadedTriplet(folder, selected, triplet.disparity, fit, linear, meta=triplet.meta)
 
 
 def _is_raw(folder: Path, name: str) -> bool:
@@ -493,9 +500,7 @@ def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, 
         "size": {"height": h, "width": w},
         "inputs": {n: io.find_image(loaded.path, n).name for n in loaded.images},
         "linear_inputs_srgb_encoded": list(loaded.linear_inputs),
-        "optics": None if loaded.optics is None else {
-            "focus_disparity_px": _finite_or_none(loaded.optics[0]),
-            "K": _finite_or_none(loaded.optics[1])},
+        "optics": None if loaded.optics is None else loaded.optics.as_dict(),
         "exposure_match": loaded.exposure,
         "outputs": {
             "disparity_pfm": {"file": OUTPUT_FILES[0], "unit": "px", "view": "left"},
@@ -508,10 +513,6 @@ def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, 
         },
         "disparity_px": dict(stats),
     }
-
-
-def _finite_or_none(value: float) -> float | None:
-    return float(value) if np.isfinite(value) else None
 
 
 def _optional_outputs(loaded: LoadedTriplet, run: RunInfo) -> dict[str, Any]:
@@ -638,8 +639,14 @@ def _existing_outputs(folder: Path, config: InferConfig) -> tuple[Path, ...]:
     return tuple(folder / name for name in config.outputs if (folder / name).is_file())
 
 
-def triplet_camera(folder: Path, config: InferConfig):
+def triplet_camera(folder: Path, config: InferConfig, meta: dict[str, Any] | None = None):
     """The rectified camera for depth: flags first, then ``meta.json``'s ``"camera"``.
+
+    Args:
+        folder: the triplet folder (for messages, and to read ``meta.json`` when ``meta``
+            is None).
+        config: the flags.
+        meta: the triplet's parsed ``meta.json``, when already read.
 
     Returns:
         ``rig.RectifiedCamera`` (principal point from ``meta.json``, else the image centre).
@@ -649,8 +656,10 @@ def triplet_camera(folder: Path, config: InferConfig):
     """
     from hdfd_cli import rig
 
-    meta_path = folder / "meta.json"
-    recorded = rig.camera_from_meta(io.read_json(meta_path)) if meta_path.is_file() else None
+    if meta is None:
+        meta_path = folder / "meta.json"
+        meta = io.read_json(meta_path) if meta_path.is_file() else None
+    recorded = rig.camera_from_meta(meta) if meta else None
     focal = config.focal_length_px or (recorded.focal_length_px if recorded else None)
     baseline = config.baseline_m or (recorded.baseline_m if recorded else None)
     if focal is None or baseline is None:
@@ -691,9 +700,9 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress, rep
         try:
             item = load_triplet(folder, method.inputs, config.match_exposure)
             if getattr(method, "uses_optics", False):
-                item.optics = triplet_optics(folder, config.optics)
+                item = item.with_optics(config.optics)
             if config.depth:
-                item = dataclasses.replace(item, camera=triplet_camera(folder, config))
+                item = dataclasses.replace(item, camera=triplet_camera(folder, config, item.meta))
             return item
         except HdfdError as err:
             if not config.keep_going:
@@ -730,10 +739,12 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress, rep
             method.warm_up()  # overlaps with the first reads
         for batch in batches_by_size(decoded(loaded), config.batch_size):
             start = time.perf_counter()
-            disparities = method_batch_predict(method, [item.method_inputs() for item in batch])
+            results = method_predict_with_optics(method, [item.images for item in batch],
+                                                 [item.optics for item in batch])
             seconds = (time.perf_counter() - start) / len(batch)
-            for item, disparity in zip(batch, disparities):
-                light = dataclasses.replace(item, images=_kept_images(item, config))
+            for item, (disparity, used) in zip(batch, results):
+                light = dataclasses.replace(item, images=_kept_images(item, config),
+                                            optics=used or item.optics)
                 future = writers.submit(_write_triplet, folders[item.path], light, disparity,
                                         seconds, run, fixed, not shared)
                 pending.append((light, seconds, future))

@@ -30,6 +30,7 @@ from hdfd_cli import io
 from hdfd_cli.baselines import Method
 from hdfd_cli.errors import CheckpointError, HdfdError, InputError
 from hdfd_cli.models.names import DEFAULT_MODEL as DEFAULT_MODEL
+from hdfd_cli.optics import Optics
 
 logger = logging.getLogger(__name__)
 
@@ -93,10 +94,12 @@ class ModelMethod:
         precision_used: what ``auto`` resolved to on this device.
         shipped: a shipped model (``spec`` was its name), not a file given by path.
         labelled: ``name`` was given by the user (``--label``), not derived.
-        max_disparity_px: hypothesis range of a cost-volume model (None: 20 % of each
+        search_range_px: hypothesis range of a cost-volume model (None: 20 % of each
             image's width, see :func:`default_max_disparity_px`); others have a fixed range.
         estimate_optics: a model that uses optics estimates missing ones from the triplet
             (False: it runs without the defocus evidence instead).
+        use_stereo_hint: False runs a HybridNet built with the SGBM hint with an empty one
+            (ablations only).
         warmed: :meth:`warm_up` has run (it runs once per method, not once per run).
         warned: the warnings already given (each kind once per run).
     """
@@ -112,8 +115,9 @@ class ModelMethod:
     precision_used: str
     shipped: bool = False
     labelled: bool = False
-    max_disparity_px: float | None = None
+    search_range_px: float | None = None
     estimate_optics: bool = True
+    use_stereo_hint: bool = True
     warmed: bool = field(default=False, repr=False, compare=False)
     warned: set = field(default_factory=set, repr=False, compare=False)
 
@@ -150,11 +154,25 @@ class ModelMethod:
         """One triplet: name → float32 (H, W, 3) sRGB in [0, 1]; returns float32 (H, W) px."""
         return self.predict_batch([images])[0]
 
-    def predict_batch(self, batch: Sequence[dict[str, np.ndarray]]) -> list[np.ndarray]:
-        """Same-size triplets in one forward pass; returns float32 (H, W) px per triplet."""
+    def predict_batch(self, batch: Sequence[dict[str, Any]]) -> list[np.ndarray]:
+        """Same-size triplets in one forward pass; returns float32 (H, W) px per triplet.
+
+        A model that uses optics takes each triplet's from its ``optics`` entry (an
+        :class:`~hdfd_cli.optics.Optics` or a (d_f, K) pair with NaN where unknown; absent:
+        unknown); :meth:`predict_with_optics` also returns the optics it used.
+        """
+        optics = [Optics.from_array(images.get(OPTICS_KEY)) for images in batch]
+        return [d for d, _ in self.predict_with_optics(batch, optics)]
+
+    def predict_with_optics(
+        self, batch: Sequence[dict[str, Any]], optics: Sequence[Optics] | None = None
+    ) -> list[tuple[np.ndarray, Optics | None]]:
+        """Same-size triplets in one forward pass: (float32 (H, W) px, the optics used) per
+        triplet. The optics used are the given ones with the missing values the network
+        estimated filled in (None for a model that takes no optics)."""
         import torch
 
-        from hdfd_cli.models import predict
+        from hdfd_cli.models import predict_with_optics
 
         tensors = {}
         for name in self.inputs:
@@ -166,27 +184,31 @@ class ModelMethod:
                 tensor = tensor.pin_memory().to(self.device, non_blocking=True)
             tensors[name] = tensor
         width_px = batch[0][self.inputs[0]].shape[1]
-        range_px = self.max_disparity_px or default_max_disparity_px(width_px)
-        if self.uses_optics:
-            nan = np.full(2, np.nan, np.float32)
-            optics = np.stack([np.asarray(images.get(OPTICS_KEY, nan), np.float32)
-                               for images in batch])
-            tensors[OPTICS_KEY] = torch.from_numpy(optics).to(self.device)
-            self.model.max_disparity_px = range_px
-            self.model.estimate_missing_optics = self.estimate_optics
-        disparity = predict(self.model, tensors, precision=self.precision_used)
-        out = disparity[:, 0].float().cpu().numpy()
-        if self.uses_optics:
-            self._warn_estimated(getattr(self.model, "last_estimated_optics", None), optics)
-            self._warn_saturated(out, range_px)
-        return [np.ascontiguousarray(d) for d in out]
+        range_px = self.search_range_px or default_max_disparity_px(width_px)
+        if not self.uses_optics:
+            prediction = predict_with_optics(self.model, tensors, precision=self.precision_used)
+            out = prediction.disparity[:, 0].float().cpu().numpy()
+            return [(np.ascontiguousarray(d), None) for d in out]
+        given = list(optics) if optics is not None else [Optics()] * len(batch)
+        rows = np.stack([o.as_array() for o in given])
+        prediction = predict_with_optics(
+            self.model, tensors, precision=self.precision_used,
+            optics=torch.from_numpy(rows).to(self.device), search_range_px=range_px,
+            estimate_optics=self.estimate_optics, use_stereo_hint=self.use_stereo_hint)
+        out = prediction.disparity[:, 0].float().cpu().numpy()
+        estimated = prediction.estimated_optics
+        used = given if estimated is None else [
+            o.filled(row) for o, row in zip(given, estimated.tolist())]
+        self._warn_estimated(estimated, rows)
+        self._warn_saturated(out, range_px)
+        return [(np.ascontiguousarray(d), o) for d, o in zip(out, used)]
 
     def check_range(self, ground_truth_px: np.ndarray | None) -> None:
         """Warn (once) when a ground truth reaches beyond the range the model searches."""
         if ground_truth_px is None or not self.uses_optics:
             return
         finite = ground_truth_px[np.isfinite(ground_truth_px)]
-        range_px = self.max_disparity_px or default_max_disparity_px(ground_truth_px.shape[1])
+        range_px = self.search_range_px or default_max_disparity_px(ground_truth_px.shape[1])
         if finite.size and float(finite.max()) > range_px:
             self._warn_once("gt-range", "%s: ground truth reaches %.0f px, beyond the %.0f px "
                             "this model searches (pass --max-disparity)", self.name,
@@ -267,7 +289,7 @@ def _display_name(spec: str, path: Path) -> str:
 
 def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
                   precision: str = "auto", label: str | None = None,
-                  max_disparity_px: float | None = None,
+                  search_range_px: float | None = None,
                   estimate_optics: bool = True) -> ModelMethod:
     """Turn a ``--model`` value into a runnable method.
 
@@ -307,7 +329,7 @@ def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
         precision_used=precision_used,
         shipped=shipped,
         labelled=bool(label),
-        max_disparity_px=max_disparity_px,
+        search_range_px=search_range_px,
         estimate_optics=estimate_optics,
     )
 
@@ -381,3 +403,13 @@ def method_batch_predict(method: Method, batch: Sequence[dict[str, np.ndarray]])
     if batch_fn is not None:
         return batch_fn(batch)
     return [method.predict(images) for images in batch]
+
+
+def method_predict_with_optics(
+    method: Method, batch: Sequence[dict[str, np.ndarray]], optics: Sequence[Optics | None]
+) -> list[tuple[np.ndarray, Optics | None]]:
+    """:func:`method_batch_predict` with each triplet's optics given, and the optics used
+    returned with its disparity (None for a method that takes no optics)."""
+    if getattr(method, "uses_optics", False):
+        return method.predict_with_optics(batch, [o or Optics() for o in optics])
+    return [(d, None) for d in method_batch_predict(method, batch)]

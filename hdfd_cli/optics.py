@@ -25,8 +25,10 @@ baseline gives K = 0.125.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -35,6 +37,89 @@ from hdfd_cli.errors import InputError
 
 META_KEYS = ("focus_disparity_px", "K")
 OPTICS_MODES = ("auto", "estimate", "off")
+GIVEN, META, ESTIMATED = "command line", "meta.json", "estimated"
+"""Where an optics value came from (`Optics.source` joins those of d_f and K with ``+``)."""
+
+
+@dataclass(frozen=True)
+class Optics:
+    """The optics of one triplet's defocused image, and where they came from.
+
+    Attributes:
+        focus_disparity_px: in-focus disparity d_f, px (None: unknown).
+        k: K, px of blur radius per px of |d − d_f| (None: unknown).
+        source: where the known values came from: ``command line``, ``meta.json`` or
+            ``estimated``, joined with ``+`` when d_f and K came from different places
+            (``meta.json+estimated``); ``none`` when neither is known, ``off`` when the
+            optics were switched off (``--optics off``).
+        confidence: how well an estimate fit, when measured (None: given values, or an
+            estimate without a measure).
+    """
+
+    focus_disparity_px: float | None = None
+    k: float | None = None
+    source: str = "none"
+    confidence: float | None = None
+
+    @property
+    def complete(self) -> bool:
+        """Both d_f and K are known."""
+        return self.focus_disparity_px is not None and self.k is not None
+
+    def as_array(self) -> np.ndarray:
+        """(d_f px, K) float32 (2,), NaN where unknown (the network's input row)."""
+        return np.asarray([math.nan if v is None else v
+                           for v in (self.focus_disparity_px, self.k)], dtype=np.float32)
+
+    @classmethod
+    def from_array(cls, values: Any, source: str = GIVEN) -> Optics:
+        """Optics from a (d_f, K) pair with NaN (or None) where unknown."""
+        if values is None:
+            return cls()
+        if isinstance(values, Optics):
+            return values
+        d_f, k = (None if v is None or not math.isfinite(float(v)) else float(v)
+                  for v in np.asarray(values, dtype=np.float64).reshape(2).tolist())
+        known = d_f is not None or k is not None
+        return cls(d_f, k, source if known else "none")
+
+    def filled(self, estimate: Any) -> Optics:
+        """These optics with their unknown values taken from an estimated (d_f, K) row
+        (NaN: not estimated); unchanged when nothing new is finite."""
+        values = np.asarray(estimate, dtype=np.float64).reshape(2).tolist()
+        d_f, k = self.focus_disparity_px, self.k
+        origins = list(_origins(self))
+        new = [None if known is not None or not math.isfinite(v) else float(v)
+               for known, v in zip((d_f, k), values)]
+        if all(v is None for v in new):
+            return self
+        d_f = d_f if new[0] is None else new[0]
+        k = k if new[1] is None else new[1]
+        origins = [o if n is None else ESTIMATED for o, n in zip(origins, new)]
+        return replace(self, focus_disparity_px=d_f, k=k, source=_join(origins))
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready: ``focus_disparity_px``, ``K`` (None: unknown), ``source``, ``confidence``."""
+        return {"focus_disparity_px": self.focus_disparity_px, "K": self.k,
+                "source": self.source, "confidence": self.confidence}
+
+
+def _origins(optics: Optics) -> tuple[str | None, str | None]:
+    """The origin of d_f and of K (None: unknown), from ``source``."""
+    parts = optics.source.split("+")
+    known = (optics.focus_disparity_px is not None, optics.k is not None)
+    if len(parts) == 2:
+        return tuple(p if ok else None for p, ok in zip(parts, known))
+    return tuple(parts[0] if ok else None for ok in known)
+
+
+def _join(origins) -> str:
+    named = [o for o in origins if o is not None]
+    if not named:
+        return "none"
+    if len(set(named)) == 1:
+        return named[0]
+    return "+".join(o or "none" for o in origins)
 
 
 def aperture_k_from_lens(focal_length_mm: float, f_number: float, baseline_mm: float) -> float:
@@ -88,18 +173,47 @@ def optics_from_meta(meta: object) -> np.ndarray:
     return np.asarray([_meta_value(meta, key) for key in META_KEYS], dtype=np.float32)
 
 
-def triplet_optics(folder: Path, override: OpticsOverride | None = None) -> np.ndarray:
-    """(d_f px, K) of a triplet as float32 (2,): flags, else ``meta.json``, else NaN.
+def resolve_optics(meta: Mapping[str, Any] | None,
+                   override: OpticsOverride | None = None) -> Optics:
+    """A triplet's optics from its parsed ``meta.json`` and the command line: each of d_f
+    and K from the flags, else ``meta.json``, else unknown (to be estimated)."""
+    override = override or OpticsOverride()
+    if override.mode == "off":
+        return Optics(source="off")
+    if override.mode == "estimate":
+        return Optics()
+    recorded = optics_from_meta(dict(meta or {})).tolist()
+    given = (override.focus_disparity_px, override.aperture_k)
+    values, origins = [], []
+    for flag, stored in zip(given, recorded):
+        if flag is not None:
+            values.append(float(np.float32(flag)))
+            origins.append(GIVEN)
+        elif math.isfinite(stored):
+            values.append(float(stored))
+            origins.append(META)
+        else:
+            values.append(None)
+            origins.append(None)
+    return Optics(values[0], values[1], _join(origins))
+
+
+def read_meta(folder: Path) -> dict[str, Any]:
+    """A triplet's parsed ``meta.json`` ({} when absent).
 
     Raises:
         FormatError: ``meta.json`` exists but is not valid JSON.
     """
-    override = override or OpticsOverride()
-    if override.mode != "auto":
-        return np.full(2, np.nan, dtype=np.float32)
     meta_path = Path(folder) / "meta.json"
     meta = io.read_json(meta_path) if meta_path.is_file() else {}
-    recorded = optics_from_meta(meta)
-    given = (override.focus_disparity_px, override.aperture_k)
-    return np.asarray([g if g is not None else r for g, r in zip(given, recorded)],
-                      dtype=np.float32)
+    return meta if isinstance(meta, dict) else {}
+
+
+def triplet_optics(folder: Path, override: OpticsOverride | None = None) -> np.ndarray:
+    """(d_f px, K) of a triplet as float32 (2,): flags, else ``meta.json``, else NaN (reads
+    ``meta.json``; with the file already read, use `resolve_optics`).
+
+    Raises:
+        FormatError: ``meta.json`` exists but is not valid JSON.
+    """
+    return resolve_optics(read_meta(folder), override).as_array()

@@ -30,7 +30,8 @@ would be.
 
 Devices and precision: ``auto`` uses CUDA when available; bf16 autocast with channels_last
 on CUDA and on CPUs with AMX/AVX512-BF16 for an arch whose bf16 output is verified against
-fp32 (`names.bf16_verified_archs`), fp32 elsewhere; fp16 (CUDA only) adds a grad scaler. Under ``torchrun`` every process trains on its shard of each epoch
+fp32 (`names.bf16_verified_archs`), fp32 elsewhere; fp16 (CUDA only) adds a grad scaler.
+Under ``torchrun`` every process trains on its shard of each epoch
 (:class:`~hdfd_cli.patches.EpochSampler`, a DistributedSampler) with DistributedDataParallel
 (gloo on CPU, NCCL on CUDA); ``batch_size`` is per process; only rank 0 writes files and shows
 progress.
@@ -72,7 +73,12 @@ from hdfd_cli.models import (
     preset_config,
     resolve_precision,
 )
-from hdfd_cli.models.inference import forget_inference_model, to_channels_last
+from hdfd_cli.models.inference import (
+    disparity_maps,
+    forget_inference_model,
+    takes_optics,
+    to_channels_last,
+)
 from hdfd_cli.models.names import ARCH_SPECS, bf16_verified_archs, default_preset
 from hdfd_cli.models.names import TRAIN_PRECISIONS as TRAIN_PRECISIONS
 from hdfd_cli.patches import (
@@ -428,9 +434,15 @@ def multi_output_loss(
 
 
 def network_inputs(model: nn.Module, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The images a network reads and the optional inputs (optics) it uses that are present."""
-    names = (*model.input_names, *getattr(model, "optional_inputs", ()))
-    return {name: tensors[name] for name in names if name in tensors}
+    """The images a network reads."""
+    return {name: tensors[name] for name in model.input_names if name in tensors}
+
+
+def network_optics(model: nn.Module, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """``{"optics": (B, 2)}`` for a network that takes optics, when the batch has them."""
+    if takes_optics(model) and OPTICS_KEY in tensors:
+        return {"optics": tensors[OPTICS_KEY]}
+    return {}
 
 
 def _to_device(batch: dict[str, torch.Tensor], run: _Run) -> dict[str, torch.Tensor]:
@@ -463,7 +475,7 @@ def train_step(run: _Run, batch: dict[str, torch.Tensor]) -> tuple[float, float]
     autocast = (torch.autocast(device_type, dtype=dtype) if dtype is not None
                 else contextlib.nullcontext())
     with autocast:
-        outputs = run.net(images)
+        outputs = disparity_maps(run.net(images, **network_optics(run.model, batch)))
     loss, final_mae = multi_output_loss(outputs, batch[DISPARITY_KEY])
     losses = torch.stack([loss.detach(), final_mae])
     if run.ctx.world_size > 1:
@@ -586,7 +598,8 @@ def validate(
     for index in _shard(range(count), ctx):
         tensors = store.tensors(index)
         images = network_inputs(model, tensors)
-        estimate = predict(model, images, precision=precision, device=ctx.device)
+        estimate = predict(model, images, precision=precision, device=ctx.device,
+                           **network_optics(model, tensors))
         per_image.append(image_errors(estimate[0, 0].numpy(), tensors[DISPARITY_KEY][0, 0].numpy()))
     return _summary_dict(_gather(per_image, ctx))
 
@@ -894,7 +907,7 @@ def _probe_output_scales(model: nn.Module, image_hw: tuple[int, int]) -> dict | 
     generator = torch.Generator().manual_seed(0)
     probe = {name: torch.rand(1, 3, *image_hw, generator=generator)
              for name in model.input_names}
-    outputs = model(probe)
+    outputs = disparity_maps(model(probe))
     model.train(was_training)
     values = [float(out.flatten()[0]) for out in outputs]
     constant = all(torch.allclose(out, torch.full_like(out, v)) for out, v in zip(outputs, values))

@@ -24,8 +24,8 @@ from hdfd_cli.models.hybrid import (
     BLUR_LEVELS_PX,
     blur_evidence,
     disk_kernel,
-    estimate_optics,
     evidence_volume,
+    fit_optics,
     level_positions,
 )
 from hdfd_cli.optics import OpticsOverride, aperture_k_from_lens, triplet_optics
@@ -102,7 +102,7 @@ def test_optics_fit_recovers_focus_and_k_from_the_true_disparity(scenes):
     focus_px, k = triplet_optics(scenes["stripes"])
     tensors = {n: torch.from_numpy(images[n].transpose(2, 0, 1).copy())[None] for n in IMAGES}
     evidence = blur_evidence(tensors["left"], tensors["defocus"])
-    got_focus, got_k = estimate_optics(evidence, torch.from_numpy(truth)[None, None])[0].tolist()
+    got_focus, got_k = fit_optics(evidence, torch.from_numpy(truth)[None, None])[0].tolist()
     # what matters is the blur radius the fit predicts for each pixel's disparity
     radius_error_px = np.abs(got_k * np.abs(truth - got_focus) - k * np.abs(truth - focus_px))
     assert np.median(radius_error_px) < 0.5, (got_focus, got_k, focus_px, k)
@@ -117,10 +117,10 @@ def test_any_size_and_batches_agree():
     model = build_model("hybrid", "tiny").eval()
     generator = torch.Generator().manual_seed(1)
     images = {n: torch.rand(2, 3, 45, 77, generator=generator) for n in IMAGES}
-    images["optics"] = torch.tensor([[10.0, 0.2], [20.0, 0.1]])
-    both = predict(model, images)
+    optics = torch.tensor([[10.0, 0.2], [20.0, 0.1]])
+    both = predict(model, images, optics=optics)
     assert both.shape == (2, 1, 45, 77) and torch.isfinite(both).all()
-    first = predict(model, {k: v[:1] for k, v in images.items()})
+    first = predict(model, {k: v[:1] for k, v in images.items()}, optics=optics[:1])
     torch.testing.assert_close(first, both[:1], rtol=1e-4, atol=1e-3)
 
 
@@ -214,9 +214,9 @@ def test_missing_optics_are_estimated_and_said_once(scenes, caplog):
     method = resolve_model("hybrid")
     with caplog.at_level("WARNING"):
         for _ in range(2):
-            estimate = method.predict(images)
+            [(estimate, used)] = method.predict_with_optics([images])
     messages = [r.getMessage() for r in caplog.records]
     said = [m for m in messages if "estimated from the triplet" in m]
     assert len(said) == 1 and np.isfinite(estimate).all()
-    focus_px, k = (float(v) for v in method.model.last_estimated_optics[0])
-    assert focus_px >= 0 and k > 0 and f"K {k:.3f}" in said[0]
+    focus_px, k = used.focus_disparity_px, used.k
+    assert focus_px >= 0 and k > 0 and f"K {k:.3f}" in said[0] and used.source == "estimated"

@@ -66,8 +66,10 @@ def test_hint_volume_ignores_invalid_pixels():
 
 def _inputs(seed: int = 1) -> dict[str, torch.Tensor]:
     left, right = _shifted_pair(9, h=64, w=128, seed=seed)
-    return {"defocus": left.clone(), "left": left, "right": right,
-            "optics": torch.tensor([[4.0, 0.3]])}
+    return {"defocus": left.clone(), "left": left, "right": right}
+
+
+OPTICS = torch.tensor([[4.0, 0.3]])
 
 
 def test_warm_start_from_the_layout_without_hint_computes_the_same(tmp_path):
@@ -83,7 +85,7 @@ def test_warm_start_from_the_layout_without_hint_computes_the_same(tmp_path):
     assert not report["dropped"] and len(report["copied"]) > 40
     with torch.no_grad():
         new.refine_full.gate.bias.fill_(-40.0)  # a closed gate: the hint is used only inside
-        a, b = old(_inputs())[-1], new(_inputs())[-1]
+        a, b = old(_inputs(), OPTICS).disparities[-1], new(_inputs(), OPTICS).disparities[-1]
     assert torch.allclose(a, b, atol=1e-4)
 
 

@@ -24,7 +24,13 @@ from hdfd_cli.models import (
     resolve_precision,
 )
 from hdfd_cli.models.export import export_onnx
-from hdfd_cli.models.inference import cpu_has_fast_bf16, fold_batchnorm, pad_to_multiple
+from hdfd_cli.models.names import bf16_verified_archs
+from hdfd_cli.models.inference import (
+    cpu_has_fast_bf16,
+    disparity_maps,
+    fold_batchnorm,
+    pad_to_multiple,
+)
 
 SIZES = [(64, 96), (67, 101)]
 
@@ -69,7 +75,7 @@ def tiny(arch: str, seed: int = 0) -> nn.Module:
 @pytest.mark.parametrize("size", SIZES)
 def test_forward_shapes_any_size(arch, size):
     model = build_model(arch, "tiny")
-    outputs = model(make_images(arch, *size, batch=2))
+    outputs = disparity_maps(model(make_images(arch, *size, batch=2)))
     assert len(outputs) == ARCH_SPECS[arch].outputs
     for out in outputs:
         assert out.shape == (2, 1, *size) and out.dtype == torch.float32
@@ -104,7 +110,7 @@ def test_gradients_reach_every_parameter(arch):
                 param.normal_(0.0, 0.01)
     images = make_images(arch, 64, 96, batch=2, seed=1)
     target = torch.full((2, 1, 64, 96), 5.0)
-    loss = sum((out - target).abs().mean() for out in model(images))
+    loss = sum((out - target).abs().mean() for out in disparity_maps(model(images)))
     loss.backward()
     for name, param in model.named_parameters():
         assert param.grad is not None, name
@@ -277,8 +283,12 @@ def test_fold_batchnorm_removes_bn_and_keeps_function():
 def test_resolve_precision():
     assert resolve_precision("fp32", "cpu") == "fp32"
     assert resolve_precision("bf16", "cpu") == "bf16"
-    assert resolve_precision("auto", "cuda") == "bf16"
-    assert resolve_precision("auto", "cpu") == ("bf16" if cpu_has_fast_bf16() else "fp32")
+    assert resolve_precision("auto", "cuda") == "fp32"  # an unnamed arch is never verified
+    for arch in sorted(bf16_verified_archs()):
+        assert resolve_precision("auto", "cuda", arch) == "bf16"
+        assert resolve_precision("auto", "cpu", arch) == ("bf16" if cpu_has_fast_bf16() else "fp32")
+    for arch in sorted(set(ARCHS) - bf16_verified_archs()):
+        assert resolve_precision("auto", "cuda", arch) == "fp32"
     with pytest.raises(InputError, match="precision"):
         resolve_precision("fp16")
 

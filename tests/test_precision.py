@@ -15,8 +15,7 @@ import pytest
 import torch
 
 from hdfd_cli import cli
-from hdfd_cli.models import ARCHS, INPUTS, build_model, predict, resolve_precision
-from hdfd_cli.models import inference, names
+from hdfd_cli.models import ARCHS, INPUTS, build_model, inference, names, predict, resolve_precision
 from hdfd_cli.models.inference import prepare_inference_model, to_channels_last
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -25,16 +24,18 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def _images(arch: str, height: int = 64, width: int = 96, seed: int = 0):
     gen = torch.Generator().manual_seed(seed)
     images = {n: torch.rand(1, 3, height, width, generator=gen) for n in INPUTS[arch]}
-    if arch == "hybrid":
-        images["optics"] = torch.tensor([[8.0, 0.2]])
     return images
 
 
-def _small(arch: str) -> torch.nn.Module:
-    model = build_model(arch, "tiny")
+def _settings(arch: str) -> dict:
+    """HybridNet's run-time inputs: optics given, a 24 px range."""
     if arch == "hybrid":
-        model.max_disparity_px = 24.0
-    return model.eval()
+        return {"optics": torch.tensor([[8.0, 0.2]]), "search_range_px": 24.0}
+    return {}
+
+
+def _small(arch: str) -> torch.nn.Module:
+    return build_model(arch, "tiny").eval()
 
 
 @pytest.mark.parametrize("arch", ARCHS)
@@ -42,8 +43,8 @@ def test_bf16_inference_runs_and_tracks_fp32(arch):
     torch.manual_seed(0)
     model = _small(arch)
     images = _images(arch)
-    fp32 = predict(model, images, precision="fp32")
-    bf16 = predict(model, images, precision="bf16")
+    fp32 = predict(model, images, precision="fp32", **_settings(arch))
+    bf16 = predict(model, images, precision="bf16", **_settings(arch))
     assert bf16.dtype == torch.float32 and bf16.shape == fp32.shape == (1, 1, 64, 96)
     assert torch.isfinite(bf16).all()
     scale = float(fp32.abs().max().clamp_min(1.0))

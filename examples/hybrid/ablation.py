@@ -65,9 +65,9 @@ def score_set(model_path: str, data: Path) -> dict[str, metrics.Summary]:
         for condition in conditions:
             inputs, estimate = condition_inputs(images, folder, condition)
             method.estimate_optics = estimate
-            method.model.use_stereo_hint = condition != "no SGBM hint"
+            method.use_stereo_hint = condition != "no SGBM hint"
             errors[condition].append(metrics.image_errors(method.predict(inputs), truth))
-        method.model.use_stereo_hint = True
+        method.use_stereo_hint = True
         finite = truth[np.isfinite(truth)]
         sgbm = baselines.build_baseline("sgbm", float(finite.max()) + 1.0)
         errors["sgbm"].append(metrics.image_errors(sgbm.predict(images), truth))

@@ -1,10 +1,11 @@
 """Networks: the paper's hourglass nets (Chen et al., ICCP 2018) and HybridNet.
 
 Public API: `build_model`, `ARCHS`, `PRESETS`, `INPUTS`, `ARCH_SPECS`, `count_parameters`,
-`count_macs`, `predict`, `resolve_precision`. Module layout: `names` (torch-free tables of
-arch, preset and precision names, inputs and outputs per arch), `blocks` (conv/BN/PReLU,
-residual module), `hourglass`, `networks` (the six paper architectures), `hybrid` (cost
-volume + defocus evidence volume), `_registry`, `counting`, `inference` (`predict`).
+`count_macs`, `predict`, `predict_with_optics`, `resolve_precision`. Module layout: `names`
+(torch-free tables of arch, preset and precision names, inputs and outputs per arch),
+`blocks` (conv/BN/PReLU, residual module), `hourglass`, `networks` (the six paper
+architectures), `hybrid` (cost volume + defocus evidence volume), `_registry`, `counting`,
+`inference` (`predict`).
 
 Attributes are loaded on first use, so `hdfd_cli.models.names` imports without torch.
 """
@@ -28,6 +29,9 @@ _EXPORTS = {
     "NetConfig": "networks",
     "HybridConfig": "hybrid",
     "predict": "inference",
+    "predict_with_optics": "inference",
+    "Prediction": "inference",
+    "HybridOutput": "hybrid",
     "prepare_inference_model": "inference",
     "resolve_precision": "inference",
 }

@@ -144,11 +144,10 @@ def _meta_calls(model: nn.Module, height: int, width: int, batch: int) -> list:
     ]
     device = "cpu" if takes_optics else "meta"
     images = {n: torch.zeros(batch, 3, height, width, device=device) for n in meta.input_names}
-    if takes_optics:
-        images["optics"] = torch.tensor([[0.0, 0.1]] * batch)
+    optics = {"optics": torch.tensor([[0.0, 0.1]] * batch)} if takes_optics else {}
     try:
         with torch.no_grad():
-            meta(images)
+            meta(images, **optics)
     finally:
         for handle in handles:
             handle.remove()

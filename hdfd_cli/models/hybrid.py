@@ -46,13 +46,15 @@ to ignore it. HybridNet measures both cues explicitly over one set of disparity 
    of the network stride (32 working px) and cropped back.
 6. **Unknown optics.** With no optics (NaN), the network first runs without evidence; where
    the images are textured, the best-fitting blur radius per pixel is then fit against that
-   stereo disparity with ``r = K·|d − d_f|`` (`estimate_optics`: a grid search over
+   stereo disparity with ``r = K·|d − d_f|`` (`fit_optics`: a grid search over
    (d_f, K) of a truncated-L1 residual with depth-balanced weights), and the network runs
    again with the estimate.
 
-Inputs: ``defocus``, ``left``, ``right`` (B, 3, H, W) sRGB in [0, 1], and optionally
-``optics`` (B, 2) = (d_f px, K px/px) with NaN rows for unknown optics. Output: a list of
-(B, 1, H, W) disparity maps in input px (coarse, middle, final).
+Inputs: ``defocus``, ``left``, ``right`` (B, 3, H, W) sRGB in [0, 1]; and as arguments of
+``forward``: ``optics`` (B, 2) = (d_f px, K px/px) with NaN rows for unknown optics, the
+hypothesis range ``search_range_px``, ``estimate_optics`` and ``use_stereo_hint``. Output: a
+`HybridOutput`, the list of (B, 1, H, W) disparity maps in input px (coarse, middle, final)
+and the optics estimated for the rows that had none.
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -491,8 +494,8 @@ def best_radius(evidence: BlurEvidence) -> tuple[torch.Tensor, torch.Tensor]:
 
 @_outside_autocast
 @torch.no_grad()
-def estimate_optics(evidence: BlurEvidence, disparity_px: torch.Tensor,
-                    known: torch.Tensor | None = None, candidates: int = 97) -> torch.Tensor:
+def fit_optics(evidence: BlurEvidence, disparity_px: torch.Tensor,
+               known: torch.Tensor | None = None, candidates: int = 97) -> torch.Tensor:
     """Fit ``r = K·|d − d_f|`` per sample from blur radii and a stereo disparity.
 
     Args:
@@ -560,12 +563,25 @@ def _fit_focus_and_slope(radius_px: torch.Tensor, disparity_px: torch.Tensor,
 # ------------------------------------------------------------------------ the network
 
 
+class HybridOutput(NamedTuple):
+    """What `HybridNetwork.forward` returns.
+
+    Attributes:
+        disparities: (B, 1, H, W) disparity maps in input px: coarse, middle, final.
+        estimated_optics: (B, 2) (d_f px, K) where a row's optics were missing and estimated
+            (a given value is kept, NaN rows: not estimated), or None when nothing was.
+    """
+
+    disparities: list[torch.Tensor]
+    estimated_optics: torch.Tensor | None = None
+
+
 class HybridNetwork(nn.Module):
     """Stereo + defocus evidence volumes, 3D aggregation, soft-argmin, guided refinement.
 
     Attributes set by the registry: ``arch``, ``preset``, ``config``, ``stride``;
-    ``input_names`` are the images and ``optional_inputs`` = ("optics",).
-    ``max_disparity_px`` (settable) is the hypothesis range in input px.
+    ``input_names`` are the images and ``optional_inputs`` = ("optics",), the per-sample
+    values `forward` takes as arguments.
     """
 
     input_names = ("defocus", "left", "right")
@@ -574,14 +590,10 @@ class HybridNetwork(nn.Module):
     fp32_inputs = True
     """Images stay fp32 in a bf16 copy: the blur evidence and SGBM measure them in fp32,
     and each learned stage casts its own input (`_in_dtype_of`)."""
-    estimate_missing_optics = True
-    use_stereo_hint = True
-    """False: a network built with the hint runs with an empty one (ablations only)."""
 
     def __init__(self, config: HybridConfig) -> None:
         super().__init__()
         self.config = config
-        self.max_disparity_px = float(config.work_max_disparity_px)
         self.extractor = FeatureExtractor(config.features)
         hint = 1 if config.stereo_hint else 0
         self.aggregation = Aggregation(config.groups + 4 + hint, config.volume_channels)
@@ -608,35 +620,55 @@ class HybridNetwork(nn.Module):
 
     # -- forward ---------------------------------------------------------------------
 
-    def forward(self, inputs: dict[str, torch.Tensor]) -> list[torch.Tensor]:
-        """Disparity maps (coarse, middle, final), each (B, 1, H, W) in input px."""
+    def forward(
+        self,
+        inputs: dict[str, torch.Tensor],
+        optics: torch.Tensor | None = None,
+        search_range_px: float | None = None,
+        estimate_optics: bool = True,
+        use_stereo_hint: bool = True,
+    ) -> HybridOutput:
+        """Disparity maps (coarse, middle, final), each (B, 1, H, W) in input px.
+
+        Args:
+            inputs: ``defocus``, ``left``, ``right`` (B, 3, H, W) sRGB in [0, 1].
+            optics: (B, 2) (d_f px, K); NaN entries (or None: all) are unknown.
+            search_range_px: the hypothesis range in input px, which sets the working scale
+                (None: ``config.work_max_disparity_px``, matched at scale 1).
+            estimate_optics: in eval mode, fit missing optics from the triplet and run
+                again with them (False: rows without optics run without evidence).
+            use_stereo_hint: False runs a network built with the hint with an empty one
+                (ablations only).
+        """
         defocus, left, right = (inputs[name] for name in self.input_names)
         b = left.shape[0]
-        optics = inputs.get("optics")
         if optics is None:
             optics = left.new_full((b, 2), float("nan"))
         optics = self._draw_evidence_mask(optics.float().view(b, 2))
+        if search_range_px is None:
+            search_range_px = self.config.work_max_disparity_px
         evidence = blur_evidence(left, defocus)
-        stages = _Stages(self, left, right)
+        stages = _Stages(self, left, right, float(search_range_px), use_stereo_hint)
         outputs = stages.run(evidence, optics)
-        self.last_estimated_optics = None
+        estimated = None
         missing = ~torch.isfinite(optics).all(dim=1)
-        if not self.training and self.estimate_missing_optics and bool(missing.any()):
-            estimate = estimate_optics(evidence, outputs[-1].detach(), optics.cpu()).to(optics)
+        if not self.training and estimate_optics and bool(missing.any()):
+            estimate = fit_optics(evidence, outputs[-1].detach(), optics.cpu()).to(optics)
             filled = torch.where(torch.isfinite(optics), optics, estimate)
-            self.last_estimated_optics = torch.where(missing[:, None], filled, torch.nan)
+            estimated = torch.where(missing[:, None], filled, torch.nan)
             if bool(torch.isfinite(filled[missing]).all(dim=1).any()):
                 outputs = stages.run(evidence, filled)
-        return outputs
+        return HybridOutput(outputs, estimated)
 
 
 class _Stages:
     """One forward pass's shared work (working-scale images, features) and its volume runs."""
 
-    def __init__(self, net: HybridNetwork, left: torch.Tensor, right: torch.Tensor) -> None:
+    def __init__(self, net: HybridNetwork, left: torch.Tensor, right: torch.Tensor,
+                 search_range_px: float, use_stereo_hint: bool) -> None:
         self.net = net
         self.size_hw = tuple(left.shape[-2:])
-        self.scale = net.working_scale(net.max_disparity_px)
+        self.scale = net.working_scale(search_range_px)
         work_left, work_right = (self._to_working(x) for x in (left, right))
         pad_h, pad_w = -work_left.shape[-2] % STRIDE, -work_left.shape[-1] % STRIDE
         pad = (0, pad_w, 0, pad_h)
@@ -650,7 +682,7 @@ class _Stages:
         self.disparities_px = hypotheses * 4.0 / self.scale
         self.hint: StereoHint | None = None
         if net.config.stereo_hint:
-            if net.use_stereo_hint:
+            if use_stereo_hint:
                 found = stereo_hint(work_left, work_right, net.config.work_max_disparity_px)
             else:
                 empty = work_left.new_zeros(work_left.shape[0], 1, *work_left.shape[-2:])

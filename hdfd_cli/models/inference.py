@@ -12,6 +12,7 @@ import logging
 import weakref
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -22,6 +23,9 @@ from hdfd_cli.models.names import bf16_verified_archs
 from hdfd_cli.models.networks import split_inputs
 
 logger = logging.getLogger(__name__)
+
+OPTICS_INPUT = "optics"
+"""The optional per-sample input (d_f px, K) of a network that uses optics (HybridNet)."""
 
 PRECISIONS = ("auto", "fp32", "bf16")
 _BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
@@ -149,10 +153,6 @@ def _cached_inference_model(model: nn.Module, precision: str, device: torch.devi
     return prepared
 
 
-RUNTIME_ATTRIBUTES = ("max_disparity_px", "estimate_missing_optics", "use_stereo_hint")
-"""Settings of a network read at each forward; copied onto the cached inference copy."""
-
-
 def forget_inference_model(model: nn.Module) -> None:
     """Drop the cached inference copy of a model.
 
@@ -171,34 +171,79 @@ def pad_to_multiple(image: torch.Tensor, multiple: int) -> torch.Tensor:
     return F.pad(image, (0, pad_w, 0, pad_h), mode="replicate")
 
 
+class Prediction(NamedTuple):
+    """What `predict_with_optics` returns.
+
+    Attributes:
+        disparity: (B, 1, H, W) float32 disparity in px, on the input images' device.
+        estimated_optics: (B, 2) (d_f px, K) of the rows whose optics were missing and
+            were estimated (NaN rows: not estimated), on the CPU; None when nothing was (or
+            the network takes no optics).
+    """
+
+    disparity: torch.Tensor
+    estimated_optics: torch.Tensor | None = None
+
+
+def takes_optics(model: nn.Module) -> bool:
+    """The network reads (d_f, K) besides its images (HybridNet)."""
+    return OPTICS_INPUT in getattr(model, "optional_inputs", ())
+
+
+def disparity_maps(output: Any) -> list[torch.Tensor]:
+    """The (B, 1, H, W) disparity maps of a network's forward output, coarse to final
+    (a HybridNet returns them with its estimated optics, the paper's networks alone)."""
+    return list(getattr(output, "disparities", output))
+
+
 def predict(
     model: nn.Module,
     images: Mapping[str, torch.Tensor],
     precision: str = "auto",
+    **kwargs: Any,
+) -> torch.Tensor:
+    """Final disparity of a network for a batch of images, in eval mode: the disparity of
+    `predict_with_optics` (same arguments), (B, 1, H, W) float32 px."""
+    return predict_with_optics(model, images, precision, **kwargs).disparity
+
+
+def predict_with_optics(
+    model: nn.Module,
+    images: Mapping[str, torch.Tensor],
+    precision: str = "auto",
     *,
+    optics: torch.Tensor | None = None,
+    search_range_px: float | None = None,
+    estimate_optics: bool = True,
+    use_stereo_hint: bool = True,
     pad_multiple: int | None = None,
     device: torch.device | str | None = None,
-) -> torch.Tensor:
-    """Final disparity of a network for a batch of images, in eval mode.
+) -> Prediction:
+    """Final disparity of a network for a batch of images, in eval mode, and the optics it
+    estimated.
 
     Args:
         model: a network from `build_model` / `load_checkpoint` (its training mode is kept).
         images: name -> (B, 3, H, W) float in [0, 1] RGB, the names in `INPUTS[arch]`
-            (extra names are ignored); any H, W. HybridNet also takes ``optics`` (B, 2)
-            (d_f px, K; NaN rows: unknown, estimated); the estimate of the last call is
-            left in ``model.last_estimated_optics`` ((B, 2) or None), and the hypothesis
-            range is ``model.max_disparity_px``.
+            (extra names are ignored, but not ``optics``: it is an argument); any H, W.
         precision: auto, fp32 or bf16 (see `resolve_precision`).
+        optics: for a network that takes optics (HybridNet, `takes_optics`): (B, 2)
+            (d_f px, K); NaN entries (None: all) are unknown. Ignored by the others, as are
+            the three run-time settings below.
+        search_range_px: HybridNet's hypothesis range in input px (None: the network's
+            matched range, ``config.work_max_disparity_px``).
+        estimate_optics: HybridNet estimates missing optics from the triplet (False: it
+            runs without the defocus evidence for those rows).
+        use_stereo_hint: False runs a HybridNet built with the SGBM hint with an empty one.
         pad_multiple: pad to this multiple (replicated edges); default the network stride
             (64 for the 4-level hourglass, as in training). Any value >= 1 runs.
         device: where to run; default where the model is.
 
-    Returns:
-        (B, 1, H, W) float32 disparity in px, on the input images' device.
-
     Raises:
-        InputError: missing or mis-shaped images, bad precision.
+        InputError: missing or mis-shaped images, optics among the images, bad precision.
     """
+    if isinstance(images, Mapping) and OPTICS_INPUT in images:
+        raise InputError("predict: pass the optics as optics=..., not among the images")
     names = model.input_names
     tensors = split_inputs(images, names)
     out_device = tensors[0].device
@@ -217,14 +262,14 @@ def predict(
         )
         for name, t in zip(names, tensors)
     }
-    for name in getattr(model, "optional_inputs", ()):
-        if isinstance(images, Mapping) and images.get(name) is not None:
-            batch[name] = images[name].to(run_device, torch.float32)
-    for name in RUNTIME_ATTRIBUTES:
-        if hasattr(model, name):
-            setattr(prepared, name, getattr(model, name))
+    settings: dict[str, Any] = {}
+    if takes_optics(model):
+        settings = {"optics": None if optics is None else optics.to(run_device, torch.float32),
+                    "search_range_px": search_range_px, "estimate_optics": estimate_optics,
+                    "use_stereo_hint": use_stereo_hint}
     with torch.inference_mode():
-        disparity = prepared(batch)[-1][..., :height, :width]
-    model.last_estimated_optics = getattr(prepared, "last_estimated_optics", None)
-    prepared.last_estimated_optics = None
-    return disparity.float().contiguous().to(out_device)
+        output = prepared(batch, **settings)
+    disparity = disparity_maps(output)[-1][..., :height, :width]
+    estimated = getattr(output, "estimated_optics", None)
+    return Prediction(disparity.float().contiguous().to(out_device),
+                      None if estimated is None else estimated.cpu())
