@@ -26,16 +26,17 @@ OpenCV StereoSGBM, as run here (:class:`SGBMBaseline`):
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
+from hdfd_cli.choices import BASELINES as BASELINES
 from hdfd_cli.errors import InputError
+from hdfd_cli.sgbm import run_sgbm as run_sgbm
+from hdfd_cli.sgbm import sgbm_num_disparities as sgbm_num_disparities
+from hdfd_cli.sgbm import to_uint8 as to_uint8
 
-BASELINES = ("sgbm",)
-"""Names accepted by :func:`build_baseline`."""
 DEFAULT_MAX_DISPARITY_PX = 127.0
 """Search range of SGBM when nothing better is known (128 disparities)."""
 
@@ -129,40 +130,6 @@ def _stereo_pair(images: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]
     if left.shape != right.shape:
         raise InputError(f"SGBM: left {left.shape} and right {right.shape} differ in size")
     return left, right
-
-
-def sgbm_num_disparities(max_disparity_px: float) -> int:
-    """SGBM's search width for a range: the smallest multiple of 16 strictly above
-    ``max_disparity_px`` (at least 16)."""
-    return max(16, 16 * (math.floor(max_disparity_px / 16.0) + 1))
-
-
-def to_uint8(rgb01: np.ndarray) -> np.ndarray:
-    """Float image in [0, 1] (clipped) -> uint8, rounded to nearest."""
-    return np.rint(np.clip(rgb01, 0.0, 1.0) * 255.0).astype(np.uint8)
-
-
-def run_sgbm(left: np.ndarray, right: np.ndarray, num_disp: int, block: int = 5) -> np.ndarray:
-    """Raw SGBM output of uint8 (H, W, 3) views: int16 ×16 fixed point, negative where
-    invalid, (H, W). ``num_disp`` is a multiple of 16; the parameters are `describe`'s."""
-    import cv2
-
-    matcher = cv2.StereoSGBM_create(
-        minDisparity=0,
-        numDisparities=num_disp,
-        blockSize=block,
-        P1=8 * 3 * block**2,
-        P2=32 * 3 * block**2,
-        disp12MaxDiff=1,
-        preFilterCap=63,
-        uniquenessRatio=10,
-        speckleWindowSize=100,
-        speckleRange=2,
-        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
-    )
-    pad = ((0, 0), (num_disp, 0), (0, 0))
-    raw = matcher.compute(np.pad(left, pad, mode="edge"), np.pad(right, pad, mode="edge"))
-    return raw[:, num_disp:]
 
 
 def fill_holes_background(disparity_px: np.ndarray, valid: np.ndarray) -> np.ndarray:

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import click
 
-from hdfd_cli import __version__
+from hdfd_cli import __version__, choices
+from hdfd_cli.choices import RANGE_MODES
 from hdfd_cli.errors import HdfdError
 from hdfd_cli.models import names
 from hdfd_cli.runtime import enable_huge_page_tensors
@@ -111,7 +112,7 @@ def _optics_options(func):
                      metavar="N", help="f-number of the defocused shot."),
         click.option("--baseline-mm", type=click.FloatRange(min=0, min_open=True),
                      default=None, metavar="MM", help="Stereo baseline of the pair, mm."),
-        click.option("--optics", "optics_mode", type=click.Choice(("auto", "estimate", "off")),
+        click.option("--optics", "optics_mode", type=click.Choice(choices.OPTICS_MODES),
                      default="auto", show_default=True, help="auto: flags, else meta.json, "
                      "else estimated from the triplet; estimate: always estimated; off: no "
                      "optics (hybrid then ignores the blur)."),
@@ -147,7 +148,7 @@ def _device_option(func):
 
 def _precision_option(func):
     return click.option(
-        "--precision", type=click.Choice(["auto", "fp32", "bf16"]), default="auto",
+        "--precision", type=click.Choice(names.PRECISIONS), default="auto",
         envvar="HDFD_PRECISION", show_envvar=True,
         help="Network precision (auto: bf16 on CUDA and AMX/AVX512-BF16 CPUs for a model "
         "whose bf16 output was verified against fp32, else fp32).",
@@ -159,12 +160,43 @@ def _workers_option(help_text: str):
                         envvar="HDFD_WORKERS", show_envvar=True, help=help_text)
 
 
-def _parse_range(value: str) -> str | tuple[float, float]:
-    if value in ("auto", "shared"):
-        return value
+def parse_size(value: str, option: str, minimum: int | None = None) -> tuple[int, int]:
+    """The one WxH parser: '512x256' -> (width, height), each at least ``minimum``.
+
+    Raises:
+        click.BadParameter: not two integers joined by x, or below ``minimum``.
+    """
+    try:
+        width, height = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"expected WIDTHxHEIGHT such as 512x256, got {value!r}",
+                                 param_hint=option) from None
+    if minimum is not None and (width < minimum or height < minimum):
+        raise click.BadParameter(f"size must be at least {minimum}x{minimum}, got {value!r}",
+                                 param_hint=option)
+    return width, height
+
+
+def parse_low_high(value: str, option: str, example: str) -> tuple[float, float]:
+    """The one LOW:HIGH parser: '0.5:1' -> (0.5, 1.0) (the order is the caller's check).
+
+    Raises:
+        click.BadParameter: not two numbers joined by a colon.
+    """
     try:
         low, high = (float(v) for v in value.split(":"))
     except ValueError:
+        raise click.BadParameter(f"expected LOW:HIGH such as {example}, got {value!r}",
+                                 param_hint=option) from None
+    return low, high
+
+
+def _parse_range(value: str) -> str | tuple[float, float]:
+    if value in RANGE_MODES:
+        return value
+    try:
+        low, high = parse_low_high(value, "--range", "0:96")
+    except click.BadParameter:
         raise click.BadParameter("use auto, shared or LOW:HIGH in px (e.g. 0:96)") from None
     if not low < high:
         raise click.BadParameter(f"LOW must be below HIGH, got {value}")
@@ -264,11 +296,12 @@ def infer_command(
 @click.argument("defocus", type=click.Path(path_type=Path, dir_okay=False))
 @click.option("--out", required=True, type=click.Path(path_type=Path, file_okay=False),
               help="The triplet folder to write.")
-@click.option("--unit", type=click.Choice(["m", "cm", "mm"]), default="m",
+@click.option("--unit", type=click.Choice(tuple(choices.CALIBRATION_UNITS)), default="m",
               help="Unit of the calibration's T (the square size's unit when calibrating).")
 @click.option("--alpha", type=click.FloatRange(0, 1), default=0.0,
               help="0: crop to valid pixels (no black border); 1: keep every pixel.")
-@click.option("--bits", type=click.Choice(["8", "16"]), default="16", help="PNG bits per channel.")
+@click.option("--bits", type=click.Choice(choices.PNG_BITS), default="16",
+              help="PNG bits per channel.")
 @click.option("--overwrite", is_flag=True, help="Redo a finished triplet folder.")
 def rectify_command(calibration: Path, left: Path, right: Path, defocus: Path, out: Path,
                     unit: str, alpha: float, bits: str, overwrite: bool) -> None:
@@ -321,16 +354,16 @@ def _rich_table(rep, console) -> None:
 @click.option("--label", "labels", multiple=True, metavar="NAME",
               help="Row label of the --model at the same position (give one per --model, "
                    "in order, or none).")
-@click.option("--baseline", "baselines", multiple=True, type=click.Choice(["sgbm"]),
+@click.option("--baseline", "baselines", multiple=True, type=click.Choice(choices.BASELINES),
               help="Classical baseline to score (repeat for several).")
 @click.option("--max-disparity", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Do not score ground truth at or above this many px (also the range "
                    "cost-volume models search; default there: 20 %% of the width).")
-@click.option("--averaging", type=click.Choice(["image", "pixel"]), default="image",
+@click.option("--averaging", type=click.Choice(choices.AVERAGING_MODES), default="image",
               help="Mean of per-image metrics (paper style) or pooled over all pixels.")
-@click.option("--split", type=click.Choice(["train", "test"]), default=None,
+@click.option("--split", type=click.Choice(choices.SPLITS), default=None,
               help="Dataset split [default: test when the folder has one].")
-@click.option("--format", "fmt", type=click.Choice(["table", "json", "csv", "markdown"]),
+@click.option("--format", "fmt", type=click.Choice(choices.REPORT_FORMATS),
               default="table", help="What goes to stdout (json/csv/markdown: the table "
                                     "is then shown on stderr).")
 @click.option("--figure", type=click.Path(path_type=Path, dir_okay=False), default=None,
@@ -449,14 +482,15 @@ def evaluate_command(
 )
 @click.option(
     "--color",
-    type=click.Choice(["srgb", "linear"]),
+    type=click.Choice(choices.COLOR_MODES),
     default="srgb",
     show_default=True,
     help="srgb: clipped, sRGB-encoded PNGs. linear: 16-bit linear PNGs (value/65535*4), "
     "highlights kept, for your own grading.",
 )
 @click.option("--save-lightfield", is_flag=True, help="Also write views.png and lightfield.npy.")
-@click.option("--bits", type=click.Choice(["8", "16"]), default="16", help="PNG bits per channel.")
+@click.option("--bits", type=click.Choice(choices.PNG_BITS), default="16",
+              help="PNG bits per channel.")
 @click.option("--overwrite", is_flag=True, help="Redo a complete output folder.")
 @pass_state
 def lf_extract(
@@ -553,11 +587,7 @@ view's disparity, which triplets lack); vertical flips for every arch.
 
 def _parse_patch(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, int]:
     """'512x256' -> (width, height)."""
-    try:
-        width, height = (int(v) for v in value.lower().split("x"))
-    except ValueError:
-        raise click.BadParameter(f"expected WIDTHxHEIGHT such as 512x256, got {value!r}") from None
-    return width, height
+    return parse_size(value, "--patch")
 
 
 def _parse_model_options(ctx: click.Context, param: click.Parameter,
@@ -585,12 +615,7 @@ def _parse_model_options(ctx: click.Context, param: click.Parameter,
 
 def _parse_scale_range(value: str) -> tuple[float, float]:
     """'0.5:1' -> (0.5, 1.0)."""
-    try:
-        low, high = (float(v) for v in value.split(":"))
-    except ValueError:
-        raise click.BadParameter(f"expected MIN:MAX such as 0.5:1, got {value!r}",
-                                 param_hint="--scale-aug") from None
-    return low, high
+    return parse_low_high(value, "--scale-aug", "0.5:1")
 
 
 @cli.command("train", epilog=_TRAIN_EPILOG)
@@ -611,7 +636,7 @@ def _parse_scale_range(value: str) -> tuple[float, float]:
 @click.option("--stride", type=click.IntRange(min=1), default=64, help="Patch grid step, px.")
 @click.option("--lr", type=float, default=1e-3, help="Adam learning rate.")
 @click.option("--weight-decay", type=float, default=0.002, help="L2 (coupled, MXNet's wd).")
-@click.option("--lr-schedule", type=click.Choice(("constant", "cosine")), default="constant")
+@click.option("--lr-schedule", type=click.Choice(choices.LR_SCHEDULES), default="constant")
 @click.option("--warmup-steps", type=click.IntRange(min=0), default=0)
 @click.option("--hflip/--no-hflip", default=None,
               help="Horizontal flips [default: on for dfd, off when the right image is used].")
@@ -642,9 +667,9 @@ def _parse_scale_range(value: str) -> tuple[float, float]:
               help="Write a step record to metrics.jsonl every N steps.")
 @click.option("--cache-gib", type=click.FloatRange(min=0), default=8.0,
               help="Keep decoded triplets in memory up to this size.")
-@click.option("--batch-norm", type=click.Choice(("batch", "sync", "frozen")), default="batch",
+@click.option("--batch-norm", type=click.Choice(choices.BN_MODES), default="batch",
               help="BN statistics: per-process batch, synced across GPUs, or frozen.")
-@click.option("--readout-init", type=click.Choice(("mean", "he")), default="mean",
+@click.option("--readout-init", type=click.Choice(choices.READOUT_INITS), default="mean",
               help="Start the disparity read-outs at the training mean (or He init).")
 @click.option("--max-minutes", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Stop (validate, save) after this much training time; --resume goes on.")
@@ -705,13 +730,7 @@ def train_command(state: AppState, data, run_dir, patch_wh, val_data, resume, ov
 
 
 def _parse_size(value: str) -> tuple[int, int]:
-    try:
-        width, height = (int(v) for v in value.lower().split("x"))
-    except ValueError:
-        raise click.BadParameter(f"expected WxH, got {value!r}") from None
-    if width < 16 or height < 16:
-        raise click.BadParameter(f"size must be at least 16x16, got {value!r}")
-    return width, height
+    return parse_size(value, "--size", minimum=16)
 
 
 def _parse_shard(value: str) -> tuple[int, int]:
@@ -754,16 +773,16 @@ def _parse_shard(value: str) -> tuple[int, int]:
               help="Processes; the output does not depend on it.")
 @click.option("--shard", default="0/1", help="i/n: write every n-th sample from i.")
 @click.option("--overwrite", is_flag=True, help="Redo finished samples.")
-@click.option("--preset", type=click.Choice(["default", "paper"]), default="default",
+@click.option("--preset", type=click.Choice(choices.SYNTH_PRESETS), default="default",
               help="paper: noise peak 1000 photons (default: log-uniform 300-3000).")
 @click.option("--no-noise", is_flag=True, help="Clean set: no Poisson noise.")
-@click.option("--renderer", type=click.Choice(["virtual", "naive"]), default="virtual",
+@click.option("--renderer", type=click.Choice(choices.SYNTH_RENDERERS), default="virtual",
               help="virtual: occlusion-aware light-field rendering; naive: per-pixel gather.")
 @click.option("--max-disparity", type=click.FloatRange(min=0, min_open=True), default=None,
               metavar="FLOAT",
               help="Skip frames whose maximum disparity reaches this, px [default: 100; "
                    "procedural: 100 x width/960]. Procedural scenes stay below 0.96 x this.")
-@click.option("--pass", "frames_pass", type=click.Choice(["clean", "final"]), default="clean",
+@click.option("--pass", "frames_pass", type=click.Choice(choices.FRAME_PASSES), default="clean",
               help="FlyingThings3D render pass.")
 @click.option("--scene-preset", default="flying", help="Procedural scene preset.")
 @click.option("--size", default="960x540", help="Procedural frame size WxH.")
@@ -826,7 +845,7 @@ def synth_command(state: AppState, root, procedural, image, disparity, focus_dis
                    "tiny (hybrid), or 'all'.  [default: paper and base]")
 @click.option("--size", default="960x540", metavar="WxH",
               help="Input size for the MAC count (padded to the network stride, as predict does).")
-@click.option("--format", "fmt", type=click.Choice(["table", "json"]), default="table")
+@click.option("--format", "fmt", type=click.Choice(choices.LISTING_FORMATS), default="table")
 def models_command(archs: tuple[str, ...], presets: tuple[str, ...], size: str, fmt: str) -> None:
     """List the networks with their inputs, parameter counts and multiply-accumulates.
 
@@ -840,10 +859,7 @@ def models_command(archs: tuple[str, ...], presets: tuple[str, ...], size: str, 
     from hdfd_cli.models import ARCHS, PRESETS
     from hdfd_cli.models.summary import SummaryConfig, summarize_models
 
-    try:
-        width, height = (int(v) for v in size.lower().split("x"))
-    except ValueError:
-        raise click.BadParameter(f"expected WxH, got {size!r}", param_hint="--size") from None
+    width, height = parse_size(size, "--size")
     chosen_presets = PRESETS if "all" in presets else (presets or ("paper", "base"))
     for name, value, known in (("--arch", archs, ARCHS), ("--preset", chosen_presets, PRESETS)):
         unknown = [v for v in value if v not in known]

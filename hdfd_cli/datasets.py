@@ -69,15 +69,15 @@ from typing import Any
 import numpy as np
 
 from hdfd_cli import __version__, io
+from hdfd_cli.choices import SPLITS as SPLITS
+from hdfd_cli.choices import SYNTH_PRESETS as PRESETS
 from hdfd_cli.defocus import DEFAULT_VIEW_SPACING_PX
 from hdfd_cli.errors import InputError
 from hdfd_cli.lock import LOCK_NAME, folder_lock, remove_orphans
 
 log = logging.getLogger(__name__)
 
-SPLITS = ("train", "test")
 SPLIT_IDS = {"train": 0, "test": 1}
-PRESETS = ("default", "paper")
 KERNEL_SIZES_PX = tuple(range(7, 24, 2))
 LAYOUTS = (
     "FlyingThings3D full (frames_cleanpass|frames_finalpass[_webp]/TRAIN|TEST/… + disparity/…)",

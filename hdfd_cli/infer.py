@@ -55,6 +55,7 @@ import numpy as np
 
 from hdfd_cli import __version__, io
 from hdfd_cli.baselines import Method
+from hdfd_cli.choices import RANGE_MODES as RANGE_MODES
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 from hdfd_cli.errors import HdfdError, IncompleteRunError, InputError
 from hdfd_cli.exposure import ExposureConfig, match_exposure
@@ -75,7 +76,6 @@ COMPRESS_PNG = False
 """Deflate-compress ``disparity.png`` and the preview (True: OpenCV's default, its fastest
 compressing setting, ~10× slower to write than stored; files 2× (noisy maps) to 5–30×
 (smooth maps) smaller)."""
-RANGE_MODES = ("auto", "shared")
 
 
 # ----------------------------------------------------------------------------- configs

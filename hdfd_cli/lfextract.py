@@ -30,10 +30,12 @@ import numpy as np
 from tqdm import tqdm
 
 from hdfd_cli import __version__, lfwhite, lightfield, lytro
+from hdfd_cli.choices import COLOR_MODES as COLOR_MODES
 from hdfd_cli.color import linear_to_srgb
 from hdfd_cli.errors import InputError
 from hdfd_cli.io import Triplet, atomic_path, write_png, write_triplet
 from hdfd_cli.lightfield import LensletGrid, Prepared, RefocusAccumulator
+from hdfd_cli.sgbm import create_matcher
 
 logger = logging.getLogger(__name__)
 
@@ -42,7 +44,6 @@ LINEAR_PNG_RANGE = 4.0
 #: per-view disparity per px of stereo disparity assumed when the pair cannot measure it
 #: (the simulated rig of examples/lytro_demo.py; pass --view-disparity-ratio for a real rig)
 ASSUMED_VIEW_DISPARITY_RATIO = 0.015
-COLOR_MODES = ("srgb", "linear")
 
 
 @dataclass(frozen=True)
@@ -300,15 +301,9 @@ def _gray8(linear: np.ndarray) -> np.ndarray:
 
 def _sgbm(left8: np.ndarray, right8: np.ndarray, min_disp: int, num_disp: int) -> np.ndarray:
     """SGBM disparity (left reference, x_right = x_left − d), NaN where unmatched."""
-    matcher = cv2.StereoSGBM_create(
-        minDisparity=min_disp,
-        numDisparities=num_disp,
-        blockSize=5,
-        P1=8 * 25,
-        P2=32 * 25,
-        uniquenessRatio=5,
-        mode=cv2.STEREO_SGBM_MODE_SGBM,
-    )
+    matcher = create_matcher(num_disp, 5, channels=1, min_disparity=min_disp,
+                             uniqueness_ratio=5, disp12_max_diff=0, pre_filter_cap=0,
+                             speckle_window=0, speckle_range=0, three_way=False)
     disp = matcher.compute(left8, right8).astype(np.float32) / 16.0
     disp[disp < min_disp - 0.5] = np.nan
     disp[:4], disp[-4:], disp[:, :4], disp[:, -4:] = np.nan, np.nan, np.nan, np.nan

@@ -27,10 +27,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hdfd_cli.choices import AVERAGING_MODES as AVERAGING_MODES
+
 BAD_THRESHOLDS_PX = (1.0, 3.0, 5.0)
 """The error thresholds of the paper's Table 1, px."""
 
-AVERAGING_MODES = ("image", "pixel")
 
 
 @dataclass(frozen=True)

@@ -33,10 +33,10 @@ from typing import Any
 import numpy as np
 
 from hdfd_cli import io
+from hdfd_cli.choices import OPTICS_MODES as OPTICS_MODES
 from hdfd_cli.errors import InputError
 
 META_KEYS = ("focus_disparity_px", "K")
-OPTICS_MODES = ("auto", "estimate", "off")
 GIVEN, META, ESTIMATED = "command line", "meta.json", "estimated"
 """Where an optics value came from (`Optics.source` joins those of d_f and K with ``+``)."""
 

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from hdfd_cli import __version__, io
+from hdfd_cli.choices import CALIBRATION_UNITS
 from hdfd_cli.color import linear_to_srgb
 from hdfd_cli.errors import FormatError, InputError
 
@@ -40,7 +41,7 @@ CALIBRATION_KEYS = {
     "T": ("T",),
 }
 """The matrices a calibration must hold, with the names OpenCV's samples also use."""
-UNIT_TO_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+UNIT_TO_M = CALIBRATION_UNITS
 SUSPICIOUS_BASELINE_M = 5.0
 """A baseline above this (m) most likely means the calibration is in mm or cm."""
 

@@ -60,6 +60,7 @@ from torch.utils.data import DataLoader
 
 from hdfd_cli import __version__
 from hdfd_cli.checkpoint import load_checkpoint, save_checkpoint, warm_start
+from hdfd_cli.choices import BN_MODES, LR_SCHEDULES, READOUT_INITS
 from hdfd_cli.errors import HdfdError, InputError
 from hdfd_cli.io import atomic_path, find_triplets, read_json, write_json
 from hdfd_cli.lock import folder_lock, remove_orphans
@@ -93,9 +94,6 @@ from hdfd_cli.patches import (
 
 logger = logging.getLogger(__name__)
 
-LR_SCHEDULES = ("constant", "cosine")
-BN_MODES = ("batch", "sync", "frozen")
-READOUT_INITS = ("mean", "he")
 RUN_FILES = ("config.json", "metrics.jsonl", "last.pt", "best.pt")
 # Fields that may change when a run is resumed; every other field must match config.json.
 RESUMABLE_CHANGES = frozenset(

@@ -24,13 +24,13 @@ from hdfd_cli.models import (
     resolve_precision,
 )
 from hdfd_cli.models.export import export_onnx
-from hdfd_cli.models.names import bf16_verified_archs
 from hdfd_cli.models.inference import (
     cpu_has_fast_bf16,
     disparity_maps,
     fold_batchnorm,
     pad_to_multiple,
 )
+from hdfd_cli.models.names import bf16_verified_archs
 
 SIZES = [(64, 96), (67, 101)]
 

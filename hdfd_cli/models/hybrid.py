@@ -68,6 +68,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hdfd_cli.color import srgb_to_linear
 from hdfd_cli.errors import InputError
 from hdfd_cli.models.networks import fp32_readout, no_autocast
 
@@ -323,7 +324,7 @@ class StereoHint:
 @_outside_autocast
 @torch.no_grad()
 def stereo_hint(left: torch.Tensor, right: torch.Tensor, max_disparity_px: float) -> StereoHint:
-    """SGBM (the `baselines` parameters, no hole filling) on each item of a batch.
+    """SGBM (the baseline's parameters, `hdfd_cli.sgbm`, no hole filling) on each item of a batch.
 
     Args:
         left, right: (B, 3, h, w) sRGB [0, 1] at the working scale.
@@ -331,7 +332,7 @@ def stereo_hint(left: torch.Tensor, right: torch.Tensor, max_disparity_px: float
     """
     import numpy as np
 
-    from hdfd_cli.baselines import run_sgbm, sgbm_num_disparities, to_uint8
+    from hdfd_cli.sgbm import run_sgbm, sgbm_num_disparities, to_uint8
 
     num_disparities = sgbm_num_disparities(max_disparity_px)
     raws = []
@@ -357,8 +358,7 @@ def hint_volume(hint: StereoHint, hypotheses: int) -> torch.Tensor:
 
 def linear_luminance(srgb: torch.Tensor) -> torch.Tensor:
     """(B, 3, H, W) sRGB [0, 1] -> (B, 1, H, W) linear luminance."""
-    x = srgb.float().clamp(0.0, 1.0)
-    lin = torch.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+    lin = srgb_to_linear(srgb.float())
     weights = lin.new_tensor(_LUMA).view(1, 3, 1, 1)
     return (lin * weights).sum(dim=1, keepdim=True)
 

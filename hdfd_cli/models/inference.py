@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from hdfd_cli.errors import InputError
+from hdfd_cli.models.names import PRECISIONS as PRECISIONS
 from hdfd_cli.models.names import bf16_verified_archs
 from hdfd_cli.models.networks import split_inputs
 
@@ -27,7 +28,6 @@ logger = logging.getLogger(__name__)
 OPTICS_INPUT = "optics"
 """The optional per-sample input (d_f px, K) of a network that uses optics (HybridNet)."""
 
-PRECISIONS = ("auto", "fp32", "bf16")
 _BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 _READOUT_NAMES = ("head", "out")  # read-out convs kept in fp32 (see networks.py)
 """Default read-out module names; a network may name its own (``readout_names``)."""
