@@ -51,7 +51,7 @@ def cpu_text() -> str:
 
 def build_sets(root: Path) -> dict[str, Path]:
     """Render the sets with `synthesize` (seeded: the same bytes on every run)."""
-    from hdfd_cli.datasets import SynthConfig, synthesize
+    from hdfd_cli.synth.datasets import SynthConfig, synthesize
 
     paths = {}
     for name, spec in SETS.items():
@@ -64,8 +64,8 @@ def build_sets(root: Path) -> dict[str, Path]:
 
 def measure(model: str, data: Path) -> dict[str, dict[str, float]]:
     """MAE (px) and s/image of one shipped model in fp32 and in bf16 on one set."""
-    from hdfd_cli.evaluate import EvaluateConfig, evaluate
-    from hdfd_cli.methods import resolve_model
+    from hdfd_cli.methods.model import resolve_model
+    from hdfd_cli.steps.evaluate import EvaluateConfig, evaluate
 
     out = {}
     for precision in ("fp32", "bf16"):
@@ -113,7 +113,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="also write the figures here")
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)
-    from hdfd_cli.methods import shipped_models
+    from hdfd_cli.methods.model import shipped_models
     from hdfd_cli.models.names import BF16_TOLERANCE_PX
 
     cpu = cpu_text()

@@ -4,7 +4,7 @@ Builds a two-step stripe staircase with the scene engine (far step d = 27 px on 
 step d = 40 px below, the edge at row ``--edge``; optional farther background that sets the
 largest kernel), renders it the way ``hdfd synth --image`` does (``--path cli``: the
 all-focus view written as an 8-bit sRGB PNG and its disparity as a PFM written by OpenCV,
-then `hdfd_cli.datasets.synthesize_image`, which derives K from ``--max-kernel``) or straight
+then `hdfd_cli.synth.datasets.synthesize_image`, which derives K from ``--max-kernel``) or straight
 through the renderer (``--path direct``), and prints, for the rows around the edge, the mean G
 (sRGB) of the virtual renderer, naive gather and the scene engine's exact light-field defocus,
 with each row's PSNR against the exact render. A border of r_max + 2 px is left out.
@@ -23,8 +23,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hdfd_cli import datasets, defocus, io, scenes
+from hdfd_cli import io
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+from hdfd_cli.synth import datasets, defocus, scenes
 
 MARGIN_PX = 40  # raster margin around the frame, and hidden rows behind the near step
 FAR_COLOURS = ((0.05, 0.06, 0.07), (0.55, 0.60, 0.50))  # sRGB dark, light

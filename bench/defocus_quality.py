@@ -34,8 +34,8 @@ import time
 import cv2
 import numpy as np
 
-from hdfd_cli import defocus, scenes
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+from hdfd_cli.synth import defocus, scenes
 
 REGIMES = (("occluder in focus", 50.0), ("occluder blurred", 8.0), ("both blurred", 30.0))
 STAIR_REGIMES = (("stairs: near in focus", 40.0), ("stairs: far in focus", 14.0),

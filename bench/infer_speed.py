@@ -3,7 +3,7 @@
 Each (arch, device, precision) runs in a fresh subprocess so that its peak RSS is its own:
 build the network (random He init; or --model CKPT), one warm-up `predict`, then the best and
 median of --repeats timed calls (padding to the stride, forward, crop, fp32 output included).
-hdfd's SGBM baseline (`hdfd_cli.baselines`, 128 disparities, exactly what `hdfd evaluate
+hdfd's SGBM baseline (`hdfd_cli.methods.baselines`, 128 disparities, exactly what `hdfd evaluate
 --baseline sgbm` runs) works on the same left/right pair with the same thread count, and
 each network time is also given as a ratio to it.
 
@@ -113,8 +113,8 @@ def worker(args: argparse.Namespace) -> dict[str, object]:
 
     arch, device, precision = args.worker
     if args.model:
-        from hdfd_cli.checkpoint import load_checkpoint
-        from hdfd_cli.methods import shipped_model_path
+        from hdfd_cli.methods.model import shipped_model_path
+        from hdfd_cli.models.checkpoint import load_checkpoint
 
         path = args.model if Path(args.model).exists() else shipped_model_path(args.model)
         model, _ = load_checkpoint(path, map_location=device)
@@ -131,7 +131,7 @@ def worker(args: argparse.Namespace) -> dict[str, object]:
         k: torch.from_numpy(images_np[k]).permute(2, 0, 1)[None].to(device) for k in INPUTS[arch]
     }
     if "optics" in getattr(model, "optional_inputs", ()):  # HybridNet: optics given, and the
-        from hdfd_cli.methods import default_max_disparity_px  # default range (192 px at 960)
+        from hdfd_cli.methods.model import default_max_disparity_px  # default range (192 px at 960)
 
         settings = {"optics": torch.tensor([[24.0, 0.1]], device=device),
                     "search_range_px": default_max_disparity_px(args.width)}
@@ -188,7 +188,7 @@ def time_sgbm(args: argparse.Namespace) -> dict[str, object]:
     """
     import cv2
 
-    from hdfd_cli.baselines import SGBMBaseline
+    from hdfd_cli.methods.baselines import SGBMBaseline
 
     cv2.setNumThreads(args.threads)
     images = make_inputs(args.height, args.width)

@@ -40,9 +40,11 @@ import cv2
 import numpy as np
 import torch
 
-from hdfd_cli import infer, io, methods
-from hdfd_cli.checkpoint import save_checkpoint
+from hdfd_cli import io
+from hdfd_cli.methods import model as methods
 from hdfd_cli.models import build_model
+from hdfd_cli.models.checkpoint import save_checkpoint
+from hdfd_cli.steps import infer
 
 
 def make_triplets(root: Path, n: int, height: int, width: int, distinct: int = 4) -> list[Path]:

@@ -1,4 +1,5 @@
-"""Decoding accuracy of `hdfd_cli.lightfield` on synthetic captures of both camera generations.
+"""Decoding accuracy of `hdfd_cli.lightfield.decode` on synthetic captures of both camera
+generations.
 
 For each generation: render a known light field (two textured planes with occlusion, per-view
 disparities −0.3 and +0.5 px, band-limited to 0.15 cycles/px; or a scene-engine preset),
@@ -23,9 +24,9 @@ import platform
 
 import numpy as np
 
-from hdfd_cli import lfsim
-from hdfd_cli import lightfield as lf
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+from hdfd_cli.lightfield import decode as lf
+from hdfd_cli.lightfield import sim as lfsim
 
 BORDER = 3
 
@@ -49,7 +50,7 @@ def truth_lightfield(spec, plan, scene: str | None) -> tuple[np.ndarray, float]:
     h, w = plan.lf_hw
     if scene is None:
         return lfsim.two_plane_lightfield(h, w, spec.n_views, -0.3, 0.5, seed=1), 1.0
-    from hdfd_cli import scenes
+    from hdfd_cli.synth import scenes
 
     config = scenes.SceneConfig(scene, w, h, disparity_min_px=2.0, disparity_max_px=30.0)
     return scenes.render_lightfield(scenes.make_scene(3, config), spec.n_views, 0.015), 0.015

@@ -39,7 +39,7 @@ TARGET_GIB = 4.0
 _CHILD = """
 import sys, time
 t0 = time.perf_counter()
-from hdfd_cli import cli
+from hdfd_cli.cli import app as cli
 sys.argv = ["hdfd", "-q", *sys.argv[1:]]
 try:
     cli.main()
@@ -59,7 +59,7 @@ def make_pair(generation: str, folder: Path, rotation_deg: float) -> dict:
     """Render and write a full-size synthetic stereo pair with white images; returns paths."""
     import math
 
-    from hdfd_cli import lfsim
+    from hdfd_cli.lightfield import sim as lfsim
 
     rig = lfsim.StereoRig(view_disparity_ratio=0.01, offset_px_per_view=-0.15)
     t0 = time.perf_counter()
@@ -166,7 +166,7 @@ def central_psnr(out: Path, folder: Path, meta: dict) -> tuple[float, float]:
 
 def exact_optics(folder: Path, meta: dict) -> tuple[float, float]:
     """The rig's exact (focus_disparity_px, K) for the refocus lf-extract chose."""
-    from hdfd_cli import lfsim
+    from hdfd_cli.lightfield import sim as lfsim
 
     rig = lfsim.StereoRig(**json.loads((folder / "rig.json").read_text()))
     ref = meta["refocus"]

@@ -120,8 +120,8 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    from hdfd_cli.checkpoint import load_checkpoint, save_checkpoint
     from hdfd_cli.models import INPUTS, build_model, predict
+    from hdfd_cli.models.checkpoint import load_checkpoint, save_checkpoint
 
     if args.model:
         model, _ = load_checkpoint(args.model)

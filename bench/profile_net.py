@@ -44,7 +44,7 @@ def _workload(args: argparse.Namespace):
 
     from hdfd_cli.models import INPUTS, build_model
     from hdfd_cli.models.inference import pad_to_multiple, prepare_inference_model
-    from hdfd_cli.train import multi_output_loss
+    from hdfd_cli.steps.train import multi_output_loss
 
     torch.manual_seed(0)
     model = build_model(args.arch, args.preset)

@@ -66,8 +66,8 @@ def make_data(data: Path) -> dict[str, Path]:
 
 def library_no_hint(triplet: Path) -> np.ndarray:
     """The hybrid without its stereo hint, optics given, through the library API."""
-    from hdfd_cli import infer
-    from hdfd_cli.methods import resolve_model
+    from hdfd_cli.methods.model import resolve_model
+    from hdfd_cli.steps import infer
 
     method = resolve_model("hybrid", device="cpu")
     loaded = infer.load_triplet(triplet, method.inputs)

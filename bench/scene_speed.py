@@ -1,4 +1,4 @@
-"""Speed of the procedural scene engine (hdfd_cli.scenes).
+"""Speed of the procedural scene engine (hdfd_cli.synth.scenes).
 
 Prints, for the machine it runs on:
   1. make_scene + render_stereo of a 960x540 scene of every preset (left/right views, both
@@ -22,7 +22,7 @@ import time
 import cv2
 import numpy as np
 
-from hdfd_cli import scenes
+from hdfd_cli.synth import scenes
 
 
 def timed(fn, repeat: int) -> tuple[float, object]:

@@ -26,8 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hdfd_cli import datasets, io, scenes
-from hdfd_cli.defocus import DEFAULT_VIEW_SPACING_PX
+from hdfd_cli import io
+from hdfd_cli.synth import datasets, scenes
+from hdfd_cli.synth.defocus import DEFAULT_VIEW_SPACING_PX
 
 
 def time_sample(frame, renderer: str, kernel: int, out: Path,
@@ -53,7 +54,7 @@ def time_sample(frame, renderer: str, kernel: int, out: Path,
 @contextlib.contextmanager
 def stage_timer(totals: dict[str, float]):
     """Accumulate the CPU time of the sample's stages (patched module functions) in totals."""
-    from hdfd_cli import defocus
+    from hdfd_cli.synth import defocus
 
     patched = [(defocus, "defocus_linear", "render"), (defocus, "add_poisson_noise", "noise"),
                (io, "write_image", "PNG writes")]

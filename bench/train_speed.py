@@ -1,6 +1,6 @@
 """Training throughput (patches/s) of `hdfd train` at 512×256, fp32 vs bf16, per preset.
 
-Runs the real training path (`hdfd_cli.train.train`: cached patch dataset, DataLoader,
+Runs the real training path (`hdfd_cli.steps.train.train`: cached patch dataset, DataLoader,
 autocast, Adam, checkpointing) on synthetic triplets written to a temporary folder, and
 reads the per-step throughput from the run's metrics.jsonl (first steps = warm-up, dropped).
 Each run is a fresh subprocess that applies what the `hdfd` CLI sets before importing torch
@@ -87,7 +87,7 @@ def measure(args: argparse.Namespace) -> float:
     _apply_cli_runtime()
     import torch
 
-    from hdfd_cli.train import TrainConfig, train
+    from hdfd_cli.steps.train import TrainConfig, train
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -2,7 +2,8 @@
 
 Builds a scene with the scene engine, renders the light field the left camera sees and the one
 the right camera sees (moved by one stereo baseline), turns each into a camera ``.lfr`` plus a
-white-image LFP with `hdfd_cli.lfsim`, runs ``hdfd lf-extract`` on the pair, and compares the
+white-image LFP with `hdfd_cli.lightfield.sim`, runs ``hdfd lf-extract`` on the pair, and
+compares the
 triplet with the scene engine's exact stereo views and exact defocus.
 
     PYTHONPATH=. .venv/bin/python examples/lytro_demo.py --out /tmp/lytro-demo
@@ -17,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hdfd_cli import lfsim, scenes
 from hdfd_cli.io import read_image, read_json
+from hdfd_cli.lightfield import sim as lfsim
+from hdfd_cli.synth import scenes
 
 SPACING = 0.015  # baselines between neighbouring views (per-view disparity = 0.015 × d)
 
@@ -104,6 +106,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    from hdfd_cli.cli import run_guarded
+    from hdfd_cli.cli.app import run_guarded
 
     run_guarded(main, "lytro_demo.py")

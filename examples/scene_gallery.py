@@ -1,6 +1,6 @@
 """Write one PNG mosaic per scene preset: left view | disparity colour preview.
 
-Renders each preset of `hdfd_cli.scenes` at 960x540 (default disparity range 2-96 px),
+Renders each preset of `hdfd_cli.synth.scenes` at 960x540 (default disparity range 2-96 px),
 downsamples both panels to 480x270 and writes docs/img/scene-<preset>.png.
 
 Usage:  python examples/scene_gallery.py [--seed 0] [--out docs/img]
@@ -14,8 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hdfd_cli import scenes
 from hdfd_cli.io import atomic_path, disparity_preview
+from hdfd_cli.synth import scenes
 
 
 def mosaic(preset: str, seed: int) -> np.ndarray:
@@ -43,6 +43,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    from hdfd_cli.cli import run_guarded
+    from hdfd_cli.cli.app import run_guarded
 
     run_guarded(main, "scene_gallery.py")

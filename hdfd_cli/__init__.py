@@ -1,7 +1,19 @@
 """hdfd: hybrid depth sensing from defocus and stereo.
 
-The package is a library with a thin Click layer (`hdfd_cli.cli`). Importing it has no side
-effects and pulls in no heavy dependency.
+The package is a library with a thin Click layer, in capability sub-packages; each imports
+only from the top-level modules and the packages listed before it:
+
+- top level: ``errors``, ``choices`` (the names each step accepts), ``color``, ``runtime``,
+  ``io`` (file formats), ``lock``, ``optics``, ``sgbm``, ``pictures``, ``exposure``;
+- ``synth`` (procedural scenes, defocus rendering, dataset synthesis), ``lightfield`` (the
+  Lytro container, decoding, white images, triplet extraction, simulated captures) and
+  ``models`` (the networks, inference, checkpoints), independent of each other;
+- ``methods`` (models and baselines behind one predictor interface);
+- ``steps`` (infer, evaluate, train and its patches, report, metrics, rectify);
+- ``cli`` (the Click app and the README's CLI reference).
+
+Importing it pulls in no heavy dependency; its one side effect is the finder that keeps the
+module paths of 0.1 importable for one release (`hdfd_cli._moved`).
 """
 
 from importlib.metadata import PackageNotFoundError, version
@@ -12,3 +24,7 @@ except PackageNotFoundError:  # running from a source tree that was never instal
     __version__ = "0.0.0+unknown"
 
 __all__ = ["__version__"]
+
+from hdfd_cli import _moved  # noqa: E402  (needs nothing above; kept after the version)
+
+_moved.install()

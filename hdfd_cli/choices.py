@@ -1,6 +1,6 @@
 """The names each step accepts: one source for the library's checks and the CLI's choices.
 
-Imports nothing (no torch, no numpy), so ``hdfd_cli.cli`` builds its ``click.Choice`` lists
+Imports nothing (no torch, no numpy), so ``hdfd_cli.cli.app`` builds its ``click.Choice`` lists
 from here and ``hdfd --help`` stays instant. The library modules re-export the tables they
 check (``optics.OPTICS_MODES``, ``train.LR_SCHEDULES``...). The networks' names (archs,
 presets, precisions) are in the torch-free ``hdfd_cli.models.names``.

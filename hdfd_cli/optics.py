@@ -1,6 +1,6 @@
 """The optics of a defocused image: in-focus disparity d_f and blur slope K.
 
-Blur model (see `hdfd_cli.defocus`): a point at disparity ``d`` px (between the left and
+Blur model (see `hdfd_cli.synth.defocus`): a point at disparity ``d`` px (between the left and
 right views) images in the defocused left view as a disk of radius ``K·|d − d_f|`` px.
 
 Where they come from, first match wins:

@@ -1,7 +1,8 @@
 """Drawing for the pictures hdfd writes: readable labels and colour bars with a scale.
 
 Pure numpy/OpenCV on uint8 (H, W, 3) RGB arrays; no files, no printing. Used by
-``hdfd_cli.report`` (the evaluate grid) and ``hdfd_cli.infer`` (``disparity_legend.png``).
+``hdfd_cli.steps.report`` (the evaluate grid) and ``hdfd_cli.steps.infer``
+(``disparity_legend.png``).
 The disparity bar is drawn with ``io.disparity_preview`` itself, so its colours are exactly
 those of the maps it explains.
 """

@@ -2,7 +2,7 @@
 (both `run_sgbm`), and the light-field view matcher (`create_matcher` with its own settings).
 
 The parameters follow OpenCV's documented guidance: ``P1 = 8·channels·block²``,
-``P2 = 32·channels·block²``; the rest are arguments (see ``hdfd_cli.baselines`` for what
+``P2 = 32·channels·block²``; the rest are arguments (see ``hdfd_cli.methods.baselines`` for what
 the baseline uses and why).
 """
 

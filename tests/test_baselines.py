@@ -6,8 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from hdfd_cli import baselines, metrics
 from hdfd_cli.errors import InputError
+from hdfd_cli.methods import baselines
+from hdfd_cli.steps import metrics
 
 
 def _two_plane_pair(h=64, w=160, seed=0):

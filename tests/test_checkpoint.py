@@ -1,4 +1,4 @@
-"""Tests of hdfd_cli.checkpoint: round trips, and refusal of unsafe or broken files."""
+"""Tests of hdfd_cli.models.checkpoint: round trips, and refusal of unsafe or broken files."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import pytest
 import torch
 from torch import nn
 
-from hdfd_cli.checkpoint import FORMAT_VERSION, load_checkpoint, save_checkpoint
 from hdfd_cli.errors import CheckpointError
 from hdfd_cli.models import INPUTS, build_model, predict
+from hdfd_cli.models.checkpoint import FORMAT_VERSION, load_checkpoint, save_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -9,7 +9,8 @@ import click
 import pytest
 from click.testing import CliRunner
 
-from hdfd_cli import __version__, cli
+from hdfd_cli import __version__
+from hdfd_cli.cli import app as cli
 from hdfd_cli.errors import InputError
 
 

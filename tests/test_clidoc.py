@@ -2,8 +2,8 @@
 
 from pathlib import Path
 
-from hdfd_cli import clidoc
-from hdfd_cli.cli import cli
+from hdfd_cli.cli import docs as clidoc
+from hdfd_cli.cli.app import cli
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -11,7 +11,7 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 def test_readme_cli_reference_is_current():
     expected = clidoc.render_reference(cli).strip("\n")
     actual = clidoc.current_block(README.read_text(encoding="utf-8"))
-    hint = "README CLI reference is stale: run `python -m hdfd_cli.clidoc README.md`"
+    hint = "README CLI reference is stale: run `python -m hdfd_cli.cli.docs README.md`"
     assert actual == expected, hint
 
 

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from hdfd_cli import datasets, io
-from hdfd_cli.cli import cli
-from hdfd_cli.datasets import SynthConfig, synthesize
+from hdfd_cli import io
+from hdfd_cli.cli.app import cli
 from hdfd_cli.errors import InputError
+from hdfd_cli.synth import datasets
+from hdfd_cli.synth.datasets import SynthConfig, synthesize
 
 W, H = 48, 32
 
@@ -279,7 +280,7 @@ def test_procedural_disparity_range_follows_the_frame_width_by_default(tmp_path)
 
 def test_explicit_max_disparity_draws_the_same_scenes_as_before():
     """--max-disparity 32 at 256x128 (the paper Makefile's setting) keeps its scene range."""
-    from hdfd_cli import scenes
+    from hdfd_cli.synth import scenes
 
     cfg = SynthConfig(train=2, test=0, size=(256, 128), max_disparity_px=32.0)
     source = datasets.Procedural(None, cfg)

@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from hdfd_cli import defocus, scenes
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 from hdfd_cli.errors import InputError
+from hdfd_cli.synth import defocus, scenes
 
 
 def _texture_linear(h: int, w: int, seed: int = 3) -> np.ndarray:

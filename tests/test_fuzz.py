@@ -23,10 +23,11 @@ import torch
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from hdfd_cli import cli, io
-from hdfd_cli import train as train_module
-from hdfd_cli.checkpoint import load_checkpoint, save_checkpoint
+from hdfd_cli import io
+from hdfd_cli.cli import app as cli
 from hdfd_cli.errors import HdfdError
+from hdfd_cli.models.checkpoint import load_checkpoint, save_checkpoint
+from hdfd_cli.steps import train as train_module
 
 CASES = 1000
 FUZZ = settings(max_examples=CASES, deadline=None, derandomize=True, database=None,

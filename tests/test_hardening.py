@@ -15,11 +15,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hdfd_cli import baselines, infer, io, lock
-from hdfd_cli.datasets import SynthConfig, synthesize, synthesize_image
+from hdfd_cli import io, lock
 from hdfd_cli.errors import CheckpointError, InputError
 from hdfd_cli.io import Triplet, write_triplet
-from hdfd_cli.train import TrainConfig, train
+from hdfd_cli.methods import baselines
+from hdfd_cli.steps import infer
+from hdfd_cli.steps.train import TrainConfig, train
+from hdfd_cli.synth.datasets import SynthConfig, synthesize, synthesize_image
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -72,7 +74,7 @@ def test_a_failed_first_start_leaves_no_run_files(tmp_path, monkeypatch):
     def boom(*args, **kwargs):
         raise RuntimeError("disk on fire")
 
-    monkeypatch.setattr("hdfd_cli.train.train_step", boom)
+    monkeypatch.setattr("hdfd_cli.steps.train.train_step", boom)
     with pytest.raises(RuntimeError):
         train([data], run, _train_config())
     assert not list(run.glob("*"))
@@ -233,7 +235,7 @@ def test_zero_samples_is_named(tmp_path):
 
 @pytest.mark.parametrize("protocol", [0, 2, 4, 5])
 def test_raw_pickle_checkpoint_message_is_whole_and_safe(tmp_path, protocol):
-    from hdfd_cli.checkpoint import load_checkpoint
+    from hdfd_cli.models.checkpoint import load_checkpoint
 
     path = tmp_path / "raw.pt"
     path.write_bytes(pickle.dumps({"state_dict": {}, "arch": "fusion"}, protocol=protocol))

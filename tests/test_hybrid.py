@@ -16,9 +16,10 @@ import torch
 import torch.nn.functional as F
 from click.testing import CliRunner
 
-from hdfd_cli import cli, io, metrics
-from hdfd_cli.baselines import build_baseline
-from hdfd_cli.methods import OPTICS_KEY, default_max_disparity_px, resolve_model
+from hdfd_cli import io
+from hdfd_cli.cli import app as cli
+from hdfd_cli.methods.baselines import build_baseline
+from hdfd_cli.methods.model import OPTICS_KEY, default_max_disparity_px, resolve_model
 from hdfd_cli.models import build_model, predict
 from hdfd_cli.models.hybrid import (
     BLUR_LEVELS_PX,
@@ -29,6 +30,7 @@ from hdfd_cli.models.hybrid import (
     level_positions,
 )
 from hdfd_cli.optics import OpticsOverride, aperture_k_from_lens, triplet_optics
+from hdfd_cli.steps import metrics
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 IMAGES = ("defocus", "left", "right")
@@ -150,7 +152,7 @@ def test_cli_refuses_a_partial_lens(tmp_path):
 
 
 def test_cli_names_import_without_torch():
-    code = "import sys, hdfd_cli.cli; print('torch' in sys.modules)"
+    code = "import sys, hdfd_cli.cli.app; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 

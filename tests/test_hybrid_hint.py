@@ -10,10 +10,10 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from hdfd_cli import cli
-from hdfd_cli.checkpoint import load_checkpoint, save_checkpoint, warm_start
+from hdfd_cli.cli import app as cli
 from hdfd_cli.errors import HdfdError
 from hdfd_cli.models import build_model
+from hdfd_cli.models.checkpoint import load_checkpoint, save_checkpoint, warm_start
 from hdfd_cli.models.hybrid import GatedRefinement, StereoHint, hint_volume, stereo_hint
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")

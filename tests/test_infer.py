@@ -11,8 +11,11 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from hdfd_cli import baselines, cli, evaluate, infer, io, metrics
+from hdfd_cli import io
+from hdfd_cli.cli import app as cli
 from hdfd_cli.errors import FormatError, InputError
+from hdfd_cli.methods import baselines
+from hdfd_cli.steps import evaluate, infer, metrics
 
 
 def _pair(h, w, seed, near=21.0, far=6.0):

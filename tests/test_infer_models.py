@@ -8,10 +8,13 @@ import torch
 from click.testing import CliRunner
 from test_infer import make_triplet
 
-from hdfd_cli import cli, infer, io, methods
-from hdfd_cli.checkpoint import save_checkpoint
+from hdfd_cli import io
+from hdfd_cli.cli import app as cli
 from hdfd_cli.errors import CheckpointError, InputError
+from hdfd_cli.methods import model as methods
 from hdfd_cli.models import build_model, predict
+from hdfd_cli.models.checkpoint import save_checkpoint
+from hdfd_cli.steps import infer
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -113,7 +116,7 @@ def test_bad_checkpoints_are_clear(tmp_path):
 
 
 def test_one_device_resolution_for_infer_and_train(monkeypatch):
-    from hdfd_cli import train
+    from hdfd_cli.steps import train
 
     assert train.resolve_device is methods.resolve_device
     assert methods.resolve_device("cpu", local_rank=3) == torch.device("cpu")

@@ -10,8 +10,11 @@ from pathlib import Path
 import pytest
 from test_infer import make_triplet
 
-from hdfd_cli import baselines, cli, infer, io
+from hdfd_cli import io
+from hdfd_cli.cli import app as cli
 from hdfd_cli.errors import IncompleteRunError
+from hdfd_cli.methods import baselines
+from hdfd_cli.steps import infer
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 

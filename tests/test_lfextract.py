@@ -8,8 +8,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hdfd_cli import cli, lfsim, lytro
+from hdfd_cli.cli import app as cli
 from hdfd_cli.io import read_json, read_png, read_triplet
+from hdfd_cli.lightfield import container as lytro
+from hdfd_cli.lightfield import sim as lfsim
 
 LENSLETS = (40, 36)
 
@@ -283,8 +285,8 @@ def test_white_left_may_name_a_desktop_export(rig, tmp_path, monkeypatch):
 
 
 def test_view_disparity_and_stereo_relation_recover_known_geometry():
-    from hdfd_cli import lfextract
     from hdfd_cli.color import srgb_to_linear
+    from hdfd_cli.lightfield import extract as lfextract
 
     views = srgb_to_linear(lfsim.plane_lightfield(64, 96, 15, 0.3, seed=4))
     delta = lfextract.view_disparity_map(views[7, 1], views[7, 13], 6)
@@ -362,7 +364,7 @@ def test_optics_written_even_when_the_pair_cannot_measure_them(rig, tmp_path, mo
     )
 
 
-from hdfd_cli import lfextract  # noqa: E402
+from hdfd_cli.lightfield import extract as lfextract  # noqa: E402
 
 
 @pytest.mark.parametrize(

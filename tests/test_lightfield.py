@@ -1,7 +1,7 @@
 """Calibration, decoding and refocus on synthetic captures of both camera generations.
 
 Ground truth: a textured disk over a textured background (per-view disparities 0.5 and −0.3
-px), band-limited to 0.15 cycles/px, rendered through `hdfd_cli.lfsim`'s lenslet camera.
+px), band-limited to 0.15 cycles/px, rendered through `hdfd_cli.lightfield.sim`'s lenslet camera.
 """
 
 from __future__ import annotations
@@ -12,9 +12,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hdfd_cli import lfsim, lytro
-from hdfd_cli import lightfield as lf
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+from hdfd_cli.lightfield import container as lytro
+from hdfd_cli.lightfield import decode as lf
+from hdfd_cli.lightfield import sim as lfsim
 
 LENSLETS = (60, 60)
 BORDER = 3
@@ -201,7 +202,7 @@ def test_demosaic_pattern_names():
 
 def test_scene_engine_light_field_end_to_end():
     """A 'flying' scene from the scene engine: views, and refocus vs its exact defocus."""
-    from hdfd_cli import scenes
+    from hdfd_cli.synth import scenes
 
     spec = lfsim.camera_spec("ILLUM")
     plan = lfsim.plan_capture(spec, lenslets=(90, 80))

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 from imageio.plugins.lytro import LytroF01RawFormat, LytroIllumRawFormat
 
-from hdfd_cli import lfsim, lytro
 from hdfd_cli.errors import FormatError
+from hdfd_cli.lightfield import container as lytro
+from hdfd_cli.lightfield import sim as lfsim
 
 
 def _info(generation: str, width: int, height: int, **kw) -> lytro.FrameInfo:
@@ -384,7 +385,7 @@ REAL_ILLUM_PRIVATE = {
 
 
 def test_real_illum_metadata_parses_and_gives_the_paper_view_size():
-    from hdfd_cli import lightfield as lf
+    from hdfd_cli.lightfield import decode as lf
 
     info = lytro.parse_frame_info(REAL_ILLUM_META, REAL_ILLUM_PRIVATE, "IMG_0813.LFR")
     assert info.generation == "ILLUM" and info.raw.bayer == "GRBG"

@@ -17,9 +17,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hdfd_cli import lfsim, lytro
-from hdfd_cli import lightfield as lf
 from hdfd_cli.errors import FormatError, HdfdError
+from hdfd_cli.lightfield import container as lytro
+from hdfd_cli.lightfield import decode as lf
+from hdfd_cli.lightfield import sim as lfsim
 
 WHERE = Path("fuzz.lfp")
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hdfd_cli import metrics
+from hdfd_cli.steps import metrics
 
 
 def _generated_case(seed: int, h: int = 13, w: int = 17):

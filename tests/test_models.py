@@ -365,7 +365,7 @@ def test_models_cli_json_and_table():
 
     from click.testing import CliRunner
 
-    from hdfd_cli.cli import cli
+    from hdfd_cli.cli.app import cli
 
     runner = CliRunner()
     args = ["models", "--arch", "dfd", "--arch", "fusion", "--preset", "tiny", "--size", "96x64"]

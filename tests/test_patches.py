@@ -1,4 +1,5 @@
-"""Patch grid, flips, cache and sampler of hdfd_cli.patches, on triplets in the real layout."""
+"""Patch grid, flips, cache and sampler of hdfd_cli.steps.patches, on triplets in the real
+layout."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from torch.utils.data import DataLoader
 
 from hdfd_cli.errors import InputError
 from hdfd_cli.io import Triplet, write_triplet
-from hdfd_cli.patches import (
+from hdfd_cli.steps.patches import (
     EpochSampler,
     FlipPolicy,
     PatchDataset,

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from hdfd_cli import cli
+from hdfd_cli.cli import app as cli
 from hdfd_cli.models import ARCHS, INPUTS, build_model, inference, names, predict, resolve_precision
 from hdfd_cli.models.inference import prepare_inference_model, to_channels_last
 
@@ -68,7 +68,7 @@ def test_bf16_copy_keeps_hybrid_readouts_and_measurements_in_fp32():
 
 
 def test_shipped_hybrid_in_bf16_agrees_with_fp32():
-    from hdfd_cli.methods import resolve_model
+    from hdfd_cli.methods.model import resolve_model
 
     rng = np.random.default_rng(1)
     base = rng.random((96, 160, 3), dtype=np.float32)
@@ -91,7 +91,7 @@ def test_channels_last_conversion_covers_conv3d():
 @pytest.mark.parametrize("arch", ["dfd", "fusion", "hybrid"])
 def test_bf16_autocast_training_step_every_family(arch, tmp_path):
     from hdfd_cli.io import Triplet, write_triplet
-    from hdfd_cli.train import TrainConfig, train
+    from hdfd_cli.steps.train import TrainConfig, train
 
     rng = np.random.default_rng(0)
     for split, count in (("train", 2), ("test", 1)):

@@ -7,11 +7,13 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from hdfd_cli import cli, io, methods
-from hdfd_cli import infer as infer_lib
-from hdfd_cli.checkpoint import save_checkpoint
+from hdfd_cli import io
+from hdfd_cli.cli import app as cli
 from hdfd_cli.errors import InputError
+from hdfd_cli.methods import model as methods
 from hdfd_cli.models import INPUTS, build_model
+from hdfd_cli.models.checkpoint import save_checkpoint
+from hdfd_cli.steps import infer as infer_lib
 
 NAMES = ("dfd", "stereo", "fusion")
 

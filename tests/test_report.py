@@ -9,7 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from hdfd_cli import io, metrics, report
+from hdfd_cli import io
+from hdfd_cli.steps import metrics, report
 
 
 def _report(nan_method=False):

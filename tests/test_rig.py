@@ -9,8 +9,13 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from hdfd_cli import baselines, cli, infer, io, rig, scenes
+from hdfd_cli import io
+from hdfd_cli.cli import app as cli
 from hdfd_cli.errors import InputError
+from hdfd_cli.methods import baselines
+from hdfd_cli.steps import infer
+from hdfd_cli.steps import rectify as rig
+from hdfd_cli.synth import scenes
 
 W, H = 320, 240
 K1 = np.array([[300.0, 0, 160.5], [0, 300.0, 119.5], [0, 0, 1]])

@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from hdfd_cli import scenes
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 from hdfd_cli.errors import InputError
+from hdfd_cli.synth import scenes
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:

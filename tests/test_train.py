@@ -1,4 +1,4 @@
-"""hdfd_cli.train: recipe, run folder, exact resume, failure handling, DDP and the CLI.
+"""hdfd_cli.steps.train: recipe, run folder, exact resume, failure handling, DDP and the CLI.
 
 All runs use the tiny preset on 64×64 patches of triplets written here in the real layout.
 """
@@ -17,12 +17,12 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from hdfd_cli import cli
-from hdfd_cli import train as train_module
-from hdfd_cli.checkpoint import load_checkpoint
+from hdfd_cli.cli import app as cli
 from hdfd_cli.errors import HdfdError, InputError
 from hdfd_cli.io import Triplet, write_triplet
-from hdfd_cli.train import TrainConfig, multi_output_loss, train
+from hdfd_cli.models.checkpoint import load_checkpoint
+from hdfd_cli.steps import train as train_module
+from hdfd_cli.steps.train import TrainConfig, multi_output_loss, train
 
 REPO = Path(__file__).resolve().parents[1]
 

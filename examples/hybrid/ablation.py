@@ -28,9 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from hdfd_cli import baselines, io, metrics
-from hdfd_cli.methods import OPTICS_KEY, resolve_model
+from hdfd_cli import io
+from hdfd_cli.methods import baselines
+from hdfd_cli.methods.model import OPTICS_KEY, resolve_model
 from hdfd_cli.optics import OpticsOverride, triplet_optics
+from hdfd_cli.steps import metrics
 
 CONDITIONS = ("optics given", "optics estimated", "no defocus volume", "no blur",
               "no SGBM hint")
@@ -115,6 +117,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    from hdfd_cli.cli import run_guarded
+    from hdfd_cli.cli.app import run_guarded
 
     run_guarded(main, "ablation.py")

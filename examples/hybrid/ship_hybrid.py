@@ -18,8 +18,8 @@ import hashlib
 from collections import Counter
 from pathlib import Path
 
-from hdfd_cli.checkpoint import load_checkpoint, save_checkpoint
 from hdfd_cli.io import read_json, write_json
+from hdfd_cli.models.checkpoint import load_checkpoint, save_checkpoint
 
 NAME = "hybrid"
 TRAIN_KEYS = ("arch", "preset", "steps", "batch_size", "lr", "lr_schedule", "warmup_steps",
@@ -110,6 +110,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    from hdfd_cli.cli import run_guarded
+    from hdfd_cli.cli.app import run_guarded
 
     run_guarded(main, "ship_hybrid.py")

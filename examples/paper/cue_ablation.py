@@ -17,7 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hdfd_cli import io, methods, metrics
+from hdfd_cli import io
+from hdfd_cli.methods import model as methods
+from hdfd_cli.steps import metrics
 
 # condition name -> (image replaced, image put in its place)
 CONDITIONS = {"all cues": None, "no blur": ("defocus", "left"), "no parallax": ("right", "left")}
@@ -78,6 +80,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    from hdfd_cli.cli import run_guarded
+    from hdfd_cli.cli.app import run_guarded
 
     run_guarded(main, "cue_ablation.py")

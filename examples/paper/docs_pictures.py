@@ -55,6 +55,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    from hdfd_cli.cli import run_guarded
+    from hdfd_cli.cli.app import run_guarded
 
     run_guarded(main, "docs_pictures.py")

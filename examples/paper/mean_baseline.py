@@ -1,6 +1,6 @@
 """Reference row: the constant predictor (the training split's mean disparity everywhere).
 
-Scored with the same rules as ``hdfd evaluate`` (hdfd_cli.metrics, per-image averaging), so a
+Scored with the same rules as ``hdfd evaluate`` (hdfd_cli.steps.metrics, per-image averaging), so a
 network's row can be read against "learnt nothing about the scene":
 
     python examples/paper/mean_baseline.py build/paper/data/noisy [--test OTHER_DATASET]
@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hdfd_cli import io, metrics
+from hdfd_cli import io
+from hdfd_cli.steps import metrics
 
 
 def mean_disparity_px(train_dir: Path) -> float:
@@ -43,6 +44,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    from hdfd_cli.cli import run_guarded
+    from hdfd_cli.cli.app import run_guarded
 
     run_guarded(main, "mean_baseline.py")

@@ -16,8 +16,8 @@ import argparse
 import hashlib
 from pathlib import Path
 
-from hdfd_cli.checkpoint import load_checkpoint, save_checkpoint
 from hdfd_cli.io import read_json, write_json
+from hdfd_cli.models.checkpoint import load_checkpoint, save_checkpoint
 
 NAMES = ("dfd", "stereo", "fusion")
 TRAIN_KEYS = ("arch", "preset", "steps", "batch_size", "lr", "weight_decay", "patch_width",
@@ -84,6 +84,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    from hdfd_cli.cli import run_guarded
+    from hdfd_cli.cli.app import run_guarded
 
     run_guarded(main, "ship_models.py")

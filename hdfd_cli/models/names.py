@@ -1,6 +1,6 @@
 """Architecture, preset and precision names, and what each architecture reads and writes.
 
-Torch-free, so that `hdfd_cli.cli` can build its option choices without importing torch;
+Torch-free, so that `hdfd_cli.cli.app` can build its option choices without importing torch;
 `hdfd_cli.models._registry` builds the networks from the same tables. Adding an architecture
 means adding it here and to the registry's builders, nothing outside `models/`.
 """

@@ -30,8 +30,8 @@ Colour handling: the networks were trained on sRGB-encoded images. DSLR RAW inpu
 linear (one white balance for the triplet, see ``io.read_triplet``) and sRGB-encoded before
 the model; exposure matching (``hdfd_cli.exposure``) always works in linear light.
 
-The triplet loading and the I/O pools here are shared with ``hdfd_cli.evaluate``; models are
-resolved by ``hdfd_cli.methods``.
+The triplet loading and the I/O pools here are shared with ``hdfd_cli.steps.evaluate``; models are
+resolved by ``hdfd_cli.methods.model``.
 """
 
 from __future__ import annotations
@@ -54,13 +54,13 @@ from typing import Any
 import numpy as np
 
 from hdfd_cli import __version__, io
-from hdfd_cli.baselines import Method
 from hdfd_cli.choices import RANGE_MODES as RANGE_MODES
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 from hdfd_cli.errors import HdfdError, IncompleteRunError, InputError
 from hdfd_cli.exposure import ExposureConfig, match_exposure
 from hdfd_cli.lock import writes_folder
-from hdfd_cli.methods import OPTICS_KEY, method_predict_with_optics
+from hdfd_cli.methods.baselines import Method
+from hdfd_cli.methods.model import OPTICS_KEY, method_predict_with_optics
 from hdfd_cli.optics import Optics, OpticsOverride, resolve_optics
 
 logger = logging.getLogger(__name__)
@@ -429,7 +429,7 @@ def write_depth(folder: Path, disparity_px: np.ndarray, left_srgb: np.ndarray,
                 camera) -> list[Path]:
     """Write ``depth.pfm`` (float32 m) and ``points.ply`` (one point per valid pixel,
     coloured by the left image, float32 (H, W, 3) sRGB in [0, 1])."""
-    from hdfd_cli import rig
+    from hdfd_cli.steps import rectify as rig
 
     depth_m = rig.depth_from_disparity(disparity_px, camera.focal_length_px, camera.baseline_m)
     colours = np.rint(np.clip(left_srgb, 0.0, 1.0) * 255.0).astype(np.uint8)
@@ -654,7 +654,7 @@ def triplet_camera(folder: Path, config: InferConfig, meta: dict[str, Any] | Non
     Raises:
         InputError: the focal length or the baseline is known from neither.
     """
-    from hdfd_cli import rig
+    from hdfd_cli.steps import rectify as rig
 
     if meta is None:
         meta_path = folder / "meta.json"

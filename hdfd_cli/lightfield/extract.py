@@ -29,12 +29,15 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from hdfd_cli import __version__, lfwhite, lightfield, lytro
+from hdfd_cli import __version__
 from hdfd_cli.choices import COLOR_MODES as COLOR_MODES
 from hdfd_cli.color import linear_to_srgb
 from hdfd_cli.errors import InputError
 from hdfd_cli.io import Triplet, atomic_path, write_png, write_triplet
-from hdfd_cli.lightfield import LensletGrid, Prepared, RefocusAccumulator
+from hdfd_cli.lightfield import container as lytro
+from hdfd_cli.lightfield import decode as lightfield
+from hdfd_cli.lightfield import white as lfwhite
+from hdfd_cli.lightfield.decode import LensletGrid, Prepared, RefocusAccumulator
 from hdfd_cli.sgbm import create_matcher
 
 logger = logging.getLogger(__name__)
@@ -51,7 +54,7 @@ class LfConfig:
     """Options of `extract`.
 
     Attributes:
-        white_left, white_right: white-image source per capture (see `hdfd_cli.lfwhite`).
+        white_left, white_right: white-image source per capture (see `hdfd_cli.lightfield.white`).
         calibration: calibration folders/archives/tars (one per camera, or a folder of them)
             used for captures without a white image.
         refocus_disparity_px_per_view: in-focus per-view disparity of the refocused image;

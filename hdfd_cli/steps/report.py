@@ -1,6 +1,6 @@
 """Evaluation reports: the Table 1 rows as JSON, CSV and markdown, and the Fig. 4-style grid.
 
-Pure numpy/OpenCV; no torch, no printing. ``hdfd_cli.evaluate.evaluate`` fills an
+Pure numpy/OpenCV; no torch, no printing. ``hdfd_cli.steps.evaluate.evaluate`` fills an
 :class:`EvaluationReport`; ``cli.py`` renders it (rich table on stderr, ``--format`` on stdout).
 """
 
@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from hdfd_cli import io, metrics, pictures
+from hdfd_cli import io, pictures
+from hdfd_cli.steps import metrics
 
 COLUMNS = (
     ("method", "Method"),

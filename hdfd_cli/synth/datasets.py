@@ -22,7 +22,7 @@ Sources (detected from the tree given as ``root``; ``None`` means procedural sce
   (also one level deeper, e.g. MiddEval3 ``trainingQ/<Scene>/``). ``inf`` is invalid. Scenes
   under a folder whose name starts with ``test`` form TEST; otherwise a seeded
   ``test/(train+test)`` share of the scenes is held out as TEST.
-* **Procedural** — `hdfd_cli.scenes` (``render_stereo``: the left view and its disparity are
+* **Procedural** — `hdfd_cli.synth.scenes` (``render_stereo``: the left view and its disparity are
   the all-focus input, exactly like a FlyingThings3D frame).
 
 Invalid ground truth (Middlebury's ``inf``) is filled **for rendering only**: each invalid pixel
@@ -41,7 +41,7 @@ uniform in the frame's valid disparity range; largest kernel diameter N uniform 
 sizes 7…23 px, ``K = ((N − 1)/2) / max|d − d_f|``; Poisson noise (linear light) on the
 defocused image and on both stereo views with one photon peak per sample (log-uniform
 300–3000, 1000 for the ``paper`` preset), independent draws (exact Poisson below 20 photons,
-the skew-corrected normal approximation above: `hdfd_cli.defocus.add_poisson_noise`). Output
+the skew-corrected normal approximation above: `hdfd_cli.synth.defocus.add_poisson_noise`). Output
 bytes depend only on the seed, never on the number of workers or shards.
 
 Fixed optics (one camera instead of the paper's random focus and aperture per sample):
@@ -71,9 +71,9 @@ import numpy as np
 from hdfd_cli import __version__, io
 from hdfd_cli.choices import SPLITS as SPLITS
 from hdfd_cli.choices import SYNTH_PRESETS as PRESETS
-from hdfd_cli.defocus import DEFAULT_VIEW_SPACING_PX
 from hdfd_cli.errors import InputError
 from hdfd_cli.lock import LOCK_NAME, folder_lock, remove_orphans
+from hdfd_cli.synth.defocus import DEFAULT_VIEW_SPACING_PX
 
 log = logging.getLogger(__name__)
 
@@ -108,13 +108,13 @@ class SynthConfig:
         max_kernel_px: fixed largest kernel diameter N, px (None: drawn from 7…23).
         aperture_k: fixed K, px of blur radius per px of |d − d_f| (None: from N); not
             together with ``max_kernel_px``.
-        renderer: `hdfd_cli.defocus.RENDERERS` name.
+        renderer: `hdfd_cli.synth.defocus.RENDERERS` name.
         view_spacing_px: lens-sample spacing of the virtual renderer.
         max_disparity_px: frames whose maximum disparity reaches this are skipped; None:
             `DEFAULT_MAX_DISPARITY_PX`, scaled by width/960 for procedural scenes (see
             `resolved_max_disparity_px`).
         frames_pass: FlyingThings3D render pass, ``clean`` or ``final``.
-        scene_preset: procedural scene preset (`hdfd_cli.scenes.PRESETS`).
+        scene_preset: procedural scene preset (`hdfd_cli.synth.scenes.PRESETS`).
         size: procedural frame size ``(width, height)`` px.
         bits: PNG bit depth of the written images.
     """
@@ -340,7 +340,7 @@ def _under_test_folder(scene: Path, root: Path) -> bool:
 
 
 class Procedural(Source):
-    """Built-in procedural scenes (`hdfd_cli.scenes`); an unlimited supply per split."""
+    """Built-in procedural scenes (`hdfd_cli.synth.scenes`); an unlimited supply per split."""
 
     name = "procedural"
 
@@ -349,7 +349,7 @@ class Procedural(Source):
         return [FrameRef(split, f"{split}/{i:06d}") for i in range(count)]
 
     def load(self, ref: FrameRef) -> Frame:
-        from hdfd_cli import scenes
+        from hdfd_cli.synth import scenes
 
         index = int(ref.frame_id.rsplit("/", 1)[1])
         width, height = self.config.size
@@ -556,8 +556,8 @@ def sample_parameters(config: SynthConfig, split: str, index: int,
 def render_sample(frame: Frame, params: dict[str, Any], config: SynthConfig,
                   split: str, index: int) -> io.Triplet:
     """Defocus and noise for one frame with the given parameters; returns the triplet."""
-    from hdfd_cli import defocus
     from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+    from hdfd_cli.synth import defocus
 
     filled = fill_invalid_disparity(frame.disparity_px)
     left_lin = srgb_to_linear(frame.left)
@@ -705,7 +705,7 @@ def _check_config(config: SynthConfig, procedural: bool = False) -> None:
     if config.train == 0 and config.test == 0:
         raise InputError("nothing to synthesize: the train and test counts are both 0")
     if procedural:
-        from hdfd_cli.scenes import PRESETS as SCENE_PRESETS
+        from hdfd_cli.synth.scenes import PRESETS as SCENE_PRESETS
 
         if config.scene_preset not in SCENE_PRESETS:
             raise InputError(f"unknown scene preset {config.scene_preset!r}; choose from "
@@ -792,8 +792,8 @@ def synthesize_image(image: str | os.PathLike[str], disparity: str | os.PathLike
     invalid pixels are filled for rendering by the documented rule. Noise, when a peak is
     given, is Poisson in linear light from ``default_rng(seed)``.
     """
-    from hdfd_cli import defocus
     from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+    from hdfd_cli.synth import defocus
 
     rgb = io.read_image(image)
     dpath = Path(disparity)

@@ -3,7 +3,7 @@
 `render_capture` turns any light field (V, U, H, W, 3) sRGB in [0, 1] into a raw lenslet image
 and its white image, as a plenoptic camera with a hexagonal (or square) microlens array would
 record them: every lenslet (k, r) integrates the light field at its own spatial position
-(output-grid abscissa ``(k + ½·(r mod 2)) / w``, row r — see `hdfd_cli.lightfield`), each
+(output-grid abscissa ``(k + ½·(r mod 2)) / w``, row r — see `hdfd_cli.lightfield.decode`), each
 sensor pixel under it sees the direction given by its offset from the lenslet centre
 (``step = pitch / n_views`` px per view), micro-images are disks with soft rims, the main lens
 vignettes towards the corners, the sensor has a Bayer mosaic, per-channel response, shot and
@@ -11,7 +11,7 @@ read noise, black level and 10- or 12-bit quantisation. Colour is physical: the 
 sensor's values ``inv(ccm @ diag(wb)) · scene`` (the white-balance gains neutralise the scene
 light), while the white image, the same optics without a scene, carries the channel levels
 ``response`` of the calibration light; the decoder must divide by the white image and put
-that response back before the gains (see `hdfd_cli.lightfield.ratio_matrix`).
+that response back before the gains (see `hdfd_cli.lightfield.decode.ratio_matrix`).
 
 `write_capture_file` stores the result in any of the real layouts (F01 ``.lfp``, Illum ``.lfr``,
 Desktop-exported Illum ``.lfp`` with the white image, white LFP, ``MOD_*.RAW``/``.TXT`` pairs,
@@ -32,11 +32,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hdfd_cli import lytro
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 from hdfd_cli.errors import InputError
 from hdfd_cli.io import write_bytes
-from hdfd_cli.lightfield import (
+from hdfd_cli.lightfield import container as lytro
+from hdfd_cli.lightfield.container import ColorInfo, FrameInfo, MlaModel, RawFormat
+from hdfd_cli.lightfield.decode import (
     EDGE_MARGIN_PITCH,
     LensletGrid,
     color_matrix,
@@ -44,7 +45,6 @@ from hdfd_cli.lightfield import (
     lattice_coords,
     output_to_sensor,
 )
-from hdfd_cli.lytro import ColorInfo, FrameInfo, MlaModel, RawFormat
 
 PIXEL_PITCH_M = 1.4e-6
 
@@ -195,7 +195,7 @@ def _round_up(x: float, multiple: int) -> int:
 
 def frame_info(spec: CameraSpec, plan: CapturePlan, modulation: bool = False) -> FrameInfo:
     """Metadata of a synthetic capture; the MLA fields describe the truth lattice exactly
-    in `hdfd_cli.lightfield.grid_from_metadata`'s convention."""
+    in `hdfd_cli.lightfield.decode.grid_from_metadata`'s convention."""
     g = plan.grid
     cx, cy = (plan.width - 1) / 2, (plan.height - 1) / 2
     kk, rr = lattice_coords(g, np.array([cx]), np.array([cy]))

@@ -2,7 +2,7 @@
 
 A *method* has a ``name``, the triplet images it ``inputs`` (from ``"defocus"``, ``"left"``,
 ``"right"``), ``predict(images) -> disparity`` for one triplet, and ``describe()`` returning
-its parameters for reports. ``hdfd_cli.methods`` wraps checkpoints in the same interface, so
+its parameters for reports. ``hdfd_cli.methods.model`` wraps checkpoints in the same interface, so
 ``hdfd evaluate`` scores baselines and networks side by side.
 
 OpenCV StereoSGBM, as run here (:class:`SGBMBaseline`):

@@ -1,7 +1,7 @@
 """Methods: checkpoints and shipped models resolved into runnable predictors, and devices.
 
 A *method* is anything with ``name``, ``inputs``, ``describe()`` and ``predict(images)``
-(the interface of ``hdfd_cli.baselines``). :func:`resolve_model` turns a ``--model`` value
+(the interface of ``hdfd_cli.methods.baselines``). :func:`resolve_model` turns a ``--model`` value
 into a :class:`ModelMethod`:
 
 - a checkpoint path (``.pt``/``.pth``/``.safetensors``), or
@@ -27,15 +27,15 @@ from typing import Any
 import numpy as np
 
 from hdfd_cli import io
-from hdfd_cli.baselines import Method
 from hdfd_cli.errors import CheckpointError, HdfdError, InputError
+from hdfd_cli.methods.baselines import Method
 from hdfd_cli.models.names import DEFAULT_MODEL as DEFAULT_MODEL
 from hdfd_cli.optics import Optics
 
 logger = logging.getLogger(__name__)
 
 CHECKPOINT_SUFFIXES = (".pt", ".pth", ".safetensors")
-PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
+PRETRAINED_DIR = Path(__file__).resolve().parent.parent / "pretrained"
 PRETRAINED_INDEX = "models.json"
 OPTICS_KEY = "optics"
 SATURATION_FRACTION = 0.005
@@ -80,7 +80,7 @@ def resolve_device(device: str = "auto", local_rank: int | None = None):
 
 @dataclass
 class ModelMethod:
-    """A loaded checkpoint behind the method interface of ``hdfd_cli.baselines``.
+    """A loaded checkpoint behind the method interface of ``hdfd_cli.methods.baselines``.
 
     Attributes:
         name: display name (shipped name, file stem, or run folder for best/last.pt).
@@ -349,7 +349,7 @@ def _precision_reason(precision: str, arch: str, device) -> str:
 
 
 def _load_checkpoint(path: Path, device) -> tuple[Any, dict[str, Any]]:
-    from hdfd_cli.checkpoint import load_checkpoint
+    from hdfd_cli.models.checkpoint import load_checkpoint
 
     try:
         model, info = load_checkpoint(path, map_location="cpu")

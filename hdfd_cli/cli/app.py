@@ -263,8 +263,8 @@ def infer_command(
     prints the same list. DfD reads defocus+left, stereo left+right, fusion and hybrid all
     three; hybrid also uses the optics (flags, else meta.json, else estimated and said so).
     """
-    from hdfd_cli import infer as infer_lib
-    from hdfd_cli.methods import resolve_model
+    from hdfd_cli.methods.model import resolve_model
+    from hdfd_cli.steps import infer as infer_lib
 
     config = infer_lib.InferConfig(
         batch_size=batch_size, value_range=_parse_range(value_range), overwrite=overwrite,
@@ -317,7 +317,7 @@ def rectify_command(calibration: Path, left: Path, right: Path, defocus: Path, o
       hdfd rectify stereo.yml L.jpg R.jpg L_f2.8.jpg --out real/0001 --unit mm
       hdfd infer real/0001 --out pred --depth
     """
-    from hdfd_cli.rig import RectifyConfig, rectify_triplet
+    from hdfd_cli.steps.rectify import RectifyConfig, rectify_triplet
 
     config = RectifyConfig(translation_unit=unit, alpha=alpha, bits=int(bits),
                            overwrite=overwrite)
@@ -334,7 +334,7 @@ def rectify_command(calibration: Path, left: Path, right: Path, defocus: Path, o
 def _rich_table(rep, console) -> None:
     from rich.table import Table
 
-    from hdfd_cli import report
+    from hdfd_cli.steps import report
 
     table = Table(title=f"{rep.triplets} test triplets")
     for key, heading in report.COLUMNS:
@@ -389,10 +389,10 @@ def evaluate_command(
     """
     from rich.console import Console
 
-    from hdfd_cli import baselines as baselines_lib
-    from hdfd_cli import evaluate as evaluate_lib
-    from hdfd_cli import report
-    from hdfd_cli.methods import resolve_model
+    from hdfd_cli.methods import baselines as baselines_lib
+    from hdfd_cli.methods.model import resolve_model
+    from hdfd_cli.steps import evaluate as evaluate_lib
+    from hdfd_cli.steps import report
 
     if not models and not baselines:
         raise click.UsageError("give at least one --model or --baseline")
@@ -523,7 +523,7 @@ def lf_extract(
     """
     from pathlib import Path
 
-    from hdfd_cli.lfextract import LfConfig, extract
+    from hdfd_cli.lightfield.extract import LfConfig, extract
 
     if refocus_disparity.strip().lower() == "auto":
         focus = None
@@ -696,7 +696,7 @@ def train_command(state: AppState, data, run_dir, patch_wh, val_data, resume, ov
     """
     import json
 
-    from hdfd_cli.train import TrainConfig, train
+    from hdfd_cli.steps.train import TrainConfig, train
 
     width, height = patch_wh
     options["patch_stride"] = options.pop("stride")
@@ -807,14 +807,14 @@ def synth_command(state: AppState, root, procedural, image, disparity, focus_dis
             raise click.UsageError("--image needs --disparity, --focus-disparity, --max-kernel")
         if aperture_k is not None:
             raise click.UsageError("--aperture-k is for datasets; --image takes --max-kernel")
-        from hdfd_cli.datasets import synthesize_image
+        from hdfd_cli.synth.datasets import synthesize_image
 
         peak = None if no_noise else noise_peak
         path = synthesize_image(image, disparity, out, focus_disparity, max_kernel,
                                 noise_peak=peak, seed=seed, renderer=renderer)
         click.echo(str(path))
         return
-    from hdfd_cli.datasets import SynthConfig, synthesize
+    from hdfd_cli.synth.datasets import SynthConfig, synthesize
 
     config = SynthConfig(train=n_train, test=n_test, seed=seed, workers=workers,
                          shard=_parse_shard(shard), overwrite=overwrite, preset=preset,

@@ -1,9 +1,10 @@
 """`hdfd evaluate`: score methods (checkpoints, baselines) on test triplets with ground truth.
 
 Every method runs on every triplet (batch 1, timed); the per-image errors give the Table 1
-columns (``hdfd_cli.metrics``) and ``hdfd_cli.report`` renders them, plus an optional picture
-grid. Each triplet's ``disparity.pfm`` is read once: when an SGBM baseline takes its search
-range from the data, the maps read for the range are handed on to the scoring pass.
+columns (``hdfd_cli.steps.metrics``) and ``hdfd_cli.steps.report`` renders them, plus an
+optional picture grid. Each triplet's ``disparity.pfm`` is read once: when an SGBM baseline
+takes its search range from the data, the maps read for the range are handed on to the scoring
+pass.
 """
 
 from __future__ import annotations
@@ -19,10 +20,13 @@ from typing import Any
 
 import numpy as np
 
-from hdfd_cli import io, metrics, report
-from hdfd_cli.baselines import Method, SGBMBaseline
+from hdfd_cli import io
 from hdfd_cli.errors import InputError
-from hdfd_cli.infer import (
+from hdfd_cli.methods.baselines import Method, SGBMBaseline
+from hdfd_cli.methods.model import OPTICS_KEY, distinct_names, method_batch_predict
+from hdfd_cli.optics import OpticsOverride
+from hdfd_cli.steps import metrics, report
+from hdfd_cli.steps.infer import (
     LoadedTriplet,
     check_inputs_present,
     io_pool,
@@ -30,8 +34,6 @@ from hdfd_cli.infer import (
     prefetch,
     prepare_output_folder,
 )
-from hdfd_cli.methods import OPTICS_KEY, distinct_names, method_batch_predict
-from hdfd_cli.optics import OpticsOverride
 
 logger = logging.getLogger(__name__)
 
@@ -42,7 +44,7 @@ class EvaluateConfig:
 
     Attributes:
         max_disparity_px: ground truth at or above this is not scored (None: no cap).
-        averaging: ``"image"`` or ``"pixel"`` (see ``hdfd_cli.metrics``).
+        averaging: ``"image"`` or ``"pixel"`` (see ``hdfd_cli.steps.metrics``).
         split: dataset split to score; ``None`` = ``test`` when the folder has one.
         figure: write a Fig. 4-style grid PNG here (None: no figure).
         figure_rows: triplets shown in the figure (the first ones).

@@ -36,7 +36,7 @@ import cv2
 import numpy as np
 
 from hdfd_cli.errors import FormatError, InputError
-from hdfd_cli.lytro import FrameInfo, MlaModel, RawFormat
+from hdfd_cli.lightfield.container import FrameInfo, MlaModel, RawFormat
 
 logger = logging.getLogger(__name__)
 

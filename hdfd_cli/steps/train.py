@@ -9,12 +9,12 @@ Recipe (paper Sec. 5, research note networks.md §1.3):
   coupled L2 (λ·w added to the gradient, ``torch.optim.Adam(weight_decay=…)``, not AdamW),
   on every parameter. Optional schedule: ``constant`` (default) or ``cosine`` to the last
   step, each with optional linear warm-up.
-* **Data.** See :mod:`hdfd_cli.patches` (512×256 patches with stride 64; vertical flips
+* **Data.** See :mod:`hdfd_cli.steps.patches` (512×256 patches with stride 64; vertical flips
   always, horizontal flips for ``dfd`` only).
 * **Validation.** On the test split (or, with ``holdout``, on training triplets set aside by
   seed, so that ``best.pt`` is chosen without looking at the test split), whole images
   through :func:`hdfd_cli.models.predict` (padded to the network stride), scored with
-  :mod:`hdfd_cli.metrics` like ``hdfd evaluate``: >1/>3/>5 px (%) and MAE (px), per-image
+  :mod:`hdfd_cli.steps.metrics` like ``hdfd evaluate``: >1/>3/>5 px (%) and MAE (px), per-image
   averaging (pooled MAE also logged).
   Before the first step the run also scores itself and the mean-disparity predictor (the
   training set's mean ground truth everywhere), as references.
@@ -32,7 +32,7 @@ Devices and precision: ``auto`` uses CUDA when available; bf16 autocast with cha
 on CUDA and on CPUs with AMX/AVX512-BF16 for an arch whose bf16 output is verified against
 fp32 (`names.bf16_verified_archs`), fp32 elsewhere; fp16 (CUDA only) adds a grad scaler.
 Under ``torchrun`` every process trains on its shard of each epoch
-(:class:`~hdfd_cli.patches.EpochSampler`, a DistributedSampler) with DistributedDataParallel
+(:class:`~hdfd_cli.steps.patches.EpochSampler`, a DistributedSampler) with DistributedDataParallel
 (gloo on CPU, NCCL on CUDA); ``batch_size`` is per process; only rank 0 writes files and shows
 progress.
 """
@@ -59,13 +59,11 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from hdfd_cli import __version__
-from hdfd_cli.checkpoint import load_checkpoint, save_checkpoint, warm_start
 from hdfd_cli.choices import BN_MODES, LR_SCHEDULES, READOUT_INITS
 from hdfd_cli.errors import HdfdError, InputError
 from hdfd_cli.io import atomic_path, find_triplets, read_json, write_json
 from hdfd_cli.lock import folder_lock, remove_orphans
-from hdfd_cli.methods import resolve_device
-from hdfd_cli.metrics import image_errors, summarize
+from hdfd_cli.methods.model import resolve_device
 from hdfd_cli.models import (
     INPUTS,
     build_model,
@@ -74,6 +72,7 @@ from hdfd_cli.models import (
     preset_config,
     resolve_precision,
 )
+from hdfd_cli.models.checkpoint import load_checkpoint, save_checkpoint, warm_start
 from hdfd_cli.models.inference import (
     disparity_maps,
     forget_inference_model,
@@ -82,7 +81,8 @@ from hdfd_cli.models.inference import (
 )
 from hdfd_cli.models.names import ARCH_SPECS, bf16_verified_archs, default_preset
 from hdfd_cli.models.names import TRAIN_PRECISIONS as TRAIN_PRECISIONS
-from hdfd_cli.patches import (
+from hdfd_cli.steps.metrics import image_errors, summarize
+from hdfd_cli.steps.patches import (
     DISPARITY_KEY,
     OPTICS_KEY,
     EpochSampler,
@@ -134,7 +134,7 @@ class TrainConfig:
             networks' own He initialisation everywhere).
         max_minutes: stop (validate, save) after the first step that ends this many minutes
             after training started; ``--resume`` continues to ``steps``/``epochs`` later.
-        scale_min, scale_max: scale and crop augmentation (:mod:`hdfd_cli.patches`): each
+        scale_min, scale_max: scale and crop augmentation (:mod:`hdfd_cli.steps.patches`): each
             patch is a random crop resized by a factor drawn from [scale_min, scale_max]
             (None: the fixed patch grid, the paper's recipe).
         init_from: checkpoint of the same arch to start from instead of a fresh

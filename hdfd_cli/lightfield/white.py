@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hdfd_cli import lytro
 from hdfd_cli.errors import FormatError, InputError
-from hdfd_cli.lytro import Capture, FrameInfo
+from hdfd_cli.lightfield import container as lytro
+from hdfd_cli.lightfield.container import Capture, FrameInfo
 
 logger = logging.getLogger(__name__)
 

@@ -1,0 +1,11 @@
+"""The command line: `app` (the Click group, its commands and shared options) and `docs` (the
+README's CLI reference, ``python -m hdfd_cli.cli.docs README.md``).
+
+``hdfd_cli.cli`` was one module before 0.2.0; its public names are re-exported here for one
+release (the entry point ``hdfd_cli.cli:main`` stays).
+"""
+
+from hdfd_cli.cli.app import *  # noqa: F403
+from hdfd_cli.cli.app import cli, main
+
+__all__ = ["cli", "main"]
