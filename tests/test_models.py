@@ -277,8 +277,10 @@ def test_fold_batchnorm_removes_bn_and_keeps_function():
 def test_resolve_precision():
     assert resolve_precision("fp32", "cpu") == "fp32"
     assert resolve_precision("bf16", "cpu") == "bf16"
-    assert resolve_precision("auto", "cuda") == "bf16"
-    assert resolve_precision("auto", "cpu") == ("bf16" if cpu_has_fast_bf16() else "fp32")
+    assert resolve_precision("auto", "cuda", "hybrid") == "bf16"  # verified in models.json
+    assert resolve_precision("auto", "cuda") == "fp32"  # no arch named: nothing verified
+    fast = "bf16" if cpu_has_fast_bf16() else "fp32"
+    assert resolve_precision("auto", "cpu", "hybrid") == fast
     with pytest.raises(InputError, match="precision"):
         resolve_precision("fp16")
 

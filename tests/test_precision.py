@@ -15,8 +15,7 @@ import pytest
 import torch
 
 from hdfd_cli import cli
-from hdfd_cli.models import ARCHS, INPUTS, build_model, predict, resolve_precision
-from hdfd_cli.models import inference, names
+from hdfd_cli.models import ARCHS, INPUTS, build_model, inference, names, predict, resolve_precision
 from hdfd_cli.models.inference import prepare_inference_model, to_channels_last
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
