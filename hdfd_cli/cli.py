@@ -655,6 +655,9 @@ def _parse_scale_range(value: str) -> tuple[float, float]:
 @click.option("--init-from", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Start from this checkpoint of the same arch (an older layout's layers that "
                    "gained inputs start with zero weights for them).")
+@click.option("--camera-effects", type=click.FloatRange(0.0, 1.0), default=0.0, metavar="RATE",
+              help="Probability per patch of each real-camera effect on the defocused image "
+                   "and optics (wrong K/d_f, exposure mismatch, sub-pixel shift, blur absent).")
 @click.option("--resume", is_flag=True, help="Continue the run in --out exactly where it stopped.")
 @click.option("--overwrite", is_flag=True, help="Delete the run in --out and start again.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")

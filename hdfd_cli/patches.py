@@ -49,6 +49,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, DistributedSampler
 
+from hdfd_cli.camera_effects import CameraEffects, apply_camera_effects
 from hdfd_cli.errors import InputError
 from hdfd_cli.io import read_triplet
 from hdfd_cli.optics import optics_from_meta
@@ -215,6 +216,8 @@ class PatchDataset(Dataset):
         seed: seed of the flips.
         scale_range: (min, max) resize factors of the scale and crop augmentation (None:
             grid patches as they are).
+        camera: real-camera effects drawn per patch (`hdfd_cli.camera_effects`; None: the
+            rendered triplet as it is).
 
     Raises:
         InputError: the patch is larger than one of the images.
@@ -223,9 +226,11 @@ class PatchDataset(Dataset):
     def __init__(
         self, store: TripletStore, patch_hw: tuple[int, int], stride: int, flips: FlipPolicy,
         seed: int = 0, scale_range: tuple[float, float] | None = None,
+        camera: CameraEffects | None = None,
     ) -> None:
         self.store, self.patch_hw, self.flips, self.seed = store, tuple(patch_hw), flips, seed
         self.scale_range = scale_range
+        self.camera = camera
         rows = []
         for i, size_hw in enumerate(store.sizes_hw):
             if size_hw[0] < patch_hw[0] or size_hw[1] < patch_hw[1]:
@@ -241,6 +246,16 @@ class PatchDataset(Dataset):
 
     def __getitem__(self, key: int | tuple[int, int]) -> dict[str, torch.Tensor]:
         epoch, index = (0, key) if isinstance(key, int | np.integer) else key
+        sample = self._patch(int(epoch), int(index))
+        if self.camera is None or self.camera.rate <= 0.0:
+            return sample
+        rng = np.random.default_rng((self.seed, int(epoch), int(index), 2))
+        arrays = {name: t.numpy() for name, t in sample.items()}
+        changed = apply_camera_effects(arrays, self.camera, rng)
+        return {name: torch.from_numpy(np.ascontiguousarray(a)) for name, a in changed.items()}
+
+    def _patch(self, epoch: int, index: int) -> dict[str, torch.Tensor]:
+        """The patch of item ``(epoch, index)`` before camera effects."""
         triplet, y, x = (int(v) for v in self.index[index])
         flip_h, flip_v = flips_for(self.seed, epoch, int(index))
         flip_h &= self.flips.horizontal

@@ -30,7 +30,8 @@ would be.
 
 Devices and precision: ``auto`` uses CUDA when available; bf16 autocast with channels_last
 on CUDA and on CPUs with AMX/AVX512-BF16 for an arch whose bf16 output is verified against
-fp32 (`names.bf16_verified_archs`), fp32 elsewhere; fp16 (CUDA only) adds a grad scaler. Under ``torchrun`` every process trains on its shard of each epoch
+fp32 (`names.bf16_verified_archs`), fp32 elsewhere; fp16 (CUDA only) adds a grad scaler.
+Under ``torchrun`` every process trains on its shard of each epoch
 (:class:`~hdfd_cli.patches.EpochSampler`, a DistributedSampler) with DistributedDataParallel
 (gloo on CPU, NCCL on CUDA); ``batch_size`` is per process; only rank 0 writes files and shows
 progress.
@@ -58,6 +59,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from hdfd_cli import __version__
+from hdfd_cli.camera_effects import CameraEffects
 from hdfd_cli.checkpoint import load_checkpoint, save_checkpoint, warm_start
 from hdfd_cli.errors import HdfdError, InputError
 from hdfd_cli.io import atomic_path, find_triplets, read_json, write_json
@@ -138,6 +140,9 @@ class TrainConfig:
             inputs widened with zeros); ignored on resume, where last.pt holds the weights.
         model_options: config fields of the network replaced in its preset (e.g.
             ``{"stereo_hint": False}``, ``{"evidence_dropout": 0.5}``).
+        camera_effects: probability of each real-camera effect per patch (wrong optics,
+            exposure mismatch, misregistration, blur absent; `hdfd_cli.camera_effects`);
+            0 trains on the rendered triplets as they are.
     """
 
     arch: str = "fusion"
@@ -172,8 +177,11 @@ class TrainConfig:
     scale_max: float = 1.0
     init_from: str | None = None
     model_options: dict[str, Any] = field(default_factory=dict)
+    camera_effects: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.camera_effects <= 1.0:
+            raise InputError(f"camera effects rate must be in [0, 1], got {self.camera_effects}")
         positive = {"epochs": self.epochs, "batch_size": self.batch_size,
                     "patch_stride": self.patch_stride, "log_every": self.log_every}
         for name, value in positive.items():
@@ -804,8 +812,9 @@ def _build_data(data, val_data, config: TrainConfig, stride: int):
     budget = int(config.cache_gib * 2**30)
     train_store = TripletStore(train_dirs, names, budget, optics)
     scale_range = None if config.scale_min is None else (config.scale_min, config.scale_max)
+    camera = CameraEffects(config.camera_effects) if config.camera_effects > 0 else None
     dataset = PatchDataset(train_store, config.patch_hw, config.patch_stride, flips, config.seed,
-                           scale_range)
+                           scale_range, camera)
     test_store = TripletStore(test_dirs, names, budget, optics) if test_dirs else None
     return dataset, test_store
 

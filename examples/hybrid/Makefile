@@ -19,6 +19,15 @@
 # start with zero weights for them, so step 0 computes what stage 1 did) and trains STEPS2
 # more at lr 5e-4. The shipped model is stage 2's last.pt.
 #
+# Stage 3 ("world", `make stage3`, issue 20) continues the shipped weights (`--init-from`
+# hdfd_cli/pretrained/hybrid.safetensors) with real-camera effects on 30 % of the patches
+# (`--camera-effects 0.3`: optics stated wrong by up to ±30 % / ±3 px, exposure and gamma
+# mismatch, sub-pixel misregistration, blur absent; `hdfd_cli/camera_effects.py`) and two
+# Lytro-like small-disparity sets, for STEPS3 steps in slices of MINUTES3 (default 40). It
+# accumulates across sessions: its resumable state (weights + Adam moments, ~1.3 MB) is kept
+# in examples/hybrid/state/ (`make stage3-save` after a slice; `make stage3` restores it into
+# an empty run folder first), and `state/progress.json` sums the steps and hours.
+#
 # Every target is a file written at the end of its step (a synth manifest, result.json, a
 # table), so an interrupted make continues; training resumes from last.pt (--resume, exact).
 SHELL := bash
@@ -48,6 +57,7 @@ SETS := fly384-77:300:384x192:77:flying:101 stripes384-77:100:384x192:77:stairca
         fly384-36:150:384x192:36:flying:105 thin384-60:60:384x192:60:thin:106 \
         fly512-100:120:512x256:100:flying:107 stripes512-100:60:512x256:100:staircase-stripes:108 \
         rep512-100:60:512x256:100:repetitive:109
+WORLD_SETS := fly256-12:150:256x128:12:flying:110 fly384-16:100:384x192:16:flying:111
 field = $(word $(2),$(subst :, ,$(1)))
 # Real trees join the same recipe (random optics recorded in meta.json, noise, the same
 # augmentation): make FT3D=path/to/FlyingThings3D MIDDLEBURY=path/to/middlebury-2014
@@ -57,6 +67,8 @@ TREE_N ?= 750
 TREES := $(if $(FT3D),ft3d:$(FT3D):110) $(if $(MIDDLEBURY),middlebury:$(MIDDLEBURY):111)
 SET_NAMES := $(foreach s,$(SETS),$(call field,$(s),1)) $(foreach t,$(TREES),$(call field,$(t),1))
 MANIFESTS := $(foreach n,$(SET_NAMES),$(DATA)/$(n)/manifest.json)
+WORLD_NAMES := $(SET_NAMES) $(foreach s,$(WORLD_SETS),$(call field,$(s),1))
+WORLD_MANIFESTS := $(foreach n,$(WORLD_NAMES),$(DATA)/$(n)/manifest.json)
 
 .PHONY: all data train eval ablation ship
 all: data train
@@ -70,7 +82,7 @@ $(DATA)/$(call field,$(1),1)/manifest.json:
 	    --scene-preset $(call field,$(1),5) --seed $(call field,$(1),6) \
 	    --workers $(SYNTH_WORKERS) --out $(DATA)/$(call field,$(1),1) > /dev/null
 endef
-$(foreach s,$(SETS),$(eval $(call SET_RULE,$(s))))
+$(foreach s,$(SETS) $(WORLD_SETS),$(eval $(call SET_RULE,$(s))))
 
 define TREE_RULE
 $(DATA)/$(call field,$(1),1)/manifest.json:
@@ -102,6 +114,28 @@ $(1)/result.json: $(3)
 endef
 $(eval $(call TRAIN_RULE,$(RUN1),$(STAGE1_ARGS),$(MANIFESTS),$(STEPS1)))
 $(eval $(call TRAIN_RULE,$(RUN),$(STAGE2_ARGS),$(MANIFESTS) $(RUN1)/result.json,$(STEPS2)))
+
+# --- stage 3: the shipped weights, continued with real-camera effects ----------------------
+RUN3 := $(OUT)/runs/hybrid-world
+STATE := $(ROOT)/examples/hybrid/state
+STEPS3 ?= 20000
+MINUTES3 ?= 40
+STAGE3_ARGS := --arch hybrid --preset base --patch 256x128 --stride 64 --batch-size $(BATCH) \
+    --weight-decay 0 --lr-schedule cosine --workers 0 --holdout 30 --val-limit 30 \
+    --scale-aug 0.5:1 --save-every 100 --steps $(STEPS3) --lr 3e-4 --warmup-steps 100 --seed 2 \
+    --camera-effects 0.3 --init-from $(PRETRAINED)/hybrid.safetensors --max-minutes $(MINUTES3)
+
+.PHONY: stage3 stage3-save
+stage3: $(WORLD_MANIFESTS)
+	mkdir -p $(RUN3)
+	test -f $(RUN3)/last.pt || ! test -f $(STATE)/last.pt || cp $(STATE)/last.pt $(STATE)/config.json $(RUN3)/
+	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS)) $(HDFD) --quiet train \
+	    $(foreach n,$(WORLD_NAMES),$(DATA)/$(n)/train) --out $(RUN3) $(STAGE3_ARGS) \
+	    $$(test -f $(RUN3)/last.pt && echo --resume) --json > $(RUN3).slice.json
+
+# Keep the run's resumable state in the repository (commit examples/hybrid/state/).
+stage3-save:
+	$(PY) $(ROOT)/examples/hybrid/save_state.py --run $(RUN3) --state $(STATE)
 
 # --- evaluation on fresh seeds (never used in training or for choosing best.pt) -----------
 # big: the issue's 960x540 set (max disparity 120, seed 3); table1: the CPU-scale Table 1

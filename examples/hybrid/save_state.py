@@ -1,0 +1,75 @@
+"""Keep a training run's resumable state in the repository, and sum its progress.
+
+    python examples/hybrid/save_state.py --run build/hybrid/runs/hybrid-world \\
+        --state examples/hybrid/state
+
+Copies ``last.pt`` (weights, Adam moments, scheduler, RNG, counters: what ``--resume``
+needs) and ``config.json`` into ``--state`` and updates ``progress.json`` there: the step
+reached, and the training hours summed over the step records of ``metrics.jsonl`` newer than
+the step saved last time (each record covers ``log_every`` steps of ``batch_size`` patches at
+its ``patches_per_s``). `make -C examples/hybrid stage3` restores the state into an empty run
+folder and resumes it, so training accumulates across sessions and machines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from pathlib import Path
+
+
+def slice_hours(run: Path, after_step: int) -> tuple[int, float]:
+    """(last step, hours) of the step records of run/metrics.jsonl past ``after_step``."""
+    config = json.loads((run / "config.json").read_text())["train"]
+    per_record = config["log_every"] * config["batch_size"]
+    seconds, last = 0.0, after_step
+    metrics = run / "metrics.jsonl"
+    lines = metrics.read_text().splitlines() if metrics.is_file() else []
+    for line in lines:
+        try:
+            record = json.loads(line)
+        except ValueError:
+            continue
+        if record.get("kind") != "step" or record.get("step", 0) <= after_step:
+            continue
+        rate = record.get("patches_per_s") or 0.0
+        if rate > 0:
+            seconds += per_record / rate
+        last = max(last, int(record["step"]))
+    return last, seconds / 3600.0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--run", type=Path, required=True)
+    parser.add_argument("--state", type=Path, required=True)
+    args = parser.parse_args()
+    if not (args.run / "last.pt").is_file():
+        raise SystemExit(f"{args.run}: no last.pt to save")
+    args.state.mkdir(parents=True, exist_ok=True)
+    progress_path = args.state / "progress.json"
+    progress = (json.loads(progress_path.read_text()) if progress_path.is_file()
+                else {"steps": 0, "hours": 0.0, "slices": []})
+    step, hours = slice_hours(args.run, progress["steps"])
+    for name in ("last.pt", "config.json"):
+        tmp = args.state / f".{name}.partial"
+        shutil.copyfile(args.run / name, tmp)
+        tmp.replace(args.state / name)
+    progress["slices"].append({"from_step": progress["steps"], "to_step": step,
+                               "hours": round(hours, 3),
+                               "saved": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())})
+    progress["steps"] = step
+    progress["hours"] = round(progress["hours"] + hours, 3)
+    tmp = args.state / ".progress.json.partial"
+    tmp.write_text(json.dumps(progress, indent=2) + "\n")
+    tmp.replace(progress_path)
+    print(f"{args.state}: step {step}, {progress['hours']:.2f} h in {len(progress['slices'])} "
+          "slices")
+
+
+if __name__ == "__main__":
+    from hdfd_cli.cli import run_guarded
+
+    run_guarded(main, "save_state.py")
