@@ -30,7 +30,7 @@ def test_every_effect_stays_in_its_bounds_and_leaves_the_rest():
         for key in ("left", "right", "disparity"):
             assert out[key] is sample[key]
         assert out["defocus"].dtype == np.float32 and out["defocus"].shape == (3, 32, 48)
-        assert 0.0 <= out["defocus"].min() and out["defocus"].max() <= 1.0
+        assert out["defocus"].min() >= 0.0 and out["defocus"].max() <= 1.0
         if np.array_equal(out["defocus"], sample["left"]):
             kinds["blur absent"] += 1
         elif not np.array_equal(out["defocus"], sample["defocus"]):
