@@ -123,7 +123,8 @@ MINUTES3 ?= 40
 STAGE3_ARGS := --arch hybrid --preset base --patch 256x128 --stride 64 --batch-size $(BATCH) \
     --weight-decay 0 --lr-schedule cosine --workers 0 --holdout 30 --val-limit 30 \
     --scale-aug 0.5:1 --save-every 100 --steps $(STEPS3) --lr 3e-4 --warmup-steps 100 --seed 2 \
-    --camera-effects 0.3 --init-from $(PRETRAINED)/hybrid.safetensors --max-minutes $(MINUTES3)
+    --camera-effects 0.3 --precision fp32 --init-from $(PRETRAINED)/hybrid.safetensors \
+    --max-minutes $(MINUTES3)
 
 .PHONY: stage3 stage3-save
 stage3: $(WORLD_MANIFESTS)
