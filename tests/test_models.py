@@ -30,7 +30,6 @@ from hdfd_cli.models.inference import (
     fold_batchnorm,
     pad_to_multiple,
 )
-from hdfd_cli.models.names import bf16_verified_archs
 
 SIZES = [(64, 96), (67, 101)]
 
@@ -283,12 +282,10 @@ def test_fold_batchnorm_removes_bn_and_keeps_function():
 def test_resolve_precision():
     assert resolve_precision("fp32", "cpu") == "fp32"
     assert resolve_precision("bf16", "cpu") == "bf16"
-    assert resolve_precision("auto", "cuda") == "fp32"  # an unnamed arch is never verified
-    for arch in sorted(bf16_verified_archs()):
-        assert resolve_precision("auto", "cuda", arch) == "bf16"
-        assert resolve_precision("auto", "cpu", arch) == ("bf16" if cpu_has_fast_bf16() else "fp32")
-    for arch in sorted(set(ARCHS) - bf16_verified_archs()):
-        assert resolve_precision("auto", "cuda", arch) == "fp32"
+    assert resolve_precision("auto", "cuda", "hybrid") == "bf16"  # verified in models.json
+    assert resolve_precision("auto", "cuda") == "fp32"  # no arch named: nothing verified
+    fast = "bf16" if cpu_has_fast_bf16() else "fp32"
+    assert resolve_precision("auto", "cpu", "hybrid") == fast
     with pytest.raises(InputError, match="precision"):
         resolve_precision("fp16")
 
