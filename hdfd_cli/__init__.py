@@ -9,7 +9,8 @@ only from the top-level modules and the packages listed before it:
   Lytro container, decoding, white images, triplet extraction, simulated captures) and
   ``models`` (the networks, inference, checkpoints), independent of each other;
 - ``methods`` (models and baselines behind one predictor interface);
-- ``steps`` (infer, evaluate, train and its patches, report, metrics, rectify);
+- ``steps`` (infer, evaluate, train with its patches and camera effects, report, metrics,
+  rectify);
 - ``cli`` (the Click app and the README's CLI reference).
 
 Importing it pulls in no heavy dependency; its one side effect is the finder that keeps the

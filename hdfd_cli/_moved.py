@@ -25,6 +25,7 @@ MOVED: dict[str, str] = {
     "hdfd_cli.metrics": "hdfd_cli.steps.metrics",
     "hdfd_cli.rig": "hdfd_cli.steps.rectify",
     "hdfd_cli.patches": "hdfd_cli.steps.patches",
+    "hdfd_cli.camera_effects": "hdfd_cli.steps.camera_effects",
     "hdfd_cli.lytro": "hdfd_cli.lightfield.container",
     "hdfd_cli.lfwhite": "hdfd_cli.lightfield.white",
     "hdfd_cli.lfextract": "hdfd_cli.lightfield.extract",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hdfd_cli.camera_effects import CameraEffects, apply_camera_effects
+from hdfd_cli.steps.camera_effects import CameraEffects, apply_camera_effects
 
 
 def _sample(seed: int = 0) -> dict[str, np.ndarray]:
@@ -63,9 +63,9 @@ def test_misregistration_moves_the_image_by_a_subpixel():
 
 def test_patches_are_deterministic_whatever_the_order(tmp_path):
     import torch
-    from hdfd_cli.steps.patches import PatchDataset, TripletStore, flip_policy
 
     from hdfd_cli.io import Triplet, write_triplet
+    from hdfd_cli.steps.patches import PatchDataset, TripletStore, flip_policy
 
     rng = np.random.default_rng(0)
     image = rng.random((64, 64, 3), dtype=np.float32)

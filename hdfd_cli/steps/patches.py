@@ -49,10 +49,10 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, DistributedSampler
 
-from hdfd_cli.camera_effects import CameraEffects, apply_camera_effects
 from hdfd_cli.errors import InputError
 from hdfd_cli.io import read_triplet
 from hdfd_cli.optics import optics_from_meta
+from hdfd_cli.steps.camera_effects import CameraEffects, apply_camera_effects
 
 logger = logging.getLogger(__name__)
 
@@ -216,7 +216,7 @@ class PatchDataset(Dataset):
         seed: seed of the flips.
         scale_range: (min, max) resize factors of the scale and crop augmentation (None:
             grid patches as they are).
-        camera: real-camera effects drawn per patch (`hdfd_cli.camera_effects`; None: the
+        camera: real-camera effects drawn per patch (`hdfd_cli.steps.camera_effects`; None: the
             rendered triplet as it is).
 
     Raises:

@@ -59,7 +59,6 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from hdfd_cli import __version__
-from hdfd_cli.camera_effects import CameraEffects
 from hdfd_cli.choices import BN_MODES, LR_SCHEDULES, READOUT_INITS
 from hdfd_cli.errors import HdfdError, InputError
 from hdfd_cli.io import atomic_path, find_triplets, read_json, write_json
@@ -82,6 +81,7 @@ from hdfd_cli.models.inference import (
 )
 from hdfd_cli.models.names import ARCH_SPECS, bf16_verified_archs, default_preset
 from hdfd_cli.models.names import TRAIN_PRECISIONS as TRAIN_PRECISIONS
+from hdfd_cli.steps.camera_effects import CameraEffects
 from hdfd_cli.steps.metrics import image_errors, summarize
 from hdfd_cli.steps.patches import (
     DISPARITY_KEY,
@@ -144,7 +144,7 @@ class TrainConfig:
         model_options: config fields of the network replaced in its preset (e.g.
             ``{"stereo_hint": False}``, ``{"evidence_dropout": 0.5}``).
         camera_effects: probability of each real-camera effect per patch (wrong optics,
-            exposure mismatch, misregistration, blur absent; `hdfd_cli.camera_effects`);
+            exposure mismatch, misregistration, blur absent; `hdfd_cli.steps.camera_effects`);
             0 trains on the rendered triplets as they are.
     """
 
