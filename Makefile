@@ -14,7 +14,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: install test lint format bench demo clean
+.PHONY: install test test-fast lint format bench demo clean
 
 install: $(STAMP)
 
@@ -27,12 +27,19 @@ $(STAMP): pyproject.toml
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 format: $(STAMP)
 	$(VENV)/bin/ruff format .
 
+# Everything: lint, then every test (slow, fuzz and the shipped weights' quality gates too).
 test: lint
 	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+# What to run between edits (< 60 s on a 2-core CPU): no slow runs, no fuzzing, no quality
+# gates (markers in pyproject.toml, see tests/conftest.py).
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not slow and not fuzz and not quality" $(PYTEST_ARGS)
 
 # The whole path on generated data with the shipped models (< 3 min on a 2-core CPU):
 # a simulated Lytro capture pair -> lf-extract -> triplet, a rendered test set with ground

@@ -56,7 +56,7 @@ def _workload(args: argparse.Namespace):
         dtype = torch.bfloat16 if net.precision == "bf16" else torch.float32
         batch = {k: v.to(dtype=dtype, memory_format=torch.channels_last)
                  for k, v in images.items()}
-        return lambda: torch.inference_mode()(net)(batch)  # noqa: PLW0108
+        return lambda: torch.inference_mode()(net)(batch)
     if args.precision == "bf16":
         model = model.to(memory_format=torch.channels_last)
         images = {k: v.contiguous(memory_format=torch.channels_last) for k, v in images.items()}

@@ -26,6 +26,6 @@ except PackageNotFoundError:  # running from a source tree that was never instal
 
 __all__ = ["__version__"]
 
-from hdfd_cli import _moved  # noqa: E402  (needs nothing above; kept after the version)
+from hdfd_cli import _moved
 
 _moved.install()

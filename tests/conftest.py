@@ -1,8 +1,27 @@
-"""Shared test fixtures."""
+"""Shared test fixtures, and the ``gpu`` marker's skip.
+
+Markers (declared in pyproject.toml): ``slow`` (long CPU runs), ``fuzz`` (hypothesis runs of
+1000+ cases), ``quality`` (the shipped weights' quality gates) and ``gpu`` (skipped without
+CUDA). ``make test`` runs everything, ``make test-fast`` none of the first three.
+"""
 
 from __future__ import annotations
 
 import pytest
+
+
+def pytest_collection_modifyitems(config, items):
+    """Skip ``gpu`` tests where CUDA is not available (torch is imported only if any)."""
+    gpu_items = [item for item in items if item.get_closest_marker("gpu")]
+    if not gpu_items:
+        return
+    import torch
+
+    if torch.cuda.is_available():
+        return
+    skip = pytest.mark.skip(reason="needs CUDA (torch.cuda.is_available() is false)")
+    for item in gpu_items:
+        item.add_marker(skip)
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,7 @@ Targets are the cheapest library entry that parses the file.
 
 from __future__ import annotations
 
+import functools
 import io as stdio
 import json
 import logging
@@ -33,9 +34,22 @@ CASES = 1000
 FUZZ = settings(max_examples=CASES, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
+pytestmark = [pytest.mark.fuzz, pytest.mark.usefixtures("one_torch_thread")]
 
-WORK = Path(tempfile.mkdtemp(prefix="hdfd-fuzz-"))
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory) -> Path:
+    """The folder the cases write into, with the triplet, dataset and run folder they parse
+    (module-scoped: hypothesis runs every example of a test in one call of it)."""
+    root = tmp_path_factory.mktemp("fuzz")
+    io.write_triplet(root / "triplet", io.Triplet(left=np.full((4, 4, 3), 0.5, np.float32),
+                                                  meta={"a": 1}))
+    io.write_triplet(root / "dataset" / "train" / "000000",
+                     io.Triplet(left=np.full((4, 4, 3), 0.5, np.float32), meta={}))
+    (root / "run").mkdir()
+    (root / "run" / "last.pt").write_bytes(b"not a checkpoint")
+    return root
 
 
 def _png(pixels: np.ndarray, suffix: str = ".png") -> bytes:
@@ -58,21 +72,21 @@ IMAGE_SEEDS = [
 ]
 
 
-def _checkpoint_seeds() -> dict[str, bytes]:
+@functools.cache
+def checkpoint_seeds() -> dict[str, bytes]:
     """An hdfd checkpoint per format, small (a few tensors, so mutations stay cheap): every
-    field of the format, train state included; its weights do not fit the arch."""
+    field of the format, train state included; its weights do not fit the arch. Made on
+    first use (in a temporary folder, removed at once), not at import."""
     model = torch.nn.Sequential(torch.nn.Conv2d(1, 2, 1), torch.nn.BatchNorm2d(2))
     model.preset = "tiny"
     seeds = {}
-    for suffix in (".pt", ".safetensors"):
-        path = WORK / f"seed{suffix}"
-        save_checkpoint(path, model, "dfd", {}, metrics={"mae_px": 1.0},
-                        train_state={"step": 3, "rng": torch.zeros(4)})
-        seeds[suffix] = path.read_bytes()
+    with tempfile.TemporaryDirectory(prefix="hdfd-fuzz-") as folder:
+        for suffix in (".pt", ".safetensors"):
+            path = Path(folder) / f"seed{suffix}"
+            save_checkpoint(path, model, "dfd", {}, metrics={"mae_px": 1.0},
+                            train_state={"step": 3, "rng": torch.zeros(4)})
+            seeds[suffix] = path.read_bytes()
     return seeds
-
-
-CHECKPOINT_SEEDS = _checkpoint_seeds()
 
 
 @st.composite
@@ -119,8 +133,8 @@ def _only_hdfd_errors(call) -> None:
         assert text and "\n" not in text, repr(text)
 
 
-def _write(name: str, data: bytes) -> Path:
-    path = WORK / name
+def _write(work: Path, name: str, data: bytes) -> Path:
+    path = work / name
     path.write_bytes(data)
     return path
 
@@ -141,8 +155,8 @@ def pfm_headers(draw) -> bytes:
 @FUZZ
 @given(st.one_of(file_bytes(PFM_SEEDS), pfm_headers()))
 @example(b"Pf\n1 1\n-1\n" + b"\x00" * 3)
-def test_fuzz_pfm(data):
-    _only_hdfd_errors(lambda: io.read_pfm(_write("fuzz.pfm", data)))
+def test_fuzz_pfm(work, data):
+    _only_hdfd_errors(lambda: io.read_pfm(_write(work, "fuzz.pfm", data)))
 
 
 # ----------------------------------------------------------------------------- PNG / TIFF
@@ -150,8 +164,8 @@ def test_fuzz_pfm(data):
 
 @FUZZ
 @given(st.sampled_from([".png", ".tif"]), file_bytes([s for _, s in IMAGE_SEEDS]))
-def test_fuzz_png_tiff(suffix, data):
-    path = _write(f"fuzz{suffix}", data)
+def test_fuzz_png_tiff(work, suffix, data):
+    path = _write(work, f"fuzz{suffix}", data)
     _only_hdfd_errors(lambda: io.read_image(path))
 
 
@@ -179,9 +193,10 @@ def _saved(payload) -> bytes:
 
 
 @FUZZ
-@given(st.one_of(file_bytes([CHECKPOINT_SEEDS[".pt"]]), _payload_strategy().map(_saved)))
-def test_fuzz_checkpoint_pt(data):
-    _only_hdfd_errors(lambda: load_checkpoint(_write("fuzz.pt", data)))
+@given(st.one_of(st.deferred(lambda: file_bytes([checkpoint_seeds()[".pt"]])),
+                 _payload_strategy().map(_saved)))
+def test_fuzz_checkpoint_pt(work, data):
+    _only_hdfd_errors(lambda: load_checkpoint(_write(work, "fuzz.pt", data)))
 
 
 @st.composite
@@ -197,9 +212,10 @@ def safetensors_metadata(draw) -> bytes:
 
 
 @FUZZ
-@given(st.one_of(file_bytes([CHECKPOINT_SEEDS[".safetensors"]]), safetensors_metadata()))
-def test_fuzz_checkpoint_safetensors(data):
-    _only_hdfd_errors(lambda: load_checkpoint(_write("fuzz.safetensors", data)))
+@given(st.one_of(st.deferred(lambda: file_bytes([checkpoint_seeds()[".safetensors"]])),
+                 safetensors_metadata()))
+def test_fuzz_checkpoint_safetensors(work, data):
+    _only_hdfd_errors(lambda: load_checkpoint(_write(work, "fuzz.safetensors", data)))
 
 
 # ----------------------------------------------------------------------------- JSON files
@@ -212,21 +228,16 @@ def json_file_bytes(valid: bytes) -> st.SearchStrategy[bytes]:
     return st.one_of(mutated([valid]), shapes, odd)
 
 
-TRIPLET = WORK / "triplet"
-io.write_triplet(TRIPLET, io.Triplet(left=np.full((4, 4, 3), 0.5, np.float32), meta={"a": 1}))
-META_SEED = (TRIPLET / "meta.json").read_bytes()
+META_SEED = json.dumps({"a": 1}, indent=2).encode() + b"\n"
 
 
 @FUZZ
 @given(json_file_bytes(META_SEED))
-def test_fuzz_meta_json(data):
-    (TRIPLET / "meta.json").write_bytes(data)
-    _only_hdfd_errors(lambda: io.read_triplet(TRIPLET, images=("left",)))
+def test_fuzz_meta_json(work, data):
+    (work / "triplet" / "meta.json").write_bytes(data)
+    _only_hdfd_errors(lambda: io.read_triplet(work / "triplet", images=("left",)))
 
 
-DATASET = WORK / "dataset"
-io.write_triplet(DATASET / "train" / "000000",
-                 io.Triplet(left=np.full((4, 4, 3), 0.5, np.float32), meta={}))
 MANIFEST_SEED = json.dumps({"counts": {"train": 1, "test": 0}, "samples": {
     "train": [{"name": "000000", "frame": "train/000000"}], "test": []}}).encode()
 
@@ -234,14 +245,11 @@ MANIFEST_SEED = json.dumps({"counts": {"train": 1, "test": 0}, "samples": {
 @FUZZ
 @given(st.one_of(json_file_bytes(MANIFEST_SEED),
                  JSON_VALUES.map(lambda v: json.dumps({"samples": v}).encode())))
-def test_fuzz_manifest_json(data):
-    (DATASET / "manifest.json").write_bytes(data)
-    _only_hdfd_errors(lambda: io.find_triplets([DATASET]))
+def test_fuzz_manifest_json(work, data):
+    (work / "dataset" / "manifest.json").write_bytes(data)
+    _only_hdfd_errors(lambda: io.find_triplets([work / "dataset"]))
 
 
-RUN = WORK / "run"
-RUN.mkdir()
-(RUN / "last.pt").write_bytes(b"not a checkpoint")
 CTX = train_module.DistContext(0, 1, 0, torch.device("cpu"))
 TRAIN_CONFIG = train_module.TrainConfig(preset="tiny", steps=3)
 CONFIG_SEED = json.dumps({"train": json.loads(json.dumps(
@@ -251,9 +259,10 @@ CONFIG_SEED = json.dumps({"train": json.loads(json.dumps(
 @FUZZ
 @given(st.one_of(json_file_bytes(CONFIG_SEED),
                  JSON_VALUES.map(lambda v: json.dumps({"train": v}).encode())))
-def test_fuzz_config_json(data):
-    (RUN / "config.json").write_bytes(data)
-    _only_hdfd_errors(lambda: train_module._prepare_run_dir(RUN, TRAIN_CONFIG, True, False, CTX))
+def test_fuzz_config_json(work, data):
+    run = work / "run"
+    (run / "config.json").write_bytes(data)
+    _only_hdfd_errors(lambda: train_module._prepare_run_dir(run, TRAIN_CONFIG, True, False, CTX))
 
 
 METRICS_SEED = b"".join(json.dumps({"kind": "step", "step": s, "loss": 1.0 / s}).encode() + b"\n"
@@ -264,10 +273,11 @@ METRICS_SEED = b"".join(json.dumps({"kind": "step", "step": s, "loss": 1.0 / s})
 @given(st.one_of(mutated([METRICS_SEED]),
                  st.lists(json_file_bytes(METRICS_SEED[:40]), max_size=5).map(b"\n".join)),
        st.integers(0, 6))
-def test_fuzz_metrics_jsonl(data, step):
-    (RUN / "metrics.jsonl").write_bytes(data)
-    _only_hdfd_errors(lambda: train_module._truncate_metrics(RUN, step))
-    for line in (RUN / "metrics.jsonl").read_text(encoding="utf-8").splitlines():
+def test_fuzz_metrics_jsonl(work, data, step):
+    run = work / "run"
+    (run / "metrics.jsonl").write_bytes(data)
+    _only_hdfd_errors(lambda: train_module._truncate_metrics(run, step))
+    for line in (run / "metrics.jsonl").read_text(encoding="utf-8").splitlines():
         assert json.loads(line).get("step", 0) <= step  # what is kept is whole, not ahead
 
 
@@ -314,7 +324,7 @@ def test_cli_prints_one_line_on_damaged_files(case, tmp_path, monkeypatch, capfd
         args = [*synth[:2], str(image), *synth[3:]]
     elif case in ("pt", "safetensors"):
         model = tmp_path / f"m.{case}"
-        model.write_bytes(_corrupt(CHECKPOINT_SEEDS[f".{case}"], 200))
+        model.write_bytes(_corrupt(checkpoint_seeds()[f".{case}"], 200))
         args = ["infer", str(data), "--model", str(model), "--out", str(tmp_path / "pred")]
     elif case == "meta":
         (data / "test" / "000000" / "meta.json").write_bytes(b"[" * 5000)

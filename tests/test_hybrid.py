@@ -176,6 +176,7 @@ def far_scenes(tmp_path_factory):
     return [_synth(root / str(seed), "flying", seed) for seed in (41, 43, 44)]
 
 
+@pytest.mark.quality
 def test_beyond_the_paper_range_the_hybrid_follows_and_fusion_does_not(far_scenes, hybrid):
     """On three held-out scenes whose disparities exceed the paper nets' training range
     (2-31 px), the hybrid's MAE is within 2x SGBM's and fusion's is not; the hybrid's 99th
@@ -200,6 +201,7 @@ def test_beyond_the_paper_range_the_hybrid_follows_and_fusion_does_not(far_scene
     assert sum(fusion_mae) > 2 * sum(sgbm_mae), (fusion_mae, sgbm_mae)
 
 
+@pytest.mark.quality
 def test_the_blur_carries_information_on_stripes(scenes, hybrid, caplog):
     images, truth = _arrays(scenes["stripes"])
     optics = triplet_optics(scenes["stripes"])

@@ -10,31 +10,13 @@ import cv2
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from fakes import make_triplet
 
 from hdfd_cli import io
 from hdfd_cli.cli import app as cli
 from hdfd_cli.errors import FormatError, InputError
 from hdfd_cli.methods import baselines
 from hdfd_cli.steps import evaluate, infer, metrics
-
-
-def _pair(h, w, seed, near=21.0, far=6.0):
-    """Two fronto-parallel planes (top rows far, bottom rows near), exact integer shifts."""
-    rng = np.random.default_rng(seed)
-    texture = cv2.GaussianBlur(rng.random((h, w + 64, 3)).astype(np.float32), (0, 0), 1.0)
-    disparity = np.where(np.arange(h)[:, None] < h // 2, far, near) * np.ones((1, w))
-    cols = np.arange(w)[None, :]
-    left = texture[np.arange(h)[:, None], (64 + cols - disparity).astype(int)]
-    return left.astype(np.float32), texture[:, 64 : 64 + w].copy(), disparity.astype(np.float32)
-
-
-def make_triplet(folder, h=48, w=96, seed=0, gt=True):
-    left, right, disparity = _pair(h, w, seed)
-    defocus = cv2.GaussianBlur(left, (0, 0), 1.5)
-    io.write_triplet(folder, io.Triplet(left=left, right=right, defocus=defocus,
-                                        disparity=disparity if gt else None,
-                                        meta={"seed": seed}), bits=8)
-    return folder
 
 
 @pytest.fixture

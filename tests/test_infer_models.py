@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-from test_infer import make_triplet
+from fakes import make_triplet
 
 from hdfd_cli import io
 from hdfd_cli.cli import app as cli

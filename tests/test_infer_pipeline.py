@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from test_infer import make_triplet
+from fakes import make_triplet
 
 from hdfd_cli import io
 from hdfd_cli.cli import app as cli

@@ -123,6 +123,7 @@ def _parse(generation: str, meta, private) -> None:
     )
 
 
+@pytest.mark.fuzz
 @settings(max_examples=2000, deadline=None, database=None, suppress_health_check=list(HealthCheck))
 @given(
     generation=st.sampled_from(sorted(DOCS)),

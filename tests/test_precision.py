@@ -67,6 +67,7 @@ def test_bf16_copy_keeps_hybrid_readouts_and_measurements_in_fp32():
     assert evidence.log_error.dtype == torch.float32
 
 
+@pytest.mark.quality
 def test_shipped_hybrid_in_bf16_agrees_with_fp32():
     from hdfd_cli.methods.model import resolve_model
 

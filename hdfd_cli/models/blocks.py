@@ -79,7 +79,7 @@ class FastPReLU(nn.PReLU):
     Shapes: any (B, C, ...) -> same.
     """
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         weight = self.weight.to(x.dtype)
         if not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad)):
             return F.prelu(x, weight)
@@ -185,12 +185,12 @@ class _InterleavePhases(torch.autograd.Function):
     """`interleave_phases` with its exact adjoint as backward (strided copies both ways)."""
 
     @staticmethod
-    def forward(ctx, phases: torch.Tensor) -> torch.Tensor:  # noqa: D102
+    def forward(ctx, phases: torch.Tensor) -> torch.Tensor:
         ctx.memory_format = layout_of(phases)
         return interleave_phases(phases)
 
     @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:  # noqa: D102
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
         return deinterleave_phases(grad, ctx.memory_format)
 
 

@@ -188,7 +188,7 @@ class ResBlock(nn.Module):
         self.conv2 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation)
         self.act = _act()
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # noqa: D102
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.act(x + self.conv2(self.conv1(x)))
 
 
@@ -210,7 +210,7 @@ class FeatureExtractor(nn.Module):
                                   ResBlock(features))
         self.match = nn.Conv2d(features, features, 3, padding=1)
 
-    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # noqa: D102
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         half = self.stem(_in_dtype_of(self, image))
         return half, self.match(self.down(half))
 
@@ -232,7 +232,7 @@ class Aggregation(nn.Module):
         self.up1 = nn.Conv3d(2 * c, c, 1)
         self.score = nn.Conv3d(c, 1, 3, padding=1)
 
-    def forward(self, volume: torch.Tensor) -> torch.Tensor:  # noqa: D102
+    def forward(self, volume: torch.Tensor) -> torch.Tensor:
         volume = _in_dtype_of(self.enter, volume)
         x0 = self.enter(volume.contiguous(memory_format=torch.channels_last_3d))
         x1 = self.down1(x0)
@@ -254,7 +254,7 @@ class Refinement(nn.Module):
         nn.init.zeros_(self.residual.weight)
         nn.init.zeros_(self.residual.bias)
 
-    def forward(self, disparity_px: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:  # noqa: D102
+    def forward(self, disparity_px: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
         return self._refine(disparity_px, guide)[0]
 
     def _refine(self, disparity_px: torch.Tensor,
@@ -280,7 +280,7 @@ class GatedRefinement(Refinement):
         nn.init.zeros_(self.gate.weight)
         nn.init.constant_(self.gate.bias, -2.0)
 
-    def forward(self, disparity_px: torch.Tensor, guide: torch.Tensor,  # noqa: D102
+    def forward(self, disparity_px: torch.Tensor, guide: torch.Tensor,
                 hint_px: torch.Tensor | None = None,
                 valid: torch.Tensor | None = None) -> torch.Tensor:
         refined, features = self._refine(disparity_px, guide)

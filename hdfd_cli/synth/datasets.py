@@ -497,7 +497,7 @@ def _screen(source, refs, want, config, split, counts) -> list[FrameRef]:
         ref = refs[int(i)]
         try:
             disparity = io.read_pfm(ref.disparity)
-        except Exception as err:  # noqa: BLE001 - any unreadable file is a skip reason
+        except Exception as err:
             log.info("%s: unreadable (%s)", ref.disparity, err)
             counts["unreadable disparity"] += 1
             continue
