@@ -41,10 +41,14 @@ def cpu_text() -> str:
         text = Path("/proc/cpuinfo").read_text(encoding="ascii", errors="replace")
     except OSError:
         return "unknown CPU"
-    model = next((ln.split(":", 1)[1].strip() for ln in text.splitlines()
-                  if ln.startswith("model name")), "unknown CPU")
-    flags = next((set(ln.split(":", 1)[1].split()) for ln in text.splitlines()
-                  if ln.startswith("flags")), set())
+    model = next(
+        (ln.split(":", 1)[1].strip() for ln in text.splitlines() if ln.startswith("model name")),
+        "unknown CPU",
+    )
+    flags = next(
+        (set(ln.split(":", 1)[1].split()) for ln in text.splitlines() if ln.startswith("flags")),
+        set(),
+    )
     native = [f for f in ("amx_bf16", "avx512_bf16") if f in flags]
     return f"{model}, bf16 flags: {', '.join(native) or 'none (bf16 emulated, slow)'}"
 
@@ -55,8 +59,13 @@ def build_sets(root: Path) -> dict[str, Path]:
 
     paths = {}
     for name, spec in SETS.items():
-        config = SynthConfig(train=0, test=spec["test"], seed=spec["seed"], size=spec["size"],
-                             max_disparity_px=spec["max_disparity_px"])
+        config = SynthConfig(
+            train=0,
+            test=spec["test"],
+            seed=spec["seed"],
+            size=spec["size"],
+            max_disparity_px=spec["max_disparity_px"],
+        )
         synthesize(None, root / name, config, progress=True)
         paths[name] = root / name
     return paths
@@ -69,15 +78,18 @@ def measure(model: str, data: Path) -> dict[str, dict[str, float]]:
 
     out = {}
     for precision in ("fp32", "bf16"):
-        method = resolve_model(model, device="cpu", precision=precision,
-                               label=f"{model}-{precision}")
+        method = resolve_model(
+            model, device="cpu", precision=precision, label=f"{model}-{precision}"
+        )
         method.warm_up()
         start = time.perf_counter()
         rep = evaluate([data], [method], EvaluateConfig(), progress=True)
         result = rep.methods[0]
-        out[precision] = {"mae_px": float(result.summary.mae_px),
-                          "seconds_per_image": float(result.seconds_per_image),
-                          "wall_s": time.perf_counter() - start}
+        out[precision] = {
+            "mae_px": float(result.summary.mae_px),
+            "seconds_per_image": float(result.seconds_per_image),
+            "wall_s": time.perf_counter() - start,
+        }
     return out
 
 
@@ -85,12 +97,13 @@ def verdict(records: dict[str, dict[str, dict[str, float]]], tolerance_px: float
     """The ``bf16`` record of one model: per set fp32/bf16 MAE, and whether all agree."""
     per_set = {}
     for name, rec in records.items():
-        per_set[name] = {"fp32_mae_px": round(rec["fp32"]["mae_px"], 4),
-                         "bf16_mae_px": round(rec["bf16"]["mae_px"], 4),
-                         "fp32_s_per_image": round(rec["fp32"]["seconds_per_image"], 3),
-                         "bf16_s_per_image": round(rec["bf16"]["seconds_per_image"], 3)}
-    agrees = all(abs(r["bf16_mae_px"] - r["fp32_mae_px"]) <= tolerance_px
-                 for r in per_set.values())
+        per_set[name] = {
+            "fp32_mae_px": round(rec["fp32"]["mae_px"], 4),
+            "bf16_mae_px": round(rec["bf16"]["mae_px"], 4),
+            "fp32_s_per_image": round(rec["fp32"]["seconds_per_image"], 3),
+            "bf16_s_per_image": round(rec["bf16"]["seconds_per_image"], 3),
+        }
+    agrees = all(abs(r["bf16_mae_px"] - r["fp32_mae_px"]) <= tolerance_px for r in per_set.values())
     return {"agrees": agrees, "tolerance_px": tolerance_px, "sets": per_set}
 
 
@@ -101,8 +114,12 @@ def record(results: dict[str, dict], cpu: str) -> Path:
 
     index = read_json(SHIPPED_INDEX)
     for model, rec in results.items():
-        index[model]["bf16"] = {**rec, "sha256": index[model]["sha256"], "cpu": cpu,
-                                "measured_by": "bench/bf16_agreement.py --record"}
+        index[model]["bf16"] = {
+            **rec,
+            "sha256": index[model]["sha256"],
+            "cpu": cpu,
+            "measured_by": "bench/bf16_agreement.py --record",
+        }
     return write_json(SHIPPED_INDEX, index)
 
 
@@ -122,19 +139,25 @@ def main() -> None:
     results = {}
     with tempfile.TemporaryDirectory(prefix="hdfd-bf16-") as tmp:
         sets = build_sets(Path(tmp))
-        print(f"{'model':<8} {'set':<8} {'fp32 MAE':>9} {'bf16 MAE':>9} {'diff':>7} "
-              f"{'fp32 s':>7} {'bf16 s':>7} {'bf16/fp32':>9}")
+        print(
+            f"{'model':<8} {'set':<8} {'fp32 MAE':>9} {'bf16 MAE':>9} {'diff':>7} "
+            f"{'fp32 s':>7} {'bf16 s':>7} {'bf16/fp32':>9}"
+        )
         for model in models:
             per_set = {name: measure(model, path) for name, path in sets.items()}
             results[model] = verdict(per_set, BF16_TOLERANCE_PX)
             for name, rec in results[model]["sets"].items():
                 diff = rec["bf16_mae_px"] - rec["fp32_mae_px"]
                 ratio = rec["bf16_s_per_image"] / max(rec["fp32_s_per_image"], 1e-9)
-                print(f"{model:<8} {name:<8} {rec['fp32_mae_px']:9.4f} {rec['bf16_mae_px']:9.4f} "
-                      f"{diff:+7.4f} {rec['fp32_s_per_image']:7.3f} "
-                      f"{rec['bf16_s_per_image']:7.3f} {ratio:9.2f}")
-            print(f"{model}: bf16 {'agrees' if results[model]['agrees'] else 'DISAGREES'} "
-                  f"(tolerance {BF16_TOLERANCE_PX} px)")
+                print(
+                    f"{model:<8} {name:<8} {rec['fp32_mae_px']:9.4f} {rec['bf16_mae_px']:9.4f} "
+                    f"{diff:+7.4f} {rec['fp32_s_per_image']:7.3f} "
+                    f"{rec['bf16_s_per_image']:7.3f} {ratio:9.2f}"
+                )
+            print(
+                f"{model}: bf16 {'agrees' if results[model]['agrees'] else 'DISAGREES'} "
+                f"(tolerance {BF16_TOLERANCE_PX} px)"
+            )
     if args.json:
         args.json.write_text(json.dumps({"cpu": cpu, "models": results}, indent=2))
     if args.record:

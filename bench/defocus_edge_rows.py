@@ -33,8 +33,9 @@ NEAR_COLOURS = ((0.55, 0.60, 0.50), (0.05, 0.06, 0.07))
 CONTRAST_COLOURS = ((0.03, 0.03, 0.03), (0.95, 0.95, 0.95))
 
 
-def stripe_rows(n_rows: int, width: int, period_px: float, phase_px: float, hard: bool,
-                colours) -> np.ndarray:
+def stripe_rows(
+    n_rows: int, width: int, period_px: float, phase_px: float, hard: bool, colours
+) -> np.ndarray:
     """Horizontal stripes ``(n_rows, width, 3)`` sRGB: row i has phase ``i + phase_px``.
 
     ``hard``: a 0/1 square wave (no anti-aliasing); else the bench's soft square wave
@@ -50,8 +51,7 @@ def stripe_rows(n_rows: int, width: int, period_px: float, phase_px: float, hard
     return np.repeat(rows[:, None, :], width, axis=1).astype(np.float32)
 
 
-def band_layer(width: int, top_px: float | None, bottom_px: float, d_px: float,
-               texture, name: str):
+def band_layer(width: int, top_px: float | None, bottom_px: float, d_px: float, texture, name: str):
     """A full-width fronto-parallel band [top, bottom] (top None: from above the frame).
 
     ``texture(n_rows, y0)`` gives the sRGB raster for rows y0 … y0 + n_rows − 1.
@@ -60,8 +60,9 @@ def band_layer(width: int, top_px: float | None, bottom_px: float, d_px: float,
     n_rows = int(math.ceil(bottom_px)) + 3 - y0
     cov = scenes._band_coverage(y0, n_rows, -1e9 if top_px is None else top_px, bottom_px)
     cov = np.repeat(cov[:, None], width, axis=1).astype(np.float32)
-    return scenes.make_layer(texture(n_rows, y0), (0.0, 0.0, d_px), origin=(-MARGIN_PX, y0),
-                             coverage=cov, name=name)
+    return scenes.make_layer(
+        texture(n_rows, y0), (0.0, 0.0, d_px), origin=(-MARGIN_PX, y0), coverage=cov, name=name
+    )
 
 
 def build_edge_scene(width: int, height: int, args) -> scenes.Scene:
@@ -73,9 +74,15 @@ def build_edge_scene(width: int, height: int, args) -> scenes.Scene:
     layers = []
     if args.background is not None:
         tex = stripe_rows(height + 2 * MARGIN_PX, w, 11.0, 0.0, args.hard, far_c)
-        layers.append(scenes.make_layer(tex, (0.0, 0.0, args.background),
-                                        origin=(-MARGIN_PX, -MARGIN_PX), extend=True,
-                                        name="background"))
+        layers.append(
+            scenes.make_layer(
+                tex,
+                (0.0, 0.0, args.background),
+                origin=(-MARGIN_PX, -MARGIN_PX),
+                extend=True,
+                name="background",
+            )
+        )
 
     def far_tex(n, y0):
         return stripe_rows(n, w, args.period, y0 - edge + args.phase, args.hard, far_c)
@@ -114,8 +121,9 @@ def render_cli(aif_srgb: np.ndarray, disparity_px: np.ndarray, args) -> np.ndarr
 
 
 def render_direct(aif_srgb, disparity_px, aperture_k, renderer, args) -> np.ndarray:
-    lin = defocus.defocus_linear(srgb_to_linear(aif_srgb), disparity_px, args.focus,
-                                 aperture_k, renderer)
+    lin = defocus.defocus_linear(
+        srgb_to_linear(aif_srgb), disparity_px, args.focus, aperture_k, renderer
+    )
     return linear_to_srgb(np.clip(lin, 0.0, 1.0))
 
 
@@ -131,8 +139,12 @@ def main() -> None:
     ap.add_argument("--far", type=float, default=27.0)
     ap.add_argument("--near", type=float, default=40.0)
     ap.add_argument("--focus", type=float, default=40.0)
-    ap.add_argument("--background", type=float, default=None,
-                    help="disparity of a farther background (sets the largest kernel)")
+    ap.add_argument(
+        "--background",
+        type=float,
+        default=None,
+        help="disparity of a farther background (sets the largest kernel)",
+    )
     ap.add_argument("--max-kernel", type=int, default=23)
     ap.add_argument("--period", type=float, default=12.0, help="far step's stripe period")
     ap.add_argument("--near-period", type=float, default=9.0)
@@ -140,8 +152,12 @@ def main() -> None:
     ap.add_argument("--hard", action="store_true", help="hard-edged stripes")
     ap.add_argument("--contrast", action="store_true", help="black/white stripes")
     ap.add_argument("--shared", action="store_true", help="near step has the far stripes")
-    ap.add_argument("--hidden", type=int, default=1,
-                    help="1: the far step continues behind the near step; 0: it stops")
+    ap.add_argument(
+        "--hidden",
+        type=int,
+        default=1,
+        help="1: the far step continues behind the near step; 0: it stops",
+    )
     ap.add_argument("--disparity-edge", choices=("rendered", "mix"), default="rendered")
     ap.add_argument("--path", choices=("cli", "direct"), default="cli")
     ap.add_argument("--step", type=float, default=1.0, help="exact render's view spacing, px")
@@ -154,19 +170,26 @@ def main() -> None:
     k = defocus.aperture_from_max_kernel(disp, args.focus, args.max_kernel)
     exact = scenes.render_defocus_exact(scene, args.focus, k, args.step)
     naive = render_direct(aif, disp, k, "naive", args)
-    virtual = render_cli(aif, disp, args) if args.path == "cli" else \
-        render_direct(aif, disp, k, "virtual", args)
+    virtual = (
+        render_cli(aif, disp, args)
+        if args.path == "cli"
+        else render_direct(aif, disp, k, "virtual", args)
+    )
     border = int(math.ceil((args.max_kernel - 1) / 2)) + 2
     cols = slice(border, width - border)
-    print(f"K = {k:.4f}, far step blur radius {k * abs(args.far - args.focus):.2f} px, "
-          f"path {args.path}")
+    print(
+        f"K = {k:.4f}, far step blur radius {k * abs(args.far - args.focus):.2f} px, "
+        f"path {args.path}"
+    )
     print(" row  disp    aif  virtual  naive  exact | PSNR virtual naive")
     row_edge = int(math.floor(args.edge + 0.5))
     for y in range(row_edge - args.rows, row_edge + 3):
         g = [x[y, cols, 1].mean() for x in (aif, virtual, naive, exact)]
-        print(f"{y:4d} {disp[y, width // 2]:5.2f}  {g[0]:.3f}  {g[1]:.3f}   {g[2]:.3f}  "
-              f"{g[3]:.3f} | {row_psnr(virtual[y, cols], exact[y, cols]):5.1f} "
-              f"{row_psnr(naive[y, cols], exact[y, cols]):5.1f}")
+        print(
+            f"{y:4d} {disp[y, width // 2]:5.2f}  {g[0]:.3f}  {g[1]:.3f}   {g[2]:.3f}  "
+            f"{g[3]:.3f} | {row_psnr(virtual[y, cols], exact[y, cols]):5.1f} "
+            f"{row_psnr(naive[y, cols], exact[y, cols]):5.1f}"
+        )
 
 
 if __name__ == "__main__":

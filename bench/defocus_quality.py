@@ -38,14 +38,23 @@ from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 from hdfd_cli.synth import defocus, scenes
 
 REGIMES = (("occluder in focus", 50.0), ("occluder blurred", 8.0), ("both blurred", 30.0))
-STAIR_REGIMES = (("stairs: near in focus", 40.0), ("stairs: far in focus", 14.0),
-                 ("stairs: both blurred", 33.5))
-HARD_STAIR_REGIMES = (("hard stairs: near in focus", 40.0), ("hard stairs: far in focus", 14.0),
-                      ("hard stairs: both blurred", 33.5))
+STAIR_REGIMES = (
+    ("stairs: near in focus", 40.0),
+    ("stairs: far in focus", 14.0),
+    ("stairs: both blurred", 33.5),
+)
+HARD_STAIR_REGIMES = (
+    ("hard stairs: near in focus", 40.0),
+    ("hard stairs: far in focus", 14.0),
+    ("hard stairs: both blurred", 33.5),
+)
 RENDERERS = ("virtual", "naive", "scatter")
 MAX_KERNEL_PX = 23
-TARGETS = {"occluder in focus": (39.0, 0.005), "occluder blurred": (29.0, 0.005),
-           "both blurred": (31.0, 0.03)}
+TARGETS = {
+    "occluder in focus": (39.0, 0.005),
+    "occluder blurred": (29.0, 0.005),
+    "both blurred": (31.0, 0.03),
+}
 GATHER_SLACK_DB = 0.5  # issue 15: in every band virtual >= naive gather - 0.5 dB
 STAIR_STEPS = ((None, 14.0, 9.0), (1 / 3, 27.0, 13.0), (2 / 3, 40.0, 7.0))
 """Stripe staircase: (top as a fraction of the height or None for the background, d px,
@@ -81,6 +90,7 @@ def sinusoid_texture(seed: int, h: int, w: int, contrast: float) -> np.ndarray:
 
 def build_layers(width: int, height: int, onehot: bool) -> list:
     """The three layers; one-hot textures (layer i → colour e_i) for the attribution test."""
+
     def tex(i: int, h: int, w: int) -> np.ndarray:
         if onehot:
             t = np.zeros((h, w, 3), np.float32)
@@ -90,15 +100,20 @@ def build_layers(width: int, height: int, onehot: bool) -> list:
             return sinusoid_texture(11 + i, h, w, TEXTURE["contrast"])
         return scenes.band_limited_texture(11 + i, h, w, **TEXTURE)
 
-    bg = scenes.make_layer(tex(0, height, width), (0.01, 0.0, 8.0 - 0.01 * width / 2),
-                           extend=True, name="background")
+    bg = scenes.make_layer(
+        tex(0, height, width), (0.01, 0.0, 8.0 - 0.01 * width / 2), extend=True, name="background"
+    )
     radius = 0.26 * height
     cov = _disc(radius)
     n = cov.shape[0]
     xc, yc = 0.6 * width, 0.5 * height
-    disc = scenes.make_layer(tex(1, n, n), (0.05, 0.0, 30.0 - 0.05 * xc),
-                             origin=(xc - n / 2 + 0.5, yc - n / 2 + 0.5), coverage=cov,
-                             name="disc")
+    disc = scenes.make_layer(
+        tex(1, n, n),
+        (0.05, 0.0, 30.0 - 0.05 * xc),
+        origin=(xc - n / 2 + 0.5, yc - n / 2 + 0.5),
+        coverage=cov,
+        name="disc",
+    )
     bars = np.zeros((height, width), np.float32)
     x0 = int(0.2 * width)
     bars[:, x0 : x0 + int(50 * width / 480)] = 1.0
@@ -108,8 +123,7 @@ def build_layers(width: int, height: int, onehot: bool) -> list:
     return [bg, disc, fg]
 
 
-def stripes_texture(seed: int, h: int, w: int, period_px: float,
-                    hard: bool = False) -> np.ndarray:
+def stripes_texture(seed: int, h: int, w: int, period_px: float, hard: bool = False) -> np.ndarray:
     """Horizontal stripes (constant along every row) between two random sRGB colours,
     ``(h, w, 3)``: a soft square wave, or with ``hard`` a 0/1 one (no anti-aliasing)."""
     rng = np.random.default_rng(seed)
@@ -140,14 +154,18 @@ def build_stairs(width: int, height: int, onehot: bool, hard: bool = False) -> l
         else:
             tex = stripes_texture(31 + i, h, w, period, hard)
         if top is None:
-            layers.append(scenes.make_layer(tex, (0.0, 0.0, d), origin=(-m, y0), extend=True,
-                                            name="stairs background"))
+            layers.append(
+                scenes.make_layer(
+                    tex, (0.0, 0.0, d), origin=(-m, y0), extend=True, name="stairs background"
+                )
+            )
             continue
         yy = y0 + np.arange(h, dtype=np.float64)
         cov = np.clip(np.minimum(yy + 0.5, height + m) - np.maximum(yy - 0.5, y_top), 0, 1)
         cov = np.repeat(cov[:, None], w, axis=1).astype(np.float32)
-        layers.append(scenes.make_layer(tex, (0.0, 0.0, d), origin=(-m, y0), coverage=cov,
-                                        name=f"step {i}"))
+        layers.append(
+            scenes.make_layer(tex, (0.0, 0.0, d), origin=(-m, y0), coverage=cov, name=f"step {i}")
+        )
     return layers
 
 
@@ -196,9 +214,13 @@ def run_regime(size, focus, step, spacing, build=None):
         out = linear_to_srgb(np.clip(out, 0, 1))
         out_1h = defocus.defocus_linear(srgb_to_linear(aif_1h), disp, focus, K, name, spacing)
         attribution = 0.5 * np.abs(out_1h - ref_1h).sum(axis=2)
-        rows[name] = {"psnr_all": psnr(out, ref, valid), "psnr_band": psnr(out, ref, band),
-                      "psnr_interior": psnr(out, ref, inner),
-                      "attribution_band": float(attribution[band].mean()), "seconds": dt}
+        rows[name] = {
+            "psnr_all": psnr(out, ref, valid),
+            "psnr_band": psnr(out, ref, band),
+            "psnr_interior": psnr(out, ref, inner),
+            "attribution_band": float(attribution[band].mean()),
+            "seconds": dt,
+        }
     return {"focus_disparity_px": focus, "K": K, "reference_seconds": t_ref, "renderers": rows}
 
 
@@ -218,52 +240,78 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="480x270")
     ap.add_argument("--step", type=float, default=0.5, help="reference view spacing, px")
-    ap.add_argument("--spacing", type=float, default=defocus.DEFAULT_VIEW_SPACING_PX,
-                    help="virtual renderer view spacing, px")
-    ap.add_argument("--texture", choices=("sinusoids", "lowpass"), default="sinusoids",
-                    help="sinusoids: plane waves 0.04-0.2 cycles/px; lowpass: the scene "
-                         "engine's Gaussian-filtered noise (most power below 0.06 cycles/px)")
-    ap.add_argument("--texture-sigma", type=float, default=TEXTURE["sigma_px"],
-                    help="texture low-pass sigma, px (band limit)")
-    ap.add_argument("--contrast", type=float, default=TEXTURE["contrast"],
-                    help="texture standard deviation")
+    ap.add_argument(
+        "--spacing",
+        type=float,
+        default=defocus.DEFAULT_VIEW_SPACING_PX,
+        help="virtual renderer view spacing, px",
+    )
+    ap.add_argument(
+        "--texture",
+        choices=("sinusoids", "lowpass"),
+        default="sinusoids",
+        help="sinusoids: plane waves 0.04-0.2 cycles/px; lowpass: the scene "
+        "engine's Gaussian-filtered noise (most power below 0.06 cycles/px)",
+    )
+    ap.add_argument(
+        "--texture-sigma",
+        type=float,
+        default=TEXTURE["sigma_px"],
+        help="texture low-pass sigma, px (band limit)",
+    )
+    ap.add_argument(
+        "--contrast", type=float, default=TEXTURE["contrast"], help="texture standard deviation"
+    )
     ap.add_argument("--only", default=None, help="run the regimes whose name holds this")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     size = tuple(int(v) for v in args.size.lower().split("x"))
     TEXTURE.update(sigma_px=args.texture_sigma, contrast=args.contrast)
     TEXTURE_KIND["kind"] = args.texture
-    print(f"machine: {platform.node()} {cpu_model()}, "
-          f"numpy {np.__version__}; size {size[0]}x{size[1]}, reference step {args.step} px, "
-          f"virtual view spacing {args.spacing} px; texture {args.texture} {TEXTURE}")
+    print(
+        f"machine: {platform.node()} {cpu_model()}, "
+        f"numpy {np.__version__}; size {size[0]}x{size[1]}, reference step {args.step} px, "
+        f"virtual view spacing {args.spacing} px; texture {args.texture} {TEXTURE}"
+    )
     results, ok = {}, True
-    chosen = [(r, f, None) for r, f in REGIMES] + \
-        [(r, f, build_stairs) for r, f in STAIR_REGIMES] + \
-        [(r, f, build_hard_stairs) for r, f in HARD_STAIR_REGIMES]
+    chosen = (
+        [(r, f, None) for r, f in REGIMES]
+        + [(r, f, build_stairs) for r, f in STAIR_REGIMES]
+        + [(r, f, build_hard_stairs) for r, f in HARD_STAIR_REGIMES]
+    )
     if args.only:
         chosen = [c for c in chosen if args.only in c[0]]
     for regime, focus, build in chosen:
         res = run_regime(size, focus, args.step, args.spacing, build)
         results[regime] = res
-        print(f"\n{regime} (d_f = {focus:g}, K = {res['K']:.4f}, reference "
-              f"{res['reference_seconds']:.1f} s)")
+        print(
+            f"\n{regime} (d_f = {focus:g}, K = {res['K']:.4f}, reference "
+            f"{res['reference_seconds']:.1f} s)"
+        )
         print(f"  {'renderer':8s} {'all':>6s} {'band':>6s} {'inner':>6s} {'attrib':>7s} {'s':>6s}")
         for name, r in res["renderers"].items():
-            print(f"  {name:8s} {r['psnr_all']:6.1f} {r['psnr_band']:6.1f} "
-                  f"{r['psnr_interior']:6.1f} {r['attribution_band']:7.4f} {r['seconds']:6.2f}")
+            print(
+                f"  {name:8s} {r['psnr_all']:6.1f} {r['psnr_band']:6.1f} "
+                f"{r['psnr_interior']:6.1f} {r['attribution_band']:7.4f} {r['seconds']:6.2f}"
+            )
         v = res["renderers"]["virtual"]
         gather = v["psnr_band"] - res["renderers"]["naive"]["psnr_band"]
         met = gather >= -GATHER_SLACK_DB
         if regime in TARGETS:
             t_psnr, t_att = TARGETS[regime]
-            margin = v["psnr_band"] - max(res["renderers"][n]["psnr_band"]
-                                          for n in ("naive", "scatter"))
+            margin = v["psnr_band"] - max(
+                res["renderers"][n]["psnr_band"] for n in ("naive", "scatter")
+            )
             met &= v["psnr_band"] >= t_psnr and v["attribution_band"] <= t_att and margin >= 2
-            print(f"  target band ≥ {t_psnr} dB, attribution ≤ {t_att}, ≥ 2 dB over "
-                  f"baselines: {'met' if met else 'NOT met'} (margin {margin:+.1f} dB)")
+            print(
+                f"  target band ≥ {t_psnr} dB, attribution ≤ {t_att}, ≥ 2 dB over "
+                f"baselines: {'met' if met else 'NOT met'} (margin {margin:+.1f} dB)"
+            )
         else:
-            print(f"  target band ≥ naive gather − {GATHER_SLACK_DB} dB: "
-                  f"{'met' if met else 'NOT met'} ({gather:+.1f} dB)")
+            print(
+                f"  target band ≥ naive gather − {GATHER_SLACK_DB} dB: "
+                f"{'met' if met else 'NOT met'} ({gather:+.1f} dB)"
+            )
         ok &= met
     print(f"\nall targets {'met' if ok else 'NOT met'}")
     if args.json:

@@ -133,8 +133,10 @@ def worker(args: argparse.Namespace) -> dict[str, object]:
     if "optics" in getattr(model, "optional_inputs", ()):  # HybridNet: optics given, and the
         from hdfd_cli.methods.model import default_max_disparity_px  # default range (192 px at 960)
 
-        settings = {"optics": torch.tensor([[24.0, 0.1]], device=device),
-                    "search_range_px": default_max_disparity_px(args.width)}
+        settings = {
+            "optics": torch.tensor([[24.0, 0.1]], device=device),
+            "search_range_px": default_max_disparity_px(args.width),
+        }
     else:
         settings = {}
 

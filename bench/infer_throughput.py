@@ -58,16 +58,20 @@ def make_triplets(root: Path, n: int, height: int, width: int, distinct: int = 4
             left = cv2.resize(base, (width, height), interpolation=cv2.INTER_CUBIC).clip(0, 1)
             right = np.roll(left, -8, axis=1)
             defocus = cv2.GaussianBlur(left, (0, 0), 3.0)
-            io.write_triplet(folder, io.Triplet(left=left, right=right, defocus=defocus,
-                                                meta={"bench": i}), bits=8)
+            io.write_triplet(
+                folder,
+                io.Triplet(left=left, right=right, defocus=defocus, meta={"bench": i}),
+                bits=8,
+            )
         else:
             shutil.copytree(folders[i % distinct], folder)
         folders.append(folder)
     return folders
 
 
-def bare_forward_calls(method: methods.ModelMethod, decoded: list[dict], n: int,
-                       batch: int) -> list[float]:
+def bare_forward_calls(
+    method: methods.ModelMethod, decoded: list[dict], n: int, batch: int
+) -> list[float]:
     """Seconds of each forward call over `n` images from pre-decoded, in-memory inputs."""
     calls = []
     for start in range(0, n, batch):
@@ -144,12 +148,13 @@ def main() -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--precision", default="auto")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--rounds", type=int, default=4,
-                        help="alternations of bare forward and infer() chunks")
-    parser.add_argument("--threads", type=int, default=0,
-                        help="torch threads (0: torch's default)")
-    parser.add_argument("--cli", action="store_true",
-                        help="also time the hdfd infer command on all N triplets")
+    parser.add_argument(
+        "--rounds", type=int, default=4, help="alternations of bare forward and infer() chunks"
+    )
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument(
+        "--cli", action="store_true", help="also time the hdfd infer command on all N triplets"
+    )
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -172,42 +177,73 @@ def main() -> None:
 
 
 def _time_cli(ckpt: Path, root: Path, args) -> float:
-    cmd = [sys.executable, "-m", "hdfd_cli", "-q", "infer", str(root / "in"), "--model",
-           str(ckpt), "--out", str(root / "out-cli"), "--batch-size", str(args.batch_size),
-           "--device", args.device, "--precision", args.precision]
+    cmd = [
+        sys.executable,
+        "-m",
+        "hdfd_cli",
+        "-q",
+        "infer",
+        str(root / "in"),
+        "--model",
+        str(ckpt),
+        "--out",
+        str(root / "out-cli"),
+        "--batch-size",
+        str(args.batch_size),
+        "--device",
+        args.device,
+        "--precision",
+        args.precision,
+    ]
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     return time.perf_counter() - t0
 
 
-def _report(args, method, t: Timings, io_cpu: float, cli_s: float | None,
-            load_before) -> None:
+def _report(args, method, t: Timings, io_cpu: float, cli_s: float | None, load_before) -> None:
     n = args.n
     bare, pipe = sum(t.bare_s), sum(t.infer_s)
-    device = (torch.cuda.get_device_name(method.device) if method.device.type == "cuda"
-              else f"CPU {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-                   f"torch threads {torch.get_num_threads()}")
-    print(f"machine: {device}; torch {torch.__version__}; load average before "
-          f"{load_before[0]:.1f}, after {os.getloadavg()[0]:.1f} (other processes share "
-          f"the CPU when > cores)")
-    print(f"model: {args.arch}/{args.preset}, precision {method.precision_used}, "
-          f"batch {args.batch_size}, {n} triplets of {args.width}x{args.height}, "
-          f"{len(t.bare_s)} interleaved rounds")
+    device = (
+        torch.cuda.get_device_name(method.device)
+        if method.device.type == "cuda"
+        else f"CPU {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"torch threads {torch.get_num_threads()}"
+    )
+    print(
+        f"machine: {device}; torch {torch.__version__}; load average before "
+        f"{load_before[0]:.1f}, after {os.getloadavg()[0]:.1f} (other processes share "
+        f"the CPU when > cores)"
+    )
+    print(
+        f"model: {args.arch}/{args.preset}, precision {method.precision_used}, "
+        f"batch {args.batch_size}, {n} triplets of {args.width}x{args.height}, "
+        f"{len(t.bare_s)} interleaved rounds"
+    )
     per_call = args.batch_size
-    print(f"bare forward (bench/infer_speed.py's measure: predict on in-memory images)   "
-          f"{bare / n:7.3f} s/img   CPU {t.bare_cpu_s / n:7.3f} s/img   "
-          f"single call best {min(t.bare_calls_s) / per_call:.3f}, "
-          f"median {statistics.median(t.bare_calls_s) / per_call:.3f} s/img")
-    print(f"hdfd infer pipeline (infer(): decode, forward, encode, write all 4 outputs) "
-          f"{pipe / n:7.3f} s/img   CPU {t.infer_cpu_s / n:7.3f} s/img")
+    print(
+        f"bare forward (bench/infer_speed.py's measure: predict on in-memory images)   "
+        f"{bare / n:7.3f} s/img   CPU {t.bare_cpu_s / n:7.3f} s/img   "
+        f"single call best {min(t.bare_calls_s) / per_call:.3f}, "
+        f"median {statistics.median(t.bare_calls_s) / per_call:.3f} s/img"
+    )
+    print(
+        f"hdfd infer pipeline (infer(): decode, forward, encode, write all 4 outputs) "
+        f"{pipe / n:7.3f} s/img   CPU {t.infer_cpu_s / n:7.3f} s/img"
+    )
     ratios = [p / b for p, b in zip(t.infer_s, t.bare_s)]
-    print(f"ratio infer/bare {pipe / bare:.3f} (target <= 1.10); median of per-round ratios "
-          f"{statistics.median(ratios):.3f}")
-    print(f"CPU of the pipeline beyond the forward {(t.infer_cpu_s - t.bare_cpu_s) / n:.3f} "
-          f"s/img; decode + encode measured alone {io_cpu:.3f} s/img")
+    print(
+        f"ratio infer/bare {pipe / bare:.3f} (target <= 1.10); median of per-round ratios "
+        f"{statistics.median(ratios):.3f}"
+    )
+    print(
+        f"CPU of the pipeline beyond the forward {(t.infer_cpu_s - t.bare_cpu_s) / n:.3f} "
+        f"s/img; decode + encode measured alone {io_cpu:.3f} s/img"
+    )
     if cli_s is not None:
-        print(f"hdfd infer command, one call on all {n} triplets: {cli_s / n:.3f} s/img, "
-              f"ratio {cli_s / bare:.3f} (includes start-up and checkpoint loading)")
+        print(
+            f"hdfd infer command, one call on all {n} triplets: {cli_s / n:.3f} s/img, "
+            f"ratio {cli_s / bare:.3f} (includes start-up and checkpoint loading)"
+        )
 
 
 if __name__ == "__main__":

@@ -49,13 +49,13 @@ def _workload(args: argparse.Namespace):
     torch.manual_seed(0)
     model = build_model(args.arch, args.preset)
     width, height = (int(v) for v in args.size.split("x"))
-    images = {n: pad_to_multiple(torch.rand(1, 3, height, width), model.stride)
-              for n in INPUTS[args.arch]}
+    images = {
+        n: pad_to_multiple(torch.rand(1, 3, height, width), model.stride) for n in INPUTS[args.arch]
+    }
     if args.mode == "infer":
         net = prepare_inference_model(model.eval(), args.precision)
         dtype = torch.bfloat16 if net.precision == "bf16" else torch.float32
-        batch = {k: v.to(dtype=dtype, memory_format=torch.channels_last)
-                 for k, v in images.items()}
+        batch = {k: v.to(dtype=dtype, memory_format=torch.channels_last) for k, v in images.items()}
         return lambda: torch.inference_mode()(net)(batch)
     if args.precision == "bf16":
         model = model.to(memory_format=torch.channels_last)
@@ -65,8 +65,11 @@ def _workload(args: argparse.Namespace):
     target = torch.rand(1, 1, *next(iter(images.values())).shape[-2:]) * 30
 
     def step():
-        autocast = (torch.autocast("cpu", dtype=torch.bfloat16) if args.precision == "bf16"
-                    else contextlib.nullcontext())
+        autocast = (
+            torch.autocast("cpu", dtype=torch.bfloat16)
+            if args.precision == "bf16"
+            else contextlib.nullcontext()
+        )
         with autocast:
             outputs = model(images)
         loss, _ = multi_output_loss(outputs, target)
@@ -98,12 +101,20 @@ def main() -> None:
     with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
         run()
     wall = time.perf_counter() - start
-    print(f"{args.arch}/{args.preset} {args.mode} {args.precision} {args.size}, "
-          f"{args.threads} threads, HDFD_DECONV={os.environ.get('HDFD_DECONV', 'auto')}, "
-          f"load {os.getloadavg()}: {wall:.2f} s profiled")
+    print(
+        f"{args.arch}/{args.preset} {args.mode} {args.precision} {args.size}, "
+        f"{args.threads} threads, HDFD_DECONV={os.environ.get('HDFD_DECONV', 'auto')}, "
+        f"load {os.getloadavg()}: {wall:.2f} s profiled"
+    )
     events = prof.key_averages(group_by_input_shape=True)
-    print(events.table(sort_by="self_cpu_time_total", row_limit=args.rows,
-                       max_name_column_width=36, max_shapes_column_width=60))
+    print(
+        events.table(
+            sort_by="self_cpu_time_total",
+            row_limit=args.rows,
+            max_name_column_width=36,
+            max_shapes_column_width=60,
+        )
+    )
     totals: dict[str, float] = defaultdict(float)
     for event in prof.key_averages():
         totals[_group(event.key)] += event.self_cpu_time_total / 1e6

@@ -25,8 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-SIZES = {"960x540": ["--size", "960x540", "--seed", "3"],
-         "256x128": ["--size", "256x128", "--max-disparity", "32", "--seed", "3"]}
+SIZES = {
+    "960x540": ["--size", "960x540", "--seed", "3"],
+    "256x128": ["--size", "256x128", "--max-disparity", "32", "--seed", "3"],
+}
 CLI_CASES = {
     "hybrid-given": ["--model", "hybrid"],
     "hybrid-estimated": ["--model", "hybrid", "--optics", "estimate"],
@@ -40,8 +42,9 @@ CLI_CASES = {
 
 
 def hdfd(*args: str) -> None:
-    subprocess.run([sys.executable, "-m", "hdfd_cli", "--quiet", *args], check=True,
-                   stdout=subprocess.DEVNULL)
+    subprocess.run(
+        [sys.executable, "-m", "hdfd_cli", "--quiet", *args], check=True, stdout=subprocess.DEVNULL
+    )
 
 
 def make_data(data: Path) -> dict[str, Path]:
@@ -50,8 +53,7 @@ def make_data(data: Path) -> dict[str, Path]:
     for size, flags in SIZES.items():
         root = data / size
         if not (root / "manifest.json").is_file():
-            hdfd("synth", "--procedural", "--train", "0", "--test", "1", *flags, "--out",
-                 str(root))
+            hdfd("synth", "--procedural", "--train", "0", "--test", "1", *flags, "--out", str(root))
         triplet = next(p for p in sorted((root / "test").iterdir()) if p.is_dir())
         triplets[size] = triplet
         partial = data / f"{size}-no-k" / triplet.name
@@ -127,8 +129,10 @@ def main() -> int:
             continue
         same = old.shape == value.shape and np.array_equal(old, value, equal_nan=True)
         delta = float(np.nanmax(np.abs(old - value))) if old.shape == value.shape else np.inf
-        print(f"{key:40s} {value.shape[1]}x{value.shape[0]}  max|Δ| = {delta:g}"
-              f"{'' if same else '  DIFFERS'}")
+        print(
+            f"{key:40s} {value.shape[1]}x{value.shape[0]}  max|Δ| = {delta:g}"
+            f"{'' if same else '  DIFFERS'}"
+        )
         failed += not same
     print(f"{len(got) - failed}/{len(got)} bit-identical")
     return 1 if failed else 0

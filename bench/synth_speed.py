@@ -31,15 +31,18 @@ from hdfd_cli.synth import datasets, scenes
 from hdfd_cli.synth.defocus import DEFAULT_VIEW_SPACING_PX
 
 
-def time_sample(frame, renderer: str, kernel: int, out: Path,
-                repeat: int) -> tuple[float, float]:
+def time_sample(frame, renderer: str, kernel: int, out: Path, repeat: int) -> tuple[float, float]:
     cfg = datasets.SynthConfig(renderer=renderer)
     filled = datasets.fill_invalid_disparity(frame.disparity_px)
     params = datasets.sample_parameters(cfg, "train", 0, filled)
     lo, hi = float(filled.min()), float(filled.max())
     focus = lo + 0.25 * (hi - lo)
-    params.update(focus_disparity_px=focus, max_kernel_px=kernel,
-                  K=(kernel - 1) / 2 / max(hi - focus, focus - lo), noise_peak_photons=1000.0)
+    params.update(
+        focus_disparity_px=focus,
+        max_kernel_px=kernel,
+        K=(kernel - 1) / 2 / max(hi - focus, focus - lo),
+        noise_peak_photons=1000.0,
+    )
     walls, cpus = [], []
     for i in range(repeat):
         t0, c0 = time.perf_counter(), time.process_time()
@@ -56,8 +59,11 @@ def stage_timer(totals: dict[str, float]):
     """Accumulate the CPU time of the sample's stages (patched module functions) in totals."""
     from hdfd_cli.synth import defocus
 
-    patched = [(defocus, "defocus_linear", "render"), (defocus, "add_poisson_noise", "noise"),
-               (io, "write_image", "PNG writes")]
+    patched = [
+        (defocus, "defocus_linear", "render"),
+        (defocus, "add_poisson_noise", "noise"),
+        (io, "write_image", "PNG writes"),
+    ]
     originals = [getattr(mod, name) for mod, name, _ in patched]
 
     def timed(fn, label):
@@ -67,6 +73,7 @@ def stage_timer(totals: dict[str, float]):
                 return fn(*args, **kwargs)
             finally:
                 totals[label] = totals.get(label, 0.0) + time.process_time() - c0
+
         return run
 
     for (mod, name, label), fn in zip(patched, originals, strict=True):
@@ -96,9 +103,11 @@ def main() -> None:
     ap.add_argument("--reference-step", type=float, default=0.5)
     args = ap.parse_args()
     width, height = (int(v) for v in args.size.lower().split("x"))
-    print(f"machine: {platform.node()} {platform.machine()}, {os.cpu_count()} CPUs "
-          f"(load average {os.getloadavg()[0]:.1f}), numpy {np.__version__}; "
-          f"{width}x{height}, kernel {args.kernel} px, view spacing {DEFAULT_VIEW_SPACING_PX} px")
+    print(
+        f"machine: {platform.node()} {platform.machine()}, {os.cpu_count()} CPUs "
+        f"(load average {os.getloadavg()[0]:.1f}), numpy {np.__version__}; "
+        f"{width}x{height}, kernel {args.kernel} px, view spacing {DEFAULT_VIEW_SPACING_PX} px"
+    )
     scene = scenes.make_scene(1, scenes.SceneConfig(width=width, height=height))
     views = scenes.render_stereo(scene)
     frame = datasets.Frame(views.left, views.right, views.disparity_left.astype(np.float32))
@@ -115,16 +124,22 @@ def main() -> None:
     exact = (time.perf_counter() - t0, time.process_time() - c0)
     print("\nseconds per sample: wall (CPU time of this process; equal on a quiet machine)")
     print(f"{'method':28s} {'wall':>7s} {'cpu':>7s} {'cpu vs exact':>13s}")
-    for name, (wall, cpu) in (("virtual (render+noise+write)", virtual),
-                              ("naive gather (same)", naive),
-                              ("exact light field (render)", exact)):
+    for name, (wall, cpu) in (
+        ("virtual (render+noise+write)", virtual),
+        ("naive gather (same)", naive),
+        ("exact light field (render)", exact),
+    ):
         print(f"{name:28s} {wall:7.2f} {cpu:7.2f} {exact[1] / cpu:12.1f}x")
-    print("virtual, one more sample, CPU s by stage: "
-          + ", ".join(f"{k} {v:.2f}" for k, v in stages.items()))
+    print(
+        "virtual, one more sample, CPU s by stage: "
+        + ", ".join(f"{k} {v:.2f}" for k, v in stages.items())
+    )
     cpu = virtual[1]
-    print(f"\n910 samples with --workers 2 on 2 free cores at {cpu:.2f} CPU-s/sample: "
-          f"{910 * cpu / 2 / 60:.1f} min (target < 20 min); per-sample target <= 1.0 s: "
-          f"{'met' if cpu <= 1.0 else 'NOT met'}")
+    print(
+        f"\n910 samples with --workers 2 on 2 free cores at {cpu:.2f} CPU-s/sample: "
+        f"{910 * cpu / 2 / 60:.1f} min (target < 20 min); per-sample target <= 1.0 s: "
+        f"{'met' if cpu <= 1.0 else 'NOT met'}"
+    )
 
 
 if __name__ == "__main__":

@@ -53,8 +53,10 @@ def _machine() -> str:
     except OSError:
         pass
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no CUDA"
-    return (f"{cpu}, {os.cpu_count()} logical CPUs, torch {torch.__version__} "
-            f"({torch.get_num_threads()} threads), {gpu}")
+    return (
+        f"{cpu}, {os.cpu_count()} logical CPUs, torch {torch.__version__} "
+        f"({torch.get_num_threads()} threads), {gpu}"
+    )
 
 
 def _write_triplets(folder: Path, count: int, width: int, height: int) -> Path:
@@ -64,12 +66,16 @@ def _write_triplets(folder: Path, count: int, width: int, height: int) -> Path:
 
     rng = np.random.default_rng(0)
     for i in range(count):
+
         def image():
             return rng.random((height, width, 3), dtype=np.float32)
+
         disparity = rng.uniform(2, 60, (height, width)).astype(np.float32)
-        write_triplet(folder / f"t{i:03d}", Triplet(left=image(), right=image(),
-                                                    defocus=image(), disparity=disparity),
-                      bits=8)
+        write_triplet(
+            folder / f"t{i:03d}",
+            Triplet(left=image(), right=image(), defocus=image(), disparity=disparity),
+            bits=8,
+        )
     return folder
 
 
@@ -93,29 +99,69 @@ def measure(args: argparse.Namespace) -> float:
         torch.set_num_threads(args.threads)
     preset, precision = args.worker
     width, height = (int(v) for v in args.patch.split("x"))
-    config = TrainConfig(arch=args.arch, preset=preset, steps=args.warmup + args.steps,
-                         batch_size=args.batch_size, patch_width=width, patch_height=height,
-                         workers=0, device=args.device, precision=precision, log_every=1,
-                         save_every=0, val_every=0)
+    config = TrainConfig(
+        arch=args.arch,
+        preset=preset,
+        steps=args.warmup + args.steps,
+        batch_size=args.batch_size,
+        patch_width=width,
+        patch_height=height,
+        workers=0,
+        device=args.device,
+        precision=precision,
+        log_every=1,
+        save_every=0,
+        val_every=0,
+    )
     train([args.data], args.run_dir, config, progress=False, overwrite=True)
-    records = [json.loads(line)
-               for line in (args.run_dir / "metrics.jsonl").read_text().splitlines()]
-    rates = [r["patches_per_s"] for r in records if r["kind"] == "step"][args.warmup:]
+    records = [
+        json.loads(line) for line in (args.run_dir / "metrics.jsonl").read_text().splitlines()
+    ]
+    rates = [r["patches_per_s"] for r in records if r["kind"] == "step"][args.warmup :]
     return statistics.median(rates)
 
 
-def run_worker(args: argparse.Namespace, data: Path, run_dir: Path, preset: str,
-               precision: str, variant: tuple[str, Path, str]) -> float | str:
+def run_worker(
+    args: argparse.Namespace,
+    data: Path,
+    run_dir: Path,
+    preset: str,
+    precision: str,
+    variant: tuple[str, Path, str],
+) -> float | str:
     """patches/s of one (preset, precision, code variant) in a subprocess, or an error line."""
     _, root, deconv = variant
-    cmd = [sys.executable, __file__, "--worker", preset, precision, "--data", str(data),
-           "--run-dir", str(run_dir), "--arch", args.arch, "--device", args.device,
-           "--batch-size", str(args.batch_size), "--steps", str(args.steps),
-           "--warmup", str(args.warmup), "--patch", args.patch]
+    cmd = [
+        sys.executable,
+        __file__,
+        "--worker",
+        preset,
+        precision,
+        "--data",
+        str(data),
+        "--run-dir",
+        str(run_dir),
+        "--arch",
+        args.arch,
+        "--device",
+        args.device,
+        "--batch-size",
+        str(args.batch_size),
+        "--steps",
+        str(args.steps),
+        "--warmup",
+        str(args.warmup),
+        "--patch",
+        args.patch,
+    ]
     if args.threads:
         cmd += ["--threads", str(args.threads)]
-    env = {**os.environ, "PYTHONPATH": str(root), "HDFD_BENCH_ROOT": str(root),
-           "HDFD_DECONV": deconv}
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(root),
+        "HDFD_BENCH_ROOT": str(root),
+        "HDFD_DECONV": deconv,
+    }
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     if done.returncode != 0:
         return (done.stderr.strip().splitlines() or ["failed"])[-1]
@@ -139,10 +185,18 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--patch", default="512x256")
     parser.add_argument("--threads", type=int, default=None)
-    parser.add_argument("--deconv", nargs="+", default=["auto"], choices=DECONV_CHOICES,
-                        help="transposed-conv paths to time (native = torch's ConvTranspose2d)")
-    parser.add_argument("--baseline", type=Path,
-                        help="also time the hdfd_cli of this checkout (e.g. main), interleaved")
+    parser.add_argument(
+        "--deconv",
+        nargs="+",
+        default=["auto"],
+        choices=DECONV_CHOICES,
+        help="transposed-conv paths to time (native = torch's ConvTranspose2d)",
+    )
+    parser.add_argument(
+        "--baseline",
+        type=Path,
+        help="also time the hdfd_cli of this checkout (e.g. main), interleaved",
+    )
     parser.add_argument("--worker", nargs=2, help=argparse.SUPPRESS)
     parser.add_argument("--data", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--run-dir", type=Path, help=argparse.SUPPRESS)
@@ -154,8 +208,10 @@ def main() -> None:
     variants = _variants(args)
     print(f"machine: {_machine()}")
     print(f"load average at start: {os.getloadavg()}")
-    print(f"{args.arch} at {width}×{height}, batch {args.batch_size}, device {args.device}, "
-          f"median of {args.steps} steps after {args.warmup} warm-up")
+    print(
+        f"{args.arch} at {width}×{height}, batch {args.batch_size}, device {args.device}, "
+        f"median of {args.steps} steps after {args.warmup} warm-up"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         count = args.batch_size * (args.steps + args.warmup)
         data = _write_triplets(Path(tmp) / "data", count, width, height)
@@ -164,18 +220,24 @@ def main() -> None:
             for precision in args.precisions:
                 for label, root, deconv in variants:
                     start = time.perf_counter()
-                    rate = run_worker(args, data, Path(tmp) / "run", preset, precision,
-                                      (label, root, deconv))
+                    rate = run_worker(
+                        args, data, Path(tmp) / "run", preset, precision, (label, root, deconv)
+                    )
                     took = f"({time.perf_counter() - start:.0f} s incl. start-up)"
                     if isinstance(rate, str):
                         print(f"  {preset:6s} {precision} {label}: ERROR {rate}", flush=True)
                         continue
                     rates[precision, label] = rate
                     first = rates.get((precision, variants[0][0]))
-                    ratio = (f", {rate / first:.2f}× {variants[0][0]}"
-                             if first and label != variants[0][0] else "")
-                    print(f"  {preset:6s} {precision} {label}: {rate:7.3f} patches/s{ratio} "
-                          f"{took}", flush=True)
+                    ratio = (
+                        f", {rate / first:.2f}× {variants[0][0]}"
+                        if first and label != variants[0][0]
+                        else ""
+                    )
+                    print(
+                        f"  {preset:6s} {precision} {label}: {rate:7.3f} patches/s{ratio} {took}",
+                        flush=True,
+                    )
             main_label = variants[-len(args.deconv)][0]
             if ("fp32", main_label) in rates and ("bf16", main_label) in rates:
                 ratio = rates["bf16", main_label] / rates["fp32", main_label]

@@ -34,5 +34,6 @@ class IncompleteRunError(HdfdError):
         self.failed = list(failed)
         self.total = total
         done = total - len(self.failed)
-        super().__init__(f"{len(self.failed)} of {total} {what} failed (named above); "
-                         f"the other {done} are done")
+        super().__init__(
+            f"{len(self.failed)} of {total} {what} failed (named above); the other {done} are done"
+        )

@@ -102,14 +102,18 @@ def match_exposure(
         InputError: sizes differ, or too few usable cells (image nearly black or clipped).
     """
     if defocus_linear.shape != reference_linear.shape:
-        raise InputError(f"match-exposure: defocus {defocus_linear.shape} and all-focus "
-                         f"{reference_linear.shape} differ in size")
+        raise InputError(
+            f"match-exposure: defocus {defocus_linear.shape} and all-focus "
+            f"{reference_linear.shape} differ in size"
+        )
     h, w = defocus_linear.shape[:2]
     ratio, usable, ys, xs = _cell_ratios(defocus_linear, reference_linear, config)
     n_terms = len(_monomials(np.zeros(1), np.zeros(1), config.degree))
     if usable.sum() < max(4, 2 * n_terms):
-        raise InputError(f"match-exposure: only {int(usable.sum())} usable cells (image too "
-                         "dark or clipped); cannot estimate the brightness difference")
+        raise InputError(
+            f"match-exposure: only {int(usable.sum())} usable cells (image too "
+            "dark or clipped); cannot estimate the brightness difference"
+        )
     gain = np.median(ratio[usable], axis=0)
     log_residual = np.log(np.mean(ratio / gain, axis=1))
     coeffs, used = _robust_poly_fit(xs[usable], ys[usable], log_residual[usable], config)
@@ -141,11 +145,13 @@ def _cell_ratios(defocus, reference, config: ExposureConfig):
     gw, gh = max(2, round(w * scale)), max(2, round(h * scale))
     area = cv2.INTER_AREA
     sigma_px = 0.5 * max(h, w) / config.grid  # half a cell: swamps the unknown defocus blur
-    smooth = [cv2.GaussianBlur(im.astype(np.float32), (0, 0), sigma_px,
-                               borderType=cv2.BORDER_REFLECT) for im in (defocus, reference)]
+    smooth = [
+        cv2.GaussianBlur(im.astype(np.float32), (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
+        for im in (defocus, reference)
+    ]
     d_cells = cv2.resize(smooth[0], (gw, gh), interpolation=area)
     r_cells = cv2.resize(smooth[1], (gw, gh), interpolation=area)
-    clipped = ((defocus.max(axis=2) > config.bright) | (reference.max(axis=2) > config.bright))
+    clipped = (defocus.max(axis=2) > config.bright) | (reference.max(axis=2) > config.bright)
     clip_cells = cv2.resize(clipped.astype(np.float32), (gw, gh), interpolation=area)
     usable = (r_cells.min(axis=2) > config.dark) & (d_cells.min(axis=2) > 0) & (clip_cells == 0)
     ratio = d_cells / np.maximum(r_cells, 1e-12)

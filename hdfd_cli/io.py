@@ -203,8 +203,9 @@ def write_pfm(path: str | os.PathLike[str], array: np.ndarray) -> Path:
 
 # ----------------------------------------------------------------------------- PLY
 
-PLY_VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                       ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+PLY_VERTEX = np.dtype(
+    [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+)
 """One vertex of :func:`write_ply`: float32 x, y, z then uint8 red, green, blue."""
 
 
@@ -219,18 +220,22 @@ def write_ply(path: str | os.PathLike[str], xyz: np.ndarray, rgb_u8: np.ndarray)
     xyz = np.asarray(xyz)
     rgb = np.asarray(rgb_u8)
     if xyz.ndim != 2 or xyz.shape[1] != 3 or rgb.shape != xyz.shape or rgb.dtype != np.uint8:
-        raise TypeError(f"need (N, 3) points and (N, 3) uint8 colours, got {xyz.shape} and "
-                        f"{rgb.shape} {rgb.dtype}")
+        raise TypeError(
+            f"need (N, 3) points and (N, 3) uint8 colours, got {xyz.shape} and "
+            f"{rgb.shape} {rgb.dtype}"
+        )
     vertices = np.empty(len(xyz), PLY_VERTEX)
     for i, axis in enumerate("xyz"):
         vertices[axis] = xyz[:, i]
     for i, channel in enumerate(("red", "green", "blue")):
         vertices[channel] = rgb[:, i]
-    header = ("ply\nformat binary_little_endian 1.0\ncomment written by hdfd\n"
-              f"element vertex {len(xyz)}\n"
-              "property float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\n"
-              "end_header\n")
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment written by hdfd\n"
+        f"element vertex {len(xyz)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+        "end_header\n"
+    )
     return write_bytes(path, header.encode("ascii") + vertices.tobytes())
 
 
@@ -667,8 +672,11 @@ def _check_bit_depths(folder: Path, paths: dict[str, Path], depths: dict[str, st
     pair = {n: depths[n] for n in ("left", "right") if n in depths and depths[n] != "raw"}
     if len(set(pair.values())) > 1:
         listing = ", ".join(f"{paths[n].name} {_depth_text(d)}" for n, d in pair.items())
-        logger.warning("%s: the stereo pair differs in bit depth (%s); the views are "
-                       "quantised differently", folder, listing)
+        logger.warning(
+            "%s: the stereo pair differs in bit depth (%s); the views are quantised differently",
+            folder,
+            listing,
+        )
 
 
 def _depth_text(dtype: str) -> str:
@@ -793,8 +801,11 @@ def _triplets_under(path: Path, split: str | None) -> list[Path]:
             return found
         kept = [t for t in found if t.name in listed.get(t.parent.name, ())]
         if len(kept) < len(found):
-            logger.warning("%s: %d triplet folder(s) not in manifest.json ignored", path,
-                           len(found) - len(kept))
+            logger.warning(
+                "%s: %d triplet folder(s) not in manifest.json ignored",
+                path,
+                len(found) - len(kept),
+            )
         return kept
     return _child_triplets(path)
 
@@ -814,8 +825,10 @@ def manifest_samples(dataset: Path) -> dict[str, set[str]] | None:
     manifest = read_json(path)
     samples = manifest.get("samples") if isinstance(manifest, dict) else None
     if not isinstance(samples, dict) or not all(
-        isinstance(entries, list) and all(isinstance(e, dict) and isinstance(e.get("name"), str)
-                                          for e in entries) for entries in samples.values()):
+        isinstance(entries, list)
+        and all(isinstance(e, dict) and isinstance(e.get("name"), str) for e in entries)
+        for entries in samples.values()
+    ):
         raise FormatError(f"{path}: not an hdfd manifest (no samples listing of names per split)")
     return {str(split): {e["name"] for e in entries} for split, entries in samples.items()}
 

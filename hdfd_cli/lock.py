@@ -76,14 +76,16 @@ def _acquire(path: Path) -> int:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise InputError(f"{path.parent}: output folder is not writable "
-                         f"({err.strerror or err})") from None
+        raise InputError(
+            f"{path.parent}: output folder is not writable ({err.strerror or err})"
+        ) from None
     while True:
         try:
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as err:
-            raise InputError(f"{path.parent}: output folder is not writable (lock file: "
-                             f"{err.strerror or err})") from None
+            raise InputError(
+                f"{path.parent}: output folder is not writable (lock file: {err.strerror or err})"
+            ) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as err:
@@ -110,8 +112,10 @@ def _same_file(fd: int, path: Path) -> bool:
 def _busy_message(path: Path) -> str:
     pid = lock_holder(path)
     who = f"process {pid}" if pid is not None else "another process"
-    return (f"{path.parent}: {who} is writing this folder (lock {path.name}); wait for it "
-            "to finish or choose another output folder")
+    return (
+        f"{path.parent}: {who} is writing this folder (lock {path.name}); wait for it "
+        "to finish or choose another output folder"
+    )
 
 
 def remove_orphans(folder: str | os.PathLike[str], recursive: bool = True) -> list[Path]:
@@ -141,6 +145,7 @@ def writes_folder(parameter: str) -> Callable:
 
     For entry points whose whole body writes one output folder (``infer``).
     """
+
     def wrap(func: Callable) -> Callable:
         signature = inspect.signature(func)
 

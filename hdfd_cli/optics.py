@@ -68,8 +68,10 @@ class Optics:
 
     def as_array(self) -> np.ndarray:
         """(d_f px, K) float32 (2,), NaN where unknown (the network's input row)."""
-        return np.asarray([math.nan if v is None else v
-                           for v in (self.focus_disparity_px, self.k)], dtype=np.float32)
+        return np.asarray(
+            [math.nan if v is None else v for v in (self.focus_disparity_px, self.k)],
+            dtype=np.float32,
+        )
 
     @classmethod
     def from_array(cls, values: Any, source: str = GIVEN) -> Optics:
@@ -78,8 +80,10 @@ class Optics:
             return cls()
         if isinstance(values, Optics):
             return values
-        d_f, k = (None if v is None or not math.isfinite(float(v)) else float(v)
-                  for v in np.asarray(values, dtype=np.float64).reshape(2).tolist())
+        d_f, k = (
+            None if v is None or not math.isfinite(float(v)) else float(v)
+            for v in np.asarray(values, dtype=np.float64).reshape(2).tolist()
+        )
         known = d_f is not None or k is not None
         return cls(d_f, k, source if known else "none")
 
@@ -89,8 +93,10 @@ class Optics:
         values = np.asarray(estimate, dtype=np.float64).reshape(2).tolist()
         d_f, k = self.focus_disparity_px, self.k
         origins = list(_origins(self))
-        new = [None if known is not None or not math.isfinite(v) else float(v)
-               for known, v in zip((d_f, k), values)]
+        new = [
+            None if known is not None or not math.isfinite(v) else float(v)
+            for known, v in zip((d_f, k), values)
+        ]
         if all(v is None for v in new):
             return self
         d_f = d_f if new[0] is None else new[0]
@@ -100,8 +106,12 @@ class Optics:
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready: ``focus_disparity_px``, ``K`` (None: unknown), ``source``, ``confidence``."""
-        return {"focus_disparity_px": self.focus_disparity_px, "K": self.k,
-                "source": self.source, "confidence": self.confidence}
+        return {
+            "focus_disparity_px": self.focus_disparity_px,
+            "K": self.k,
+            "source": self.source,
+            "confidence": self.confidence,
+        }
 
 
 def _origins(optics: Optics) -> tuple[str | None, str | None]:
@@ -128,8 +138,11 @@ def aperture_k_from_lens(focal_length_mm: float, f_number: float, baseline_mm: f
     Raises:
         InputError: a value that is not positive and finite.
     """
-    for name, value in (("focal length", focal_length_mm), ("f-number", f_number),
-                        ("baseline", baseline_mm)):
+    for name, value in (
+        ("focal length", focal_length_mm),
+        ("f-number", f_number),
+        ("baseline", baseline_mm),
+    ):
         if not (math.isfinite(value) and value > 0):
             raise InputError(f"{name} must be positive, got {value}")
     return focal_length_mm / (2.0 * f_number * baseline_mm)
@@ -152,10 +165,12 @@ class OpticsOverride:
 
     def __post_init__(self) -> None:
         if self.mode not in OPTICS_MODES:
-            raise InputError(f"--optics must be one of {', '.join(OPTICS_MODES)}, got "
-                             f"{self.mode!r}")
-        if self.aperture_k is not None and not (math.isfinite(self.aperture_k)
-                                                and self.aperture_k >= 0):
+            raise InputError(
+                f"--optics must be one of {', '.join(OPTICS_MODES)}, got {self.mode!r}"
+            )
+        if self.aperture_k is not None and not (
+            math.isfinite(self.aperture_k) and self.aperture_k >= 0
+        ):
             raise InputError(f"--aperture-k must be >= 0, got {self.aperture_k}")
         if self.focus_disparity_px is not None and not math.isfinite(self.focus_disparity_px):
             raise InputError(f"--focus-disparity must be finite, got {self.focus_disparity_px}")
@@ -173,8 +188,9 @@ def optics_from_meta(meta: object) -> np.ndarray:
     return np.asarray([_meta_value(meta, key) for key in META_KEYS], dtype=np.float32)
 
 
-def resolve_optics(meta: Mapping[str, Any] | None,
-                   override: OpticsOverride | None = None) -> Optics:
+def resolve_optics(
+    meta: Mapping[str, Any] | None, override: OpticsOverride | None = None
+) -> Optics:
     """A triplet's optics from its parsed ``meta.json`` and the command line: each of d_f
     and K from the flags, else ``meta.json``, else unknown (to be estimated)."""
     override = override or OpticsOverride()

@@ -27,8 +27,9 @@ def ascii_text(text: str) -> str:
     return text.encode("ascii", "replace").decode("ascii")
 
 
-def draw_label(image: np.ndarray, text: str, origin_xy: tuple[int, int],
-               scale: float = FONT_SCALE) -> None:
+def draw_label(
+    image: np.ndarray, text: str, origin_xy: tuple[int, int], scale: float = FONT_SCALE
+) -> None:
     """Write ``text`` in place, readable on any background: white letters, outlined in black,
     on a translucent dark plate. ``origin_xy``: the text's bottom-left corner, px."""
     import cv2
@@ -47,14 +48,27 @@ def draw_label(image: np.ndarray, text: str, origin_xy: tuple[int, int],
     cv2.putText(image, text, (x, y), font, scale, WHITE, 1, cv2.LINE_AA)
 
 
-def draw_text(image: np.ndarray, text: str, origin_xy: tuple[int, int],
-              scale: float = FONT_SCALE, color: tuple[int, int, int] = BLACK) -> None:
+def draw_text(
+    image: np.ndarray,
+    text: str,
+    origin_xy: tuple[int, int],
+    scale: float = FONT_SCALE,
+    color: tuple[int, int, int] = BLACK,
+) -> None:
     """Plain text in place (for white strips): ``origin_xy`` is its bottom-left corner."""
     import cv2
 
     if text:
-        cv2.putText(image, ascii_text(text), origin_xy, cv2.FONT_HERSHEY_SIMPLEX, scale, color,
-                    1, cv2.LINE_AA)
+        cv2.putText(
+            image,
+            ascii_text(text),
+            origin_xy,
+            cv2.FONT_HERSHEY_SIMPLEX,
+            scale,
+            color,
+            1,
+            cv2.LINE_AA,
+        )
 
 
 def text_width(text: str, scale: float = FONT_SCALE) -> int:
@@ -84,8 +98,9 @@ def _steps(raw_step: float):
             yield mantissa * 10.0**e
 
 
-def disparity_bar(value_range_px: tuple[float, float], length_px: int,
-                  thickness_px: int = 12) -> np.ndarray:
+def disparity_bar(
+    value_range_px: tuple[float, float], length_px: int, thickness_px: int = 12
+) -> np.ndarray:
     """Turbo ramp from low (left) to high (right) px, uint8 (thickness, length, 3) RGB, in
     the colours of ``io.disparity_preview`` with the same range."""
     low, high = value_range_px
@@ -101,9 +116,14 @@ def error_bar(max_px: float, length_px: int, thickness_px: int = 12) -> np.ndarr
     return cv2.cvtColor(cv2.applyColorMap(levels, cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
 
 
-def colorbar_strip(bar: np.ndarray, value_range: tuple[float, float], title: str,
-                   unit: str = "px", width_px: int | None = None,
-                   top_label: str | None = None) -> np.ndarray:
+def colorbar_strip(
+    bar: np.ndarray,
+    value_range: tuple[float, float],
+    title: str,
+    unit: str = "px",
+    width_px: int | None = None,
+    top_label: str | None = None,
+) -> np.ndarray:
     """A white strip: ``title`` on the left, ``bar`` with tick marks and values below it.
 
     Args:
@@ -135,8 +155,12 @@ def colorbar_strip(bar: np.ndarray, value_range: tuple[float, float], title: str
         text = _tick_text(value, ticks)
         if i == len(ticks) - 1:
             text = f"{top_label or text} {unit}"
-        draw_text(strip, text, (max(0, x - text_width(text.split(" ")[0]) // 2),
-                                thickness + 21), scale=0.4)
+        draw_text(
+            strip,
+            text,
+            (max(0, x - text_width(text.split(" ")[0]) // 2), thickness + 21),
+            scale=0.4,
+        )
     return strip
 
 

@@ -24,20 +24,33 @@ def _entry(tag: int, kind: int, values) -> tuple[int, int, int, bytes]:
     return tag, kind, len(values), payload
 
 
-def write_dng(path: Path, cfa_counts: np.ndarray, as_shot_neutral=(0.5, 1.0, 0.7),
-              white_level: int = 4095) -> Path:
+def write_dng(
+    path: Path, cfa_counts: np.ndarray, as_shot_neutral=(0.5, 1.0, 0.7), white_level: int = 4095
+) -> Path:
     """Write ``cfa_counts`` (H, W) uint16 raw counts, RGGB, as ``path`` (little-endian TIFF)."""
     height, width = cfa_counts.shape
     pixels = cfa_counts.astype("<u2").tobytes()
     entries = [
-        _entry(254, 4, [0]), _entry(256, 4, [width]), _entry(257, 4, [height]),
-        _entry(258, 3, [16]), _entry(259, 3, [1]), _entry(262, 3, [32803]),
-        _entry(271, 2, "hdfd"), _entry(272, 2, "test camera"), _entry(273, 4, [0]),
-        _entry(274, 3, [1]), _entry(277, 3, [1]), _entry(278, 4, [height]),
-        _entry(279, 4, [len(pixels)]), _entry(284, 3, [1]),
-        _entry(33421, 3, [2, 2]), _entry(33422, 1, [0, 1, 1, 2]),
-        _entry(50706, 1, [1, 4, 0, 0]), _entry(50708, 2, "hdfd test camera"),
-        _entry(50714, 4, [0]), _entry(50717, 4, [white_level]),
+        _entry(254, 4, [0]),
+        _entry(256, 4, [width]),
+        _entry(257, 4, [height]),
+        _entry(258, 3, [16]),
+        _entry(259, 3, [1]),
+        _entry(262, 3, [32803]),
+        _entry(271, 2, "hdfd"),
+        _entry(272, 2, "test camera"),
+        _entry(273, 4, [0]),
+        _entry(274, 3, [1]),
+        _entry(277, 3, [1]),
+        _entry(278, 4, [height]),
+        _entry(279, 4, [len(pixels)]),
+        _entry(284, 3, [1]),
+        _entry(33421, 3, [2, 2]),
+        _entry(33422, 1, [0, 1, 1, 2]),
+        _entry(50706, 1, [1, 4, 0, 0]),
+        _entry(50708, 2, "hdfd test camera"),
+        _entry(50714, 4, [0]),
+        _entry(50717, 4, [white_level]),
         _entry(50721, 10, [(int(i == j), 1) for i in range(3) for j in range(3)]),
         _entry(50728, 5, [(round(v * 10000), 10000) for v in as_shot_neutral]),
         _entry(50778, 3, [21]),

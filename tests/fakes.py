@@ -22,7 +22,15 @@ def _pair(h, w, seed, near=21.0, far=6.0):
 def make_triplet(folder, h=48, w=96, seed=0, gt=True):
     left, right, disparity = _pair(h, w, seed)
     defocus = cv2.GaussianBlur(left, (0, 0), 1.5)
-    io.write_triplet(folder, io.Triplet(left=left, right=right, defocus=defocus,
-                                        disparity=disparity if gt else None,
-                                        meta={"seed": seed}), bits=8)
+    io.write_triplet(
+        folder,
+        io.Triplet(
+            left=left,
+            right=right,
+            defocus=defocus,
+            disparity=disparity if gt else None,
+            meta={"seed": seed},
+        ),
+        bits=8,
+    )
     return folder

@@ -82,7 +82,7 @@ def test_the_import_graph_has_no_cycle():
         state[node] = 1
         for target in sorted(GRAPH[node]):
             if state.get(target) == 1:
-                cycle.extend([*stack[stack.index(target):], target])
+                cycle.extend([*stack[stack.index(target) :], target])
                 return True
             if target not in state and visit(target, [*stack, target]):
                 return True

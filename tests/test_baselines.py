@@ -44,12 +44,8 @@ def test_num_disparities_rounds_up_to_16():
 
 
 def test_fill_holes_background_rule():
-    d = np.array(
-        [[5, 0, 0, 9, 0], [0, 0, 0, 0, 0], [0, 7, 0, 3, 0]], dtype=np.float32
-    )
-    valid = np.array(
-        [[1, 0, 0, 1, 0], [0, 0, 0, 0, 0], [0, 1, 0, 1, 0]], dtype=bool
-    )
+    d = np.array([[5, 0, 0, 9, 0], [0, 0, 0, 0, 0], [0, 7, 0, 3, 0]], dtype=np.float32)
+    valid = np.array([[1, 0, 0, 1, 0], [0, 0, 0, 0, 0], [0, 1, 0, 1, 0]], dtype=bool)
     filled = baselines.fill_holes_background(d, valid)
     np.testing.assert_array_equal(filled[0], [5, 5, 5, 9, 9])
     np.testing.assert_array_equal(filled[1], [3, 3, 3, 3, 3])  # no valid pixel: image min

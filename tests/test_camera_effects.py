@@ -11,8 +11,13 @@ from hdfd_cli.steps.camera_effects import CameraEffects, apply_camera_effects
 def _sample(seed: int = 0) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     left = rng.random((3, 32, 48), dtype=np.float32)
-    return {"left": left, "defocus": 0.5 * left + 0.25, "right": left[:, :, ::-1].copy(),
-            "optics": np.float32([10.0, 0.2]), "disparity": np.ones((1, 32, 48), np.float32)}
+    return {
+        "left": left,
+        "defocus": 0.5 * left + 0.25,
+        "right": left[:, :, ::-1].copy(),
+        "optics": np.float32([10.0, 0.2]),
+        "disparity": np.ones((1, 32, 48), np.float32),
+    }
 
 
 def test_rate_zero_changes_nothing():
@@ -69,19 +74,30 @@ def test_patches_are_deterministic_whatever_the_order(tmp_path):
 
     rng = np.random.default_rng(0)
     image = rng.random((64, 64, 3), dtype=np.float32)
-    write_triplet(tmp_path / "t", Triplet(left=image, right=image, defocus=image,
-                                          disparity=np.ones((64, 64), np.float32),
-                                          meta={"focus_disparity_px": 4.0, "K": 0.1}))
+    write_triplet(
+        tmp_path / "t",
+        Triplet(
+            left=image,
+            right=image,
+            defocus=image,
+            disparity=np.ones((64, 64), np.float32),
+            meta={"focus_disparity_px": 4.0, "K": 0.1},
+        ),
+    )
     names = ("defocus", "left", "right")
     store = TripletStore([tmp_path / "t"], names, 2**30, True)
-    dataset = PatchDataset(store, (32, 32), 32, flip_policy(names, None, False), seed=5,
-                           camera=CameraEffects(0.8))
+    dataset = PatchDataset(
+        store, (32, 32), 32, flip_policy(names, None, False), seed=5, camera=CameraEffects(0.8)
+    )
     first = [dataset[(1, i)] for i in range(4)]
     again = [dataset[(1, i)] for i in reversed(range(4))][::-1]
     for a, b in zip(first, again):
         assert all(torch.equal(a[k], b[k]) for k in a)
-    assert any(not torch.equal(s["defocus"], s["left"]) or not torch.allclose(
-        s["optics"], torch.tensor([4.0, 0.1])) for s in first)
+    assert any(
+        not torch.equal(s["defocus"], s["left"])
+        or not torch.allclose(s["optics"], torch.tensor([4.0, 0.1]))
+        for s in first
+    )
 
 
 def test_train_cli_refuses_a_rate_outside_zero_one(tmp_path):

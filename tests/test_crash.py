@@ -38,8 +38,13 @@ def _env() -> dict[str, str]:
 
 
 def _hdfd(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "hdfd_cli", "-q", *args], env=_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "hdfd_cli", "-q", *args],
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def _started(out: Path, proc: subprocess.Popen) -> None:
@@ -54,8 +59,9 @@ def _reference(args: list[str]) -> None:
     assert proc.returncode == 0, err
 
 
-def _killed_then_resumed(args: list[str], out: Path, progress, total: int, kills: int,
-                         resume: tuple[str, ...] = ()) -> int:
+def _killed_then_resumed(
+    args: list[str], out: Path, progress, total: int, kills: int, resume: tuple[str, ...] = ()
+) -> int:
     """SIGKILL the command at ``kills`` random points, then resume it to the end.
 
     A point is a seeded random unit of work (``progress()`` counts the units done, of
@@ -83,8 +89,11 @@ def _killed_then_resumed(args: list[str], out: Path, progress, total: int, kills
 
 
 def _files(root: Path) -> dict[str, bytes]:
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file()}
+    return {
+        p.relative_to(root).as_posix(): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def _no_leftovers(root: Path) -> None:
@@ -96,31 +105,72 @@ def _dataset(root: Path) -> Path:
     rng = np.random.default_rng(0)
     for split, count in (("train", 3), ("test", 1)):
         for i in range(count):
-            write_triplet(root / split / f"s{i}", Triplet(
-                left=rng.random((64, 128, 3), dtype=np.float32),
-                right=rng.random((64, 128, 3), dtype=np.float32),
-                defocus=rng.random((64, 128, 3), dtype=np.float32),
-                disparity=rng.uniform(2, 10, (64, 128)).astype(np.float32), meta={}))
+            write_triplet(
+                root / split / f"s{i}",
+                Triplet(
+                    left=rng.random((64, 128, 3), dtype=np.float32),
+                    right=rng.random((64, 128, 3), dtype=np.float32),
+                    defocus=rng.random((64, 128, 3), dtype=np.float32),
+                    disparity=rng.uniform(2, 10, (64, 128)).astype(np.float32),
+                    meta={},
+                ),
+            )
     return root
 
 
 def test_synth_killed_and_resumed_gives_the_same_bytes(tmp_path):
     def args(out):
-        return ["synth", "--procedural", "--size", "96x64", "--train", "6", "--test", "2",
-                "--seed", "5", "--out", str(out)]
+        return [
+            "synth",
+            "--procedural",
+            "--size",
+            "96x64",
+            "--train",
+            "6",
+            "--test",
+            "2",
+            "--seed",
+            "5",
+            "--out",
+            str(out),
+        ]
 
     _reference(args(tmp_path / "ref"))
     run = tmp_path / "run"
-    hits = _killed_then_resumed(args(run), run, lambda: len(list(run.glob("*/*/meta.json"))),
-                                total=8, kills=2)
+    hits = _killed_then_resumed(
+        args(run), run, lambda: len(list(run.glob("*/*/meta.json"))), total=8, kills=2
+    )
     assert hits >= 1
     assert _files(run) == _files(tmp_path / "ref")
     _no_leftovers(run)
 
 
-TRAIN = ["--arch", "fusion", "--preset", "tiny", "--patch", "64x64", "--stride", "64",
-         "--batch-size", "2", "--steps", "6", "--workers", "0", "--save-every", "1",
-         "--log-every", "1", "--precision", "fp32", "--device", "cpu", "--val-every", "1"]
+TRAIN = [
+    "--arch",
+    "fusion",
+    "--preset",
+    "tiny",
+    "--patch",
+    "64x64",
+    "--stride",
+    "64",
+    "--batch-size",
+    "2",
+    "--steps",
+    "6",
+    "--workers",
+    "0",
+    "--save-every",
+    "1",
+    "--log-every",
+    "1",
+    "--precision",
+    "fp32",
+    "--device",
+    "cpu",
+    "--val-every",
+    "1",
+]
 
 
 def _records(run: Path) -> list[dict]:
@@ -146,8 +196,14 @@ def trained(tmp_path_factory):
             return (run / "metrics.jsonl").read_text().count('"kind": "step"')
         return 0
 
-    hits = _killed_then_resumed(["train", str(data), "--out", str(run), *TRAIN], run,
-                                steps_done, total=6, kills=1, resume=("--resume",))
+    hits = _killed_then_resumed(
+        ["train", str(data), "--out", str(run), *TRAIN],
+        run,
+        steps_done,
+        total=6,
+        kills=1,
+        resume=("--resume",),
+    )
     return data, root / "ref", run, hits
 
 
@@ -166,20 +222,40 @@ def test_train_killed_and_resumed_gives_the_same_tensors(trained):
 def test_infer_killed_and_resumed_gives_the_same_bytes(trained, tmp_path):
     data, ref_run, _, _ = trained
     for i in range(1, 6):  # more triplets: something to interrupt
-        write_triplet(tmp_path / "in" / f"t{i}", Triplet(
-            left=np.full((64, 128, 3), i / 8, np.float32),
-            right=np.full((64, 128, 3), i / 9, np.float32),
-            defocus=np.full((64, 128, 3), i / 10, np.float32), meta={}))
+        write_triplet(
+            tmp_path / "in" / f"t{i}",
+            Triplet(
+                left=np.full((64, 128, 3), i / 8, np.float32),
+                right=np.full((64, 128, 3), i / 9, np.float32),
+                defocus=np.full((64, 128, 3), i / 10, np.float32),
+                meta={},
+            ),
+        )
 
     def args(out):
-        return ["infer", str(data / "test"), str(tmp_path / "in"), "--model",
-                str(ref_run / "best.pt"), "--device", "cpu", "--precision", "fp32",
-                "--batch-size", "1", "--workers", "1", "--out", str(out)]
+        return [
+            "infer",
+            str(data / "test"),
+            str(tmp_path / "in"),
+            "--model",
+            str(ref_run / "best.pt"),
+            "--device",
+            "cpu",
+            "--precision",
+            "fp32",
+            "--batch-size",
+            "1",
+            "--workers",
+            "1",
+            "--out",
+            str(out),
+        ]
 
     _reference(args(tmp_path / "ref"))
     run = tmp_path / "run"
-    hits = _killed_then_resumed(args(run), run, lambda: len(list(run.glob("*/disparity.json"))),
-                                total=6, kills=1)
+    hits = _killed_then_resumed(
+        args(run), run, lambda: len(list(run.glob("*/disparity.json"))), total=6, kills=1
+    )
     assert hits >= 1
     want, got = _files(tmp_path / "ref"), _files(run)
     assert want.keys() == got.keys()

@@ -84,8 +84,9 @@ CFG = SynthConfig(train=3, test=2, seed=4, size=(96, 64))
 
 def test_procedural_bytes_do_not_depend_on_workers(tmp_path):
     one = synthesize(None, tmp_path / "w1", CFG, progress=True)
-    two = synthesize(None, tmp_path / "w2", SynthConfig(**{**CFG.__dict__, "workers": 2}),
-                     progress=True)
+    two = synthesize(
+        None, tmp_path / "w2", SynthConfig(**{**CFG.__dict__, "workers": 2}), progress=True
+    )
     assert one.counts == two.counts == {"train": 3, "test": 2}
     assert one.manifest is not None and two.manifest is not None
     digest = _tree_digest(tmp_path / "w1")
@@ -96,9 +97,14 @@ def test_procedural_bytes_do_not_depend_on_workers(tmp_path):
     meta = t.meta
     assert meta["max_kernel_px"] in datasets.KERNEL_SIZES_PX
     assert meta["K"] == pytest.approx(
-        (meta["max_kernel_px"] - 1) / 2
-        / max(abs(np.nanmax(t.disparity) - meta["focus_disparity_px"]),
-              abs(np.nanmin(t.disparity) - meta["focus_disparity_px"])), rel=1e-5)
+        (meta["max_kernel_px"] - 1)
+        / 2
+        / max(
+            abs(np.nanmax(t.disparity) - meta["focus_disparity_px"]),
+            abs(np.nanmin(t.disparity) - meta["focus_disparity_px"]),
+        ),
+        rel=1e-5,
+    )
     assert 300 <= meta["noise_peak_photons"] <= 3000
     assert meta["seed"] == [4, 0, 0]
 
@@ -110,8 +116,9 @@ def test_shards_and_seed(tmp_path):
         assert (summary.manifest is None) == (i == 0)
     full = synthesize(None, tmp_path / "full", CFG, progress=True)
     assert _tree_digest(tmp_path / "sh") == _tree_digest(full.out)
-    other = synthesize(None, tmp_path / "seed5", SynthConfig(**{**CFG.__dict__, "seed": 5}),
-                       progress=True)
+    other = synthesize(
+        None, tmp_path / "seed5", SynthConfig(**{**CFG.__dict__, "seed": 5}), progress=True
+    )
     a = (tmp_path / "full/train/000000/defocus.png").read_bytes()
     assert a != (other.out / "train/000000/defocus.png").read_bytes()
 
@@ -139,8 +146,9 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, monkeypatch):
     assert _tree_digest(tmp_path / "run") == _tree_digest(reference.out)
     again = synthesize(None, tmp_path / "run", CFG, progress=True)
     assert again.written == 0
-    redo = synthesize(None, tmp_path / "run", SynthConfig(**{**CFG.__dict__, "overwrite": True}),
-                      progress=True)
+    redo = synthesize(
+        None, tmp_path / "run", SynthConfig(**{**CFG.__dict__, "overwrite": True}), progress=True
+    )
     assert redo.written == 5 and _tree_digest(tmp_path / "run") == _tree_digest(reference.out)
 
 
@@ -161,22 +169,38 @@ def test_flyingthings_full_tree_ingests_and_counts_skips(tmp_path):
         np.testing.assert_array_equal(t.disparity, truth[t.meta["frame"]])
         assert t.meta["noise_peak_photons"] is None
     assert "TRAIN/A/0000/left/0010" not in frames
-    assert not frames & {"TRAIN/A/0000/left/0007", "TRAIN/A/0000/left/0008",
-                         "TRAIN/A/0000/left/0009"}
+    assert not frames & {
+        "TRAIN/A/0000/left/0007",
+        "TRAIN/A/0000/left/0008",
+        "TRAIN/A/0000/left/0009",
+    }
 
 
 def test_flyingthings_bad_frames_are_counted_by_reason(tmp_path):
     _make_ft3d_full(tmp_path / "ft3d")
     with pytest.raises(InputError) as info:  # 20 asked, 6 usable: refused, nothing written
-        synthesize(tmp_path / "ft3d", tmp_path / "out",
-                   SynthConfig(train=20, test=0, noise=False), progress=True)
+        synthesize(
+            tmp_path / "ft3d",
+            tmp_path / "out",
+            SynthConfig(train=20, test=0, noise=False),
+            progress=True,
+        )
     assert "only 6 usable train frames, asked for 20" in str(info.value)
-    for reason in ("1 listed in all_unused_files.txt", "1 max disparity >= 100 px",
-                   "1 negative disparity", "1 non-finite disparity", "at most 6"):
+    for reason in (
+        "1 listed in all_unused_files.txt",
+        "1 max disparity >= 100 px",
+        "1 negative disparity",
+        "1 non-finite disparity",
+        "at most 6",
+    ):
         assert reason in str(info.value)
     assert not (tmp_path / "out").exists()
-    summary = synthesize(tmp_path / "ft3d", tmp_path / "out",
-                         SynthConfig(train=6, test=0, noise=False), progress=True)
+    summary = synthesize(
+        tmp_path / "ft3d",
+        tmp_path / "out",
+        SynthConfig(train=6, test=0, noise=False),
+        progress=True,
+    )
     assert summary.counts["train"] == 6
     assert summary.skipped["train"]["listed in all_unused_files.txt"] == 1
 
@@ -192,8 +216,9 @@ def test_flyingthings_subset_negative_disparity_made_positive(tmp_path):
             d = _disparity(i)
             _write_pfm_ft3d(root / part / "disparity" / "left" / f"{name}.pfm", -d)
             truth[f"{part}/{name}"] = d
-    summary = synthesize(root, tmp_path / "out", SynthConfig(train=3, test=2, noise=False),
-                         progress=True)
+    summary = synthesize(
+        root, tmp_path / "out", SynthConfig(train=3, test=2, noise=False), progress=True
+    )
     assert summary.counts == {"train": 3, "test": 2}
     for folder in io.find_triplets([tmp_path / "out"]):
         t = io.read_triplet(folder, need_disparity=True)
@@ -211,8 +236,9 @@ def test_middlebury_inf_stays_invalid_and_is_filled_for_rendering(tmp_path):
         d[:, 40:] = np.inf
         gt = "disp0GT.pfm" if i else "disp0.pfm"
         io.write_pfm(root / name / gt, d)
-    summary = synthesize(root, tmp_path / "out", SynthConfig(train=2, test=1, noise=False),
-                         progress=True)
+    summary = synthesize(
+        root, tmp_path / "out", SynthConfig(train=2, test=1, noise=False), progress=True
+    )
     assert summary.counts == {"train": 2, "test": 1}
     for folder in io.find_triplets([tmp_path / "out"]):
         t = io.read_triplet(folder, need_disparity=True)
@@ -222,8 +248,9 @@ def test_middlebury_inf_stays_invalid_and_is_filled_for_rendering(tmp_path):
 
 
 def test_fill_invalid_disparity_takes_the_farther_row_neighbour():
-    d = np.array([[5.0, np.inf, np.inf, 9.0], [np.inf, 7.0, np.nan, np.inf],
-                  [np.inf] * 4], np.float32)
+    d = np.array(
+        [[5.0, np.inf, np.inf, 9.0], [np.inf, 7.0, np.nan, np.inf], [np.inf] * 4], np.float32
+    )
     f = datasets.fill_invalid_disparity(d)
     np.testing.assert_array_equal(f, [[5, 5, 5, 9], [7, 7, 7, 7], [5, 5, 5, 5]])
 
@@ -239,8 +266,19 @@ def test_cli_single_image_and_procedural(tmp_path):
     _write_png(tmp_path / "L.png", _image(0))
     io.write_pfm(tmp_path / "D.pfm", _disparity(0))
     runner = CliRunner()
-    args = ["synth", "--image", str(tmp_path / "L.png"), "--disparity", str(tmp_path / "D.pfm"),
-            "--focus-disparity", "3", "--max-kernel", "9", "--out", str(tmp_path / "X.png")]
+    args = [
+        "synth",
+        "--image",
+        str(tmp_path / "L.png"),
+        "--disparity",
+        str(tmp_path / "D.pfm"),
+        "--focus-disparity",
+        "3",
+        "--max-kernel",
+        "9",
+        "--out",
+        str(tmp_path / "X.png"),
+    ]
     result = runner.invoke(cli, args)
     assert result.exit_code == 0, result.output
     assert result.stdout.strip() == str(tmp_path / "X.png")
@@ -249,17 +287,47 @@ def test_cli_single_image_and_procedural(tmp_path):
     near = _disparity(0) > 3
     assert np.abs(out - src)[near].mean() > 0.05  # the near block is blurred
     assert np.abs(out - src)[:, :5].max() < 1e-4  # in focus, > r_max from the block: kept
-    result = runner.invoke(cli, ["-q", "synth", "--procedural", "--out", str(tmp_path / "ds"),
-                                 "--train", "1", "--test", "1", "--size", "96x64"])
+    result = runner.invoke(
+        cli,
+        [
+            "-q",
+            "synth",
+            "--procedural",
+            "--out",
+            str(tmp_path / "ds"),
+            "--train",
+            "1",
+            "--test",
+            "1",
+            "--size",
+            "96x64",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert result.stdout.strip() == str(tmp_path / "ds")
     assert (tmp_path / "ds" / "manifest.json").is_file()
-    result = runner.invoke(cli, ["-q", "synth", "--procedural", "--out", str(tmp_path / "n"),
-                                 "--train", "0", "--test", "1", "--size", "96x64",
-                                 "--noise-peak", "50"])
+    result = runner.invoke(
+        cli,
+        [
+            "-q",
+            "synth",
+            "--procedural",
+            "--out",
+            str(tmp_path / "n"),
+            "--train",
+            "0",
+            "--test",
+            "1",
+            "--size",
+            "96x64",
+            "--noise-peak",
+            "50",
+        ],
+    )
     assert result.exit_code == 0, result.output
-    assert io.read_json(tmp_path / "n" / "test" / "000000" / "meta.json")[
-        "noise_peak_photons"] == 50.0
+    assert (
+        io.read_json(tmp_path / "n" / "test" / "000000" / "meta.json")["noise_peak_photons"] == 50.0
+    )
     result = runner.invoke(cli, ["synth", "--out", str(tmp_path / "z")])
     assert result.exit_code == 2
 
@@ -267,13 +335,15 @@ def test_cli_single_image_and_procedural(tmp_path):
 def test_procedural_disparity_range_follows_the_frame_width_by_default(tmp_path):
     small = SynthConfig(train=4, test=0, size=(256, 128))
     assert datasets.resolved_max_disparity_px(small, procedural=True) == pytest.approx(
-        100.0 * 256 / 960)
+        100.0 * 256 / 960
+    )
     assert datasets.resolved_max_disparity_px(small, procedural=False) == 100.0
     source = datasets.Procedural(None, small)
     tops = [float(source.load(ref).disparity_px.max()) for ref in source.frames("train")]
     assert max(tops) <= 0.96 * 100.0 * 256 / 960 + 1e-3
-    summary = synthesize(None, tmp_path / "ds", SynthConfig(train=1, test=0, size=(96, 64)),
-                         progress=True)
+    summary = synthesize(
+        None, tmp_path / "ds", SynthConfig(train=1, test=0, size=(96, 64)), progress=True
+    )
     manifest = io.read_json(summary.manifest)
     assert manifest["parameters"]["max_disparity_px"] == pytest.approx(10.0)
 
@@ -286,8 +356,9 @@ def test_explicit_max_disparity_draws_the_same_scenes_as_before():
     source = datasets.Procedural(None, cfg)
     for ref in source.frames("train"):
         frame = source.load(ref)
-        scene_cfg = scenes.SceneConfig(width=256, height=128, disparity_min_px=2.0,
-                                       disparity_max_px=0.96 * 32.0)
+        scene_cfg = scenes.SceneConfig(
+            width=256, height=128, disparity_min_px=2.0, disparity_max_px=0.96 * 32.0
+        )
         views = scenes.render_stereo(scenes.make_scene(frame.meta["scene_seed"], scene_cfg))
         assert np.array_equal(views.left, frame.left)
         assert np.array_equal(views.disparity_left.astype(np.float32), frame.disparity_px)
@@ -318,8 +389,23 @@ def test_fixed_optics_keep_focus_and_aperture_and_the_rest_of_each_sample(tmp_pa
 def test_cli_fixed_optics_dataset(tmp_path):
     runner = CliRunner()
     out = tmp_path / "cam"
-    args = ["-q", "synth", "--procedural", "--out", str(out), "--train", "2", "--test", "0",
-            "--size", "96x64", "--focus-disparity", "0", "--aperture-k", "0.3"]
+    args = [
+        "-q",
+        "synth",
+        "--procedural",
+        "--out",
+        str(out),
+        "--train",
+        "2",
+        "--test",
+        "0",
+        "--size",
+        "96x64",
+        "--focus-disparity",
+        "0",
+        "--aperture-k",
+        "0.3",
+    ]
     result = runner.invoke(cli, args)
     assert result.exit_code == 0, result.output
     for name in ("000000", "000001"):

@@ -23,8 +23,13 @@ def _waves(seed: int, h: int, w: int) -> np.ndarray:
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
     chans = []
     for _ in range(3):
-        t = sum(np.sin(2 * np.pi * rng.uniform(0.04, 0.2) * (xx * np.cos(a) + yy * np.sin(a))
-                       + rng.uniform(0, 6.3)) for a in rng.uniform(0, np.pi, 8))
+        t = sum(
+            np.sin(
+                2 * np.pi * rng.uniform(0.04, 0.2) * (xx * np.cos(a) + yy * np.sin(a))
+                + rng.uniform(0, 6.3)
+            )
+            for a in rng.uniform(0, np.pi, 8)
+        )
         chans.append(0.5 + 0.075 * t)
     return np.clip(np.dstack(chans), 0, 1).astype(np.float32)
 
@@ -139,8 +144,10 @@ def _hidden_background_scene(w: int, h: int, kind: str):
     return scenes.scene_from_layers(w, h, [bg, fg])
 
 
-@pytest.mark.parametrize(("kind", "focus", "min_psnr"),
-                         [("ramp", 40.0, 50.0), ("noise", 40.0, 38.0), ("noise", 8.0, 39.0)])
+@pytest.mark.parametrize(
+    ("kind", "focus", "min_psnr"),
+    [("ramp", 40.0, 50.0), ("noise", 40.0, 38.0), ("noise", 8.0, 39.0)],
+)
 def test_hidden_background_is_continued_behind_the_occluder(kind, focus, min_psnr):
     """Disocclusions show the background continued from its visible texture, not a flat mean.
 
@@ -151,8 +158,9 @@ def test_hidden_background_is_continued_behind_the_occluder(kind, focus, min_psn
     aif, disp = scenes.render_view(scene, 0.0, 0.0)
     k = defocus.aperture_from_max_kernel(disp, focus, 15)
     ref = scenes.render_defocus_exact(scene, focus, k, max_step_px=1.0)
-    out = linear_to_srgb(np.clip(defocus.defocus_virtual(srgb_to_linear(aif), disp, focus, k),
-                                 0, 1))
+    out = linear_to_srgb(
+        np.clip(defocus.defocus_virtual(srgb_to_linear(aif), disp, focus, k), 0, 1)
+    )
     band = np.zeros((h, w), bool)
     band[10:-10, 38:82] = True
     assert _psnr(out[band], ref[band]) > min_psnr
@@ -264,8 +272,11 @@ def _hard_stripe_edge_scene(w: int, h: int, edge: float, shared: bool):
         y0 = -m if top is None else int(math.floor(top)) - 2
         n = int(math.ceil(bottom)) + 3 - y0
         y = y0 + np.arange(n, dtype=np.float64)
-        cov = np.clip(np.minimum(y + 0.5, bottom) - np.maximum(y - 0.5, -1e9 if top is None
-                                                               else top), 0.0, 1.0)
+        cov = np.clip(
+            np.minimum(y + 0.5, bottom) - np.maximum(y - 0.5, -1e9 if top is None else top),
+            0.0,
+            1.0,
+        )
         cov = np.repeat(cov[:, None], w + 2 * m, axis=1).astype(np.float32)
         return scenes.make_layer(tex(y0, n), (0.0, 0.0, d), origin=(-m, y0), coverage=cov)
 
@@ -275,8 +286,9 @@ def _hard_stripe_edge_scene(w: int, h: int, edge: float, shared: bool):
     def near(y0, n):
         return far(y0, n) if shared else stripes(y0, n, 9.0, 0.0, light, dark)
 
-    return scenes.scene_from_layers(w, h, [step(None, edge + m, 27.0, far),
-                                           step(edge, h + m, 40.0, near)])
+    return scenes.scene_from_layers(
+        w, h, [step(None, edge + m, 27.0, far), step(edge, h + m, 40.0, near)]
+    )
 
 
 @pytest.mark.parametrize("shared", [False, True])

@@ -12,8 +12,9 @@ from hdfd_cli.exposure import ExposureConfig, match_exposure
 
 def _scene(h=180, w=320, seed=0):
     rng = np.random.default_rng(seed)
-    base = cv2.resize(rng.random((h // 8, w // 8, 3)).astype(np.float32), (w, h),
-                      interpolation=cv2.INTER_NEAREST)
+    base = cv2.resize(
+        rng.random((h // 8, w // 8, 3)).astype(np.float32), (w, h), interpolation=cv2.INTER_NEAREST
+    )
     return (0.1 + 0.7 * base).astype(np.float32)
 
 

@@ -31,11 +31,15 @@ from hdfd_cli.models.checkpoint import load_checkpoint, save_checkpoint
 from hdfd_cli.steps import train as train_module
 
 CASES = 1000
-FUZZ = settings(max_examples=CASES, deadline=None, derandomize=True, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FUZZ = settings(
+    max_examples=CASES,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 
 pytestmark = [pytest.mark.fuzz, pytest.mark.usefixtures("one_torch_thread")]
-
 
 
 @pytest.fixture(scope="module")
@@ -43,10 +47,13 @@ def work(tmp_path_factory) -> Path:
     """The folder the cases write into, with the triplet, dataset and run folder they parse
     (module-scoped: hypothesis runs every example of a test in one call of it)."""
     root = tmp_path_factory.mktemp("fuzz")
-    io.write_triplet(root / "triplet", io.Triplet(left=np.full((4, 4, 3), 0.5, np.float32),
-                                                  meta={"a": 1}))
-    io.write_triplet(root / "dataset" / "train" / "000000",
-                     io.Triplet(left=np.full((4, 4, 3), 0.5, np.float32), meta={}))
+    io.write_triplet(
+        root / "triplet", io.Triplet(left=np.full((4, 4, 3), 0.5, np.float32), meta={"a": 1})
+    )
+    io.write_triplet(
+        root / "dataset" / "train" / "000000",
+        io.Triplet(left=np.full((4, 4, 3), 0.5, np.float32), meta={}),
+    )
     (root / "run").mkdir()
     (root / "run" / "last.pt").write_bytes(b"not a checkpoint")
     return root
@@ -83,8 +90,14 @@ def checkpoint_seeds() -> dict[str, bytes]:
     with tempfile.TemporaryDirectory(prefix="hdfd-fuzz-") as folder:
         for suffix in (".pt", ".safetensors"):
             path = Path(folder) / f"seed{suffix}"
-            save_checkpoint(path, model, "dfd", {}, metrics={"mae_px": 1.0},
-                            train_state={"step": 3, "rng": torch.zeros(4)})
+            save_checkpoint(
+                path,
+                model,
+                "dfd",
+                {},
+                metrics={"mae_px": 1.0},
+                train_state={"step": 3, "rng": torch.zeros(4)},
+            )
             seeds[suffix] = path.read_bytes()
     return seeds
 
@@ -117,10 +130,10 @@ def file_bytes(seeds: list[bytes]) -> st.SearchStrategy[bytes]:
 
 
 JSON_VALUES = st.recursive(
-    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False)
-    | st.text(max_size=20),
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=10), inner,
-                                                               max_size=4),
+    st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=20),
+    lambda inner: (
+        st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=10), inner, max_size=4)
+    ),
     max_leaves=20,
 )
 
@@ -145,8 +158,11 @@ def _write(work: Path, name: str, data: bytes) -> Path:
 @st.composite
 def pfm_headers(draw) -> bytes:
     magic = draw(st.sampled_from([b"Pf", b"PF", b"pf", b"P5", b""]))
-    dims = draw(st.sampled_from([b"3 2", b"0 4", b"-3 2", b"99999999 99999999", b"3", b"a b",
-                                 b"3 2 1", b"1 1"]))
+    dims = draw(
+        st.sampled_from(
+            [b"3 2", b"0 4", b"-3 2", b"99999999 99999999", b"3", b"a b", b"3 2 1", b"1 1"]
+        )
+    )
     scale = draw(st.sampled_from([b"-1", b"1.0", b"0", b"nan", b"inf", b"x", b"-1e-40"]))
     ends = draw(st.sampled_from([b"\n", b"\r\n", b" \n", b""]))
     return magic + ends + dims + ends + scale + ends + draw(st.binary(max_size=64))
@@ -174,15 +190,18 @@ def test_fuzz_png_tiff(work, suffix, data):
 
 def _payload_strategy():
     """torch.save'd dicts with hdfd's fields holding values of any shape."""
-    fields = st.fixed_dictionaries({}, optional={
-        "format_version": st.one_of(st.integers(-2, 3), JSON_VALUES),
-        "arch": st.one_of(st.sampled_from(["dfd", "fusion", "nope"]), JSON_VALUES),
-        "preset": st.one_of(st.sampled_from(["tiny", "paper"]), JSON_VALUES),
-        "config": st.one_of(st.just({}), JSON_VALUES),
-        "state_dict": st.one_of(st.just({"w": torch.zeros(2)}), JSON_VALUES),
-        "train_state": JSON_VALUES,
-        "metrics": JSON_VALUES,
-    })
+    fields = st.fixed_dictionaries(
+        {},
+        optional={
+            "format_version": st.one_of(st.integers(-2, 3), JSON_VALUES),
+            "arch": st.one_of(st.sampled_from(["dfd", "fusion", "nope"]), JSON_VALUES),
+            "preset": st.one_of(st.sampled_from(["tiny", "paper"]), JSON_VALUES),
+            "config": st.one_of(st.just({}), JSON_VALUES),
+            "state_dict": st.one_of(st.just({"w": torch.zeros(2)}), JSON_VALUES),
+            "train_state": JSON_VALUES,
+            "metrics": JSON_VALUES,
+        },
+    )
     return st.one_of(fields, JSON_VALUES)
 
 
@@ -193,8 +212,12 @@ def _saved(payload) -> bytes:
 
 
 @FUZZ
-@given(st.one_of(st.deferred(lambda: file_bytes([checkpoint_seeds()[".pt"]])),
-                 _payload_strategy().map(_saved)))
+@given(
+    st.one_of(
+        st.deferred(lambda: file_bytes([checkpoint_seeds()[".pt"]])),
+        _payload_strategy().map(_saved),
+    )
+)
 def test_fuzz_checkpoint_pt(work, data):
     _only_hdfd_errors(lambda: load_checkpoint(_write(work, "fuzz.pt", data)))
 
@@ -205,15 +228,26 @@ def safetensors_metadata(draw) -> bytes:
     from safetensors.torch import save
 
     keys = ["format_version", "arch", "preset", "config", "metrics", "train_state"]
-    metadata = {k: draw(st.one_of(st.sampled_from(["1", "dfd", "tiny", "{}", "[", "{\"a\": 1}"]),
-                                  JSON_VALUES.map(json.dumps)))
-                for k in keys if draw(st.booleans())}
+    metadata = {
+        k: draw(
+            st.one_of(
+                st.sampled_from(["1", "dfd", "tiny", "{}", "[", '{"a": 1}']),
+                JSON_VALUES.map(json.dumps),
+            )
+        )
+        for k in keys
+        if draw(st.booleans())
+    }
     return save({"w": torch.zeros(2)}, metadata=metadata)
 
 
 @FUZZ
-@given(st.one_of(st.deferred(lambda: file_bytes([checkpoint_seeds()[".safetensors"]])),
-                 safetensors_metadata()))
+@given(
+    st.one_of(
+        st.deferred(lambda: file_bytes([checkpoint_seeds()[".safetensors"]])),
+        safetensors_metadata(),
+    )
+)
 def test_fuzz_checkpoint_safetensors(work, data):
     _only_hdfd_errors(lambda: load_checkpoint(_write(work, "fuzz.safetensors", data)))
 
@@ -224,7 +258,7 @@ def test_fuzz_checkpoint_safetensors(work, data):
 def json_file_bytes(valid: bytes) -> st.SearchStrategy[bytes]:
     """Mutations of a valid file, JSON of any shape, and pathological text."""
     shapes = JSON_VALUES.map(lambda v: json.dumps(v).encode())
-    odd = st.sampled_from([b"", b"[" * 5000, b"{\"a\":" * 3000, b"\xff\xfe", b"NaN", b"1e999"])
+    odd = st.sampled_from([b"", b"[" * 5000, b'{"a":' * 3000, b"\xff\xfe", b"NaN", b"1e999"])
     return st.one_of(mutated([valid]), shapes, odd)
 
 
@@ -238,13 +272,21 @@ def test_fuzz_meta_json(work, data):
     _only_hdfd_errors(lambda: io.read_triplet(work / "triplet", images=("left",)))
 
 
-MANIFEST_SEED = json.dumps({"counts": {"train": 1, "test": 0}, "samples": {
-    "train": [{"name": "000000", "frame": "train/000000"}], "test": []}}).encode()
+MANIFEST_SEED = json.dumps(
+    {
+        "counts": {"train": 1, "test": 0},
+        "samples": {"train": [{"name": "000000", "frame": "train/000000"}], "test": []},
+    }
+).encode()
 
 
 @FUZZ
-@given(st.one_of(json_file_bytes(MANIFEST_SEED),
-                 JSON_VALUES.map(lambda v: json.dumps({"samples": v}).encode())))
+@given(
+    st.one_of(
+        json_file_bytes(MANIFEST_SEED),
+        JSON_VALUES.map(lambda v: json.dumps({"samples": v}).encode()),
+    )
+)
 def test_fuzz_manifest_json(work, data):
     (work / "dataset" / "manifest.json").write_bytes(data)
     _only_hdfd_errors(lambda: io.find_triplets([work / "dataset"]))
@@ -252,27 +294,36 @@ def test_fuzz_manifest_json(work, data):
 
 CTX = train_module.DistContext(0, 1, 0, torch.device("cpu"))
 TRAIN_CONFIG = train_module.TrainConfig(preset="tiny", steps=3)
-CONFIG_SEED = json.dumps({"train": json.loads(json.dumps(
-    train_module.dataclasses.asdict(TRAIN_CONFIG)))}, indent=2).encode()
+CONFIG_SEED = json.dumps(
+    {"train": json.loads(json.dumps(train_module.dataclasses.asdict(TRAIN_CONFIG)))}, indent=2
+).encode()
 
 
 @FUZZ
-@given(st.one_of(json_file_bytes(CONFIG_SEED),
-                 JSON_VALUES.map(lambda v: json.dumps({"train": v}).encode())))
+@given(
+    st.one_of(
+        json_file_bytes(CONFIG_SEED), JSON_VALUES.map(lambda v: json.dumps({"train": v}).encode())
+    )
+)
 def test_fuzz_config_json(work, data):
     run = work / "run"
     (run / "config.json").write_bytes(data)
     _only_hdfd_errors(lambda: train_module._prepare_run_dir(run, TRAIN_CONFIG, True, False, CTX))
 
 
-METRICS_SEED = b"".join(json.dumps({"kind": "step", "step": s, "loss": 1.0 / s}).encode() + b"\n"
-                        for s in range(1, 6))
+METRICS_SEED = b"".join(
+    json.dumps({"kind": "step", "step": s, "loss": 1.0 / s}).encode() + b"\n" for s in range(1, 6)
+)
 
 
 @FUZZ
-@given(st.one_of(mutated([METRICS_SEED]),
-                 st.lists(json_file_bytes(METRICS_SEED[:40]), max_size=5).map(b"\n".join)),
-       st.integers(0, 6))
+@given(
+    st.one_of(
+        mutated([METRICS_SEED]),
+        st.lists(json_file_bytes(METRICS_SEED[:40]), max_size=5).map(b"\n".join),
+    ),
+    st.integers(0, 6),
+)
 def test_fuzz_metrics_jsonl(work, data, step):
     run = work / "run"
     (run / "metrics.jsonl").write_bytes(data)
@@ -301,19 +352,37 @@ def _corrupt(seed: bytes, at: int) -> bytes:
     return seed[:at] + bytes(b ^ 0x5A for b in seed[at : at + 24]) + seed[at + 24 :]
 
 
-@pytest.mark.parametrize("case", ["pfm", "png", "tif", "pt", "safetensors", "meta",
-                                  "manifest", "config"])
+@pytest.mark.parametrize(
+    "case", ["pfm", "png", "tif", "pt", "safetensors", "meta", "manifest", "config"]
+)
 def test_cli_prints_one_line_on_damaged_files(case, tmp_path, monkeypatch, capfd):
     image = tmp_path / "l.png"
     io.write_image(image, np.full((8, 8, 3), 0.5, np.float32))
     disparity = tmp_path / "d.pfm"
     io.write_pfm(disparity, np.full((8, 8), 3.0, np.float32))
-    synth = ["synth", "--image", str(image), "--disparity", str(disparity),
-             "--focus-disparity", "1", "--max-kernel", "3", "--out", str(tmp_path / "o.png")]
+    synth = [
+        "synth",
+        "--image",
+        str(image),
+        "--disparity",
+        str(disparity),
+        "--focus-disparity",
+        "1",
+        "--max-kernel",
+        "3",
+        "--out",
+        str(tmp_path / "o.png"),
+    ]
     data = tmp_path / "data"
-    io.write_triplet(data / "test" / "000000", io.Triplet(
-        left=np.full((16, 16, 3), 0.5, np.float32), right=np.full((16, 16, 3), 0.5, np.float32),
-        disparity=np.full((16, 16), 2.0, np.float32), meta={}))
+    io.write_triplet(
+        data / "test" / "000000",
+        io.Triplet(
+            left=np.full((16, 16, 3), 0.5, np.float32),
+            right=np.full((16, 16, 3), 0.5, np.float32),
+            disparity=np.full((16, 16), 2.0, np.float32),
+            meta={},
+        ),
+    )
     evaluate = ["evaluate", str(data), "--baseline", "sgbm", "--workers", "1"]
     if case == "pfm":
         disparity.write_bytes(PFM_SEEDS[0][:-5])
@@ -337,8 +406,17 @@ def test_cli_prints_one_line_on_damaged_files(case, tmp_path, monkeypatch, capfd
         run.mkdir()
         (run / "config.json").write_bytes(CONFIG_SEED[:50])
         (run / "last.pt").write_bytes(b"PK\x03\x04")
-        args = ["train", str(data), "--preset", "tiny", "--steps", "3", "--out", str(run),
-                "--resume"]
+        args = [
+            "train",
+            str(data),
+            "--preset",
+            "tiny",
+            "--steps",
+            "3",
+            "--out",
+            str(run),
+            "--resume",
+        ]
     code, err = _main(monkeypatch, capfd, args)
     lines = err.strip().splitlines()
     assert code == 1 and len(lines) == 1 and lines[0].startswith("hdfd: error: "), err

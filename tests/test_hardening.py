@@ -32,18 +32,34 @@ def _dataset(root: Path, n_train=2, n_test=1, h=64, w=64) -> Path:
     rng = np.random.default_rng(0)
     for split, count in (("train", n_train), ("test", n_test)):
         for i in range(count):
-            write_triplet(root / split / f"s{i}", Triplet(
-                left=rng.random((h, w, 3), dtype=np.float32),
-                right=rng.random((h, w, 3), dtype=np.float32),
-                defocus=rng.random((h, w, 3), dtype=np.float32),
-                disparity=rng.uniform(2, 10, (h, w)).astype(np.float32), meta={}))
+            write_triplet(
+                root / split / f"s{i}",
+                Triplet(
+                    left=rng.random((h, w, 3), dtype=np.float32),
+                    right=rng.random((h, w, 3), dtype=np.float32),
+                    defocus=rng.random((h, w, 3), dtype=np.float32),
+                    disparity=rng.uniform(2, 10, (h, w)).astype(np.float32),
+                    meta={},
+                ),
+            )
     return root
 
 
 def _train_config(**changes) -> TrainConfig:
-    base = dict(arch="fusion", preset="tiny", steps=2, batch_size=2, patch_width=64,
-                patch_height=64, patch_stride=64, workers=0, save_every=1, log_every=1,
-                precision="fp32", device="cpu")
+    base = dict(
+        arch="fusion",
+        preset="tiny",
+        steps=2,
+        batch_size=2,
+        patch_width=64,
+        patch_height=64,
+        patch_stride=64,
+        workers=0,
+        save_every=1,
+        log_every=1,
+        precision="fp32",
+        device="cpu",
+    )
     return TrainConfig(**{**base, **changes})
 
 
@@ -63,8 +79,9 @@ def test_batch_size_one_is_refused_in_one_line_and_leaves_no_run_files(tmp_path)
     assert not [p.name for p in run.glob("*")]  # nothing that would demand --overwrite
     result = train([data], run, _train_config(batch_size=2, steps=1))  # no --overwrite needed
     assert result.steps == 1
-    frozen = train([data], tmp_path / "frozen", _train_config(batch_size=1, steps=1,
-                                                              batch_norm="frozen"))
+    frozen = train(
+        [data], tmp_path / "frozen", _train_config(batch_size=1, steps=1, batch_norm="frozen")
+    )
     assert frozen.steps == 1
 
 
@@ -159,8 +176,13 @@ def test_infer_removes_orphaned_temp_files(tmp_path):
     (out / "s0").mkdir(parents=True)
     (out / "s0" / ".disparity.tmp-0badc0de.pfm").write_bytes(b"Pf\n")
     (out / ".hdfd-write-test-abc").write_bytes(b"")
-    infer.infer([data / "test"], baselines.SGBMBaseline(max_disparity_px=16.0), out,
-                infer.InferConfig(workers=1), progress=True)
+    infer.infer(
+        [data / "test"],
+        baselines.SGBMBaseline(max_disparity_px=16.0),
+        out,
+        infer.InferConfig(workers=1),
+        progress=True,
+    )
     assert not list(out.rglob("*.tmp-*")) and not list(out.glob(".hdfd-write-test-*"))
     assert (out / "s0" / "disparity.pfm").is_file()
 
@@ -174,8 +196,12 @@ def test_second_writer_is_refused_naming_the_holder(tmp_path):
     for folder, start in (
         (tmp_path / "ds", lambda f: synthesize(None, f, SYNTH, progress=True)),
         (tmp_path / "run", lambda f: train([data], f, _train_config(steps=1))),
-        (tmp_path / "pred", lambda f: infer.infer([data / "test"], sgbm, f,
-                                                  infer.InferConfig(workers=1), progress=True)),
+        (
+            tmp_path / "pred",
+            lambda f: infer.infer(
+                [data / "test"], sgbm, f, infer.InferConfig(workers=1), progress=True
+            ),
+        ),
     ):
         busy = pytest.raises(InputError, match=f"process {os.getpid()} is writing")
         with lock.folder_lock(folder), busy:
@@ -194,10 +220,13 @@ def test_stale_lock_of_a_dead_process_is_taken_over(tmp_path):
 
 def test_lock_in_another_process_refuses_then_frees(tmp_path):
     folder = tmp_path / "f"
-    code = ("import sys, time; from hdfd_cli.lock import folder_lock\n"
-            "with folder_lock(sys.argv[1]):\n    print('held', flush=True); time.sleep(60)\n")
-    holder = subprocess.Popen([sys.executable, "-c", code, str(folder)], stdout=subprocess.PIPE,
-                              text=True)
+    code = (
+        "import sys, time; from hdfd_cli.lock import folder_lock\n"
+        "with folder_lock(sys.argv[1]):\n    print('held', flush=True); time.sleep(60)\n"
+    )
+    holder = subprocess.Popen(
+        [sys.executable, "-c", code, str(folder)], stdout=subprocess.PIPE, text=True
+    )
     try:
         assert holder.stdout.readline().strip() == "held"
         busy = pytest.raises(InputError, match=f"process {holder.pid} is writing")
@@ -214,8 +243,9 @@ def test_lock_in_another_process_refuses_then_frees(tmp_path):
 def test_shards_lock_separately(tmp_path):
     out = tmp_path / "ds"
     with lock.folder_lock(out, ".hdfd.shard-1-of-2.lock"):
-        summary = synthesize(None, out, SynthConfig(**{**SYNTH.__dict__, "shard": (0, 2)}),
-                             progress=True)
+        summary = synthesize(
+            None, out, SynthConfig(**{**SYNTH.__dict__, "shard": (0, 2)}), progress=True
+        )
     assert summary.written == 1
 
 
@@ -299,7 +329,10 @@ def test_smaller_rerun_removes_the_samples_beyond_the_manifest(tmp_path):
     assert manifest["counts"] == {"train": 2, "test": 1}
     found = io.find_triplets([out])
     assert [f"{p.parent.name}/{p.name}" for p in found] == [
-        "test/000000", "train/000000", "train/000001"]
+        "test/000000",
+        "train/000000",
+        "train/000001",
+    ]
 
 
 def test_folders_the_manifest_does_not_list_are_not_part_of_the_dataset(tmp_path, caplog):

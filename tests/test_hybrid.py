@@ -37,10 +37,28 @@ IMAGES = ("defocus", "left", "right")
 
 
 def _synth(out: Path, preset: str, seed: int, size: str = "480x270", max_disp: int = 100):
-    result = CliRunner().invoke(cli.cli, [
-        "-q", "synth", "--procedural", "--size", size, "--max-disparity", str(max_disp),
-        "--scene-preset", preset, "--train", "0", "--test", "1", "--seed", str(seed),
-        "--out", str(out)])
+    result = CliRunner().invoke(
+        cli.cli,
+        [
+            "-q",
+            "synth",
+            "--procedural",
+            "--size",
+            size,
+            "--max-disparity",
+            str(max_disp),
+            "--scene-preset",
+            preset,
+            "--train",
+            "0",
+            "--test",
+            "1",
+            "--seed",
+            str(seed),
+            "--out",
+            str(out),
+        ],
+    )
     assert result.exit_code == 0, result.output
     return out / "test" / "000000"
 
@@ -49,8 +67,10 @@ def _synth(out: Path, preset: str, seed: int, size: str = "480x270", max_disp: i
 def scenes(tmp_path_factory):
     """Held-out scenes (seeds no training set used): flying beyond 32 px, a stripe staircase."""
     root = tmp_path_factory.mktemp("hybrid")
-    return {"flying": _synth(root / "flying", "flying", 41),
-            "stripes": _synth(root / "stripes", "staircase-stripes", 42)}
+    return {
+        "flying": _synth(root / "flying", "flying", 41),
+        "stripes": _synth(root / "stripes", "staircase-stripes", 42),
+    }
 
 
 def _arrays(folder: Path) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -76,8 +96,9 @@ def test_blur_evidence_finds_the_radius_of_a_uniform_blur():
     kernel = disk_kernel(radius_px)[None, None].repeat(3, 1, 1, 1)
     lin = torch.where(left <= 0.04045, left / 12.92, ((left + 0.055) / 1.055) ** 2.4)
     blurred = F.conv2d(F.pad(lin, (6, 6, 6, 6), mode="replicate"), kernel, groups=3)
-    srgb = torch.where(blurred <= 0.0031308, 12.92 * blurred,
-                       1.055 * blurred.clamp(min=1e-8) ** (1 / 2.4) - 0.055)
+    srgb = torch.where(
+        blurred <= 0.0031308, 12.92 * blurred, 1.055 * blurred.clamp(min=1e-8) ** (1 / 2.4) - 0.055
+    )
     evidence = blur_evidence(left, srgb)
     best = evidence.log_error[0, :, 16:-16, 16:-16].mean(dim=(1, 2)).argmin()
     assert BLUR_LEVELS_PX[int(best)] == radius_px
@@ -146,8 +167,9 @@ def test_lens_k_and_command_line_override(tmp_path):
 
 
 def test_cli_refuses_a_partial_lens(tmp_path):
-    result = CliRunner().invoke(cli.cli, ["infer", str(tmp_path), "--out", str(tmp_path / "o"),
-                                          "--focal-length-mm", "50"])
+    result = CliRunner().invoke(
+        cli.cli, ["infer", str(tmp_path), "--out", str(tmp_path / "o"), "--focal-length-mm", "50"]
+    )
     assert result.exit_code == 2 and "--f-number" in result.output
 
 
@@ -206,8 +228,7 @@ def test_the_blur_carries_information_on_stripes(scenes, hybrid, caplog):
     images, truth = _arrays(scenes["stripes"])
     optics = triplet_optics(scenes["stripes"])
     with_blur = _mae(hybrid.predict({**images, OPTICS_KEY: optics}), truth)
-    no_blur = _mae(hybrid.predict({**images, "defocus": images["left"], OPTICS_KEY: optics}),
-                   truth)
+    no_blur = _mae(hybrid.predict({**images, "defocus": images["left"], OPTICS_KEY: optics}), truth)
     sgbm = _mae(build_baseline("sgbm", float(np.nanmax(truth)) + 1).predict(images), truth)
     assert no_blur > 1.3 * with_blur, (with_blur, no_blur)
     assert with_blur < 0.5 * sgbm, (with_blur, sgbm)

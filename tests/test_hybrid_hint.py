@@ -79,8 +79,11 @@ def test_warm_start_from_the_layout_without_hint_computes_the_same(tmp_path):
     new = build_model("hybrid", "tiny").eval()
     assert new.config.stereo_hint
     report = warm_start(new, path)
-    assert report["widened"] == ["aggregation.enter.0.weight", "refine_half.enter.0.weight",
-                                 "refine_full.enter.0.weight"]
+    assert report["widened"] == [
+        "aggregation.enter.0.weight",
+        "refine_half.enter.0.weight",
+        "refine_full.enter.0.weight",
+    ]
     assert report["fresh"] == ["refine_full.gate.weight", "refine_full.gate.bias"]
     assert not report["dropped"] and len(report["copied"]) > 40
     with torch.no_grad():
@@ -104,6 +107,7 @@ def test_a_checkpoint_from_before_the_hint_field_loads_in_its_layout(tmp_path):
     # rewrite the stored config as the first hybrid release wrote it (no stereo_hint key)
     from safetensors import safe_open
     from safetensors.torch import save_file
+
     with safe_open(str(path), framework="pt") as handle:
         metadata = dict(handle.metadata())
         tensors = {k: handle.get_tensor(k) for k in handle.keys()}  # noqa: SIM118
@@ -116,18 +120,56 @@ def test_a_checkpoint_from_before_the_hint_field_loads_in_its_layout(tmp_path):
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     out = tmp_path_factory.mktemp("hintdata")
-    result = CliRunner().invoke(cli.cli, [
-        "-q", "synth", "--procedural", "--size", "128x64", "--max-disparity", "24",
-        "--train", "4", "--test", "0", "--seed", "31", "--workers", "1", "--out", str(out)])
+    result = CliRunner().invoke(
+        cli.cli,
+        [
+            "-q",
+            "synth",
+            "--procedural",
+            "--size",
+            "128x64",
+            "--max-disparity",
+            "24",
+            "--train",
+            "4",
+            "--test",
+            "0",
+            "--seed",
+            "31",
+            "--workers",
+            "1",
+            "--out",
+            str(out),
+        ],
+    )
     assert result.exit_code == 0, result.output
     return out
 
 
 def _train(data, out, *extra) -> CliRunner:
-    return CliRunner().invoke(cli.cli, [
-        "-q", "train", str(data / "train"), "--arch", "hybrid", "--preset", "tiny",
-        "--patch", "128x64", "--batch-size", "2", "--steps", "2", "--workers", "0",
-        "--out", str(out), *extra])
+    return CliRunner().invoke(
+        cli.cli,
+        [
+            "-q",
+            "train",
+            str(data / "train"),
+            "--arch",
+            "hybrid",
+            "--preset",
+            "tiny",
+            "--patch",
+            "128x64",
+            "--batch-size",
+            "2",
+            "--steps",
+            "2",
+            "--workers",
+            "0",
+            "--out",
+            str(out),
+            *extra,
+        ],
+    )
 
 
 def test_train_model_option_and_init_from(tiny_data, tmp_path):
@@ -136,8 +178,9 @@ def test_train_model_option_and_init_from(tiny_data, tmp_path):
     saved = json.loads((tmp_path / "stage1" / "config.json").read_text())
     assert saved["model"]["stereo_hint"] is False
     assert saved["train"]["model_options"] == {"stereo_hint": False}
-    second = _train(tiny_data, tmp_path / "stage2", "--init-from",
-                    str(tmp_path / "stage1" / "last.pt"))
+    second = _train(
+        tiny_data, tmp_path / "stage2", "--init-from", str(tmp_path / "stage1" / "last.pt")
+    )
     assert second.exit_code == 0, second.output
     model, _ = load_checkpoint(tmp_path / "stage2" / "last.pt")
     stage1, _ = load_checkpoint(tmp_path / "stage1" / "last.pt")
@@ -149,9 +192,20 @@ def test_train_model_option_and_init_from(tiny_data, tmp_path):
 
 
 def test_train_refuses_a_bad_model_option(tiny_data, tmp_path, monkeypatch, capsys):
-    monkeypatch.setattr("sys.argv", [
-        "hdfd", "train", str(tiny_data / "train"), "--arch", "hybrid", "--model-option",
-        "stereo_hint=maybe", "--out", str(tmp_path / "bad")])
+    monkeypatch.setattr(
+        "sys.argv",
+        [
+            "hdfd",
+            "train",
+            str(tiny_data / "train"),
+            "--arch",
+            "hybrid",
+            "--model-option",
+            "stereo_hint=maybe",
+            "--out",
+            str(tmp_path / "bad"),
+        ],
+    )
     with pytest.raises(SystemExit) as info:
         cli.main()
     err = capsys.readouterr().err.strip()

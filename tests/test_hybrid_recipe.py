@@ -14,17 +14,27 @@ pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="needs make
 
 
 def _dry_run(tmp_path: Path, *targets: str) -> str:
-    done = subprocess.run(["make", "-n", "-C", str(HYBRID), f"OUT={tmp_path}", *targets],
-                          capture_output=True, text=True, check=True)
+    done = subprocess.run(
+        ["make", "-n", "-C", str(HYBRID), f"OUT={tmp_path}", *targets],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     return done.stdout
 
 
 def test_training_sets_never_share_a_seed_with_the_test_sets(tmp_path):
     text = _dry_run(tmp_path, "data", "eval")
-    train_seeds = {int(line.split("--seed ")[1].split()[0]) for line in text.splitlines()
-                   if " synth " in line and "--test 0 " in line}
-    test_seeds = {int(line.split("--seed ")[1].split()[0]) for line in text.splitlines()
-                  if " synth " in line and "--train 0 " in line}
+    train_seeds = {
+        int(line.split("--seed ")[1].split()[0])
+        for line in text.splitlines()
+        if " synth " in line and "--test 0 " in line
+    }
+    test_seeds = {
+        int(line.split("--seed ")[1].split()[0])
+        for line in text.splitlines()
+        if " synth " in line and "--train 0 " in line
+    }
     assert len(train_seeds) == 9 and len(test_seeds) == 5
     assert not train_seeds & test_seeds
 

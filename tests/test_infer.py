@@ -91,8 +91,9 @@ def test_preview_ranges_fixed_and_shared(dataset, tmp_path):
     sidecars = [io.read_json(p) for p in written if p.name == "disparity.json"]
     assert all(s["outputs"]["preview"]["range_px"] == [0.0, 40.0] for s in sidecars)
 
-    written = infer.infer([dataset / "test"], sgbm(), tmp_path / "shared",
-                          infer.InferConfig(value_range="shared"))
+    written = infer.infer(
+        [dataset / "test"], sgbm(), tmp_path / "shared", infer.InferConfig(value_range="shared")
+    )
     maps = [io.read_pfm(p) for p in written if p.suffix == ".pfm"]
     want = [min(float(m.min()) for m in maps), max(float(m.max()) for m in maps)]
     for side in (io.read_json(p) for p in written if p.name == "disparity.json"):
@@ -123,9 +124,10 @@ def test_mixed_sizes_and_formats_are_batched_by_size(tmp_path):
 
 
 def test_batches_by_size_groups_and_flushes():
-    items = [infer.LoadedTriplet(path=Path(str(i)),
-                                 images={"left": np.zeros((h, 4, 3), np.float32)})
-             for i, h in enumerate((2, 3, 2, 2, 3))]
+    items = [
+        infer.LoadedTriplet(path=Path(str(i)), images={"left": np.zeros((h, 4, 3), np.float32)})
+        for i, h in enumerate((2, 3, 2, 2, 3))
+    ]
     batches = [[int(t.path.name) for t in b] for b in infer.batches_by_size(items, 2)]
     assert batches == [[0, 2], [1, 4], [3]]
 
@@ -158,6 +160,7 @@ def test_exposure_matching_in_load_triplet(tmp_path):
     blurred = cv2.GaussianBlur(left, (0, 0), 2.0)
     y, x = np.meshgrid(np.linspace(-1, 1, 120), np.linspace(-1, 1, 200), indexing="ij")
     from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+
     dim = linear_to_srgb(srgb_to_linear(blurred) * 0.6 * (1 - 0.25 * (x**2 + y**2))[..., None])
     io.write_image(folder / "defocus.png", dim, bits=16)
     plain = infer.load_triplet(folder, ("defocus", "left"))
@@ -171,8 +174,9 @@ def test_exposure_matching_in_load_triplet(tmp_path):
 
 
 def test_evaluate_scores_the_test_split(dataset, tmp_path):
-    config = evaluate.EvaluateConfig(max_disparity_px=15.0, figure=tmp_path / "fig" / "grid.png",
-                                  figure_rows=2)
+    config = evaluate.EvaluateConfig(
+        max_disparity_px=15.0, figure=tmp_path / "fig" / "grid.png", figure_rows=2
+    )
     rep = evaluate.evaluate([dataset], [baselines.build_baseline("sgbm")], config)
     assert rep.triplets == 3 and rep.policy["split"] == "test"
     (result,) = rep.methods
@@ -180,7 +184,8 @@ def test_evaluate_scores_the_test_split(dataset, tmp_path):
     # independent check of one triplet: re-run and score it directly
     loaded = io.read_triplet(dataset / "test" / "0002", need_disparity=True)
     est = baselines.SGBMBaseline(max_disparity_px=15.0).predict(
-        {"left": loaded.left, "right": loaded.right})
+        {"left": loaded.left, "right": loaded.right}
+    )
     errors = metrics.image_errors(est, loaded.disparity, 15.0)
     assert result.per_image[0]["mae_px"] == pytest.approx(errors.mae_px, abs=1e-9)
     assert result.per_image[0]["valid_pixels"] == 48 * 96 // 2  # only the far plane < 15 px
@@ -199,8 +204,9 @@ def test_evaluate_reads_each_ground_truth_once(dataset, monkeypatch):
     monkeypatch.setattr(io, "read_pfm", counting_read_pfm)
     rep = evaluate.evaluate([dataset], [baselines.build_baseline("sgbm")])  # range from the data
     assert rep.methods[0].description["max_disparity_px"] == pytest.approx(21.0)
-    assert sorted(reads) == sorted(dataset / "test" / n / "disparity.pfm"
-                                   for n in ("0002", "0003", "0004"))
+    assert sorted(reads) == sorted(
+        dataset / "test" / n / "disparity.pfm" for n in ("0002", "0003", "0004")
+    )
 
 
 def test_evaluate_errors(dataset, tmp_path):
@@ -288,8 +294,11 @@ class _Planes:
 
 
 def _files(folder: Path) -> dict[str, bytes]:
-    return {p.relative_to(folder).as_posix(): p.read_bytes()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(folder).as_posix(): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 def _sequential_reference(triplets, method, out, shared=False):
@@ -321,9 +330,11 @@ def _without_timing(files: dict[str, bytes]) -> dict[str, object]:
 @pytest.mark.parametrize("batch_size,workers", [(1, 1), (2, 2), (4, 3)])
 @pytest.mark.parametrize("value_range", ["auto", "shared"])
 def test_pipelined_outputs_are_byte_identical_to_sequential_writes(
-        tmp_path, batch_size, workers, value_range):
-    triplets = [make_triplet(tmp_path / "in" / f"{i:04d}", h=40 + 8 * (i % 2), seed=i)
-                for i in range(5)]
+    tmp_path, batch_size, workers, value_range
+):
+    triplets = [
+        make_triplet(tmp_path / "in" / f"{i:04d}", h=40 + 8 * (i % 2), seed=i) for i in range(5)
+    ]
     _sequential_reference(triplets, _Planes(), tmp_path / "ref", value_range == "shared")
     config = infer.InferConfig(batch_size=batch_size, workers=workers, value_range=value_range)
     written = infer.infer(triplets, _Planes(), tmp_path / "out", config)

@@ -37,8 +37,9 @@ def ckpts(tmp_path_factory):
 
 @pytest.fixture
 def triplets(tmp_path):
-    return [make_triplet(tmp_path / "in" / f"t{i}", h=40 + 8 * (i == 2), w=72, seed=i)
-            for i in range(3)]
+    return [
+        make_triplet(tmp_path / "in" / f"t{i}", h=40 + 8 * (i == 2), w=72, seed=i) for i in range(3)
+    ]
 
 
 def test_infer_output_equals_the_model_prediction(ckpts, triplets, tmp_path):
@@ -132,8 +133,19 @@ def test_one_device_resolution_for_infer_and_train(monkeypatch):
 def test_cli_infer_prints_paths_and_maps_errors(ckpts, triplets, tmp_path, monkeypatch, capsys):
     runner = CliRunner()
     out = tmp_path / "cli-out"
-    args = ["-q", "infer", *map(str, triplets), "--model", str(ckpts["fusion"]), "--out",
-            str(out), "--precision", "fp32", "--range", "0:40"]
+    args = [
+        "-q",
+        "infer",
+        *map(str, triplets),
+        "--model",
+        str(ckpts["fusion"]),
+        "--out",
+        str(out),
+        "--precision",
+        "fp32",
+        "--range",
+        "0:40",
+    ]
     result = runner.invoke(cli.cli, args)
     assert result.exit_code == 0, result.output
     lines = result.stdout.splitlines()
@@ -141,8 +153,10 @@ def test_cli_infer_prints_paths_and_maps_errors(ckpts, triplets, tmp_path, monke
     assert runner.invoke(cli.cli, args).stdout == result.stdout  # all done: the same list
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
-    monkeypatch.setattr("sys.argv", ["hdfd", "infer", str(triplets[0]), "--model", str(bad),
-                                     "--out", str(tmp_path / "o")])
+    monkeypatch.setattr(
+        "sys.argv",
+        ["hdfd", "infer", str(triplets[0]), "--model", str(bad), "--out", str(tmp_path / "o")],
+    )
     with pytest.raises(SystemExit) as info:
         cli.main()
     assert info.value.code == 1
@@ -156,10 +170,26 @@ def test_evaluate_models_and_baseline(ckpts, tmp_path):
         make_triplet(root / "test" / f"{i:04d}", h=40, w=72, seed=i)
     make_triplet(root / "train" / "0000", h=40, w=72, seed=9)
     runner = CliRunner()
-    result = runner.invoke(cli.cli, [
-        "-q", "evaluate", str(root), "--model", str(ckpts["fusion"]), "--model",
-        str(ckpts["stereo"]), "--baseline", "sgbm", "--format", "markdown",
-        "--figure", str(tmp_path / "grid.png"), "--device", "cpu"])
+    result = runner.invoke(
+        cli.cli,
+        [
+            "-q",
+            "evaluate",
+            str(root),
+            "--model",
+            str(ckpts["fusion"]),
+            "--model",
+            str(ckpts["stereo"]),
+            "--baseline",
+            "sgbm",
+            "--format",
+            "markdown",
+            "--figure",
+            str(tmp_path / "grid.png"),
+            "--device",
+            "cpu",
+        ],
+    )
     assert result.exit_code == 0, result.output
     rows = [line for line in result.stdout.splitlines() if line.startswith("| ")][1:]
     assert [r.split("|")[1].strip() for r in rows] == ["fusion", "stereo", "sgbm"]
@@ -173,12 +203,26 @@ def test_cli_infer_reads_a_dslr_raw_triplet(ckpts, tmp_path):
 
     folder = tmp_path / "raw" / "scene"
     folder.mkdir(parents=True)
-    for name, counts in (("left", (1000, 2000, 1400)), ("right", (900, 1900, 1300)),
-                         ("defocus", (1100, 2100, 1500))):
+    for name, counts in (
+        ("left", (1000, 2000, 1400)),
+        ("right", (900, 1900, 1300)),
+        ("defocus", (1100, 2100, 1500)),
+    ):
         write_dng(folder / f"{name}.dng", bayer(counts, height=70, width=90))
-    result = CliRunner().invoke(cli.cli, ["-q", "infer", str(folder), "--model",
-                                          str(ckpts["fusion"]), "--out", str(tmp_path / "out"),
-                                          "--precision", "fp32"])
+    result = CliRunner().invoke(
+        cli.cli,
+        [
+            "-q",
+            "infer",
+            str(folder),
+            "--model",
+            str(ckpts["fusion"]),
+            "--out",
+            str(tmp_path / "out"),
+            "--precision",
+            "fp32",
+        ],
+    )
     assert result.exit_code == 0, result.output
     disparity = io.read_pfm(tmp_path / "out" / "scene" / "disparity.pfm")
     assert disparity.shape == (70, 90) and np.isfinite(disparity).all()

@@ -117,8 +117,9 @@ def test_keep_going_in_the_library_counts_inputs_missing_up_front(ten, tmp_path)
     seen = []
     config = infer.InferConfig(keep_going=True)
     with pytest.raises(IncompleteRunError, match="1 of 10 triplets failed") as info:
-        infer.infer([ten], baselines.SGBMBaseline(30.0), tmp_path / "out", config,
-                    on_triplet=seen.append)
+        infer.infer(
+            [ten], baselines.SGBMBaseline(30.0), tmp_path / "out", config, on_triplet=seen.append
+        )
     assert [f.name for f, _ in info.value.failed] == ["0002"]
     assert "missing right image" in info.value.failed[0][1]
     assert sum(1 for o in seen if o.files) == 9
@@ -128,7 +129,10 @@ def test_quoted_globs_are_expanded(ten, tmp_path, hdfd):
     result = hdfd("infer", str(ten / "000[1-3]"), "--out", tmp_path / "out")
     assert result.exit_code == 0, result.output
     assert {Path(line).parent.name for line in result.stdout.splitlines()} == {
-        "0001", "0002", "0003"}
+        "0001",
+        "0002",
+        "0003",
+    }
     result = hdfd("infer", str(ten / "nothing*"), "--out", tmp_path / "out")
     assert result.exit_code == 1 and "matches this pattern" in result.stderr
     assert io.expand_globs([ten / "0004"]) == [ten / "0004"]
@@ -136,22 +140,33 @@ def test_quoted_globs_are_expanded(ten, tmp_path, hdfd):
 
 def test_environment_variables(ten, tmp_path, hdfd):
     one = ten / "0000"
-    ok = hdfd("infer", one, "--out", tmp_path / "env", env={
-        "HDFD_MODEL": "stereo", "HDFD_DEVICE": "cpu", "HDFD_PRECISION": "fp32",
-        "HDFD_WORKERS": "1"})
+    ok = hdfd(
+        "infer",
+        one,
+        "--out",
+        tmp_path / "env",
+        env={
+            "HDFD_MODEL": "stereo",
+            "HDFD_DEVICE": "cpu",
+            "HDFD_PRECISION": "fp32",
+            "HDFD_WORKERS": "1",
+        },
+    )
     assert ok.exit_code == 0, ok.stderr
     side = io.read_json(tmp_path / "env" / "0000" / infer.SIDECAR)
     assert side["model"]["source"] == "stereo" and side["precision"] == "fp32"
-    flag_wins = hdfd("infer", one, "--out", tmp_path / "flag", "--model", "dfd",
-                     env={"HDFD_MODEL": "stereo"})
+    flag_wins = hdfd(
+        "infer", one, "--out", tmp_path / "flag", "--model", "dfd", env={"HDFD_MODEL": "stereo"}
+    )
     assert io.read_json(tmp_path / "flag" / "0000" / infer.SIDECAR)["model"]["arch"] == "dfd"
     assert flag_wins.exit_code == 0
     bad = hdfd("infer", one, "--out", tmp_path / "bad", env={"HDFD_DEVICE": "tpu"})
     assert bad.exit_code == 1 and "unknown device 'tpu'" in bad.stderr
     bad = hdfd("infer", one, "--out", tmp_path / "bad", env={"HDFD_WORKERS": "0"})
     assert bad.exit_code == 2 and "HDFD_WORKERS" in bad.stderr
-    old_name = hdfd("infer", one, "--out", tmp_path / "old",
-                    env={"HDFD_INFER_MODEL_SPEC": "nosuch"})
+    old_name = hdfd(
+        "infer", one, "--out", tmp_path / "old", env={"HDFD_INFER_MODEL_SPEC": "nosuch"}
+    )
     assert old_name.exit_code == 0  # the undocumented internal names are gone
     readme = README.read_text(encoding="utf-8")
     for name in cli.ENVIRONMENT:

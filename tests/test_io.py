@@ -203,8 +203,9 @@ def test_disparity_png_float32_and_float64_code_alike(tmp_path):
     d[0, :8] = [np.nan, np.inf, -np.inf, -1.0, 0.0, 1e-4, 255.998, 3e38]
     d[1, :4] = [0.5 / 256, 1.5 / 256, 2.5 / 256, 65535 / 256]  # rounding ties
     a = cv2.imread(str(io.write_disparity_png(tmp_path / "a.png", d)), cv2.IMREAD_UNCHANGED)
-    b = cv2.imread(str(io.write_disparity_png(tmp_path / "b.png", d.astype(np.float64))),
-                   cv2.IMREAD_UNCHANGED)
+    b = cv2.imread(
+        str(io.write_disparity_png(tmp_path / "b.png", d.astype(np.float64))), cv2.IMREAD_UNCHANGED
+    )
     np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(a[0, :8], [0, 0, 0, 0, 0, 1, 65535, 65535])
     np.testing.assert_array_equal(a[1, :4], [1, 2, 2, 65535])  # 0.5 → 0 → kept valid as 1

@@ -25,8 +25,20 @@ def _run(monkeypatch, *argv) -> int:
 
 def _extract_white_pair(monkeypatch, files: dict, out, views: int) -> int:
     """lf-extract a left/right pair with their own white images (files L, R, Lw, Rw)."""
-    return _run(monkeypatch, "lf-extract", files["L"], files["R"], "--out", out, "--views",
-                views, "--white-left", files["Lw"], "--white-right", files["Rw"])
+    return _run(
+        monkeypatch,
+        "lf-extract",
+        files["L"],
+        files["R"],
+        "--out",
+        out,
+        "--views",
+        views,
+        "--white-left",
+        files["Lw"],
+        "--white-right",
+        files["Rw"],
+    )
 
 
 @pytest.fixture(scope="module")

@@ -14,25 +14,40 @@ PAPER = Path(__file__).resolve().parent.parent / "examples" / "paper"
 
 
 def _row(method: str, mae_px: float, bad1: float = 50.0) -> dict:
-    return {"method": method, "mae_px": mae_px, "bad_1px_pct": bad1, "bad_3px_pct": 10.0,
-            "bad_5px_pct": 5.0, "seconds_per_image": 0.1}
+    return {
+        "method": method,
+        "mae_px": mae_px,
+        "bad_1px_pct": bad1,
+        "bad_3px_pct": 10.0,
+        "bad_5px_pct": 5.0,
+        "seconds_per_image": 0.1,
+    }
 
 
 def _seed_table(tmp_path: Path, rows: list[dict]) -> subprocess.CompletedProcess:
-    report = {"rows": rows, "triplets": 3,
-              "policy": {"averaging": "per image, then mean over images (equal weight)"}}
+    report = {
+        "rows": rows,
+        "triplets": 3,
+        "policy": {"averaging": "per image, then mean over images (equal weight)"},
+    }
     path = tmp_path / "seeds.json"
     path.write_text(json.dumps(report), encoding="utf-8")
-    return subprocess.run([sys.executable, str(PAPER / "seed_table.py"), str(path)],
-                          capture_output=True, text=True)
+    return subprocess.run(
+        [sys.executable, str(PAPER / "seed_table.py"), str(path)], capture_output=True, text=True
+    )
 
 
 def test_seed_table_means_spreads_and_order(tmp_path):
-    done = _seed_table(tmp_path, [
-        _row("fusion", 2.0, bad1=40.0), _row("fusion-nointer", 2.1),
-        _row("fusion.s1", 2.4, bad1=60.0), _row("fusion-nointer.s1", 2.2),
-        _row("fusion.s12", 2.3),
-    ])
+    done = _seed_table(
+        tmp_path,
+        [
+            _row("fusion", 2.0, bad1=40.0),
+            _row("fusion-nointer", 2.1),
+            _row("fusion.s1", 2.4, bad1=60.0),
+            _row("fusion-nointer.s1", 2.2),
+            _row("fusion.s12", 2.3),
+        ],
+    )
     assert done.returncode == 0, done.stderr
     lines = done.stdout.splitlines()
     nointer, fusion = lines[2], lines[3]  # nointer's mean 2.15 < fusion's 2.233
@@ -51,19 +66,33 @@ def test_seed_table_refuses_a_seed_twice(tmp_path):
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
 def test_makefile_seed_runs_train_each_arch_with_its_seed(tmp_path):
     done = subprocess.run(
-        ["make", "-n", "-C", str(PAPER), f"OUT={tmp_path}", "SEEDS=1 7",
-         "SEED_ARCHS=fusion fusion-nointer", "seeds"],
-        capture_output=True, text=True)
+        [
+            "make",
+            "-n",
+            "-C",
+            str(PAPER),
+            f"OUT={tmp_path}",
+            "SEEDS=1 7",
+            "SEED_ARCHS=fusion fusion-nointer",
+            "seeds",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert done.returncode == 0, done.stderr
     trains = [line for line in done.stdout.splitlines() if " train " in line]
 
     def option(line: str, name: str) -> str:
         return line.split(f"--{name} ")[1].split()[0]
 
-    seeded = {(option(t, "arch"), option(t, "seed"), option(t, "out")) for t in trains
-              if "--seed" in t}
-    assert seeded == {(a, s, str(tmp_path / "seeds" / f"{a}.s{s}"))
-                      for a in ("fusion", "fusion-nointer") for s in ("1", "7")}
+    seeded = {
+        (option(t, "arch"), option(t, "seed"), option(t, "out")) for t in trains if "--seed" in t
+    }
+    assert seeded == {
+        (a, s, str(tmp_path / "seeds" / f"{a}.s{s}"))
+        for a in ("fusion", "fusion-nointer")
+        for s in ("1", "7")
+    }
     # seed 0 is Table 1's own run folder, trained once for both tables
     main_runs = {(option(t, "arch"), option(t, "out")) for t in trains if "--seed" not in t}
     assert main_runs == {(a, str(tmp_path / "runs" / a)) for a in ("fusion", "fusion-nointer")}
@@ -102,9 +131,16 @@ def test_cue_ablation_replaces_one_image_and_scores_each_condition(tmp_path):
     rng = np.random.default_rng(0)
     for name in ("0000", "0001"):
         left = rng.random((32, 64, 3)).astype(np.float32)
-        io.write_triplet(tmp_path / "data" / "test" / name, io.Triplet(
-            left=left, right=left, defocus=cv2.GaussianBlur(left, (0, 0), 2.0),
-            disparity=np.full((32, 64), 3.0, np.float32)), bits=16)
+        io.write_triplet(
+            tmp_path / "data" / "test" / name,
+            io.Triplet(
+                left=left,
+                right=left,
+                defocus=cv2.GaussianBlur(left, (0, 0), 2.0),
+                disparity=np.full((32, 64), 3.0, np.float32),
+            ),
+            bits=16,
+        )
     triplets = io.find_triplets([tmp_path / "data"], split="test")
     maes = cues.cue_maes(_BlurMeter(), triplets)
     assert maes["no blur"] == pytest.approx(3.0, abs=1e-6)  # predicts 0 px against 3 px

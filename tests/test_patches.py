@@ -76,9 +76,9 @@ def test_patches_are_crops_of_the_decoded_images(triplets):
     sample = data[5]
     assert set(sample) == {"defocus", "left", "right", "disparity"}
     assert sample["left"].shape == (3, 64, 64) and sample["disparity"].shape == (1, 64, 64)
-    expected = _coded_image(0)[y:y + 64, x:x + 64].transpose(2, 0, 1)
+    expected = _coded_image(0)[y : y + 64, x : x + 64].transpose(2, 0, 1)
     np.testing.assert_allclose(sample["left"].numpy(), expected, atol=1e-7)
-    expected_right = _coded_image(1)[y:y + 64, x:x + 64].transpose(2, 0, 1)
+    expected_right = _coded_image(1)[y : y + 64, x : x + 64].transpose(2, 0, 1)
     np.testing.assert_allclose(sample["right"].numpy(), expected_right, atol=1e-7)
 
 
@@ -107,8 +107,9 @@ def test_flips_mirror_images_and_disparity_together(triplets):
     for name in ("defocus", "left", "disparity"):
         np.testing.assert_array_equal(flipped[name].numpy(), base[name].numpy()[:, ::-1, ::-1])
     key = _find_key(3, (False, True))
-    np.testing.assert_array_equal(flipping[key]["left"].numpy(),
-                                  plain[key[1]]["left"].numpy()[:, ::-1, :])
+    np.testing.assert_array_equal(
+        flipping[key]["left"].numpy(), plain[key[1]]["left"].numpy()[:, ::-1, :]
+    )
 
 
 def test_stereo_never_flips_horizontally(triplets):
@@ -118,8 +119,9 @@ def test_stereo_never_flips_horizontally(triplets):
     key = _find_key(1, (True, False))
     np.testing.assert_array_equal(stereo[key]["right"].numpy(), plain[key[1]]["right"].numpy())
     key = _find_key(1, (True, True))
-    np.testing.assert_array_equal(stereo[key]["right"].numpy(),
-                                  plain[key[1]]["right"].numpy()[:, ::-1, :])
+    np.testing.assert_array_equal(
+        stereo[key]["right"].numpy(), plain[key[1]]["right"].numpy()[:, ::-1, :]
+    )
 
 
 def test_flips_depend_on_seed_epoch_index_only():
@@ -131,8 +133,7 @@ def test_flips_depend_on_seed_epoch_index_only():
 def _batches(data, workers, seed=0, epoch=1):
     sampler = EpochSampler(data, seed=seed)
     sampler.set_epoch(epoch)
-    loader = DataLoader(data, batch_size=3, sampler=sampler, num_workers=workers,
-                        drop_last=True)
+    loader = DataLoader(data, batch_size=3, sampler=sampler, num_workers=workers, drop_last=True)
     return [b["left"] for b in loader]
 
 
@@ -168,9 +169,11 @@ def test_sampler_shards_match_a_doubled_batch(triplets):
     batch = 2
     single_keys, rank_keys = list(single), [list(r) for r in ranks]
     for step in range(len(data) // (2 * batch)):
-        union = rank_keys[0][step * batch:(step + 1) * batch] + \
-            rank_keys[1][step * batch:(step + 1) * batch]
-        assert sorted(union) == sorted(single_keys[step * 2 * batch:(step + 1) * 2 * batch])
+        union = (
+            rank_keys[0][step * batch : (step + 1) * batch]
+            + rank_keys[1][step * batch : (step + 1) * batch]
+        )
+        assert sorted(union) == sorted(single_keys[step * 2 * batch : (step + 1) * 2 * batch])
     single.set_skip(5)
     assert list(single) == single_keys[5:] and len(single) == len(data) - 5
 

@@ -75,8 +75,10 @@ def test_shipped_hybrid_in_bf16_agrees_with_fp32():
     base = rng.random((96, 160, 3), dtype=np.float32)
     right = np.roll(base, -6, axis=1)
     images = {"left": base, "right": right, "defocus": base, "optics": np.array([6.0, 0.1])}
-    out = {p: resolve_model("hybrid", device="cpu", precision=p).predict(images)
-           for p in ("fp32", "bf16")}
+    out = {
+        p: resolve_model("hybrid", device="cpu", precision=p).predict(images)
+        for p in ("fp32", "bf16")
+    }
     assert np.isfinite(out["bf16"]).all()
     assert abs(float(np.abs(out["bf16"] - 6).mean()) - float(np.abs(out["fp32"] - 6).mean())) < 0.1
 
@@ -98,13 +100,30 @@ def test_bf16_autocast_training_step_every_family(arch, tmp_path):
     for split, count in (("train", 2), ("test", 1)):
         for i in range(count):
             image = rng.random((64, 128, 3), dtype=np.float32)
-            write_triplet(tmp_path / "data" / split / f"s{i}", Triplet(
-                left=image, right=np.roll(image, -3, axis=1), defocus=image,
-                disparity=np.full((64, 128), 3.0, np.float32),
-                meta={"focus_disparity_px": 3.0, "K": 0.1}))
-    config = TrainConfig(arch=arch, preset="tiny", steps=2, batch_size=2, patch_width=64,
-                         patch_height=64, patch_stride=64, workers=0, save_every=1,
-                         log_every=1, precision="bf16", val_limit=1)
+            write_triplet(
+                tmp_path / "data" / split / f"s{i}",
+                Triplet(
+                    left=image,
+                    right=np.roll(image, -3, axis=1),
+                    defocus=image,
+                    disparity=np.full((64, 128), 3.0, np.float32),
+                    meta={"focus_disparity_px": 3.0, "K": 0.1},
+                ),
+            )
+    config = TrainConfig(
+        arch=arch,
+        preset="tiny",
+        steps=2,
+        batch_size=2,
+        patch_width=64,
+        patch_height=64,
+        patch_stride=64,
+        workers=0,
+        save_every=1,
+        log_every=1,
+        precision="bf16",
+        val_limit=1,
+    )
     result = train([tmp_path / "data"], tmp_path / "run", config)
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved["precision"] == "bf16" and math.isfinite(result.train_loss)
@@ -165,7 +184,19 @@ def test_a_failed_train_start_leaves_no_run_folder(tmp_path):
 
     (tmp_path / "data" / "train").mkdir(parents=True)
     run = tmp_path / "runs" / "new"
-    result = CliRunner().invoke(cli.cli, ["-q", "train", str(tmp_path / "data"), "--out",
-                                          str(run), "--arch", "dfd", "--preset", "tiny"])
+    result = CliRunner().invoke(
+        cli.cli,
+        [
+            "-q",
+            "train",
+            str(tmp_path / "data"),
+            "--out",
+            str(run),
+            "--arch",
+            "dfd",
+            "--preset",
+            "tiny",
+        ],
+    )
     assert result.exit_code != 0
     assert not run.exists()

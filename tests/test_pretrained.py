@@ -26,9 +26,16 @@ def _triplet(path, seed: int = 0, height: int = 64, width: int = 128):
     left = left[:, :width]
     defocus = (left + np.roll(left, 1, axis=1) + np.roll(left, 1, axis=0)) / 3
     disparity = np.full((height, width), 4.0, np.float32)
-    io.write_triplet(path, io.Triplet(left=left, right=np.ascontiguousarray(right),
-                                      defocus=defocus.astype(np.float32), disparity=disparity,
-                                      meta={"generated": "test_pretrained"}))
+    io.write_triplet(
+        path,
+        io.Triplet(
+            left=left,
+            right=np.ascontiguousarray(right),
+            defocus=defocus.astype(np.float32),
+            disparity=disparity,
+            meta={"generated": "test_pretrained"},
+        ),
+    )
     return path
 
 
@@ -52,8 +59,9 @@ def test_shipped_name_loads_and_runs(tmp_path, name):
     assert method.name == name and method.info["arch"] == name
     assert method.inputs == tuple(INPUTS[name])
     _triplet(tmp_path / "t" / "0000")
-    written = infer_lib.infer([tmp_path / "t"], method, tmp_path / "out",
-                              infer_lib.InferConfig(workers=1), progress=False)
+    written = infer_lib.infer(
+        [tmp_path / "t"], method, tmp_path / "out", infer_lib.InferConfig(workers=1), progress=False
+    )
     pfm = next(p for p in written if p.name == "disparity.pfm")
     disparity = io.read_pfm(pfm)
     assert disparity.shape == (64, 128) and np.isfinite(disparity).all()
@@ -79,9 +87,20 @@ def test_paths_still_resolve_and_best_pt_is_named_after_its_run(tmp_path):
 
 def test_infer_cli_uses_shipped_hybrid_by_default(tmp_path):
     _triplet(tmp_path / "t" / "0000")
-    result = CliRunner().invoke(cli.cli, ["-q", "infer", str(tmp_path / "t"), "--out",
-                                          str(tmp_path / "out"), "--device", "cpu",
-                                          "--workers", "1"])
+    result = CliRunner().invoke(
+        cli.cli,
+        [
+            "-q",
+            "infer",
+            str(tmp_path / "t"),
+            "--out",
+            str(tmp_path / "out"),
+            "--device",
+            "cpu",
+            "--workers",
+            "1",
+        ],
+    )
     assert result.exit_code == 0, result.output
     sidecar = io.read_json(tmp_path / "out" / "0000" / "disparity.json")
     assert sidecar["model"]["source"] == "hybrid" and sidecar["model"]["arch"] == "hybrid"
@@ -91,8 +110,9 @@ def test_evaluate_labels_tell_a_run_from_the_shipped_model(tmp_path):
     import shutil
 
     _triplet(tmp_path / "data" / "test" / "0000", height=32, width=64)
-    io.write_pfm(tmp_path / "data" / "test" / "0000" / "disparity.pfm",
-                 np.full((32, 64), 4.0, np.float32))
+    io.write_pfm(
+        tmp_path / "data" / "test" / "0000" / "disparity.pfm", np.full((32, 64), 4.0, np.float32)
+    )
     run = tmp_path / "runs" / "dfd"
     run.mkdir(parents=True)
     shutil.copy(methods.PRETRAINED_DIR / "dfd.safetensors", run / "best.safetensors")
@@ -104,11 +124,24 @@ def test_evaluate_labels_tell_a_run_from_the_shipped_model(tmp_path):
     assert [m.name for m in twice] == ["dfd (shipped)", "dfd (shipped)#2"]
     labelled = methods.resolve_model(ckpt, "cpu", label="dfd")
     assert [m.name for m in methods.distinct_names([labelled, both[1]])] == [
-        "dfd", "dfd (shipped)"]  # a label the user gave is kept
+        "dfd",
+        "dfd (shipped)",
+    ]  # a label the user gave is kept
 
     runner = CliRunner()
-    args = ["-q", "evaluate", str(tmp_path / "data"), "--model", ckpt, "--model", "dfd",
-            "--device", "cpu", "--format", "csv"]
+    args = [
+        "-q",
+        "evaluate",
+        str(tmp_path / "data"),
+        "--model",
+        ckpt,
+        "--model",
+        "dfd",
+        "--device",
+        "cpu",
+        "--format",
+        "csv",
+    ]
     result = runner.invoke(cli.cli, [*args, "--label", "mine", "--label", "shipped"])
     assert result.exit_code == 0, result.output
     assert [r.split(",")[0] for r in result.stdout.splitlines()[1:]] == ["mine", "shipped"]

@@ -20,12 +20,16 @@ def _report(nan_method=False):
     results = []
     for name, noise in (("good", 0.5), ("noisy", 4.0)):
         per = [metrics.image_errors(g + rng.normal(0, noise, g.shape), g) for g in gt]
-        results.append(report.MethodResult(
-            name=name, description={"noise": noise},
-            summary=metrics.summarize(per, "image"), pooled=metrics.summarize(per, "pixel"),
-            seconds_per_image=0.0123,
-            per_image=[{"triplet": f"t{i}", "mae_px": e.mae_px} for i, e in enumerate(per)],
-        ))
+        results.append(
+            report.MethodResult(
+                name=name,
+                description={"noise": noise},
+                summary=metrics.summarize(per, "image"),
+                pooled=metrics.summarize(per, "pixel"),
+                seconds_per_image=0.0123,
+                per_image=[{"triplet": f"t{i}", "mae_px": e.mae_px} for i, e in enumerate(per)],
+            )
+        )
     if nan_method:
         empty = metrics.summarize([], "image")
         results.append(report.MethodResult("empty", {}, empty, empty, float("nan")))
@@ -66,8 +70,11 @@ def test_figure_grid_layout_and_error_tiles(tmp_path):
     scored = metrics.evaluation_mask(gt)
     rgb = np.random.default_rng(1).random((h, w, 3)).astype(np.float32)
     sample = report.FigureSample(
-        name="0001", inputs={"left": rgb, "right": rgb}, ground_truth_px=gt,
-        estimates_px={"perfect": gt.copy(), "off": gt + 10.0}, scored=scored,
+        name="0001",
+        inputs={"left": rgb, "right": rgb},
+        ground_truth_px=gt,
+        estimates_px={"perfect": gt.copy(), "off": gt + 10.0},
+        scored=scored,
     )
     grid = report.figure_grid([sample, sample], tile_width=80)
     tile_h = 60
@@ -89,9 +96,16 @@ def test_figure_grid_shares_one_disparity_range_with_a_colour_bar():
     near = np.tile(np.linspace(5, 45, w, dtype=np.float32), (h, 1))
     far = np.clip(near, None, 25.0)
     rgb = np.full((h, w, 3), 0.95, np.float32)  # a bright tile: labels must stay readable
-    samples = [report.FigureSample(name=f"row{i}", inputs={"left": rgb}, ground_truth_px=gt,
-                                   estimates_px={"m": gt}, scored=np.isfinite(gt))
-               for i, gt in enumerate((far, near))]
+    samples = [
+        report.FigureSample(
+            name=f"row{i}",
+            inputs={"left": rgb},
+            ground_truth_px=gt,
+            estimates_px={"m": gt},
+            scored=np.isfinite(gt),
+        )
+        for i, gt in enumerate((far, near))
+    ]
     grid = report.figure_grid(samples, tile_width=80)
     tile_h, top = 60, 24
     far_gt = grid[top : top + tile_h, 80:160]

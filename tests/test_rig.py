@@ -39,8 +39,9 @@ def _view(K, D, R_c, T_c):
     origin = -R_c.T @ T_c
     s = (PLANE_Z_M - origin[2]) / rays[2]
     px, py = origin[0] + s * rays[0], origin[1] + s * rays[1]
-    value = 0.1 + sum(0.8 * np.exp(-((px - bx) ** 2 + (py - by) ** 2) / (2 * SIGMA_M**2))
-                      for bx, by in BLOBS_M)
+    value = 0.1 + sum(
+        0.8 * np.exp(-((px - bx) ** 2 + (py - by) ** 2) / (2 * SIGMA_M**2)) for bx, by in BLOBS_M
+    )
     grey = value.reshape(H, W).astype(np.float32)
     return np.stack([grey, 0.9 * grey, 0.8 * grey], axis=2)
 
@@ -56,8 +57,9 @@ def _blob_centres(image):
         if len(xs) < 10 or xs.min() == 0 or ys.min() == 0 or xs.max() == W - 1 or ys.max() == H - 1:
             continue  # cut by the border: the centroid would be biased
         weight = grey[ys, xs] - 0.1
-        centres.append((float((xs * weight).sum() / weight.sum()),
-                        float((ys * weight).sum() / weight.sum())))
+        centres.append(
+            (float((xs * weight).sum() / weight.sum()), float((ys * weight).sum() / weight.sum()))
+        )
     return np.array(centres)
 
 
@@ -84,23 +86,39 @@ def photos(tmp_path):
 
 def _write_yaml(path):
     storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-    for name, value in (("K1", K1), ("D1", D1[None]), ("K2", K2), ("D2", D2[None]), ("R", R),
-                        ("T", T[:, None])):
+    for name, value in (
+        ("K1", K1),
+        ("D1", D1[None]),
+        ("K2", K2),
+        ("D2", D2[None]),
+        ("R", R),
+        ("T", T[:, None]),
+    ):
         storage.write(name, value)
     storage.release()
     return path
 
 
 def test_rectify_a_rotated_shifted_rig_rows_match(photos, tmp_path):
-    raw_pairs = _match(_blob_centres(io.read_image(photos["L"])),
-                       _blob_centres(io.read_image(photos["R"])), 14.4)
+    raw_pairs = _match(
+        _blob_centres(io.read_image(photos["L"])), _blob_centres(io.read_image(photos["R"])), 14.4
+    )
     raw_rows = max(abs(a[1] - b[1]) for a, b in raw_pairs)
     assert raw_rows > 2.0  # the unrectified rig really is off by pixels
 
     calibration = _write_yaml(tmp_path / "stereo.yml")
-    result = CliRunner().invoke(cli.cli, [
-        "rectify", str(calibration), str(photos["L"]), str(photos["R"]), str(photos["L_blur"]),
-        "--out", str(tmp_path / "t")])
+    result = CliRunner().invoke(
+        cli.cli,
+        [
+            "rectify",
+            str(calibration),
+            str(photos["L"]),
+            str(photos["R"]),
+            str(photos["L_blur"]),
+            "--out",
+            str(tmp_path / "t"),
+        ],
+    )
     assert result.exit_code == 0, result.output
     triplet = io.read_triplet(tmp_path / "t")
     camera = rig.camera_from_meta(triplet.meta)
@@ -119,12 +137,25 @@ def test_rectify_a_rotated_shifted_rig_rows_match(photos, tmp_path):
 
 
 def test_calibration_json_forms_and_errors(tmp_path):
-    plain = {"K1": K1.tolist(), "D1": D1.tolist(), "K2": K2.tolist(), "D2": D2.tolist(),
-             "R": R.tolist(), "T": T.tolist()}
+    plain = {
+        "K1": K1.tolist(),
+        "D1": D1.tolist(),
+        "K2": K2.tolist(),
+        "D2": D2.tolist(),
+        "R": R.tolist(),
+        "T": T.tolist(),
+    }
     (tmp_path / "plain.json").write_text(json.dumps(plain))
-    opencv = {k: {"type_id": "opencv-matrix", "rows": np.atleast_2d(v).shape[0],
-                  "cols": np.atleast_2d(v).shape[1], "dt": "d",
-                  "data": np.ravel(v).tolist()} for k, v in plain.items()}
+    opencv = {
+        k: {
+            "type_id": "opencv-matrix",
+            "rows": np.atleast_2d(v).shape[0],
+            "cols": np.atleast_2d(v).shape[1],
+            "dt": "d",
+            "data": np.ravel(v).tolist(),
+        }
+        for k, v in plain.items()
+    }
     (tmp_path / "opencv.json").write_text(json.dumps(opencv))
     for name in ("plain.json", "opencv.json"):
         calibration = rig.read_calibration(tmp_path / name)
@@ -140,8 +171,10 @@ def test_calibration_json_forms_and_errors(tmp_path):
         rig.rectify_maps(rig.read_calibration(tmp_path / "swapped.json"), (W, H))
     (tmp_path / "broken.json").write_text("{nope")
     runner = CliRunner()
-    result = runner.invoke(cli.cli, ["rectify", str(tmp_path / "broken.json"), "a", "b", "c",
-                                     "--out", str(tmp_path / "o")])
+    result = runner.invoke(
+        cli.cli,
+        ["rectify", str(tmp_path / "broken.json"), "a", "b", "c", "--out", str(tmp_path / "o")],
+    )
     assert "broken.json: not valid JSON" in str(result.exception)
 
 
@@ -154,11 +187,22 @@ def _tilted_plane_triplet(folder, f_px=200.0, baseline_m=0.1):
     c = baseline_m / wall_m * (n[2] * f_px - n[0] * cx - n[1] * cy)
     texture = scenes.make_texture("noise", 3, h_px, w_px)
     views = scenes.render_stereo(scenes.plane_scene(texture, c, slope_x=a, slope_y=b))
-    io.write_triplet(folder, io.Triplet(
-        left=views.left, right=views.right, defocus=cv2.GaussianBlur(views.left, (0, 0), 1.0),
-        disparity=views.disparity_left,
-        meta={"camera": {"focal_length_px": f_px, "baseline_m": baseline_m,
-                         "principal_point_px": [cx, cy]}}))
+    io.write_triplet(
+        folder,
+        io.Triplet(
+            left=views.left,
+            right=views.right,
+            defocus=cv2.GaussianBlur(views.left, (0, 0), 1.0),
+            disparity=views.disparity_left,
+            meta={
+                "camera": {
+                    "focal_length_px": f_px,
+                    "baseline_m": baseline_m,
+                    "principal_point_px": [cx, cy],
+                }
+            },
+        ),
+    )
     ys, xs = np.mgrid[0:h_px, 0:w_px].astype(np.float64)
     depth_m = wall_m / (n[0] * (xs - cx) / f_px + n[1] * (ys - cy) / f_px + n[2])
     return views.disparity_left, depth_m, (n, wall_m)
@@ -191,10 +235,15 @@ def _read_ply(path):
 def test_depth_and_point_cloud_match_the_scene(tmp_path):
     disparity, depth_true, (normal, wall_m) = _tilted_plane_triplet(tmp_path / "in" / "wall")
     out = tmp_path / "out"
-    written = infer.infer([tmp_path / "in"], _Oracle(disparity), out,
-                          infer.InferConfig(depth=True))
-    assert [p.name for p in written] == ["disparity.pfm", "disparity.png", "depth.pfm",
-                                         "points.ply", "disparity_color.png", "disparity.json"]
+    written = infer.infer([tmp_path / "in"], _Oracle(disparity), out, infer.InferConfig(depth=True))
+    assert [p.name for p in written] == [
+        "disparity.pfm",
+        "disparity.png",
+        "depth.pfm",
+        "points.ply",
+        "disparity_color.png",
+        "disparity.json",
+    ]
     depth = io.read_pfm(out / "wall" / "depth.pfm")
     assert np.isfinite(depth).mean() > 0.99
     relative = np.abs(depth - depth_true) / depth_true
@@ -217,17 +266,44 @@ def test_depth_needs_a_camera(tmp_path):
 
     make_triplet(tmp_path / "in" / "t")
     runner = CliRunner()
-    result = runner.invoke(cli.cli, ["-q", "infer", str(tmp_path / "in"), "--out",
-                                     str(tmp_path / "out"), "--depth", "--model", "stereo"])
+    result = runner.invoke(
+        cli.cli,
+        [
+            "-q",
+            "infer",
+            str(tmp_path / "in"),
+            "--out",
+            str(tmp_path / "out"),
+            "--depth",
+            "--model",
+            "stereo",
+        ],
+    )
     assert isinstance(result.exception, InputError)
     assert "depth needs the focal length" in str(result.exception)
-    result = runner.invoke(cli.cli, ["-q", "infer", str(tmp_path / "in"), "--out",
-                                     str(tmp_path / "out"), "--depth", "--model", "stereo",
-                                     "--focal-length", "500", "--baseline", "0.1"])
+    result = runner.invoke(
+        cli.cli,
+        [
+            "-q",
+            "infer",
+            str(tmp_path / "in"),
+            "--out",
+            str(tmp_path / "out"),
+            "--depth",
+            "--model",
+            "stereo",
+            "--focal-length",
+            "500",
+            "--baseline",
+            "0.1",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert len(result.stdout.splitlines()) == 6
-    again = runner.invoke(cli.cli, ["-q", "infer", str(tmp_path / "in"), "--out",
-                                    str(tmp_path / "out"), "--model", "stereo"])
+    again = runner.invoke(
+        cli.cli,
+        ["-q", "infer", str(tmp_path / "in"), "--out", str(tmp_path / "out"), "--model", "stereo"],
+    )
     assert len(again.stdout.splitlines()) == 4  # the same outputs, without asking for depth
 
 
@@ -237,8 +313,9 @@ def test_legend_leaves_the_preview_alone(tmp_path):
     make_triplet(tmp_path / "in" / "t")
     sgbm = baselines.SGBMBaseline(max_disparity_px=30.0)
     infer.infer([tmp_path / "in"], sgbm, tmp_path / "plain")
-    written = infer.infer([tmp_path / "in"], sgbm, tmp_path / "legend",
-                          infer.InferConfig(legend=True))
+    written = infer.infer(
+        [tmp_path / "in"], sgbm, tmp_path / "legend", infer.InferConfig(legend=True)
+    )
     assert "disparity_legend.png" in [p.name for p in written]
     plain = io.read_png(tmp_path / "plain" / "t" / "disparity_color.png")
     with_legend = io.read_png(tmp_path / "legend" / "t" / "disparity_color.png")

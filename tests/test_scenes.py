@@ -305,8 +305,9 @@ def test_small_frames_never_fold_a_plane_in_the_stereo_views(preset):
 def test_steep_staircase_treads_are_culled_not_refused_in_far_lens_views():
     """At 64x32 the staircase's treads are steep (|b| up to ~5 px/px); lens positions that see
     them edge-on or from behind skip them (the risers behind show) instead of failing."""
-    scene = scenes.make_scene(0, scenes.SceneConfig(preset="staircase-stripes", width=64,
-                                                    height=32))
+    scene = scenes.make_scene(
+        0, scenes.SceneConfig(preset="staircase-stripes", width=64, height=32)
+    )
     assert not all(scenes._faces_view(layer, 0.0, 0.25) for layer in scene.layers)
     _, disp = scenes.render_view(scene, 0.0, 0.0)
     focus = float(np.nanmean(disp))

@@ -35,20 +35,34 @@ def _write_dataset(root: Path, n_train=3, n_test=1, height=64, width=128, seed=0
     rng = np.random.default_rng(seed)
     for split, count in (("train", n_train), ("test", n_test)):
         for i in range(count):
+
             def image():
                 return rng.random((height, width, 3), dtype=np.float32)
+
             disparity = rng.uniform(2, 10, (height, width)).astype(np.float32)
             if nan:
                 disparity[:4, :4] = np.nan
-            write_triplet(root / split / f"s{i}", Triplet(
-                left=image(), right=image(), defocus=image(), disparity=disparity, meta={}))
+            write_triplet(
+                root / split / f"s{i}",
+                Triplet(left=image(), right=image(), defocus=image(), disparity=disparity, meta={}),
+            )
     return root
 
 
 def _config(**changes) -> TrainConfig:
-    base = dict(arch="fusion", preset="tiny", steps=5, batch_size=2, patch_width=64,
-                patch_height=64, patch_stride=64, workers=0, save_every=1, log_every=1,
-                precision="fp32")
+    base = dict(
+        arch="fusion",
+        preset="tiny",
+        steps=5,
+        batch_size=2,
+        patch_width=64,
+        patch_height=64,
+        patch_stride=64,
+        workers=0,
+        save_every=1,
+        log_every=1,
+        precision="fp32",
+    )
     return TrainConfig(**{**base, **changes})
 
 
@@ -104,8 +118,9 @@ def test_run_folder_contents(tmp_path):
     baseline = records[0]
     assert baseline["mean_disparity"]["mae_px"] > 0 and "bad3_percent" in baseline["val"]
     # Read-outs start at the training mean: the untrained network is the mean predictor.
-    assert math.isclose(baseline["val"]["mae_px"], baseline["mean_disparity"]["mae_px"],
-                        rel_tol=1e-4)
+    assert math.isclose(
+        baseline["val"]["mae_px"], baseline["mean_disparity"]["mae_px"], rel_tol=1e-4
+    )
     assert result.steps == 5 and result.val["images"] == 1
     _, info = load_checkpoint(run / "last.pt")
     state = info["train_state"]
@@ -162,13 +177,14 @@ def test_resume_is_bitwise_exact(tmp_path, monkeypatch, interrupt_at, straight_r
     assert info["train_state"]["step"] == interrupt_at
     train([data], tmp_path / "resumed", _config(workers=1), progress=True, resume=True)
 
-    straight, resumed = _weights(straight_dir / "last.pt"), _weights(
-        tmp_path / "resumed" / "last.pt")
+    straight, resumed = (
+        _weights(straight_dir / "last.pt"),
+        _weights(tmp_path / "resumed" / "last.pt"),
+    )
     assert straight.keys() == resumed.keys()
     for name in straight:
         assert torch.equal(straight[name], resumed[name]), name
-    assert _comparable(_records(straight_dir)) == _comparable(
-        _records(tmp_path / "resumed"))
+    assert _comparable(_records(straight_dir)) == _comparable(_records(tmp_path / "resumed"))
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch):
@@ -201,15 +217,25 @@ def test_clear_errors_before_training(tmp_path):
     with pytest.raises(InputError, match="fp16 training needs CUDA"):
         train([data], tmp_path / "r3", _config(precision="fp16", device="cpu"))
     no_gt = tmp_path / "nogt"
-    write_triplet(no_gt / "a", Triplet(left=np.zeros((64, 64, 3), np.float32),
-                                       right=np.zeros((64, 64, 3), np.float32),
-                                       defocus=np.zeros((64, 64, 3), np.float32)))
+    write_triplet(
+        no_gt / "a",
+        Triplet(
+            left=np.zeros((64, 64, 3), np.float32),
+            right=np.zeros((64, 64, 3), np.float32),
+            defocus=np.zeros((64, 64, 3), np.float32),
+        ),
+    )
     with pytest.raises(InputError, match="missing ground truth"):
         train([no_gt], tmp_path / "r4", _config())
     stereo_less = tmp_path / "noright"
-    write_triplet(stereo_less / "a", Triplet(left=np.zeros((64, 64, 3), np.float32),
-                                             defocus=np.zeros((64, 64, 3), np.float32),
-                                             disparity=np.ones((64, 64), np.float32)))
+    write_triplet(
+        stereo_less / "a",
+        Triplet(
+            left=np.zeros((64, 64, 3), np.float32),
+            defocus=np.zeros((64, 64, 3), np.float32),
+            disparity=np.ones((64, 64), np.float32),
+        ),
+    )
     with pytest.raises(InputError, match="missing right image"):
         train([stereo_less], tmp_path / "r5", _config())
     with pytest.raises(InputError, match="right view's disparity"):
@@ -255,9 +281,27 @@ def test_bf16_autocast_trains_on_cpu(tmp_path):
 
 def test_cli_train_and_resume(tmp_path):
     data = _write_dataset(tmp_path / "data")
-    args = ["train", str(data), "--arch", "dfd", "--preset", "tiny", "--out",
-            str(tmp_path / "run"), "--steps", "2", "--batch-size", "2", "--patch", "64x64",
-            "--workers", "0", "--precision", "fp32", "--json"]
+    args = [
+        "train",
+        str(data),
+        "--arch",
+        "dfd",
+        "--preset",
+        "tiny",
+        "--out",
+        str(tmp_path / "run"),
+        "--steps",
+        "2",
+        "--batch-size",
+        "2",
+        "--patch",
+        "64x64",
+        "--workers",
+        "0",
+        "--precision",
+        "fp32",
+        "--json",
+    ]
     result = CliRunner().invoke(cli.cli, ["-q", *args])
     assert result.exit_code == 0, result.output
     summary = json.loads(result.stdout)
@@ -283,17 +327,50 @@ def test_two_process_gloo_matches_one_process_with_doubled_batch(tmp_path):
     normalises differently from a 4-patch one, which is a property of BN, not of DDP.
     """
     data = _write_dataset(tmp_path / "data", n_train=4, nan=False)
-    common = ["--arch", "fusion", "--preset", "tiny", "--steps", "3", "--patch", "64x64",
-              "--workers", "0", "--precision", "fp32", "--val-every", "0", "--lr", "1e-4",
-              "--batch-norm", "frozen"]
+    common = [
+        "--arch",
+        "fusion",
+        "--preset",
+        "tiny",
+        "--steps",
+        "3",
+        "--patch",
+        "64x64",
+        "--workers",
+        "0",
+        "--precision",
+        "fp32",
+        "--val-every",
+        "0",
+        "--lr",
+        "1e-4",
+        "--batch-norm",
+        "frozen",
+    ]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2",
-           "-m", "hdfd_cli", "-q", "train", str(data), "--out", str(tmp_path / "ddp"),
-           "--batch-size", "2", *common]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc-per-node=2",
+        "-m",
+        "hdfd_cli",
+        "-q",
+        "train",
+        str(data),
+        "--out",
+        str(tmp_path / "ddp"),
+        "--batch-size",
+        "2",
+        *common,
+    ]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
-    single = CliRunner().invoke(cli.cli, ["-q", "train", str(data), "--out",
-                                          str(tmp_path / "one"), "--batch-size", "4", *common])
+    single = CliRunner().invoke(
+        cli.cli,
+        ["-q", "train", str(data), "--out", str(tmp_path / "one"), "--batch-size", "4", *common],
+    )
     assert single.exit_code == 0, single.output
     ddp, one = _weights(tmp_path / "ddp" / "last.pt"), _weights(tmp_path / "one" / "last.pt")
     train_module._seed_everything(0)

@@ -34,8 +34,7 @@ from hdfd_cli.methods.model import OPTICS_KEY, resolve_model
 from hdfd_cli.optics import OpticsOverride, triplet_optics
 from hdfd_cli.steps import metrics
 
-CONDITIONS = ("optics given", "optics estimated", "no defocus volume", "no blur",
-              "no SGBM hint")
+CONDITIONS = ("optics given", "optics estimated", "no defocus volume", "no blur", "no SGBM hint")
 
 
 def condition_inputs(images: dict[str, np.ndarray], folder: Path, condition: str):
@@ -93,14 +92,20 @@ def table(results: dict[str, dict[str, metrics.Summary]]) -> list[str]:
         given, blurless = summaries["optics given"].mae_px, summaries["no blur"].mae_px
         novolume = summaries["no defocus volume"].mae_px
         if math.isfinite(given) and given > 0:
-            lines.append(f"- {name}: removing the blur raises the MAE by "
-                         f"{100 * (blurless / given - 1):+.0f} %; without the defocus volume by "
-                         f"{100 * (novolume / given - 1):+.0f} %; estimated optics "
-                         f"{100 * (summaries['optics estimated'].mae_px / given - 1):+.0f} %; "
-                         f"MAE / SGBM {given / summaries['sgbm'].mae_px:.2f}"
-                         + (f"; an empty SGBM hint "
-                            f"{100 * (summaries['no SGBM hint'].mae_px / given - 1):+.0f} %"
-                            if "no SGBM hint" in summaries else "") + ".")
+            lines.append(
+                f"- {name}: removing the blur raises the MAE by "
+                f"{100 * (blurless / given - 1):+.0f} %; without the defocus volume by "
+                f"{100 * (novolume / given - 1):+.0f} %; estimated optics "
+                f"{100 * (summaries['optics estimated'].mae_px / given - 1):+.0f} %; "
+                f"MAE / SGBM {given / summaries['sgbm'].mae_px:.2f}"
+                + (
+                    f"; an empty SGBM hint "
+                    f"{100 * (summaries['no SGBM hint'].mae_px / given - 1):+.0f} %"
+                    if "no SGBM hint" in summaries
+                    else ""
+                )
+                + "."
+            )
     return lines
 
 

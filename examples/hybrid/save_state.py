@@ -50,23 +50,32 @@ def main() -> None:
         raise SystemExit(f"{args.run}: no last.pt to save")
     args.state.mkdir(parents=True, exist_ok=True)
     progress_path = args.state / "progress.json"
-    progress = (json.loads(progress_path.read_text()) if progress_path.is_file()
-                else {"steps": 0, "hours": 0.0, "slices": []})
+    progress = (
+        json.loads(progress_path.read_text())
+        if progress_path.is_file()
+        else {"steps": 0, "hours": 0.0, "slices": []}
+    )
     step, hours = slice_hours(args.run, progress["steps"])
     for name in ("last.pt", "config.json"):
         tmp = args.state / f".{name}.partial"
         shutil.copyfile(args.run / name, tmp)
         tmp.replace(args.state / name)
-    progress["slices"].append({"from_step": progress["steps"], "to_step": step,
-                               "hours": round(hours, 3),
-                               "saved": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())})
+    progress["slices"].append(
+        {
+            "from_step": progress["steps"],
+            "to_step": step,
+            "hours": round(hours, 3),
+            "saved": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        }
+    )
     progress["steps"] = step
     progress["hours"] = round(progress["hours"] + hours, 3)
     tmp = args.state / ".progress.json.partial"
     tmp.write_text(json.dumps(progress, indent=2) + "\n")
     tmp.replace(progress_path)
-    print(f"{args.state}: step {step}, {progress['hours']:.2f} h in {len(progress['slices'])} "
-          "slices")
+    print(
+        f"{args.state}: step {step}, {progress['hours']:.2f} h in {len(progress['slices'])} slices"
+    )
 
 
 if __name__ == "__main__":

@@ -22,9 +22,23 @@ from hdfd_cli.io import read_json, write_json
 from hdfd_cli.models.checkpoint import load_checkpoint, save_checkpoint
 
 NAME = "hybrid"
-TRAIN_KEYS = ("arch", "preset", "steps", "batch_size", "lr", "lr_schedule", "warmup_steps",
-              "weight_decay", "patch_width", "patch_height", "scale_min", "scale_max", "seed",
-              "holdout", "model_options")
+TRAIN_KEYS = (
+    "arch",
+    "preset",
+    "steps",
+    "batch_size",
+    "lr",
+    "lr_schedule",
+    "warmup_steps",
+    "weight_decay",
+    "patch_width",
+    "patch_height",
+    "scale_min",
+    "scale_max",
+    "seed",
+    "holdout",
+    "model_options",
+)
 
 
 def train_recipe(run_config: dict) -> dict:
@@ -35,8 +49,11 @@ def train_recipe(run_config: dict) -> dict:
     start = train.get("init_from")
     if start:
         parent = Path(start).parent / "config.json"
-        recipe["started_from"] = (train_recipe(read_json(parent)) if parent.is_file()
-                                  else {"checkpoint": Path(start).name})
+        recipe["started_from"] = (
+            train_recipe(read_json(parent))
+            if parent.is_file()
+            else {"checkpoint": Path(start).name}
+        )
     return recipe
 
 
@@ -52,11 +69,15 @@ def data_recipe(train_dirs: list[str]) -> dict:
         "scene_presets": dict(Counter(m.get("scene_preset", "?") for m in metas)),
         "disparity_px": [min(r[0] for r in disparity), max(r[1] for r in disparity)],
         "max_disparity_to_width": [round(min(ratio), 3), round(max(ratio), 3)],
-        "focus_disparity_px": [min(m["focus_disparity_px"] for m in metas),
-                               max(m["focus_disparity_px"] for m in metas)],
+        "focus_disparity_px": [
+            min(m["focus_disparity_px"] for m in metas),
+            max(m["focus_disparity_px"] for m in metas),
+        ],
         "K": [min(m["K"] for m in metas), max(m["K"] for m in metas)],
-        "max_blur_radius_px": [min(m["max_blur_radius_px"] for m in metas),
-                               max(m["max_blur_radius_px"] for m in metas)],
+        "max_blur_radius_px": [
+            min(m["max_blur_radius_px"] for m in metas),
+            max(m["max_blur_radius_px"] for m in metas),
+        ],
         "noise_peak_photons": [min(peaks), max(peaks)] if peaks else None,
         "seeds": sorted({m["seed"][0] for m in metas}),
     }
@@ -68,8 +89,11 @@ def test_figures(tables: Path) -> dict:
     for report_path in sorted(tables.glob("*.json")):
         report = read_json(report_path)
         rows = {row.pop("method"): row for row in report["rows"]}
-        figures[report_path.stem] = {"triplets": report["triplets"], "methods": rows,
-                                     "data": [Path(p).name for p in report["data"]]}
+        figures[report_path.stem] = {
+            "triplets": report["triplets"],
+            "methods": rows,
+            "data": [Path(p).name for p in report["data"]],
+        }
     return figures
 
 
@@ -78,9 +102,13 @@ def main() -> None:
     ap.add_argument("--run", type=Path, required=True)
     ap.add_argument("--tables", type=Path, required=True)
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--max-upscale", type=float, default=None,
-                    help="inference setting to store in the shipped config (HybridConfig."
-                         "max_upscale; choose it on a validation set, never a test split)")
+    ap.add_argument(
+        "--max-upscale",
+        type=float,
+        default=None,
+        help="inference setting to store in the shipped config (HybridConfig."
+        "max_upscale; choose it on a validation set, never a test split)",
+    )
     args = ap.parse_args()
     model, info = load_checkpoint(args.run / "last.pt")
     if args.max_upscale is not None:  # save_checkpoint writes this config, not model.config
@@ -88,8 +116,13 @@ def main() -> None:
     config = read_json(args.run / "config.json")
     figures = test_figures(args.tables)
     headline = {name: f["methods"].get(NAME, {}).get("mae_px") for name, f in figures.items()}
-    path = save_checkpoint(args.out / f"{NAME}.safetensors", model, info["arch"], info["config"],
-                           metrics={"mae_px_by_set": headline})
+    path = save_checkpoint(
+        args.out / f"{NAME}.safetensors",
+        model,
+        info["arch"],
+        info["config"],
+        metrics={"mae_px_by_set": headline},
+    )
     path.chmod(0o644)  # package data: readable by everyone (atomic writes make 0600)
     index_path = args.out / "models.json"
     index = read_json(index_path) if index_path.is_file() else {}

@@ -51,8 +51,10 @@ def cue_maes(method, triplets: list[Path]) -> dict[str, float | None]:
 
 def table(rows: dict[str, dict[str, float | None]], n_triplets: int) -> list[str]:
     """Markdown: MAE with all cues, then each ablation with its rise over all cues."""
-    lines = ["| Model | MAE all cues (px) | no blur (px) | no parallax (px) |",
-             "|:---|---:|---:|---:|"]
+    lines = [
+        "| Model | MAE all cues (px) | no blur (px) | no parallax (px) |",
+        "|:---|---:|---:|---:|",
+    ]
     for name, maes in rows.items():
         base = maes["all cues"]
         cells = [f"{base:.3f}"]
@@ -60,8 +62,11 @@ def table(rows: dict[str, dict[str, float | None]], n_triplets: int) -> list[str
             value = maes[condition]
             cells.append("–" if value is None else f"{value:.3f} ({value - base:+.3f})")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", f"{n_triplets} test triplets. No blur: defocus := left; no parallax: "
-              "right := left; (+x): the rise over all cues; –: the model does not read it."]
+    lines += [
+        "",
+        f"{n_triplets} test triplets. No blur: defocus := left; no parallax: "
+        "right := left; (+x): the rise over all cues; –: the model does not read it.",
+    ]
     return lines
 
 

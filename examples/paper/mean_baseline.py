@@ -35,8 +35,10 @@ def main() -> None:
     mean_px = mean_disparity_px(args.data)
     per_image = [
         metrics.image_errors(np.full_like(gt, mean_px), gt)
-        for gt in (io.read_pfm(t / "disparity.pfm")
-                   for t in io.find_triplets([args.test or args.data], split="test"))
+        for gt in (
+            io.read_pfm(t / "disparity.pfm")
+            for t in io.find_triplets([args.test or args.data], split="test")
+        )
     ]
     s = metrics.summarize(per_image, "image")
     bad = " | ".join(f"{b:.2f}" for b in s.bad_percent)

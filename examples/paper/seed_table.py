@@ -41,20 +41,27 @@ def mean(values: list[float]) -> float:
 
 def table(groups: dict[str, dict[int, dict]]) -> list[str]:
     """Markdown lines: one row per arch, best mean MAE first."""
-    lines = ["| Method | Seeds | MAE mean (px) | MAE spread (px) | MAE per seed (px) "
-             "| >1 px (%) | >3 px (%) | >5 px (%) |",
-             "|:---|---:|---:|---:|:---|---:|---:|---:|"]
+    lines = [
+        "| Method | Seeds | MAE mean (px) | MAE spread (px) | MAE per seed (px) "
+        "| >1 px (%) | >3 px (%) | >5 px (%) |",
+        "|:---|---:|---:|---:|:---|---:|---:|---:|",
+    ]
     ranked = sorted(groups, key=lambda a: mean([r["mae_px"] for r in groups[a].values()]))
     for arch in ranked:
         seeds = sorted(groups[arch])
         maes = [groups[arch][s]["mae_px"] for s in seeds]
         bads = [mean([groups[arch][s][k] for s in seeds]) for k in BAD_KEYS]
         per_seed = ", ".join(f"{s}: {m:.3f}" for s, m in zip(seeds, maes))
-        lines.append(f"| {arch} | {len(seeds)} | {mean(maes):.3f} | {max(maes) - min(maes):.3f} "
-                     f"| {per_seed} | " + " | ".join(f"{b:.2f}" for b in bads) + " |")
+        lines.append(
+            f"| {arch} | {len(seeds)} | {mean(maes):.3f} | {max(maes) - min(maes):.3f} "
+            f"| {per_seed} | " + " | ".join(f"{b:.2f}" for b in bads) + " |"
+        )
     order = " < ".join(ranked)
-    lines += ["", f"Order of the mean MAE: {order}. Spread = max − min over the seeds; "
-              ">N px columns are means over the seeds."]
+    lines += [
+        "",
+        f"Order of the mean MAE: {order}. Spread = max − min over the seeds; "
+        ">N px columns are means over the seeds.",
+    ]
     return lines
 
 
@@ -64,8 +71,10 @@ def main() -> None:
     args = ap.parse_args()
     report = json.loads(args.report.read_text(encoding="utf-8"))
     lines = table(group_rows(report["rows"]))
-    lines.append(f"{report['triplets']} test triplets; scoring as `hdfd evaluate`: "
-                 f"{report['policy']['averaging']}.")
+    lines.append(
+        f"{report['triplets']} test triplets; scoring as `hdfd evaluate`: "
+        f"{report['policy']['averaging']}."
+    )
     print("\n".join(lines))
 
 

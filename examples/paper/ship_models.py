@@ -20,8 +20,18 @@ from hdfd_cli.io import read_json, write_json
 from hdfd_cli.models.checkpoint import load_checkpoint, save_checkpoint
 
 NAMES = ("dfd", "stereo", "fusion")
-TRAIN_KEYS = ("arch", "preset", "steps", "batch_size", "lr", "weight_decay", "patch_width",
-              "patch_height", "seed", "max_minutes")
+TRAIN_KEYS = (
+    "arch",
+    "preset",
+    "steps",
+    "batch_size",
+    "lr",
+    "weight_decay",
+    "patch_width",
+    "patch_height",
+    "seed",
+    "max_minutes",
+)
 
 
 def test_metrics(report: dict, name: str) -> dict:
@@ -31,9 +41,12 @@ def test_metrics(report: dict, name: str) -> dict:
         raise SystemExit(f"{name}: not in the report (methods: {', '.join(rows)})")
     row = dict(rows[name])
     row.pop("method")
-    return {**row, "triplets": report["triplets"],
-            "data": [f"{Path(p).name}/test" for p in report["data"]],
-            "averaging": report["policy"].get("averaging")}
+    return {
+        **row,
+        "triplets": report["triplets"],
+        "data": [f"{Path(p).name}/test" for p in report["data"]],
+        "averaging": report["policy"].get("averaging"),
+    }
 
 
 def train_recipe(run: Path) -> dict:
@@ -65,8 +78,9 @@ def main() -> None:
         run = args.runs / name
         model, info = load_checkpoint(run / "last.pt")
         metrics = test_metrics(report, name)
-        path = save_checkpoint(args.out / f"{name}.safetensors", model, info["arch"],
-                               info["config"], metrics=metrics)
+        path = save_checkpoint(
+            args.out / f"{name}.safetensors", model, info["arch"], info["config"], metrics=metrics
+        )
         path.chmod(0o644)  # package data: readable by everyone (atomic writes make 0600)
         index[name] = {
             "file": path.name,

@@ -304,9 +304,18 @@ def _gray8(linear: np.ndarray) -> np.ndarray:
 
 def _sgbm(left8: np.ndarray, right8: np.ndarray, min_disp: int, num_disp: int) -> np.ndarray:
     """SGBM disparity (left reference, x_right = x_left − d), NaN where unmatched."""
-    matcher = create_matcher(num_disp, 5, channels=1, min_disparity=min_disp,
-                             uniqueness_ratio=5, disp12_max_diff=0, pre_filter_cap=0,
-                             speckle_window=0, speckle_range=0, three_way=False)
+    matcher = create_matcher(
+        num_disp,
+        5,
+        channels=1,
+        min_disparity=min_disp,
+        uniqueness_ratio=5,
+        disp12_max_diff=0,
+        pre_filter_cap=0,
+        speckle_window=0,
+        speckle_range=0,
+        three_way=False,
+    )
     disp = matcher.compute(left8, right8).astype(np.float32) / 16.0
     disp[disp < min_disp - 0.5] = np.nan
     disp[:4], disp[-4:], disp[:, :4], disp[:, -4:] = np.nan, np.nan, np.nan, np.nan

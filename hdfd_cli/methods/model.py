@@ -192,13 +192,21 @@ class ModelMethod:
         given = list(optics) if optics is not None else [Optics()] * len(batch)
         rows = np.stack([o.as_array() for o in given])
         prediction = predict_with_optics(
-            self.model, tensors, precision=self.precision_used,
-            optics=torch.from_numpy(rows).to(self.device), search_range_px=range_px,
-            estimate_optics=self.estimate_optics, use_stereo_hint=self.use_stereo_hint)
+            self.model,
+            tensors,
+            precision=self.precision_used,
+            optics=torch.from_numpy(rows).to(self.device),
+            search_range_px=range_px,
+            estimate_optics=self.estimate_optics,
+            use_stereo_hint=self.use_stereo_hint,
+        )
         out = prediction.disparity[:, 0].float().cpu().numpy()
         estimated = prediction.estimated_optics
-        used = given if estimated is None else [
-            o.filled(row) for o, row in zip(given, estimated.tolist())]
+        used = (
+            given
+            if estimated is None
+            else [o.filled(row) for o, row in zip(given, estimated.tolist())]
+        )
         self._warn_estimated(estimated, rows)
         self._warn_saturated(out, range_px)
         return [(np.ascontiguousarray(d), o) for d, o in zip(out, used)]
@@ -210,9 +218,14 @@ class ModelMethod:
         finite = ground_truth_px[np.isfinite(ground_truth_px)]
         range_px = self.search_range_px or default_max_disparity_px(ground_truth_px.shape[1])
         if finite.size and float(finite.max()) > range_px:
-            self._warn_once("gt-range", "%s: ground truth reaches %.0f px, beyond the %.0f px "
-                            "this model searches (pass --max-disparity)", self.name,
-                            float(finite.max()), range_px)
+            self._warn_once(
+                "gt-range",
+                "%s: ground truth reaches %.0f px, beyond the %.0f px "
+                "this model searches (pass --max-disparity)",
+                self.name,
+                float(finite.max()),
+                range_px,
+            )
 
     def _warn_once(self, kind: str, message: str, *args: Any) -> None:
         if kind not in self.warned:
@@ -226,21 +239,36 @@ class ModelMethod:
         for row, known in zip(estimated.tolist(), given.tolist()):
             if not all(math.isfinite(v) for v in row):
                 continue
-            parts = [text for text, ok in ((f"focus disparity {row[0]:.1f} px", known[0]),
-                                           (f"K {row[1]:.3f}", known[1]))
-                     if not math.isfinite(ok)]
-            self._warn_once("optics", "%s: optics missing (no focus_disparity_px/K in meta.json "
-                            "or on the command line); estimated from the triplet: %s", self.name,
-                            ", ".join(parts) or "none")
+            parts = [
+                text
+                for text, ok in (
+                    (f"focus disparity {row[0]:.1f} px", known[0]),
+                    (f"K {row[1]:.3f}", known[1]),
+                )
+                if not math.isfinite(ok)
+            ]
+            self._warn_once(
+                "optics",
+                "%s: optics missing (no focus_disparity_px/K in meta.json "
+                "or on the command line); estimated from the triplet: %s",
+                self.name,
+                ", ".join(parts) or "none",
+            )
             return
 
     def _warn_saturated(self, disparities: np.ndarray, range_px: float) -> None:
         """Predictions piling up at the top of the range: the scene may exceed it."""
         top = disparities >= 0.95 * range_px
         if top.size and float(top.mean()) > SATURATION_FRACTION:
-            self._warn_once("range", "%s: %.1f %% of the pixels are at the top of the %.0f px "
-                            "disparity range; the scene may reach beyond it (raise "
-                            "--max-disparity)", self.name, 100.0 * float(top.mean()), range_px)
+            self._warn_once(
+                "range",
+                "%s: %.1f %% of the pixels are at the top of the %.0f px "
+                "disparity range; the scene may reach beyond it (raise "
+                "--max-disparity)",
+                self.name,
+                100.0 * float(top.mean()),
+                range_px,
+            )
 
 
 def shipped_models() -> dict[str, dict[str, Any]]:
@@ -274,8 +302,11 @@ def shipped_model_path(name: str) -> Path:
 def _is_model_name(spec: str) -> bool:
     """A bare word without a checkpoint suffix that is not an existing file is a name."""
     path = Path(spec)
-    return (len(path.parts) == 1 and path.suffix.lower() not in CHECKPOINT_SUFFIXES
-            and not path.exists())
+    return (
+        len(path.parts) == 1
+        and path.suffix.lower() not in CHECKPOINT_SUFFIXES
+        and not path.exists()
+    )
 
 
 def _display_name(spec: str, path: Path) -> str:
@@ -287,10 +318,14 @@ def _display_name(spec: str, path: Path) -> str:
     return path.stem
 
 
-def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
-                  precision: str = "auto", label: str | None = None,
-                  search_range_px: float | None = None,
-                  estimate_optics: bool = True) -> ModelMethod:
+def resolve_model(
+    spec: str = DEFAULT_MODEL,
+    device: str = "auto",
+    precision: str = "auto",
+    label: str | None = None,
+    search_range_px: float | None = None,
+    estimate_optics: bool = True,
+) -> ModelMethod:
     """Turn a ``--model`` value into a runnable method.
 
     ``spec`` is a checkpoint path (``.pt``/``.pth``/``.safetensors``) or the name of a shipped
@@ -315,8 +350,14 @@ def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
     if arch not in INPUTS:
         raise CheckpointError(f"{spec}: checkpoint has unknown arch {arch!r}")
     precision_used = resolve_precision(precision, run_device, arch)
-    logger.info("%s: %s on %s, precision %s%s", label or _display_name(spec, path), arch,
-                run_device, precision_used, _precision_reason(precision, arch, run_device))
+    logger.info(
+        "%s: %s on %s, precision %s%s",
+        label or _display_name(spec, path),
+        arch,
+        run_device,
+        precision_used,
+        _precision_reason(precision, arch, run_device),
+    )
     return ModelMethod(
         name=label or _display_name(spec, path),
         inputs=tuple(INPUTS[arch]),
@@ -356,9 +397,10 @@ def _load_checkpoint(path: Path, device) -> tuple[Any, dict[str, Any]]:
     except HdfdError:
         raise
     except Exception as err:  # torch/safetensors raise many types on a damaged file
-        raise CheckpointError(f"{path}: cannot load checkpoint ({type(err).__name__}: "
-                              f"{str(err).splitlines()[0] if str(err) else 'no detail'})"
-                              ) from None
+        raise CheckpointError(
+            f"{path}: cannot load checkpoint ({type(err).__name__}: "
+            f"{str(err).splitlines()[0] if str(err) else 'no detail'})"
+        ) from None
     return model.to(device).eval(), dict(info)
 
 

@@ -13,8 +13,15 @@ from hdfd_cli.models.hybrid import HybridConfig, HybridNetwork
 from hdfd_cli.models.names import ARCH_SPECS, ARCHS, INPUTS, PRESETS, default_preset
 from hdfd_cli.models.networks import FusionNetwork, NetConfig, SubNetwork
 
-__all__ = ["ARCHS", "INPUTS", "PRESETS", "build_model", "config_to_dict", "config_type",
-           "preset_config"]
+__all__ = [
+    "ARCHS",
+    "INPUTS",
+    "PRESETS",
+    "build_model",
+    "config_to_dict",
+    "config_type",
+    "preset_config",
+]
 
 _FUSION_MODE = {
     "fusion": "full",
@@ -33,10 +40,22 @@ _PRESET_CONFIGS: dict[str, NetConfig] = {
 # HybridNet widths: base is the shipped model; tiny is for tests.
 _HYBRID_CONFIGS: dict[str, HybridConfig] = {
     "base": HybridConfig(stereo_hint=True, max_upscale=2.0),
-    "small": HybridConfig(features=24, volume_channels=8, refine_channels=12, full_channels=8,
-                          stereo_hint=True, max_upscale=2.0),
-    "tiny": HybridConfig(features=16, volume_channels=4, refine_channels=8, full_channels=4,
-                         stereo_hint=True, max_upscale=2.0),
+    "small": HybridConfig(
+        features=24,
+        volume_channels=8,
+        refine_channels=12,
+        full_channels=8,
+        stereo_hint=True,
+        max_upscale=2.0,
+    ),
+    "tiny": HybridConfig(
+        features=16,
+        volume_channels=4,
+        refine_channels=8,
+        full_channels=4,
+        stereo_hint=True,
+        max_upscale=2.0,
+    ),
 }
 
 
@@ -56,8 +75,9 @@ def preset_config(preset: str, arch: str = "fusion", **overrides: Any) -> Any:
     spec = ARCH_SPECS[arch]
     table = _HYBRID_CONFIGS if spec.family == "hybrid" else _PRESET_CONFIGS
     if preset not in spec.presets:
-        raise InputError(f"unknown model preset {preset!r} for {arch}; choose from "
-                         f"{', '.join(spec.presets)}")
+        raise InputError(
+            f"unknown model preset {preset!r} for {arch}; choose from {', '.join(spec.presets)}"
+        )
     base = table[preset]
     fields = {f.name for f in dataclasses.fields(base)}
     unknown = sorted(set(overrides) - fields)
@@ -85,8 +105,9 @@ def _check_option_type(name: str, value: Any, default: Any) -> None:
     else:
         ok = isinstance(value, type(default))
     if not ok:
-        raise InputError(f"model option {name}={value!r}: expected a "
-                         f"{type(default).__name__} like {default!r}")
+        raise InputError(
+            f"model option {name}={value!r}: expected a {type(default).__name__} like {default!r}"
+        )
 
 
 def build_model(arch: str, preset: str | None = None, **overrides: Any) -> nn.Module:

@@ -152,7 +152,9 @@ def interleave_phases(phases: torch.Tensor, out: torch.Tensor | None = None) -> 
     c = c4 // 4
     if out is None:
         out = torch.empty(
-            (b, c, 2 * (h1 - 1), 2 * (w1 - 1)), dtype=phases.dtype, device=phases.device,
+            (b, c, 2 * (h1 - 1), 2 * (w1 - 1)),
+            dtype=phases.dtype,
+            device=phases.device,
             memory_format=layout_of(phases),
         )
     for a in (0, 1):
@@ -330,8 +332,14 @@ class DeconvBNAct(nn.Sequential):
         phases = phase_maps(x, deconv.weight, deconv.bias)
         if isinstance(bn, nn.BatchNorm2d):
             phases = F.batch_norm(
-                phases, bn.running_mean.repeat(4), bn.running_var.repeat(4),
-                bn.weight.repeat(4), bn.bias.repeat(4), False, 0.0, bn.eps,
+                phases,
+                bn.running_mean.repeat(4),
+                bn.running_var.repeat(4),
+                bn.weight.repeat(4),
+                bn.bias.repeat(4),
+                False,
+                0.0,
+                bn.eps,
             )
         phases = F.prelu(phases, act.weight.to(phases.dtype).repeat(4))
         return interleave_phases(phases, out)

@@ -203,8 +203,9 @@ def _torch_load(path: Path, map_location: Any) -> Any:
                 "to load it (unpickling could run code)"
             ) from None
         if "Weights only load failed" in text:
-            detail = text.split("WeightsUnpickler error:", 1)[-1] if "WeightsUnpickler" in \
-                text else ""
+            detail = (
+                text.split("WeightsUnpickler error:", 1)[-1] if "WeightsUnpickler" in text else ""
+            )
             raise CheckpointError(
                 f"{path}: not an hdfd checkpoint: a pickle that torch's safe loader refuses "
                 f"({_first_line(detail) if detail.strip() else 'unsupported content'}); "
@@ -297,8 +298,11 @@ def _stored_config(arch: str, stored: Mapping[str, Any]) -> dict[str, Any]:
     checkpoint has, whatever today's preset says (e.g. HybridConfig.stereo_hint)."""
     from hdfd_cli.models._registry import config_type
 
-    defaults = {f.name: f.default for f in dataclasses.fields(config_type(arch))
-                if f.default is not dataclasses.MISSING}
+    defaults = {
+        f.name: f.default
+        for f in dataclasses.fields(config_type(arch))
+        if f.default is not dataclasses.MISSING
+    }
     return {**defaults, **stored}
 
 
@@ -310,8 +314,11 @@ def _build_from_payload(path: Path, payload: dict[str, Any]) -> nn.Module:
     preset = payload.get("preset")
     arch = payload["arch"]
     try:
-        model = build_model(arch, preset if isinstance(preset, str) else default_preset(arch),
-                            **_stored_config(arch, payload["config"]))
+        model = build_model(
+            arch,
+            preset if isinstance(preset, str) else default_preset(arch),
+            **_stored_config(arch, payload["config"]),
+        )
     except (InputError, TypeError, ValueError) as err:
         raise CheckpointError(f"{path}: model config cannot be built ({err})") from None
     result = model.load_state_dict(payload["state_dict"], strict=False)
@@ -373,8 +380,12 @@ def load_checkpoint(
 
 def _widened(source: torch.Tensor, target: torch.Tensor) -> bool:
     """Whether ``target`` is ``source`` with more input channels (dim 1), all else equal."""
-    return (source.ndim == target.ndim >= 2 and source.shape[0] == target.shape[0]
-            and source.shape[2:] == target.shape[2:] and source.shape[1] < target.shape[1])
+    return (
+        source.ndim == target.ndim >= 2
+        and source.shape[0] == target.shape[0]
+        and source.shape[2:] == target.shape[2:]
+        and source.shape[1] < target.shape[1]
+    )
 
 
 def warm_start(model: nn.Module, path: str | Path) -> dict[str, list[str]]:
@@ -396,8 +407,9 @@ def warm_start(model: nn.Module, path: str | Path) -> dict[str, list[str]]:
     payload = _read_payload(path, "cpu")
     arch = getattr(model, "arch", None)
     if payload["arch"] != arch:
-        raise CheckpointError(f"{path}: a {payload['arch']} checkpoint cannot start a {arch} "
-                              "network")
+        raise CheckpointError(
+            f"{path}: a {payload['arch']} checkpoint cannot start a {arch} network"
+        )
     source = payload["state_dict"]
     state = model.state_dict()
     report: dict[str, list[str]] = {"copied": [], "widened": [], "fresh": [], "dropped": []}

@@ -53,8 +53,9 @@ def device_has_fast_bf16(device: torch.device | str = "cpu") -> bool:
     return kind == "cuda" or (kind == "cpu" and cpu_has_fast_bf16())
 
 
-def resolve_precision(precision: str = "auto", device: torch.device | str = "cpu",
-                      arch: str | None = None) -> str:
+def resolve_precision(
+    precision: str = "auto", device: torch.device | str = "cpu", arch: str | None = None
+) -> str:
     """'fp32' or 'bf16' for a requested precision on a device.
 
     auto: bf16 where the device has fast bf16 (`device_has_fast_bf16`) *and* the arch's
@@ -264,12 +265,17 @@ def predict_with_optics(
     }
     settings: dict[str, Any] = {}
     if takes_optics(model):
-        settings = {"optics": None if optics is None else optics.to(run_device, torch.float32),
-                    "search_range_px": search_range_px, "estimate_optics": estimate_optics,
-                    "use_stereo_hint": use_stereo_hint}
+        settings = {
+            "optics": None if optics is None else optics.to(run_device, torch.float32),
+            "search_range_px": search_range_px,
+            "estimate_optics": estimate_optics,
+            "use_stereo_hint": use_stereo_hint,
+        }
     with torch.inference_mode():
         output = prepared(batch, **settings)
     disparity = disparity_maps(output)[-1][..., :height, :width]
     estimated = getattr(output, "estimated_optics", None)
-    return Prediction(disparity.float().contiguous().to(out_device),
-                      None if estimated is None else estimated.cpu())
+    return Prediction(
+        disparity.float().contiguous().to(out_device),
+        None if estimated is None else estimated.cpu(),
+    )

@@ -94,7 +94,10 @@ def bf16_verified_archs() -> frozenset[str]:
     verified = set()
     for entry in entries.values():
         record = entry.get("bf16") if isinstance(entry, dict) else None
-        if (isinstance(record, dict) and record.get("agrees") is True
-                and record.get("sha256") == entry.get("sha256")):
+        if (
+            isinstance(record, dict)
+            and record.get("agrees") is True
+            and record.get("sha256") == entry.get("sha256")
+        ):
             verified.add(entry.get("arch"))
     return frozenset(a for a in verified if isinstance(a, str))

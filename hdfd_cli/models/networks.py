@@ -239,7 +239,9 @@ class Decoder(nn.Module):
         fmt = layout_of(x)
         skip_channels = sum(h.shape[1] for h in halves)
         cat = torch.empty(
-            (x.shape[0], d1 + skip_channels, h2, w2), dtype=x.dtype, device=x.device,
+            (x.shape[0], d1 + skip_channels, h2, w2),
+            dtype=x.dtype,
+            device=x.device,
             memory_format=fmt,
         )
         self.deconv1.forward_into(x, cat[:, :d1])

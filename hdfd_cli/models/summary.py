@@ -47,11 +47,17 @@ def summarize_models(config: SummaryConfig) -> list[dict[str, object]]:
             stride = model.stride
             height = -(-config.height // stride) * stride
             width = -(-config.width // stride) * stride
-            rows.append({
-                "arch": arch, "preset": preset, "inputs": list(INPUTS[arch]),
-                "parameters": count_parameters(model),
-                "outputs": ARCH_SPECS[arch].output_count(getattr(model.config, "stacks", None)),
-                "size": f"{config.width}x{config.height}", "padded_size": f"{width}x{height}",
-                "macs": count_macs(model, height, width), "config": config_to_dict(model.config),
-            })
+            rows.append(
+                {
+                    "arch": arch,
+                    "preset": preset,
+                    "inputs": list(INPUTS[arch]),
+                    "parameters": count_parameters(model),
+                    "outputs": ARCH_SPECS[arch].output_count(getattr(model.config, "stacks", None)),
+                    "size": f"{config.width}x{config.height}",
+                    "padded_size": f"{width}x{height}",
+                    "macs": count_macs(model, height, width),
+                    "config": config_to_dict(model.config),
+                }
+            )
     return rows

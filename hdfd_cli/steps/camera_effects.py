@@ -51,8 +51,9 @@ class CameraEffects:
             raise ValueError(f"camera effects rate must be in [0, 1], got {self.rate}")
 
 
-def apply_camera_effects(sample: dict[str, np.ndarray], effects: CameraEffects,
-                         rng: np.random.Generator) -> dict[str, np.ndarray]:
+def apply_camera_effects(
+    sample: dict[str, np.ndarray], effects: CameraEffects, rng: np.random.Generator
+) -> dict[str, np.ndarray]:
     """A patch with the drawn effects applied; the input is not modified.
 
     Args:
@@ -83,27 +84,35 @@ def apply_camera_effects(sample: dict[str, np.ndarray], effects: CameraEffects,
     return out
 
 
-def _exposure_mismatch(image: np.ndarray, effects: CameraEffects,
-                       rng: np.random.Generator) -> np.ndarray:
+def _exposure_mismatch(
+    image: np.ndarray, effects: CameraEffects, rng: np.random.Generator
+) -> np.ndarray:
     """``gain · x^gamma`` clipped to [0, 1]: (3, h, w) float32."""
     gain = rng.uniform(1.0 - effects.gain_error, 1.0 + effects.gain_error)
     gamma = rng.uniform(1.0 - effects.gamma_error, 1.0 + effects.gamma_error)
     return np.clip(gain * np.power(np.clip(image, 0.0, 1.0), gamma), 0.0, 1.0)
 
 
-def _misregistered(image: np.ndarray, effects: CameraEffects,
-                   rng: np.random.Generator) -> np.ndarray:
+def _misregistered(
+    image: np.ndarray, effects: CameraEffects, rng: np.random.Generator
+) -> np.ndarray:
     """The image moved by a sub-pixel (dx, dy), bilinear, reflected borders: (3, h, w)."""
     dx, dy = rng.uniform(-effects.shift_px, effects.shift_px, 2)
     matrix = np.float32([[1.0, 0.0, dx], [0.0, 1.0, dy]])
     hwc = np.ascontiguousarray(image.transpose(1, 2, 0))
-    moved = cv2.warpAffine(hwc, matrix, (hwc.shape[1], hwc.shape[0]), flags=cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_REFLECT)
+    moved = cv2.warpAffine(
+        hwc,
+        matrix,
+        (hwc.shape[1], hwc.shape[0]),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REFLECT,
+    )
     return moved.reshape(hwc.shape).transpose(2, 0, 1)
 
 
-def _wrong_optics(optics: np.ndarray, effects: CameraEffects,
-                  rng: np.random.Generator) -> np.ndarray:
+def _wrong_optics(
+    optics: np.ndarray, effects: CameraEffects, rng: np.random.Generator
+) -> np.ndarray:
     """(d_f + e px, K · (1 + e')) as float32 (2,)."""
     focus_px = optics[0] + rng.uniform(-effects.focus_error_px, effects.focus_error_px)
     k = optics[1] * rng.uniform(1.0 - effects.k_error, 1.0 + effects.k_error)

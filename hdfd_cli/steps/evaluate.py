@@ -68,8 +68,10 @@ class EvaluateConfig:
             raise InputError(f"--max-disparity must be positive, got {self.max_disparity_px}")
 
 
-TIMING_RULE = ("mean wall time of one prediction per image (batch 1, after one untimed "
-               "warm-up run; host-device copies included, file reading excluded)")
+TIMING_RULE = (
+    "mean wall time of one prediction per image (batch 1, after one untimed "
+    "warm-up run; host-device copies included, file reading excluded)"
+)
 
 
 def evaluate(
@@ -103,15 +105,20 @@ def evaluate(
         check_inputs_present(triplets, method)
     missing_gt = [t for t in triplets if not (t / "disparity.pfm").is_file()]
     if missing_gt:
-        raise InputError(f"{missing_gt[0]}: missing ground truth disparity.pfm "
-                         f"({len(missing_gt)} of {len(triplets)} test triplets lack it)")
+        raise InputError(
+            f"{missing_gt[0]}: missing ground truth disparity.pfm "
+            f"({len(missing_gt)} of {len(triplets)} test triplets lack it)"
+        )
     if config.figure is not None:
         prepare_output_folder(Path(config.figure).parent)
-    methods, ground_truths = _with_data_range(distinct_names(methods), triplets,
-                                              config.max_disparity_px)
+    methods, ground_truths = _with_data_range(
+        distinct_names(methods), triplets, config.max_disparity_px
+    )
     scores, samples = _score_all(triplets, methods, config, progress, ground_truths)
     policy = metrics.policy(config.max_disparity_px, config.averaging) | {
-        "timing": TIMING_RULE, "split": split}
+        "timing": TIMING_RULE,
+        "split": split,
+    }
     results = [_method_result(m, scores[m.name], config.averaging) for m in methods]
     rep = report.EvaluationReport([str(p) for p in paths], len(triplets), policy, results)
     if config.figure is not None:
@@ -136,9 +143,12 @@ def _with_data_range(methods, triplets, cap: float | None):
     if cap is not None:
         top = min(top, cap)
     logger.info("SGBM search range from the data: 0..%.2f px", top)
-    ranged = [dataclasses.replace(m, max_disparity_px=top)
-              if isinstance(m, SGBMBaseline) and m.max_disparity_px is None else m
-              for m in methods]
+    ranged = [
+        dataclasses.replace(m, max_disparity_px=top)
+        if isinstance(m, SGBMBaseline) and m.max_disparity_px is None
+        else m
+        for m in methods
+    ]
     return ranged, ground_truths
 
 
@@ -163,8 +173,9 @@ def _score_all(triplets, methods, config: EvaluateConfig, progress, ground_truth
     uses_optics = any(getattr(m, "uses_optics", False) for m in methods)
 
     def load(folder: Path) -> LoadedTriplet:
-        item = load_triplet(folder, needed, need_disparity=True,
-                            ground_truth_px=ground_truths.pop(folder, None))
+        item = load_triplet(
+            folder, needed, need_disparity=True, ground_truth_px=ground_truths.pop(folder, None)
+        )
         return item.with_optics(config.optics) if uses_optics else item
 
     with (
@@ -199,11 +210,17 @@ def _score_one(method, item: LoadedTriplet, scores: _Scores, config) -> np.ndarr
     scores.errors.append(errors)
     scores.seconds.append(seconds)
     bad = errors.bad_percent
-    scores.per_image.append({
-        "triplet": str(item.path), "valid_pixels": errors.valid_pixels,
-        "bad_1px_pct": bad[0], "bad_3px_pct": bad[1], "bad_5px_pct": bad[2],
-        "mae_px": errors.mae_px, "seconds": seconds,
-    })
+    scores.per_image.append(
+        {
+            "triplet": str(item.path),
+            "valid_pixels": errors.valid_pixels,
+            "bad_1px_pct": bad[0],
+            "bad_3px_pct": bad[1],
+            "bad_5px_pct": bad[2],
+            "mae_px": errors.mae_px,
+            "seconds": seconds,
+        }
+    )
     return estimate
 
 

@@ -131,8 +131,9 @@ class InferConfig:
         return tuple(name for name in ALL_OUTPUT_FILES if name in wanted)
         if isinstance(self.value_range, str):
             if self.value_range not in RANGE_MODES:
-                raise InputError(f"--range must be auto, shared or LOW:HIGH, "
-                                 f"got {self.value_range!r}")
+                raise InputError(
+                    f"--range must be auto, shared or LOW:HIGH, got {self.value_range!r}"
+                )
         elif not self.value_range[0] < self.value_range[1]:
             raise InputError(f"--range needs LOW < HIGH, got {self.value_range}")
 
@@ -204,8 +205,13 @@ def load_triplet(
     matching = match_exposure_first and "defocus" in wanted
     if matching and "left" not in wanted:
         wanted.append("left")
-    triplet = io.read_triplet(folder, images=wanted, need_disparity=need_disparity,
-                              read_disparity=need_disparity, ground_truth_px=ground_truth_px)
+    triplet = io.read_triplet(
+        folder,
+        images=wanted,
+        need_disparity=need_disparity,
+        read_disparity=need_disparity,
+        ground_truth_px=ground_truth_px,
+    )
     linear = tuple(n for n in wanted if _is_raw(folder, n))
     images = {n: triplet.image(n) for n in wanted}
     fit = None
@@ -224,6 +230,7 @@ def _is_raw(folder: Path, name: str) -> bool:
 
 def _matched_defocus(images: dict[str, np.ndarray], linear: tuple[str, ...]):
     """The defocused image normalised to the left one; same encoding as it came in."""
+
     def to_linear(name):
         return images[name] if name in linear else srgb_to_linear(images[name])
 
@@ -247,8 +254,10 @@ def check_inputs_present(triplets: Sequence[Path], method: Method) -> None:
         for name in method.inputs:
             found = io.find_image(folder, name)
             if found is None:
-                raise InputError(f"{folder}: missing {name} image, which {method.name} "
-                                 f"({_arch_text(method)}) needs")
+                raise InputError(
+                    f"{folder}: missing {name} image, which {method.name} "
+                    f"({_arch_text(method)}) needs"
+                )
             paths[name] = found
         sizes = {n: io.png_size(p) for n, p in paths.items()}
         known = {n: s for n, s in sizes.items() if s is not None}
@@ -283,8 +292,9 @@ def _lower_thread_priority() -> None:
 
     with contextlib.suppress(AttributeError, OSError):
         tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid)
-                       + IO_THREAD_NICENESS)
+        os.setpriority(
+            os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + IO_THREAD_NICENESS
+        )
 
 
 def prefetch(
@@ -348,8 +358,7 @@ def prepare_output_folder(out: Path) -> Path:
         with tempfile.NamedTemporaryFile(dir=out, prefix=".hdfd-write-test-"):
             pass
     except OSError as err:
-        raise InputError(f"{out}: output folder is not writable ({err.strerror or err})"
-                         ) from None
+        raise InputError(f"{out}: output folder is not writable ({err.strerror or err})") from None
     return out
 
 
@@ -415,18 +424,20 @@ def _write_triplet(folder, loaded, disparity_px, seconds, run, value_range, side
     """:func:`write_outputs`, also returning the map's own (min, max) px for a shared range."""
     folder.mkdir(parents=True, exist_ok=True)
     stats = finite_stats(disparity_px)
-    written = [io.write_pfm(folder / OUTPUT_FILES[0], disparity_px),
-               io.write_disparity_png(folder / OUTPUT_FILES[1], disparity_px, COMPRESS_PNG)]
+    written = [
+        io.write_pfm(folder / OUTPUT_FILES[0], disparity_px),
+        io.write_disparity_png(folder / OUTPUT_FILES[1], disparity_px, COMPRESS_PNG),
+    ]
     if loaded.camera is not None:
         written += write_depth(folder, disparity_px, loaded.images["left"], loaded.camera)
     if sidecar:
-        written += finish_outputs(folder, loaded, disparity_px, seconds, run, value_range,
-                                  stats)
+        written += finish_outputs(folder, loaded, disparity_px, seconds, run, value_range, stats)
     return written, own_range(stats)
 
 
-def write_depth(folder: Path, disparity_px: np.ndarray, left_srgb: np.ndarray,
-                camera) -> list[Path]:
+def write_depth(
+    folder: Path, disparity_px: np.ndarray, left_srgb: np.ndarray, camera
+) -> list[Path]:
     """Write ``depth.pfm`` (float32 m) and ``points.ply`` (one point per valid pixel,
     coloured by the left image, float32 (H, W, 3) sRGB in [0, 1])."""
     from hdfd_cli.steps import rectify as rig
@@ -434,8 +445,10 @@ def write_depth(folder: Path, disparity_px: np.ndarray, left_srgb: np.ndarray,
     depth_m = rig.depth_from_disparity(disparity_px, camera.focal_length_px, camera.baseline_m)
     colours = np.rint(np.clip(left_srgb, 0.0, 1.0) * 255.0).astype(np.uint8)
     xyz, rgb = rig.point_cloud(depth_m, colours, camera)
-    return [io.write_pfm(folder / DEPTH_FILES[0], depth_m),
-            io.write_ply(folder / DEPTH_FILES[1], xyz, rgb)]
+    return [
+        io.write_pfm(folder / DEPTH_FILES[0], depth_m),
+        io.write_ply(folder / DEPTH_FILES[1], xyz, rgb),
+    ]
 
 
 def finite_stats(disparity_px: np.ndarray) -> dict[str, float | None]:
@@ -473,14 +486,16 @@ def finish_outputs(
     """
     stats = finite_stats(disparity_px) if stats is None else stats
     shown = value_range if value_range is not None else own_range(stats)
-    written = [io.write_disparity_preview(folder / OUTPUT_FILES[2], disparity_px, shown,
-                                          COMPRESS_PNG)]
+    written = [
+        io.write_disparity_preview(folder / OUTPUT_FILES[2], disparity_px, shown, COMPRESS_PNG)
+    ]
     if run.legend:
         from hdfd_cli import pictures
 
         written.append(io.write_png(folder / LEGEND_FILE, pictures.disparity_legend(shown)))
-    side = io.write_json(folder / SIDECAR,
-                         _sidecar(loaded, disparity_px.shape, seconds, run, shown, stats))
+    side = io.write_json(
+        folder / SIDECAR, _sidecar(loaded, disparity_px.shape, seconds, run, shown, stats)
+    )
     return [*written, side]
 
 
@@ -504,11 +519,17 @@ def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, 
         "exposure_match": loaded.exposure,
         "outputs": {
             "disparity_pfm": {"file": OUTPUT_FILES[0], "unit": "px", "view": "left"},
-            "disparity_png": {"file": OUTPUT_FILES[1], "scale": io.DISPARITY_PNG_SCALE,
-                              "invalid": 0},
-            "preview": {"file": OUTPUT_FILES[2], "colormap": "turbo",
-                        "range_px": [float(shown[0]), float(shown[1])],
-                        "range_mode": run.range_mode},
+            "disparity_png": {
+                "file": OUTPUT_FILES[1],
+                "scale": io.DISPARITY_PNG_SCALE,
+                "invalid": 0,
+            },
+            "preview": {
+                "file": OUTPUT_FILES[2],
+                "colormap": "turbo",
+                "range_px": [float(shown[0]), float(shown[1])],
+                "range_mode": run.range_mode,
+            },
             **_optional_outputs(loaded, run),
         },
         "disparity_px": dict(stats),
@@ -521,10 +542,17 @@ def _optional_outputs(loaded: LoadedTriplet, run: RunInfo) -> dict[str, Any]:
     if run.legend:
         entries["legend"] = {"file": LEGEND_FILE, "unit": "px"}
     if loaded.camera is not None:
-        entries["depth_pfm"] = {"file": DEPTH_FILES[0], "unit": "m", "invalid": "NaN",
-                                "camera": loaded.camera.as_dict()}
-        entries["points_ply"] = {"file": DEPTH_FILES[1], "unit": "m",
-                                 "frame": "left camera: x right, y down, z forward"}
+        entries["depth_pfm"] = {
+            "file": DEPTH_FILES[0],
+            "unit": "m",
+            "invalid": "NaN",
+            "camera": loaded.camera.as_dict(),
+        }
+        entries["points_ply"] = {
+            "file": DEPTH_FILES[1],
+            "unit": "m",
+            "frame": "left camera: x right, y down, z forward",
+        }
     return entries
 
 
@@ -565,25 +593,30 @@ def infer(
         _log_failure(folder, reason)
     total = len(triplets) + len(failed)
     if config.match_exposure and "defocus" not in model.inputs:
-        logger.warning("--match-exposure ignored: %s does not read the defocused image",
-                       model.name)
+        logger.warning("--match-exposure ignored: %s does not read the defocused image", model.name)
     out_dir = prepare_output_folder(Path(out))
     method = model.describe()
-    todo = _not_done(triplets, {t: out_dir / names[t] for t in triplets}, method, config,
-                     report)
+    todo = _not_done(triplets, {t: out_dir / names[t] for t in triplets}, method, config, report)
     written: list[Path] = []
     if todo:
         range_mode = config.value_range if isinstance(config.value_range, str) else "fixed"
         run = RunInfo(method, config.batch_size, range_mode, config.legend)
-        written = _run_pipeline(todo, model, {t: out_dir / names[t] for t in todo}, run,
-                                config, progress, report, failed)
+        written = _run_pipeline(
+            todo,
+            model,
+            {t: out_dir / names[t] for t in todo},
+            run,
+            config,
+            progress,
+            report,
+            failed,
+        )
     if failed:
         raise IncompleteRunError(failed, total)
     return written
 
 
-def _not_done(triplets, folders, method: dict[str, Any], config: InferConfig,
-              report) -> list[Path]:
+def _not_done(triplets, folders, method: dict[str, Any], config: InferConfig, report) -> list[Path]:
     """The triplets to (re)do; the others are reported as skipped with their files.
 
     Done = the sidecar names this very method and every file asked for exists; another
@@ -591,11 +624,16 @@ def _not_done(triplets, folders, method: dict[str, Any], config: InferConfig,
     """
     previous = {t: None if config.overwrite else done_by(folders[t]) for t in triplets}
     wanted = json.loads(json.dumps(method))
-    finished = {t for t in triplets if previous[t] == wanted
-                and all((folders[t] / f).is_file() for f in config.outputs)}
+    finished = {
+        t
+        for t in triplets
+        if previous[t] == wanted and all((folders[t] / f).is_file() for f in config.outputs)
+    }
     if finished:
-        logger.info("skipping %d triplet(s) already done with this model "
-                    "(use --overwrite to redo)", len(finished))
+        logger.info(
+            "skipping %d triplet(s) already done with this model (use --overwrite to redo)",
+            len(finished),
+        )
     for folder in (t for t in triplets if t in finished):
         report(TripletOutcome(folder, _existing_outputs(folders[folder], config), skipped=True))
     todo = [t for t in triplets if t not in finished]
@@ -663,15 +701,25 @@ def triplet_camera(folder: Path, config: InferConfig, meta: dict[str, Any] | Non
     focal = config.focal_length_px or (recorded.focal_length_px if recorded else None)
     baseline = config.baseline_m or (recorded.baseline_m if recorded else None)
     if focal is None or baseline is None:
-        raise InputError(f"{folder}: depth needs the focal length (px) and the baseline (m): "
-                         "give --focal-length and --baseline, or rectify the photos with "
-                         "hdfd rectify (it records them in meta.json)")
+        raise InputError(
+            f"{folder}: depth needs the focal length (px) and the baseline (m): "
+            "give --focal-length and --baseline, or rectify the photos with "
+            "hdfd rectify (it records them in meta.json)"
+        )
     principal = recorded.principal_point_px if recorded else None
     return rig.RectifiedCamera(float(focal), float(baseline), principal)
 
 
-def _run_pipeline(todo, method, folders, run, config: InferConfig, progress, report,
-                  failed: list[tuple[Path, str]]) -> list[Path]:
+def _run_pipeline(
+    todo,
+    method,
+    folders,
+    run,
+    config: InferConfig,
+    progress,
+    report,
+    failed: list[tuple[Path, str]],
+) -> list[Path]:
     """Decode ahead, predict in same-size batches, encode behind; returns files in order.
 
     The main thread only runs the forward passes (and ``report``); every decode and encode
@@ -739,17 +787,28 @@ def _run_pipeline(todo, method, folders, run, config: InferConfig, progress, rep
             method.warm_up()  # overlaps with the first reads
         for batch in batches_by_size(decoded(loaded), config.batch_size):
             start = time.perf_counter()
-            results = method_predict_with_optics(method, [item.images for item in batch],
-                                                 [item.optics for item in batch])
+            results = method_predict_with_optics(
+                method, [item.images for item in batch], [item.optics for item in batch]
+            )
             seconds = (time.perf_counter() - start) / len(batch)
             for item, (disparity, used) in zip(batch, results):
-                light = dataclasses.replace(item, images=_kept_images(item, config),
-                                            optics=used or item.optics)
-                future = writers.submit(_write_triplet, folders[item.path], light, disparity,
-                                        seconds, run, fixed, not shared)
+                light = dataclasses.replace(
+                    item, images=_kept_images(item, config), optics=used or item.optics
+                )
+                future = writers.submit(
+                    _write_triplet,
+                    folders[item.path],
+                    light,
+                    disparity,
+                    seconds,
+                    run,
+                    fixed,
+                    not shared,
+                )
                 pending.append((light, seconds, future))
-            while pending and (pending[0][2].done()
-                               or len(pending) > 2 * config.workers + config.batch_size):
+            while pending and (
+                pending[0][2].done() or len(pending) > 2 * config.workers + config.batch_size
+            ):
                 collect_one()  # finished writes are reported at once, in order
             bar.update(len(batch))
         while pending:

@@ -33,7 +33,6 @@ BAD_THRESHOLDS_PX = (1.0, 3.0, 5.0)
 """The error thresholds of the paper's Table 1, px."""
 
 
-
 @dataclass(frozen=True)
 class ImageErrors:
     """Error sums of one disparity map over its scored pixels.
@@ -161,8 +160,9 @@ def summarize(per_image: Sequence[ImageErrors], averaging: str = "image") -> Sum
         bad = tuple(float(np.mean([e.bad_percent[i] for e in scored])) for i in range(n_thresholds))
         mae = float(np.mean([e.mae_px for e in scored]))
     else:
-        bad = tuple(100.0 * sum(e.bad_pixels[i] for e in scored) / valid
-                    for i in range(n_thresholds))
+        bad = tuple(
+            100.0 * sum(e.bad_pixels[i] for e in scored) / valid for i in range(n_thresholds)
+        )
         mae = sum(e.abs_error_sum_px for e in scored) / valid
     return Summary(
         bad_percent=bad,

@@ -87,8 +87,11 @@ class RectifiedCamera:
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready (the ``camera`` entry of ``meta.json``)."""
         pp = None if self.principal_point_px is None else list(self.principal_point_px)
-        return {"focal_length_px": self.focal_length_px, "baseline_m": self.baseline_m,
-                "principal_point_px": pp}
+        return {
+            "focal_length_px": self.focal_length_px,
+            "baseline_m": self.baseline_m,
+            "principal_point_px": pp,
+        }
 
 
 def read_calibration(path: str | os.PathLike[str]) -> StereoCalibration:
@@ -165,8 +168,9 @@ def _checked_calibration(m: dict[str, np.ndarray], source: str) -> StereoCalibra
     for key in ("D1", "D2"):
         m[key] = m[key].reshape(-1)
         if m[key].size not in (4, 5, 8, 12, 14):
-            raise InputError(f"{source}: {key} must have 4, 5, 8, 12 or 14 coefficients, "
-                             f"got {m[key].size}")
+            raise InputError(
+                f"{source}: {key} must have 4, 5, 8, 12 or 14 coefficients, got {m[key].size}"
+            )
     m["T"] = m["T"].reshape(-1)
     if m["T"].size != 3:
         raise InputError(f"{source}: T must have 3 values, got {m['T'].size}")
@@ -216,8 +220,11 @@ class RectifyMaps:
     camera: RectifiedCamera
 
 
-def rectify_maps(calibration: StereoCalibration, size_wh: tuple[int, int],
-                 config: RectifyConfig = RectifyConfig()) -> RectifyMaps:
+def rectify_maps(
+    calibration: StereoCalibration,
+    size_wh: tuple[int, int],
+    config: RectifyConfig = RectifyConfig(),
+) -> RectifyMaps:
     """``cv2.stereoRectify`` (zero disparity at infinity) and the remap tables for both views.
 
     Raises:
@@ -228,17 +235,30 @@ def rectify_maps(calibration: StereoCalibration, size_wh: tuple[int, int],
     c = calibration
     try:
         r1, r2, p1, p2, _q, _roi1, _roi2 = cv2.stereoRectify(
-            c.K1, c.D1, c.K2, c.D2, size_wh, c.R, c.T.reshape(3, 1),
-            flags=cv2.CALIB_ZERO_DISPARITY, alpha=config.alpha)
+            c.K1,
+            c.D1,
+            c.K2,
+            c.D2,
+            size_wh,
+            c.R,
+            c.T.reshape(3, 1),
+            flags=cv2.CALIB_ZERO_DISPARITY,
+            alpha=config.alpha,
+        )
     except cv2.error as err:
-        raise InputError(f"{c.source}: OpenCV cannot rectify with this calibration "
-                         f"({err.msg.strip()})") from None
+        raise InputError(
+            f"{c.source}: OpenCV cannot rectify with this calibration ({err.msg.strip()})"
+        ) from None
     if abs(p2[1, 3]) > abs(p2[0, 3]):
-        raise InputError(f"{c.source}: a vertical rig (T mostly along y); hdfd needs the "
-                         "right camera beside the left one")
+        raise InputError(
+            f"{c.source}: a vertical rig (T mostly along y); hdfd needs the "
+            "right camera beside the left one"
+        )
     if p2[0, 3] > 0:
-        raise InputError(f"{c.source}: camera 2 is left of camera 1 (T_x > 0): give the "
-                         "images of camera 2 as LEFT and those of camera 1 as RIGHT")
+        raise InputError(
+            f"{c.source}: camera 2 is left of camera 1 (T_x > 0): give the "
+            "images of camera 2 as LEFT and those of camera 1 as RIGHT"
+        )
     focal_px = float(p1[0, 0])
     baseline_m = float(-p2[0, 3] / p2[0, 0]) * UNIT_TO_M[config.translation_unit]
     if baseline_m > SUSPICIOUS_BASELINE_M:
@@ -287,18 +307,25 @@ def rectify_triplet(
     images = _read_photos({"left": left, "right": right, "defocus": defocus})
     h, w = images["left"].shape[:2]
     maps = rectify_maps(calibration, (w, h), config)
-    rectified = {"left": remap(images["left"], maps.left),
-                 "right": remap(images["right"], maps.right),
-                 "defocus": remap(images["defocus"], maps.left)}
+    rectified = {
+        "left": remap(images["left"], maps.left),
+        "right": remap(images["right"], maps.right),
+        "defocus": remap(images["defocus"], maps.left),
+    }
     meta = {
         "source": "rectify",
         "hdfd_version": __version__,
         "calibration": str(calibration_path),
-        "photos": {name: str(p) for name, p in (("left", left), ("right", right),
-                                                  ("defocus", defocus))},
+        "photos": {
+            name: str(p) for name, p in (("left", left), ("right", right), ("defocus", defocus))
+        },
         "camera": maps.camera.as_dict(),
-        "rectification": {"alpha": config.alpha, "translation_unit": config.translation_unit,
-                          "size_hw": [h, w], "zero_disparity_at_infinity": True},
+        "rectification": {
+            "alpha": config.alpha,
+            "translation_unit": config.translation_unit,
+            "size_hw": [h, w],
+            "zero_disparity_at_infinity": True,
+        },
     }
     triplet = io.Triplet(meta=meta, **rectified)
     io.write_triplet(folder, triplet, bits=config.bits)
@@ -319,8 +346,10 @@ def _read_photos(paths: dict[str, str | os.PathLike[str]]) -> dict[str, np.ndarr
     sizes = {name: image.shape[:2] for name, image in images.items()}
     if len(set(sizes.values())) > 1:
         listing = ", ".join(f"{n} {files[n]} {w}x{h}" for n, (h, w) in sizes.items())
-        raise InputError(f"photos differ in size ({listing}); rectify needs all three at the "
-                         "calibration's resolution")
+        raise InputError(
+            f"photos differ in size ({listing}); rectify needs all three at the "
+            "calibration's resolution"
+        )
     return images
 
 
@@ -340,8 +369,9 @@ def camera_from_meta(meta: dict[str, Any]) -> RectifiedCamera | None:
     return RectifiedCamera(float(focal), float(baseline), principal)
 
 
-def depth_from_disparity(disparity_px: np.ndarray, focal_length_px: float,
-                         baseline_m: float) -> np.ndarray:
+def depth_from_disparity(
+    disparity_px: np.ndarray, focal_length_px: float, baseline_m: float
+) -> np.ndarray:
     """Depth ``Z = f·B / d``: float32 (H, W) metres from (H, W) px; NaN where ``d`` is not a
     positive finite number (invalid, or at infinity)."""
     d = np.asarray(disparity_px, dtype=np.float64)
@@ -351,8 +381,9 @@ def depth_from_disparity(disparity_px: np.ndarray, focal_length_px: float,
     return depth.astype(np.float32)
 
 
-def point_cloud(depth_m: np.ndarray, rgb_u8: np.ndarray,
-                camera: RectifiedCamera) -> tuple[np.ndarray, np.ndarray]:
+def point_cloud(
+    depth_m: np.ndarray, rgb_u8: np.ndarray, camera: RectifiedCamera
+) -> tuple[np.ndarray, np.ndarray]:
     """Back-project every finite depth pixel: float32 (N, 3) metres and uint8 (N, 3) colours.
 
     Pixel (x, y) with depth Z is ``((x − cx)·Z/f, (y − cy)·Z/f, Z)`` in the left camera's

@@ -88,24 +88,26 @@ class EvaluationReport:
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready report: rows, policy, per-method details and per-image scores."""
-        return _json_safe({
-            "data": self.data,
-            "triplets": self.triplets,
-            "policy": self.policy,
-            "rows": self.rows(),
-            "methods": [
-                {
-                    "name": m.name,
-                    "description": m.description,
-                    "images": m.summary.images,
-                    "images_without_ground_truth": m.summary.images_without_ground_truth,
-                    "valid_pixels": m.summary.valid_pixels,
-                    "pooled": m.pooled.__dict__ | {"bad_percent": list(m.pooled.bad_percent)},
-                    "per_image": m.per_image,
-                }
-                for m in self.methods
-            ],
-        })
+        return _json_safe(
+            {
+                "data": self.data,
+                "triplets": self.triplets,
+                "policy": self.policy,
+                "rows": self.rows(),
+                "methods": [
+                    {
+                        "name": m.name,
+                        "description": m.description,
+                        "images": m.summary.images,
+                        "images_without_ground_truth": m.summary.images_without_ground_truth,
+                        "valid_pixels": m.summary.valid_pixels,
+                        "pooled": m.pooled.__dict__ | {"bad_percent": list(m.pooled.bad_percent)},
+                        "per_image": m.per_image,
+                    }
+                    for m in self.methods
+                ],
+            }
+        )
 
 
 def _json_safe(obj: Any) -> Any:
@@ -145,10 +147,18 @@ def render_csv(report: EvaluationReport) -> str:
     keys = [k for k, _ in COLUMNS]
     writer.writerow([*keys, "images", "valid_pixels", "averaging", "mask"])
     for result, row in zip(report.methods, report.rows()):
-        values = ["" if isinstance(row[k], float) and not math.isfinite(row[k]) else row[k]
-                  for k in keys]
-        writer.writerow([*values, result.summary.images, result.summary.valid_pixels,
-                         result.summary.averaging, report.policy["mask"]])
+        values = [
+            "" if isinstance(row[k], float) and not math.isfinite(row[k]) else row[k] for k in keys
+        ]
+        writer.writerow(
+            [
+                *values,
+                result.summary.images,
+                result.summary.valid_pixels,
+                result.summary.averaging,
+                report.policy["mask"],
+            ]
+        )
     return buffer.getvalue()
 
 
@@ -167,8 +177,10 @@ def render_markdown(report: EvaluationReport) -> str:
 
 def policy_sentence(policy: dict[str, Any]) -> str:
     """The scoring rules in one line (table caption, markdown footnote)."""
-    return (f"Scored pixels: {policy['mask']}. Averaging: {policy['averaging']}. "
-            f"Missing estimates: {policy['missing_estimate']}. Time: {policy['timing']}.")
+    return (
+        f"Scored pixels: {policy['mask']}. Averaging: {policy['averaging']}. "
+        f"Missing estimates: {policy['missing_estimate']}. Time: {policy['timing']}."
+    )
 
 
 # ----------------------------------------------------------------------------- figure grid
@@ -219,8 +231,11 @@ def figure_grid(samples: list[FigureSample], tile_width: int = 240) -> np.ndarra
 
 def _shared_range(samples: list[FigureSample]) -> tuple[float, float]:
     """min..max px of the scored ground truth over every sample (one colour bar for all)."""
-    ranges = [io.disparity_range(np.where(s.scored, s.ground_truth_px, np.nan))
-              for s in samples if s.scored.any()]
+    ranges = [
+        io.disparity_range(np.where(s.scored, s.ground_truth_px, np.nan))
+        for s in samples
+        if s.scored.any()
+    ]
     if not ranges:
         return 0.0, 1.0
     return min(r[0] for r in ranges), max(r[1] for r in ranges)
@@ -238,8 +253,9 @@ def _figure_headings(sample: FigureSample) -> list[str]:
     return names
 
 
-def _figure_row(sample: FigureSample, tile_w: int, tile_h: int,
-                value_range: tuple[float, float]) -> np.ndarray:
+def _figure_row(
+    sample: FigureSample, tile_w: int, tile_h: int, value_range: tuple[float, float]
+) -> np.ndarray:
     tiles = [_to_uint8(image) for image in sample.inputs.values()]
     gt_shown = np.where(sample.scored, sample.ground_truth_px, np.nan)
     tiles.append(io.disparity_preview(gt_shown, value_range))
@@ -288,18 +304,31 @@ def _legend_strip(width: int, value_range: tuple[float, float]) -> np.ndarray:
     """The disparity colour bar (the grid's shared range) and the error colour bar, side by
     side on white when both fit, else one above the other; ticks in px."""
     low, high = value_range
-    bars = [(f"disparity {low:.1f}-{high:.1f} px",
-             lambda n: pictures.disparity_bar(value_range, n), value_range, None),
-            ("|error|", lambda n: pictures.error_bar(ERROR_MAP_MAX_PX, n),
-             (0.0, ERROR_MAP_MAX_PX), f"{ERROR_MAP_MAX_PX:g}+")]
+    bars = [
+        (
+            f"disparity {low:.1f}-{high:.1f} px",
+            lambda n: pictures.disparity_bar(value_range, n),
+            value_range,
+            None,
+        ),
+        (
+            "|error|",
+            lambda n: pictures.error_bar(ERROR_MAP_MAX_PX, n),
+            (0.0, ERROR_MAP_MAX_PX),
+            f"{ERROR_MAP_MAX_PX:g}+",
+        ),
+    ]
     half = width // 2
     side_by_side = all(_bar_room(title, half) >= MIN_BAR_PX for title, *_ in bars)
     widths = [half, width - half] if side_by_side else [width, width]
     strips = []
     for (title, draw, bar_range, top_label), strip_w in zip(bars, widths):
         length = max(MIN_BAR_PX // 2, min(320, _bar_room(title, strip_w)))
-        strips.append(pictures.colorbar_strip(draw(length), bar_range, title, width_px=strip_w,
-                                              top_label=top_label))
+        strips.append(
+            pictures.colorbar_strip(
+                draw(length), bar_range, title, width_px=strip_w, top_label=top_label
+            )
+        )
     return np.concatenate(strips, axis=1 if side_by_side else 0)
 
 

@@ -59,8 +59,12 @@ DEFAULT_VIEW_SPACING_PX = 4.4
 _MIN_CELLS = 5  # fewer lens cells across the disk than this and the footprint filters fail
 _LEVEL_STEP_PX = 0.5  # radius step of the level-based gather/scatter blurs
 _GRID_ANGLE = math.atan2(1.0, 2.0)  # rotated grid: no lens columns aligned with image axes
-_GRID_ROTATION = np.array([[math.cos(_GRID_ANGLE), -math.sin(_GRID_ANGLE)],
-                           [math.sin(_GRID_ANGLE), math.cos(_GRID_ANGLE)]])
+_GRID_ROTATION = np.array(
+    [
+        [math.cos(_GRID_ANGLE), -math.sin(_GRID_ANGLE)],
+        [math.sin(_GRID_ANGLE), math.cos(_GRID_ANGLE)],
+    ]
+)
 
 
 # ----------------------------------------------------------------------------- parameters
@@ -190,8 +194,7 @@ def defocus_virtual(
     interior = _interior_mask(shift_px)
     table = _sample_table(img, shift_px, g)
     warp = _Warper(disp, shift_px, r_max)
-    hidden = _Continuation(img, disp, shift_px, interior, g, warp.max_steps) if fill_holes \
-        else None
+    hidden = _Continuation(img, disp, shift_px, interior, g, warp.max_steps) if fill_holes else None
     acc = np.zeros((disp.size, table.shape[1]), dtype=np.float32)
     sample = np.empty_like(acc)
     for (ux, uy), w in zip(offsets, weights, strict=True):
@@ -259,8 +262,9 @@ def _merge_layers(acc: np.ndarray, cell: float) -> np.ndarray:
         smooth = _box_at(stack, ys, xs, float(value) * _POST_STEP_PX)
         here = flat[at]
         sharp_weight = 1.0 - here[:, 6]
-        ratio = np.where(sharp_weight > 1e-4,
-                         (1.0 - smooth[:, 3]) / np.maximum(sharp_weight, 1e-4), 0.0)
+        ratio = np.where(
+            sharp_weight > 1e-4, (1.0 - smooth[:, 3]) / np.maximum(sharp_weight, 1e-4), 0.0
+        )
         merged = smooth[:, :3] + (here[:, :3] - here[:, 3:6]) * ratio[:, None]
         norm = smooth[:, 3] + sharp_weight * ratio
         out[at] = merged / np.maximum(norm, 1e-6)[:, None]
@@ -274,8 +278,9 @@ def _box_at(stack: np.ndarray, ys: np.ndarray, xs: np.ndarray, width_px: float) 
     y0, y1 = max(int(ys.min()) - half, 0), min(int(ys.max()) + half + 1, h)
     x0, x1 = max(int(xs.min()) - half, 0), min(int(xs.max()) + half + 1, w)
     kern = _box_taps(width_px)
-    blurred = cv2.sepFilter2D(np.ascontiguousarray(stack[y0:y1, x0:x1]), -1, kern, kern,
-                              borderType=cv2.BORDER_REPLICATE)
+    blurred = cv2.sepFilter2D(
+        np.ascontiguousarray(stack[y0:y1, x0:x1]), -1, kern, kern, borderType=cv2.BORDER_REPLICATE
+    )
     return blurred[ys - y0, xs - x0]
 
 
@@ -289,8 +294,9 @@ def _interior_mask(shift_px: np.ndarray) -> np.ndarray:
     return cv2.dilate(shift_px, square) - cv2.erode(shift_px, square) <= 0.5
 
 
-def _edge_means(image: np.ndarray, shift_px: np.ndarray, cell: float,
-                interior: np.ndarray) -> np.ndarray:
+def _edge_means(
+    image: np.ndarray, shift_px: np.ndarray, cell: float, interior: np.ndarray
+) -> np.ndarray:
     """Each edge pixel's surface mean colour ``(E, 3)``: the prior of its hidden continuation.
 
     Edge pixels are those outside ``interior`` (in flat order). Per footprint level (as in
@@ -302,8 +308,9 @@ def _edge_means(image: np.ndarray, shift_px: np.ndarray, cell: float,
     level = np.rint(shift_px * cell).astype(np.int32)
     low = int(level.min())
     counts = np.bincount((level - low).ravel())
-    mean_shift = np.bincount((level - low).ravel(), weights=np.abs(shift_px).ravel()) / \
-        np.maximum(counts, 1)
+    mean_shift = np.bincount((level - low).ravel(), weights=np.abs(shift_px).ravel()) / np.maximum(
+        counts, 1
+    )
     ys, xs = np.nonzero(~interior)
     out = image[ys, xs].copy()
     edge_level = level[ys, xs]
@@ -318,8 +325,9 @@ def _edge_means(image: np.ndarray, shift_px: np.ndarray, cell: float,
         mask = (sel[y0:y1, x0:x1] & interior[y0:y1, x0:x1]).astype(np.float32)
         region = image[y0:y1, x0:x1]
         stack = cv2.merge([region[:, :, c] * mask for c in range(3)] + [mask])
-        sums = cv2.boxFilter(stack, -1, (2 * half + 1, 2 * half + 1), normalize=False,
-                             borderType=cv2.BORDER_CONSTANT)
+        sums = cv2.boxFilter(
+            stack, -1, (2 * half + 1, 2 * half + 1), normalize=False, borderType=cv2.BORDER_CONSTANT
+        )
         box = sums[ty - y0, tx - x0]
         ok = box[:, 3] > 1e-6
         out[at[ok]] = box[ok, :3] / box[ok, 3:4]
@@ -352,8 +360,9 @@ def _masked_box(image: np.ndarray, sel: np.ndarray, width_px: float, out: np.nda
     stack = cv2.merge([region[:, :, c] * mask for c in range(3)] + [mask])
     if width_px > 6.0:  # wide: running-sum box of the nearest odd width, O(1) per pixel
         size = 2 * int(round(width_px / 2)) + 1
-        blurred = cv2.boxFilter(stack, -1, (size, size), normalize=False,
-                                borderType=cv2.BORDER_CONSTANT)
+        blurred = cv2.boxFilter(
+            stack, -1, (size, size), normalize=False, borderType=cv2.BORDER_CONSTANT
+        )
     else:
         kern = _box_taps(width_px)
         blurred = cv2.sepFilter2D(stack, -1, kern, kern, borderType=cv2.BORDER_CONSTANT)
@@ -407,8 +416,9 @@ class _Warper:
         self._tx = np.empty(n, dtype=np.int32)
         self._target = np.empty(n, dtype=np.int32)
 
-    def view(self, ux: float, uy: float,
-             fill_holes: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def view(
+        self, ux: float, uy: float, fill_holes: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """What is seen from lens position (ux, uy) of the disk.
 
         Returns:
@@ -502,8 +512,15 @@ class _Continuation:
     computed once; `paint` only looks up weights by depth.
     """
 
-    def __init__(self, image: np.ndarray, disp: np.ndarray, shift_px: np.ndarray,
-                 interior: np.ndarray, cell: float, max_depth_px: int):
+    def __init__(
+        self,
+        image: np.ndarray,
+        disp: np.ndarray,
+        shift_px: np.ndarray,
+        interior: np.ndarray,
+        cell: float,
+        max_depth_px: int,
+    ):
         self.h, self.w = disp.shape
         edge = np.flatnonzero(~interior.ravel())
         self.index = np.full(disp.size, -1, dtype=np.int64)
@@ -519,11 +536,13 @@ class _Continuation:
         axis = (np.abs(self.normal[:, 1]) > np.abs(self.normal[:, 0])).astype(np.int64)
         self.depths = tables.shape[4]
         self.weights = tables.reshape(-1, tables.shape[5])  # row: config · depths + depth
-        resid, config = self._lines(image.reshape(-1, 3), disp.ravel(), interior.ravel(), edge,
-                                    tables, axis)
+        resid, config = self._lines(
+            image.reshape(-1, 3), disp.ravel(), interior.ravel(), edge, tables, axis
+        )
         self.resid = resid
-        self.row0 = np.ravel_multi_index(np.column_stack([axis, config]).T,
-                                         tables.shape[:4]) * self.depths
+        self.row0 = (
+            np.ravel_multi_index(np.column_stack([axis, config]).T, tables.shape[:4]) * self.depths
+        )
         # depth of a hole behind e = (e + s·u − hole)·n: the view-independent parts, in steps
         ey, ex = np.divmod(edge, self.w)
         nx, ny = self.normal[:, 0], self.normal[:, 1]
@@ -569,8 +588,9 @@ class _Continuation:
         config = np.stack([with_own.astype(np.int64), lag, count], axis=1)
         return resid, config
 
-    def paint(self, sample: np.ndarray, holes: np.ndarray, found: np.ndarray,
-              ux: float, uy: float) -> None:
+    def paint(
+        self, sample: np.ndarray, holes: np.ndarray, found: np.ndarray, ux: float, uy: float
+    ) -> None:
         """Overwrite the colour of hole samples ``sample[holes]`` with the continuation."""
         k = self.index[found]
         sel = k >= 0  # holes extending an interior pixel are cracks: keep its own colour
@@ -598,8 +618,9 @@ def _edge_normals(disp: np.ndarray, edge: np.ndarray) -> np.ndarray:
     return np.stack([-gx / norm, -gy / norm], axis=1).astype(np.float64)
 
 
-def _texture_correlation(image: np.ndarray, disp: np.ndarray, interior: np.ndarray,
-                         lags: int) -> np.ndarray:
+def _texture_correlation(
+    image: np.ndarray, disp: np.ndarray, interior: np.ndarray, lags: int
+) -> np.ndarray:
     """Correlations ``ρ_x(τ), ρ_y(τ)`` ``(2, lags + 1)``, τ = 0…lags px, of the image texture
     within surfaces, along x and along y.
 
@@ -621,8 +642,9 @@ def _texture_correlation(image: np.ndarray, disp: np.ndarray, interior: np.ndarr
     a_resid = a_rgb - mean
     tau = np.arange(lags + 1)
     num, den = np.zeros((2, lags + 1)), np.zeros((2, lags + 1))
-    for axis, (py, px) in enumerate(((anchor_y + 0 * tau, anchor_x + tau),
-                                     (anchor_y + tau, anchor_x + 0 * tau))):
+    for axis, (py, px) in enumerate(
+        ((anchor_y + 0 * tau, anchor_x + tau), (anchor_y + tau, anchor_x + 0 * tau))
+    ):
         inside = (px < w) & (py < h)
         partner = np.minimum(py, h - 1) * w + np.minimum(px, w - 1)
         pair = inside & flat_int[partner]
@@ -770,8 +792,9 @@ def render_defocus(
     Returns ``(H, W, 3)`` float32 sRGB in [0, 1].
     """
     linear = srgb_to_linear(np.asarray(image_srgb, dtype=np.float32))
-    out = defocus_linear(linear, disparity_px, focus_disparity_px, aperture_k, renderer,
-                         view_spacing_px)
+    out = defocus_linear(
+        linear, disparity_px, focus_disparity_px, aperture_k, renderer, view_spacing_px
+    )
     return linear_to_srgb(np.clip(out, 0.0, 1.0)).astype(np.float32)
 
 
