@@ -131,11 +131,11 @@ def worker(args: argparse.Namespace) -> dict[str, object]:
         k: torch.from_numpy(images_np[k]).permute(2, 0, 1)[None].to(device) for k in INPUTS[arch]
     }
     if "optics" in getattr(model, "optional_inputs", ()):  # HybridNet: optics given, and the
-        from hdfd_cli.methods.model import default_max_disparity_px  # default range (192 px at 960)
+        from hdfd_cli.methods.model import default_search_range_px  # default range (192 px at 960)
 
         settings = {
             "optics": torch.tensor([[24.0, 0.1]], device=device),
-            "search_range_px": default_max_disparity_px(args.width),
+            "search_range_px": default_search_range_px(args.width),
         }
     else:
         settings = {}

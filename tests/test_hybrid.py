@@ -19,7 +19,7 @@ from click.testing import CliRunner
 from hdfd_cli import io
 from hdfd_cli.cli import app as cli
 from hdfd_cli.methods.baselines import build_baseline
-from hdfd_cli.methods.model import OPTICS_KEY, default_max_disparity_px, resolve_model
+from hdfd_cli.methods.model import OPTICS_KEY, default_search_range_px, resolve_model
 from hdfd_cli.models import build_model, predict
 from hdfd_cli.models.hybrid import (
     BLUR_LEVELS_PX,
@@ -152,7 +152,7 @@ def test_range_is_set_by_the_caller_not_the_training_data():
     assert model.working_scale(96) == 1.0 and model.working_scale(192) == 0.5
     assert model.working_scale(32) == 2.0 and model.working_scale(64) == 1.5  # max_upscale 2
     assert build_model("hybrid", "tiny", max_upscale=1.0).working_scale(32) == 1.0
-    assert default_max_disparity_px(960) == 192 and default_max_disparity_px(256) == 56
+    assert default_search_range_px(960) == 192 and default_search_range_px(256) == 56
 
 
 def test_lens_k_and_command_line_override(tmp_path):

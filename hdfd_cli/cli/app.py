@@ -236,7 +236,7 @@ def _parse_range(value: str) -> str | tuple[float, float]:
 @click.option("--baseline", "baseline_m", type=click.FloatRange(min=0, min_open=True),
               default=None, metavar="M",
               help="Baseline for --depth, metres [default: meta.json].")
-@click.option("--max-disparity", "max_disparity_px", type=click.FloatRange(min=0, min_open=True),
+@click.option("--max-disparity", "search_range_px", type=click.FloatRange(min=0, min_open=True),
               default=None, metavar="PX", help="Disparity range searched by cost-volume models "
               "(hybrid) [default: 20 %% of the width, at least 32 px].")
 @_optics_options
@@ -245,7 +245,7 @@ def infer_command(
     state: AppState, triplets: tuple[Path, ...], model_spec: str, out: Path, overwrite: bool,
     batch_size: int, device: str, precision: str, value_range: str, match_exposure: bool,
     workers: int, keep_going: bool, legend: bool, depth: bool, focal_length_px: float | None,
-    baseline_m: float | None, max_disparity_px: float | None, **optics,
+    baseline_m: float | None, search_range_px: float | None, **optics,
 ) -> None:
     """Predict disparity for triplet folders, dataset folders or globs of them.
 
@@ -273,7 +273,7 @@ def infer_command(
         optics=_optics_override(**optics),
     )
     method = resolve_model(model_spec, device=device, precision=precision,
-                           search_range_px=max_disparity_px,
+                           search_range_px=search_range_px,
                            estimate_optics=config.optics.mode != "off")
 
     def echo_files(outcome) -> None:

@@ -42,12 +42,16 @@ SATURATION_FRACTION = 0.005
 """Share of pixels within the top 5 % of a model's range that makes `infer` warn."""
 
 
-def default_max_disparity_px(width_px: int) -> float:
+def default_search_range_px(width_px: int) -> float:
     """The hypothesis range a cost-volume model searches when none is given: 20 % of the
     image width (192 px at 960 px, 56 px at 256 px), at least 32 px, rounded up to a
     multiple of 8. (A range below the network's matched 96 px is matched on an enlarged
     image, up to its ``max_upscale``, with finer hypotheses.)"""
     return float(max(32, 8 * math.ceil(0.2 * width_px / 8)))
+
+
+default_max_disparity_px = default_search_range_px
+"""The name of `default_search_range_px` before 0.2.0 (removed in 0.3.0)."""
 
 
 def resolve_device(device: str = "auto", local_rank: int | None = None):
@@ -95,7 +99,7 @@ class ModelMethod:
         shipped: a shipped model (``spec`` was its name), not a file given by path.
         labelled: ``name`` was given by the user (``--label``), not derived.
         search_range_px: hypothesis range of a cost-volume model (None: 20 % of each
-            image's width, see :func:`default_max_disparity_px`); others have a fixed range.
+            image's width, see :func:`default_search_range_px`); others have a fixed range.
         estimate_optics: a model that uses optics estimates missing ones from the triplet
             (False: it runs without the defocus evidence instead).
         use_stereo_hint: False runs a HybridNet built with the SGBM hint with an empty one
@@ -184,7 +188,7 @@ class ModelMethod:
                 tensor = tensor.pin_memory().to(self.device, non_blocking=True)
             tensors[name] = tensor
         width_px = batch[0][self.inputs[0]].shape[1]
-        range_px = self.search_range_px or default_max_disparity_px(width_px)
+        range_px = self.search_range_px or default_search_range_px(width_px)
         if not self.uses_optics:
             prediction = predict_with_optics(self.model, tensors, precision=self.precision_used)
             out = prediction.disparity[:, 0].float().cpu().numpy()
@@ -216,7 +220,7 @@ class ModelMethod:
         if ground_truth_px is None or not self.uses_optics:
             return
         finite = ground_truth_px[np.isfinite(ground_truth_px)]
-        range_px = self.search_range_px or default_max_disparity_px(ground_truth_px.shape[1])
+        range_px = self.search_range_px or default_search_range_px(ground_truth_px.shape[1])
         if finite.size and float(finite.max()) > range_px:
             self._warn_once(
                 "gt-range",
