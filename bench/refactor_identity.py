@@ -67,25 +67,22 @@ def make_data(data: Path) -> dict[str, Path]:
 
 
 def library_no_hint(triplet: Path) -> np.ndarray:
-    """The hybrid without its stereo hint, optics given, through the library API."""
-    from hdfd_cli.methods.model import resolve_model
-    from hdfd_cli.steps import infer
+    """The hybrid without its stereo hint, optics given (meta.json), through the library."""
+    from hdfd_cli.methods import resolve_model
 
     method = resolve_model("hybrid", device="cpu")
-    loaded = infer.load_triplet(triplet, method.inputs)
     try:
-        from hdfd_cli.models import inference
-
-        old_api = hasattr(inference, "RUNTIME_ATTRIBUTES")
-    except ImportError:
-        old_api = False
-    if old_api:  # before issue 25: a module attribute copied onto the inference copy
+        from hdfd_cli.triplets import load_triplet
+    except ImportError:  # before issue 25: a module attribute copied onto the inference copy
+        from hdfd_cli.infer import load_triplet
         from hdfd_cli.optics import triplet_optics
 
+        loaded = load_triplet(triplet, method.inputs)
         method.model.use_stereo_hint = False
         return method.predict({**loaded.images, "optics": triplet_optics(triplet)})
+    loaded = load_triplet(triplet, method.inputs).with_optics(None)
     method.use_stereo_hint = False
-    return method.predict_batch([loaded])[0]
+    return method.predict_batch([loaded.method_inputs()])[0]
 
 
 def predictions(data: Path, work: Path) -> dict[str, np.ndarray]:

@@ -4,7 +4,7 @@ The package is a library with a thin Click layer, in capability sub-packages; ea
 only from the top-level modules and the packages listed before it:
 
 - top level: ``errors``, ``choices`` (the names each step accepts), ``color``, ``runtime``,
-  ``io`` (file formats), ``lock``, ``optics``, ``sgbm``, ``pictures``, ``exposure``;
+  ``io`` (file formats), ``lock``, ``optics``, ``triplets``, ``sgbm``, ``pictures``, ``exposure``;
 - ``synth`` (procedural scenes, defocus rendering, dataset synthesis), ``lightfield`` (the
   Lytro container, decoding, white images, triplet extraction, simulated captures) and
   ``models`` (the networks, inference, checkpoints), independent of each other;

@@ -36,6 +36,8 @@ from hdfd_cli import io
 from hdfd_cli.choices import OPTICS_MODES as OPTICS_MODES
 from hdfd_cli.errors import InputError
 
+OPTICS_KEY = "optics"
+"""The name of a triplet's optics among a method's inputs and a training batch's arrays."""
 META_KEYS = ("focus_disparity_px", "K")
 GIVEN, META, ESTIMATED = "command line", "meta.json", "estimated"
 """Where an optics value came from (`Optics.source` joins those of d_f and K with ``+``)."""

@@ -30,6 +30,7 @@ from hdfd_cli import io
 from hdfd_cli.errors import CheckpointError, HdfdError, InputError
 from hdfd_cli.methods.baselines import Method
 from hdfd_cli.models.names import DEFAULT_MODEL as DEFAULT_MODEL
+from hdfd_cli.optics import OPTICS_KEY as OPTICS_KEY
 from hdfd_cli.optics import Optics
 
 logger = logging.getLogger(__name__)
@@ -37,7 +38,6 @@ logger = logging.getLogger(__name__)
 CHECKPOINT_SUFFIXES = (".pt", ".pth", ".safetensors")
 PRETRAINED_DIR = Path(__file__).resolve().parent.parent / "pretrained"
 PRETRAINED_INDEX = "models.json"
-OPTICS_KEY = "optics"
 SATURATION_FRACTION = 0.005
 """Share of pixels within the top 5 % of a model's range that makes `infer` warn."""
 

@@ -22,10 +22,11 @@ from hdfd_cli.errors import InputError
 from hdfd_cli.models.names import PRECISIONS as PRECISIONS
 from hdfd_cli.models.names import bf16_verified_archs
 from hdfd_cli.models.networks import split_inputs
+from hdfd_cli.optics import OPTICS_KEY
 
 logger = logging.getLogger(__name__)
 
-OPTICS_INPUT = "optics"
+OPTICS_INPUT = OPTICS_KEY
 """The optional per-sample input (d_f px, K) of a network that uses optics (HybridNet)."""
 
 _BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")

@@ -27,13 +27,12 @@ from hdfd_cli.methods.model import OPTICS_KEY, distinct_names, method_batch_pred
 from hdfd_cli.optics import OpticsOverride
 from hdfd_cli.steps import metrics, report
 from hdfd_cli.steps.infer import (
-    LoadedTriplet,
     check_inputs_present,
     io_pool,
-    load_triplet,
     prefetch,
     prepare_output_folder,
 )
+from hdfd_cli.triplets import Triplet, load_triplet
 
 logger = logging.getLogger(__name__)
 
@@ -172,7 +171,7 @@ def _score_all(triplets, methods, config: EvaluateConfig, progress, ground_truth
 
     uses_optics = any(getattr(m, "uses_optics", False) for m in methods)
 
-    def load(folder: Path) -> LoadedTriplet:
+    def load(folder: Path) -> Triplet:
         item = load_triplet(
             folder, needed, need_disparity=True, ground_truth_px=ground_truths.pop(folder, None)
         )
@@ -193,7 +192,7 @@ def _score_all(triplets, methods, config: EvaluateConfig, progress, ground_truth
     return scores, samples
 
 
-def _predict_one(method: Method, item: LoadedTriplet) -> tuple[np.ndarray, float]:
+def _predict_one(method: Method, item: Triplet) -> tuple[np.ndarray, float]:
     images = {n: item.images[n] for n in method.inputs}
     if getattr(method, "uses_optics", False) and item.optics is not None:
         images[OPTICS_KEY] = item.optics
@@ -202,7 +201,7 @@ def _predict_one(method: Method, item: LoadedTriplet) -> tuple[np.ndarray, float
     return estimate, time.perf_counter() - start
 
 
-def _score_one(method, item: LoadedTriplet, scores: _Scores, config) -> np.ndarray:
+def _score_one(method, item: Triplet, scores: _Scores, config) -> np.ndarray:
     estimate, seconds = _predict_one(method, item)
     if hasattr(method, "check_range"):
         method.check_range(item.ground_truth_px)
@@ -224,7 +223,7 @@ def _score_one(method, item: LoadedTriplet, scores: _Scores, config) -> np.ndarr
     return estimate
 
 
-def _figure_sample(item: LoadedTriplet, estimates, config) -> report.FigureSample:
+def _figure_sample(item: Triplet, estimates, config) -> report.FigureSample:
     return report.FigureSample(
         name=item.path.name,
         inputs=dict(item.images),

@@ -55,15 +55,17 @@ import numpy as np
 
 from hdfd_cli import __version__, io
 from hdfd_cli.choices import RANGE_MODES as RANGE_MODES
-from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 from hdfd_cli.errors import HdfdError, IncompleteRunError, InputError
-from hdfd_cli.exposure import ExposureConfig, match_exposure
 from hdfd_cli.lock import writes_folder
 from hdfd_cli.methods.baselines import Method
-from hdfd_cli.methods.model import OPTICS_KEY, method_predict_with_optics
-from hdfd_cli.optics import Optics, OpticsOverride, resolve_optics
+from hdfd_cli.methods.model import method_predict_with_optics
+from hdfd_cli.optics import OpticsOverride
+from hdfd_cli.triplets import Triplet, load_triplet
 
 logger = logging.getLogger(__name__)
+
+LoadedTriplet = Triplet
+"""The name of `hdfd_cli.triplets.Triplet` before 0.2.0 (removed in 0.3.0)."""
 
 OUTPUT_FILES = ("disparity.pfm", "disparity.png", "disparity_color.png", "disparity.json")
 """Files written per triplet, in writing order (the sidecar last marks the triplet done)."""
@@ -139,105 +141,6 @@ class InferConfig:
 
 
 # ----------------------------------------------------------------------------- reading
-
-
-@dataclass
-class LoadedTriplet:
-    """A triplet's images ready for a method.
-
-    Attributes:
-        path: the triplet folder.
-        images: name → float32 (H, W, 3) sRGB-encoded RGB in [0, 1].
-        ground_truth_px: float32 (H, W) when loaded with ``need_disparity``, else None.
-        exposure: the exposure fit (JSON-ready) when ``match_exposure`` ran.
-        linear_inputs: names of the images that were read linear (RAW).
-        camera: the rectified camera (``rig.RectifiedCamera``) when depth is written.
-        optics: for models that use optics: the optics known before the run (flags, else
-            ``meta.json``), and after it the optics the model used (estimates filled in).
-        meta: the parsed ``meta.json`` ({} when absent), read once with the images.
-    """
-
-    path: Path
-    images: dict[str, np.ndarray]
-    ground_truth_px: np.ndarray | None = None
-    exposure: dict[str, Any] | None = None
-    linear_inputs: tuple[str, ...] = ()
-    camera: Any = None
-    optics: Optics | None = None
-    meta: dict[str, Any] = field(default_factory=dict)
-
-    def method_inputs(self) -> dict[str, Any]:
-        """What a method's ``predict`` takes: the images, and the optics when known."""
-        if self.optics is None:
-            return self.images
-        return {**self.images, OPTICS_KEY: self.optics}
-
-    def with_optics(self, override: OpticsOverride | None) -> LoadedTriplet:
-        """This triplet with its optics from the flags and its ``meta.json``."""
-        return dataclasses.replace(self, optics=resolve_optics(self.meta, override))
-
-    @property
-    def size_hw(self) -> tuple[int, int]:
-        """(H, W) of the images."""
-        first = next(iter(self.images.values()))
-        return first.shape[0], first.shape[1]
-
-
-def load_triplet(
-    folder: Path,
-    inputs: Sequence[str],
-    match_exposure_first: bool = False,
-    need_disparity: bool = False,
-    ground_truth_px: np.ndarray | None = None,
-) -> LoadedTriplet:
-    """Read the images ``inputs`` of a triplet, sRGB-encode RAW ones, match exposure.
-
-    With ``match_exposure_first`` and a defocused image among ``inputs``, the left image is
-    read too (as the reference) and the defocused image is normalised to it in linear light.
-    The ground truth ``disparity.pfm`` is read (and checked) only with ``need_disparity``;
-    ``ground_truth_px``, when given, is that file already read (``io.read_ground_truth``).
-
-    Raises:
-        InputError: missing image, sizes differ, missing ground truth when needed.
-        FormatError: undecodable file.
-    """
-    wanted = list(inputs)
-    matching = match_exposure_first and "defocus" in wanted
-    if matching and "left" not in wanted:
-        wanted.append("left")
-    triplet = io.read_triplet(
-        folder,
-        images=wanted,
-        need_disparity=need_disparity,
-        read_disparity=need_disparity,
-        ground_truth_px=ground_truth_px,
-    )
-    linear = tuple(n for n in wanted if _is_raw(folder, n))
-    images = {n: triplet.image(n) for n in wanted}
-    fit = None
-    if matching:
-        images["defocus"], fit = _matched_defocus(images, linear)
-    for name in linear:
-        images[name] = np.clip(linear_to_srgb(images[name]), 0, 1).astype(np.float32)
-    selected = {n: np.ascontiguousarray(images[n], dtype=np.float32) for n in inputs}
-    return LoadedTriplet(folder, selected, triplet.disparity, fit, linear, meta=triplet.meta)
-
-
-def _is_raw(folder: Path, name: str) -> bool:
-    found = io.find_image(folder, name)
-    return found is not None and found.suffix.lower() in io.RAW_SUFFIXES
-
-
-def _matched_defocus(images: dict[str, np.ndarray], linear: tuple[str, ...]):
-    """The defocused image normalised to the left one; same encoding as it came in."""
-
-    def to_linear(name):
-        return images[name] if name in linear else srgb_to_linear(images[name])
-
-    corrected, fit = match_exposure(to_linear("defocus"), to_linear("left"), ExposureConfig())
-    if "defocus" not in linear:
-        corrected = np.clip(linear_to_srgb(corrected), 0, 1).astype(np.float32)
-    return corrected, fit.as_dict()
 
 
 def check_inputs_present(triplets: Sequence[Path], method: Method) -> None:
@@ -320,9 +223,9 @@ def _drain(pool, pending: deque[Future], items_iter: Iterator[Any], load) -> Ite
         yield result
 
 
-def batches_by_size(loaded: Iterable[LoadedTriplet], batch_size: int):
+def batches_by_size(loaded: Iterable[Triplet], batch_size: int):
     """Group triplets of equal size into batches of up to ``batch_size``, order kept per size."""
-    buckets: dict[tuple[int, int], list[LoadedTriplet]] = {}
+    buckets: dict[tuple[int, int], list[Triplet]] = {}
     for item in loaded:
         bucket = buckets.setdefault(item.size_hw, [])
         bucket.append(item)
@@ -405,7 +308,7 @@ class RunInfo:
 
 def write_outputs(
     folder: Path,
-    loaded: LoadedTriplet,
+    loaded: Triplet,
     disparity_px: np.ndarray,
     seconds: float,
     run: RunInfo,
@@ -473,7 +376,7 @@ def own_range(stats: dict[str, float | None]) -> tuple[float, float]:
 
 def finish_outputs(
     folder: Path,
-    loaded: LoadedTriplet,
+    loaded: Triplet,
     disparity_px: np.ndarray,
     seconds: float,
     run: RunInfo,
@@ -513,7 +416,7 @@ def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, 
             "finished_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         },
         "size": {"height": h, "width": w},
-        "inputs": {n: io.find_image(loaded.path, n).name for n in loaded.images},
+        "inputs": {n: _image_file(loaded, n) for n in loaded.images},
         "linear_inputs_srgb_encoded": list(loaded.linear_inputs),
         "optics": None if loaded.optics is None else loaded.optics.as_dict(),
         "exposure_match": loaded.exposure,
@@ -536,7 +439,14 @@ def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, 
     }
 
 
-def _optional_outputs(loaded: LoadedTriplet, run: RunInfo) -> dict[str, Any]:
+def _image_file(loaded: Triplet, name: str) -> str:
+    """The file name an input image was read from."""
+    if loaded.image_paths and name in loaded.image_paths:
+        return loaded.image_paths[name].name
+    return io.find_image(loaded.path, name).name
+
+
+def _optional_outputs(loaded: Triplet, run: RunInfo) -> dict[str, Any]:
     """Sidecar entries of the legend and depth files, when written."""
     entries: dict[str, Any] = {}
     if run.legend:
@@ -733,8 +643,8 @@ def _run_pipeline(
     shared = config.value_range == "shared"
     fixed = config.value_range if isinstance(config.value_range, tuple) else None
     written: dict[Path, list[Path]] = {}
-    pending: deque[tuple[LoadedTriplet, float, Future]] = deque()
-    done: list[tuple[LoadedTriplet, float]] = []
+    pending: deque[tuple[Triplet, float, Future]] = deque()
+    done: list[tuple[Triplet, float]] = []
     ranges: list[tuple[float, float]] = []
 
     def fail(folder: Path, err: HdfdError) -> None:
@@ -744,7 +654,7 @@ def _run_pipeline(
         _log_failure(folder, str(err))
         report(TripletOutcome(folder, error=str(err)))
 
-    def load(folder: Path) -> LoadedTriplet | tuple[Path, HdfdError]:
+    def load(folder: Path) -> Triplet | tuple[Path, HdfdError]:
         try:
             item = load_triplet(folder, method.inputs, config.match_exposure)
             if getattr(method, "uses_optics", False):
@@ -819,7 +729,7 @@ def _run_pipeline(
     return [path for folder in todo if folder in written for path in written[folder]]
 
 
-def _kept_images(item: LoadedTriplet, config: InferConfig) -> dict[str, Any]:
+def _kept_images(item: Triplet, config: InferConfig) -> dict[str, Any]:
     """The images the writer still needs (the left one for the point cloud's colours); the
     others are dropped (names kept, for the sidecar) so decoded batches are freed early."""
     keep = {"left"} if config.depth else set()
@@ -832,7 +742,7 @@ def _finish_shared(pool, done, folders, run: RunInfo, written, shared_range, rep
     is reported once its sidecar is written."""
     logger.info("shared preview range %.3f..%.3f px", *shared_range)
 
-    def finish(item: LoadedTriplet, seconds: float) -> list[Path]:
+    def finish(item: Triplet, seconds: float) -> list[Path]:
         folder = folders[item.path]
         disparity = io.read_pfm(folder / OUTPUT_FILES[0])
         return finish_outputs(folder, item, disparity, seconds, run, shared_range)

@@ -51,13 +51,13 @@ from torch.utils.data import Dataset, DistributedSampler
 
 from hdfd_cli.errors import InputError
 from hdfd_cli.io import read_triplet
+from hdfd_cli.optics import OPTICS_KEY as OPTICS_KEY
 from hdfd_cli.optics import optics_from_meta
 from hdfd_cli.steps.camera_effects import CameraEffects, apply_camera_effects
 
 logger = logging.getLogger(__name__)
 
 DISPARITY_KEY = "disparity"
-OPTICS_KEY = "optics"
 
 
 @dataclass(frozen=True)
