@@ -75,6 +75,7 @@ def library_no_hint(triplet: Path) -> np.ndarray:
         from hdfd_cli.triplets import load_triplet
     except ImportError:  # before issue 25: a module attribute copied onto the inference copy
         from hdfd_cli.infer import load_triplet
+
         from hdfd_cli.optics import triplet_optics
 
         loaded = load_triplet(triplet, method.inputs)
