@@ -80,6 +80,7 @@ def deconv_impl(impl: str):
         set_deconv_impl(before)
 
 
+@pytest.mark.slow
 def test_state_dict_layout_of_every_arch_and_preset_is_unchanged():
     assert {(a, p) for a in PAPER_ARCHS for p in PAPER_PRESETS} == set(STATE_DICT_LAYOUT)
     for (arch, preset), expected in STATE_DICT_LAYOUT.items():

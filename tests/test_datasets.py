@@ -82,6 +82,7 @@ def _tree_digest(out: Path) -> dict[str, str]:
 CFG = SynthConfig(train=3, test=2, seed=4, size=(96, 64))
 
 
+@pytest.mark.slow
 def test_procedural_bytes_do_not_depend_on_workers(tmp_path):
     one = synthesize(None, tmp_path / "w1", CFG, progress=True)
     two = synthesize(
@@ -109,6 +110,7 @@ def test_procedural_bytes_do_not_depend_on_workers(tmp_path):
     assert meta["seed"] == [4, 0, 0]
 
 
+@pytest.mark.slow
 def test_shards_and_seed(tmp_path):
     for i in range(2):
         cfg = SynthConfig(**{**CFG.__dict__, "shard": (i, 2)})
@@ -123,6 +125,7 @@ def test_shards_and_seed(tmp_path):
     assert a != (other.out / "train/000000/defocus.png").read_bytes()
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_the_same_result(tmp_path, monkeypatch):
     reference = synthesize(None, tmp_path / "ref", CFG, progress=True)
     real_write = io.write_triplet

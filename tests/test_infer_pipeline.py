@@ -94,6 +94,7 @@ def test_each_triplet_is_reported_as_soon_as_it_is_written(tmp_path):
     assert sorted(name for kind, name in events if kind == "report") == [t.name for t in triplets]
 
 
+@pytest.mark.slow
 def test_keep_going_past_a_broken_triplet(ten, tmp_path, hdfd):
     broken = ten / "0006"
     (broken / "left.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\0" * 64)  # undecodable
@@ -138,6 +139,7 @@ def test_quoted_globs_are_expanded(ten, tmp_path, hdfd):
     assert io.expand_globs([ten / "0004"]) == [ten / "0004"]
 
 
+@pytest.mark.slow
 def test_environment_variables(ten, tmp_path, hdfd):
     one = ten / "0000"
     ok = hdfd(

@@ -383,6 +383,7 @@ from hdfd_cli.lightfield import extract as lfextract  # noqa: E402
     ("generation", "sensor_wh", "rotation_deg"),
     [("ILLUM", (7728, 240), 0.5), ("F01", (3280, 200), -0.5)],
 )
+@pytest.mark.slow
 def test_full_width_rotated_strip_pair(tmp_path, monkeypatch, generation, sensor_wh, rotation_deg):
     """Full sensor width, lattice rotated 0.5°: the whole width is decoded, both cameras on
     the same window, and the central view matches the truth."""
@@ -436,6 +437,7 @@ def test_white_image_of_another_unit_refused_in_every_form(rig, tmp_path, monkey
         assert not out.exists()
 
 
+@pytest.mark.slow
 def test_calibration_repeatable_and_folder_of_tars(rig, tmp_path, monkeypatch):
     """A pair from two units with one caldata tar each: --calibration twice, or their folder."""
     tars = {}

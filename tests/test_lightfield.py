@@ -200,6 +200,7 @@ def test_demosaic_pattern_names():
         np.testing.assert_array_equal(out[3, 3], rgb)
 
 
+@pytest.mark.slow
 def test_scene_engine_light_field_end_to_end():
     """A 'flying' scene from the scene engine: views, and refocus vs its exact defocus."""
     from hdfd_cli.synth import scenes

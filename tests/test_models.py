@@ -312,6 +312,7 @@ def test_overrides_and_config():
     assert dataclasses.asdict(model.config)["features"] == 16
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("arch", PAPER_ARCHS)
 def test_onnx_export_every_arch(tmp_path, arch):
     """Every arch exports; the graph runs at another size and batch like torch does.

@@ -320,6 +320,7 @@ def test_cli_choices_match_the_model_registry():
     assert tuple(params["preset"].type.choices) == PRESETS
 
 
+@pytest.mark.slow
 def test_two_process_gloo_matches_one_process_with_doubled_batch(tmp_path):
     """torchrun with 2 CPU processes × batch 2 ≈ 1 process × batch 4 (same samples per step).
 
