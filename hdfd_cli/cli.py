@@ -95,6 +95,15 @@ def cli(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
 # --- infer ---
 
 
+def _guard_option(func):
+    return click.option(
+        "--guard/--no-guard", default=True, show_default=True,
+        help="Hybrid: align the defocused image, then keep SGBM where it is reliable and take "
+        "the network where the stereo and blur evidence prefer it (--no-guard: the network "
+        "alone).",
+    )(func)
+
+
 def _optics_options(func):
     """--focus-disparity, --aperture-k and the DSLR lens options (K = f / (2·N·B))."""
     options = [
@@ -208,12 +217,13 @@ def _parse_range(value: str) -> str | tuple[float, float]:
               default=None, metavar="PX", help="Disparity range searched by cost-volume models "
               "(hybrid) [default: 20 %% of the width, at least 32 px].")
 @_optics_options
+@_guard_option
 @pass_state
 def infer_command(
     state: AppState, triplets: tuple[Path, ...], model_spec: str, out: Path, overwrite: bool,
     batch_size: int, device: str, precision: str, value_range: str, match_exposure: bool,
     workers: int, keep_going: bool, legend: bool, depth: bool, focal_length_px: float | None,
-    baseline_m: float | None, max_disparity_px: float | None, **optics,
+    baseline_m: float | None, max_disparity_px: float | None, guard: bool, **optics,
 ) -> None:
     """Predict disparity for triplet folders, dataset folders or globs of them.
 
@@ -242,7 +252,7 @@ def infer_command(
     )
     method = resolve_model(model_spec, device=device, precision=precision,
                            max_disparity_px=max_disparity_px,
-                           estimate_optics=config.optics.mode != "off")
+                           estimate_optics=config.optics.mode != "off", guard=guard)
 
     def echo_files(outcome) -> None:
         for path in outcome.files:
@@ -342,12 +352,13 @@ def _rich_table(rep, console) -> None:
 @_precision_option
 @_workers_option("Decoding threads.")
 @_optics_options
+@_guard_option
 @pass_state
 def evaluate_command(
     state: AppState, data: tuple[Path, ...], models: tuple[str, ...], labels: tuple[str, ...],
     baselines: tuple[str, ...], max_disparity: float | None, averaging: str,
     split: str | None, fmt: str, figure: Path | None, figure_rows: int, device: str,
-    precision: str, workers: int, **optics,
+    precision: str, workers: int, guard: bool, **optics,
 ) -> None:
     """Score checkpoints and baselines on test triplets: >1/>3/>5 px, MAE, time per image.
 
@@ -372,7 +383,7 @@ def evaluate_command(
     )
     methods = [resolve_model(m, device=device, precision=precision, label=label,
                              max_disparity_px=max_disparity,
-                             estimate_optics=config.optics.mode != "off")
+                             estimate_optics=config.optics.mode != "off", guard=guard)
                for m, label in zip(models, labels or [None] * len(models))]
     methods += [baselines_lib.build_baseline(b) for b in baselines]
     rep = evaluate_lib.evaluate(data, methods, config, progress=state.show_progress)

@@ -97,6 +97,10 @@ class ModelMethod:
             image's width, see :func:`default_max_disparity_px`); others have a fixed range.
         estimate_optics: a model that uses optics estimates missing ones from the triplet
             (False: it runs without the defocus evidence instead).
+        guard: a model that uses optics runs behind the stereo guard (`hdfd_cli.guard`):
+            the defocused image aligned first, then SGBM kept where it is reliable and the
+            network taken where the evidence prefers it (False: the network alone).
+        last_guard: the guard's summary of the last triplet (None without the guard).
         warmed: :meth:`warm_up` has run (it runs once per method, not once per run).
         warned: the warnings already given (each kind once per run).
     """
@@ -114,6 +118,8 @@ class ModelMethod:
     labelled: bool = False
     max_disparity_px: float | None = None
     estimate_optics: bool = True
+    guard: bool = True
+    last_guard: dict[str, Any] | None = field(default=None, repr=False, compare=False)
     warmed: bool = field(default=False, repr=False, compare=False)
     warned: set = field(default_factory=set, repr=False, compare=False)
 
@@ -133,6 +139,7 @@ class ModelMethod:
             "inputs": list(self.inputs),
             "device": str(self.device),
             "precision": self.precision_used,
+            "guard": self.guard and self.uses_optics,
         }
 
     def warm_up(self) -> None:
@@ -143,7 +150,7 @@ class ModelMethod:
             return
         side = int(getattr(self.model, "stride", 64))
         blank = np.zeros((side, side, 3), np.float32)
-        self.predict_batch([dict.fromkeys(self.inputs, blank)])
+        self._network_batch([dict.fromkeys(self.inputs, blank)])
         self.warmed = True
 
     def predict(self, images: dict[str, np.ndarray]) -> np.ndarray:
@@ -151,7 +158,56 @@ class ModelMethod:
         return self.predict_batch([images])[0]
 
     def predict_batch(self, batch: Sequence[dict[str, np.ndarray]]) -> list[np.ndarray]:
-        """Same-size triplets in one forward pass; returns float32 (H, W) px per triplet."""
+        """Same-size triplets in one forward pass; returns float32 (H, W) px per triplet.
+
+        Behind the guard (``guard`` and a model that uses optics) each triplet's defocused
+        image is aligned first, and the network's output is guarded against SGBM.
+        """
+        if not (self.guard and self.uses_optics):
+            return self._network_batch(batch)
+        from hdfd_cli.guard import align_defocus
+
+        aligned = []
+        for images in batch:
+            if "defocus" in images and "left" in images:
+                defocus, _ = align_defocus(images["left"], images["defocus"])
+                images = {**images, "defocus": defocus}
+            aligned.append(images)
+        outputs = self._network_batch(aligned)
+        estimated = getattr(self.model, "last_estimated_optics", None)
+        rows = (estimated.float().cpu().numpy() if estimated is not None
+                else np.full((len(batch), 2), np.nan, np.float32))
+        return [self._guarded(images, out, row)
+                for images, out, row in zip(aligned, outputs, rows)]
+
+    def _guarded(self, images: dict[str, np.ndarray], network_px: np.ndarray,
+                 estimated: np.ndarray) -> np.ndarray:
+        """The guard on one triplet; a triplet whose blur contradicts its optics is run
+        again without them (and said so, once)."""
+        from hdfd_cli.guard import AGREEMENT_MIN, guard_disparity
+
+        width_px = images["left"].shape[1]
+        range_px = self.max_disparity_px or default_max_disparity_px(width_px)
+        optics = _optics_used(images.get(OPTICS_KEY), estimated)
+        result = guard_disparity(images, optics, network_px, range_px)
+        if not result.blur_used and not math.isnan(result.blur_agreement):
+            self._warn_once("blur", "%s: the defocused image's blur contradicts the optics "
+                            "(only %.0f %% of the checked pixels fit them, need %.0f %%); "
+                            "running without the blur (wrong focus_disparity_px/K, or no "
+                            "blur?)", self.name, 100 * result.blur_agreement,
+                            100 * AGREEMENT_MIN)
+            nan = np.full(2, np.nan, np.float32)
+            estimate, self.estimate_optics = self.estimate_optics, False
+            try:
+                network_px = self._network_batch([{**images, OPTICS_KEY: nan}])[0]
+            finally:
+                self.estimate_optics = estimate
+            result = guard_disparity(images, None, network_px, range_px)
+        self.last_guard = result.as_dict()
+        return result.disparity_px
+
+    def _network_batch(self, batch: Sequence[dict[str, np.ndarray]]) -> list[np.ndarray]:
+        """The network alone on same-size triplets: float32 (H, W) px per triplet."""
         import torch
 
         from hdfd_cli.models import predict
@@ -221,6 +277,14 @@ class ModelMethod:
                             "--max-disparity)", self.name, 100.0 * float(top.mean()), range_px)
 
 
+def _optics_used(given: np.ndarray | None, estimated: np.ndarray) -> np.ndarray | None:
+    """A triplet's (d_f, K): the given ones, else the network's estimate, else None."""
+    for row in (given, estimated):
+        if row is not None and np.isfinite(np.asarray(row, np.float64)).all():
+            return np.asarray(row, np.float32)
+    return None
+
+
 def shipped_models() -> dict[str, dict[str, Any]]:
     """The models shipped in ``hdfd_cli/pretrained``: name -> entry of ``models.json``.
 
@@ -268,7 +332,7 @@ def _display_name(spec: str, path: Path) -> str:
 def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
                   precision: str = "auto", label: str | None = None,
                   max_disparity_px: float | None = None,
-                  estimate_optics: bool = True) -> ModelMethod:
+                  estimate_optics: bool = True, guard: bool = True) -> ModelMethod:
     """Turn a ``--model`` value into a runnable method.
 
     ``spec`` is a checkpoint path (``.pt``/``.pth``/``.safetensors``) or the name of a shipped
@@ -309,6 +373,7 @@ def resolve_model(spec: str = DEFAULT_MODEL, device: str = "auto",
         labelled=bool(label),
         max_disparity_px=max_disparity_px,
         estimate_optics=estimate_optics,
+        guard=guard,
     )
 
 

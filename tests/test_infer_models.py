@@ -62,13 +62,13 @@ def test_infer_output_equals_the_model_prediction(ckpts, triplets, tmp_path):
 def test_warm_up_runs_once_per_method(ckpts, triplets, tmp_path):
     method = methods.resolve_model(str(ckpts["dfd"]), device="cpu", precision="fp32")
     sizes = []
-    real = method.predict_batch
+    real = method._network_batch  # the network's forward, which warm-up prepares
 
     def recording(batch):
         sizes.append(next(iter(batch[0].values())).shape[:2])
         return real(batch)
 
-    method.predict_batch = recording
+    method._network_batch = recording
     config = infer.InferConfig(batch_size=1, overwrite=True)
     infer.infer(triplets, method, tmp_path / "out", config)
     infer.infer(triplets, method, tmp_path / "out", config)  # a second run: no warm-up

@@ -1,0 +1,457 @@
+"""The stereo guard: a learned model's output is never worse than SGBM without a reason.
+
+A network trained on rendered scenes learns the renderer; on a real photograph it can be far
+off even where OpenCV's SGBM, which it runs inside itself, is right (issue 20: Motorcycle,
+SGBM 1.3 px MAE, HybridNet 3.8–14.5 px). The guard decides per pixel between SGBM and the
+network on quantities that mean the same on every kind of image, not on what the training
+textures looked like:
+
+1. **Registration and exposure of the defocused image** (`align_defocus`, applied before the
+   network runs). A global sub-pixel shift (phase correlation: a symmetric blur does not move
+   its peak) and a gain/gamma mismatch in linear light (a log-log fit of heavily low-passed
+   images, which blur does not change) are measured and undone, so the blur evidence compares
+   like with like.
+2. **Candidates.** SGBM at full resolution (the `baselines` parameters; its left-right check
+   and uniqueness mark the pixels it is sure of), its background-filled map, and the network.
+3. **Stereo evidence** per candidate: ``1 − ZNCC`` of the left image and the right image
+   warped by the candidate (7×7 windows): gain, offset and texture statistics cancel.
+4. **Blur evidence** per candidate, with the optics: the windowed squared difference of the
+   local-mean-removed defocused image and all-focus left blurred at the candidate's radius
+   ``K·|d − d_f|``, over the local texture energy (half resolution, 11×11 windows; a contrast
+   measure, offset-free), relative to the best radius. Used only when the stated optics explain the
+   blur: on pixels where SGBM and the network agree, the predicted blur must fit better than
+   no blur at all where it predicts a radius of 2 px or more (`blur_agreement`). A triplet
+   that fails this gets a warning; its blur is ignored, and the network runs without optics.
+5. **Choice.** ``cost = stereo + λ·blur`` with a bonus for SGBM where its match is valid;
+   the network wins a pixel only where its cost is lower, and a 5×5 majority vote removes
+   isolated picks.
+
+No weights: the same rule holds on any camera. A model with the guard is at least SGBM's
+quality where SGBM is reliable, and takes the network where the evidence says SGBM is wrong
+(stripes parallel to the baseline, repetitive texture) or has no match (occlusions).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+STEREO_WINDOW_PX = 7
+SEARCH_OFFSETS_PX = (0.0,)  # ±0.5/1 px were measured: Motorcycle +1 %, repetitive −1 %
+BLUR_WINDOW_PX = 11  # at half resolution
+BLUR_WEIGHT = 3.0  # λ: blur cost (error / texture energy) against stereo (1 − ZNCC)
+DECISION_WINDOW_PX = 1  # the cost margin is averaged over this window before the choice
+SGBM_BONUS = 0.05  # cost bonus of a valid (left-right consistent, unique) SGBM match
+AGREEMENT_MIN = 0.6  # share of checked pixels whose stated blur must beat "no blur"
+MIN_CHECKED_PIXELS = 200
+MAX_SHIFT_PX = 3.0
+TEXTURE_MIN = 2e-4  # windowed mean squared gradient (encoded units²) that carries evidence
+_LUMA = (0.299, 0.587, 0.114)
+
+
+@dataclass(frozen=True)
+class DefocusAlignment:
+    """What `align_defocus` measured and undid.
+
+    Attributes:
+        shift_px: (dx, dy) of the defocused image against the left, px (0 when unmeasured).
+        gain, gamma: defocused ≈ gain · left^gamma in linear light (1, 1 when unmeasured).
+    """
+
+    shift_px: tuple[float, float] = (0.0, 0.0)
+    gain: float = 1.0
+    gamma: float = 1.0
+
+    def as_dict(self) -> dict:
+        """JSON-ready."""
+        return {"shift_px": [round(v, 3) for v in self.shift_px], "gain": round(self.gain, 4),
+                "gamma": round(self.gamma, 4)}
+
+
+@dataclass(frozen=True)
+class GuardResult:
+    """The guarded disparity and how it was chosen.
+
+    Attributes:
+        disparity_px: float32 (H, W).
+        network_share: fraction of pixels taken from the network.
+        sgbm_valid_share: fraction of pixels where SGBM found a valid match.
+        blur_agreement: share of checked pixels whose stated blur beats no blur (NaN: no
+            optics or too few pixels to check).
+        blur_used: the blur evidence took part in the choice.
+    """
+
+    disparity_px: np.ndarray
+    network_share: float
+    sgbm_valid_share: float
+    blur_agreement: float
+    blur_used: bool
+
+    def as_dict(self) -> dict:
+        """JSON-ready summary (no maps)."""
+        agreement = None if math.isnan(self.blur_agreement) else round(self.blur_agreement, 4)
+        return {"network_share": round(self.network_share, 4),
+                "sgbm_valid_share": round(self.sgbm_valid_share, 4),
+                "blur_agreement": agreement, "blur_used": self.blur_used}
+
+
+# ------------------------------------------------------------------ defocus alignment
+
+
+def _gray(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 3) -> (H, W) float32 weighted sum of the channels (encoding kept)."""
+    return (np.asarray(rgb, np.float32) @ np.float32(_LUMA)).astype(np.float32)
+
+
+def measure_shift_px(left: np.ndarray, defocus: np.ndarray) -> tuple[float, float] | None:
+    """Global (dx, dy) of ``defocus`` against ``left`` by phase correlation, px; None when
+    the peak is weak or beyond `MAX_SHIFT_PX` (nothing to trust)."""
+    import cv2
+
+    a, b = (_gray(x).astype(np.float64) for x in (left, defocus))
+    window = cv2.createHanningWindow(a.shape[::-1], cv2.CV_64F)
+    (dx, dy), response = cv2.phaseCorrelate(a, b, window)
+    if response < 0.05 or max(abs(dx), abs(dy)) > MAX_SHIFT_PX:
+        return None
+    return _refine_shift(a, b, (float(dx), float(dy)))
+
+
+def _refine_shift(a: np.ndarray, b: np.ndarray, shift: tuple[float, float],
+                  steps: int = 3) -> tuple[float, float]:
+    """Gauss-Newton refinement of a translation between two gray images, low-passed so
+    their different blur hardly matters and normalised so their exposure does not."""
+    import cv2
+
+    def prepare(x):
+        x = cv2.GaussianBlur(x.astype(np.float32), (0, 0), 2.0)
+        return (x - x.mean()) / (x.std() + 1e-6)
+
+    a, b = prepare(a), prepare(b)
+    gy, gx = np.gradient(a)
+    margin = int(MAX_SHIFT_PX) + 4
+    inner = (slice(margin, -margin), slice(margin, -margin))
+    gx, gy = gx[inner].ravel(), gy[inner].ravel()
+    normal = np.array([[gx @ gx, gx @ gy], [gx @ gy, gy @ gy]])
+    if np.linalg.cond(normal) > 1e6:
+        return shift
+    dx, dy = shift
+    for _ in range(steps):
+        matrix = np.float32([[1.0, 0.0, dx], [0.0, 1.0, dy]])
+        moved = cv2.warpAffine(b, matrix, b.shape[::-1], borderMode=cv2.BORDER_REFLECT,
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        residual = (moved - a)[inner].ravel()
+        step = np.linalg.solve(normal, -np.array([gx @ residual, gy @ residual]))
+        dx, dy = dx + step[0], dy + step[1]
+        if max(abs(dx), abs(dy)) > MAX_SHIFT_PX:
+            return shift
+    return float(dx), float(dy)
+
+
+def measure_exposure(left: np.ndarray, defocus: np.ndarray) -> tuple[float, float] | None:
+    """(gain, gamma) with defocused ≈ gain · left^gamma in linear light, from images
+    low-passed far beyond any blur radius; None when too few unsaturated pixels."""
+    import cv2
+
+    from hdfd_cli.color import srgb_to_linear
+
+    a, b = (cv2.GaussianBlur(_gray(srgb_to_linear(np.clip(x, 0, 1))), (0, 0), 12)
+            for x in (left, defocus))
+    usable = (a > 0.02) & (a < 0.9) & (b > 0.02) & (b < 0.95)
+    if int(usable.sum()) < 1000:
+        return None
+    log_a, log_b = np.log(a[usable]), np.log(b[usable])
+    design = np.stack([np.ones_like(log_a), log_a], axis=1)
+    (log_gain, gamma), *_ = np.linalg.lstsq(design, log_b, rcond=None)
+    if not (0.5 < gamma < 2.0 and -1.0 < log_gain < 1.0):
+        return None
+    return float(math.exp(log_gain)), float(gamma)
+
+
+def align_defocus(left: np.ndarray, defocus: np.ndarray) -> tuple[np.ndarray, DefocusAlignment]:
+    """The defocused image registered and exposed like the left one.
+
+    Args:
+        left, defocus: float32 (H, W, 3) sRGB-encoded [0, 1].
+
+    Returns:
+        (aligned defocused image, float32 (H, W, 3) in [0, 1]; what was measured). A shift
+        below 0.1 px and an exposure within 2 % / 0.02 are left alone.
+    """
+    import cv2
+
+    from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+
+    out = np.asarray(defocus, np.float32)
+    shift = measure_shift_px(left, out) or (0.0, 0.0)
+    if max(abs(shift[0]), abs(shift[1])) >= 0.1:
+        matrix = np.float32([[1.0, 0.0, -shift[0]], [0.0, 1.0, -shift[1]]])
+        out = cv2.warpAffine(np.ascontiguousarray(out), matrix, out.shape[1::-1],
+                             flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    else:
+        shift = (0.0, 0.0)
+    exposure = measure_exposure(left, out) or (1.0, 1.0)
+    gain, gamma = exposure
+    if abs(gain - 1.0) >= 0.02 or abs(gamma - 1.0) >= 0.02:
+        linear = np.maximum(srgb_to_linear(np.clip(out, 0, 1)), 0.0)
+        out = linear_to_srgb(np.clip((linear / gain) ** (1.0 / gamma), 0.0, 1.0))
+    else:
+        gain, gamma = 1.0, 1.0
+    return np.clip(out, 0.0, 1.0).astype(np.float32), DefocusAlignment(shift, gain, gamma)
+
+
+# ---------------------------------------------------------------------- the evidence
+
+
+def _box(x, size: int):
+    """Windowed mean over size×size, replicate borders: (B, C, H, W) torch -> same."""
+    import torch.nn.functional as F
+
+    pad = size // 2
+    return F.avg_pool2d(F.pad(x, (pad, pad, pad, pad), mode="replicate"), size, stride=1)
+
+
+def _ncc_cost(a, b, window: int):
+    """1 − normalised cross-correlation over windows: (B, 1, H, W) ×2 -> (B, 1, H, W)."""
+    import torch
+
+    mean_a, mean_b = _box(a, window), _box(b, window)
+    var_a = (_box(a * a, window) - mean_a**2).clamp(min=0)
+    var_b = (_box(b * b, window) - mean_b**2).clamp(min=0)
+    cov = _box(a * b, window) - mean_a * mean_b
+    return 1.0 - cov / torch.sqrt(var_a * var_b + 1e-6)
+
+
+def _warp_right(right, disparity_px):
+    """The right view sampled at x − d: (1, 1, H, W) and (H, W) -> (1, 1, H, W)."""
+    import torch
+    import torch.nn.functional as F
+
+    h, w = disparity_px.shape
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32),
+                            torch.arange(w, dtype=torch.float32), indexing="ij")
+    grid_x = (xs - disparity_px) / max(w - 1, 1) * 2.0 - 1.0
+    grid_y = ys / max(h - 1, 1) * 2.0 - 1.0
+    grid = torch.stack([grid_x, grid_y], dim=-1)[None]
+    return F.grid_sample(right, grid, mode="bilinear", padding_mode="border", align_corners=True)
+
+
+def stereo_costs(left: np.ndarray, right: np.ndarray, candidates: list[np.ndarray]):
+    """(N, H, W) torch: 1 − ZNCC of left against right warped by each candidate (px), the
+    best over the candidate ± `SEARCH_PX` (so a candidate is judged by the match it points
+    to, not by its sub-pixel precision)."""
+    import torch
+
+    a = torch.from_numpy(_gray(left))[None, None]
+    b = torch.from_numpy(_gray(right))[None, None]
+    costs = []
+    for candidate in candidates:
+        base = torch.from_numpy(np.nan_to_num(candidate))
+        tried = [_ncc_cost(a, _warp_right(b, base + offset), STEREO_WINDOW_PX)
+                 for offset in SEARCH_OFFSETS_PX]
+        costs.append(torch.cat(tried, dim=1).amin(dim=1, keepdim=True))
+    return torch.cat(costs, dim=1)[0]
+
+
+@dataclass
+class BlurCosts:
+    """Per-radius blur fit at half resolution: ``cost`` (L, h, w) 1 − NCC minus its minimum
+    over radii (0 at the best radius), and ``levels_px`` (L,) radii in input px."""
+
+    cost: object
+    levels_px: object
+
+
+def blur_costs(left: np.ndarray, defocus: np.ndarray) -> BlurCosts:
+    """How well each disk radius explains the defocused image, per pixel (half resolution).
+
+    The windowed squared difference of the *local-mean-removed* images (an offset cancels;
+    the gain was undone by `align_defocus`), divided by the local texture energy of both: a
+    contrast measure, so the blur of a narrow-band texture, which only lowers its contrast,
+    still counts (a correlation coefficient would not see it).
+    """
+    import torch
+    import torch.nn.functional as F
+
+    from hdfd_cli.models.hybrid import BLUR_LEVELS_PX, disk_kernel
+
+    def half(x):
+        t = torch.from_numpy(_gray(x))[None, None]
+        return F.avg_pool2d(t, 2, ceil_mode=True)
+
+    def detail(x):
+        return x - _box(x, BLUR_WINDOW_PX)
+
+    a, b = half(left), half(defocus)
+    b_detail = detail(b)
+    energy = _box(detail(a) ** 2, BLUR_WINDOW_PX) + _box(b_detail**2, BLUR_WINDOW_PX) + 1e-5
+    costs = []
+    for radius_px in BLUR_LEVELS_PX:
+        kernel = disk_kernel(radius_px / 2.0)
+        pad = kernel.shape[-1] // 2
+        blurred = F.conv2d(F.pad(a, (pad, pad, pad, pad), mode="replicate"), kernel[None, None])
+        costs.append(_box((detail(blurred) - b_detail) ** 2, BLUR_WINDOW_PX) / energy)
+    cost = torch.cat(costs, dim=1)[0]
+    return BlurCosts(cost - cost.amin(dim=0, keepdim=True),
+                     torch.tensor(BLUR_LEVELS_PX, dtype=torch.float32))
+
+
+def _radius_px(disparity_px, optics: np.ndarray):
+    return float(optics[1]) * (disparity_px - float(optics[0])).abs()
+
+
+def blur_cost_at(blur: BlurCosts, disparity_px: np.ndarray, optics: np.ndarray):
+    """(h, w) torch: the blur cost at each pixel's predicted radius K·|d − d_f| (linear in
+    the radius between levels), for a full-resolution disparity map."""
+    import torch
+    import torch.nn.functional as F
+
+    from hdfd_cli.models.hybrid import level_positions
+
+    d_half = F.avg_pool2d(torch.from_numpy(np.nan_to_num(disparity_px))[None, None], 2,
+                          ceil_mode=True)[0, 0]
+    position = level_positions(_radius_px(d_half, optics))
+    lower = position.floor().long().clamp(max=len(blur.levels_px) - 2)
+    frac = position - lower.to(position.dtype)
+    low = torch.gather(blur.cost, 0, lower[None])[0]
+    high = torch.gather(blur.cost, 0, (lower + 1)[None])[0]
+    return low * (1 - frac) + high * frac
+
+
+def blur_agreement(blur: BlurCosts, disparity_px: np.ndarray, checked: np.ndarray,
+                   optics: np.ndarray) -> float:
+    """Share of ``checked`` pixels predicted to be blurred by >= 2 px whose predicted blur
+    fits the defocused image better than no blur; NaN with too few such pixels."""
+    import torch
+    import torch.nn.functional as F
+
+    d_half = F.avg_pool2d(torch.from_numpy(np.nan_to_num(disparity_px))[None, None], 2,
+                          ceil_mode=True)[0, 0]
+    mask = F.avg_pool2d(torch.from_numpy(checked.astype(np.float32))[None, None], 2,
+                        ceil_mode=True)[0, 0] > 0.99
+    mask &= _radius_px(d_half, optics) >= 2.0
+    if int(mask.sum()) < MIN_CHECKED_PIXELS:
+        return float("nan")
+    predicted = blur_cost_at(blur, disparity_px, optics)
+    return float((predicted[mask] < blur.cost[0][mask] - 0.01).float().mean())
+
+
+# ------------------------------------------------------------------------- the guard
+
+
+def texture_energy(left: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Windowed mean squared gradient of the left image, (along x, any direction): (H, W)
+    float32 each, encoded units² (stereo needs x-gradients; blur any)."""
+    import torch
+
+    gray = torch.from_numpy(_gray(left))[None, None]
+    gx = torch.zeros_like(gray)
+    gy = torch.zeros_like(gray)
+    gx[..., 1:-1] = 0.5 * (gray[..., 2:] - gray[..., :-2])
+    gy[..., 1:-1, :] = 0.5 * (gray[..., 2:, :] - gray[..., :-2, :])
+    along_x = _box(gx * gx, STEREO_WINDOW_PX)[0, 0].numpy()
+    return along_x, along_x + _box(gy * gy, STEREO_WINDOW_PX)[0, 0].numpy()
+
+
+def sgbm_range_px(network_px: np.ndarray, range_px: float) -> float:
+    """SGBM's search range: the scene's range as the network sees it (its 99th percentile
+    plus 20 % and 8 px), within the requested one. A range wider than the scene only adds
+    false matches (on a 320×160 procedural triplet: 5.5 px MAE at 40 px, 9.9 px at 64)."""
+    scene_px = float(np.quantile(network_px, 0.99)) * 1.2 + 8.0
+    return float(min(range_px, max(16.0, scene_px)))
+
+
+def sgbm_candidates(left: np.ndarray, right: np.ndarray, range_px: float):
+    """(raw disparity px with NaN where invalid, background-filled map, valid mask)."""
+    from hdfd_cli.baselines import fill_holes_background, run_sgbm, sgbm_num_disparities, to_uint8
+
+    raw = run_sgbm(to_uint8(left), to_uint8(right), sgbm_num_disparities(range_px))
+    valid = raw >= 0
+    disparity_px = np.where(valid, raw.astype(np.float32) / 16.0, 0.0).astype(np.float32)
+    return disparity_px, fill_holes_background(disparity_px, valid), valid
+
+
+def optics_known(optics: np.ndarray | None) -> bool:
+    """(d_f, K) present and finite."""
+    return optics is not None and bool(np.isfinite(np.asarray(optics, np.float64)).all())
+
+
+def check_blur(images: dict[str, np.ndarray], optics: np.ndarray | None,
+               reference_px: np.ndarray, range_px: float) -> float:
+    """`blur_agreement` of a triplet's stated optics on the pixels where SGBM is valid and
+    agrees with ``reference_px`` within 1 px (NaN without optics or pixels to check)."""
+    if not optics_known(optics):
+        return float("nan")
+    raw, _, valid = sgbm_candidates(images["left"], images["right"], range_px)
+    checked = valid & (np.abs(raw - reference_px) < 1.0)
+    blur = blur_costs(images["left"], images["defocus"])
+    return blur_agreement(blur, raw, checked, np.asarray(optics, np.float32))
+
+
+def guard_disparity(images: dict[str, np.ndarray], optics: np.ndarray | None,
+                    network_px: np.ndarray, range_px: float) -> GuardResult:
+    """SGBM where it is reliable, the network where the evidence prefers it.
+
+    The network can win a pixel only where some evidence is meaningful there: texture along
+    the baseline (stereo) or, with optics that fit the blur, texture in any direction (blur).
+    Elsewhere SGBM (background-filled) stays: with nothing to decide on, the guard does not
+    gamble.
+
+    Args:
+        images: ``left``, ``right``, ``defocus`` float32 (H, W, 3) sRGB [0, 1] (the
+            defocused image already aligned, see `align_defocus`).
+        optics: (d_f px, K) or None / NaN when unknown (then stereo evidence only).
+        network_px: float32 (H, W) the network's disparity.
+        range_px: the search range, px (SGBM's width is the next multiple of 16).
+
+    Returns:
+        `GuardResult`.
+    """
+    import torch
+
+    network_px = np.nan_to_num(np.asarray(network_px, np.float32))
+    range_px = sgbm_range_px(network_px, range_px)
+    raw, filled, valid = sgbm_candidates(images["left"], images["right"], range_px)
+    sgbm_px = np.where(valid, raw, filled).astype(np.float32)
+    along_x, any_direction = texture_energy(images["left"])
+    informative = along_x > TEXTURE_MIN
+    with torch.no_grad():
+        cost = stereo_costs(images["left"], images["right"], [sgbm_px, network_px])
+        agreement, blur_used = float("nan"), False
+        if optics_known(optics) and "defocus" in images:
+            optics = np.asarray(optics, np.float32)
+            blur = blur_costs(images["left"], images["defocus"])
+            agreement = _agreement(blur, sgbm_px, network_px, valid & informative, optics)
+            blur_used = math.isnan(agreement) or agreement >= AGREEMENT_MIN
+            if blur_used:
+                cost = cost + BLUR_WEIGHT * _blur_per_candidate(blur, [sgbm_px, network_px],
+                                                                optics, sgbm_px.shape)
+                informative = informative | (any_direction > TEXTURE_MIN)
+        cost[0] -= SGBM_BONUS * torch.from_numpy(valid.astype(np.float32))
+        margin = _box((cost[0] - cost[1])[None, None], DECISION_WINDOW_PX)[0, 0]
+        pick = ((margin > 0) & torch.from_numpy(informative)).float()[None, None]
+        pick = (_box(pick, 5)[0, 0] > 0.5).numpy()
+    out = np.where(pick, network_px, sgbm_px).astype(np.float32)
+    return GuardResult(out, float(pick.mean()), float(valid.mean()), agreement, blur_used)
+
+
+def _agreement(blur: BlurCosts, sgbm_px: np.ndarray, network_px: np.ndarray,
+               confident: np.ndarray, optics: np.ndarray) -> float:
+    """`blur_agreement` where SGBM and the network agree within 1 px; too few such pixels:
+    where SGBM is confident (valid and textured along the baseline); NaN when neither."""
+    agreement = blur_agreement(blur, sgbm_px, confident & (np.abs(sgbm_px - network_px) < 1.0),
+                               optics)
+    if math.isnan(agreement):
+        agreement = blur_agreement(blur, sgbm_px, confident, optics)
+    return agreement
+
+
+def _blur_per_candidate(blur: BlurCosts, candidates: list[np.ndarray], optics: np.ndarray,
+                        size_hw: tuple[int, int]):
+    """(N, H, W) torch: each candidate's blur cost, brought to full resolution."""
+    import torch
+    import torch.nn.functional as F
+
+    per_candidate = torch.stack([blur_cost_at(blur, c, optics) for c in candidates])[:, None]
+    return F.interpolate(per_candidate, size=size_hw, mode="bilinear", align_corners=False)[:, 0]
