@@ -104,6 +104,11 @@ class ModelMethod:
             (False: it runs without the defocus evidence instead).
         use_stereo_hint: False runs a HybridNet built with the SGBM hint with an empty one
             (ablations only).
+        guard: a model that uses optics runs behind the stereo guard
+            (`hdfd_cli.methods.guard`): the defocused image aligned first, then SGBM kept
+            where it is reliable and the network taken where the evidence prefers it
+            (False: the network alone).
+        last_guard: the guard's summary of the last triplet (None without the guard).
         warmed: :meth:`warm_up` has run (it runs once per method, not once per run).
         warned: the warnings already given (each kind once per run).
     """
@@ -122,6 +127,8 @@ class ModelMethod:
     search_range_px: float | None = None
     estimate_optics: bool = True
     use_stereo_hint: bool = True
+    guard: bool = True
+    last_guard: dict[str, Any] | None = field(default=None, repr=False, compare=False)
     warmed: bool = field(default=False, repr=False, compare=False)
     warned: set = field(default_factory=set, repr=False, compare=False)
 
@@ -141,6 +148,7 @@ class ModelMethod:
             "inputs": list(self.inputs),
             "device": str(self.device),
             "precision": self.precision_used,
+            "guard": self.guard and self.uses_optics,
         }
 
     def warm_up(self) -> None:
@@ -151,7 +159,7 @@ class ModelMethod:
             return
         side = int(getattr(self.model, "stride", 64))
         blank = np.zeros((side, side, 3), np.float32)
-        self.predict_batch([dict.fromkeys(self.inputs, blank)])
+        self._network_with_optics([dict.fromkeys(self.inputs, blank)])
         self.warmed = True
 
     def predict(self, images: dict[str, np.ndarray]) -> np.ndarray:
@@ -173,7 +181,63 @@ class ModelMethod:
     ) -> list[tuple[np.ndarray, Optics | None]]:
         """Same-size triplets in one forward pass: (float32 (H, W) px, the optics used) per
         triplet. The optics used are the given ones with the missing values the network
-        estimated filled in (None for a model that takes no optics)."""
+        estimated filled in (None for a model that takes no optics).
+
+        Behind the guard (``guard`` and a model that uses optics) each triplet's defocused
+        image is aligned first and the network's output is guarded against SGBM; a triplet
+        whose blur contradicts its optics runs again without them (optics used: ``off``).
+        """
+        if not (self.guard and self.uses_optics):
+            return self._network_with_optics(batch, optics)
+        from hdfd_cli.methods.guard import align_defocus
+
+        aligned = []
+        for images in batch:
+            if "defocus" in images and "left" in images:
+                defocus, _ = align_defocus(images["left"], images["defocus"])
+                images = {**images, "defocus": defocus}
+            aligned.append(images)
+        results = self._network_with_optics(aligned, optics)
+        return [
+            self._guarded(images, network_px, used)
+            for images, (network_px, used) in zip(aligned, results)
+        ]
+
+    def _guarded(
+        self, images: dict[str, Any], network_px: np.ndarray, used: Optics | None
+    ) -> tuple[np.ndarray, Optics | None]:
+        """The guard on one triplet (see :meth:`predict_with_optics`)."""
+        from hdfd_cli.methods.guard import AGREEMENT_MIN, guard_disparity
+
+        width_px = images["left"].shape[1]
+        range_px = self.search_range_px or default_search_range_px(width_px)
+        rows = used.as_array() if used is not None else None
+        result = guard_disparity(images, rows, network_px, range_px)
+        if not result.blur_used and not math.isnan(result.blur_agreement):
+            self._warn_once(
+                "blur",
+                "%s: the defocused image's blur contradicts the optics "
+                "(only %.0f %% of the checked pixels fit them, need %.0f %%); "
+                "running without the blur (wrong focus_disparity_px/K, or no "
+                "blur?)",
+                self.name,
+                100 * result.blur_agreement,
+                100 * AGREEMENT_MIN,
+            )
+            estimate, self.estimate_optics = self.estimate_optics, False
+            try:
+                network_px, _ = self._network_with_optics([images], [Optics()])[0]
+            finally:
+                self.estimate_optics = estimate
+            result = guard_disparity(images, None, network_px, range_px)
+            used = Optics(source="off")
+        self.last_guard = result.as_dict()
+        return result.disparity_px, used
+
+    def _network_with_optics(
+        self, batch: Sequence[dict[str, Any]], optics: Sequence[Optics] | None = None
+    ) -> list[tuple[np.ndarray, Optics | None]]:
+        """The network alone: (float32 (H, W) px, the optics used) per triplet."""
         import torch
 
         from hdfd_cli.models import predict_with_optics
@@ -329,6 +393,7 @@ def resolve_model(
     label: str | None = None,
     search_range_px: float | None = None,
     estimate_optics: bool = True,
+    guard: bool = True,
 ) -> ModelMethod:
     """Turn a ``--model`` value into a runnable method.
 
@@ -376,6 +441,7 @@ def resolve_model(
         labelled=bool(label),
         search_range_px=search_range_px,
         estimate_optics=estimate_optics,
+        guard=guard,
     )
 
 
