@@ -34,8 +34,8 @@ import numpy as np
 
 from hdfd_cli.errors import InputError
 
-BASELINES = ("sgbm",)
-"""Names accepted by :func:`build_baseline`."""
+BASELINES = ("sgbm", "classical")
+"""Names accepted by :func:`build_baseline` (classical: `hdfd_cli.classical`)."""
 DEFAULT_MAX_DISPARITY_PX = 127.0
 """Search range of SGBM when nothing better is known (128 disparities)."""
 
@@ -110,12 +110,16 @@ class SGBMBaseline:
         return fill_holes_background(disparity, valid)
 
 
-def build_baseline(name: str, max_disparity_px: float | None = None) -> SGBMBaseline:
+def build_baseline(name: str, max_disparity_px: float | None = None) -> Method:
     """Return the baseline called ``name`` (one of ``BASELINES``).
 
     Raises:
         InputError: unknown name.
     """
+    if name == "classical":
+        from hdfd_cli.classical import ClassicalHybrid
+
+        return ClassicalHybrid(max_disparity_px=max_disparity_px)
     if name != "sgbm":
         raise InputError(f"unknown baseline {name!r}; available: {', '.join(BASELINES)}")
     return SGBMBaseline(max_disparity_px=max_disparity_px)

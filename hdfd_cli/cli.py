@@ -176,7 +176,8 @@ def _parse_range(value: str) -> str | tuple[float, float]:
 @click.option("--model", "model_spec", default=names.DEFAULT_MODEL, show_default=True,
               metavar="CKPT|NAME", envvar="HDFD_MODEL", show_envvar=True,
               help="Checkpoint (.pt or .safetensors) or shipped model (hybrid, dfd, stereo, "
-                   "fusion); its arch decides which images are read.")
+                   "fusion), or a baseline (sgbm, classical: training-free stereo + defocus); "
+                   "its arch decides which images are read.")
 @click.option("--out", required=True, type=click.Path(path_type=Path),
               help="Output folder; one sub-folder per triplet.")
 @click.option("--overwrite", is_flag=True, help="Redo triplets whose outputs exist.")
@@ -240,9 +241,14 @@ def infer_command(
         legend=legend, depth=depth, focal_length_px=focal_length_px, baseline_m=baseline_m,
         optics=_optics_override(**optics),
     )
-    method = resolve_model(model_spec, device=device, precision=precision,
-                           max_disparity_px=max_disparity_px,
-                           estimate_optics=config.optics.mode != "off")
+    if model_spec in ("sgbm", "classical"):  # a baseline (hdfd_cli.baselines), not a file
+        from hdfd_cli.baselines import build_baseline
+
+        method = build_baseline(model_spec, max_disparity_px)
+    else:
+        method = resolve_model(model_spec, device=device, precision=precision,
+                               max_disparity_px=max_disparity_px,
+                               estimate_optics=config.optics.mode != "off")
 
     def echo_files(outcome) -> None:
         for path in outcome.files:
@@ -321,8 +327,10 @@ def _rich_table(rep, console) -> None:
 @click.option("--label", "labels", multiple=True, metavar="NAME",
               help="Row label of the --model at the same position (give one per --model, "
                    "in order, or none).")
-@click.option("--baseline", "baselines", multiple=True, type=click.Choice(["sgbm"]),
-              help="Classical baseline to score (repeat for several).")
+@click.option("--baseline", "baselines", multiple=True,
+              type=click.Choice(["sgbm", "classical"]),
+              help="Classical baseline to score (repeat for several); classical: the "
+                   "training-free stereo + defocus SGM (uses the optics).")
 @click.option("--max-disparity", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Do not score ground truth at or above this many px (also the range "
                    "cost-volume models search; default there: 20 %% of the width).")

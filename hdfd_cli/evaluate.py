@@ -118,14 +118,15 @@ def evaluate(
 
 
 def _with_data_range(methods, triplets, cap: float | None):
-    """Fill in the SGBM search range from the data: the largest finite ground truth.
+    """Fill in the SGBM (and classical) search range from the data: the largest finite
+    ground truth.
 
     Returns:
         The methods (SGBM with its range) and the ground-truth maps read for the range,
         triplet → float32 (H, W) px (empty when no range was needed), for the scoring pass
         to use instead of reading each ``disparity.pfm`` a second time.
     """
-    if not any(isinstance(m, SGBMBaseline) and m.max_disparity_px is None for m in methods):
+    if not any(_wants_data_range(m) for m in methods):
         return list(methods), {}
     ground_truths = {folder: io.read_ground_truth(folder) for folder in triplets}
     top = 0.0
@@ -134,10 +135,15 @@ def _with_data_range(methods, triplets, cap: float | None):
     if cap is not None:
         top = min(top, cap)
     logger.info("SGBM search range from the data: 0..%.2f px", top)
-    ranged = [dataclasses.replace(m, max_disparity_px=top)
-              if isinstance(m, SGBMBaseline) and m.max_disparity_px is None else m
+    ranged = [dataclasses.replace(m, max_disparity_px=top) if _wants_data_range(m) else m
               for m in methods]
     return ranged, ground_truths
+
+
+def _wants_data_range(method: Method) -> bool:
+    """SGBM, or a method marked ``range_from_data`` (classical ones), without a range yet."""
+    marked = isinstance(method, SGBMBaseline) or getattr(method, "range_from_data", False)
+    return marked and getattr(method, "max_disparity_px", 0) is None
 
 
 @dataclass
