@@ -9,7 +9,7 @@ reported set) and the constant predictor (the mean ground truth of that validati
 Sets (each built by a function of its own, reusable from tests):
 
 (a) ``motorcycle``: scikit-image's Middlebury 2014 Motorcycle pair (real photographs, ground
-    truth), quarter size with disparities /4, defocus rendered by ``hdfd synth --image``'s
+    truth), quarter size (as scikit-image ships it: 741×500, 0-60 px), defocus rendered by ``hdfd synth --image``'s
     renderer (``datasets.synthesize_image``) at focus 12 / 32 / 52 px, kernel 15.
 (b) the same with one perturbation each: K stated ×0.7 / ×1.3, d_f stated ±2 px, a Gaussian PSF
     (σ = r/2, the disk's second moment) instead of the disk, the defocused image 1.1× brighter
@@ -49,19 +49,15 @@ PERTURBATIONS = ("k_x0.7", "k_x1.3", "df_+2", "df_-2", "gaussian_psf", "exposure
 
 
 def motorcycle_quarter() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Motorcycle (scikit-image, offline) at quarter size: left, right float32 (H, W, 3) sRGB
-    in [0, 1], disparity float32 (H, W) px (NaN where unknown), scaled by 1/4."""
-    import cv2
+    """Motorcycle (scikit-image, offline): left, right float32 (H, W, 3) sRGB in [0, 1],
+    disparity float32 (H, W) px, NaN where unknown. scikit-image ships it at quarter size
+    already (741×500 of Middlebury's 2964×2000, disparities up to 60 px), so it is used as is.
+    """
     from skimage import data
 
     left, right, disp = data.stereo_motorcycle()
-    h, w = left.shape[:2]
-    size = (w // 4, h // 4)
-    shrink = lambda im: cv2.resize(im.astype(np.float32) / 255.0, size,  # noqa: E731
-                                   interpolation=cv2.INTER_AREA)
     d = np.where(np.isfinite(disp), disp, np.nan).astype(np.float32)
-    d_small = cv2.resize(d, size, interpolation=cv2.INTER_NEAREST) / 4.0
-    return shrink(left), shrink(right), d_small.astype(np.float32)
+    return left.astype(np.float32) / 255.0, right.astype(np.float32) / 255.0, d
 
 
 def write_triplet(folder: Path, left, right, defocus, disparity_px, meta: dict) -> Path:

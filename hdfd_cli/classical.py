@@ -11,8 +11,8 @@ disparities ``d = 0 … D − 1`` of the left view::
 * ``C_blur``: how well the defocused image matches the all-focus left blurred at the radius
   the optics give, ``r = K·|d − d_f|`` px. The match is ``1 − NCC`` (clipped to [0, 1]) over a
   ``ncc_px`` window between the defocused image and the blurred all-focus image (both grey,
-  linear light): gain and offset cancel exactly, a gamma change between the two images almost
-  (it is locally affine). The best of the shifts ``|s| ≤ shift_px`` (per axis) of the
+  blurred in linear light, compared in log light): gain and a power-law gamma change between
+  the two images become offset and scale there, and cancel exactly. The best of the shifts ``|s| ≤ shift_px`` (per axis) of the
   defocused image is taken, so ±1 px of misregistration costs nothing. The blur hypothesis is
   a Gaussian of the *second moment* of a disk of radius r (σ = r/2), so a disk, Gaussian or
   polygonal aperture of the same second moment ranks radii alike. Costs are computed on a
@@ -69,6 +69,8 @@ class ClassicalConfig:
         ncc_px: window side of the blur term's NCC, px (odd).
         shift_px: misregistration searched by the blur term, px per axis.
         radius_step_px: spacing of the radii the blur term is computed at, px.
+        blur_floor: per-pixel stretch of the blur cost over the radii,
+            ``(c − min)/(max − min + floor)`` (0: raw 1 − NCC).
         blur_weight: λ's scale.
         baseline_gain: how much more λ weighs where the baseline direction has no texture.
         texture_contrast: grey-level std (sRGB, 0 … 1) at which a window counts as half
@@ -87,6 +89,7 @@ class ClassicalConfig:
     ncc_px: int = 7
     shift_px: int = 1
     radius_step_px: float = 0.5
+    blur_floor: float = 0.02
     blur_weight: float = 0.5
     baseline_gain: float = 1.0
     texture_contrast: float = 0.01
@@ -196,9 +199,16 @@ def moment_blur(image: np.ndarray, radius_px: float) -> np.ndarray:
     return cv2.GaussianBlur(image, (ksize, ksize), sigma, borderType=cv2.BORDER_REFLECT)
 
 
+def log_light(linear: np.ndarray) -> np.ndarray:
+    """log(linear + 1e-3): gain and gamma (a power law) become an offset and a scale, which
+    NCC cancels."""
+    return np.log(np.maximum(linear, 0) + np.float32(1e-3)).astype(np.float32)
+
+
 def blur_cost_levels(left_linear: np.ndarray, defocus_linear: np.ndarray, radii_px: np.ndarray,
                      window_px: int, shift_px: int) -> np.ndarray:
-    """1 − NCC between the defocused image and the all-focus one blurred at each radius.
+    """1 − NCC between the defocused image and the all-focus one blurred at each radius
+    (blurred in linear light, compared in log light: :func:`log_light`).
 
     Args:
         left_linear: all-focus left, grey linear light, float32 (H, W).
@@ -210,7 +220,8 @@ def blur_cost_levels(left_linear: np.ndarray, defocus_linear: np.ndarray, radii_
     Returns:
         float32 (H, W, L) in [0, 1].
     """
-    eps = np.float32(1e-4)  # variance floor (linear light²·window): flat windows score ~0
+    eps = np.float32(1e-3)  # std product floor (log light): flat windows score ~0
+    defocus_linear = log_light(defocus_linear)
     shifts = [(dy, dx) for dy in range(-shift_px, shift_px + 1)
               for dx in range(-shift_px, shift_px + 1)]
     b_mean = _box(defocus_linear, window_px)
@@ -219,7 +230,7 @@ def blur_cost_levels(left_linear: np.ndarray, defocus_linear: np.ndarray, radii_
               _shifted(b_std, dy, dx)) for dy, dx in shifts]
     out = np.empty(defocus_linear.shape + (len(radii_px),), np.float32)
     for index, radius in enumerate(radii_px):
-        a = moment_blur(left_linear, float(radius))
+        a = log_light(moment_blur(left_linear, float(radius)))
         a_mean = _box(a, window_px)
         a_std = np.sqrt(np.maximum(_box(a * a, window_px) - a_mean**2, 0))
         best = np.full(a.shape, -1.0, np.float32)
@@ -228,6 +239,16 @@ def blur_cost_levels(left_linear: np.ndarray, defocus_linear: np.ndarray, radii_
             np.maximum(best, ncc, out=best)
         out[:, :, index] = np.clip(1.0 - best, 0.0, 1.0)
     return out
+
+
+def normalise_levels(levels: np.ndarray, floor: float) -> np.ndarray:
+    """Stretch each pixel's blur cost over its radii to [0, 1]: (c − min)/(max − min + floor).
+
+    1 − NCC between smooth signals varies by a few hundredths across radii, too little against
+    the SGM penalties; ``floor`` keeps windows whose curve is flat (no evidence) flat."""
+    low = levels.min(axis=-1, keepdims=True)
+    span = levels.max(axis=-1, keepdims=True) - low
+    return ((levels - low) / (span + np.float32(floor))).astype(np.float32)
 
 
 def blur_cost(left_rgb: np.ndarray, defocus_rgb: np.ndarray, num_disp: int,
@@ -239,6 +260,8 @@ def blur_cost(left_rgb: np.ndarray, defocus_rgb: np.ndarray, num_disp: int,
     radius_of_d = aperture_k * np.abs(np.arange(num_disp, dtype=np.float32) - focus_disparity_px)
     radii = blur_radii(float(radius_of_d.max()), config.radius_step_px)
     levels = blur_cost_levels(left_lin, defocus_lin, radii, config.ncc_px, config.shift_px)
+    if config.blur_floor > 0:
+        levels = normalise_levels(levels, config.blur_floor)
     pos = np.clip(radius_of_d / config.radius_step_px, 0, len(radii) - 1)
     # linear interpolation in r as one (L, D) matrix: a single BLAS product writes the volume
     weights = np.clip(1 - np.abs(pos[None, :] - np.arange(len(radii))[:, None]), 0, 1)

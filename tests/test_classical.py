@@ -55,24 +55,24 @@ def test_finds_a_known_shift():
 
 
 def test_blur_settles_stripes_parallel_to_the_baseline():
-    images = _stripes(np.random.default_rng(2), 16)
+    images = _stripes(np.random.default_rng(2), 10)
     with_blur = classical_disparity(images, 31).disparity_px
     stereo_only = classical_disparity({**images, "optics": np.full(2, np.nan)}, 31).disparity_px
-    err_blur = np.abs(with_blur - 16)[4:-4, 4:-4].mean()
-    err_stereo = np.abs(stereo_only - 16)[4:-4, 4:-4].mean()
+    err_blur = np.abs(with_blur - 10)[4:-4, 4:-4].mean()
+    err_stereo = np.abs(stereo_only - 10)[4:-4, 4:-4].mean()
     assert err_blur < 2.0
     assert err_blur < 0.3 * err_stereo
 
 
 def test_gain_and_gamma_on_the_defocused_image_change_little():
-    images = _stripes(np.random.default_rng(3), 12)
+    images = _stripes(np.random.default_rng(3), 8)
     base = classical_disparity(images, 31).disparity_px
     brighter = np.clip(1.1 * images["defocus"], 0, 1) ** (1 / 1.1)
     moved = np.concatenate([brighter[:, :1], brighter[:, :-1]], axis=1)  # and 1 px off
     changed = classical_disparity({**images, "defocus": moved.astype(np.float32)}, 31)
     inner = (slice(4, -4), slice(4, -4))
     assert np.abs(changed.disparity_px - base)[inner].mean() < 0.5
-    assert np.abs(changed.disparity_px - 12)[inner].mean() < 2.0
+    assert np.abs(changed.disparity_px - 8)[inner].mean() < 1.5
 
 
 def test_method_says_when_it_ran_without_optics():
