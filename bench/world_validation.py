@@ -9,8 +9,9 @@ reported set) and the constant predictor (the mean ground truth of that validati
 Sets (each built by a function of its own, reusable from tests):
 
 (a) ``motorcycle``: scikit-image's Middlebury 2014 Motorcycle pair (real photographs, ground
-    truth), quarter size (as scikit-image ships it: 741×500, 0-60 px), defocus rendered by ``hdfd synth --image``'s
-    renderer (``datasets.synthesize_image``) at focus 12 / 32 / 52 px, kernel 15.
+    truth), quarter size (as scikit-image ships it: 741×500, 0-60 px), defocus rendered by
+    ``hdfd synth --image``'s renderer (``datasets.synthesize_image``) at focus 12 / 32 / 52 px,
+    kernel 15.
 (b) the same with one perturbation each: K stated ×0.7 / ×1.3, d_f stated ±2 px, a Gaussian PSF
     (σ = r/2, the disk's second moment) instead of the disk, the defocused image 1.1× brighter
     with gamma 1.1 (sRGB ``clip(1.1·x)^(1/1.1)``), the defocused image shifted 1 px right, blur

@@ -9,14 +9,15 @@ disparities ``d = 0 … D − 1`` of the left view::
   distance between left pixel x and right pixel x − d, divided by the number of bits: [0, 1].
   Left of the image (x − d < 0) the right view is extended by its first column.
 * ``C_blur``: how well the defocused image matches the all-focus left blurred at the radius
-  the optics give, ``r = K·|d − d_f|`` px. The match is ``1 − NCC`` (clipped to [0, 1]) over a
-  ``ncc_px`` window between the defocused image and the blurred all-focus image (both grey,
-  blurred in linear light, compared in log light): gain and a power-law gamma change between
-  the two images become offset and scale there, and cancel exactly. The best of the shifts ``|s| ≤ shift_px`` (per axis) of the
-  defocused image is taken, so ±1 px of misregistration costs nothing. The blur hypothesis is
-  a Gaussian of the *second moment* of a disk of radius r (σ = r/2), so a disk, Gaussian or
-  polygonal aperture of the same second moment ranks radii alike. Costs are computed on a
-  grid of radii (``radius_step_px``) and interpolated linearly in r.
+  the optics give, ``r = K·|d − d_f|`` px. The match is ``1 − NCC`` (clipped to [0, 1], then
+  stretched per pixel over the radii to [0, 1]: ``blur_floor``) over a ``ncc_px`` window
+  between the defocused image and the blurred all-focus image (both grey, blurred in linear
+  light, compared in log light): gain and a power-law gamma change between the two images
+  become offset and scale there, and cancel. The best of the shifts ``|s| ≤ shift_px`` (per
+  axis) of the defocused image is taken, so ±1 px of misregistration costs nothing. The blur
+  hypothesis is a Gaussian of the *second moment* of a disk of radius r (σ = r/2), so a disk,
+  Gaussian or polygonal aperture of the same second moment ranks radii alike. Costs are
+  computed on a grid of radii (``radius_step_px``) and interpolated linearly in r.
 * ``λ(x) = blur_weight · blur_texture(x) · (1 + baseline_gain · (1 − stereo_texture(x)))``:
   ``blur_texture`` (any-direction local contrast, 0 … 1) says whether the blur evidence can
   mean anything at x; ``stereo_texture`` (contrast *along the baseline*, i.e. x-gradients,
