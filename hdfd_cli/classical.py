@@ -33,6 +33,11 @@ parabola sub-pixel refinement, uniqueness (second best outside ±1 px at least
 volume, ``|d_L(x) − d_R(x − d_L)| ≤ 1``), hole filling by the background rule of
 ``hdfd_cli.baselines`` and a ``median_px`` median.
 
+Defaults chosen on validation data only (Motorcycle, optics given, focus 12/32/52 px, kernel
+15; ``bench/world_validation.py``): λ scale 0.1 with 4× more where the baseline has no texture
+gave MAE 1.16 px / 6.2 % > 3 px, against 1.57 px / 7.7 % at 0.5 / 1×, 1.32 px / 6.4 % without
+the blur term, and OpenCV SGBM's 1.33 px / 7.0 %; the SGBM prior (β 0.5) did not help there.
+
 Without optics (NaN d_f or K) ``C_blur`` is left out and the method is stereo only; its
 ``describe()`` says so. :func:`classical_disparity` also returns the per-pixel reliability
 (left-right consistent and unique) for use as a hint.
@@ -91,8 +96,8 @@ class ClassicalConfig:
     shift_px: int = 1
     radius_step_px: float = 0.5
     blur_floor: float = 0.02
-    blur_weight: float = 0.5
-    baseline_gain: float = 1.0
+    blur_weight: float = 0.1
+    baseline_gain: float = 4.0
     texture_contrast: float = 0.01
     sgbm_prior: float = 0.0
     prior_tau_px: float = 3.0
