@@ -26,7 +26,7 @@ PNG_BITS: tuple[str, ...] = ("8", "16")
 """PNG bits per channel of written triplets."""
 CALIBRATION_UNITS: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 """``rectify --unit``: the calibration's length unit, in metres."""
-BASELINES: tuple[str, ...] = ("sgbm",)
+BASELINES: tuple[str, ...] = ("sgbm", "classical")
 """Baseline methods (``baselines.build_baseline``)."""
 AVERAGING_MODES: tuple[str, ...] = ("image", "pixel")
 """``evaluate --averaging``: per image then mean, or pooled over all pixels."""

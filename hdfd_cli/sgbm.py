@@ -68,3 +68,29 @@ def run_sgbm(left: np.ndarray, right: np.ndarray, num_disp: int, block: int = 5)
     pad = ((0, 0), (num_disp, 0), (0, 0))
     raw = matcher.compute(np.pad(left, pad, mode="edge"), np.pad(right, pad, mode="edge"))
     return raw[:, num_disp:]
+
+
+def fill_holes_background(disparity_px: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Fill invalid pixels row by row with the smaller nearest valid neighbour (left/right).
+
+    Args:
+        disparity_px: float32 (H, W), px; values at invalid pixels are ignored.
+        valid: bool (H, W).
+
+    Returns:
+        float32 (H, W) with every pixel finite (rules in the module doc).
+    """
+    h, w = disparity_px.shape
+    if not valid.any():
+        return np.zeros((h, w), np.float32)
+    cols = np.arange(w)
+    left_idx = np.maximum.accumulate(np.where(valid, cols, -1), axis=1)
+    right_idx = np.minimum.accumulate(np.where(valid, cols, w)[:, ::-1], axis=1)[:, ::-1]
+    rows = np.arange(h)[:, None]
+    inf = np.float32(np.inf)
+    from_left = np.where(left_idx >= 0, disparity_px[rows, np.clip(left_idx, 0, w - 1)], inf)
+    from_right = np.where(right_idx < w, disparity_px[rows, np.clip(right_idx, 0, w - 1)], inf)
+    filled = np.where(valid, disparity_px, np.minimum(from_left, from_right))
+    background = np.float32(disparity_px[valid].min())
+    filled[~np.isfinite(filled)] = background
+    return filled.astype(np.float32)

@@ -33,6 +33,7 @@ import numpy as np
 
 from hdfd_cli.choices import BASELINES as BASELINES
 from hdfd_cli.errors import InputError
+from hdfd_cli.sgbm import fill_holes_background as fill_holes_background
 from hdfd_cli.sgbm import run_sgbm as run_sgbm
 from hdfd_cli.sgbm import sgbm_num_disparities as sgbm_num_disparities
 from hdfd_cli.sgbm import to_uint8 as to_uint8
@@ -111,12 +112,16 @@ class SGBMBaseline:
         return fill_holes_background(disparity, valid)
 
 
-def build_baseline(name: str, max_disparity_px: float | None = None) -> SGBMBaseline:
+def build_baseline(name: str, max_disparity_px: float | None = None) -> Method:
     """Return the baseline called ``name`` (one of ``BASELINES``).
 
     Raises:
         InputError: unknown name.
     """
+    if name == "classical":
+        from hdfd_cli.methods.classical import ClassicalHybrid
+
+        return ClassicalHybrid(max_disparity_px=max_disparity_px)
     if name != "sgbm":
         raise InputError(f"unknown baseline {name!r}; available: {', '.join(BASELINES)}")
     return SGBMBaseline(max_disparity_px=max_disparity_px)
@@ -130,29 +135,3 @@ def _stereo_pair(images: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]
     if left.shape != right.shape:
         raise InputError(f"SGBM: left {left.shape} and right {right.shape} differ in size")
     return left, right
-
-
-def fill_holes_background(disparity_px: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Fill invalid pixels row by row with the smaller nearest valid neighbour (left/right).
-
-    Args:
-        disparity_px: float32 (H, W), px; values at invalid pixels are ignored.
-        valid: bool (H, W).
-
-    Returns:
-        float32 (H, W) with every pixel finite (rules in the module doc).
-    """
-    h, w = disparity_px.shape
-    if not valid.any():
-        return np.zeros((h, w), np.float32)
-    cols = np.arange(w)
-    left_idx = np.maximum.accumulate(np.where(valid, cols, -1), axis=1)
-    right_idx = np.minimum.accumulate(np.where(valid, cols, w)[:, ::-1], axis=1)[:, ::-1]
-    rows = np.arange(h)[:, None]
-    inf = np.float32(np.inf)
-    from_left = np.where(left_idx >= 0, disparity_px[rows, np.clip(left_idx, 0, w - 1)], inf)
-    from_right = np.where(right_idx < w, disparity_px[rows, np.clip(right_idx, 0, w - 1)], inf)
-    filled = np.where(valid, disparity_px, np.minimum(from_left, from_right))
-    background = np.float32(disparity_px[valid].min())
-    filled[~np.isfinite(filled)] = background
-    return filled.astype(np.float32)

@@ -394,8 +394,7 @@ def sgbm_range_px(network_px: np.ndarray, range_px: float) -> float:
 
 def sgbm_candidates(left: np.ndarray, right: np.ndarray, range_px: float):
     """(raw disparity px with NaN where invalid, background-filled map, valid mask)."""
-    from hdfd_cli.methods.baselines import fill_holes_background
-    from hdfd_cli.sgbm import run_sgbm, sgbm_num_disparities, to_uint8
+    from hdfd_cli.sgbm import fill_holes_background, run_sgbm, sgbm_num_disparities, to_uint8
 
     raw = run_sgbm(to_uint8(left), to_uint8(right), sgbm_num_disparities(range_px))
     valid = raw >= 0

@@ -42,13 +42,7 @@ SATURATION_FRACTION = 0.005
 """Share of pixels within the top 5 % of a model's range that makes `infer` warn."""
 
 
-def default_search_range_px(width_px: int) -> float:
-    """The hypothesis range a cost-volume model searches when none is given: 20 % of the
-    image width (192 px at 960 px, 56 px at 256 px), at least 32 px, rounded up to a
-    multiple of 8. (A range below the network's matched 96 px is matched on an enlarged
-    image, up to its ``max_upscale``, with finer hypotheses.)"""
-    return float(max(32, 8 * math.ceil(0.2 * width_px / 8)))
-
+from hdfd_cli.search_range import default_search_range_px as default_search_range_px  # noqa: E402
 
 default_max_disparity_px = default_search_range_px
 """The name of `default_search_range_px` before 0.2.0 (removed in 0.3.0)."""

@@ -1,0 +1,17 @@
+"""The disparity range a method searches when none is given (torch-free, no imports).
+
+Used by the models (`methods.model`) and the training-free hybrid (`methods.classical`), so
+both search the same range on the same image.
+"""
+
+from __future__ import annotations
+
+import math
+
+
+def default_search_range_px(width_px: int) -> float:
+    """The hypothesis range a cost-volume model searches when none is given: 20 % of the
+    image width (192 px at 960 px, 56 px at 256 px), at least 32 px, rounded up to a
+    multiple of 8. (A range below the network's matched 96 px is matched on an enlarged
+    image, up to its ``max_upscale``, with finer hypotheses.)"""
+    return float(max(32, 8 * math.ceil(0.2 * width_px / 8)))
