@@ -358,6 +358,12 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="a ~2-minute subset")
     ap.add_argument("--precision", default="auto")
     ap.add_argument("--fresh", action="store_true", help="rebuild the sets")
+    ap.add_argument(
+        "--unguarded",
+        action="store_true",
+        help="also score each model without its stereo guard (the network alone)",
+    )
+    ap.add_argument("--no-classical", action="store_true", help="skip the training-free hybrid")
     args = ap.parse_args()
     from hdfd_cli.methods.baselines import SGBMBaseline
     from hdfd_cli.methods.classical import ClassicalHybrid
@@ -374,12 +380,19 @@ def main() -> None:
         f"tuned SGBM on procedural seed {TUNE_SEED}: {tuned.describe()} (MAE {tuned_mae:.3f} "
         f"px); constant = {constant:.2f} px ({time.perf_counter() - start:.0f} s)"
     )
-    models = [
-        resolve_model(m, device="cpu", precision=args.precision) for m in (args.model or ["hybrid"])
-    ]
+    names = args.model or ["hybrid"]
+    models = [resolve_model(m, device="cpu", precision=args.precision) for m in names]
+    if args.unguarded:
+        models += [
+            resolve_model(
+                m, device="cpu", precision=args.precision, guard=False, label=f"{m} (no guard)"
+            )
+            for m in names
+        ]
+    classical = [] if args.no_classical else [ClassicalHybrid()]
     for folder in build_sets(args.out, args.quick):
         t0 = time.perf_counter()
-        methods = [*models, ClassicalHybrid(), SGBMBaseline(), tuned, ConstantPredictor(constant)]
+        methods = [*models, *classical, SGBMBaseline(), tuned, ConstantPredictor(constant)]
         print_table(
             folder.parent.name if folder.name == "test" else folder.name,
             score_set(folder, methods),

@@ -221,68 +221,67 @@ def align_defocus(left: np.ndarray, defocus: np.ndarray) -> tuple[np.ndarray, De
 
 
 # ---------------------------------------------------------------------- the evidence
+# numpy + OpenCV throughout: box and disk filters there are 10-300x faster than torch's
+# pooling and single-channel convolutions on a CPU (measured at 741×500 on the EPYC).
 
 
-def _box(x, size: int):
-    """Windowed mean over size×size, replicate borders: (B, C, H, W) torch -> same."""
-    import torch.nn.functional as F
+def _box(x: np.ndarray, size: int) -> np.ndarray:
+    """Windowed mean over size×size, replicated borders: (H, W) float32 -> same."""
+    import cv2
 
-    pad = size // 2
-    return F.avg_pool2d(F.pad(x, (pad, pad, pad, pad), mode="replicate"), size, stride=1)
+    return cv2.boxFilter(x, -1, (size, size), borderType=cv2.BORDER_REPLICATE)
 
 
-def _ncc_cost(a, b, window: int):
-    """1 − normalised cross-correlation over windows: (B, 1, H, W) ×2 -> (B, 1, H, W)."""
-    import torch
+def _half(x: np.ndarray) -> np.ndarray:
+    """2×2 block mean (odd sizes: the last row/column is its own block): (H, W) -> (⌈H/2⌉,
+    ⌈W/2⌉) float32."""
+    h, w = x.shape
+    padded = np.pad(x, ((0, h % 2), (0, w % 2)), mode="edge")
+    return padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2).mean(axis=(1, 3))
 
+
+def _ncc_cost(a: np.ndarray, b: np.ndarray, window: int) -> np.ndarray:
+    """1 − normalised cross-correlation over windows: (H, W) ×2 -> (H, W) float32."""
     mean_a, mean_b = _box(a, window), _box(b, window)
-    var_a = (_box(a * a, window) - mean_a**2).clamp(min=0)
-    var_b = (_box(b * b, window) - mean_b**2).clamp(min=0)
+    var_a = np.maximum(_box(a * a, window) - mean_a**2, 0.0)
+    var_b = np.maximum(_box(b * b, window) - mean_b**2, 0.0)
     cov = _box(a * b, window) - mean_a * mean_b
-    return 1.0 - cov / torch.sqrt(var_a * var_b + 1e-6)
+    return (1.0 - cov / np.sqrt(var_a * var_b + 1e-6)).astype(np.float32)
 
 
-def _warp_right(right, disparity_px):
-    """The right view sampled at x − d: (1, 1, H, W) and (H, W) -> (1, 1, H, W)."""
-    import torch
-    import torch.nn.functional as F
+def _warp_right(right: np.ndarray, disparity_px: np.ndarray) -> np.ndarray:
+    """The right view sampled at x − d (bilinear, replicated borders): (H, W) -> (H, W)."""
+    import cv2
 
     h, w = disparity_px.shape
-    ys, xs = torch.meshgrid(
-        torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij"
-    )
-    grid_x = (xs - disparity_px) / max(w - 1, 1) * 2.0 - 1.0
-    grid_y = ys / max(h - 1, 1) * 2.0 - 1.0
-    grid = torch.stack([grid_x, grid_y], dim=-1)[None]
-    return F.grid_sample(right, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    map_x = (np.arange(w, dtype=np.float32)[None, :] - disparity_px).astype(np.float32)
+    map_y = np.repeat(np.arange(h, dtype=np.float32)[:, None], w, axis=1)
+    return cv2.remap(right, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
-def stereo_costs(left: np.ndarray, right: np.ndarray, candidates: list[np.ndarray]):
-    """(N, H, W) torch: 1 − ZNCC of left against right warped by each candidate (px), the
-    best over the candidate ± `SEARCH_PX` (so a candidate is judged by the match it points
-    to, not by its sub-pixel precision)."""
-    import torch
-
-    a = torch.from_numpy(_gray(left))[None, None]
-    b = torch.from_numpy(_gray(right))[None, None]
+def stereo_costs(left: np.ndarray, right: np.ndarray, candidates: list[np.ndarray]) -> np.ndarray:
+    """(N, H, W) float32: 1 − ZNCC of left against right warped by each candidate (px), the
+    best over the candidate + `SEARCH_OFFSETS_PX`."""
+    a, b = _gray(left), _gray(right)
     costs = []
     for candidate in candidates:
-        base = torch.from_numpy(np.nan_to_num(candidate))
+        base = np.nan_to_num(np.asarray(candidate, np.float32))
         tried = [
             _ncc_cost(a, _warp_right(b, base + offset), STEREO_WINDOW_PX)
             for offset in SEARCH_OFFSETS_PX
         ]
-        costs.append(torch.cat(tried, dim=1).amin(dim=1, keepdim=True))
-    return torch.cat(costs, dim=1)[0]
+        costs.append(np.min(tried, axis=0))
+    return np.stack(costs)
 
 
 @dataclass
 class BlurCosts:
-    """Per-radius blur fit at half resolution: ``cost`` (L, h, w) 1 − NCC minus its minimum
-    over radii (0 at the best radius), and ``levels_px`` (L,) radii in input px."""
+    """Per-radius blur fit at half resolution: ``cost`` (L, h, w) float32, the normalised
+    error minus its minimum over radii (0 at the best radius), and ``levels_px`` (L,) the
+    radii in input px."""
 
-    cost: object
-    levels_px: object
+    cost: np.ndarray
+    levels_px: np.ndarray
 
 
 def blur_costs(left: np.ndarray, defocus: np.ndarray) -> BlurCosts:
@@ -293,53 +292,39 @@ def blur_costs(left: np.ndarray, defocus: np.ndarray) -> BlurCosts:
     contrast measure, so the blur of a narrow-band texture, which only lowers its contrast,
     still counts (a correlation coefficient would not see it).
     """
-    import torch
-    import torch.nn.functional as F
+    import cv2
 
     from hdfd_cli.models.hybrid import BLUR_LEVELS_PX, disk_kernel
-
-    def half(x):
-        t = torch.from_numpy(_gray(x))[None, None]
-        return F.avg_pool2d(t, 2, ceil_mode=True)
 
     def detail(x):
         return x - _box(x, BLUR_WINDOW_PX)
 
-    a, b = half(left), half(defocus)
+    a, b = _half(_gray(left)), _half(_gray(defocus))
     b_detail = detail(b)
     energy = _box(detail(a) ** 2, BLUR_WINDOW_PX) + _box(b_detail**2, BLUR_WINDOW_PX) + 1e-5
     costs = []
     for radius_px in BLUR_LEVELS_PX:
-        kernel = disk_kernel(radius_px / 2.0)
-        pad = kernel.shape[-1] // 2
-        blurred = F.conv2d(F.pad(a, (pad, pad, pad, pad), mode="replicate"), kernel[None, None])
+        kernel = disk_kernel(radius_px / 2.0).numpy()
+        blurred = cv2.filter2D(a, -1, kernel, borderType=cv2.BORDER_REPLICATE)
         costs.append(_box((detail(blurred) - b_detail) ** 2, BLUR_WINDOW_PX) / energy)
-    cost = torch.cat(costs, dim=1)[0]
-    return BlurCosts(
-        cost - cost.amin(dim=0, keepdim=True), torch.tensor(BLUR_LEVELS_PX, dtype=torch.float32)
-    )
+    cost = np.stack(costs).astype(np.float32)
+    return BlurCosts(cost - cost.min(axis=0, keepdims=True), np.float32(BLUR_LEVELS_PX))
 
 
-def _radius_px(disparity_px, optics: np.ndarray):
-    return float(optics[1]) * (disparity_px - float(optics[0])).abs()
+def _radius_px(disparity_px: np.ndarray, optics: np.ndarray) -> np.ndarray:
+    return float(optics[1]) * np.abs(disparity_px - float(optics[0]))
 
 
-def blur_cost_at(blur: BlurCosts, disparity_px: np.ndarray, optics: np.ndarray):
-    """(h, w) torch: the blur cost at each pixel's predicted radius K·|d − d_f| (linear in
-    the radius between levels), for a full-resolution disparity map."""
-    import torch
-    import torch.nn.functional as F
-
-    from hdfd_cli.models.hybrid import level_positions
-
-    d_half = F.avg_pool2d(
-        torch.from_numpy(np.nan_to_num(disparity_px))[None, None], 2, ceil_mode=True
-    )[0, 0]
-    position = level_positions(_radius_px(d_half, optics))
-    lower = position.floor().long().clamp(max=len(blur.levels_px) - 2)
-    frac = position - lower.to(position.dtype)
-    low = torch.gather(blur.cost, 0, lower[None])[0]
-    high = torch.gather(blur.cost, 0, (lower + 1)[None])[0]
+def blur_cost_at(blur: BlurCosts, disparity_px: np.ndarray, optics: np.ndarray) -> np.ndarray:
+    """(h, w) float32: the blur cost at each pixel's predicted radius K·|d − d_f| (linear in
+    the radius between levels, clamped to the stack), for a full-resolution disparity map."""
+    levels = blur.levels_px
+    radius = np.clip(_radius_px(_half(np.nan_to_num(disparity_px)), optics), 0.0, levels[-1])
+    upper = np.clip(np.searchsorted(levels, radius), 1, len(levels) - 1)
+    lo, hi = levels[upper - 1], levels[upper]
+    frac = ((radius - lo) / (hi - lo)).astype(np.float32)
+    low = np.take_along_axis(blur.cost, (upper - 1)[None], axis=0)[0]
+    high = np.take_along_axis(blur.cost, upper[None], axis=0)[0]
     return low * (1 - frac) + high * frac
 
 
@@ -348,23 +333,12 @@ def blur_agreement(
 ) -> float:
     """Share of ``checked`` pixels predicted to be blurred by >= 2 px whose predicted blur
     fits the defocused image better than no blur; NaN with too few such pixels."""
-    import torch
-    import torch.nn.functional as F
-
-    d_half = F.avg_pool2d(
-        torch.from_numpy(np.nan_to_num(disparity_px))[None, None], 2, ceil_mode=True
-    )[0, 0]
-    mask = (
-        F.avg_pool2d(torch.from_numpy(checked.astype(np.float32))[None, None], 2, ceil_mode=True)[
-            0, 0
-        ]
-        > 0.99
-    )
-    mask &= _radius_px(d_half, optics) >= 2.0
+    mask = _half(checked.astype(np.float32)) > 0.99
+    mask &= _radius_px(_half(np.nan_to_num(disparity_px)), optics) >= 2.0
     if int(mask.sum()) < MIN_CHECKED_PIXELS:
         return float("nan")
     predicted = blur_cost_at(blur, disparity_px, optics)
-    return float((predicted[mask] < blur.cost[0][mask] - 0.01).float().mean())
+    return float((predicted[mask] < blur.cost[0][mask] - 0.01).mean())
 
 
 # ------------------------------------------------------------------------- the guard
@@ -373,15 +347,13 @@ def blur_agreement(
 def texture_energy(left: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Windowed mean squared gradient of the left image, (along x, any direction): (H, W)
     float32 each, encoded units² (stereo needs x-gradients; blur any)."""
-    import torch
-
-    gray = torch.from_numpy(_gray(left))[None, None]
-    gx = torch.zeros_like(gray)
-    gy = torch.zeros_like(gray)
-    gx[..., 1:-1] = 0.5 * (gray[..., 2:] - gray[..., :-2])
-    gy[..., 1:-1, :] = 0.5 * (gray[..., 2:, :] - gray[..., :-2, :])
-    along_x = _box(gx * gx, STEREO_WINDOW_PX)[0, 0].numpy()
-    return along_x, along_x + _box(gy * gy, STEREO_WINDOW_PX)[0, 0].numpy()
+    gray = _gray(left)
+    gx = np.zeros_like(gray)
+    gy = np.zeros_like(gray)
+    gx[:, 1:-1] = 0.5 * (gray[:, 2:] - gray[:, :-2])
+    gy[1:-1, :] = 0.5 * (gray[2:, :] - gray[:-2, :])
+    along_x = _box(gx * gx, STEREO_WINDOW_PX)
+    return along_x, along_x + _box(gy * gy, STEREO_WINDOW_PX)
 
 
 def sgbm_range_px(network_px: np.ndarray, range_px: float) -> float:
@@ -446,31 +418,30 @@ def guard_disparity(
     Returns:
         `GuardResult`.
     """
-    import torch
-
     network_px = np.nan_to_num(np.asarray(network_px, np.float32))
     range_px = sgbm_range_px(network_px, range_px)
     raw, filled, valid = sgbm_candidates(images["left"], images["right"], range_px)
     sgbm_px = np.where(valid, raw, filled).astype(np.float32)
     along_x, any_direction = texture_energy(images["left"])
     informative = along_x > TEXTURE_MIN
-    with torch.no_grad():
-        cost = stereo_costs(images["left"], images["right"], [sgbm_px, network_px])
-        agreement, blur_used = float("nan"), False
-        if optics_known(optics) and "defocus" in images:
-            optics = np.asarray(optics, np.float32)
-            blur = blur_costs(images["left"], images["defocus"])
-            agreement = _agreement(blur, sgbm_px, network_px, valid & informative, optics)
-            blur_used = math.isnan(agreement) or agreement >= AGREEMENT_MIN
-            if blur_used:
-                cost = cost + BLUR_WEIGHT * _blur_per_candidate(
-                    blur, [sgbm_px, network_px], optics, sgbm_px.shape
-                )
-                informative = informative | (any_direction > TEXTURE_MIN)
-        cost[0] -= SGBM_BONUS * torch.from_numpy(valid.astype(np.float32))
-        margin = _box((cost[0] - cost[1])[None, None], DECISION_WINDOW_PX)[0, 0]
-        pick = ((margin > 0) & torch.from_numpy(informative)).float()[None, None]
-        pick = (_box(pick, 5)[0, 0] > 0.5).numpy()
+    cost = stereo_costs(images["left"], images["right"], [sgbm_px, network_px])
+    agreement, blur_used = float("nan"), False
+    if optics_known(optics) and "defocus" in images:
+        optics = np.asarray(optics, np.float32)
+        blur = blur_costs(images["left"], images["defocus"])
+        agreement = _agreement(blur, sgbm_px, network_px, valid & informative, optics)
+        blur_used = math.isnan(agreement) or agreement >= AGREEMENT_MIN
+        if blur_used:
+            cost = cost + BLUR_WEIGHT * _blur_per_candidate(
+                blur, [sgbm_px, network_px], optics, sgbm_px.shape
+            )
+            informative = informative | (any_direction > TEXTURE_MIN)
+    cost[0] -= SGBM_BONUS * valid.astype(np.float32)
+    margin = cost[0] - cost[1]
+    if DECISION_WINDOW_PX > 1:
+        margin = _box(margin, DECISION_WINDOW_PX)
+    pick = ((margin > 0) & informative).astype(np.float32)
+    pick = _box(pick, 5) > 0.5
     out = np.where(pick, network_px, sgbm_px).astype(np.float32)
     return GuardResult(out, float(pick.mean()), float(valid.mean()), agreement, blur_used)
 
@@ -495,9 +466,13 @@ def _agreement(
 def _blur_per_candidate(
     blur: BlurCosts, candidates: list[np.ndarray], optics: np.ndarray, size_hw: tuple[int, int]
 ):
-    """(N, H, W) torch: each candidate's blur cost, brought to full resolution."""
-    import torch
-    import torch.nn.functional as F
+    """(N, H, W) float32: each candidate's blur cost, brought to full resolution."""
+    import cv2
 
-    per_candidate = torch.stack([blur_cost_at(blur, c, optics) for c in candidates])[:, None]
-    return F.interpolate(per_candidate, size=size_hw, mode="bilinear", align_corners=False)[:, 0]
+    h, w = size_hw
+    return np.stack(
+        [
+            cv2.resize(blur_cost_at(blur, c, optics), (w, h), interpolation=cv2.INTER_LINEAR)
+            for c in candidates
+        ]
+    )
