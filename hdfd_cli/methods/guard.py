@@ -44,6 +44,9 @@ BLUR_WINDOW_PX = 11  # at half resolution
 BLUR_WEIGHT = 3.0  # λ: blur cost (error / texture energy) against stereo (1 − ZNCC)
 DECISION_WINDOW_PX = 1  # the cost margin is averaged over this window before the choice
 SGBM_BONUS = 0.05  # cost bonus of a valid (left-right consistent, unique) SGBM match
+TRUST_STEREO_MAX = 0.05  # median (net − SGBM) ZNCC cost on confident pixels: network trusted
+TRUST_BLUR_MAX = -0.05  # mean (net − SGBM) blur cost on confident pixels: network trusted
+SGBM_MARGIN = 0.25  # with a trusted network, SGBM must beat it by this much to keep a pixel
 AGREEMENT_MIN = 0.6  # share of checked pixels whose stated blur must beat "no blur"
 MIN_CHECKED_PIXELS = 200
 MAX_SHIFT_PX = 3.0
@@ -84,6 +87,7 @@ class GuardResult:
         blur_agreement: share of checked pixels whose stated blur beats no blur (NaN: no
             optics or too few pixels to check).
         blur_used: the blur evidence took part in the choice.
+        network_trusted: the network was the default on this image (`_network_trusted`).
     """
 
     disparity_px: np.ndarray
@@ -91,6 +95,7 @@ class GuardResult:
     sgbm_valid_share: float
     blur_agreement: float
     blur_used: bool
+    network_trusted: bool = False
 
     def as_dict(self) -> dict:
         """JSON-ready summary (no maps)."""
@@ -100,6 +105,7 @@ class GuardResult:
             "sgbm_valid_share": round(self.sgbm_valid_share, 4),
             "blur_agreement": agreement,
             "blur_used": self.blur_used,
+            "network_trusted": self.network_trusted,
         }
 
 
@@ -425,25 +431,49 @@ def guard_disparity(
     along_x, any_direction = texture_energy(images["left"])
     informative = along_x > TEXTURE_MIN
     cost = stereo_costs(images["left"], images["right"], [sgbm_px, network_px])
-    agreement, blur_used = float("nan"), False
+    agreement, blur_used, blur_per = float("nan"), False, None
     if optics_known(optics) and "defocus" in images:
         optics = np.asarray(optics, np.float32)
         blur = blur_costs(images["left"], images["defocus"])
         agreement = _agreement(blur, sgbm_px, network_px, valid & informative, optics)
         blur_used = math.isnan(agreement) or agreement >= AGREEMENT_MIN
         if blur_used:
-            cost = cost + BLUR_WEIGHT * _blur_per_candidate(
-                blur, [sgbm_px, network_px], optics, sgbm_px.shape
-            )
+            blur_per = _blur_per_candidate(blur, [sgbm_px, network_px], optics, sgbm_px.shape)
+            cost = cost + BLUR_WEIGHT * blur_per
             informative = informative | (any_direction > TEXTURE_MIN)
-    cost[0] -= SGBM_BONUS * valid.astype(np.float32)
-    margin = cost[0] - cost[1]
-    if DECISION_WINDOW_PX > 1:
-        margin = _box(margin, DECISION_WINDOW_PX)
-    pick = ((margin > 0) & informative).astype(np.float32)
-    pick = _box(pick, 5) > 0.5
+    confident = valid & (along_x > TEXTURE_MIN)
+    trusted = _network_trusted(cost, blur_per if blur_used else None, confident)
+    if trusted:  # the network by default; SGBM only where it clearly matches better
+        keep = confident & (cost[0] + SGBM_MARGIN < cost[1])
+        pick = _box((~keep).astype(np.float32), 5) > 0.5
+    else:  # SGBM by default; the network only where the evidence prefers it
+        cost[0] -= SGBM_BONUS * valid.astype(np.float32)
+        margin = cost[0] - cost[1]
+        if DECISION_WINDOW_PX > 1:
+            margin = _box(margin, DECISION_WINDOW_PX)
+        pick = _box(((margin > 0) & informative).astype(np.float32), 5) > 0.5
     out = np.where(pick, network_px, sgbm_px).astype(np.float32)
-    return GuardResult(out, float(pick.mean()), float(valid.mean()), agreement, blur_used)
+    return GuardResult(out, float(pick.mean()), float(valid.mean()), agreement, blur_used, trusted)
+
+
+def _network_trusted(
+    stereo_cost: np.ndarray, blur_cost: np.ndarray | None, confident: np.ndarray
+) -> bool:
+    """Whether this image's network output is trusted over SGBM by default: on the pixels
+    where SGBM is confident, the network's matches are about as good as SGBM's (median ZNCC
+    cost difference <= `TRUST_STEREO_MAX`), or its disparities explain the blur clearly
+    better (mean blur cost difference <= `TRUST_BLUR_MAX`). Both are measurements on this
+    image, so a network that learned the renderer and not the camera loses its say here.
+    Where SGBM is confident almost nowhere (no texture along the baseline: stripes parallel
+    to it), it has nothing to offer and the network is the default too."""
+    if int(confident.sum()) < max(MIN_CHECKED_PIXELS, 0.05 * confident.size):
+        return True
+    stereo = stereo_cost[1][confident] - stereo_cost[0][confident]
+    if float(np.median(stereo)) <= TRUST_STEREO_MAX:
+        return True
+    if blur_cost is None:
+        return False
+    return float((blur_cost[1][confident] - blur_cost[0][confident]).mean()) <= TRUST_BLUR_MAX
 
 
 def _agreement(
