@@ -34,3 +34,23 @@ def make_triplet(folder, h=48, w=96, seed=0, gt=True):
         bits=8,
     )
     return folder
+
+
+def tiny_train_config(**changes):
+    """A TrainConfig for the tiny preset on 64×64 patches, two steps, no workers."""
+    from hdfd_cli.steps.train import TrainConfig
+
+    base = dict(
+        arch="fusion",
+        preset="tiny",
+        steps=2,
+        batch_size=2,
+        patch_width=64,
+        patch_height=64,
+        patch_stride=64,
+        workers=0,
+        save_every=1,
+        log_every=1,
+        precision="fp32",
+    )
+    return TrainConfig(**{**base, **changes})

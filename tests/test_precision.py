@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from fakes import tiny_train_config
 
 from hdfd_cli.cli import app as cli
 from hdfd_cli.models import ARCHS, INPUTS, build_model, inference, names, predict, resolve_precision
@@ -94,7 +95,7 @@ def test_channels_last_conversion_covers_conv3d():
 @pytest.mark.parametrize("arch", ["dfd", "fusion", "hybrid"])
 def test_bf16_autocast_training_step_every_family(arch, tmp_path):
     from hdfd_cli.io import Triplet, write_triplet
-    from hdfd_cli.steps.train import TrainConfig, train
+    from hdfd_cli.steps.train import train
 
     rng = np.random.default_rng(0)
     for split, count in (("train", 2), ("test", 1)):
@@ -110,20 +111,7 @@ def test_bf16_autocast_training_step_every_family(arch, tmp_path):
                     meta={"focus_disparity_px": 3.0, "K": 0.1},
                 ),
             )
-    config = TrainConfig(
-        arch=arch,
-        preset="tiny",
-        steps=2,
-        batch_size=2,
-        patch_width=64,
-        patch_height=64,
-        patch_stride=64,
-        workers=0,
-        save_every=1,
-        log_every=1,
-        precision="bf16",
-        val_limit=1,
-    )
+    config = tiny_train_config(arch=arch, precision="bf16", val_limit=1)
     result = train([tmp_path / "data"], tmp_path / "run", config)
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved["precision"] == "bf16" and math.isfinite(result.train_loss)

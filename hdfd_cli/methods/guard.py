@@ -385,22 +385,6 @@ def optics_known(optics: np.ndarray | None) -> bool:
     return optics is not None and bool(np.isfinite(np.asarray(optics, np.float64)).all())
 
 
-def check_blur(
-    images: dict[str, np.ndarray],
-    optics: np.ndarray | None,
-    reference_px: np.ndarray,
-    range_px: float,
-) -> float:
-    """`blur_agreement` of a triplet's stated optics on the pixels where SGBM is valid and
-    agrees with ``reference_px`` within 1 px (NaN without optics or pixels to check)."""
-    if not optics_known(optics):
-        return float("nan")
-    raw, _, valid = sgbm_candidates(images["left"], images["right"], range_px)
-    checked = valid & (np.abs(raw - reference_px) < 1.0)
-    blur = blur_costs(images["left"], images["defocus"])
-    return blur_agreement(blur, raw, checked, np.asarray(optics, np.float32))
-
-
 def guard_disparity(
     images: dict[str, np.ndarray],
     optics: np.ndarray | None,
