@@ -61,20 +61,25 @@ DISPARITY_PNG_SCALE = 256.0
 
 # ----------------------------------------------------------------------------- atomic writes
 
+TEMP_TAG = "hdfd-tmp-"
+"""Marks `atomic_path`'s temporary names (followed by 16 hex digits and the real suffix)."""
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it into place when the block succeeds.
 
-    The temporary name keeps the real suffix (``.left.tmp-1a2b.png``) so that writers that
-    choose a codec by extension still work. If the block raises, or leaves no file behind,
+    The temporary name keeps the real suffix (``.left.hdfd-tmp-<16 hex digits>.png``) so
+    that writers that choose a codec by extension still work; the ``hdfd-tmp`` tag and the
+    exact digit count are what `lock.remove_orphans` recognises, so a user's own
+    ``.notes.tmp-backup.txt`` is never taken for one. If the block raises, or leaves no file behind,
     the temporary file is removed and nothing appears at ``path``.
 
     Raises:
         FormatError: the block finished without writing the temporary file.
     """
     final = Path(path)
-    tmp = final.with_name(f".{final.stem}.tmp-{secrets.token_hex(4)}{final.suffix}")
+    tmp = final.with_name(f".{final.stem}.{TEMP_TAG}{secrets.token_hex(8)}{final.suffix}")
     try:
         yield tmp
         if not tmp.exists():

@@ -22,6 +22,8 @@ import functools
 import inspect
 import logging
 import os
+import re
+import stat
 import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -33,8 +35,10 @@ logger = logging.getLogger(__name__)
 LOCK_NAME = ".hdfd.lock"
 """Default lock file name inside the locked folder."""
 
-ORPHAN_PATTERNS = (".*.tmp-*", ".hdfd-write-test-*")
-"""Temporary names of `hdfd_cli.io.atomic_path` and of the infer write test: never results."""
+ORPHAN_PATTERNS = (".*.hdfd-tmp-*", ".hdfd-write-test-*")
+"""Globs of the temporary names of `hdfd_cli.io.atomic_path` and of the infer write test."""
+_ORPHAN_NAME = re.compile(r"^\.[^/]*\.hdfd-tmp-[0-9a-f]{16}(\.[^./]+)?$|^\.hdfd-write-test-[^/]+$")
+"""The exact shape of those names: only files this tool named are ever removed."""
 
 
 def lock_holder(path: str | os.PathLike[str]) -> int | None:
@@ -81,11 +85,18 @@ def _acquire(path: Path) -> int:
         ) from None
     while True:
         try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK, 0o644)
         except OSError as err:
+            if err.errno == errno.ELOOP:
+                raise InputError(
+                    f"{path}: the lock file is a symbolic link; refusing to follow it (remove it)"
+                ) from None
             raise InputError(
                 f"{path.parent}: output folder is not writable (lock file: {err.strerror or err})"
             ) from None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise InputError(f"{path}: the lock file is not a regular file (remove it)")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as err:
@@ -132,7 +143,8 @@ def remove_orphans(folder: str | os.PathLike[str], recursive: bool = True) -> li
     removed = []
     for pattern in ORPHAN_PATTERNS:
         for path in root.rglob(pattern) if recursive else root.glob(pattern):
-            if path.is_file() and not path.is_symlink():
+            ours = _ORPHAN_NAME.match(path.name) is not None
+            if ours and path.is_file() and not path.is_symlink():
                 with contextlib.suppress(FileNotFoundError):
                     path.unlink()
                     removed.append(path)

@@ -155,26 +155,26 @@ def test_resume_with_a_torn_metrics_line_drops_it(stopped_run, tmp_path, caplog)
 def test_synth_resume_removes_orphaned_temp_files(tmp_path):
     out = tmp_path / "ds"
     synthesize(None, out, SYNTH, progress=True)
-    orphan = out / "train" / "000001" / ".right.tmp-0badc0de.png"
+    orphan = out / "train" / "000001" / ".right.hdfd-tmp-0badc0de0badc0de.png"
     orphan.write_bytes(b"\x89PNG" + bytes(1000))
-    (out / ".manifest.tmp-12345678.json").write_text("{")
+    (out / ".manifest.hdfd-tmp-1234567812345678.json").write_text("{")
     synthesize(None, out, SYNTH, progress=True)
-    assert not list(out.rglob("*.tmp-*"))
+    assert not list(out.rglob("*.hdfd-tmp-*"))
 
 
 def test_train_resume_removes_orphaned_temp_files(stopped_run, tmp_path):
     data, run = stopped_run
     run = _copy_run(run, tmp_path / "run")
-    (run / ".last.tmp-0badc0de.pt").write_bytes(b"PK\x03\x04")
+    (run / ".last.hdfd-tmp-0badc0de0badc0de.pt").write_bytes(b"PK\x03\x04")
     train([data], run, _train_config(steps=3), resume=True)
-    assert not list(run.glob(".*tmp-*"))
+    assert not list(run.glob(".*hdfd-tmp-*"))
 
 
 def test_infer_removes_orphaned_temp_files(tmp_path):
     data = _dataset(tmp_path / "data", n_train=0, n_test=1, h=32, w=64)
     out = tmp_path / "pred"
     (out / "s0").mkdir(parents=True)
-    (out / "s0" / ".disparity.tmp-0badc0de.pfm").write_bytes(b"Pf\n")
+    (out / "s0" / ".disparity.hdfd-tmp-0badc0de0badc0de.pfm").write_bytes(b"Pf\n")
     (out / ".hdfd-write-test-abc").write_bytes(b"")
     infer.infer(
         [data / "test"],
@@ -183,7 +183,7 @@ def test_infer_removes_orphaned_temp_files(tmp_path):
         infer.InferConfig(workers=1),
         progress=True,
     )
-    assert not list(out.rglob("*.tmp-*")) and not list(out.glob(".hdfd-write-test-*"))
+    assert not list(out.rglob("*.hdfd-tmp-*")) and not list(out.glob(".hdfd-write-test-*"))
     assert (out / "s0" / "disparity.pfm").is_file()
 
 

@@ -348,7 +348,7 @@ def _assert_complete_or_not_done(out: Path, triplets) -> set[str]:
     """Each output folder holds all files with a valid sidecar, or no sidecar (then only
     whole files written before it, in ``OUTPUT_FILES`` order); no temporary file anywhere.
     Returns the complete ones."""
-    assert not [p for p in out.rglob("*") if ".tmp-" in p.name]
+    assert not [p for p in out.rglob("*") if "hdfd-tmp-" in p.name]
     complete = set()
     for t in triplets:
         names = {p.name for p in (out / t.name).glob("*")} if (out / t.name).exists() else set()

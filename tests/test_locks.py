@@ -1,0 +1,84 @@
+"""Output folders: the lock never follows a planted link, and clean-up touches only the
+temporaries this tool named."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from hdfd_cli.errors import InputError
+from hdfd_cli.io import atomic_path, write_json
+from hdfd_cli.lock import LOCK_NAME, folder_lock, remove_orphans
+
+
+def test_a_planted_lock_symlink_is_refused_and_its_target_untouched(tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / LOCK_NAME).symlink_to(victim)
+    with pytest.raises(InputError, match="symbolic link"), folder_lock(out):
+        pass
+    assert victim.read_text() == "precious\n"
+
+
+def test_infer_refuses_a_planted_lock_symlink_in_one_line(tmp_path):
+    from fakes import make_triplet
+
+    triplet = make_triplet(tmp_path / "t")
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    out = tmp_path / "pred"
+    out.mkdir()
+    (out / LOCK_NAME).symlink_to(victim)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hdfd_cli",
+            "-q",
+            "infer",
+            str(triplet),
+            "--model",
+            "sgbm",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 1
+    assert "symbolic link" in result.stderr and "Traceback" not in result.stderr
+    assert result.stderr.count("\n") == 1
+    assert victim.read_text() == "precious\n"
+
+
+def test_clean_up_removes_only_this_tools_temporaries(tmp_path):
+    folder = tmp_path / "projects" / "thesis"
+    folder.mkdir(parents=True)
+    users = [
+        folder / ".chapter3.tmp-backup.tex",
+        folder / ".x.tmp-1a2b.png",
+        folder / ".notes.hdfd-tmp-short.txt",
+    ]
+    for path in users:
+        path.write_text("mine")
+    ours = folder / ".disparity.hdfd-tmp-0123456789abcdef.pfm"
+    ours.write_bytes(b"Pf\n")
+    assert remove_orphans(tmp_path) == [ours]
+    assert all(p.read_text() == "mine" for p in users)
+
+
+def test_atomic_path_names_are_what_clean_up_recognises(tmp_path):
+    with atomic_path(tmp_path / "a.json") as tmp:
+        seen = tmp
+        tmp.write_text("{}")
+        assert remove_orphans(tmp_path) == [tmp]  # as a killed writer would leave it
+        tmp.write_text("{}")
+    assert seen.name.startswith(".a.hdfd-tmp-") and (tmp_path / "a.json").is_file()
+    write_json(tmp_path / "b.json", {"x": np.float32(1.0).item()})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.json"]
