@@ -370,7 +370,7 @@ def read_image(
 
     Raises:
         InputError: missing file or unknown suffix.
-        FormatError: undecodable file.
+        FormatError: undecodable file, or a float image with NaN or infinite pixels.
     """
     p = Path(path)
     suffix = p.suffix.lower()
@@ -378,7 +378,11 @@ def read_image(
         return read_raw(p, white_balance=raw_white_balance)
     if suffix not in RASTER_SUFFIXES:
         raise InputError(f"{p}: unsupported image type {suffix!r}")
-    return to_float_rgb(read_png(p))
+    rgb = to_float_rgb(read_png(p))
+    if not np.isfinite(rgb).all():
+        bad = int((~np.isfinite(rgb)).any(axis=2).sum())
+        raise FormatError(f"{p}: {bad} pixels are NaN or infinite (a float image must be finite)")
+    return rgb
 
 
 def write_image(path: str | os.PathLike[str], rgb: np.ndarray, bits: int = 16) -> Path:

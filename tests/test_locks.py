@@ -82,3 +82,42 @@ def test_atomic_path_names_are_what_clean_up_recognises(tmp_path):
     assert seen.name.startswith(".a.hdfd-tmp-") and (tmp_path / "a.json").is_file()
     write_json(tmp_path / "b.json", {"x": np.float32(1.0).item()})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.json"]
+
+
+def test_a_non_finite_map_is_never_written_as_a_result(tmp_path):
+    from fakes import make_triplet
+
+    from hdfd_cli.errors import HdfdError
+    from hdfd_cli.methods.baselines import SGBMBaseline
+    from hdfd_cli.steps import infer
+
+    class Broken(SGBMBaseline):
+        def predict(self, images):
+            out = super().predict(images)
+            out[::2] = np.nan
+            return out
+
+    triplet = make_triplet(tmp_path / "t")
+    with pytest.raises(HdfdError, match="non-finite"):
+        infer.infer(
+            [triplet],
+            Broken(max_disparity_px=16.0),
+            tmp_path / "pred",
+            infer.InferConfig(workers=1),
+            progress=True,
+        )
+    assert not list((tmp_path / "pred").rglob("disparity.*"))
+
+
+def test_a_float_image_with_nan_pixels_is_refused_naming_the_file(tmp_path):
+    import cv2
+
+    from hdfd_cli.errors import FormatError
+    from hdfd_cli.io import read_image
+
+    image = np.full((8, 8, 3), 0.5, np.float32)
+    image[2, 3] = np.nan
+    path = tmp_path / "left.tiff"
+    cv2.imwrite(str(path), image)
+    with pytest.raises(FormatError, match="left.tiff: 1 pixels are NaN"):
+        read_image(path)

@@ -324,7 +324,18 @@ def write_outputs(
 
 
 def _write_triplet(folder, loaded, disparity_px, seconds, run, value_range, sidecar):
-    """:func:`write_outputs`, also returning the map's own (min, max) px for a shared range."""
+    """:func:`write_outputs`, also returning the map's own (min, max) px for a shared range.
+
+    Raises:
+        HdfdError: the map has NaN or infinite values (nothing is written: a non-finite map
+            is never a result).
+    """
+    if not np.isfinite(disparity_px).all():
+        bad = float((~np.isfinite(disparity_px)).mean()) * 100.0
+        raise HdfdError(
+            f"{loaded.path}: the method produced a non-finite disparity at {bad:.1f} % of the "
+            "pixels (corrupt weights or inputs?); nothing written for this triplet"
+        )
     folder.mkdir(parents=True, exist_ok=True)
     stats = finite_stats(disparity_px)
     written = [
