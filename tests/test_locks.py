@@ -84,7 +84,7 @@ def test_atomic_path_names_are_what_clean_up_recognises(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "b.json"]
 
 
-def test_a_non_finite_map_is_never_written_as_a_result(tmp_path):
+def test_a_map_without_any_finite_value_is_never_written_as_a_result(tmp_path):
     from fakes import make_triplet
 
     from hdfd_cli.errors import HdfdError
@@ -93,9 +93,7 @@ def test_a_non_finite_map_is_never_written_as_a_result(tmp_path):
 
     class Broken(SGBMBaseline):
         def predict(self, images):
-            out = super().predict(images)
-            out[::2] = np.nan
-            return out
+            return np.full_like(super().predict(images), np.nan)
 
     triplet = make_triplet(tmp_path / "t")
     with pytest.raises(HdfdError, match="non-finite"):

@@ -327,10 +327,11 @@ def _write_triplet(folder, loaded, disparity_px, seconds, run, value_range, side
     """:func:`write_outputs`, also returning the map's own (min, max) px for a shared range.
 
     Raises:
-        HdfdError: the map has NaN or infinite values (nothing is written: a non-finite map
-            is never a result).
+        HdfdError: the map has infinite values, or no finite value at all (NaN marks an
+            invalid pixel; a map of nothing but NaN is never a result, and nothing is
+            written).
     """
-    if not np.isfinite(disparity_px).all():
+    if np.isinf(disparity_px).any() or not np.isfinite(disparity_px).any():
         bad = float((~np.isfinite(disparity_px)).mean()) * 100.0
         raise HdfdError(
             f"{loaded.path}: the method produced a non-finite disparity at {bad:.1f} % of the "

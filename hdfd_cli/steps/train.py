@@ -99,8 +99,11 @@ RUN_FILES = ("config.json", "metrics.jsonl", "last.pt", "best.pt")
 # Fields that may change when a run is resumed; every other field must match config.json.
 RESUMABLE_CHANGES = frozenset(
     {"epochs", "steps", "workers", "device", "val_every", "val_limit", "log_every",
-     "save_every", "cache_gib", "max_minutes"}
+     "save_every", "cache_gib", "max_minutes", "init_from"}
 )
+"""Settings a resume may change. ``init_from`` is ignored on resume (last.pt holds the
+weights), so a run restored on another machine, where the checkpoint it started from lives
+under another path, resumes too."""
 
 
 @dataclass(frozen=True)
