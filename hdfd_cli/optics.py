@@ -54,8 +54,9 @@ class Optics:
             ``estimated``, joined with ``+`` when d_f and K came from different places
             (``meta.json+estimated``); ``none`` when neither is known, ``off`` when the
             optics were switched off (``--optics off``).
-        confidence: how well an estimate fit, when measured (None: given values, or an
-            estimate without a measure).
+        confidence: how well the optics explain the defocused image's blur, when measured:
+            the stereo guard's blur agreement (`methods.guard.blur_agreement`, the share of
+            checked pixels whose stated blur fits better than none), None when not measured.
     """
 
     focus_disparity_px: float | None = None

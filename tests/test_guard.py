@@ -145,3 +145,17 @@ def test_default_model_on_a_perturbed_triplet_stays_near_sgbm(procedural_triplet
     sgbm = mae(SGBMBaseline(max_disparity_px=float(np.nanmax(truth))).predict(images))
     model = resolve_model("hybrid", device="cpu", precision="fp32")
     assert mae(model.predict(_perturbed(kind, images))) <= 1.25 * sgbm
+
+
+def test_the_optics_used_carry_the_blur_agreement_or_are_off(procedural_triplet):
+    from hdfd_cli.methods.model import resolve_model
+    from hdfd_cli.optics import Optics
+
+    images, _ = procedural_triplet
+    model = resolve_model("hybrid", device="cpu", precision="fp32")
+    stated = Optics.from_array(images["optics"], source="meta.json")
+    ((_, used),) = model.predict_with_optics([images], [stated])
+    assert used.source == "meta.json" and 0.6 <= used.confidence <= 1.0
+    sharp = {**images, "defocus": images["left"]}
+    ((_, used),) = model.predict_with_optics([sharp], [stated])
+    assert used.source == "off" and used.focus_disparity_px is None

@@ -225,6 +225,9 @@ class ModelMethod:
                 self.estimate_optics = estimate
             result = guard_disparity(images, None, network_px, range_px)
             used = Optics(source="off")
+        elif used is not None and result.blur_used and math.isfinite(result.blur_agreement):
+            # the share of checked pixels whose blur the optics explain: their confidence
+            used = dataclasses.replace(used, confidence=round(result.blur_agreement, 4))
         self.last_guard = result.as_dict()
         return result.disparity_px, used
 
