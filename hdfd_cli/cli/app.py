@@ -10,6 +10,7 @@ Exit codes: 0 success, 1 runtime failure (one line on stderr), 2 usage error, 13
 from __future__ import annotations
 
 import logging
+import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -108,18 +109,18 @@ def _guard_option(func):
 def _optics_options(func):
     """--focus-disparity, --aperture-k and the DSLR lens options (K = f / (2·N·B))."""
     options = [
-        click.option("--focus-disparity", "focus_disparity_px", type=float, default=None,
-                     metavar="PX", help="In-focus disparity of defocus.png, px of left-right "
-                     "disparity [default: meta.json, else estimated]."),
-        click.option("--aperture-k", type=click.FloatRange(min=0), default=None, metavar="K",
+        click.option("--focus-disparity", "focus_disparity_px", type=FiniteFloatRange(),
+                     default=None, metavar="PX", help="In-focus disparity of defocus.png, px "
+                     "of left-right disparity [default: meta.json, else estimated]."),
+        click.option("--aperture-k", type=FiniteFloatRange(min=0), default=None, metavar="K",
                      help="Blur radius per px of |d - focus| [default: meta.json, else "
                      "estimated]."),
-        click.option("--focal-length-mm", type=click.FloatRange(min=0, min_open=True),
+        click.option("--focal-length-mm", type=FiniteFloatRange(min=0, min_open=True),
                      default=None, metavar="MM", help="DSLR lens focal length: with "
                      "--f-number and --baseline-mm gives K = f / (2 N B)."),
-        click.option("--f-number", type=click.FloatRange(min=0, min_open=True), default=None,
+        click.option("--f-number", type=FiniteFloatRange(min=0, min_open=True), default=None,
                      metavar="N", help="f-number of the defocused shot."),
-        click.option("--baseline-mm", type=click.FloatRange(min=0, min_open=True),
+        click.option("--baseline-mm", type=FiniteFloatRange(min=0, min_open=True),
                      default=None, metavar="MM", help="Stereo baseline of the pair, mm."),
         click.option("--optics", "optics_mode", type=click.Choice(choices.OPTICS_MODES),
                      default="auto", show_default=True, help="auto: flags, else meta.json, "
@@ -169,6 +170,19 @@ def _workers_option(help_text: str):
                         envvar="HDFD_WORKERS", show_envvar=True, help=help_text)
 
 
+class FiniteFloatRange(click.FloatRange):
+    """A float option that refuses NaN and ±inf (usage error, exit 2) besides its range: no
+    numeric option reaches the library as a non-finite number."""
+
+    name = "finite float"
+
+    def convert(self, value, param, ctx):
+        number = super().convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return number
+
+
 def parse_size(value: str, option: str, minimum: int | None = None) -> tuple[int, int]:
     """The one WxH parser: '512x256' -> (width, height), each at least ``minimum``.
 
@@ -197,6 +211,9 @@ def parse_low_high(value: str, option: str, example: str) -> tuple[float, float]
     except ValueError:
         raise click.BadParameter(f"expected LOW:HIGH such as {example}, got {value!r}",
                                  param_hint=option) from None
+    if not (math.isfinite(low) and math.isfinite(high)):
+        raise click.BadParameter(f"LOW and HIGH must be finite numbers, got {value!r}",
+                                 param_hint=option)
     return low, high
 
 
@@ -240,13 +257,13 @@ def _parse_range(value: str) -> str | tuple[float, float]:
 @click.option("--depth", is_flag=True,
               help="Also write depth.pfm (metres) and points.ply (coloured point cloud); "
                    "needs the focal length and baseline (flags or meta.json).")
-@click.option("--focal-length", "focal_length_px", type=click.FloatRange(min=0, min_open=True),
+@click.option("--focal-length", "focal_length_px", type=FiniteFloatRange(min=0, min_open=True),
               default=None, metavar="PX",
               help="Rectified focal length for --depth, px [default: meta.json].")
-@click.option("--baseline", "baseline_m", type=click.FloatRange(min=0, min_open=True),
+@click.option("--baseline", "baseline_m", type=FiniteFloatRange(min=0, min_open=True),
               default=None, metavar="M",
               help="Baseline for --depth, metres [default: meta.json].")
-@click.option("--max-disparity", "search_range_px", type=click.FloatRange(min=0, min_open=True),
+@click.option("--max-disparity", "search_range_px", type=FiniteFloatRange(min=0, min_open=True),
               default=None, metavar="PX", help="Disparity range searched by cost-volume models "
               "(hybrid) [default: 20 %% of the width, at least 32 px].")
 @_optics_options
@@ -314,7 +331,7 @@ def infer_command(
               help="The triplet folder to write.")
 @click.option("--unit", type=click.Choice(tuple(choices.CALIBRATION_UNITS)), default="m",
               help="Unit of the calibration's T (the square size's unit when calibrating).")
-@click.option("--alpha", type=click.FloatRange(0, 1), default=0.0,
+@click.option("--alpha", type=FiniteFloatRange(0, 1), default=0.0,
               help="0: crop to valid pixels (no black border); 1: keep every pixel.")
 @click.option("--bits", type=click.Choice(choices.PNG_BITS), default="16",
               help="PNG bits per channel.")
@@ -373,7 +390,7 @@ def _rich_table(rep, console) -> None:
 @click.option("--baseline", "baselines", multiple=True, type=click.Choice(choices.BASELINES),
               help="Classical baseline to score (repeat for several); classical: the "
                    "training-free stereo + defocus SGM (uses the optics).")
-@click.option("--max-disparity", type=click.FloatRange(min=0, min_open=True), default=None,
+@click.option("--max-disparity", type=FiniteFloatRange(min=0, min_open=True), default=None,
               help="Do not score ground truth at or above this many px (also the range "
                    "cost-volume models search; default there: 20 %% of the width).")
 @click.option("--averaging", type=click.Choice(choices.AVERAGING_MODES), default="image",
@@ -480,7 +497,7 @@ def evaluate_command(
 @click.option(
     "--aperture",
     "aperture_views",
-    type=float,
+    type=FiniteFloatRange(),
     default=None,
     help="Radius of the disk of views averaged (views) [default: all valid views].",
 )
@@ -493,7 +510,7 @@ def evaluate_command(
 )
 @click.option(
     "--view-disparity-ratio",
-    type=click.FloatRange(min=0, min_open=True),
+    type=FiniteFloatRange(min=0, min_open=True),
     default=None,
     help="Per-view disparity per px of stereo disparity of the rig (view baseline / stereo "
     "baseline) [default: fitted on the pair].",
@@ -549,9 +566,11 @@ def lf_extract(
         try:
             focus = float(refocus_disparity)
         except ValueError:
+            focus = math.nan
+        if not math.isfinite(focus):
             raise click.BadParameter(
-                "a number (px per view) or 'auto'", param_hint="--refocus-disparity"
-            ) from None
+                "a finite number (px per view) or 'auto'", param_hint="--refocus-disparity"
+            )
     if white_right is not None and right is None:
         raise click.UsageError("--white-right needs a RIGHT capture")
 
@@ -652,8 +671,10 @@ def _parse_scale_range(value: str) -> tuple[float, float]:
 @click.option("--patch", "patch_wh", default="512x256", callback=_parse_patch,
               help="Patch WIDTHxHEIGHT, multiples of the network stride (64).")
 @click.option("--stride", type=click.IntRange(min=1), default=64, help="Patch grid step, px.")
-@click.option("--lr", type=float, default=1e-3, help="Adam learning rate.")
-@click.option("--weight-decay", type=float, default=0.002, help="L2 (coupled, MXNet's wd).")
+@click.option("--lr", type=FiniteFloatRange(min=0, min_open=True), default=1e-3,
+              help="Adam learning rate.")
+@click.option("--weight-decay", type=FiniteFloatRange(min=0), default=0.002,
+              help="L2 (coupled, MXNet's wd).")
 @click.option("--lr-schedule", type=click.Choice(choices.LR_SCHEDULES), default="constant")
 @click.option("--warmup-steps", type=click.IntRange(min=0), default=0)
 @click.option("--hflip/--no-hflip", default=None,
@@ -683,13 +704,13 @@ def _parse_scale_range(value: str) -> tuple[float, float]:
               help="Also save last.pt every N steps (0: per epoch only).")
 @click.option("--log-every", type=click.IntRange(min=1), default=10,
               help="Write a step record to metrics.jsonl every N steps.")
-@click.option("--cache-gib", type=click.FloatRange(min=0), default=8.0,
+@click.option("--cache-gib", type=FiniteFloatRange(min=0), default=8.0,
               help="Keep decoded triplets in memory up to this size.")
 @click.option("--batch-norm", type=click.Choice(choices.BN_MODES), default="batch",
               help="BN statistics: per-process batch, synced across GPUs, or frozen.")
 @click.option("--readout-init", type=click.Choice(choices.READOUT_INITS), default="mean",
               help="Start the disparity read-outs at the training mean (or He init).")
-@click.option("--max-minutes", type=click.FloatRange(min=0, min_open=True), default=None,
+@click.option("--max-minutes", type=FiniteFloatRange(min=0, min_open=True), default=None,
               help="Stop (validate, save) after this much training time; --resume goes on.")
 @click.option("--model-option", "model_options", multiple=True, metavar="NAME=VALUE",
               callback=_parse_model_options,
@@ -698,7 +719,7 @@ def _parse_scale_range(value: str) -> tuple[float, float]:
 @click.option("--init-from", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Start from this checkpoint of the same arch (an older layout's layers that "
                    "gained inputs start with zero weights for them).")
-@click.option("--camera-effects", type=click.FloatRange(0.0, 1.0), default=0.0, metavar="RATE",
+@click.option("--camera-effects", type=FiniteFloatRange(0.0, 1.0), default=0.0, metavar="RATE",
               help="Probability per patch of each real-camera effect on the defocused image "
                    "and optics (wrong K/d_f, exposure mismatch, sub-pixel shift, blur absent).")
 @click.option("--resume", is_flag=True, help="Continue the run in --out exactly where it stopped.")
@@ -772,15 +793,15 @@ def _parse_shard(value: str) -> tuple[int, int]:
               help="One all-focus image to defocus (with --disparity).")
 @click.option("--disparity", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Disparity of --image (PFM or 16-bit disparity PNG).")
-@click.option("--focus-disparity", type=float, default=None,
+@click.option("--focus-disparity", type=FiniteFloatRange(), default=None,
               help="Sharp disparity, px (a dataset: fixed for every sample instead of drawn).")
 @click.option("--max-kernel", type=click.IntRange(min=1), default=None,
               help="Largest kernel diameter N, px (r_max = (N-1)/2; a dataset: fixed N "
                    "instead of drawn from 7-23).")
-@click.option("--aperture-k", type=click.FloatRange(min=0), default=None,
+@click.option("--aperture-k", type=FiniteFloatRange(min=0), default=None,
               help="A dataset with fixed optics: blur radius r = K x |d - focus| px "
                    "(instead of K from N per sample).")
-@click.option("--noise-peak", type=click.FloatRange(min=0, min_open=True), default=None,
+@click.option("--noise-peak", type=FiniteFloatRange(min=0, min_open=True), default=None,
               help="Poisson photon peak at white: for --image (default: no noise), or one "
                    "peak for every sample of a dataset (default: see --preset).")
 @click.option("--out", required=True, type=click.Path(), help="Dataset folder or image path.")
@@ -799,7 +820,7 @@ def _parse_shard(value: str) -> tuple[int, int]:
 @click.option("--no-noise", is_flag=True, help="Clean set: no Poisson noise.")
 @click.option("--renderer", type=click.Choice(choices.SYNTH_RENDERERS), default="virtual",
               help="virtual: occlusion-aware light-field rendering; naive: per-pixel gather.")
-@click.option("--max-disparity", type=click.FloatRange(min=0, min_open=True), default=None,
+@click.option("--max-disparity", type=FiniteFloatRange(min=0, min_open=True), default=None,
               metavar="FLOAT",
               help="Skip frames whose maximum disparity reaches this, px [default: 100; "
                    "procedural: 100 x width/960]. Procedural scenes stay below 0.96 x this.")
