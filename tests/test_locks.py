@@ -119,3 +119,69 @@ def test_a_float_image_with_nan_pixels_is_refused_naming_the_file(tmp_path):
     cv2.imwrite(str(path), image)
     with pytest.raises(FormatError, match="left.tiff: 1 pixels are NaN"):
         read_image(path)
+
+
+def _children(pid: int) -> set[int]:
+    from pathlib import Path
+
+    found = set()
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        text = (task / "children").read_text() if (task / "children").exists() else ""
+        found |= {int(v) for v in text.split()}
+    return found
+
+
+def _alive(pid: int) -> bool:
+    from pathlib import Path
+
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_synth_workers_die_with_a_killed_parent(tmp_path):
+    import os
+    import signal
+    import time
+
+    command = [
+        sys.executable,
+        "-m",
+        "hdfd_cli",
+        "-q",
+        "synth",
+        "--procedural",
+        "--train",
+        "200",
+        "--test",
+        "0",
+        "--size",
+        "256x128",
+        "--workers",
+        "2",
+        "--seed",
+        "3",
+        "--out",
+        str(tmp_path / "ds"),
+    ]
+    parent = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        workers: set[int] = set()
+        while time.monotonic() < deadline and len(workers) < 2:
+            workers = _children(parent.pid)
+            time.sleep(0.2)
+        assert len(workers) >= 2, "the workers never started"
+        time.sleep(1.0)  # let them initialise (the death signal is set in the initializer)
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(timeout=10)
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline and any(_alive(p) for p in workers):
+            time.sleep(0.05)
+        assert not [p for p in workers if _alive(p)]
+    finally:
+        if parent.poll() is None:
+            parent.kill()

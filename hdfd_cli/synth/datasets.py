@@ -60,6 +60,7 @@ import multiprocessing
 import os
 import re
 import shutil
+import sys
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, replace
@@ -302,8 +303,11 @@ class Middlebury(Source):
 
     def _scenes(self) -> list[Path]:
         found = []
-        for im0 in sorted(self.root.glob("im0.png")) + sorted(self.root.glob("*/im0.png")) + \
-                sorted(self.root.glob("*/*/im0.png")):
+        for im0 in (
+            sorted(self.root.glob("im0.png"))
+            + sorted(self.root.glob("*/im0.png"))
+            + sorted(self.root.glob("*/*/im0.png"))
+        ):
             folder = im0.parent
             if (folder / "im1.png").is_file() and _middlebury_gt(folder) is not None:
                 found.append(folder)
@@ -321,8 +325,13 @@ class Middlebury(Source):
             test_set = {scenes[i] for i in order[:n_test]}
             chosen = [s for s in scenes if (s in test_set) == (split == "test")]
         return [
-            FrameRef(split, s.relative_to(self.root).as_posix() or s.name, str(s / "im0.png"),
-                     str(s / "im1.png"), str(_middlebury_gt(s)))
+            FrameRef(
+                split,
+                s.relative_to(self.root).as_posix() or s.name,
+                str(s / "im0.png"),
+                str(s / "im1.png"),
+                str(_middlebury_gt(s)),
+            )
             for s in chosen
         ]
 
@@ -354,24 +363,39 @@ class Procedural(Source):
         index = int(ref.frame_id.rsplit("/", 1)[1])
         width, height = self.config.size
         top = 0.96 * resolved_max_disparity_px(self.config, procedural=True)
-        cfg = scenes.SceneConfig(preset=self.config.scene_preset, width=width, height=height,
-                                 disparity_min_px=min(2.0, top / 2), disparity_max_px=top)
+        cfg = scenes.SceneConfig(
+            preset=self.config.scene_preset,
+            width=width,
+            height=height,
+            disparity_min_px=min(2.0, top / 2),
+            disparity_max_px=top,
+        )
         for attempt in range(_SCENE_ATTEMPTS):
-            scene_seed = int(np.random.SeedSequence(
-                [self.config.seed, SPLIT_IDS[ref.split], index, 1 + attempt]).generate_state(1)[0])
+            scene_seed = int(
+                np.random.SeedSequence(
+                    [self.config.seed, SPLIT_IDS[ref.split], index, 1 + attempt]
+                ).generate_state(1)[0]
+            )
             try:
                 views = scenes.render_stereo(scenes.make_scene(scene_seed, cfg))
             except InputError as err:  # a degenerate random scene: draw the next one
                 log.debug("%s: scene seed %d rejected (%s)", ref.frame_id, scene_seed, err)
                 continue
-            meta = {"scene_seed": scene_seed, "scene_preset": self.config.scene_preset,
-                    "scene_attempt": attempt}
+            meta = {
+                "scene_seed": scene_seed,
+                "scene_preset": self.config.scene_preset,
+                "scene_attempt": attempt,
+            }
             return Frame(views.left, views.right, views.disparity_left.astype(np.float32), meta)
         raise InputError(f"{ref.frame_id}: no renderable scene in {_SCENE_ATTEMPTS} draws")
 
     def describe(self) -> dict[str, Any]:
-        return {"source": self.name, "root": None, "scene_preset": self.config.scene_preset,
-                "size": list(self.config.size)}
+        return {
+            "source": self.name,
+            "root": None,
+            "scene_preset": self.config.scene_preset,
+            "size": list(self.config.size),
+        }
 
 
 def detect_source(root: Path | None, config: SynthConfig) -> Source:
@@ -392,15 +416,17 @@ def detect_source(root: Path | None, config: SynthConfig) -> Source:
     source = Middlebury(root, config)
     if source._scenes():
         return source
-    raise InputError(f"{root}: matches no known dataset layout (looked for: "
-                     + "; ".join(LAYOUTS) + ")")
+    raise InputError(
+        f"{root}: matches no known dataset layout (looked for: " + "; ".join(LAYOUTS) + ")"
+    )
 
 
 # ----------------------------------------------------------------------------- frame checks
 
 
-def frame_problem(disparity_px: np.ndarray, max_disparity_px: float,
-                  invalid_is_inf: bool) -> str | None:
+def frame_problem(
+    disparity_px: np.ndarray, max_disparity_px: float, invalid_is_inf: bool
+) -> str | None:
     """Why a frame must be skipped (a reason string), or None when it is usable.
 
     With ``invalid_is_inf`` (Middlebury) ``+inf`` marks invalid pixels and is allowed.
@@ -429,13 +455,16 @@ def fill_invalid_disparity(disparity_px: np.ndarray) -> np.ndarray:
         raise InputError("disparity has no valid pixel to fill from")
     cols = np.arange(d.shape[1])
     left_idx = np.maximum.accumulate(np.where(bad, -1, cols[None, :]), axis=1)
-    right_idx = np.flip(np.minimum.accumulate(
-        np.flip(np.where(bad, d.shape[1], cols[None, :]), axis=1), axis=1), axis=1)
+    right_idx = np.flip(
+        np.minimum.accumulate(np.flip(np.where(bad, d.shape[1], cols[None, :]), axis=1), axis=1),
+        axis=1,
+    )
     rows = np.arange(d.shape[0])[:, None]
     big = np.float32(np.inf)
     from_left = np.where(left_idx >= 0, d[rows, np.clip(left_idx, 0, None)], big)
-    from_right = np.where(right_idx < d.shape[1],
-                          d[rows, np.clip(right_idx, None, d.shape[1] - 1)], big)
+    from_right = np.where(
+        right_idx < d.shape[1], d[rows, np.clip(right_idx, None, d.shape[1] - 1)], big
+    )
     fill = np.minimum(from_left, from_right)
     fill = np.where(np.isfinite(fill), fill, np.float32(d[~bad].min()))
     return np.where(bad, fill, d).astype(np.float32)
@@ -480,7 +509,8 @@ def select_jobs(source: Source, config: SynthConfig) -> tuple[list[Job], dict]:
             reasons = "; ".join(f"{n} {r}" for r, n in sorted(counts.items())) or "none"
             raise InputError(
                 f"{source.root}: only {len(chosen)} usable {split} frames, asked for {want} "
-                f"(skipped: {reasons}); ask for at most {len(chosen)}")
+                f"(skipped: {reasons}); ask for at most {len(chosen)}"
+            )
         jobs += [Job(split, i, ref) for i, ref in enumerate(chosen)]
         skipped[split] = dict(sorted(counts.items()))
     return jobs, skipped
@@ -507,8 +537,9 @@ def _screen(source, refs, want, config, split, counts) -> list[FrameRef]:
             finite = disparity[np.isfinite(disparity)]
             if finite.size and np.median(finite) < 0:
                 disparity = -disparity
-        problem = frame_problem(disparity, resolved_max_disparity_px(config, False),
-                                source.invalid_is_inf)
+        problem = frame_problem(
+            disparity, resolved_max_disparity_px(config, False), source.invalid_is_inf
+        )
         if problem:
             counts[problem] += 1
             continue
@@ -519,8 +550,9 @@ def _screen(source, refs, want, config, split, counts) -> list[FrameRef]:
 # ----------------------------------------------------------------------------- one sample
 
 
-def sample_parameters(config: SynthConfig, split: str, index: int,
-                      disparity_filled: np.ndarray) -> dict[str, Any]:
+def sample_parameters(
+    config: SynthConfig, split: str, index: int, disparity_filled: np.ndarray
+) -> dict[str, Any]:
     """Draw focus, largest kernel, K and noise peak for one sample (deterministic).
 
     Fixed optics in ``config`` replace the drawn values; the draws are made all the same, so
@@ -548,13 +580,19 @@ def sample_parameters(config: SynthConfig, split: str, index: int,
     else:
         aperture_k = (max_kernel - 1) / 2 / span if span > 1e-6 else 0.0
         max_radius = (max_kernel - 1) / 2
-    return {"focus_disparity_px": focus, "max_kernel_px": max_kernel,
-            "max_blur_radius_px": max_radius, "K": aperture_k,
-            "noise_peak_photons": peak, "seed": [config.seed, SPLIT_IDS[split], index]}
+    return {
+        "focus_disparity_px": focus,
+        "max_kernel_px": max_kernel,
+        "max_blur_radius_px": max_radius,
+        "K": aperture_k,
+        "noise_peak_photons": peak,
+        "seed": [config.seed, SPLIT_IDS[split], index],
+    }
 
 
-def render_sample(frame: Frame, params: dict[str, Any], config: SynthConfig,
-                  split: str, index: int) -> io.Triplet:
+def render_sample(
+    frame: Frame, params: dict[str, Any], config: SynthConfig, split: str, index: int
+) -> io.Triplet:
     """Defocus and noise for one frame with the given parameters; returns the triplet."""
     from hdfd_cli.color import linear_to_srgb, srgb_to_linear
     from hdfd_cli.synth import defocus
@@ -562,18 +600,26 @@ def render_sample(frame: Frame, params: dict[str, Any], config: SynthConfig,
     filled = fill_invalid_disparity(frame.disparity_px)
     left_lin = srgb_to_linear(frame.left)
     right_lin = srgb_to_linear(frame.right)
-    blurred = defocus.defocus_linear(left_lin, filled, params["focus_disparity_px"],
-                                     params["K"], config.renderer, config.view_spacing_px)
+    blurred = defocus.defocus_linear(
+        left_lin,
+        filled,
+        params["focus_disparity_px"],
+        params["K"],
+        config.renderer,
+        config.view_spacing_px,
+    )
     images = [np.clip(blurred, 0.0, 1.0), left_lin, right_lin]
     if params["noise_peak_photons"] is not None:
         seq = np.random.SeedSequence([config.seed, SPLIT_IDS[split], index])
         streams = seq.spawn(4)[1:]
-        images = [defocus.add_poisson_noise(img, params["noise_peak_photons"],
-                                            np.random.default_rng(s))
-                  for img, s in zip(images, streams, strict=True)]
+        images = [
+            defocus.add_poisson_noise(img, params["noise_peak_photons"], np.random.default_rng(s))
+            for img, s in zip(images, streams, strict=True)
+        ]
     defocused, left, right = (linear_to_srgb(img).astype(np.float32) for img in images)
-    return io.Triplet(left=left, right=right, defocus=defocused,
-                      disparity=frame.disparity_px.astype(np.float32))
+    return io.Triplet(
+        left=left, right=right, defocus=defocused, disparity=frame.disparity_px.astype(np.float32)
+    )
 
 
 def _sample_meta(source_info, job: Job, params, frame: Frame, config: SynthConfig) -> dict:
@@ -614,8 +660,12 @@ def _run_job(source: Source, job: Job, out: str, config: SynthConfig) -> str:
 # ----------------------------------------------------------------------------- builder
 
 
-def synthesize(root: str | os.PathLike[str] | None, out: str | os.PathLike[str],
-               config: SynthConfig, progress: bool | None = None) -> SynthSummary:
+def synthesize(
+    root: str | os.PathLike[str] | None,
+    out: str | os.PathLike[str],
+    config: SynthConfig,
+    progress: bool | None = None,
+) -> SynthSummary:
     """Build (or resume) a dataset of triplets under ``out/train`` and ``out/test``.
 
     A sample is finished iff its ``meta.json`` exists (written last); finished samples are
@@ -645,16 +695,22 @@ def _lock_name(shard: tuple[int, int]) -> str:
     return LOCK_NAME if shard == (0, 1) else f".hdfd.shard-{shard[0]}-of-{shard[1]}.lock"
 
 
-def _synthesize_locked(source, jobs, skipped, out_dir: Path, config: SynthConfig,
-                       progress) -> SynthSummary:
+def _synthesize_locked(
+    source, jobs, skipped, out_dir: Path, config: SynthConfig, progress
+) -> SynthSummary:
     """`synthesize` once the output folder's (shard's) lock is held."""
     mine = [j for j in jobs if j.index % config.shard[1] == config.shard[0]]
     _remove_leftovers(out_dir, jobs, mine, config.shard)
     if config.overwrite:
         (out_dir / "manifest.json").unlink(missing_ok=True)
     todo = [j for j in mine if config.overwrite or not _done(out_dir, j)]
-    log.info("%s: %d samples, %d to render (%d done)", source.name, len(mine), len(todo),
-             len(mine) - len(todo))
+    log.info(
+        "%s: %d samples, %d to render (%d done)",
+        source.name,
+        len(mine),
+        len(todo),
+        len(mine) - len(todo),
+    )
     for split in SPLITS:
         (out_dir / split).mkdir(parents=True, exist_ok=True)
     _execute(source, todo, out_dir, config, progress)
@@ -665,8 +721,9 @@ def _synthesize_locked(source, jobs, skipped, out_dir: Path, config: SynthConfig
     return SynthSummary(out_dir, len(todo), len(mine) - len(todo), counts, skipped, manifest)
 
 
-def _remove_leftovers(out_dir: Path, jobs: list[Job], mine: list[Job],
-                      shard: tuple[int, int]) -> None:
+def _remove_leftovers(
+    out_dir: Path, jobs: list[Job], mine: list[Job], shard: tuple[int, int]
+) -> None:
     """Delete what killed runs left (temp files) and samples this dataset no longer has.
 
     Temporary files go from the folders this shard writes (everywhere for an unsharded run).
@@ -682,14 +739,26 @@ def _remove_leftovers(out_dir: Path, jobs: list[Job], mine: list[Job],
     names = {(j.split, j.name) for j in jobs}
     for split in SPLITS:
         folder = out_dir / split
-        stale = [c for c in sorted(folder.iterdir()) if c.is_dir() and (split, c.name) not in names
-                 and re.fullmatch(r"\d{6}", c.name)] if folder.is_dir() else []
+        stale = (
+            [
+                c
+                for c in sorted(folder.iterdir())
+                if c.is_dir() and (split, c.name) not in names and re.fullmatch(r"\d{6}", c.name)
+            ]
+            if folder.is_dir()
+            else []
+        )
         for sample in stale:
             shutil.rmtree(sample, ignore_errors=True)
         if stale:
-            log.warning("%s: removed %d samples beyond the %d asked for (%s ... %s)", folder,
-                        len(stale), sum(j.split == split for j in jobs), stale[0].name,
-                        stale[-1].name)
+            log.warning(
+                "%s: removed %d samples beyond the %d asked for (%s ... %s)",
+                folder,
+                len(stale),
+                sum(j.split == split for j in jobs),
+                stale[0].name,
+                stale[-1].name,
+            )
 
 
 def _check_config(config: SynthConfig, procedural: bool = False) -> None:
@@ -708,8 +777,10 @@ def _check_config(config: SynthConfig, procedural: bool = False) -> None:
         from hdfd_cli.synth.scenes import PRESETS as SCENE_PRESETS
 
         if config.scene_preset not in SCENE_PRESETS:
-            raise InputError(f"unknown scene preset {config.scene_preset!r}; choose from "
-                             f"{', '.join(SCENE_PRESETS)}")
+            raise InputError(
+                f"unknown scene preset {config.scene_preset!r}; choose from "
+                f"{', '.join(SCENE_PRESETS)}"
+            )
     if config.max_disparity_px is not None and not config.max_disparity_px > 0:
         raise InputError(f"max disparity must be positive, got {config.max_disparity_px}")
     if config.max_kernel_px is not None and config.aperture_k is not None:
@@ -741,8 +812,9 @@ def _results(source, todo, out_dir, config) -> Iterator[str]:
             yield _run_job(source, job, str(out_dir), config)
         return
     ctx = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(config.workers, mp_context=ctx,
-                                                initializer=_init_worker) as pool:
+    with concurrent.futures.ProcessPoolExecutor(
+        config.workers, mp_context=ctx, initializer=_init_worker, initargs=(os.getpid(),)
+    ) as pool:
         futures = [pool.submit(_run_job, source, job, str(out_dir), config) for job in todo]
         try:
             for fut in concurrent.futures.as_completed(futures):
@@ -753,11 +825,27 @@ def _results(source, todo, out_dir, config) -> Iterator[str]:
             raise
 
 
-def _init_worker() -> None:
-    """One thread per worker process (the parallelism is across processes)."""
+def _init_worker(parent_pid: int | None = None) -> None:
+    """One thread per worker process (the parallelism is across processes), and a worker
+    that dies with its parent: a SIGKILLed ``synth`` leaves no writer behind (Linux:
+    ``PR_SET_PDEATHSIG``; a parent already gone by then ends the worker at once)."""
     import cv2
 
     cv2.setNumThreads(1)
+    if parent_pid is not None:
+        _die_with_parent(parent_pid)
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Ask the kernel to SIGKILL this process when its parent exits (Linux only)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)
+    if os.getppid() != parent_pid:
+        os._exit(1)
 
 
 def _write_manifest(out_dir, source, jobs, skipped, config) -> Path:
@@ -771,8 +859,10 @@ def _write_manifest(out_dir, source, jobs, skipped, config) -> Path:
         "skipped": skipped,
         "parameters": params,
         "noise_peak_range_photons": config.noise_peak_range(),
-        "samples": {s: [{"name": j.name, "frame": j.frame.frame_id} for j in jobs
-                        if j.split == s] for s in SPLITS},
+        "samples": {
+            s: [{"name": j.name, "frame": j.frame.frame_id} for j in jobs if j.split == s]
+            for s in SPLITS
+        },
     }
     return io.write_json(out_dir / "manifest.json", manifest)
 
@@ -780,11 +870,18 @@ def _write_manifest(out_dir, source, jobs, skipped, config) -> Path:
 # ----------------------------------------------------------------------------- one image
 
 
-def synthesize_image(image: str | os.PathLike[str], disparity: str | os.PathLike[str],
-                     out: str | os.PathLike[str], focus_disparity_px: float,
-                     max_kernel_px: int, noise_peak: float | None = None, seed: int = 0,
-                     renderer: str = "virtual", view_spacing_px: float = DEFAULT_VIEW_SPACING_PX,
-                     bits: int = 16) -> Path:
+def synthesize_image(
+    image: str | os.PathLike[str],
+    disparity: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    focus_disparity_px: float,
+    max_kernel_px: int,
+    noise_peak: float | None = None,
+    seed: int = 0,
+    renderer: str = "virtual",
+    view_spacing_px: float = DEFAULT_VIEW_SPACING_PX,
+    bits: int = 16,
+) -> Path:
     """Render one defocused image with exactly the given parameters and write it.
 
     ``max_kernel_px`` N is the largest kernel diameter: ``r_max = (N − 1)/2``,
@@ -801,13 +898,16 @@ def synthesize_image(image: str | os.PathLike[str], disparity: str | os.PathLike
     if d.ndim == 3:
         d = d[:, :, 0]
     if d.shape != rgb.shape[:2]:
-        raise InputError(f"{dpath}: disparity {d.shape[1]}×{d.shape[0]} does not match "
-                         f"{image} ({rgb.shape[1]}×{rgb.shape[0]})")
+        raise InputError(
+            f"{dpath}: disparity {d.shape[1]}×{d.shape[0]} does not match "
+            f"{image} ({rgb.shape[1]}×{rgb.shape[0]})"
+        )
     _check_image_disparity(dpath, d)
     filled = fill_invalid_disparity(d)
     aperture_k = defocus.aperture_from_max_kernel(filled, focus_disparity_px, max_kernel_px)
-    lin = defocus.defocus_linear(srgb_to_linear(rgb), filled, focus_disparity_px, aperture_k,
-                                 renderer, view_spacing_px)
+    lin = defocus.defocus_linear(
+        srgb_to_linear(rgb), filled, focus_disparity_px, aperture_k, renderer, view_spacing_px
+    )
     lin = np.clip(lin, 0.0, 1.0)
     if noise_peak is not None:
         lin = defocus.add_poisson_noise(lin, noise_peak, np.random.default_rng(seed))
