@@ -11,16 +11,19 @@ PYTHON ?= python3
 TORCH ?= torch==2.13.0
 VENV ?= .venv
 PY := $(VENV)/bin/python
-STAMP := $(VENV)/.installed
+# The stamp names the torch build, so `make install TORCH=...` on an existing venv installs it.
+TORCH_TAG := $(shell printf '%s' '$(TORCH)' | cksum | cut -d' ' -f1)
+STAMP := $(VENV)/.installed-$(TORCH_TAG)
 PYTEST_ARGS ?=
 
 .PHONY: install test test-fast lint format bench demo clean
 
 install: $(STAMP)
 
-# Re-install only when the package metadata changes (or TORCH changes via a fresh venv).
+# Re-install when the package metadata or the torch build (TORCH) changes.
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	rm -f $(VENV)/.installed-*
 	$(PY) -m pip install -q --disable-pip-version-check '$(TORCH)'
 	$(PY) -m pip install -q --disable-pip-version-check -e '.[dev]'
 	touch $@
