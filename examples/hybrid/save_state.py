@@ -20,8 +20,9 @@ import time
 from pathlib import Path
 
 
-def slice_hours(run: Path, after_step: int) -> tuple[int, float]:
-    """(last step, hours) of the step records of run/metrics.jsonl past ``after_step``."""
+def slice_hours(run: Path, after_step: int, up_to_step: int | None = None) -> tuple[int, float]:
+    """(last step, hours) of the step records of run/metrics.jsonl past ``after_step`` (and
+    not past ``up_to_step``, the step the saved checkpoint holds)."""
     config = json.loads((run / "config.json").read_text())["train"]
     per_record = config["log_every"] * config["batch_size"]
     seconds, last = 0.0, after_step
@@ -34,11 +35,21 @@ def slice_hours(run: Path, after_step: int) -> tuple[int, float]:
             continue
         if record.get("kind") != "step" or record.get("step", 0) <= after_step:
             continue
+        if up_to_step is not None and record["step"] > up_to_step:
+            continue
         rate = record.get("patches_per_s") or 0.0
         if rate > 0:
             seconds += per_record / rate
         last = max(last, int(record["step"]))
     return last, seconds / 3600.0
+
+
+def checkpoint_step(path: Path) -> int:
+    """The optimizer step a ``last.pt`` holds (what ``--resume`` continues from)."""
+    from hdfd_cli.models.checkpoint import load_checkpoint
+
+    _, info = load_checkpoint(path)
+    return int(info["train_state"]["step"])
 
 
 def main() -> None:
@@ -55,7 +66,8 @@ def main() -> None:
         if progress_path.is_file()
         else {"steps": 0, "hours": 0.0, "slices": []}
     )
-    step, hours = slice_hours(args.run, progress["steps"])
+    step = checkpoint_step(args.run / "last.pt")
+    _, hours = slice_hours(args.run, progress["steps"], step)
     for name in ("last.pt", "config.json"):
         tmp = args.state / f".{name}.partial"
         shutil.copyfile(args.run / name, tmp)
