@@ -38,6 +38,8 @@ class Triplet:
         optics: for models that use optics: the optics known before the run (flags, else
             ``meta.json``), and after it the optics the model used (estimates filled in).
         meta: the parsed ``meta.json`` ({} when absent), read once with the images.
+        guard: the stereo guard's summary of this triplet's prediction (JSON-ready; None
+            when no guard ran).
     """
 
     path: Path
@@ -49,6 +51,7 @@ class Triplet:
     optics: Optics | None = None
     meta: dict[str, Any] = field(default_factory=dict)
     image_paths: dict[str, Path] | None = None
+    guard: dict[str, Any] | None = None
 
     def method_inputs(self) -> dict[str, Any]:
         """What a method's ``predict`` takes: the images, and the optics when known."""

@@ -159,3 +159,26 @@ def test_the_optics_used_carry_the_blur_agreement_or_are_off(procedural_triplet)
     sharp = {**images, "defocus": images["left"]}
     ((_, used),) = model.predict_with_optics([sharp], [stated])
     assert used.source == "off" and used.focus_disparity_px is None
+
+
+def test_disparity_json_records_what_the_guard_did(tmp_path):
+    from hdfd_cli import io
+    from hdfd_cli.methods.model import resolve_model
+    from hdfd_cli.steps import infer
+    from hdfd_cli.synth.datasets import SynthConfig, synthesize
+
+    synthesize(
+        None,
+        tmp_path / "data",
+        SynthConfig(train=0, test=1, seed=402, size=(256, 128), max_disparity_px=32.0),
+        progress=True,
+    )
+    model = resolve_model("hybrid", device="cpu", precision="fp32")
+    infer.infer(
+        [tmp_path / "data" / "test"], model, tmp_path / "out", infer.InferConfig(), progress=True
+    )
+    sidecar = io.read_json(tmp_path / "out" / "000000" / "disparity.json")
+    guard = sidecar["guard"]
+    assert 0.0 <= guard["network_share"] <= 1.0 and isinstance(guard["network_trusted"], bool)
+    assert set(guard["defocus_alignment"]) == {"shift_px", "gain", "gamma"}
+    assert sidecar["model"]["guard"] is True

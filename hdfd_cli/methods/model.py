@@ -103,6 +103,7 @@ class ModelMethod:
             where it is reliable and the network taken where the evidence prefers it
             (False: the network alone).
         last_guard: the guard's summary of the last triplet (None without the guard).
+        last_guards: the guard's summaries of the last batch, in order (None without it).
         warmed: :meth:`warm_up` has run (it runs once per method, not once per run).
         warned: the warnings already given (each kind once per run).
     """
@@ -123,6 +124,7 @@ class ModelMethod:
     use_stereo_hint: bool = True
     guard: bool = True
     last_guard: dict[str, Any] | None = field(default=None, repr=False, compare=False)
+    last_guards: list[dict[str, Any]] | None = field(default=None, repr=False, compare=False)
     warmed: bool = field(default=False, repr=False, compare=False)
     warned: set = field(default_factory=set, repr=False, compare=False)
 
@@ -182,20 +184,27 @@ class ModelMethod:
         whose blur contradicts its optics runs again without them (optics used: ``off``).
         """
         if not (self.guard and self.uses_optics):
+            self.last_guards = None
             return self._network_with_optics(batch, optics)
         from hdfd_cli.methods.guard import align_defocus
 
-        aligned = []
+        aligned, alignments = [], []
         for images in batch:
+            alignment = None
             if "defocus" in images and "left" in images:
-                defocus, _ = align_defocus(images["left"], images["defocus"])
+                defocus, alignment = align_defocus(images["left"], images["defocus"])
                 images = {**images, "defocus": defocus}
             aligned.append(images)
+            alignments.append(alignment)
         results = self._network_with_optics(aligned, optics)
-        return [
-            self._guarded(images, network_px, used)
-            for images, (network_px, used) in zip(aligned, results)
-        ]
+        guarded = []
+        self.last_guards = []
+        for images, (network_px, used), alignment in zip(aligned, results, alignments):
+            guarded.append(self._guarded(images, network_px, used))
+            if alignment is not None:
+                self.last_guard = {**self.last_guard, "defocus_alignment": alignment.as_dict()}
+            self.last_guards.append(self.last_guard)
+        return guarded
 
     def _guarded(
         self, images: dict[str, Any], network_px: np.ndarray, used: Optics | None

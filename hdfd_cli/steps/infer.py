@@ -431,6 +431,7 @@ def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, 
         "inputs": {n: _image_file(loaded, n) for n in loaded.images},
         "linear_inputs_srgb_encoded": list(loaded.linear_inputs),
         "optics": None if loaded.optics is None else loaded.optics.as_dict(),
+        "guard": loaded.guard,
         "exposure_match": loaded.exposure,
         "outputs": {
             "disparity_pfm": {"file": OUTPUT_FILES[0], "unit": "px", "view": "left"},
@@ -713,9 +714,13 @@ def _run_pipeline(
                 method, [item.images for item in batch], [item.optics for item in batch]
             )
             seconds = (time.perf_counter() - start) / len(batch)
-            for item, (disparity, used) in zip(batch, results):
+            guards = getattr(method, "last_guards", None) or [None] * len(batch)
+            for item, (disparity, used), guard in zip(batch, results, guards):
                 light = dataclasses.replace(
-                    item, images=_kept_images(item, config), optics=used or item.optics
+                    item,
+                    images=_kept_images(item, config),
+                    optics=used or item.optics,
+                    guard=guard,
                 )
                 future = writers.submit(
                     _write_triplet,
