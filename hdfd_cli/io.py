@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from hdfd_cli.errors import FormatError, InputError
+from hdfd_cli.lock import TEMP_HEX_DIGITS, TEMP_TAG
 
 logger = logging.getLogger(__name__)
 
@@ -61,9 +62,6 @@ DISPARITY_PNG_SCALE = 256.0
 
 # ----------------------------------------------------------------------------- atomic writes
 
-TEMP_TAG = "hdfd-tmp-"
-"""Marks `atomic_path`'s temporary names (followed by 16 hex digits and the real suffix)."""
-
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
@@ -79,7 +77,8 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         FormatError: the block finished without writing the temporary file.
     """
     final = Path(path)
-    tmp = final.with_name(f".{final.stem}.{TEMP_TAG}{secrets.token_hex(8)}{final.suffix}")
+    token = secrets.token_hex(TEMP_HEX_DIGITS // 2)
+    tmp = final.with_name(f".{final.stem}.{TEMP_TAG}{token}{final.suffix}")
     try:
         yield tmp
         if not tmp.exists():

@@ -35,9 +35,16 @@ logger = logging.getLogger(__name__)
 LOCK_NAME = ".hdfd.lock"
 """Default lock file name inside the locked folder."""
 
-ORPHAN_PATTERNS = (".*.hdfd-tmp-*", ".hdfd-write-test-*")
+TEMP_TAG = "hdfd-tmp-"
+"""Marks `hdfd_cli.io.atomic_path`'s temporary names: ``.<stem>.hdfd-tmp-<hex><suffix>``."""
+TEMP_HEX_DIGITS = 16
+"""Random hex digits after `TEMP_TAG`."""
+ORPHAN_PATTERNS = (f".*.{TEMP_TAG}*", ".hdfd-write-test-*")
 """Globs of the temporary names of `hdfd_cli.io.atomic_path` and of the infer write test."""
-_ORPHAN_NAME = re.compile(r"^\.[^/]*\.hdfd-tmp-[0-9a-f]{16}(\.[^./]+)?$|^\.hdfd-write-test-[^/]+$")
+_ORPHAN_NAME = re.compile(
+    rf"^\.[^/]*\.{re.escape(TEMP_TAG)}[0-9a-f]{{{TEMP_HEX_DIGITS}}}(\.[^./]+)?$"
+    r"|^\.hdfd-write-test-[^/]+$"
+)
 """The exact shape of those names: only files this tool named are ever removed."""
 
 

@@ -54,3 +54,24 @@ def tiny_train_config(**changes):
         precision="fp32",
     )
     return TrainConfig(**{**base, **changes})
+
+
+def write_shifted_dataset(root, meta=None, n_train=2, n_test=1, shift_px=3):
+    """A dataset folder (train/, test/) of random 128×64 triplets whose right view is the left
+    shifted by ``shift_px`` (disparity ``shift_px`` everywhere); ``meta`` goes to each
+    meta.json. Returns ``root``."""
+    rng = np.random.default_rng(0)
+    for split, count in (("train", n_train), ("test", n_test)):
+        for i in range(count):
+            image = rng.random((64, 128, 3), dtype=np.float32)
+            io.write_triplet(
+                root / split / f"s{i}",
+                io.Triplet(
+                    left=image,
+                    right=np.roll(image, -shift_px, axis=1),
+                    defocus=image,
+                    disparity=np.full((64, 128), float(shift_px), np.float32),
+                    meta=dict(meta or {}),
+                ),
+            )
+    return root

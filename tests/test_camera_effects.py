@@ -107,39 +107,3 @@ def test_train_cli_refuses_a_rate_outside_zero_one(tmp_path):
 
     result = CliRunner().invoke(cli.cli, ["train", str(tmp_path), "--camera-effects", "1.5"])
     assert result.exit_code == 2 and "camera-effects" in result.output
-
-
-def test_a_run_resumes_when_its_init_checkpoint_moved(tmp_path):
-    """A restored stage-3 state resumes on a machine where --init-from has another path."""
-    import shutil
-
-    from fakes import tiny_train_config
-
-    from hdfd_cli.io import Triplet, write_triplet
-    from hdfd_cli.steps.train import train
-
-    rng = np.random.default_rng(0)
-    for split, count in (("train", 2), ("test", 1)):
-        for i in range(count):
-            image = rng.random((64, 128, 3), dtype=np.float32)
-            write_triplet(
-                tmp_path / "data" / split / f"s{i}",
-                Triplet(
-                    left=image,
-                    right=np.roll(image, -3, axis=1),
-                    defocus=image,
-                    disparity=np.full((64, 128), 3.0, np.float32),
-                    meta={},
-                ),
-            )
-    first = train([tmp_path / "data"], tmp_path / "seed", tiny_train_config(arch="dfd"))
-    start = tmp_path / "a" / "start.pt"
-    start.parent.mkdir()
-    shutil.copyfile(first.best_checkpoint, start)
-    config = tiny_train_config(arch="dfd", steps=2, init_from=str(start))
-    train([tmp_path / "data"], tmp_path / "run", config)
-    moved = tmp_path / "b" / "start.pt"
-    moved.parent.mkdir()
-    shutil.move(start, moved)
-    later = tiny_train_config(arch="dfd", steps=4, init_from=str(moved))
-    assert train([tmp_path / "data"], tmp_path / "run", later, resume=True).steps == 4

@@ -10,23 +10,23 @@ from click.testing import CliRunner
 from hdfd_cli.cli import app as cli
 
 
-def _float_options():
+def _float_params():
     """(command, option) for every float option of every command."""
     for name, command in sorted(cli.cli.commands.items()):
         for param in command.params:
-            if isinstance(param, click.Option) and isinstance(param.type, click.FloatRange):
-                yield name, param.opts[0]
+            if isinstance(param, click.Option) and isinstance(
+                param.type, click.types.FloatParamType
+            ):
+                yield name, param
 
 
-FLOAT_OPTIONS = list(_float_options())
+FLOAT_OPTIONS = [(name, param.opts[0]) for name, param in _float_params()]
 
 
 def test_every_float_option_is_a_finite_range():
     assert FLOAT_OPTIONS, "no float options found"
-    for name, command in cli.cli.commands.items():
-        for param in command.params:
-            if isinstance(param, click.Option) and isinstance(param.type, click.FloatRange):
-                assert isinstance(param.type, cli.FiniteFloatRange), (name, param.opts)
+    for name, param in _float_params():
+        assert isinstance(param.type, cli.FiniteFloatRange), (name, param.opts)
 
 
 @pytest.mark.parametrize(("command", "option"), FLOAT_OPTIONS)

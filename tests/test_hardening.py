@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fakes import tiny_train_config
 
 from hdfd_cli import io, lock
 from hdfd_cli.errors import CheckpointError, InputError
@@ -46,21 +47,7 @@ def _dataset(root: Path, n_train=2, n_test=1, h=64, w=64) -> Path:
 
 
 def _train_config(**changes) -> TrainConfig:
-    base = dict(
-        arch="fusion",
-        preset="tiny",
-        steps=2,
-        batch_size=2,
-        patch_width=64,
-        patch_height=64,
-        patch_stride=64,
-        workers=0,
-        save_every=1,
-        log_every=1,
-        precision="fp32",
-        device="cpu",
-    )
-    return TrainConfig(**{**base, **changes})
+    return tiny_train_config(**{"device": "cpu", **changes})
 
 
 def _dead_pid() -> int:

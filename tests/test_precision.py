@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from fakes import tiny_train_config
+from fakes import tiny_train_config, write_shifted_dataset
 
 from hdfd_cli.cli import app as cli
 from hdfd_cli.models import ARCHS, INPUTS, build_model, inference, names, predict, resolve_precision
@@ -94,23 +94,9 @@ def test_channels_last_conversion_covers_conv3d():
 
 @pytest.mark.parametrize("arch", ["dfd", "fusion", "hybrid"])
 def test_bf16_autocast_training_step_every_family(arch, tmp_path):
-    from hdfd_cli.io import Triplet, write_triplet
     from hdfd_cli.steps.train import train
 
-    rng = np.random.default_rng(0)
-    for split, count in (("train", 2), ("test", 1)):
-        for i in range(count):
-            image = rng.random((64, 128, 3), dtype=np.float32)
-            write_triplet(
-                tmp_path / "data" / split / f"s{i}",
-                Triplet(
-                    left=image,
-                    right=np.roll(image, -3, axis=1),
-                    defocus=image,
-                    disparity=np.full((64, 128), 3.0, np.float32),
-                    meta={"focus_disparity_px": 3.0, "K": 0.1},
-                ),
-            )
+    write_shifted_dataset(tmp_path / "data", {"focus_disparity_px": 3.0, "K": 0.1})
     config = tiny_train_config(arch=arch, precision="bf16", val_limit=1)
     result = train([tmp_path / "data"], tmp_path / "run", config)
     saved = json.loads((tmp_path / "run" / "config.json").read_text())

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
+from fakes import tiny_train_config, write_shifted_dataset
 
 from hdfd_cli.cli import app as cli
 from hdfd_cli.errors import HdfdError, InputError
@@ -50,20 +51,7 @@ def _write_dataset(root: Path, n_train=3, n_test=1, height=64, width=128, seed=0
 
 
 def _config(**changes) -> TrainConfig:
-    base = dict(
-        arch="fusion",
-        preset="tiny",
-        steps=5,
-        batch_size=2,
-        patch_width=64,
-        patch_height=64,
-        patch_stride=64,
-        workers=0,
-        save_every=1,
-        log_every=1,
-        precision="fp32",
-    )
-    return TrainConfig(**{**base, **changes})
+    return tiny_train_config(**{"steps": 5, **changes})
 
 
 def _records(run_dir: Path) -> list[dict]:
@@ -405,3 +393,23 @@ def test_time_limit_stops_then_resume_finishes(tmp_path):
     assert first.start_val["mae_px"] > 10 * first.mean_baseline["mae_px"]  # He init: far off
     done = train([data], tmp_path / "run", _config(readout_init="he"), resume=True)
     assert done.steps == 5
+
+
+def test_a_run_resumes_when_its_init_checkpoint_moved(tmp_path):
+    """A restored stage-3 state resumes on a machine where --init-from has another path."""
+    import shutil
+
+    from hdfd_cli.steps.train import train
+
+    write_shifted_dataset(tmp_path / "data")
+    first = train([tmp_path / "data"], tmp_path / "seed", tiny_train_config(arch="dfd"))
+    start = tmp_path / "a" / "start.pt"
+    start.parent.mkdir()
+    shutil.copyfile(first.best_checkpoint, start)
+    config = tiny_train_config(arch="dfd", steps=2, init_from=str(start))
+    train([tmp_path / "data"], tmp_path / "run", config)
+    moved = tmp_path / "b" / "start.pt"
+    moved.parent.mkdir()
+    shutil.move(start, moved)
+    later = tiny_train_config(arch="dfd", steps=4, init_from=str(moved))
+    assert train([tmp_path / "data"], tmp_path / "run", later, resume=True).steps == 4

@@ -20,12 +20,12 @@ import time
 from pathlib import Path
 
 
-def slice_hours(run: Path, after_step: int, up_to_step: int | None = None) -> tuple[int, float]:
-    """(last step, hours) of the step records of run/metrics.jsonl past ``after_step`` (and
-    not past ``up_to_step``, the step the saved checkpoint holds)."""
+def slice_hours(run: Path, after_step: int, up_to_step: int) -> float:
+    """Training hours of the step records of run/metrics.jsonl past ``after_step`` and not
+    past ``up_to_step`` (the step the saved checkpoint holds)."""
     config = json.loads((run / "config.json").read_text())["train"]
     per_record = config["log_every"] * config["batch_size"]
-    seconds, last = 0.0, after_step
+    seconds = 0.0
     metrics = run / "metrics.jsonl"
     lines = metrics.read_text().splitlines() if metrics.is_file() else []
     for line in lines:
@@ -35,13 +35,12 @@ def slice_hours(run: Path, after_step: int, up_to_step: int | None = None) -> tu
             continue
         if record.get("kind") != "step" or record.get("step", 0) <= after_step:
             continue
-        if up_to_step is not None and record["step"] > up_to_step:
+        if record["step"] > up_to_step:
             continue
         rate = record.get("patches_per_s") or 0.0
         if rate > 0:
             seconds += per_record / rate
-        last = max(last, int(record["step"]))
-    return last, seconds / 3600.0
+    return seconds / 3600.0
 
 
 def checkpoint_step(path: Path) -> int:
@@ -53,6 +52,8 @@ def checkpoint_step(path: Path) -> int:
 
 
 def main() -> None:
+    from hdfd_cli.io import atomic_path, write_json
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--run", type=Path, required=True)
     parser.add_argument("--state", type=Path, required=True)
@@ -67,11 +68,10 @@ def main() -> None:
         else {"steps": 0, "hours": 0.0, "slices": []}
     )
     step = checkpoint_step(args.run / "last.pt")
-    _, hours = slice_hours(args.run, progress["steps"], step)
+    hours = slice_hours(args.run, progress["steps"], step)
     for name in ("last.pt", "config.json"):
-        tmp = args.state / f".{name}.partial"
-        shutil.copyfile(args.run / name, tmp)
-        tmp.replace(args.state / name)
+        with atomic_path(args.state / name) as tmp:
+            shutil.copyfile(args.run / name, tmp)
     progress["slices"].append(
         {
             "from_step": progress["steps"],
@@ -82,9 +82,7 @@ def main() -> None:
     )
     progress["steps"] = step
     progress["hours"] = round(progress["hours"] + hours, 3)
-    tmp = args.state / ".progress.json.partial"
-    tmp.write_text(json.dumps(progress, indent=2) + "\n")
-    tmp.replace(progress_path)
+    write_json(progress_path, progress)
     print(
         f"{args.state}: step {step}, {progress['hours']:.2f} h in {len(progress['slices'])} slices"
     )

@@ -442,13 +442,11 @@ def left_right_consistent(
 
 
 def optics_known(optics: Any) -> bool:
-    """(d_f, K) given and finite, K > 0."""
-    if optics is None:
+    """(d_f, K) given and finite, K > 0 (an `Optics`, a (d_f, K) pair, or None)."""
+    if optics is not None and not isinstance(optics, Optics) and np.size(optics) != 2:
         return False
-    if hasattr(optics, "as_array"):  # an hdfd_cli.optics.Optics
-        optics = optics.as_array()
-    values = np.asarray(optics, np.float64).ravel()
-    return values.size == 2 and bool(np.isfinite(values).all()) and values[1] > 0
+    known = Optics.from_array(optics)
+    return known.complete and known.k > 0
 
 
 def cost_volume(
@@ -458,13 +456,12 @@ def cost_volume(
     left, right = images["left"], images["right"]
     cost = census_cost(grey(left), grey(right), num_disp, config.census_px)
     optics = images.get(OPTICS_KEY)
-    if hasattr(optics, "as_array"):  # an hdfd_cli.optics.Optics
-        optics = optics.as_array()
     used_blur = images.get("defocus") is not None and optics_known(optics)
     if used_blur:
         blur_tex, stereo_tex = texture_weights(left, config)
         lam = config.blur_weight * blur_tex * (1 + config.baseline_gain * (1 - stereo_tex))
-        focus_px, k = (float(v) for v in np.asarray(optics).ravel())
+        known = Optics.from_array(optics)
+        focus_px, k = known.focus_disparity_px, known.k
         cost += lam[..., None] * blur_cost(left, images["defocus"], num_disp, focus_px, k, config)
     if config.sgbm_prior > 0:
         cost += np.float32(config.sgbm_prior) * sgbm_prior_cost(

@@ -18,13 +18,19 @@ textures looked like:
 4. **Blur evidence** per candidate, with the optics: the windowed squared difference of the
    local-mean-removed defocused image and all-focus left blurred at the candidate's radius
    ``K·|d − d_f|``, over the local texture energy (half resolution, 11×11 windows; a contrast
-   measure, offset-free), relative to the best radius. Used only when the stated optics explain the
-   blur: on pixels where SGBM and the network agree, the predicted blur must fit better than
-   no blur at all where it predicts a radius of 2 px or more (`blur_agreement`). A triplet
-   that fails this gets a warning; its blur is ignored, and the network runs without optics.
-5. **Choice.** ``cost = stereo + λ·blur`` with a bonus for SGBM where its match is valid;
-   the network wins a pixel only where its cost is lower, and a 5×5 majority vote removes
-   isolated picks.
+   measure, offset-free), relative to the best radius. Used only when the stated optics
+   explain the blur: on pixels where SGBM and the network agree (else where SGBM is
+   confident), the predicted blur must fit better than no blur at all on 60 % of those it
+   predicts blurred by 2 px or more (`blur_agreement`). A triplet that fails this gets a
+   warning; its blur is ignored, and the network runs without optics.
+5. **Trust, per image** (`_network_trusted`). The network is the default when, on the pixels
+   where SGBM is confident (valid and textured along the baseline), its matches are about as
+   good as SGBM's, or its disparities explain the blur clearly better, or SGBM is confident
+   almost nowhere. Otherwise SGBM is the default.
+6. **Choice, per pixel.** ``cost = stereo + λ·blur``. With a trusted network, SGBM keeps only
+   the confident pixels it matches clearly better (by `SGBM_MARGIN`); otherwise the network
+   wins only the pixels whose evidence is meaningful (texture) and prefers it over SGBM with
+   its bonus for a valid match. A 5×5 majority vote removes isolated picks.
 
 No weights: the same rule holds on any camera. A model with the guard is at least SGBM's
 quality where SGBM is reliable, and takes the network where the evidence says SGBM is wrong
@@ -38,11 +44,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hdfd_cli.optics import Optics
+
 STEREO_WINDOW_PX = 7
-SEARCH_OFFSETS_PX = (0.0,)  # ±0.5/1 px were measured: Motorcycle +1 %, repetitive −1 %
 BLUR_WINDOW_PX = 11  # at half resolution
 BLUR_WEIGHT = 3.0  # λ: blur cost (error / texture energy) against stereo (1 − ZNCC)
-DECISION_WINDOW_PX = 1  # the cost margin is averaged over this window before the choice
 SGBM_BONUS = 0.05  # cost bonus of a valid (left-right consistent, unique) SGBM match
 TRUST_STEREO_MAX = 0.05  # median (net − SGBM) ZNCC cost on confident pixels: network trusted
 TRUST_BLUR_MAX = -0.05  # mean (net − SGBM) blur cost on confident pixels: network trusted
@@ -266,18 +272,17 @@ def _warp_right(right: np.ndarray, disparity_px: np.ndarray) -> np.ndarray:
 
 
 def stereo_costs(left: np.ndarray, right: np.ndarray, candidates: list[np.ndarray]) -> np.ndarray:
-    """(N, H, W) float32: 1 − ZNCC of left against right warped by each candidate (px), the
-    best over the candidate + `SEARCH_OFFSETS_PX`."""
+    """(N, H, W) float32: 1 − ZNCC of left against right warped by each candidate (px).
+
+    (Taking the best over the candidate ± 0.5 / 1 px was measured on the validation sets and
+    changed nothing that mattered: Motorcycle +1 %, repetitive −1 %.)"""
     a, b = _gray(left), _gray(right)
-    costs = []
-    for candidate in candidates:
-        base = np.nan_to_num(np.asarray(candidate, np.float32))
-        tried = [
-            _ncc_cost(a, _warp_right(b, base + offset), STEREO_WINDOW_PX)
-            for offset in SEARCH_OFFSETS_PX
+    return np.stack(
+        [
+            _ncc_cost(a, _warp_right(b, np.nan_to_num(np.asarray(c, np.float32))), STEREO_WINDOW_PX)
+            for c in candidates
         ]
-        costs.append(np.min(tried, axis=0))
-    return np.stack(costs)
+    )
 
 
 @dataclass
@@ -371,18 +376,14 @@ def sgbm_range_px(network_px: np.ndarray, range_px: float) -> float:
 
 
 def sgbm_candidates(left: np.ndarray, right: np.ndarray, range_px: float):
-    """(raw disparity px with NaN where invalid, background-filled map, valid mask)."""
+    """(raw disparity px, 0 where invalid; the background-filled map; the valid mask) at
+    full resolution, each (H, W)."""
     from hdfd_cli.sgbm import fill_holes_background, run_sgbm, sgbm_num_disparities, to_uint8
 
     raw = run_sgbm(to_uint8(left), to_uint8(right), sgbm_num_disparities(range_px))
     valid = raw >= 0
     disparity_px = np.where(valid, raw.astype(np.float32) / 16.0, 0.0).astype(np.float32)
     return disparity_px, fill_holes_background(disparity_px, valid), valid
-
-
-def optics_known(optics: np.ndarray | None) -> bool:
-    """(d_f, K) present and finite."""
-    return optics is not None and bool(np.isfinite(np.asarray(optics, np.float64)).all())
 
 
 def guard_disparity(
@@ -414,28 +415,25 @@ def guard_disparity(
     sgbm_px = np.where(valid, raw, filled).astype(np.float32)
     along_x, any_direction = texture_energy(images["left"])
     informative = along_x > TEXTURE_MIN
+    confident = valid & informative
     cost = stereo_costs(images["left"], images["right"], [sgbm_px, network_px])
     agreement, blur_used, blur_per = float("nan"), False, None
-    if optics_known(optics) and "defocus" in images:
+    if Optics.from_array(optics).complete and "defocus" in images:
         optics = np.asarray(optics, np.float32)
         blur = blur_costs(images["left"], images["defocus"])
-        agreement = _agreement(blur, sgbm_px, network_px, valid & informative, optics)
+        agreement = _agreement(blur, sgbm_px, network_px, confident, optics)
         blur_used = math.isnan(agreement) or agreement >= AGREEMENT_MIN
         if blur_used:
             blur_per = _blur_per_candidate(blur, [sgbm_px, network_px], optics, sgbm_px.shape)
             cost = cost + BLUR_WEIGHT * blur_per
             informative = informative | (any_direction > TEXTURE_MIN)
-    confident = valid & (along_x > TEXTURE_MIN)
     trusted = _network_trusted(cost, blur_per if blur_used else None, confident)
     if trusted:  # the network by default; SGBM only where it clearly matches better
         keep = confident & (cost[0] + SGBM_MARGIN < cost[1])
         pick = _box((~keep).astype(np.float32), 5) > 0.5
     else:  # SGBM by default; the network only where the evidence prefers it
         cost[0] -= SGBM_BONUS * valid.astype(np.float32)
-        margin = cost[0] - cost[1]
-        if DECISION_WINDOW_PX > 1:
-            margin = _box(margin, DECISION_WINDOW_PX)
-        pick = _box(((margin > 0) & informative).astype(np.float32), 5) > 0.5
+        pick = _box(((cost[1] < cost[0]) & informative).astype(np.float32), 5) > 0.5
     out = np.where(pick, network_px, sgbm_px).astype(np.float32)
     return GuardResult(out, float(pick.mean()), float(valid.mean()), agreement, blur_used, trusted)
 

@@ -30,14 +30,15 @@ from hdfd_cli import io
 from hdfd_cli.errors import CheckpointError, HdfdError, InputError
 from hdfd_cli.methods.baselines import Method
 from hdfd_cli.models.names import DEFAULT_MODEL as DEFAULT_MODEL
+from hdfd_cli.models.names import SHIPPED_INDEX
 from hdfd_cli.optics import OPTICS_KEY as OPTICS_KEY
 from hdfd_cli.optics import Optics
 
 logger = logging.getLogger(__name__)
 
 CHECKPOINT_SUFFIXES = (".pt", ".pth", ".safetensors")
-PRETRAINED_DIR = Path(__file__).resolve().parent.parent / "pretrained"
-PRETRAINED_INDEX = "models.json"
+PRETRAINED_DIR = SHIPPED_INDEX.parent
+PRETRAINED_INDEX = SHIPPED_INDEX.name
 SATURATION_FRACTION = 0.005
 """Share of pixels within the top 5 % of a model's range that makes `infer` warn."""
 
@@ -102,7 +103,6 @@ class ModelMethod:
             (`hdfd_cli.methods.guard`): the defocused image aligned first, then SGBM kept
             where it is reliable and the network taken where the evidence prefers it
             (False: the network alone).
-        last_guard: the guard's summary of the last triplet (None without the guard).
         last_guards: the guard's summaries of the last batch, in order (None without it).
         warmed: :meth:`warm_up` has run (it runs once per method, not once per run).
         warned: the warnings already given (each kind once per run).
@@ -123,7 +123,6 @@ class ModelMethod:
     estimate_optics: bool = True
     use_stereo_hint: bool = True
     guard: bool = True
-    last_guard: dict[str, Any] | None = field(default=None, repr=False, compare=False)
     last_guards: list[dict[str, Any]] | None = field(default=None, repr=False, compare=False)
     warmed: bool = field(default=False, repr=False, compare=False)
     warned: set = field(default_factory=set, repr=False, compare=False)
@@ -200,16 +199,18 @@ class ModelMethod:
         guarded = []
         self.last_guards = []
         for images, (network_px, used), alignment in zip(aligned, results, alignments):
-            guarded.append(self._guarded(images, network_px, used))
+            disparity_px, used, summary = self._guarded(images, network_px, used)
             if alignment is not None:
-                self.last_guard = {**self.last_guard, "defocus_alignment": alignment.as_dict()}
-            self.last_guards.append(self.last_guard)
+                summary["defocus_alignment"] = alignment.as_dict()
+            guarded.append((disparity_px, used))
+            self.last_guards.append(summary)
         return guarded
 
     def _guarded(
         self, images: dict[str, Any], network_px: np.ndarray, used: Optics | None
-    ) -> tuple[np.ndarray, Optics | None]:
-        """The guard on one triplet (see :meth:`predict_with_optics`)."""
+    ) -> tuple[np.ndarray, Optics | None, dict[str, Any]]:
+        """The guard on one triplet (see :meth:`predict_with_optics`): the disparity, the
+        optics used and the guard's JSON-ready summary."""
         from hdfd_cli.methods.guard import AGREEMENT_MIN, guard_disparity
 
         width_px = images["left"].shape[1]
@@ -227,23 +228,22 @@ class ModelMethod:
                 100 * result.blur_agreement,
                 100 * AGREEMENT_MIN,
             )
-            estimate, self.estimate_optics = self.estimate_optics, False
-            try:
-                network_px, _ = self._network_with_optics([images], [Optics()])[0]
-            finally:
-                self.estimate_optics = estimate
+            network_px, _ = self._network_with_optics([images], [Optics()], estimate=False)[0]
             result = guard_disparity(images, None, network_px, range_px)
             used = Optics(source="off")
         elif used is not None and result.blur_used and math.isfinite(result.blur_agreement):
             # the share of checked pixels whose blur the optics explain: their confidence
             used = dataclasses.replace(used, confidence=round(result.blur_agreement, 4))
-        self.last_guard = result.as_dict()
-        return result.disparity_px, used
+        return result.disparity_px, used, result.as_dict()
 
     def _network_with_optics(
-        self, batch: Sequence[dict[str, Any]], optics: Sequence[Optics] | None = None
+        self,
+        batch: Sequence[dict[str, Any]],
+        optics: Sequence[Optics] | None = None,
+        estimate: bool | None = None,
     ) -> list[tuple[np.ndarray, Optics | None]]:
-        """The network alone: (float32 (H, W) px, the optics used) per triplet."""
+        """The network alone: (float32 (H, W) px, the optics used) per triplet; ``estimate``
+        overrides ``estimate_optics`` for this call."""
         import torch
 
         from hdfd_cli.models import predict_with_optics
@@ -271,7 +271,7 @@ class ModelMethod:
             precision=self.precision_used,
             optics=torch.from_numpy(rows).to(self.device),
             search_range_px=range_px,
-            estimate_optics=self.estimate_optics,
+            estimate_optics=self.estimate_optics if estimate is None else estimate,
             use_stereo_hint=self.use_stereo_hint,
         )
         out = prediction.disparity[:, 0].float().cpu().numpy()
@@ -351,7 +351,7 @@ def shipped_models() -> dict[str, dict[str, Any]]:
     Each entry holds ``file`` (the safetensors file next to the index), ``arch``, ``preset``,
     the training recipe and the metrics it reached. Empty when nothing is shipped.
     """
-    index = PRETRAINED_DIR / PRETRAINED_INDEX
+    index = SHIPPED_INDEX
     if not index.is_file():
         return {}
     return dict(io.read_json(index))
@@ -411,7 +411,8 @@ def resolve_model(
         InputError: no such file or shipped model, unknown suffix, bad device or precision.
         CheckpointError: the file is not a loadable checkpoint (corrupt, truncated...).
     """
-    from hdfd_cli.models import INPUTS, resolve_precision
+    from hdfd_cli.models import INPUTS
+    from hdfd_cli.models.inference import precision_choice
 
     shipped = _is_model_name(spec)
     path = shipped_model_path(spec) if shipped else Path(spec)
@@ -424,14 +425,14 @@ def resolve_model(
     arch = info.get("arch") or getattr(model, "arch", None)
     if arch not in INPUTS:
         raise CheckpointError(f"{spec}: checkpoint has unknown arch {arch!r}")
-    precision_used = resolve_precision(precision, run_device, arch)
+    precision_used, reason = precision_choice(precision, run_device, arch)
     logger.info(
         "%s: %s on %s, precision %s%s",
         label or _display_name(spec, path),
         arch,
         run_device,
         precision_used,
-        _precision_reason(precision, arch, run_device),
+        f" ({reason})" if reason else "",
     )
     return ModelMethod(
         name=label or _display_name(spec, path),
@@ -449,20 +450,6 @@ def resolve_model(
         estimate_optics=estimate_optics,
         guard=guard,
     )
-
-
-def _precision_reason(precision: str, arch: str, device) -> str:
-    """Why ``auto`` chose what it chose (empty for an explicit precision)."""
-    from hdfd_cli.models.inference import device_has_fast_bf16
-    from hdfd_cli.models.names import bf16_verified_archs
-
-    if precision != "auto":
-        return ""
-    if not device_has_fast_bf16(device):
-        return " (auto: no fast bf16 on this device)"
-    if arch not in bf16_verified_archs():
-        return f" (auto: {arch}'s bf16 output is not verified against fp32)"
-    return f" (auto: {arch}'s bf16 output verified against fp32, fast bf16 here)"
 
 
 def _load_checkpoint(path: Path, device) -> tuple[Any, dict[str, Any]]:

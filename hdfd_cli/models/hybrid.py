@@ -72,8 +72,22 @@ from hdfd_cli.color import srgb_to_linear
 from hdfd_cli.errors import InputError
 from hdfd_cli.models.networks import fp32_readout, no_autocast
 
-BLUR_LEVELS_PX: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0,
-                                     12.0, 14.0, 16.0)
+BLUR_LEVELS_PX: tuple[float, ...] = (
+    0.0,
+    1.0,
+    2.0,
+    3.0,
+    4.0,
+    5.0,
+    6.0,
+    7.0,
+    8.0,
+    9.0,
+    10.0,
+    12.0,
+    14.0,
+    16.0,
+)
 """Disk radii (px of the input image) of the evidence stack; larger blur saturates."""
 _EVIDENCE_WINDOW = 5  # window of the squared-difference sums, half-resolution px
 _LUMA = (0.2126, 0.7152, 0.0722)
@@ -116,8 +130,10 @@ class HybridConfig:
 
     def __post_init__(self) -> None:
         if self.features % self.groups or min(self.features, self.groups) < 1:
-            raise InputError(f"hybrid config: features ({self.features}) must be a positive "
-                             f"multiple of groups ({self.groups})")
+            raise InputError(
+                f"hybrid config: features ({self.features}) must be a positive "
+                f"multiple of groups ({self.groups})"
+            )
         if min(self.volume_channels, self.refine_channels, self.full_channels) < 1:
             raise InputError("hybrid config: channel widths must be >= 1")
         if not 8.0 <= self.work_max_disparity_px <= 1024.0:
@@ -173,8 +189,9 @@ def _act() -> nn.Module:
 class ConvAct(nn.Sequential):
     """Conv2d (bias) -> LeakyReLU; 'same' padding for odd kernels (dilation aware)."""
 
-    def __init__(self, c_in: int, c_out: int, kernel: int = 3, stride: int = 1,
-                 dilation: int = 1) -> None:
+    def __init__(
+        self, c_in: int, c_out: int, kernel: int = 3, stride: int = 1, dilation: int = 1
+    ) -> None:
         pad = dilation * (kernel // 2)
         super().__init__(nn.Conv2d(c_in, c_out, kernel, stride, pad, dilation), _act())
 
@@ -206,8 +223,9 @@ class FeatureExtractor(nn.Module):
         super().__init__()
         half = features // 2
         self.stem = nn.Sequential(ConvAct(3, half, 5, stride=2), ResBlock(half))
-        self.down = nn.Sequential(ConvAct(half, features, 3, stride=2), ResBlock(features),
-                                  ResBlock(features))
+        self.down = nn.Sequential(
+            ConvAct(half, features, 3, stride=2), ResBlock(features), ResBlock(features)
+        )
         self.match = nn.Conv2d(features, features, 3, padding=1)
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -238,8 +256,9 @@ class Aggregation(nn.Module):
         x1 = self.down1(x0)
         x2 = self.down2(x1)
         x1 = x1 + self.up2(F.interpolate(x2, size=x1.shape[-3:], mode="trilinear"))
-        x0 = F.leaky_relu(x0 + self.up1(F.interpolate(x1, size=x0.shape[-3:], mode="trilinear")),
-                          0.1)
+        x0 = F.leaky_relu(
+            x0 + self.up1(F.interpolate(x1, size=x0.shape[-3:], mode="trilinear")), 0.1
+        )
         return fp32_readout(self.score, x0)[:, 0]
 
 
@@ -257,8 +276,9 @@ class Refinement(nn.Module):
     def forward(self, disparity_px: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
         return self._refine(disparity_px, guide)[0]
 
-    def _refine(self, disparity_px: torch.Tensor,
-                guide: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _refine(
+        self, disparity_px: torch.Tensor, guide: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(refined disparity px, the features it was computed from)."""
         x = torch.cat([disparity_px.float() / _REFINE_SCALE_PX, guide.float()], dim=1)
         features = self.blocks(self.enter(_in_dtype_of(self.enter, x)))
@@ -280,9 +300,13 @@ class GatedRefinement(Refinement):
         nn.init.zeros_(self.gate.weight)
         nn.init.constant_(self.gate.bias, -2.0)
 
-    def forward(self, disparity_px: torch.Tensor, guide: torch.Tensor,
-                hint_px: torch.Tensor | None = None,
-                valid: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        disparity_px: torch.Tensor,
+        guide: torch.Tensor,
+        hint_px: torch.Tensor | None = None,
+        valid: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         refined, features = self._refine(disparity_px, guide)
         if hint_px is None:
             return refined
@@ -293,8 +317,9 @@ class GatedRefinement(Refinement):
 # ------------------------------------------------------------------ the two volumes
 
 
-def correlation_volume(left: torch.Tensor, right: torch.Tensor, hypotheses: int,
-                       groups: int) -> torch.Tensor:
+def correlation_volume(
+    left: torch.Tensor, right: torch.Tensor, hypotheses: int, groups: int
+) -> torch.Tensor:
     """Group-wise correlation: (B, C, h, w) ×2 -> (B, G, D, h, w); hypothesis i shifts i px.
 
     Columns whose match ``x − i`` lies outside the right image get 0.
@@ -408,14 +433,16 @@ def blur_evidence(left: torch.Tensor, defocus: torch.Tensor) -> BlurEvidence:
     """
     lum_left = F.avg_pool2d(linear_luminance(left), 2, ceil_mode=True)
     lum_defocus = F.avg_pool2d(linear_luminance(defocus), 2, ceil_mode=True)
-    energy = (_box((lum_left - _box(lum_left, _EVIDENCE_WINDOW)) ** 2, _EVIDENCE_WINDOW)
-              + _box((lum_defocus - _box(lum_defocus, _EVIDENCE_WINDOW)) ** 2, _EVIDENCE_WINDOW))
+    energy = _box((lum_left - _box(lum_left, _EVIDENCE_WINDOW)) ** 2, _EVIDENCE_WINDOW) + _box(
+        (lum_defocus - _box(lum_defocus, _EVIDENCE_WINDOW)) ** 2, _EVIDENCE_WINDOW
+    )
     errors = []
     for radius_px in BLUR_LEVELS_PX:
         kernel = disk_kernel(radius_px / 2.0).to(lum_left)
         pad = kernel.shape[-1] // 2
-        blurred = F.conv2d(F.pad(lum_left, (pad, pad, pad, pad), mode="replicate"),
-                           kernel[None, None])
+        blurred = F.conv2d(
+            F.pad(lum_left, (pad, pad, pad, pad), mode="replicate"), kernel[None, None]
+        )
         errors.append(_box((blurred - lum_defocus) ** 2, _EVIDENCE_WINDOW))
     error = torch.log(torch.cat(errors, dim=1) / (energy + _NOISE_FLOOR) + 1e-3)
     log_error = error - error.amin(dim=1, keepdim=True)
@@ -432,8 +459,12 @@ def level_positions(radius_px: torch.Tensor) -> torch.Tensor:
 
 
 @_outside_autocast
-def evidence_volume(evidence: BlurEvidence, disparities_px: torch.Tensor, optics: torch.Tensor,
-                    size_hw: tuple[int, int]) -> torch.Tensor:
+def evidence_volume(
+    evidence: BlurEvidence,
+    disparities_px: torch.Tensor,
+    optics: torch.Tensor,
+    size_hw: tuple[int, int],
+) -> torch.Tensor:
     """The evidence at each hypothesis's predicted radius: (B, 3, D, h, w).
 
     Args:
@@ -455,7 +486,8 @@ def evidence_volume(evidence: BlurEvidence, disparities_px: torch.Tensor, optics
     lower = position.floor().long().clamp(max=len(BLUR_LEVELS_PX) - 2)
     frac = (position - lower.to(position.dtype))[..., None, None]
     pick = lambda idx: torch.gather(  # noqa: E731
-        log_error, 1, idx[..., None, None].expand(-1, -1, *size_hw))
+        log_error, 1, idx[..., None, None].expand(-1, -1, *size_hw)
+    )
     values = pick(lower) * (1 - frac) + pick(lower + 1) * frac  # (B, D, h, w)
     mask = known.to(values.dtype).view(b, 1, 1, 1).expand_as(values)
     radius = (radius_px / BLUR_LEVELS_PX[-1]).clamp(max=2.0)[..., None, None].expand_as(values)
@@ -483,8 +515,11 @@ def best_radius(evidence: BlurEvidence) -> tuple[torch.Tensor, torch.Tensor]:
     hi = torch.gather(err, 1, (index + 1).clamp(max=last))
     curvature = (lo + hi).clamp(min=1e-6)
     offset = ((lo - hi) / (2 * curvature)).clamp(-0.5, 0.5)
-    step = torch.where(offset < 0, levels[index.clamp(min=1)] - levels[(index - 1).clamp(min=0)],
-                       levels[(index + 1).clamp(max=last)] - levels[index])
+    step = torch.where(
+        offset < 0,
+        levels[index.clamp(min=1)] - levels[(index - 1).clamp(min=0)],
+        levels[(index + 1).clamp(max=last)] - levels[index],
+    )
     radius = levels[index] + offset * step
     sharp = err.mean(dim=1, keepdim=True) > 0.7
     inner = (index > 0) | (hi > 0.2)
@@ -494,8 +529,12 @@ def best_radius(evidence: BlurEvidence) -> tuple[torch.Tensor, torch.Tensor]:
 
 @_outside_autocast
 @torch.no_grad()
-def fit_optics(evidence: BlurEvidence, disparity_px: torch.Tensor,
-               known: torch.Tensor | None = None, candidates: int = 97) -> torch.Tensor:
+def fit_optics(
+    evidence: BlurEvidence,
+    disparity_px: torch.Tensor,
+    known: torch.Tensor | None = None,
+    candidates: int = 97,
+) -> torch.Tensor:
     """Fit ``r = K·|d − d_f|`` per sample from blur radii and a stereo disparity.
 
     Args:
@@ -532,8 +571,12 @@ def _depth_balance(disparity_px: torch.Tensor, lo: float, span: float, bins: int
     return weight / weight.sum()
 
 
-def _fit_focus_and_slope(radius_px: torch.Tensor, disparity_px: torch.Tensor,
-                         candidates: int, fixed_k: float | None = None) -> torch.Tensor:
+def _fit_focus_and_slope(
+    radius_px: torch.Tensor,
+    disparity_px: torch.Tensor,
+    candidates: int,
+    fixed_k: float | None = None,
+) -> torch.Tensor:
     """A grid search over (d_f, K) of the truncated-L1 radius residual (one scale for every
     candidate, so a flat, wrong fit cannot win by being loose), then a local least-squares
     polish of K on the inliers. A known K stays fixed."""
@@ -543,8 +586,11 @@ def _fit_focus_and_slope(radius_px: torch.Tensor, disparity_px: torch.Tensor,
     lo, hi = float(torch.quantile(disparity_px, 0.01)), float(torch.quantile(disparity_px, 0.99))
     span = max(hi - lo, 1.0)  # the focus plane may lie outside the scene (e.g. at infinity)
     focus = torch.linspace(max(0.0, lo - 0.5 * span), hi + 0.5 * span, candidates)
-    slopes = (torch.tensor([fixed_k]) if fixed_k is not None
-              else torch.logspace(math.log10(0.01), math.log10(1.5), 64))
+    slopes = (
+        torch.tensor([fixed_k])
+        if fixed_k is not None
+        else torch.logspace(math.log10(0.01), math.log10(1.5), 64)
+    )
     x = (disparity_px[None, :] - focus[:, None]).abs()  # (F, N)
     residual = (radius_px[None, None, :] - slopes[None, :, None] * x[:, None, :]).abs()
     weight = _depth_balance(disparity_px, lo, span)
@@ -608,8 +654,10 @@ class HybridNetwork(nn.Module):
 
     def working_scale(self, max_disparity_px: float) -> float:
         """Resize factor s (≤ max_upscale) that brings a disparity range to the matched one."""
-        return min(self.config.max_upscale,
-                   self.config.work_max_disparity_px / max(float(max_disparity_px), 1.0))
+        return min(
+            self.config.max_upscale,
+            self.config.work_max_disparity_px / max(float(max_disparity_px), 1.0),
+        )
 
     def _draw_evidence_mask(self, optics: torch.Tensor) -> torch.Tensor:
         """Training only: withhold the optics of a random fraction of the samples."""
@@ -664,8 +712,14 @@ class HybridNetwork(nn.Module):
 class _Stages:
     """One forward pass's shared work (working-scale images, features) and its volume runs."""
 
-    def __init__(self, net: HybridNetwork, left: torch.Tensor, right: torch.Tensor,
-                 search_range_px: float, use_stereo_hint: bool) -> None:
+    def __init__(
+        self,
+        net: HybridNetwork,
+        left: torch.Tensor,
+        right: torch.Tensor,
+        search_range_px: float,
+        use_stereo_hint: bool,
+    ) -> None:
         self.net = net
         self.size_hw = tuple(left.shape[-2:])
         self.scale = net.working_scale(search_range_px)
@@ -675,8 +729,9 @@ class _Stages:
         self.left = left
         self.half, features_left = net.extractor(F.pad(work_left, pad, mode="replicate"))
         _, features_right = net.extractor(F.pad(work_right, pad, mode="replicate"))
-        self.correlation = correlation_volume(features_left, features_right,
-                                              net.config.hypotheses, net.config.groups)
+        self.correlation = correlation_volume(
+            features_left, features_right, net.config.hypotheses, net.config.groups
+        )
         self.work_hw = work_left.shape[-2:]
         hypotheses = torch.arange(net.config.hypotheses, dtype=torch.float32, device=left.device)
         self.disparities_px = hypotheses * 4.0 / self.scale
@@ -704,20 +759,26 @@ class _Stages:
     def run(self, evidence: BlurEvidence, optics: torch.Tensor) -> list[torch.Tensor]:
         net = self.net
         qh, qw = self.correlation.shape[-2:]
-        parts = [self.correlation,
-                 evidence_volume(evidence, self.disparities_px, optics, (qh, qw))
-                 .to(self.correlation)]
+        parts = [
+            self.correlation,
+            evidence_volume(evidence, self.disparities_px, optics, (qh, qw)).to(self.correlation),
+        ]
         if self.hint is not None:
             parts.append(self.hint_votes)
         volume = torch.cat(parts, dim=1)
         probability = torch.softmax(net.aggregation(volume), dim=1)
-        steps = torch.arange(probability.shape[1], device=probability.device,
-                             dtype=probability.dtype).view(1, -1, 1, 1)
+        steps = torch.arange(
+            probability.shape[1], device=probability.device, dtype=probability.dtype
+        ).view(1, -1, 1, 1)
         coarse_work = (probability * steps).sum(dim=1, keepdim=True) * 4.0  # working px
         half_hw = self.half.shape[-2:]
         up = F.interpolate(coarse_work, size=half_hw, mode="bilinear", align_corners=False)
-        confidence = F.interpolate(probability.amax(dim=1, keepdim=True), size=half_hw,
-                                   mode="bilinear", align_corners=False)
+        confidence = F.interpolate(
+            probability.amax(dim=1, keepdim=True),
+            size=half_hw,
+            mode="bilinear",
+            align_corners=False,
+        )
         guide_half = [self.half, confidence]
         if self.hint is not None:
             guide_half += self.hint_half
@@ -725,14 +786,16 @@ class _Stages:
         work_h, work_w = self.work_hw
         ratio = 1.0 / self.scale
         coarse = self._to_input(coarse_work[..., : (work_h + 3) // 4, : (work_w + 3) // 4], ratio)
-        middle = self._to_input(middle_half[..., : (work_h + 1) // 2, : (work_w + 1) // 2] * 2.0,
-                                ratio)
+        middle = self._to_input(
+            middle_half[..., : (work_h + 1) // 2, : (work_w + 1) // 2] * 2.0, ratio
+        )
         if self.hint is None:
             return [coarse, middle, net.refine_full(middle, self.left.float())]
         hint_px, valid = self.hint_full
         discrepancy = ((hint_px - middle).abs() / 4.0).clamp(max=4.0) * valid
-        guide = torch.cat([self.left.float(), hint_px / _REFINE_SCALE_PX, valid, discrepancy],
-                          dim=1)
+        guide = torch.cat(
+            [self.left.float(), hint_px / _REFINE_SCALE_PX, valid, discrepancy], dim=1
+        )
         return [coarse, middle, net.refine_full(middle, guide, hint_px, valid)]
 
     def _hint_half(self) -> list[torch.Tensor]:
@@ -754,6 +817,7 @@ class _Stages:
 
     def _to_input(self, disparity_work_px: torch.Tensor, ratio: float) -> torch.Tensor:
         """Working-scale disparity map -> (B, 1, H, W) in input px (bilinear)."""
-        up = F.interpolate(disparity_work_px, size=self.size_hw, mode="bilinear",
-                           align_corners=False)
+        up = F.interpolate(
+            disparity_work_px, size=self.size_hw, mode="bilinear", align_corners=False
+        )
         return up * ratio

@@ -57,11 +57,23 @@ def device_has_fast_bf16(device: torch.device | str = "cpu") -> bool:
 def resolve_precision(
     precision: str = "auto", device: torch.device | str = "cpu", arch: str | None = None
 ) -> str:
-    """'fp32' or 'bf16' for a requested precision on a device.
+    """'fp32' or 'bf16' for a requested precision on a device (see `precision_choice`).
+
+    Raises:
+        InputError: precision is not one of auto, fp32, bf16.
+    """
+    return precision_choice(precision, device, arch)[0]
+
+
+def precision_choice(
+    precision: str = "auto", device: torch.device | str = "cpu", arch: str | None = None
+) -> tuple[str, str]:
+    """('fp32' or 'bf16', why) for a requested precision on a device.
 
     auto: bf16 where the device has fast bf16 (`device_has_fast_bf16`) *and* the arch's
     bf16 output was measured to agree with fp32 (`names.bf16_verified_archs`, recorded in
-    ``models.json``); fp32 otherwise, and always for an unnamed arch.
+    ``models.json``); fp32 otherwise, and always for an unnamed arch. The reason is empty
+    for an explicit precision.
 
     Raises:
         InputError: precision is not one of auto, fp32, bf16.
@@ -69,9 +81,12 @@ def resolve_precision(
     if precision not in PRECISIONS:
         raise InputError(f"unknown precision {precision!r}; choose from {', '.join(PRECISIONS)}")
     if precision != "auto":
-        return precision
-    verified = arch is not None and arch in bf16_verified_archs()
-    return "bf16" if verified and device_has_fast_bf16(device) else "fp32"
+        return precision, ""
+    if not device_has_fast_bf16(device):
+        return "fp32", "auto: no fast bf16 on this device"
+    if arch is None or arch not in bf16_verified_archs():
+        return "fp32", f"auto: {arch}'s bf16 output is not verified against fp32"
+    return "bf16", f"auto: {arch}'s bf16 output verified against fp32, fast bf16 here"
 
 
 def _fold_bn(conv: nn.Conv2d | nn.ConvTranspose2d, bn: nn.BatchNorm2d) -> None:

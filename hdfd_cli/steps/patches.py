@@ -87,8 +87,9 @@ def flip_policy(
             "horizontal flips of a stereo pair need the right view's disparity, which "
             "triplets do not carry; they are available for dfd only (vertical flips are on)"
         )
-    return FlipPolicy(horizontal=not has_right if horizontal is None else horizontal,
-                      vertical=vertical)
+    return FlipPolicy(
+        horizontal=not has_right if horizontal is None else horizontal, vertical=vertical
+    )
 
 
 def check_patch_size(patch_hw: tuple[int, int], stride: int, multiple: int) -> None:
@@ -125,8 +126,9 @@ def patch_origins(
     return [(y, x) for y in ys for x in xs]
 
 
-def _triplet_arrays(folder: Path, image_names: Sequence[str],
-                    optics: bool = False) -> dict[str, np.ndarray]:
+def _triplet_arrays(
+    folder: Path, image_names: Sequence[str], optics: bool = False
+) -> dict[str, np.ndarray]:
     """Decode one triplet into CHW float32 arrays (images (3,H,W), disparity (1,H,W)) and,
     with ``optics``, its (2,) optics."""
     triplet = read_triplet(folder, images=tuple(image_names), need_disparity=True)
@@ -156,7 +158,10 @@ class TripletStore:
     """
 
     def __init__(
-        self, folders: Sequence[Path], image_names: Sequence[str], cache_bytes: int,
+        self,
+        folders: Sequence[Path],
+        image_names: Sequence[str],
+        cache_bytes: int,
         optics: bool = False,
     ) -> None:
         if not folders:
@@ -177,9 +182,13 @@ class TripletStore:
                     self._cache = None
         self.cached = self._cache is not None
         if not self.cached:
-            logger.warning("%d triplets (%.1f GiB decoded) exceed the cache budget of %.1f GiB;"
-                           " decoding on demand", len(self.folders), total / 2**30,
-                           cache_bytes / 2**30)
+            logger.warning(
+                "%d triplets (%.1f GiB decoded) exceed the cache budget of %.1f GiB;"
+                " decoding on demand",
+                len(self.folders),
+                total / 2**30,
+                cache_bytes / 2**30,
+            )
 
     def __len__(self) -> int:
         return len(self.folders)
@@ -224,8 +233,13 @@ class PatchDataset(Dataset):
     """
 
     def __init__(
-        self, store: TripletStore, patch_hw: tuple[int, int], stride: int, flips: FlipPolicy,
-        seed: int = 0, scale_range: tuple[float, float] | None = None,
+        self,
+        store: TripletStore,
+        patch_hw: tuple[int, int],
+        stride: int,
+        flips: FlipPolicy,
+        seed: int = 0,
+        scale_range: tuple[float, float] | None = None,
         camera: CameraEffects | None = None,
     ) -> None:
         self.store, self.patch_hw, self.flips, self.seed = store, tuple(patch_hw), flips, seed
@@ -269,7 +283,7 @@ class PatchDataset(Dataset):
             if name == OPTICS_KEY:
                 sample[name] = torch.from_numpy(array.copy())
                 continue
-            patch = array[:, y:y + h, x:x + w]
+            patch = array[:, y : y + h, x : x + w]
             if flip_h:
                 patch = patch[:, :, ::-1]
             if flip_v:
@@ -277,8 +291,9 @@ class PatchDataset(Dataset):
             sample[name] = torch.from_numpy(np.ascontiguousarray(patch))
         return sample
 
-    def _scaled_crop(self, arrays: dict[str, np.ndarray], epoch: int, index: int,
-                     flip_v: bool) -> dict[str, torch.Tensor]:
+    def _scaled_crop(
+        self, arrays: dict[str, np.ndarray], epoch: int, index: int, flip_v: bool
+    ) -> dict[str, torch.Tensor]:
         """A random crop of patch/s px resized to the patch (see the module docstring)."""
         h, w = self.patch_hw
         full_h, full_w = arrays[DISPARITY_KEY].shape[1:]
@@ -294,7 +309,7 @@ class PatchDataset(Dataset):
             if name == OPTICS_KEY:
                 sample[name] = torch.from_numpy(array * np.float32([scale_x, 1.0]))
                 continue
-            region = array[:, y:y + src_h, x:x + src_w].transpose(1, 2, 0)
+            region = array[:, y : y + src_h, x : x + src_w].transpose(1, 2, 0)
             if name == DISPARITY_KEY:
                 region = _resize_disparity(region[..., 0], (h, w)) * np.float32(scale_x)
                 region = region[..., None]
@@ -325,11 +340,21 @@ class EpochSampler(DistributedSampler):
     """
 
     def __init__(
-        self, dataset: Dataset, num_replicas: int = 1, rank: int = 0, seed: int = 0,
+        self,
+        dataset: Dataset,
+        num_replicas: int = 1,
+        rank: int = 0,
+        seed: int = 0,
         shuffle: bool = True,
     ) -> None:
-        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle,
-                         seed=seed, drop_last=False)
+        super().__init__(
+            dataset,
+            num_replicas=num_replicas,
+            rank=rank,
+            shuffle=shuffle,
+            seed=seed,
+            drop_last=False,
+        )
         self.skip = 0
 
     def set_skip(self, samples: int) -> None:

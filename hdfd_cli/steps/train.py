@@ -98,8 +98,19 @@ logger = logging.getLogger(__name__)
 RUN_FILES = ("config.json", "metrics.jsonl", "last.pt", "best.pt")
 # Fields that may change when a run is resumed; every other field must match config.json.
 RESUMABLE_CHANGES = frozenset(
-    {"epochs", "steps", "workers", "device", "val_every", "val_limit", "log_every",
-     "save_every", "cache_gib", "max_minutes", "init_from"}
+    {
+        "epochs",
+        "steps",
+        "workers",
+        "device",
+        "val_every",
+        "val_limit",
+        "log_every",
+        "save_every",
+        "cache_gib",
+        "max_minutes",
+        "init_from",
+    }
 )
 """Settings a resume may change. ``init_from`` is ignored on resume (last.pt holds the
 weights), so a run restored on another machine, where the checkpoint it started from lives
@@ -188,8 +199,12 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.camera_effects <= 1.0:
             raise InputError(f"camera effects rate must be in [0, 1], got {self.camera_effects}")
-        positive = {"epochs": self.epochs, "batch_size": self.batch_size,
-                    "patch_stride": self.patch_stride, "log_every": self.log_every}
+        positive = {
+            "epochs": self.epochs,
+            "batch_size": self.batch_size,
+            "patch_stride": self.patch_stride,
+            "log_every": self.log_every,
+        }
         for name, value in positive.items():
             if value < 1:
                 raise InputError(f"{name} must be >= 1, got {value}")
@@ -198,15 +213,19 @@ class TrainConfig:
         if self.steps is not None and self.steps < 1:
             raise InputError(f"steps must be >= 1, got {self.steps}")
         if self.scale_min is not None and not 0.1 <= self.scale_min <= self.scale_max <= 4.0:
-            raise InputError(f"scale range must satisfy 0.1 <= min <= max <= 4, got "
-                             f"{self.scale_min}…{self.scale_max}")
+            raise InputError(
+                f"scale range must satisfy 0.1 <= min <= max <= 4, got "
+                f"{self.scale_min}…{self.scale_max}"
+            )
         if self.arch in ARCH_SPECS:
             if self.preset is None:
                 object.__setattr__(self, "preset", default_preset(self.arch))
             presets = ARCH_SPECS[self.arch].presets
             if self.preset not in presets:
-                raise InputError(f"unknown preset {self.preset!r} for {self.arch}; choose from "
-                                 f"{', '.join(presets)}")
+                raise InputError(
+                    f"unknown preset {self.preset!r} for {self.arch}; choose from "
+                    f"{', '.join(presets)}"
+                )
             try:
                 preset_config(self.preset, self.arch, **self.model_options)
             except (TypeError, ValueError) as err:
@@ -371,8 +390,9 @@ def hold_out(train_dirs: Sequence[Path], count: int, seed: int) -> tuple[list[Pa
         InputError: ``count`` leaves no training triplet.
     """
     if count >= len(train_dirs):
-        raise InputError(f"--holdout {count} leaves no training triplet "
-                         f"(there are {len(train_dirs)})")
+        raise InputError(
+            f"--holdout {count} leaves no training triplet (there are {len(train_dirs)})"
+        )
     rng = np.random.default_rng([seed, count])
     chosen = set(rng.choice(len(train_dirs), size=count, replace=False).tolist())
     kept = [p for i, p in enumerate(train_dirs) if i not in chosen]
@@ -409,10 +429,16 @@ def make_optimizer(
     The fused Adam kernel is used on CPU and CUDA (6× faster than the per-tensor loop on
     CPU for these networks' ~700 parameter tensors; same update rule).
     """
-    fused = all(p.device.type in ("cpu", "cuda") and p.dtype == torch.float32
-                for p in model.parameters())
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, betas=tuple(config.betas),
-                                 weight_decay=config.weight_decay, fused=fused)
+    fused = all(
+        p.device.type in ("cpu", "cuda") and p.dtype == torch.float32 for p in model.parameters()
+    )
+    optimizer = torch.optim.Adam(
+        model.parameters(),
+        lr=config.lr,
+        betas=tuple(config.betas),
+        weight_decay=config.weight_decay,
+        fused=fused,
+    )
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _make_schedule(config, total_steps))
     return optimizer, scheduler
 
@@ -457,8 +483,10 @@ def _to_device(batch: dict[str, torch.Tensor], run: _Run) -> dict[str, torch.Ten
     fmt = torch.channels_last if run.precision != "fp32" else torch.contiguous_format
     device = run.ctx.device
     out = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-    return {k: v if v.dim() != 4 or k == DISPARITY_KEY else v.contiguous(memory_format=fmt)
-            for k, v in out.items()}
+    return {
+        k: v if v.dim() != 4 or k == DISPARITY_KEY else v.contiguous(memory_format=fmt)
+        for k, v in out.items()
+    }
 
 
 def _global_mean(value: torch.Tensor, ctx: DistContext) -> float:
@@ -480,8 +508,9 @@ def train_step(run: _Run, batch: dict[str, torch.Tensor]) -> tuple[float, float]
     images = network_inputs(run.model, batch)
     device_type = run.ctx.device.type
     dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(run.precision)
-    autocast = (torch.autocast(device_type, dtype=dtype) if dtype is not None
-                else contextlib.nullcontext())
+    autocast = (
+        torch.autocast(device_type, dtype=dtype) if dtype is not None else contextlib.nullcontext()
+    )
     with autocast:
         outputs = disparity_maps(run.net(images, **network_optics(run.model, batch)))
     loss, final_mae = multi_output_loss(outputs, batch[DISPARITY_KEY])
@@ -523,17 +552,31 @@ def train_one_epoch(run: _Run, loader: DataLoader, bar: Any) -> None:
         now = time.perf_counter()
         rate = patches_per_step / max(now - tick, 1e-9)
         tick = now
-        run.patches_per_s = rate if run.patches_per_s is None else (
-            0.9 * run.patches_per_s + 0.1 * rate)
+        run.patches_per_s = (
+            rate if run.patches_per_s is None else (0.9 * run.patches_per_s + 0.1 * rate)
+        )
         bar.update(1)
         bar.set_postfix(loss=f"{loss:.3f}", lr=f"{lr:.2e}", patches_s=f"{run.patches_per_s:.2f}")
         if run.step % config.log_every == 0:
-            _log(run, {"kind": "step", "step": run.step, "epoch": _epoch_float(run),
-                       "loss": loss, "final_mae_px": final_mae, "lr": lr,
-                       "patches_per_s": rate})
+            _log(
+                run,
+                {
+                    "kind": "step",
+                    "step": run.step,
+                    "epoch": _epoch_float(run),
+                    "loss": loss,
+                    "final_mae_px": final_mae,
+                    "lr": lr,
+                    "patches_per_s": rate,
+                },
+            )
         at_epoch_end = run.step % run.steps_per_epoch == 0
-        if config.save_every and run.step % config.save_every == 0 and not at_epoch_end \
-                and run.step < run.total_steps:
+        if (
+            config.save_every
+            and run.step % config.save_every == 0
+            and not at_epoch_end
+            and run.step < run.total_steps
+        ):
             save(run, run.run_dir / "last.pt")
         if run.step < run.total_steps and _time_is_up(run, now):
             run.total_steps = run.step
@@ -563,7 +606,7 @@ def _epoch_float(run: _Run) -> float:
 
 
 def _shard(indices: Sequence[int], ctx: DistContext) -> list[int]:
-    return list(indices)[ctx.rank::ctx.world_size]
+    return list(indices)[ctx.rank :: ctx.world_size]
 
 
 def _gather(items: list[Any], ctx: DistContext) -> list[Any]:
@@ -580,12 +623,21 @@ def _summary_dict(per_image: list) -> dict[str, Any]:
     image = summarize(per_image, averaging="image")
     pixel = summarize(per_image, averaging="pixel")
     bad = dict(zip(("bad1_percent", "bad3_percent", "bad5_percent"), image.bad_percent))
-    return {"mae_px": image.mae_px, **bad, "pooled_mae_px": pixel.mae_px,
-            "images": image.images, "valid_pixels": image.valid_pixels, "averaging": "image"}
+    return {
+        "mae_px": image.mae_px,
+        **bad,
+        "pooled_mae_px": pixel.mae_px,
+        "images": image.images,
+        "valid_pixels": image.valid_pixels,
+        "averaging": "image",
+    }
 
 
 def validate(
-    model: nn.Module, store: TripletStore, precision: str, ctx: DistContext,
+    model: nn.Module,
+    store: TripletStore,
+    precision: str,
+    ctx: DistContext,
     limit: int | None = None,
 ) -> dict[str, Any]:
     """Score a network on whole test images, like ``hdfd evaluate``.
@@ -606,8 +658,9 @@ def validate(
     for index in _shard(range(count), ctx):
         tensors = store.tensors(index)
         images = network_inputs(model, tensors)
-        estimate = predict(model, images, precision=precision, device=ctx.device,
-                           **network_optics(model, tensors))
+        estimate = predict(
+            model, images, precision=precision, device=ctx.device, **network_optics(model, tensors)
+        )
         per_image.append(image_errors(estimate[0, 0].numpy(), tensors[DISPARITY_KEY][0, 0].numpy()))
     return _summary_dict(_gather(per_image, ctx))
 
@@ -624,7 +677,9 @@ def mean_disparity(store: TripletStore) -> float:
 
 
 def mean_disparity_baseline(
-    train_store: TripletStore, test_store: TripletStore, ctx: DistContext,
+    train_store: TripletStore,
+    test_store: TripletStore,
+    ctx: DistContext,
     limit: int | None = None,
 ) -> dict[str, Any]:
     """Metrics of predicting the training set's mean ground-truth disparity everywhere."""
@@ -678,13 +733,20 @@ def _train_state(run: _Run) -> dict[str, Any]:
     }
 
 
-def save(run: _Run, path: Path, metrics: dict[str, Any] | None = None,
-         with_train_state: bool = True) -> Path:
+def save(
+    run: _Run, path: Path, metrics: dict[str, Any] | None = None, with_train_state: bool = True
+) -> Path:
     """Write a checkpoint of the run (rank 0 only; other ranks return at once)."""
     if not run.ctx.is_main:
         return path
-    save_checkpoint(path, run.model, run.config.arch, run.model.config, metrics=metrics,
-                    train_state=_train_state(run) if with_train_state else None)
+    save_checkpoint(
+        path,
+        run.model,
+        run.config.arch,
+        run.model.config,
+        metrics=metrics,
+        train_state=_train_state(run) if with_train_state else None,
+    )
     if with_train_state:
         run.saved_step = run.step
     return path
@@ -734,10 +796,10 @@ def _truncate_metrics(run_dir: Path, step: int) -> None:
     records = [(line, _parse_record(line)) for line in lines if line.strip()]
     torn = sum(record is None for _, record in records)
     if torn:
-        logger.warning("%s: dropped %d damaged line(s) (torn by a crash or a full disk)",
-                       path, torn)
-    keep = [line for line, record in records
-            if record is not None and _record_step(record) <= step]
+        logger.warning(
+            "%s: dropped %d damaged line(s) (torn by a crash or a full disk)", path, torn
+        )
+    keep = [line for line, record in records if record is not None and _record_step(record) <= step]
     with atomic_path(path) as tmp:
         tmp.write_text("".join(line + "\n" for line in keep), encoding="utf-8")
 
@@ -779,15 +841,19 @@ def _saved_train_config(run_dir: Path) -> dict[str, Any]:
         _, info = load_checkpoint(run_dir / "last.pt")
         saved = json.loads(info["train_state"]["train_config"])
     except (HdfdError, KeyError, TypeError, ValueError):
-        raise InputError(f"{path}: {problem}, and last.pt holds no readable settings; "
-                         "cannot resume (use --overwrite to start again)") from None
-    logger.warning("%s: %s; using the settings saved in last.pt (config.json is rewritten)",
-                   path, problem)
+        raise InputError(
+            f"{path}: {problem}, and last.pt holds no readable settings; "
+            "cannot resume (use --overwrite to start again)"
+        ) from None
+    logger.warning(
+        "%s: %s; using the settings saved in last.pt (config.json is rewritten)", path, problem
+    )
     return saved
 
 
-def _prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite: bool,
-                     ctx: DistContext) -> bool:
+def _prepare_run_dir(
+    run_dir: Path, config: TrainConfig, resume: bool, overwrite: bool, ctx: DistContext
+) -> bool:
     """Check or clear the run folder; True when last.pt should be resumed from."""
     last = run_dir / "last.pt"
     if resume and last.exists():
@@ -796,15 +862,22 @@ def _prepare_run_dir(run_dir: Path, config: TrainConfig, resume: bool, overwrite
         # A key the saved config lacks is an option added since that run: it ran with the
         # option's default, so only a non-default value counts as a change.
         defaults = json.loads(json.dumps(dataclasses.asdict(TrainConfig(arch=config.arch))))
-        changed = sorted(k for k in current if k not in RESUMABLE_CHANGES
-                         and saved.get(k, defaults.get(k)) != current[k])
+        changed = sorted(
+            k
+            for k in current
+            if k not in RESUMABLE_CHANGES and saved.get(k, defaults.get(k)) != current[k]
+        )
         if changed:
-            raise InputError(f"{run_dir}: cannot resume with changed {', '.join(changed)} "
-                             "(see config.json); use a new --out or --overwrite")
+            raise InputError(
+                f"{run_dir}: cannot resume with changed {', '.join(changed)} "
+                "(see config.json); use a new --out or --overwrite"
+            )
         return True
     if any((run_dir / name).exists() for name in RUN_FILES) and not (overwrite or resume):
-        raise InputError(f"{run_dir}: run folder already holds a run; pass --resume to "
-                         "continue it or --overwrite to start again")
+        raise InputError(
+            f"{run_dir}: run folder already holds a run; pass --resume to "
+            "continue it or --overwrite to start again"
+        )
     if ctx.is_main and (overwrite or resume):  # resume without last.pt: a fresh start
         for name in RUN_FILES:
             (run_dir / name).unlink(missing_ok=True)
@@ -826,8 +899,9 @@ def _build_data(data, val_data, config: TrainConfig, stride: int):
     train_store = TripletStore(train_dirs, names, budget, optics)
     scale_range = None if config.scale_min is None else (config.scale_min, config.scale_max)
     camera = CameraEffects(config.camera_effects) if config.camera_effects > 0 else None
-    dataset = PatchDataset(train_store, config.patch_hw, config.patch_stride, flips, config.seed,
-                           scale_range, camera)
+    dataset = PatchDataset(
+        train_store, config.patch_hw, config.patch_stride, flips, config.seed, scale_range, camera
+    )
     test_store = TripletStore(test_dirs, names, budget, optics) if test_dirs else None
     return dataset, test_store
 
@@ -838,14 +912,27 @@ def _make_loader(dataset: PatchDataset, run: _Run, sampler: EpochSampler) -> Dat
     sampler.set_skip((run.step % run.steps_per_epoch) * run.config.batch_size)
     generator = torch.Generator().manual_seed(run.config.seed + epoch)
     workers = run.config.workers
-    return DataLoader(dataset, batch_size=run.config.batch_size, sampler=sampler,
-                      num_workers=workers, drop_last=True, generator=generator,
-                      pin_memory=run.ctx.device.type == "cuda",
-                      persistent_workers=False, prefetch_factor=2 if workers else None)
+    return DataLoader(
+        dataset,
+        batch_size=run.config.batch_size,
+        sampler=sampler,
+        num_workers=workers,
+        drop_last=True,
+        generator=generator,
+        pin_memory=run.ctx.device.type == "cuda",
+        persistent_workers=False,
+        prefetch_factor=2 if workers else None,
+    )
 
 
-def _new_run(config: TrainConfig, ctx: DistContext, run_dir: Path, model: nn.Module,
-             dataset: PatchDataset, sampler: EpochSampler) -> _Run:
+def _new_run(
+    config: TrainConfig,
+    ctx: DistContext,
+    run_dir: Path,
+    model: nn.Module,
+    dataset: PatchDataset,
+    sampler: EpochSampler,
+) -> _Run:
     model = model.to(ctx.device)
     precision = resolve_train_precision(config.precision, ctx.device, getattr(model, "arch", None))
     if precision != "fp32":  # 4-D weights channels_last, 5-D (Conv3d) channels_last_3d
@@ -857,13 +944,26 @@ def _new_run(config: TrainConfig, ctx: DistContext, run_dir: Path, model: nn.Mod
         net = nn.parallel.DistributedDataParallel(model, device_ids=ids)
     steps_per_epoch = len(sampler) // config.batch_size
     if steps_per_epoch == 0:
-        raise InputError(f"{len(dataset)} training patches are fewer than one batch of "
-                         f"{config.batch_size} per process × {ctx.world_size} processes")
+        raise InputError(
+            f"{len(dataset)} training patches are fewer than one batch of "
+            f"{config.batch_size} per process × {ctx.world_size} processes"
+        )
     total = config.steps or config.epochs * steps_per_epoch
     optimizer, scheduler = make_optimizer(model, config, total)
     scaler = torch.amp.GradScaler("cuda", enabled=precision == "fp16")
-    return _Run(config, ctx, run_dir, model, net, optimizer, scheduler, scaler, precision,
-                steps_per_epoch, total)
+    return _Run(
+        config,
+        ctx,
+        run_dir,
+        model,
+        net,
+        optimizer,
+        scheduler,
+        scaler,
+        precision,
+        steps_per_epoch,
+        total,
+    )
 
 
 READOUT_NAMES = ("head", "out")
@@ -871,14 +971,20 @@ READOUT_NAMES = ("head", "out")
 
 
 def _readout_convs(model: nn.Module) -> list[tuple[str, nn.Conv2d]]:
-    return [(name, m) for name, m in model.named_modules()
-            if name.rsplit(".", 1)[-1] in READOUT_NAMES and isinstance(m, nn.Conv2d)
-            and m.out_channels == 1 and m.bias is not None]
+    return [
+        (name, m)
+        for name, m in model.named_modules()
+        if name.rsplit(".", 1)[-1] in READOUT_NAMES
+        and isinstance(m, nn.Conv2d)
+        and m.out_channels == 1
+        and m.bias is not None
+    ]
 
 
 @torch.no_grad()
-def init_readouts_to_mean(model: nn.Module, mean_disparity_px: float,
-                          image_hw: tuple[int, int]) -> bool:
+def init_readouts_to_mean(
+    model: nn.Module, mean_disparity_px: float, image_hw: tuple[int, int]
+) -> bool:
     """Start every output at the training set's mean disparity (zero read-out weights).
 
     He-initialised read-outs make an untrained network's outputs noise of tens to
@@ -914,8 +1020,7 @@ def _probe_output_scales(model: nn.Module, image_hw: tuple[int, int]) -> dict | 
     was_training = model.training
     model.eval()
     generator = torch.Generator().manual_seed(0)
-    probe = {name: torch.rand(1, 3, *image_hw, generator=generator)
-             for name in model.input_names}
+    probe = {name: torch.rand(1, 3, *image_hw, generator=generator) for name in model.input_names}
     outputs = disparity_maps(model(probe))
     model.train(was_training)
     values = [float(out.flatten()[0]) for out in outputs]
@@ -951,18 +1056,29 @@ def _apply_batch_norm_mode(model: nn.Module, mode: str, ctx: DistContext) -> nn.
 def _write_config(run: _Run, dataset: PatchDataset, test_store: TripletStore | None) -> None:
     if not run.ctx.is_main:
         return
-    write_json(run.run_dir / "config.json", {
-        "train": json.loads(json.dumps(dataclasses.asdict(run.config))),
-        "model": {"arch": run.config.arch, "preset": run.config.preset,
-                  **config_to_dict(run.model.config)},
-        "data": {"train": [str(p) for p in dataset.store.folders],
-                 "test": [str(p) for p in test_store.folders] if test_store else [],
-                 "patches_per_epoch": len(dataset)},
-        "flips": dataclasses.asdict(dataset.flips),
-        "precision": run.precision, "device": str(run.ctx.device),
-        "world_size": run.ctx.world_size, "steps_per_epoch": run.steps_per_epoch,
-        "total_steps": run.total_steps, "hdfd_version": __version__,
-    })
+    write_json(
+        run.run_dir / "config.json",
+        {
+            "train": json.loads(json.dumps(dataclasses.asdict(run.config))),
+            "model": {
+                "arch": run.config.arch,
+                "preset": run.config.preset,
+                **config_to_dict(run.model.config),
+            },
+            "data": {
+                "train": [str(p) for p in dataset.store.folders],
+                "test": [str(p) for p in test_store.folders] if test_store else [],
+                "patches_per_epoch": len(dataset),
+            },
+            "flips": dataclasses.asdict(dataset.flips),
+            "precision": run.precision,
+            "device": str(run.ctx.device),
+            "world_size": run.ctx.world_size,
+            "steps_per_epoch": run.steps_per_epoch,
+            "total_steps": run.total_steps,
+            "hdfd_version": __version__,
+        },
+    )
 
 
 def _val_precision(run: _Run) -> str:
@@ -977,11 +1093,15 @@ def _start_references(run: _Run, dataset: PatchDataset, test_store: TripletStore
     baseline = mean_disparity_baseline(dataset.store, test_store, run.ctx, limit)
     start = validate(run.model, test_store, _val_precision(run), run.ctx, limit)
     run.history.update(mean_baseline=baseline, start_val=start)
-    _log(run, {"kind": "baseline", "step": 0, "epoch": 0.0, "mean_disparity": baseline,
-               "val": start})
+    _log(
+        run, {"kind": "baseline", "step": 0, "epoch": 0.0, "mean_disparity": baseline, "val": start}
+    )
     if run.ctx.is_main:
-        logger.info("step 0: val MAE %.3f px; mean-disparity predictor MAE %.3f px",
-                    start["mae_px"], baseline["mae_px"])
+        logger.info(
+            "step 0: val MAE %.3f px; mean-disparity predictor MAE %.3f px",
+            start["mae_px"],
+            baseline["mae_px"],
+        )
 
 
 def _finish_unit(run: _Run, test_store: TripletStore | None) -> None:
@@ -994,15 +1114,25 @@ def _finish_unit(run: _Run, test_store: TripletStore | None) -> None:
         val = validate(run.model, test_store, _val_precision(run), run.ctx, run.config.val_limit)
     train_loss = run.epoch_loss_sum / max(run.epoch_loss_steps, 1)
     run.history["train_loss"] = train_loss
-    record = {"kind": "epoch", "step": run.step, "epoch": _epoch_float(run),
-              "train_loss": train_loss, "lr": run.optimizer.param_groups[0]["lr"]}
+    record = {
+        "kind": "epoch",
+        "step": run.step,
+        "epoch": _epoch_float(run),
+        "train_loss": train_loss,
+        "lr": run.optimizer.param_groups[0]["lr"],
+    }
     if val is not None:
         record["val"] = val
         run.history["val"] = val
     _log(run, record)
     if run.ctx.is_main:
-        logger.info("epoch %.2f (step %d): train loss %.4f%s", _epoch_float(run), run.step,
-                    train_loss, f", val MAE {val['mae_px']:.3f} px" if val else "")
+        logger.info(
+            "epoch %.2f (step %d): train loss %.4f%s",
+            _epoch_float(run),
+            run.step,
+            train_loss,
+            f", val MAE {val['mae_px']:.3f} px" if val else "",
+        )
     score = val["mae_px"] if val is not None else train_loss
     metrics = {"train_loss": train_loss, "step": run.step, **(val or {})}
     if epoch_done:
@@ -1049,8 +1179,16 @@ def train(
             dist.destroy_process_group()
 
 
-def _train(data, run_dir: Path, config: TrainConfig, progress: bool | None, val_data,
-           resume: bool, overwrite: bool, ctx: DistContext) -> TrainResult:
+def _train(
+    data,
+    run_dir: Path,
+    config: TrainConfig,
+    progress: bool | None,
+    val_data,
+    resume: bool,
+    overwrite: bool,
+    ctx: DistContext,
+) -> TrainResult:
     created = _make_run_dir(run_dir)
     try:
         return _train_locked(data, run_dir, config, progress, val_data, resume, overwrite, ctx)
@@ -1073,8 +1211,16 @@ def _remove_if_empty(run_dir: Path) -> None:
         run_dir.rmdir()
 
 
-def _train_locked(data, run_dir: Path, config: TrainConfig, progress: bool | None, val_data,
-                  resume: bool, overwrite: bool, ctx: DistContext) -> TrainResult:
+def _train_locked(
+    data,
+    run_dir: Path,
+    config: TrainConfig,
+    progress: bool | None,
+    val_data,
+    resume: bool,
+    overwrite: bool,
+    ctx: DistContext,
+) -> TrainResult:
     with folder_lock(run_dir) if ctx.is_main else contextlib.nullcontext():
         if ctx.is_main:
             for orphan in remove_orphans(run_dir, recursive=False):
@@ -1104,20 +1250,30 @@ def check_batch_norm_batch(config: TrainConfig, stride: int) -> None:
         raise InputError(
             f"batch size {config.batch_size} with {config.patch_width}x{config.patch_height} "
             f"patches leaves BatchNorm one value per channel at the network's 1/{stride} "
-            "level; use --batch-size 2 or more, a larger --patch, or --batch-norm frozen")
+            "level; use --batch-size 2 or more, a larger --patch, or --batch-norm frozen"
+        )
 
 
-def _train_in(data, run_dir: Path, config: TrainConfig, progress: bool | None, val_data,
-              resuming: bool, ctx: DistContext) -> TrainResult:
+def _train_in(
+    data,
+    run_dir: Path,
+    config: TrainConfig,
+    progress: bool | None,
+    val_data,
+    resuming: bool,
+    ctx: DistContext,
+) -> TrainResult:
     _seed_everything(config.seed)
     model = build_model(config.arch, config.preset, **config.model_options)
     if any(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in model.modules()):
         check_batch_norm_batch(config, int(model.stride))  # HybridNet has no BatchNorm
     if config.init_from is not None and not resuming:
         report = warm_start(model, config.init_from)
-        logger.info("started from %s: %d tensors copied, %d widened, %d fresh, %d dropped",
-                    config.init_from, *(len(report[k]) for k in
-                                        ("copied", "widened", "fresh", "dropped")))
+        logger.info(
+            "started from %s: %d tensors copied, %d widened, %d fresh, %d dropped",
+            config.init_from,
+            *(len(report[k]) for k in ("copied", "widened", "fresh", "dropped")),
+        )
     dataset, test_store = _build_data(data, val_data, config, int(model.stride))
     family = ARCH_SPECS[config.arch].family
     if config.readout_init == "mean" and not resuming and family == "paper":
@@ -1139,15 +1295,26 @@ def _train_in(data, run_dir: Path, config: TrainConfig, progress: bool | None, v
     return _result(run)
 
 
-def _loop(run: _Run, dataset: PatchDataset, sampler: EpochSampler,
-          test_store: TripletStore | None, progress: bool | None) -> None:
+def _loop(
+    run: _Run,
+    dataset: PatchDataset,
+    sampler: EpochSampler,
+    test_store: TripletStore | None,
+    progress: bool | None,
+) -> None:
     from tqdm.auto import tqdm
 
     disable = True if not run.ctx.is_main else progress
     if run.config.max_minutes is not None:
         run.deadline = time.perf_counter() + 60.0 * run.config.max_minutes
-    with tqdm(total=run.total_steps, initial=run.step, disable=disable, unit="step",
-              desc=f"train {run.config.arch}", dynamic_ncols=True) as bar:
+    with tqdm(
+        total=run.total_steps,
+        initial=run.step,
+        disable=disable,
+        unit="step",
+        desc=f"train {run.config.arch}",
+        dynamic_ncols=True,
+    ) as bar:
         try:
             while run.step < run.total_steps:
                 train_one_epoch(run, _make_loader(dataset, run, sampler), bar)
@@ -1155,8 +1322,12 @@ def _loop(run: _Run, dataset: PatchDataset, sampler: EpochSampler,
         except KeyboardInterrupt:
             if run.ctx.is_main:
                 held = "nothing" if run.saved_step is None else f"step {run.saved_step}"
-                logger.warning("interrupted at step %d; %s holds %s; continue with --resume",
-                               run.step, run.run_dir / "last.pt", held)
+                logger.warning(
+                    "interrupted at step %d; %s holds %s; continue with --resume",
+                    run.step,
+                    run.run_dir / "last.pt",
+                    held,
+                )
             raise
     if run.ctx.world_size > 1:
         dist.barrier()
@@ -1165,10 +1336,14 @@ def _loop(run: _Run, dataset: PatchDataset, sampler: EpochSampler,
 def _result(run: _Run) -> TrainResult:
     history = run.history
     return TrainResult(
-        run_dir=run.run_dir, steps=run.step, epochs=_epoch_float(run),
-        best_checkpoint=run.run_dir / "best.pt", last_checkpoint=run.run_dir / "last.pt",
-        val=history.get("val"), start_val=history.get("start_val"),
-        mean_baseline=history.get("mean_baseline"), train_loss=history.get("train_loss"),
+        run_dir=run.run_dir,
+        steps=run.step,
+        epochs=_epoch_float(run),
+        best_checkpoint=run.run_dir / "best.pt",
+        last_checkpoint=run.run_dir / "last.pt",
+        val=history.get("val"),
+        start_val=history.get("start_val"),
+        mean_baseline=history.get("mean_baseline"),
+        train_loss=history.get("train_loss"),
         patches_per_s=run.patches_per_s,
     )
-
