@@ -18,6 +18,7 @@ import numpy as np
 
 from hdfd_cli import io
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
+from hdfd_cli.errors import InputError
 from hdfd_cli.exposure import ExposureConfig, match_exposure
 from hdfd_cli.optics import OPTICS_KEY, Optics, OpticsOverride, resolve_optics
 
@@ -40,6 +41,9 @@ class Triplet:
         meta: the parsed ``meta.json`` ({} when absent), read once with the images.
         guard: the stereo guard's summary of this triplet's prediction (JSON-ready; None
             when no guard ran).
+        valid: bool (H, W) from the folder's ``valid.png`` (``hdfd rectify``'s mask of the
+            pixels every view covers), None when it has none: the other pixels get no
+            disparity.
     """
 
     path: Path
@@ -52,6 +56,7 @@ class Triplet:
     meta: dict[str, Any] = field(default_factory=dict)
     image_paths: dict[str, Path] | None = None
     guard: dict[str, Any] | None = None
+    valid: np.ndarray | None = None
 
     def method_inputs(self) -> dict[str, Any]:
         """What a method's ``predict`` takes: the images, and the optics when known."""
@@ -108,6 +113,7 @@ def load_triplet(
     for name in linear:
         images[name] = np.clip(linear_to_srgb(images[name]), 0, 1).astype(np.float32)
     selected = {n: np.ascontiguousarray(images[n], dtype=np.float32) for n in inputs}
+    valid = read_valid_mask(folder, triplet.size_hw)
     return Triplet(
         folder,
         selected,
@@ -116,7 +122,33 @@ def load_triplet(
         linear,
         meta=triplet.meta,
         image_paths={n: paths[n] for n in inputs},
+        valid=valid,
     )
+
+
+VALID_MASK_NAME = "valid.png"
+"""A triplet's optional validity mask: non-zero where the views have image content."""
+
+
+def read_valid_mask(folder: Path, size_hw: tuple[int, int]) -> np.ndarray | None:
+    """bool (H, W) from ``folder/valid.png`` (non-zero = valid), None when absent.
+
+    Raises:
+        InputError: the mask's size differs from the images'.
+        FormatError: undecodable file.
+    """
+    path = Path(folder) / VALID_MASK_NAME
+    if not path.is_file():
+        return None
+    mask = io.read_png(path)
+    if mask.ndim == 3:
+        mask = mask[..., 0]
+    if mask.shape != tuple(size_hw):
+        raise InputError(
+            f"{path}: the mask is {mask.shape[1]}x{mask.shape[0]} but the images are "
+            f"{size_hw[1]}x{size_hw[0]}"
+        )
+    return mask > 0
 
 
 def _matched_defocus(images: dict[str, np.ndarray], linear: tuple[str, ...]):

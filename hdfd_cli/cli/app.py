@@ -360,6 +360,14 @@ def _parse_range(value: str) -> str | tuple[float, float]:
     help="Baseline for --depth, metres [default: meta.json].",
 )
 @click.option(
+    "--point-frame",
+    type=click.Choice(("rectified", "camera")),
+    default="rectified",
+    show_default=True,
+    help="Frame of points.ply: the rectified left camera's, or the left camera's own "
+    "(meta.json's R1 from hdfd rectify).",
+)
+@click.option(
     "--max-disparity",
     "search_range_px",
     type=FiniteFloatRange(min=0, min_open=True),
@@ -388,6 +396,7 @@ def infer_command(
     depth: bool,
     focal_length_px: float | None,
     baseline_m: float | None,
+    point_frame: str,
     search_range_px: float | None,
     guard: bool,
     **optics,
@@ -422,6 +431,7 @@ def infer_command(
         depth=depth,
         focal_length_px=focal_length_px,
         baseline_m=baseline_m,
+        point_frame=point_frame,
         optics=_optics_override(**optics),
     )
     if model_spec in choices.BASELINES:  # a baseline (hdfd_cli.methods.baselines), not a file
@@ -453,7 +463,7 @@ def infer_command(
 
 
 @cli.command("rectify")
-@click.argument("calibration", type=click.Path(path_type=Path, dir_okay=False))
+@click.argument("calibration", type=click.Path(path_type=Path))
 @click.argument("left", type=click.Path(path_type=Path, dir_okay=False))
 @click.argument("right", type=click.Path(path_type=Path, dir_okay=False))
 @click.argument("defocus", type=click.Path(path_type=Path, dir_okay=False))
@@ -462,6 +472,11 @@ def infer_command(
     required=True,
     type=click.Path(path_type=Path, file_okay=False),
     help="The triplet folder to write.",
+)
+@click.option(
+    "--extrinsics",
+    type=click.Path(path_type=Path, dir_okay=False),
+    help="A second calibration file with R and T (OpenCV's intrinsics.yml + extrinsics.yml).",
 )
 @click.option(
     "--unit",
@@ -473,7 +488,35 @@ def infer_command(
     "--alpha",
     type=FiniteFloatRange(0, 1),
     default=0.0,
-    help="0: crop to valid pixels (no black border); 1: keep every pixel.",
+    help="0: crop to valid pixels; 1: keep every pixel (black corners, marked in valid.png).",
+)
+@click.option(
+    "--calibration-size",
+    metavar="WxH",
+    help="Image size the calibration was made at, when its files do not say.",
+)
+@click.option(
+    "--scale-intrinsics",
+    is_flag=True,
+    help="Photos of another size than the calibration's: scale the camera matrices to them.",
+)
+@click.option(
+    "--focus-distance",
+    type=FiniteFloatRange(min=0, min_open=True),
+    metavar="M",
+    help="Defocused shot: distance focused on (m); with --f-number and --focal-length-mm "
+    "meta.json gets focus_disparity_px and K.",
+)
+@click.option(
+    "--f-number",
+    type=FiniteFloatRange(min=0, min_open=True),
+    help="Defocused shot: the f-number.",
+)
+@click.option(
+    "--focal-length-mm",
+    type=FiniteFloatRange(min=0, min_open=True),
+    metavar="MM",
+    help="Defocused shot: the lens's focal length (mm).",
 )
 @click.option(
     "--bits", type=click.Choice(choices.PNG_BITS), default="16", help="PNG bits per channel."
@@ -485,29 +528,62 @@ def rectify_command(
     right: Path,
     defocus: Path,
     out: Path,
+    extrinsics: Path | None,
     unit: str,
     alpha: float,
+    calibration_size: str | None,
+    scale_intrinsics: bool,
+    focus_distance: float | None,
+    f_number: float | None,
+    focal_length_mm: float | None,
     bits: str,
     overwrite: bool,
 ) -> None:
     """Rectify a calibrated DSLR pair (plus the defocused left shot) into a triplet.
 
     CALIBRATION is an OpenCV stereo calibration, YAML/XML (cv2.FileStorage) or JSON, with
-    K1, D1, K2, D2, R, T (X2 = R X1 + T). LEFT and DEFOCUS are shot from camera 1's position
-    and both warped by its map; RIGHT by camera 2's. meta.json records the rectified focal
-    length (px), baseline (m) and principal point, which infer --depth uses.
+    K1, D1, K2, D2, R, T (X2 = R X1 + T), or a folder in OpenCV's two-file layout
+    (intrinsics.yml + extrinsics.yml). LEFT and DEFOCUS are shot from camera 1's position
+    and both warped by its map; RIGHT by camera 2's. Photos must be at the calibration's
+    resolution (or --scale-intrinsics). meta.json records the rectified focal length (px),
+    baseline (m), principal point and OpenCV's R1, R2, P1, P2, Q, which infer --depth uses;
+    valid.png marks the pixels every view covers. A finished folder is skipped.
 
     \b
     Example:
-      hdfd rectify stereo.yml L.jpg R.jpg L_f2.8.jpg --out real/0001 --unit mm
+      hdfd rectify stereo.yml L.jpg R.jpg L_f2.8.jpg --out real/0001 --unit mm \\
+          --focus-distance 2.5 --f-number 2.8 --focal-length-mm 50
       hdfd infer real/0001 --out pred --depth
     """
-    from hdfd_cli.steps.rectify import RectifyConfig, rectify_triplet
+    from hdfd_cli.steps.rectify import LensSettings, RectifyConfig, rectify_triplet
 
-    config = RectifyConfig(translation_unit=unit, alpha=alpha, bits=int(bits), overwrite=overwrite)
-    folder, camera = rectify_triplet(calibration, left, right, defocus, out, config)
+    lens_values = (focus_distance, f_number, focal_length_mm)
+    if any(v is not None for v in lens_values) and any(v is None for v in lens_values):
+        raise click.UsageError(
+            "the defocused shot's lens needs all of --focus-distance, --f-number and "
+            "--focal-length-mm"
+        )
+    config = RectifyConfig(
+        translation_unit=unit,
+        alpha=alpha,
+        bits=int(bits),
+        overwrite=overwrite,
+        extrinsics=extrinsics,
+        calibration_size_wh=(
+            None
+            if calibration_size is None
+            else parse_size(calibration_size, "--calibration-size", minimum=1)
+        ),
+        scale_intrinsics=scale_intrinsics,
+        lens=None if focus_distance is None else LensSettings(*lens_values),
+    )
+    result = rectify_triplet(calibration, left, right, defocus, out, config)
+    if result.skipped:
+        logger.info("%s: already rectified, skipped (--overwrite to redo)", result.folder)
+    camera = result.camera
     click.echo(
-        f"{folder}\tfocal_length={camera.focal_length_px:.2f}px\tbaseline={camera.baseline_m:.5g}m"
+        f"{result.folder}\tfocal_length={camera.focal_length_px:.2f}px"
+        f"\tbaseline={camera.baseline_m:.5g}m"
     )
 
 

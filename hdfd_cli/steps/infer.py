@@ -14,7 +14,8 @@ and on request (``legend``, ``depth``)::
 
     disparity_legend.png the preview's colour bar, ticks in px, with the range used
     depth.pfm            float32 metres, Z = f·B/d (NaN where d is invalid)
-    points.ply           coloured point cloud, metres, left camera frame (x right, y down)
+    points.ply           coloured point cloud, metres, the rectified left camera's frame
+                         (x right, y down, z forward), or the left camera's own frame
 
 Depth needs the rectified focal length (px) and baseline (m): from the flags, else from the
 triplet's ``meta.json`` (``"camera"``, written by ``hdfd rectify``).
@@ -72,6 +73,11 @@ OUTPUT_FILES = ("disparity.pfm", "disparity.png", "disparity_color.png", "dispar
 SIDECAR = OUTPUT_FILES[-1]
 LEGEND_FILE = "disparity_legend.png"
 DEPTH_FILES = ("depth.pfm", "points.ply")
+POINT_FRAME_TEXT = {
+    "rectified": "rectified left camera: x right (along the baseline), y down, z forward",
+    "camera": "left camera as calibrated (rectified frame rotated by R1ᵀ): x right, y down, "
+    "z forward",
+}
 ALL_OUTPUT_FILES = (*OUTPUT_FILES[:2], *DEPTH_FILES, OUTPUT_FILES[2], LEGEND_FILE, SIDECAR)
 """Every file a triplet can get, in writing order (the optional ones when asked for)."""
 COMPRESS_PNG = False
@@ -101,6 +107,9 @@ class InferConfig:
         depth: also write ``depth.pfm`` (m) and ``points.ply``.
         focal_length_px: rectified focal length for ``depth`` (None: from ``meta.json``).
         baseline_m: baseline for ``depth`` (None: from ``meta.json``).
+        point_frame: frame of ``points.ply``: ``rectified`` (the rectified left camera's)
+            or ``camera`` (the left camera's own, through ``meta.json``'s R1), see
+            ``steps.rectify.point_cloud``.
         optics: optics given on the command line, for models that use them (see
             ``hdfd_cli.optics``).
     """
@@ -115,9 +124,12 @@ class InferConfig:
     depth: bool = False
     focal_length_px: float | None = None
     baseline_m: float | None = None
+    point_frame: str = "rectified"
     optics: OpticsOverride = field(default_factory=OpticsOverride)
 
     def __post_init__(self) -> None:
+        if self.point_frame not in POINT_FRAME_TEXT:
+            raise InputError(f"point frame must be rectified or camera, got {self.point_frame!r}")
         if self.batch_size < 1 or self.workers < 1:
             raise InputError("batch size and workers must be at least 1")
         for name in ("focal_length_px", "baseline_m"):
@@ -304,6 +316,7 @@ class RunInfo:
     batch_size: int
     range_mode: str
     legend: bool = False
+    point_frame: str = "rectified"
 
 
 def write_outputs(
@@ -337,6 +350,8 @@ def _write_triplet(folder, loaded, disparity_px, seconds, run, value_range, side
             f"{loaded.path}: the method produced a non-finite disparity at {bad:.1f} % of the "
             "pixels (corrupt weights or inputs?); nothing written for this triplet"
         )
+    if loaded.valid is not None:  # rectify's black border: no image, no disparity
+        disparity_px = np.where(loaded.valid, disparity_px, np.float32(np.nan))
     folder.mkdir(parents=True, exist_ok=True)
     stats = finite_stats(disparity_px)
     written = [
@@ -344,22 +359,28 @@ def _write_triplet(folder, loaded, disparity_px, seconds, run, value_range, side
         io.write_disparity_png(folder / OUTPUT_FILES[1], disparity_px, COMPRESS_PNG),
     ]
     if loaded.camera is not None:
-        written += write_depth(folder, disparity_px, loaded.images["left"], loaded.camera)
+        written += write_depth(
+            folder, disparity_px, loaded.images["left"], loaded.camera, run.point_frame
+        )
     if sidecar:
         written += finish_outputs(folder, loaded, disparity_px, seconds, run, value_range, stats)
     return written, own_range(stats)
 
 
 def write_depth(
-    folder: Path, disparity_px: np.ndarray, left_srgb: np.ndarray, camera
+    folder: Path,
+    disparity_px: np.ndarray,
+    left_srgb: np.ndarray,
+    camera,
+    point_frame: str = "rectified",
 ) -> list[Path]:
     """Write ``depth.pfm`` (float32 m) and ``points.ply`` (one point per valid pixel,
-    coloured by the left image, float32 (H, W, 3) sRGB in [0, 1])."""
+    coloured by the left image, float32 (H, W, 3) sRGB in [0, 1]; in ``point_frame``)."""
     from hdfd_cli.steps import rectify as rig
 
     depth_m = rig.depth_from_disparity(disparity_px, camera.focal_length_px, camera.baseline_m)
     colours = np.rint(np.clip(left_srgb, 0.0, 1.0) * 255.0).astype(np.uint8)
-    xyz, rgb = rig.point_cloud(depth_m, colours, camera)
+    xyz, rgb = rig.point_cloud(depth_m, colours, camera, point_frame)
     return [
         io.write_pfm(folder / DEPTH_FILES[0], depth_m),
         io.write_ply(folder / DEPTH_FILES[1], xyz, rgb),
@@ -474,7 +495,7 @@ def _optional_outputs(loaded: Triplet, run: RunInfo) -> dict[str, Any]:
         entries["points_ply"] = {
             "file": DEPTH_FILES[1],
             "unit": "m",
-            "frame": "left camera: x right, y down, z forward",
+            "frame": POINT_FRAME_TEXT[run.point_frame],
         }
     return entries
 
@@ -523,7 +544,7 @@ def infer(
     written: list[Path] = []
     if todo:
         range_mode = config.value_range if isinstance(config.value_range, str) else "fixed"
-        run = RunInfo(method, config.batch_size, range_mode, config.legend)
+        run = RunInfo(method, config.batch_size, range_mode, config.legend, config.point_frame)
         written = _run_pipeline(
             todo,
             model,
@@ -630,7 +651,8 @@ def triplet_camera(folder: Path, config: InferConfig, meta: dict[str, Any] | Non
             "hdfd rectify (it records them in meta.json)"
         )
     principal = recorded.principal_point_px if recorded else None
-    return rig.RectifiedCamera(float(focal), float(baseline), principal)
+    rotation = recorded.rectified_from_camera if recorded else None
+    return rig.RectifiedCamera(float(focal), float(baseline), principal, rotation)
 
 
 def _run_pipeline(

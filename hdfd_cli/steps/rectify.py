@@ -16,7 +16,7 @@ Depth ``Z = f·B / d`` with ``f`` the rectified focal length (px), ``B`` the bas
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import logging
 import os
 from dataclasses import dataclass
@@ -28,46 +28,26 @@ import numpy as np
 from hdfd_cli import __version__, io
 from hdfd_cli.choices import CALIBRATION_UNITS
 from hdfd_cli.color import linear_to_srgb
-from hdfd_cli.errors import FormatError, InputError
+from hdfd_cli.errors import InputError
+from hdfd_cli.steps.calibration import (
+    CALIBRATION_KEYS as CALIBRATION_KEYS,
+)
+from hdfd_cli.steps.calibration import (
+    StereoCalibration,
+    check_image_size,
+    read_calibration,
+)
 
 logger = logging.getLogger(__name__)
 
-CALIBRATION_KEYS = {
-    "K1": ("K1", "M1", "cameraMatrix1"),
-    "D1": ("D1", "distCoeffs1"),
-    "K2": ("K2", "M2", "cameraMatrix2"),
-    "D2": ("D2", "distCoeffs2"),
-    "R": ("R",),
-    "T": ("T",),
-}
-"""The matrices a calibration must hold, with the names OpenCV's samples also use."""
 UNIT_TO_M = CALIBRATION_UNITS
 SUSPICIOUS_BASELINE_M = 5.0
 """A baseline above this (m) most likely means the calibration is in mm or cm."""
-
-
-# ----------------------------------------------------------------------------- calibration
-
-
-@dataclass(frozen=True)
-class StereoCalibration:
-    """An OpenCV stereo calibration (see the module docstring for the conventions).
-
-    Attributes:
-        K1, K2: (3, 3) float64 camera matrices, px.
-        D1, D2: (N,) float64 distortion coefficients (OpenCV order k1 k2 p1 p2 [k3 ...]).
-        R: (3, 3) float64 rotation from camera 1 to camera 2.
-        T: (3,) float64 translation from camera 1 to camera 2, in the calibration's unit.
-        source: the file it was read from.
-    """
-
-    K1: np.ndarray
-    D1: np.ndarray
-    K2: np.ndarray
-    D2: np.ndarray
-    R: np.ndarray
-    T: np.ndarray
-    source: str = ""
+VALID_NAME = "valid.png"
+"""The validity mask a rectified triplet carries: 255 where every view has image content,
+0 in the black border that rectification leaves (``infer`` gives those pixels no disparity)."""
+RECTIFICATION_MATRICES = ("R1", "R2", "P1", "P2", "Q")
+"""What ``cv2.stereoRectify`` returns, recorded under OpenCV's names in ``meta.json``."""
 
 
 @dataclass(frozen=True)
@@ -78,11 +58,14 @@ class RectifiedCamera:
         focal_length_px: rectified focal length, px.
         baseline_m: distance between the two camera centres, m.
         principal_point_px: (cx, cy) px; None = the image centre.
+        rectified_from_camera: (3, 3) OpenCV's R1: a point in the left camera's own frame
+            ``X`` is ``R1·X`` in the rectified frame (None: not recorded, identity).
     """
 
     focal_length_px: float
     baseline_m: float
     principal_point_px: tuple[float, float] | None = None
+    rectified_from_camera: np.ndarray | None = None
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready (the ``camera`` entry of ``meta.json``)."""
@@ -94,92 +77,22 @@ class RectifiedCamera:
         }
 
 
-def read_calibration(path: str | os.PathLike[str]) -> StereoCalibration:
-    """Read K1, D1, K2, D2, R, T from an OpenCV YAML/XML file or a JSON file.
-
-    JSON values may be nested lists or OpenCV's ``{"rows", "cols", "data"}`` matrices; YAML
-    and XML are read by ``cv2.FileStorage`` (``!!opencv-matrix`` or plain sequences).
-
-    Raises:
-        InputError: missing file or matrix, or a matrix of the wrong shape.
-        FormatError: the file cannot be parsed.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such calibration file")
-    raw = _read_json_matrices(p) if p.suffix.lower() == ".json" else _read_opencv_matrices(p)
-    found = {}
-    for key, names in CALIBRATION_KEYS.items():
-        value = next((raw[n] for n in names if raw.get(n) is not None), None)
-        if value is None:
-            raise InputError(f"{p}: calibration has no {key} (expected K1, D1, K2, D2, R, T)")
-        found[key] = np.asarray(value, dtype=np.float64)
-    return _checked_calibration(found, str(p))
-
-
-def _read_json_matrices(path: Path) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (ValueError, UnicodeDecodeError) as err:
-        raise FormatError(f"{path}: not valid JSON ({err})") from None
-    if not isinstance(data, dict):
-        raise FormatError(f"{path}: expected a JSON object with K1, D1, K2, D2, R, T")
-    return {k: _json_matrix(v) for k, v in data.items()}
-
-
-def _json_matrix(value: Any) -> Any:
-    if isinstance(value, dict) and {"rows", "cols", "data"} <= value.keys():
-        return np.asarray(value["data"], np.float64).reshape(value["rows"], value["cols"])
-    return value if isinstance(value, list) else None
-
-
-def _read_opencv_matrices(path: Path) -> dict[str, Any]:
-    import cv2
-
-    try:
-        storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as err:
-        raise FormatError(f"{path}: not an OpenCV YAML/XML file ({err.msg.strip()})") from None
-    if not storage.isOpened():
-        raise FormatError(f"{path}: not an OpenCV YAML/XML file")
-    try:
-        root = storage.root()
-        names = root.keys()  # a FileNode is not iterable
-        return {name: _node_value(root.getNode(name)) for name in names}
-    finally:
-        storage.release()
-
-
-def _node_value(node) -> Any:
-    if node.isMap() and not node.getNode("data").empty():
-        return node.mat()
-    if node.isSeq():
-        return [_node_value(node.at(i)) for i in range(node.size())]
-    if node.isReal() or node.isInt():
-        return node.real()
-    return None
-
-
-def _checked_calibration(m: dict[str, np.ndarray], source: str) -> StereoCalibration:
-    shapes = {"K1": (3, 3), "K2": (3, 3), "R": (3, 3)}
-    for key, shape in shapes.items():
-        if m[key].shape != shape:
-            raise InputError(f"{source}: {key} must be 3x3, got shape {m[key].shape}")
-    for key in ("D1", "D2"):
-        m[key] = m[key].reshape(-1)
-        if m[key].size not in (4, 5, 8, 12, 14):
-            raise InputError(
-                f"{source}: {key} must have 4, 5, 8, 12 or 14 coefficients, got {m[key].size}"
-            )
-    m["T"] = m["T"].reshape(-1)
-    if m["T"].size != 3:
-        raise InputError(f"{source}: T must have 3 values, got {m['T'].size}")
-    if not all(np.isfinite(v).all() for v in m.values()):
-        raise InputError(f"{source}: calibration has NaN or infinite values")
-    return StereoCalibration(source=source, **m)
-
-
 # ----------------------------------------------------------------------------- rectification
+
+
+@dataclass(frozen=True)
+class LensSettings:
+    """The defocused shot's lens in a photographer's units (all optional together).
+
+    Attributes:
+        focus_distance_m: distance focused on, m (from the left camera's centre).
+        f_number: the f-number N of the defocused shot.
+        focal_length_mm: the lens's focal length f, mm.
+    """
+
+    focus_distance_m: float
+    f_number: float
+    focal_length_mm: float
 
 
 @dataclass(frozen=True)
@@ -189,15 +102,26 @@ class RectifyConfig:
     Attributes:
         translation_unit: unit of the calibration's T: ``m``, ``cm`` or ``mm``.
         alpha: OpenCV's free scaling: 0 keeps only valid pixels (no black border), 1 keeps
-            every source pixel (black corners).
+            every source pixel (black corners, marked invalid in ``valid.png``).
         bits: bits per channel of the PNGs written (8 or 16).
-        overwrite: redo a folder that has ``meta.json``.
+        overwrite: redo a folder that has ``meta.json`` (otherwise it is skipped).
+        extrinsics: a second calibration file holding R and T (OpenCV's two-file layout).
+        calibration_size_wh: the image size the calibration was made at, when its files do
+            not say.
+        scale_intrinsics: photos of another size than the calibration's scale its camera
+            matrices to them (otherwise they are refused).
+        lens: the defocused shot's lens; with it ``meta.json`` gets ``focus_disparity_px``
+            and ``K`` (`optics_from_lens`).
     """
 
     translation_unit: str = "m"
     alpha: float = 0.0
     bits: int = 16
     overwrite: bool = False
+    extrinsics: str | os.PathLike[str] | None = None
+    calibration_size_wh: tuple[int, int] | None = None
+    scale_intrinsics: bool = False
+    lens: LensSettings | None = None
 
     def __post_init__(self) -> None:
         if self.translation_unit not in UNIT_TO_M:
@@ -213,11 +137,28 @@ class RectifyMaps:
     Attributes:
         left, right: (map_x, map_y) float32 (H, W) for ``cv2.remap``.
         camera: the rectified left camera.
+        matrices: OpenCV's R1, R2 (3, 3), P1, P2 (3, 4) and Q (4, 4), float64.
     """
 
     left: tuple[np.ndarray, np.ndarray]
     right: tuple[np.ndarray, np.ndarray]
     camera: RectifiedCamera
+    matrices: dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class RectifyResult:
+    """What :func:`rectify_triplet` did.
+
+    Attributes:
+        folder: the triplet folder.
+        camera: the rectified left camera.
+        skipped: the folder was already a finished triplet and was left alone.
+    """
+
+    folder: Path
+    camera: RectifiedCamera
+    skipped: bool = False
 
 
 def rectify_maps(
@@ -234,7 +175,7 @@ def rectify_maps(
 
     c = calibration
     try:
-        r1, r2, p1, p2, _q, _roi1, _roi2 = cv2.stereoRectify(
+        r1, r2, p1, p2, q, _roi1, _roi2 = cv2.stereoRectify(
             c.K1,
             c.D1,
             c.K2,
@@ -263,17 +204,57 @@ def rectify_maps(
     baseline_m = float(-p2[0, 3] / p2[0, 0]) * UNIT_TO_M[config.translation_unit]
     if baseline_m > SUSPICIOUS_BASELINE_M:
         logger.warning("baseline %.1f m: is the calibration in mm or cm? (--unit)", baseline_m)
-    camera = RectifiedCamera(focal_px, baseline_m, (float(p1[0, 2]), float(p1[1, 2])))
+    camera = RectifiedCamera(
+        focal_px, baseline_m, (float(p1[0, 2]), float(p1[1, 2])), np.asarray(r1, np.float64)
+    )
     left = cv2.initUndistortRectifyMap(c.K1, c.D1, r1, p1, size_wh, cv2.CV_32FC1)
     right = cv2.initUndistortRectifyMap(c.K2, c.D2, r2, p2, size_wh, cv2.CV_32FC1)
-    return RectifyMaps(tuple(left), tuple(right), camera)
+    matrices = dict(zip(RECTIFICATION_MATRICES, (r1, r2, p1, p2, q)))
+    return RectifyMaps(tuple(left), tuple(right), camera, matrices)
 
 
 def remap(image: np.ndarray, maps: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """Resample a float32 (H, W, 3) image through ``maps`` (bilinear, borders replicated)."""
+    """Resample a float32 (H, W[, C]) image through ``maps`` (bilinear); pixels that map
+    outside the photo are black (0), not replicated streaks a matcher would take for
+    texture (see `valid_mask`)."""
     import cv2
 
-    return cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return cv2.remap(
+        image, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+    )
+
+
+def valid_mask(maps: tuple[np.ndarray, np.ndarray], size_hw: tuple[int, int]) -> np.ndarray:
+    """bool (H, W): pixels whose bilinear sample lies wholly inside the source photo."""
+    ones = np.ones(size_hw, np.float32)
+    return remap(ones, maps) >= 0.999
+
+
+def optics_from_lens(lens: LensSettings, camera: RectifiedCamera) -> tuple[float, float]:
+    """(d_f px, K) of the defocused shot from its lens and the rectified rig (thin lens).
+
+    With the sensor at the image distance ``v`` of the focus plane ``S`` (which is what a
+    calibration at that focus measures as the focal length in px, ``f_px = v / pitch``), a
+    point at depth ``Z`` has disparity ``d = f_px·B/Z`` and a blur circle of diameter
+    ``A·|v − v_Z|/v_Z = A·f·|S − Z|/(Z·(S − f))`` on the sensor (aperture ``A = f/N``).
+    In px that is ``(A/B)·|d − d_f|`` exactly, with ``d_f = f_px·B/S``: the radius slope
+    is ``K = f/(2·N·B)``, whatever the pixel pitch, and rectification's rescaling changes
+    d and the blur alike.
+
+    Raises:
+        InputError: a focus distance not beyond the focal length.
+    """
+    from hdfd_cli.optics import aperture_k_from_lens
+
+    focal_m = lens.focal_length_mm / 1000.0
+    if not lens.focus_distance_m > focal_m:
+        raise InputError(
+            f"focus distance {lens.focus_distance_m:g} m must exceed the focal length "
+            f"({lens.focal_length_mm:g} mm)"
+        )
+    k = aperture_k_from_lens(lens.focal_length_mm, lens.f_number, camera.baseline_m * 1000.0)
+    focus_px = camera.focal_length_px * camera.baseline_m / lens.focus_distance_m
+    return float(focus_px), float(k)
 
 
 def rectify_triplet(
@@ -283,53 +264,90 @@ def rectify_triplet(
     defocus: str | os.PathLike[str],
     out: str | os.PathLike[str],
     config: RectifyConfig = RectifyConfig(),
-) -> tuple[Path, RectifiedCamera]:
+) -> RectifyResult:
     """Write a rectified triplet folder from a calibration and three photos.
 
     ``left`` and ``defocus`` are shot from camera 1's position (the defocused view differs
     only in aperture or focus) and are both warped by camera 1's map; ``right`` by camera
     2's. RAW photos are developed linear with one white balance (the left one's) and stored
-    sRGB-encoded, like every triplet PNG. ``meta.json`` (written last) records the rectified
-    camera under ``"camera"``.
-
-    Returns:
-        The folder and the rectified camera.
+    sRGB-encoded, like every triplet PNG. ``valid.png`` marks the pixels every view covers;
+    ``meta.json`` (written last) records the rectified camera under ``"camera"`` and
+    OpenCV's R1, R2, P1, P2, Q under ``"rectification"``. A folder that already has
+    ``meta.json`` is skipped unless ``overwrite``.
 
     Raises:
-        InputError: bad calibration or images (sizes differ, missing files), or ``out`` is a
-            finished triplet and ``overwrite`` is off.
+        InputError: bad calibration or images (sizes differ from each other or from the
+            calibration's, missing files).
         FormatError: undecodable image or calibration.
     """
     folder = Path(out)
     if (folder / "meta.json").is_file() and not config.overwrite:
-        raise InputError(f"{folder}: already a rectified triplet (use --overwrite to redo)")
-    calibration = read_calibration(calibration_path)
+        camera = camera_from_meta(io.read_json(folder / "meta.json"))
+        if camera is not None:
+            return RectifyResult(folder, camera, skipped=True)
+        raise InputError(f"{folder}: has a meta.json without a rectified camera (--overwrite)")
+    calibration = read_calibration(calibration_path, config.extrinsics)
     images = _read_photos({"left": left, "right": right, "defocus": defocus})
     h, w = images["left"].shape[:2]
+    calibration, scaled = _at_photo_size(calibration, (w, h), config)
     maps = rectify_maps(calibration, (w, h), config)
     rectified = {
         "left": remap(images["left"], maps.left),
         "right": remap(images["right"], maps.right),
         "defocus": remap(images["defocus"], maps.left),
     }
-    meta = {
+    valid = valid_mask(maps.left, (h, w)) & valid_mask(maps.right, (h, w))
+    meta = _meta(calibration, config, (left, right, defocus), maps, (h, w), scaled)
+    meta["valid_pixels"] = round(float(valid.mean()), 6)
+    if config.lens is not None:
+        focus_px, k = optics_from_lens(config.lens, maps.camera)
+        meta.update(focus_disparity_px=focus_px, K=k, lens=dataclasses.asdict(config.lens))
+    folder.mkdir(parents=True, exist_ok=True)
+    io.write_png(folder / VALID_NAME, np.where(valid, 255, 0).astype(np.uint8))
+    io.write_triplet(folder, io.Triplet(meta=meta, **rectified), bits=config.bits)
+    return RectifyResult(folder, maps.camera)
+
+
+def _at_photo_size(
+    calibration: StereoCalibration, size_wh: tuple[int, int], config: RectifyConfig
+) -> tuple[StereoCalibration, list[float] | None]:
+    """The calibration for photos of ``size_wh``: checked (`check_image_size`), or scaled
+    to them under ``scale_intrinsics`` (then also the scale factors (sx, sy))."""
+    if config.calibration_size_wh is not None:
+        calibration = dataclasses.replace(calibration, size_wh=config.calibration_size_wh)
+    made_at = calibration.size_wh
+    if config.scale_intrinsics and made_at is not None and tuple(made_at) != tuple(size_wh):
+        logger.info("scaling the camera matrices from %dx%d to %dx%d", *made_at, *size_wh)
+        factors = [size_wh[0] / made_at[0], size_wh[1] / made_at[1]]
+        return calibration.scaled_to(size_wh, made_at), factors
+    if config.scale_intrinsics and made_at is None:
+        raise InputError(
+            f"{calibration.source}: --scale-intrinsics needs the calibration's image size "
+            "(--calibration-size WxH; the file does not state it)"
+        )
+    check_image_size(calibration, size_wh)
+    return calibration, None
+
+
+def _meta(calibration, config, photos, maps: RectifyMaps, size_hw, scaled) -> dict[str, Any]:
+    names = ("left", "right", "defocus")
+    h, w = size_hw
+    return {
         "source": "rectify",
         "hdfd_version": __version__,
-        "calibration": str(calibration_path),
-        "photos": {
-            name: str(p) for name, p in (("left", left), ("right", right), ("defocus", defocus))
-        },
+        "calibration": calibration.source,
+        "photos": {name: str(p) for name, p in zip(names, photos)},
         "camera": maps.camera.as_dict(),
         "rectification": {
             "alpha": config.alpha,
             "translation_unit": config.translation_unit,
             "size_hw": [h, w],
             "zero_disparity_at_infinity": True,
+            "intrinsics_scaled": scaled,
+            "valid_mask": VALID_NAME,
+            **{name: np.asarray(m).tolist() for name, m in maps.matrices.items()},
         },
     }
-    triplet = io.Triplet(meta=meta, **rectified)
-    io.write_triplet(folder, triplet, bits=config.bits)
-    return folder, maps.camera
 
 
 def _read_photos(paths: dict[str, str | os.PathLike[str]]) -> dict[str, np.ndarray]:
@@ -357,7 +375,8 @@ def _read_photos(paths: dict[str, str | os.PathLike[str]]) -> dict[str, np.ndarr
 
 
 def camera_from_meta(meta: dict[str, Any]) -> RectifiedCamera | None:
-    """The ``"camera"`` entry of a triplet's ``meta.json`` (None when absent or incomplete)."""
+    """The ``"camera"`` entry of a triplet's ``meta.json`` (None when absent or incomplete),
+    with ``rectification.R1`` when recorded."""
     entry = meta.get("camera") if isinstance(meta, dict) else None
     if not isinstance(entry, dict):
         return None
@@ -366,7 +385,19 @@ def camera_from_meta(meta: dict[str, Any]) -> RectifiedCamera | None:
         return None
     pp = entry.get("principal_point_px")
     principal = (float(pp[0]), float(pp[1])) if isinstance(pp, list) and len(pp) == 2 else None
-    return RectifiedCamera(float(focal), float(baseline), principal)
+    return RectifiedCamera(float(focal), float(baseline), principal, _recorded_r1(meta))
+
+
+def _recorded_r1(meta: dict[str, Any]) -> np.ndarray | None:
+    entry = meta.get("rectification")
+    value = entry.get("R1") if isinstance(entry, dict) else None
+    try:
+        r1 = np.asarray(value, np.float64)
+    except (TypeError, ValueError):
+        return None
+    if r1.shape != (3, 3) or not np.isfinite(r1).all():
+        return None
+    return r1
 
 
 def depth_from_disparity(
@@ -381,18 +412,29 @@ def depth_from_disparity(
     return depth.astype(np.float32)
 
 
+POINT_FRAMES = ("rectified", "camera")
+"""Frames of ``points.ply``: the rectified left camera's (the disparity's own, x along the
+baseline) or the left camera's own, as calibrated (``X = R1ᵀ·X_rectified``)."""
+
+
 def point_cloud(
-    depth_m: np.ndarray, rgb_u8: np.ndarray, camera: RectifiedCamera
+    depth_m: np.ndarray, rgb_u8: np.ndarray, camera: RectifiedCamera, frame: str = "rectified"
 ) -> tuple[np.ndarray, np.ndarray]:
     """Back-project every finite depth pixel: float32 (N, 3) metres and uint8 (N, 3) colours.
 
-    Pixel (x, y) with depth Z is ``((x − cx)·Z/f, (y − cy)·Z/f, Z)`` in the left camera's
-    frame (x right, y down, z forward); ``(cx, cy)`` defaults to the image centre.
+    Pixel (x, y) with depth Z is ``((x − cx)·Z/f, (y − cy)·Z/f, Z)`` in the rectified left
+    camera's frame (x right, y down, z forward); ``(cx, cy)`` defaults to the image centre.
+    ``frame="camera"`` rotates the points into the left camera's own frame by the recorded
+    R1 (a triplet without one is already in it: R1 = I).
     """
+    if frame not in POINT_FRAMES:
+        raise InputError(f"point frame must be one of {', '.join(POINT_FRAMES)}, got {frame!r}")
     h, w = depth_m.shape
     cx, cy = camera.principal_point_px or ((w - 1) / 2.0, (h - 1) / 2.0)
     ys, xs = np.nonzero(np.isfinite(depth_m))
     z = depth_m[ys, xs].astype(np.float64)
     f = camera.focal_length_px
-    xyz = np.stack([(xs - cx) * z / f, (ys - cy) * z / f, z], axis=1).astype(np.float32)
-    return xyz, np.ascontiguousarray(rgb_u8[ys, xs], dtype=np.uint8)
+    xyz = np.stack([(xs - cx) * z / f, (ys - cy) * z / f, z], axis=1)
+    if frame == "camera" and camera.rectified_from_camera is not None:
+        xyz = xyz @ camera.rectified_from_camera  # rows: (R1ᵀ·X)ᵀ = Xᵀ·R1
+    return xyz.astype(np.float32), np.ascontiguousarray(rgb_u8[ys, xs], dtype=np.uint8)
