@@ -1,6 +1,9 @@
 # hdfd developer targets.  `make install` builds .venv; `make test` installs when needed,
-# then lints and runs the test suite.  Override the torch build with e.g.
-#   make install TORCH='torch==2.13.0'
+# then lints and runs the test suite.  The torch build is explicit: the CPU one, from
+# PyTorch's CPU index where PyPI would pull a CUDA build.  Override it with e.g.
+#   make install TORCH='torch==2.13.0' TORCH_INDEX=          # macOS, or PyPI's default
+#   make install TORCH='torch==2.13.0+cu126' TORCH_INDEX=https://download.pytorch.org/whl/cu126
+# The other packages are pinned by constraints.txt (CONSTRAINTS= lifts the pins).
 SHELL := bash
 .SHELLFLAGS := -eu -o pipefail -c
 .DELETE_ON_ERROR:
@@ -8,11 +11,13 @@ SHELL := bash
 MAKEFLAGS += --no-builtin-rules
 
 PYTHON ?= python3
-TORCH ?= torch==2.13.0
+TORCH ?= torch==2.13.0+cpu
+TORCH_INDEX ?= https://download.pytorch.org/whl/cpu
+CONSTRAINTS ?= constraints.txt
 VENV ?= .venv
 PY := $(VENV)/bin/python
 # The stamp names the torch build, so `make install TORCH=...` on an existing venv installs it.
-TORCH_TAG := $(shell printf '%s' '$(TORCH)' | cksum | cut -d' ' -f1)
+TORCH_TAG := $(shell printf '%s %s' '$(TORCH)' '$(TORCH_INDEX)' | cksum | cut -d' ' -f1)
 STAMP := $(VENV)/.installed-$(TORCH_TAG)
 PYTEST_ARGS ?=
 
@@ -20,12 +25,14 @@ PYTEST_ARGS ?=
 
 install: $(STAMP)
 
-# Re-install when the package metadata or the torch build (TORCH) changes.
-$(STAMP): pyproject.toml
+# Re-install when the package metadata, the pins or the torch build (TORCH) change.
+$(STAMP): pyproject.toml $(CONSTRAINTS)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	rm -f $(VENV)/.installed-*
-	$(PY) -m pip install -q --disable-pip-version-check '$(TORCH)'
-	$(PY) -m pip install -q --disable-pip-version-check -e '.[dev]'
+	$(PY) -m pip install -q --disable-pip-version-check \
+	    $(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX)) '$(TORCH)'
+	$(PY) -m pip install -q --disable-pip-version-check \
+	    $(if $(CONSTRAINTS),-c $(CONSTRAINTS)) -e '.[dev]'
 	touch $@
 
 lint: $(STAMP)
@@ -47,22 +54,34 @@ test-fast: $(STAMP)
 # The whole path on generated data with the shipped models (< 3 min on a 2-core CPU):
 # a simulated Lytro capture pair -> lf-extract -> triplet, a rendered test set with ground
 # truth -> infer (shipped hybrid, the default) -> disparity maps and previews -> evaluation
-# table + grid (hybrid against the paper's dfd, stereo, fusion and SGBM).
+# table + grid (hybrid against the paper's dfd, stereo, fusion and SGBM).  File targets: a
+# second `make demo` only prints the table (each step writes to a temporary name first).
 DEMO ?= build/demo
 HDFD := $(PY) -m hdfd_cli
-demo: $(STAMP)
-	$(PY) examples/lytro_demo.py --out $(DEMO)/lytro
-	$(HDFD) synth --procedural --size 256x128 --max-disparity 32 --train 0 --test 4 --seed 7 \
-	    --workers 2 --out $(DEMO)/data
-	$(HDFD) infer $(DEMO)/lytro/triplet $(DEMO)/data --out $(DEMO)/infer
-	$(HDFD) evaluate $(DEMO)/data --model hybrid --model dfd --model stereo --model fusion \
-	    --baseline sgbm \
-	    --format markdown --figure $(DEMO)/grid.png > $(DEMO)/table.md
+WEIGHTS := $(wildcard hdfd_cli/pretrained/*)
+demo: $(DEMO)/table.md $(DEMO)/infer.done
 	cat $(DEMO)/table.md
 	@echo "demo outputs: $(DEMO)/infer/*/disparity_color.png, $(DEMO)/grid.png, $(DEMO)/table.md"
+
+$(DEMO)/lytro/triplet/meta.json: $(STAMP) examples/lytro_demo.py
+	$(PY) examples/lytro_demo.py --out $(DEMO)/lytro
+
+$(DEMO)/data/manifest.json: $(STAMP)
+	$(HDFD) synth --procedural --size 256x128 --max-disparity 32 --train 0 --test 4 --seed 7 \
+	    --workers 2 --out $(DEMO)/data
+
+$(DEMO)/infer.done: $(DEMO)/lytro/triplet/meta.json $(DEMO)/data/manifest.json $(WEIGHTS)
+	$(HDFD) infer $(DEMO)/lytro/triplet $(DEMO)/data --out $(DEMO)/infer
+	touch $@
+
+# The table is shown once: evaluate's own on-screen copy is off (-q), `demo` prints the file.
+$(DEMO)/table.md: $(DEMO)/data/manifest.json $(WEIGHTS)
+	$(HDFD) -q evaluate $(DEMO)/data --model hybrid --model dfd --model stereo --model fusion \
+	    --baseline sgbm --format markdown --figure $(DEMO)/grid.png > $@.tmp
+	mv $@.tmp $@
 
 bench: $(STAMP)
 	for f in bench/*.py; do echo "== $$f"; $(PY) $$f; done
 
 clean:
-	rm -rf $(VENV) build dist *.egg-info .pytest_cache .ruff_cache
+	rm -rf $(VENV) build dist *.egg-info .pytest_cache .ruff_cache .hypothesis .mypy_cache

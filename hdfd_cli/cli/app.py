@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -186,6 +187,26 @@ def _optics_override(
     return OpticsOverride(focus_disparity_px, aperture_k, optics_mode)
 
 
+DEVICE_PATTERN = re.compile(r"auto|cpu|cuda(:\d+)?")
+"""What --device / HDFD_DEVICE accept (whether that CUDA device exists is checked later)."""
+
+
+def _complete_model(ctx: click.Context, param: click.Parameter, incomplete: str):
+    """Shell completion of --model: the shipped names and the baselines, then files."""
+    from click.shell_completion import CompletionItem
+
+    known = (*names.shipped_model_names(), *choices.BASELINES)
+    items = [CompletionItem(n) for n in known if n.startswith(incomplete)]
+    return items + [CompletionItem(incomplete, type="file")]
+
+
+def _check_device(ctx: click.Context, param: click.Parameter, value: str) -> str:
+    """A misspelt device is a usage error (exit 2), as a misspelt precision is."""
+    if DEVICE_PATTERN.fullmatch(value.strip().lower()) is None:
+        raise click.BadParameter(f"{value!r} is not auto, cpu, cuda or cuda:N", ctx, param)
+    return value.strip().lower()
+
+
 def _device_option(func):
     return click.option(
         "--device",
@@ -193,6 +214,7 @@ def _device_option(func):
         metavar="auto|cpu|cuda[:N]",
         envvar="HDFD_DEVICE",
         show_envvar=True,
+        callback=_check_device,
         help="Where the networks run (auto: CUDA when available).",
     )(func)
 
@@ -290,6 +312,7 @@ def _parse_range(value: str) -> str | tuple[float, float]:
     "model_spec",
     default=names.DEFAULT_MODEL,
     show_default=True,
+    shell_complete=_complete_model,
     metavar="CKPT|NAME",
     envvar="HDFD_MODEL",
     show_envvar=True,
@@ -612,6 +635,7 @@ def _rich_table(rep, console) -> None:
     "--model",
     "models",
     multiple=True,
+    shell_complete=_complete_model,
     metavar="CKPT|NAME",
     help="Checkpoint or shipped model (hybrid, dfd, stereo, fusion) to score (repeat "
     "for several). Rows are labelled by run folder (best/last.pt) or file stem, "
@@ -999,6 +1023,7 @@ def _parse_scale_range(value: str) -> tuple[float, float]:
     default="auto",
     envvar="HDFD_DEVICE",
     show_envvar=True,
+    callback=_check_device,
     help="auto, cpu, cuda or cuda:N.",
 )
 @click.option(

@@ -29,8 +29,11 @@ textures looked like:
    almost nowhere. Otherwise SGBM is the default.
 6. **Choice, per pixel.** ``cost = stereo + λ·blur``. With a trusted network, SGBM keeps only
    the confident pixels it matches clearly better (by `SGBM_MARGIN`); otherwise the network
-   wins only the pixels whose evidence is meaningful (texture) and prefers it over SGBM with
-   its bonus for a valid match. A 5×5 majority vote removes isolated picks.
+   wins only the pixels whose evidence is meaningful (texture) and prefers it clearly (by
+   `NETWORK_MARGIN`) over SGBM with its bonus for a valid match. A 5×5 majority vote removes
+   isolated picks. (The margin for an untrusted network was chosen on Motorcycle, the
+   validation photographs: its picks there were more often wrong than right; MAE over the
+   three focus settings 1.380 px without the margin, 1.329 with it, SGBM 1.319.)
 
 No weights: the same rule holds on any camera. A model with the guard is at least SGBM's
 quality where SGBM is reliable, and takes the network where the evidence says SGBM is wrong
@@ -53,6 +56,7 @@ SGBM_BONUS = 0.05  # cost bonus of a valid (left-right consistent, unique) SGBM 
 TRUST_STEREO_MAX = 0.05  # median (net − SGBM) ZNCC cost on confident pixels: network trusted
 TRUST_BLUR_MAX = -0.05  # mean (net − SGBM) blur cost on confident pixels: network trusted
 SGBM_MARGIN = 0.25  # with a trusted network, SGBM must beat it by this much to keep a pixel
+NETWORK_MARGIN = 0.25  # with an untrusted one, the network must beat SGBM by this much
 AGREEMENT_MIN = 0.6  # share of checked pixels whose stated blur must beat "no blur"
 MIN_CHECKED_PIXELS = 200
 MAX_SHIFT_PX = 3.0
@@ -433,7 +437,8 @@ def guard_disparity(
         pick = _box((~keep).astype(np.float32), 5) > 0.5
     else:  # SGBM by default; the network only where the evidence prefers it
         cost[0] -= SGBM_BONUS * valid.astype(np.float32)
-        pick = _box(((cost[1] < cost[0]) & informative).astype(np.float32), 5) > 0.5
+        better = (cost[1] + NETWORK_MARGIN < cost[0]) & informative
+        pick = _box(better.astype(np.float32), 5) > 0.5
     out = np.where(pick, network_px, sgbm_px).astype(np.float32)
     return GuardResult(out, float(pick.mean()), float(valid.mean()), agreement, blur_used, trusted)
 

@@ -73,6 +73,21 @@ def default_preset(arch: str) -> str:
 SHIPPED_INDEX = Path(__file__).resolve().parent.parent / "pretrained" / "models.json"
 """The shipped models' index (name -> entry); each entry may hold a ``bf16`` record."""
 
+
+def shipped_model_names() -> tuple[str, ...]:
+    """The names ``models.json`` ships (for shell completion and messages); () when the
+    index is missing or unreadable."""
+    try:
+        entries = json.loads(SHIPPED_INDEX.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return ()
+    return (
+        tuple(name for name in entries if isinstance(name, str))
+        if isinstance(entries, dict)
+        else ()
+    )
+
+
 BF16_TOLERANCE_PX = 0.05
 """A bf16 run agrees with fp32 when its MAE against ground truth is within this of fp32's."""
 

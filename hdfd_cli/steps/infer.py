@@ -364,7 +364,32 @@ def _write_triplet(folder, loaded, disparity_px, seconds, run, value_range, side
         )
     if sidecar:
         written += finish_outputs(folder, loaded, disparity_px, seconds, run, value_range, stats)
+    logger.info("%s", describe_triplet_run(loaded, stats, seconds))
     return written, own_range(stats)
+
+
+def describe_triplet_run(loaded: Triplet, stats: dict[str, Any], seconds: float) -> str:
+    """One line (``-v``) per triplet: its name, the optics used and where they came from, what
+    the stereo guard did, the disparity range written and the time per triplet."""
+    parts = [str(loaded.path)]
+    optics = loaded.optics
+    if optics is not None:
+        values = []
+        if optics.focus_disparity_px is not None:
+            values.append(f"d_f {optics.focus_disparity_px:.2f} px")
+        if optics.k is not None:
+            values.append(f"K {optics.k:.4f}")
+        shown = f" ({', '.join(values)})" if values else ""
+        parts.append(f"optics {optics.source}{shown}")
+    if loaded.guard:
+        share = loaded.guard.get("network_share")
+        trusted = "trusted" if loaded.guard.get("network_trusted") else "not trusted"
+        if share is not None:
+            parts.append(f"guard: network {trusted}, {100 * share:.0f} % of pixels")
+    if stats.get("min") is not None:
+        parts.append(f"disparity {stats['min']:.2f}..{stats['max']:.2f} px")
+    parts.append(f"{seconds:.2f} s")
+    return "; ".join(parts)
 
 
 def write_depth(
