@@ -2,7 +2,7 @@
 
 Pure numpy/OpenCV on uint8 (H, W, 3) RGB arrays; no files, no printing. Used by
 ``hdfd_cli.steps.report`` (the evaluate grid) and ``hdfd_cli.steps.infer``
-(``disparity_legend.png``).
+(``disparity_legend.png``, and the preview with its bar inside, :func:`legend_inside`).
 The disparity bar is drawn with ``io.disparity_preview`` itself, so its colours are exactly
 those of the maps it explains.
 """
@@ -178,3 +178,101 @@ def disparity_legend(value_range_px: tuple[float, float], width_px: int = 420) -
     probe = text_width(title) + 14
     bar = disparity_bar(value_range_px, max(32, width_px - probe - 40))
     return colorbar_strip(bar, value_range_px, title, width_px=width_px)
+
+
+LEGEND_MIN_WIDTH_PX = 360
+"""A picture with its colour bar inside is at least this wide (narrower maps get a white
+margin on the right), so the tick labels stay readable."""
+
+
+def legend_inside(
+    preview: np.ndarray,
+    value_range_px: tuple[float, float],
+    depth_scale_px_m: float | None = None,
+) -> np.ndarray:
+    """A disparity preview with its colour bar drawn under the map, in the same picture.
+
+    The map keeps its pixels (rows ``0..H-1``, columns ``0..W-1``, unscaled); below it a
+    white strip carries the bar in the preview's own colours, ticks in px and the range in
+    its title. With ``depth_scale_px_m`` (f·B: rectified focal length px × baseline m) a
+    second row of ticks gives the depth ``Z = f·B/d`` in metres at the same colours.
+
+    Args:
+        preview: uint8 (H, W, 3) RGB, ``io.disparity_preview`` of the map with
+            ``value_range_px``.
+        value_range_px: (low, high) px the preview's colours span.
+        depth_scale_px_m: f·B for the depth ticks, or None (no depth row).
+
+    Returns:
+        uint8 (H + strip, max(W, LEGEND_MIN_WIDTH_PX), 3) RGB.
+    """
+    h, w = preview.shape[:2]
+    width = max(w, LEGEND_MIN_WIDTH_PX)
+    low, high = value_range_px
+    title = f"disparity {low:.2f}-{high:.2f} px"
+    x0 = text_width(title) + 14
+    bar = disparity_bar(value_range_px, max(32, width - x0 - 40))
+    strips = [colorbar_strip(bar, value_range_px, title, width_px=width)]
+    if depth_scale_px_m is not None:
+        strips.append(depth_ticks_strip(value_range_px, depth_scale_px_m, x0, bar.shape[1], width))
+    picture = np.full((h + sum(s.shape[0] for s in strips), width, 3), 255, np.uint8)
+    picture[:h, :w] = preview[..., :3]
+    np.concatenate(strips, axis=0, out=picture[h:])
+    return picture
+
+
+def depth_ticks_strip(
+    value_range_px: tuple[float, float],
+    depth_scale_px_m: float,
+    x0: int,
+    length_px: int,
+    width_px: int,
+) -> np.ndarray:
+    """Depth labels (m) for a disparity bar drawn from ``x0`` over ``length_px`` columns.
+
+    Round depths (1, 1.5, 2, 3, 5, 7 × 10^k m) between the nearest and the farthest depth of the
+    range are placed where their disparity ``f·B/Z`` sits on the bar, the nearest first,
+    dropping any that would touch a neighbour's label.
+
+    Returns:
+        uint8 (22, width_px, 3) RGB: ``depth (m)`` on the left, then the labels.
+    """
+    import cv2
+
+    strip = np.full((22, width_px, 3), 255, np.uint8)
+    draw_text(strip, "depth (m)", (4, 15))
+    low, high = value_range_px
+    span = high - low
+    if not (high > 0 and span > 0 and depth_scale_px_m > 0):
+        return strip
+    near_m = depth_scale_px_m / high
+    far_m = depth_scale_px_m / low if low > 0 else near_m * 1e3
+    taken: list[tuple[int, int]] = []
+    for depth_m in _round_values(near_m, far_m):
+        x = x0 + int(round((depth_scale_px_m / depth_m - low) / span * (length_px - 1)))
+        text = _depth_text(depth_m)
+        half = text_width(text, 0.4) // 2
+        left, right = x - half, x + half
+        if left < x0 - 4 or right > width_px - 2:
+            continue
+        if any(left < b + 8 and right > a - 8 for a, b in taken):
+            continue
+        taken.append((left, right))
+        cv2.line(strip, (x, 0), (x, 3), BLACK, 1)
+        draw_text(strip, text, (left, 16), scale=0.4)
+    return strip
+
+
+def _round_values(near: float, far: float) -> list[float]:
+    """Round values (1, 1.5, 2, 3, 5, 7 × 10^k) in [near, far], nearest first."""
+    values = []
+    for exponent in range(math.floor(math.log10(near)), math.ceil(math.log10(far)) + 1):
+        for mantissa in (1, 1.5, 2, 3, 5, 7):
+            value = mantissa * 10.0**exponent
+            if near <= value <= far:
+                values.append(value)
+    return values
+
+
+def _depth_text(depth_m: float) -> str:
+    return f"{depth_m:g}" if depth_m >= 0.01 else f"{depth_m:.3g}"

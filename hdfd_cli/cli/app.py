@@ -361,6 +361,12 @@ def _parse_range(value: str) -> str | tuple[float, float]:
     help="Also write disparity_legend.png: the preview's colour bar, in px.",
 )
 @click.option(
+    "--legend-inside",
+    is_flag=True,
+    help="Draw the colour bar (px; with --depth also m) under the map inside "
+    "disparity_color.png [default: the raw preview, pixel for pixel, for pipelines].",
+)
+@click.option(
     "--depth",
     is_flag=True,
     help="Also write depth.pfm (metres) and points.ply (coloured point cloud); "
@@ -416,6 +422,7 @@ def infer_command(
     workers: int,
     keep_going: bool,
     legend: bool,
+    legend_inside: bool,
     depth: bool,
     focal_length_px: float | None,
     baseline_m: float | None,
@@ -434,7 +441,8 @@ def infer_command(
       disparity.png        16-bit, value = disparity x 256, 0 = invalid
       disparity_color.png  turbo preview
       disparity.json       sidecar: model, precision, device, time, size, range
-    and with --legend disparity_legend.png, with --depth depth.pfm and points.ply.
+    and with --legend disparity_legend.png, with --depth depth.pfm and points.ply;
+    --legend-inside draws the colour bar under the map in disparity_color.png.
     Prints each triplet's files on stdout, one per line, as soon as they are written;
     a triplet done by an earlier run is skipped and its files are printed too, so a rerun
     prints the same list. DfD reads defocus+left, stereo left+right, fusion and hybrid all
@@ -451,6 +459,7 @@ def infer_command(
         workers=workers,
         keep_going=keep_going,
         legend=legend,
+        legend_inside=legend_inside,
         depth=depth,
         focal_length_px=focal_length_px,
         baseline_m=baseline_m,

@@ -13,6 +13,8 @@ runs on the next batch, so that file I/O hides behind the forward pass. Per trip
 and on request (``legend``, ``depth``)::
 
     disparity_legend.png the preview's colour bar, ticks in px, with the range used
+                         (``legend_inside`` draws the same bar inside disparity_color.png
+                         instead, under the map, with depth ticks in m when depth is known)
     depth.pfm            float32 metres, Z = f·B/d (NaN where d is invalid)
     points.ply           coloured point cloud, metres, the rectified left camera's frame
                          (x right, y down, z forward), or the left camera's own frame
@@ -104,6 +106,9 @@ class InferConfig:
             run goes on, and :class:`IncompleteRunError` is raised at the end (instead of
             stopping at the first bad triplet).
         legend: also write ``disparity_legend.png`` (the preview's colour bar).
+        legend_inside: draw the colour bar inside ``disparity_color.png``, under the map
+            (px ticks; depth ticks in m too with ``depth``); off, the preview is the raw
+            colour-mapped map, pixel for pixel, for pipelines.
         depth: also write ``depth.pfm`` (m) and ``points.ply``.
         focal_length_px: rectified focal length for ``depth`` (None: from ``meta.json``).
         baseline_m: baseline for ``depth`` (None: from ``meta.json``).
@@ -121,6 +126,7 @@ class InferConfig:
     workers: int = 2
     keep_going: bool = False
     legend: bool = False
+    legend_inside: bool = False
     depth: bool = False
     focal_length_px: float | None = None
     baseline_m: float | None = None
@@ -290,6 +296,16 @@ def done_by(folder: Path) -> dict[str, Any] | None:
     return written_by if isinstance(written_by, dict) else None
 
 
+def preview_legend_inside(folder: Path) -> bool:
+    """Whether a finished triplet's ``disparity_color.png`` has its colour bar inside (the
+    sidecar says; a sidecar from before the option: False)."""
+    try:
+        sidecar = json.loads((folder / SIDECAR).read_text(encoding="utf-8"))
+        return bool(sidecar["outputs"]["preview"].get("legend_inside", False))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+
+
 @dataclass(frozen=True)
 class TripletOutcome:
     """What :func:`infer` reports per triplet (``on_triplet``), as soon as it is known.
@@ -317,6 +333,7 @@ class RunInfo:
     range_mode: str
     legend: bool = False
     point_frame: str = "rectified"
+    legend_inside: bool = False
 
 
 def write_outputs(
@@ -447,9 +464,7 @@ def finish_outputs(
     """
     stats = finite_stats(disparity_px) if stats is None else stats
     shown = value_range if value_range is not None else own_range(stats)
-    written = [
-        io.write_disparity_preview(folder / OUTPUT_FILES[2], disparity_px, shown, COMPRESS_PNG)
-    ]
+    written = [write_preview(folder / OUTPUT_FILES[2], disparity_px, shown, run, loaded.camera)]
     if run.legend:
         from hdfd_cli import pictures
 
@@ -458,6 +473,20 @@ def finish_outputs(
         folder / SIDECAR, _sidecar(loaded, disparity_px.shape, seconds, run, shown, stats)
     )
     return [*written, side]
+
+
+def write_preview(
+    path: Path, disparity_px: np.ndarray, shown: tuple[float, float], run: RunInfo, camera=None
+) -> Path:
+    """Write ``disparity_color.png``: the raw turbo preview, or (``run.legend_inside``) the
+    preview with its colour bar under the map, depth ticks in m when ``camera`` is known."""
+    if not run.legend_inside:
+        return io.write_disparity_preview(path, disparity_px, shown, COMPRESS_PNG)
+    from hdfd_cli import pictures
+
+    scale = None if camera is None else camera.focal_length_px * camera.baseline_m
+    picture = pictures.legend_inside(io.disparity_preview(disparity_px, shown), shown, scale)
+    return io.write_png(path, picture, COMPRESS_PNG)
 
 
 def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, Any]:
@@ -491,6 +520,7 @@ def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, 
                 "colormap": "turbo",
                 "range_px": [float(shown[0]), float(shown[1])],
                 "range_mode": run.range_mode,
+                "legend_inside": run.legend_inside,
             },
             **_optional_outputs(loaded, run),
         },
@@ -569,7 +599,14 @@ def infer(
     written: list[Path] = []
     if todo:
         range_mode = config.value_range if isinstance(config.value_range, str) else "fixed"
-        run = RunInfo(method, config.batch_size, range_mode, config.legend, config.point_frame)
+        run = RunInfo(
+            method,
+            config.batch_size,
+            range_mode,
+            config.legend,
+            config.point_frame,
+            config.legend_inside,
+        )
         written = _run_pipeline(
             todo,
             model,
@@ -588,15 +625,18 @@ def infer(
 def _not_done(triplets, folders, method: dict[str, Any], config: InferConfig, report) -> list[Path]:
     """The triplets to (re)do; the others are reported as skipped with their files.
 
-    Done = the sidecar names this very method and every file asked for exists; another
-    model's outputs (or a run without ``--depth``/``--legend``) are redone.
+    Done = the sidecar names this very method, every file asked for exists and the preview
+    has the legend asked for; another model's outputs (or a run without
+    ``--depth``/``--legend``/``--legend-inside``) are redone.
     """
     previous = {t: None if config.overwrite else done_by(folders[t]) for t in triplets}
     wanted = json.loads(json.dumps(method))
     finished = {
         t
         for t in triplets
-        if previous[t] == wanted and all((folders[t] / f).is_file() for f in config.outputs)
+        if previous[t] == wanted
+        and all((folders[t] / f).is_file() for f in config.outputs)
+        and preview_legend_inside(folders[t]) == config.legend_inside
     }
     if finished:
         logger.info(
