@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 from click.testing import CliRunner
+from fakes import make_triplet
 
 from hdfd_cli import io, pictures
 from hdfd_cli.cli import app as cli
-from fakes import make_triplet
 
 
 def _ramp(h=40, w=200, low=2.0, high=60.0):
