@@ -71,7 +71,7 @@ $(DEMO)/data/manifest.json: $(STAMP)
 	    --workers 2 --out $(DEMO)/data
 
 $(DEMO)/infer.done: $(DEMO)/lytro/triplet/meta.json $(DEMO)/data/manifest.json $(WEIGHTS)
-	$(HDFD) infer $(DEMO)/lytro/triplet $(DEMO)/data --out $(DEMO)/infer
+	$(HDFD) infer $(DEMO)/lytro/triplet $(DEMO)/data --out $(DEMO)/infer --legend-inside
 	touch $@
 
 # The table is shown once: evaluate's own on-screen copy is off (-q), `demo` prints the file.

@@ -31,6 +31,10 @@ COLUMNS = (
 
 ERROR_MAP_MAX_PX = 5.0
 """Error maps in the figure saturate at this error (the largest Table 1 threshold)."""
+TILE_WIDTH_PX = 240
+"""Width of one tile of the figure (its height keeps the triplets' aspect ratio)."""
+HEADER_HEIGHT_PX = 24
+"""Height of the figure's heading strip (the column names) above the first row."""
 
 
 @dataclass(frozen=True)
@@ -205,7 +209,7 @@ class FigureSample:
     scored: np.ndarray
 
 
-def figure_grid(samples: list[FigureSample], tile_width: int = 240) -> np.ndarray:
+def figure_grid(samples: list[FigureSample], tile_width: int = TILE_WIDTH_PX) -> np.ndarray:
     """Draw the Fig. 4-style grid: inputs, ground truth, then per method disparity and error.
 
     Each row is one triplet. Every disparity tile of the grid shares one range, the scored
@@ -241,7 +245,9 @@ def _shared_range(samples: list[FigureSample]) -> tuple[float, float]:
     return min(r[0] for r in ranges), max(r[1] for r in ranges)
 
 
-def write_figure_grid(path: str | Path, samples: list[FigureSample], tile_width: int = 240):
+def write_figure_grid(
+    path: str | Path, samples: list[FigureSample], tile_width: int = TILE_WIDTH_PX
+):
     """Write :func:`figure_grid` as an 8-bit PNG, atomically; returns the path."""
     return io.write_png(path, figure_grid(samples, tile_width))
 
@@ -294,7 +300,7 @@ def _fit_tile(image: np.ndarray, tile_w: int, tile_h: int) -> np.ndarray:
 
 
 def _header_strip(headings: list[str], tile_w: int) -> np.ndarray:
-    strip = np.full((24, tile_w * len(headings), 3), 255, np.uint8)
+    strip = np.full((HEADER_HEIGHT_PX, tile_w * len(headings), 3), 255, np.uint8)
     for i, heading in enumerate(headings):
         pictures.draw_text(strip, heading, (i * tile_w + 4, 17))
     return strip
