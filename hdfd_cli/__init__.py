@@ -11,7 +11,7 @@ only from the top-level modules and the packages listed before it:
 - ``methods`` (models and baselines behind one predictor interface);
 - ``steps`` (infer, evaluate, train with its patches and camera effects, report, metrics,
   rectify);
-- ``cli`` (the Click app and the README's CLI reference).
+- ``cli`` (the Click app, the CLI reference page and the README's examples run).
 
 Importing it pulls in no heavy dependency; its one side effect is the finder that keeps the
 module paths of 0.1 importable for one release (`hdfd_cli._moved`).

@@ -16,7 +16,7 @@ from hdfd_cli.errors import IncompleteRunError
 from hdfd_cli.methods import baselines
 from hdfd_cli.steps import infer
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+CLI_PAGE = Path(__file__).resolve().parents[1] / "docs" / "cli.md"  # lists HDFD_*
 
 
 @pytest.fixture
@@ -170,6 +170,6 @@ def test_environment_variables(ten, tmp_path, hdfd):
         "infer", one, "--out", tmp_path / "old", env={"HDFD_INFER_MODEL_SPEC": "nosuch"}
     )
     assert old_name.exit_code == 0  # the undocumented internal names are gone
-    readme = README.read_text(encoding="utf-8")
+    page = CLI_PAGE.read_text(encoding="utf-8")
     for name in cli.ENVIRONMENT:
-        assert f"`{name}`" in readme
+        assert f"`{name}`" in page

@@ -38,7 +38,7 @@ ENVIRONMENT = {
     "HDFD_WORKERS": "--workers of infer and evaluate: decoding/encoding threads",
 }
 """The environment variables hdfd reads (each the default of the options named; a flag on
-the command line wins). Listed in the README and in each option's --help."""
+the command line wins). Listed in docs/cli.md and in each option's --help."""
 
 logger = logging.getLogger("hdfd_cli")
 
