@@ -115,3 +115,59 @@ def test_links_resolve(page):
         assert resolved.exists(), f"{page.name}: {target}"
         if anchor and resolved.suffix == ".md":
             assert anchor in _anchors(resolved), f"{page.name}: {target}"
+
+
+SAMPLE = """intro
+<!-- run exact picture=out/a.png:docs/img/x.png -->
+```console
+$ hdfd synth --out data
+old output
+$ echo a \\
+    b
+a b
+```
+<!-- include build/t.md -->
+stale
+<!-- /include -->
+tail
+"""
+
+
+def test_parse_and_rewrite(tmp_path):
+    blocks = readme.parse(SAMPLE)
+    run, include = blocks
+    assert (
+        run.kind == "run" and run.exact and run.options["picture"] == ["out/a.png:docs/img/x.png"]
+    )
+    assert [c.text for c in run.commands] == ["hdfd synth --out data", "echo a \\\n    b"]
+    assert run.commands[0].shown == ["old output"]
+    (tmp_path / "build").mkdir()
+    (tmp_path / "build" / "t.md").write_text("| new |\n", encoding="utf-8")
+    results = [[readme.Ran("", 0, ["data"]), readme.Ran("", 0, ["a b"])]]
+    new = readme.rewrite(SAMPLE, blocks, results, tmp_path)
+    assert "$ hdfd synth --out data\ndata\n$ echo a \\\n    b\na b\n```" in new
+    assert "<!-- include build/t.md -->\n\n| new |\n\n<!-- /include -->\ntail" in new
+    assert readme.parse(new)[0].commands[0].shown == ["data"]
+    failed = [[readme.Ran("", 1, ["boom"])]]
+    assert "old output" in readme.rewrite(SAMPLE, blocks, failed, tmp_path)  # kept on failure
+
+
+def test_malformed_markers_are_refused():
+    with pytest.raises(ValueError, match="fenced block"):
+        readme.parse("<!-- run -->\ntext\n")
+    with pytest.raises(ValueError, match="never closed"):
+        readme.parse("<!-- run -->\n```console\n$ ls\n")
+    with pytest.raises(ValueError, match="include"):
+        readme.parse("<!-- include a.md -->\ntext\n")
+
+
+def test_missing_paths_names_only_files_under_written_folders(tmp_path):
+    (tmp_path / "pred" / "t").mkdir(parents=True)
+    (tmp_path / "pred" / "t" / "disparity.pfm").write_bytes(b"")
+    lines = [
+        "pred/t/disparity.pfm",
+        "pred/t/disparity.png",
+        "refocus=0.18px/view NaN/inf (per image/row)",
+        "lf/triplet\tsize=138x100",
+    ]
+    assert readme.missing_paths(lines, tmp_path) == ["pred/t/disparity.png"]
