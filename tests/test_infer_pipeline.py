@@ -163,7 +163,7 @@ def test_environment_variables(ten, tmp_path, hdfd):
     assert io.read_json(tmp_path / "flag" / "0000" / infer.SIDECAR)["model"]["arch"] == "dfd"
     assert flag_wins.exit_code == 0
     bad = hdfd("infer", one, "--out", tmp_path / "bad", env={"HDFD_DEVICE": "tpu"})
-    assert bad.exit_code == 1 and "unknown device 'tpu'" in bad.stderr
+    assert bad.exit_code == 2 and "'tpu' is not auto, cpu, cuda or cuda:N" in bad.stderr
     bad = hdfd("infer", one, "--out", tmp_path / "bad", env={"HDFD_WORKERS": "0"})
     assert bad.exit_code == 2 and "HDFD_WORKERS" in bad.stderr
     old_name = hdfd(
