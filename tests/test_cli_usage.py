@@ -74,3 +74,18 @@ def test_completion_offers_the_shipped_models():
     }
     assert set(names.shipped_model_names()) <= offered
     assert {"hybrid", "sgbm", "classical"} <= offered
+
+
+def test_dot_dot_triplet_writes_inside_the_output_folder(tmp_path):
+    make_triplet(tmp_path / "scene")
+    (tmp_path / "scene" / "sub").mkdir()
+    result = _run(
+        ["--quiet", "infer", "..", "--model", "sgbm", "--out", str(tmp_path / "pred")],
+        cwd=tmp_path / "scene" / "sub",
+    )
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "pred" / "scene" / "disparity.pfm").is_file()
+    assert (
+        not list(tmp_path.glob("disparity*"))
+        and not (tmp_path / "scene" / "disparity.json").exists()
+    )

@@ -262,3 +262,43 @@ def test_format_errors_are_format_errors(tmp_path):
     (tmp_path / "deep.json").write_text("[" * 100000 + "]" * 100000)
     with pytest.raises(FormatError, match="deep.json"):
         cal.read_calibration(tmp_path / "deep.json")
+
+
+@pytest.mark.parametrize(
+    "camera, message",
+    [
+        ({"focal_length_px": float("nan"), "baseline_m": 0.1}, "focal_length_px must be"),
+        ({"focal_length_px": 500.0, "baseline_m": float("inf")}, "baseline_m must be"),
+        ({"focal_length_px": 500.0, "baseline_m": -0.1}, "baseline_m must be"),
+        ({"focal_length_px": 0, "baseline_m": 0.1}, "focal_length_px must be"),
+        ({"focal_length_px": [None, 1], "baseline_m": 0.1}, "focal_length_px must be"),
+        ({"focal_length_px": True, "baseline_m": 0.1}, "focal_length_px must be"),
+        (
+            {"focal_length_px": 500.0, "baseline_m": 0.1, "principal_point_px": [None, 1]},
+            "principal_point_px must be two finite numbers",
+        ),
+    ],
+)
+def test_unusable_camera_in_meta_is_refused_for_depth(tmp_path, camera, message):
+    from tests.fakes import make_triplet
+
+    make_triplet(tmp_path / "t")
+    meta = json.loads((tmp_path / "t" / "meta.json").read_text())
+    (tmp_path / "t" / "meta.json").write_text(json.dumps({**meta, "camera": camera}))
+    result = CliRunner().invoke(
+        cli.cli,
+        [
+            "--quiet",
+            "infer",
+            str(tmp_path / "t"),
+            "--model",
+            "sgbm",
+            "--out",
+            str(tmp_path / "o"),
+            "--depth",
+        ],
+    )
+    assert result.exit_code != 0
+    assert isinstance(result.exception, InputError) and message in str(result.exception)
+    assert "meta.json" in str(result.exception)
+    assert not (tmp_path / "o" / "t" / "depth.pfm").exists()

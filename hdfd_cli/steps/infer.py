@@ -252,10 +252,11 @@ def batches_by_size(loaded: Iterable[Triplet], batch_size: int):
 def output_names(triplets: Sequence[Path]) -> dict[Path, Path]:
     """Output sub-folder per triplet: its name, or its path below the common parent when
     two triplets share a name (``train/0001`` and ``test/0001``)."""
-    names = [t.name for t in triplets]
-    if len(set(names)) == len(names):
-        return {t: Path(t.name) for t in triplets}
-    absolute = [t.resolve() for t in triplets]
+    # normalised, not resolved: ".." and "." get their real names, symlinks keep theirs
+    absolute = [Path(os.path.abspath(t)) for t in triplets]
+    names = [a.name for a in absolute]
+    if len(set(names)) == len(names) and all(names):
+        return {t: Path(a.name) for t, a in zip(triplets, absolute)}
     root = Path(os.path.commonpath(absolute))
     if len(triplets) == 1 or root in absolute:
         root = root.parent
@@ -666,7 +667,7 @@ def triplet_camera(folder: Path, config: InferConfig, meta: dict[str, Any] | Non
     if meta is None:
         meta_path = folder / "meta.json"
         meta = io.read_json(meta_path) if meta_path.is_file() else None
-    recorded = rig.camera_from_meta(meta) if meta else None
+    recorded = rig.camera_from_meta(meta, str(folder / "meta.json")) if meta else None
     focal = config.focal_length_px or (recorded.focal_length_px if recorded else None)
     baseline = config.baseline_m or (recorded.baseline_m if recorded else None)
     if focal is None or baseline is None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -282,7 +283,7 @@ def rectify_triplet(
     """
     folder = Path(out)
     if (folder / "meta.json").is_file() and not config.overwrite:
-        camera = camera_from_meta(io.read_json(folder / "meta.json"))
+        camera = camera_from_meta(io.read_json(folder / "meta.json"), str(folder / "meta.json"))
         if camera is not None:
             return RectifyResult(folder, camera, skipped=True)
         raise InputError(f"{folder}: has a meta.json without a rectified camera (--overwrite)")
@@ -374,18 +375,42 @@ def _read_photos(paths: dict[str, str | os.PathLike[str]]) -> dict[str, np.ndarr
 # ----------------------------------------------------------------------------- depth
 
 
-def camera_from_meta(meta: dict[str, Any]) -> RectifiedCamera | None:
-    """The ``"camera"`` entry of a triplet's ``meta.json`` (None when absent or incomplete),
-    with ``rectification.R1`` when recorded."""
+def camera_from_meta(meta: dict[str, Any], source: str = "meta.json") -> RectifiedCamera | None:
+    """The ``"camera"`` entry of a triplet's ``meta.json`` (None when absent or without a
+    focal length and a baseline), with ``rectification.R1`` when recorded.
+
+    Raises:
+        InputError: a value that is there but unusable (not a positive finite number; a
+            principal point that is not two finite numbers), naming ``source``.
+    """
     entry = meta.get("camera") if isinstance(meta, dict) else None
     if not isinstance(entry, dict):
         return None
     focal, baseline = entry.get("focal_length_px"), entry.get("baseline_m")
-    if not isinstance(focal, int | float) or not isinstance(baseline, int | float):
+    if focal is None or baseline is None:
         return None
+    for name, value in (("focal_length_px", focal), ("baseline_m", baseline)):
+        if not (_is_number(value) and math.isfinite(value) and value > 0):
+            raise InputError(
+                f"{source}: camera.{name} must be a positive finite number, got {value!r}"
+            )
     pp = entry.get("principal_point_px")
-    principal = (float(pp[0]), float(pp[1])) if isinstance(pp, list) and len(pp) == 2 else None
+    principal = None
+    if pp is not None:
+        if not (
+            isinstance(pp, list)
+            and len(pp) == 2
+            and all(_is_number(v) and math.isfinite(v) for v in pp)
+        ):
+            raise InputError(
+                f"{source}: camera.principal_point_px must be two finite numbers, got {pp!r}"
+            )
+        principal = (float(pp[0]), float(pp[1]))
     return RectifiedCamera(float(focal), float(baseline), principal, _recorded_r1(meta))
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def _recorded_r1(meta: dict[str, Any]) -> np.ndarray | None:
