@@ -1,10 +1,13 @@
 """Bit-identity of the shipped models' predictions across a refactor (issue 25).
 
 Run once on the code before the change (``--save``) and once after (``--compare``): every
-case must give max |Δ| = 0 (bitwise equal float32 maps, NaNs in the same places).
+case must give max |Δ| = 0 (bitwise equal float32 maps, NaNs in the same places). Every run
+also prints the sha256 of each case's ``disparity.pfm`` (of the float32 map for the library
+case), so two runs can be compared by their printed lines alone.
 
     python bench/refactor_identity.py --data build/identity/data --save build/identity/before
     python bench/refactor_identity.py --data build/identity/data --compare build/identity/before
+    python bench/refactor_identity.py --data build/identity/data    # hashes only
 
 The triplets are made by ``hdfd synth`` when missing (a 960×540 and a 256×128 test triplet).
 The cases run ``hdfd infer`` (the CLI, as a user does) on each triplet: the shipped hybrid
@@ -17,6 +20,7 @@ without its stereo hint (the ablation's condition).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import shutil
 import subprocess
@@ -86,32 +90,43 @@ def library_no_hint(triplet: Path) -> np.ndarray:
     return method.predict_batch([loaded.method_inputs()])[0]
 
 
-def predictions(data: Path, work: Path) -> dict[str, np.ndarray]:
+def predictions(data: Path, work: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """The disparity maps and the sha256 of each ``disparity.pfm`` (library case: of the map)."""
     from hdfd_cli import io
 
     out = {}
+    digests = {}
     for key, triplet in make_data(data).items():
         cases = CLI_CASES if "no-k" not in key else {"hybrid-given": CLI_CASES["hybrid-given"]}
         for case, flags in cases.items():
             folder = work / key / case
             shutil.rmtree(folder, ignore_errors=True)
             hdfd("infer", str(triplet), "--out", str(folder), "--device", "cpu", *flags)
-            out[f"{key}/{case}"] = io.read_pfm(folder / triplet.name / "disparity.pfm")
+            pfm = folder / triplet.name / "disparity.pfm"
+            out[f"{key}/{case}"] = io.read_pfm(pfm)
+            digests[f"{key}/{case}"] = hashlib.sha256(pfm.read_bytes()).hexdigest()
             print(f"{key}/{case}", file=sys.stderr)
         if "no-k" not in key:
-            out[f"{key}/hybrid-no-hint"] = library_no_hint(triplet)
-    return out
+            value = np.ascontiguousarray(library_no_hint(triplet), dtype=np.float32)
+            out[f"{key}/hybrid-no-hint"] = value
+            digests[f"{key}/hybrid-no-hint"] = hashlib.sha256(value.tobytes()).hexdigest()
+    return out, digests
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, required=True)
-    group = parser.add_mutually_exclusive_group(required=True)
+    group = parser.add_mutually_exclusive_group()
     group.add_argument("--save", type=Path)
     group.add_argument("--compare", type=Path)
     args = parser.parse_args()
-    work = (args.save or args.compare).with_name((args.save or args.compare).name + "-work")
-    got = predictions(args.data, work)
+    base = args.save or args.compare or args.data.with_name(args.data.name + "-hashes")
+    work = base.with_name(base.name + "-work")
+    got, digests = predictions(args.data, work)
+    for key, digest in digests.items():
+        print(f"{digest}  {key}")
+    if not (args.save or args.compare):
+        return 0
     if args.save:
         args.save.mkdir(parents=True, exist_ok=True)
         np.savez(args.save / "predictions.npz", **{k.replace("/", "__"): v for k, v in got.items()})
