@@ -9,6 +9,7 @@ Targets are the cheapest library entry that parses the file.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import io as stdio
 import json
@@ -29,6 +30,7 @@ from hdfd_cli.cli import app as cli
 from hdfd_cli.errors import HdfdError
 from hdfd_cli.models.checkpoint import load_checkpoint, save_checkpoint
 from hdfd_cli.steps import train as train_module
+from hdfd_cli.steps import train_state
 
 CASES = 1000
 FUZZ = settings(
@@ -295,7 +297,7 @@ def test_fuzz_manifest_json(work, data):
 CTX = train_module.DistContext(0, 1, 0, torch.device("cpu"))
 TRAIN_CONFIG = train_module.TrainConfig(preset="tiny", steps=3)
 CONFIG_SEED = json.dumps(
-    {"train": json.loads(json.dumps(train_module.dataclasses.asdict(TRAIN_CONFIG)))}, indent=2
+    {"train": json.loads(json.dumps(dataclasses.asdict(TRAIN_CONFIG)))}, indent=2
 ).encode()
 
 
@@ -308,7 +310,7 @@ CONFIG_SEED = json.dumps(
 def test_fuzz_config_json(work, data):
     run = work / "run"
     (run / "config.json").write_bytes(data)
-    _only_hdfd_errors(lambda: train_module._prepare_run_dir(run, TRAIN_CONFIG, True, False, CTX))
+    _only_hdfd_errors(lambda: train_state.prepare_run_dir(run, TRAIN_CONFIG, True, False, CTX))
 
 
 METRICS_SEED = b"".join(
@@ -327,7 +329,7 @@ METRICS_SEED = b"".join(
 def test_fuzz_metrics_jsonl(work, data, step):
     run = work / "run"
     (run / "metrics.jsonl").write_bytes(data)
-    _only_hdfd_errors(lambda: train_module._truncate_metrics(run, step))
+    _only_hdfd_errors(lambda: train_state.truncate_metrics(run, step))
     for line in (run / "metrics.jsonl").read_text(encoding="utf-8").splitlines():
         assert json.loads(line).get("step", 0) <= step  # what is kept is whole, not ahead
 

@@ -23,6 +23,7 @@ from hdfd_cli.errors import HdfdError, InputError
 from hdfd_cli.io import Triplet, write_triplet
 from hdfd_cli.models.checkpoint import load_checkpoint
 from hdfd_cli.steps import train as train_module
+from hdfd_cli.steps import train_setup
 from hdfd_cli.steps.train import TrainConfig, multi_output_loss, train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -88,7 +89,7 @@ def test_optimizer_is_adam_with_coupled_l2():
     assert (group["lr"], group["betas"], group["weight_decay"]) == (1e-3, (0.9, 0.999), 0.002)
     assert not group.get("decoupled_weight_decay", False)
     cosine = TrainConfig(lr_schedule="cosine", warmup_steps=2)
-    factor = train_module._make_schedule(cosine, total_steps=10)
+    factor = train_setup.make_schedule(cosine, total_steps=10)
     assert [factor(0), factor(1), factor(2)] == [0.5, 1.0, 1.0] and factor(10) < 1e-12
 
 
@@ -362,7 +363,7 @@ def test_two_process_gloo_matches_one_process_with_doubled_batch(tmp_path):
     )
     assert single.exit_code == 0, single.output
     ddp, one = _weights(tmp_path / "ddp" / "last.pt"), _weights(tmp_path / "one" / "last.pt")
-    train_module._seed_everything(0)
+    train_setup.seed_everything(0)
     init = dict(train_module.build_model("fusion", "tiny").named_parameters())
     moved = sum((one[k] - init[k]).norm() ** 2 for k in init) ** 0.5
     apart = sum((one[k] - ddp[k]).norm() ** 2 for k in init) ** 0.5
