@@ -25,7 +25,7 @@ import numpy as np
 
 from hdfd_cli import io
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
-from hdfd_cli.synth import datasets, defocus, scenes
+from hdfd_cli.synth import datasets, defocus, scene_presets, scenes
 
 MARGIN_PX = 40  # raster margin around the frame, and hidden rows behind the near step
 FAR_COLOURS = ((0.05, 0.06, 0.07), (0.55, 0.60, 0.50))  # sRGB dark, light
@@ -58,7 +58,7 @@ def band_layer(width: int, top_px: float | None, bottom_px: float, d_px: float, 
     """
     y0 = -MARGIN_PX if top_px is None else int(math.floor(top_px)) - 2
     n_rows = int(math.ceil(bottom_px)) + 3 - y0
-    cov = scenes._band_coverage(y0, n_rows, -1e9 if top_px is None else top_px, bottom_px)
+    cov = scene_presets._band_coverage(y0, n_rows, -1e9 if top_px is None else top_px, bottom_px)
     cov = np.repeat(cov[:, None], width, axis=1).astype(np.float32)
     return scenes.make_layer(
         texture(n_rows, y0), (0.0, 0.0, d_px), origin=(-MARGIN_PX, y0), coverage=cov, name=name

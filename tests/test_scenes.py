@@ -8,7 +8,7 @@ import pytest
 
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 from hdfd_cli.errors import InputError
-from hdfd_cli.synth import scenes
+from hdfd_cli.synth import scene_render, scenes
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
@@ -299,7 +299,8 @@ def test_small_frames_never_fold_a_plane_in_the_stereo_views(preset):
     """Every layer of the presets faces both stereo views, even in tiny frames."""
     for seed in range(6):
         scene = scenes.make_scene(seed, scenes.SceneConfig(preset=preset, width=48, height=32))
-        assert all(scenes._faces_view(layer, ox, 0.0) for layer in scene.layers for ox in (0, 1))
+        faces = scene_render._faces_view
+        assert all(faces(layer, ox, 0.0) for layer in scene.layers for ox in (0, 1))
 
 
 def test_steep_staircase_treads_are_culled_not_refused_in_far_lens_views():
@@ -308,7 +309,7 @@ def test_steep_staircase_treads_are_culled_not_refused_in_far_lens_views():
     scene = scenes.make_scene(
         0, scenes.SceneConfig(preset="staircase-stripes", width=64, height=32)
     )
-    assert not all(scenes._faces_view(layer, 0.0, 0.25) for layer in scene.layers)
+    assert not all(scene_render._faces_view(layer, 0.0, 0.25) for layer in scene.layers)
     _, disp = scenes.render_view(scene, 0.0, 0.0)
     focus = float(np.nanmean(disp))
     k = 11.0 / max(np.nanmax(disp) - focus, focus - np.nanmin(disp))
