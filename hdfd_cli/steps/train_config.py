@@ -20,6 +20,7 @@ from hdfd_cli.models.names import ARCH_SPECS, TRAIN_PRECISIONS, default_preset
 RUN_FILES = ("config.json", "metrics.jsonl", "last.pt", "best.pt")
 """The files of a run folder."""
 
+# Fields that may change when a run is resumed; every other field must match config.json.
 RESUMABLE_CHANGES = frozenset(
     {
         "epochs",
