@@ -14,8 +14,10 @@ import hdfd_cli
 from hdfd_cli import _moved
 
 PACKAGE = Path(hdfd_cli.__file__).parent
-LAYERS = {"models": 1, "synth": 1, "lightfield": 1, "methods": 2, "steps": 3, "cli": 4}
-"""Sub-package -> layer; top-level modules are layer 0 (``__main__``: the top)."""
+LAYERS = {"io": 0, "models": 1, "synth": 1, "lightfield": 1, "methods": 2, "steps": 3, "cli": 4}
+"""Sub-package -> layer; top-level modules are layer 0 (``__main__``: the top). Layer 0 (the
+top-level modules and the ``io`` package) may be imported from anywhere; the cycle test
+keeps it acyclic."""
 
 
 def _modules() -> dict[str, Path]:
@@ -67,7 +69,7 @@ def test_nothing_imports_upward_or_across():
         layer, package = _place(module)
         for target in targets:
             t_layer, t_package = _place(target)
-            if target == "hdfd_cli" or t_package is None and t_layer == 0:
+            if target == "hdfd_cli" or t_layer == 0 and t_package in (None, "io"):
                 continue
             if t_layer > layer or (t_layer == layer and t_package != package):
                 wrong.append(f"{module} -> {target}")

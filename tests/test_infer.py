@@ -201,7 +201,7 @@ def test_evaluate_reads_each_ground_truth_once(dataset, monkeypatch):
         reads.append(Path(path))
         return real_read_pfm(path)
 
-    monkeypatch.setattr(io, "read_pfm", counting_read_pfm)
+    monkeypatch.setattr(io.layout, "read_pfm", counting_read_pfm)  # read_triplet's own name
     rep = evaluate.evaluate([dataset], [baselines.build_baseline("sgbm")])  # range from the data
     assert rep.methods[0].description["max_disparity_px"] == pytest.approx(21.0)
     assert sorted(reads) == sorted(
