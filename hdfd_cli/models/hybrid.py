@@ -55,11 +55,14 @@ Inputs: ``defocus``, ``left``, ``right`` (B, 3, H, W) sRGB in [0, 1]; and as arg
 hypothesis range ``search_range_px``, ``estimate_optics`` and ``use_stereo_hint``. Output: a
 `HybridOutput`, the list of (B, 1, H, W) disparity maps in input px (coarse, middle, final)
 and the optics estimated for the rows that had none.
+
+Modules: :mod:`~hdfd_cli.models.hybrid_volumes` (the measurements: items 2, 3, 3b),
+:mod:`~hdfd_cli.models.hybrid_fit` (item 6) and :mod:`~hdfd_cli.models.hybrid_layers` (the
+learned stages); this module holds the config and the network and re-exports their names.
 """
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -68,33 +71,59 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hdfd_cli.color import srgb_to_linear
 from hdfd_cli.errors import InputError
-from hdfd_cli.models.networks import fp32_readout, no_autocast
-
-BLUR_LEVELS_PX: tuple[float, ...] = (
-    0.0,
-    1.0,
-    2.0,
-    3.0,
-    4.0,
-    5.0,
-    6.0,
-    7.0,
-    8.0,
-    9.0,
-    10.0,
-    12.0,
-    14.0,
-    16.0,
+from hdfd_cli.models.hybrid_fit import best_radius, fit_optics
+from hdfd_cli.models.hybrid_layers import (
+    REFINE_SCALE_PX,
+    Aggregation,
+    Conv3dAct,
+    ConvAct,
+    FeatureExtractor,
+    GatedRefinement,
+    Refinement,
+    ResBlock,
 )
-"""Disk radii (px of the input image) of the evidence stack; larger blur saturates."""
-_EVIDENCE_WINDOW = 5  # window of the squared-difference sums, half-resolution px
-_LUMA = (0.2126, 0.7152, 0.0722)
-_NOISE_FLOOR = 1e-4  # texture energy floor (linear luminance squared)
-_REFINE_SCALE_PX = 32.0  # disparity feature scale of the refinement inputs
-_FIT_TRUNCATION_PX = 2.0  # radius residual beyond which a pixel counts as an outlier
-_FIT_PIXELS = 4000  # reliable pixels used by the optics fit (evenly subsampled)
+from hdfd_cli.models.hybrid_volumes import (
+    BLUR_LEVELS_PX,
+    BlurEvidence,
+    StereoHint,
+    blur_evidence,
+    correlation_volume,
+    disk_kernel,
+    evidence_volume,
+    hint_volume,
+    level_positions,
+    linear_luminance,
+    stereo_hint,
+)
+
+__all__ = [
+    "BLUR_LEVELS_PX",
+    "READOUT_NAMES",
+    "STRIDE",
+    "Aggregation",
+    "BlurEvidence",
+    "Conv3dAct",
+    "ConvAct",
+    "FeatureExtractor",
+    "GatedRefinement",
+    "HybridConfig",
+    "HybridNetwork",
+    "HybridOutput",
+    "Refinement",
+    "ResBlock",
+    "StereoHint",
+    "best_radius",
+    "blur_evidence",
+    "correlation_volume",
+    "disk_kernel",
+    "evidence_volume",
+    "fit_optics",
+    "hint_volume",
+    "level_positions",
+    "linear_luminance",
+    "stereo_hint",
+]
 
 
 @dataclass(frozen=True)
@@ -151,462 +180,11 @@ class HybridConfig:
 
 STRIDE = 32  # working-resolution pad multiple: 1/4 volume, two 3D stride-2 levels
 
+
 READOUT_NAMES: tuple[str, ...] = ("score", "residual", "gate")
 """Module names of the read-out convs: kept in fp32 in a bf16 inference copy and applied
 outside autocast, so scores, residuals and the gate keep fp32 precision (bf16 steps are
 0.25 px at 32-64 px of disparity)."""
-
-
-def _outside_autocast(func):
-    """Run a measurement (no learned weights) in fp32 whatever autocast region calls it."""
-
-    @functools.wraps(func)
-    def wrapper(*args, **kwargs):
-        with no_autocast("cpu"), no_autocast("cuda"):
-            return func(*args, **kwargs)
-
-    return wrapper
-
-
-def _in_dtype_of(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """`x` in the dtype of the module's first weight (bf16 copy or fp32), else unchanged.
-
-    Under autocast the weights stay fp32 and autocast casts per op, so nothing is changed.
-    """
-    if torch.is_autocast_enabled(x.device.type):
-        return x
-    weight = next(module.parameters())
-    return x if x.dtype == weight.dtype else x.to(weight.dtype)
-
-
-# ------------------------------------------------------------------------------ layers
-
-
-def _act() -> nn.Module:
-    return nn.LeakyReLU(0.1, inplace=True)
-
-
-class ConvAct(nn.Sequential):
-    """Conv2d (bias) -> LeakyReLU; 'same' padding for odd kernels (dilation aware)."""
-
-    def __init__(
-        self, c_in: int, c_out: int, kernel: int = 3, stride: int = 1, dilation: int = 1
-    ) -> None:
-        pad = dilation * (kernel // 2)
-        super().__init__(nn.Conv2d(c_in, c_out, kernel, stride, pad, dilation), _act())
-
-
-class ResBlock(nn.Module):
-    """Two 3×3 convs with a skip: (B, C, H, W) -> (B, C, H, W)."""
-
-    def __init__(self, channels: int, dilation: int = 1) -> None:
-        super().__init__()
-        self.conv1 = ConvAct(channels, channels, 3, dilation=dilation)
-        self.conv2 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation)
-        self.act = _act()
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.act(x + self.conv2(self.conv1(x)))
-
-
-class Conv3dAct(nn.Sequential):
-    """Conv3d 3×3×3 (bias) -> LeakyReLU over (B, C, D, H, W)."""
-
-    def __init__(self, c_in: int, c_out: int, stride: int = 1) -> None:
-        super().__init__(nn.Conv3d(c_in, c_out, 3, stride, 1), _act())
-
-
-class FeatureExtractor(nn.Module):
-    """Shared matching features: (B, 3, H, W) -> 1/2-res (B, F/2) and 1/4-res (B, F) maps."""
-
-    def __init__(self, features: int) -> None:
-        super().__init__()
-        half = features // 2
-        self.stem = nn.Sequential(ConvAct(3, half, 5, stride=2), ResBlock(half))
-        self.down = nn.Sequential(
-            ConvAct(half, features, 3, stride=2), ResBlock(features), ResBlock(features)
-        )
-        self.match = nn.Conv2d(features, features, 3, padding=1)
-
-    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        half = self.stem(_in_dtype_of(self, image))
-        return half, self.match(self.down(half))
-
-
-class Aggregation(nn.Module):
-    """3D hourglass over the fused volume: (B, C_in, D, h, w) -> (B, D, h, w) scores.
-
-    Only two 3×3×3 convs run at the volume's full resolution (entry and score); the context
-    comes from two stride-2 levels. channels_last_3d throughout (oneDNN's fast path on CPU).
-    """
-
-    def __init__(self, c_in: int, channels: int) -> None:
-        super().__init__()
-        c = channels
-        self.enter = Conv3dAct(c_in, c)
-        self.down1 = nn.Sequential(Conv3dAct(c, 2 * c, stride=2), Conv3dAct(2 * c, 2 * c))
-        self.down2 = nn.Sequential(Conv3dAct(2 * c, 2 * c, stride=2), Conv3dAct(2 * c, 2 * c))
-        self.up2 = Conv3dAct(2 * c, 2 * c)
-        self.up1 = nn.Conv3d(2 * c, c, 1)
-        self.score = nn.Conv3d(c, 1, 3, padding=1)
-
-    def forward(self, volume: torch.Tensor) -> torch.Tensor:
-        volume = _in_dtype_of(self.enter, volume)
-        x0 = self.enter(volume.contiguous(memory_format=torch.channels_last_3d))
-        x1 = self.down1(x0)
-        x2 = self.down2(x1)
-        x1 = x1 + self.up2(F.interpolate(x2, size=x1.shape[-3:], mode="trilinear"))
-        x0 = F.leaky_relu(
-            x0 + self.up1(F.interpolate(x1, size=x0.shape[-3:], mode="trilinear")), 0.1
-        )
-        return fp32_readout(self.score, x0)[:, 0]
-
-
-class Refinement(nn.Module):
-    """Residual disparity from (disparity, guide) maps: (B, 1+C, H, W) -> (B, 1, H, W) px."""
-
-    def __init__(self, c_guide: int, channels: int, dilations: tuple[int, ...]) -> None:
-        super().__init__()
-        self.enter = ConvAct(1 + c_guide, channels, 3)
-        self.blocks = nn.Sequential(*(ResBlock(channels, d) for d in dilations))
-        self.residual = nn.Conv2d(channels, 1, 3, padding=1)
-        nn.init.zeros_(self.residual.weight)
-        nn.init.zeros_(self.residual.bias)
-
-    def forward(self, disparity_px: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
-        return self._refine(disparity_px, guide)[0]
-
-    def _refine(
-        self, disparity_px: torch.Tensor, guide: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(refined disparity px, the features it was computed from)."""
-        x = torch.cat([disparity_px.float() / _REFINE_SCALE_PX, guide.float()], dim=1)
-        features = self.blocks(self.enter(_in_dtype_of(self.enter, x)))
-        residual = fp32_readout(self.residual, features)
-        return disparity_px.float() + _REFINE_SCALE_PX * residual, features
-
-
-class GatedRefinement(Refinement):
-    """Refinement that may also take a hint disparity where a learned gate trusts it.
-
-    ``out = r + σ(g)·valid·(hint − r)`` with ``r`` the refined disparity and ``g`` a 3×3 conv
-    of the refinement's features (zero weights, bias −2 at initialisation: the hint is
-    nearly ignored until training says otherwise).
-    """
-
-    def __init__(self, c_guide: int, channels: int, dilations: tuple[int, ...]) -> None:
-        super().__init__(c_guide, channels, dilations)
-        self.gate = nn.Conv2d(channels, 1, 3, padding=1)
-        nn.init.zeros_(self.gate.weight)
-        nn.init.constant_(self.gate.bias, -2.0)
-
-    def forward(
-        self,
-        disparity_px: torch.Tensor,
-        guide: torch.Tensor,
-        hint_px: torch.Tensor | None = None,
-        valid: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        refined, features = self._refine(disparity_px, guide)
-        if hint_px is None:
-            return refined
-        trust = torch.sigmoid(fp32_readout(self.gate, features)) * valid.float()
-        return refined + trust * (hint_px - refined)
-
-
-# ------------------------------------------------------------------ the two volumes
-
-
-def correlation_volume(
-    left: torch.Tensor, right: torch.Tensor, hypotheses: int, groups: int
-) -> torch.Tensor:
-    """Group-wise correlation: (B, C, h, w) ×2 -> (B, G, D, h, w); hypothesis i shifts i px.
-
-    Columns whose match ``x − i`` lies outside the right image get 0.
-    """
-    b, c, h, w = left.shape
-    volume = left.new_zeros(b, groups, hypotheses, h, w)
-    lg = left.view(b, groups, c // groups, h, w)
-    rg = right.view(b, groups, c // groups, h, w)
-    for i in range(min(hypotheses, w)):
-        volume[:, :, i, :, i:] = (lg[..., i:] * rg[..., : w - i]).mean(dim=2)
-    return volume
-
-
-@dataclass
-class StereoHint:
-    """OpenCV SGBM's disparity of the working-scale left view.
-
-    Attributes:
-        disparity_px: (B, 1, h, w) in working px (0 where invalid).
-        valid: (B, 1, h, w) 1 where SGBM found a unique, left-right consistent match.
-    """
-
-    disparity_px: torch.Tensor
-    valid: torch.Tensor
-
-
-@_outside_autocast
-@torch.no_grad()
-def stereo_hint(left: torch.Tensor, right: torch.Tensor, max_disparity_px: float) -> StereoHint:
-    """SGBM (the baseline's parameters, `hdfd_cli.sgbm`, no hole filling) on each item of a batch.
-
-    Args:
-        left, right: (B, 3, h, w) sRGB [0, 1] at the working scale.
-        max_disparity_px: largest disparity searched, px of these images.
-    """
-    import numpy as np
-
-    from hdfd_cli.sgbm import run_sgbm, sgbm_num_disparities, to_uint8
-
-    num_disparities = sgbm_num_disparities(max_disparity_px)
-    raws = []
-    for lv, rv in zip(left.detach().float().cpu(), right.detach().float().cpu()):
-        pair = (to_uint8(view.permute(1, 2, 0).numpy()) for view in (lv, rv))
-        raws.append(run_sgbm(*(np.ascontiguousarray(x) for x in pair), num_disparities))
-    raw = torch.from_numpy(np.stack(raws)[:, None].astype(np.float32)).to(left.device)
-    valid = (raw >= 0).to(torch.float32)
-    return StereoHint(raw.clamp(min=0.0) / 16.0 * valid, valid)
-
-
-@_outside_autocast
-def hint_volume(hint: StereoHint, hypotheses: int) -> torch.Tensor:
-    """SGBM's votes per hypothesis at 1/4 resolution: (B, 1, D, h/4, w/4) in [0, 1].
-
-    Hypothesis i (4·i working px) gets each valid pixel's tent weight
-    ``max(0, 1 − |d/4 − i|)``, averaged over the 4×4 block (h, w multiples of 4).
-    """
-    steps = torch.arange(hypotheses, dtype=torch.float32, device=hint.valid.device)
-    tent = (1.0 - (hint.disparity_px / 4.0 - steps.view(1, -1, 1, 1)).abs()).clamp(min=0.0)
-    return F.avg_pool2d(tent * hint.valid, 4)[:, None]
-
-
-def linear_luminance(srgb: torch.Tensor) -> torch.Tensor:
-    """(B, 3, H, W) sRGB [0, 1] -> (B, 1, H, W) linear luminance."""
-    lin = srgb_to_linear(srgb.float())
-    weights = lin.new_tensor(_LUMA).view(1, 3, 1, 1)
-    return (lin * weights).sum(dim=1, keepdim=True)
-
-
-def disk_kernel(radius_px: float, oversample: int = 8) -> torch.Tensor:
-    """Normalised uniform disk of a radius (px), pixel coverage by oversampling: (k, k)."""
-    half = int(math.ceil(radius_px))
-    size = 2 * half + 1
-    if radius_px < 0.5:
-        kernel = torch.zeros(size, size)
-        kernel[half, half] = 1.0
-        return kernel
-    steps = (torch.arange(size * oversample, dtype=torch.float64) + 0.5) / oversample - half - 0.5
-    yy, xx = torch.meshgrid(steps, steps, indexing="ij")
-    inside = (yy**2 + xx**2 <= radius_px**2).double()
-    kernel = inside.view(size, oversample, size, oversample).mean(dim=(1, 3))
-    return (kernel / kernel.sum()).float()
-
-
-def _box(x: torch.Tensor, size: int) -> torch.Tensor:
-    """Windowed mean over size×size (replicate borders), shape kept."""
-    pad = size // 2
-    return F.avg_pool2d(F.pad(x, (pad, pad, pad, pad), mode="replicate"), size, stride=1)
-
-
-@dataclass
-class BlurEvidence:
-    """Per-radius fit of the defocused image at half input resolution.
-
-    Attributes:
-        log_error: (B, L, h2, w2) log of the normalised windowed squared error per radius
-            ``BLUR_LEVELS_PX[l]`` minus its minimum over radii (0 at the best radius).
-        texture: (B, 1, h2, w2) log texture energy of the all-focus left (reliability).
-    """
-
-    log_error: torch.Tensor
-    texture: torch.Tensor
-
-
-@_outside_autocast
-@torch.no_grad()
-def blur_evidence(left: torch.Tensor, defocus: torch.Tensor) -> BlurEvidence:
-    """How well each disk radius explains the defocused image, per pixel.
-
-    Args:
-        left, defocus: (B, 3, H, W) sRGB [0, 1] (all-focus left and defocused left).
-    """
-    lum_left = F.avg_pool2d(linear_luminance(left), 2, ceil_mode=True)
-    lum_defocus = F.avg_pool2d(linear_luminance(defocus), 2, ceil_mode=True)
-    energy = _box((lum_left - _box(lum_left, _EVIDENCE_WINDOW)) ** 2, _EVIDENCE_WINDOW) + _box(
-        (lum_defocus - _box(lum_defocus, _EVIDENCE_WINDOW)) ** 2, _EVIDENCE_WINDOW
-    )
-    errors = []
-    for radius_px in BLUR_LEVELS_PX:
-        kernel = disk_kernel(radius_px / 2.0).to(lum_left)
-        pad = kernel.shape[-1] // 2
-        blurred = F.conv2d(
-            F.pad(lum_left, (pad, pad, pad, pad), mode="replicate"), kernel[None, None]
-        )
-        errors.append(_box((blurred - lum_defocus) ** 2, _EVIDENCE_WINDOW))
-    error = torch.log(torch.cat(errors, dim=1) / (energy + _NOISE_FLOOR) + 1e-3)
-    log_error = error - error.amin(dim=1, keepdim=True)
-    return BlurEvidence(log_error, torch.log(energy + _NOISE_FLOOR))
-
-
-def level_positions(radius_px: torch.Tensor) -> torch.Tensor:
-    """Fractional index into `BLUR_LEVELS_PX` of radii (any shape), clamped to the stack."""
-    levels = radius_px.new_tensor(BLUR_LEVELS_PX)
-    r = radius_px.clamp(0.0, float(levels[-1]))
-    upper = torch.searchsorted(levels, r.contiguous()).clamp(1, len(levels) - 1)
-    lo, hi = levels[upper - 1], levels[upper]
-    return (upper - 1).to(r.dtype) + (r - lo) / (hi - lo)
-
-
-@_outside_autocast
-def evidence_volume(
-    evidence: BlurEvidence,
-    disparities_px: torch.Tensor,
-    optics: torch.Tensor,
-    size_hw: tuple[int, int],
-) -> torch.Tensor:
-    """The evidence at each hypothesis's predicted radius: (B, 3, D, h, w).
-
-    Args:
-        evidence: from `blur_evidence`.
-        disparities_px: (D,) hypotheses in input px.
-        optics: (B, 2) (d_f px, K); rows with NaN give zeros (no evidence).
-        size_hw: the volume's (h, w).
-
-    Returns:
-        channels: evidence (log error ratio), predicted radius / 16 px, availability mask,
-        texture (always present: says where the evidence can be trusted).
-    """
-    b = optics.shape[0]
-    log_error = F.interpolate(evidence.log_error, size=size_hw, mode="area")
-    known = torch.isfinite(optics).all(dim=1)
-    safe = torch.where(known[:, None], optics, torch.zeros_like(optics))
-    radius_px = safe[:, 1:2] * (disparities_px[None, :] - safe[:, 0:1]).abs()  # (B, D)
-    position = level_positions(radius_px)
-    lower = position.floor().long().clamp(max=len(BLUR_LEVELS_PX) - 2)
-    frac = (position - lower.to(position.dtype))[..., None, None]
-    pick = lambda idx: torch.gather(  # noqa: E731
-        log_error, 1, idx[..., None, None].expand(-1, -1, *size_hw)
-    )
-    values = pick(lower) * (1 - frac) + pick(lower + 1) * frac  # (B, D, h, w)
-    mask = known.to(values.dtype).view(b, 1, 1, 1).expand_as(values)
-    radius = (radius_px / BLUR_LEVELS_PX[-1]).clamp(max=2.0)[..., None, None].expand_as(values)
-    texture = F.interpolate((evidence.texture + 6.0) / 3.0, size=size_hw, mode="area")
-    return torch.stack([values * mask, radius * mask, mask, texture.expand_as(values)], dim=1)
-
-
-# ----------------------------------------------------------------------- optics fit
-
-
-@_outside_autocast
-@torch.no_grad()
-def best_radius(evidence: BlurEvidence) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-pixel best-fitting blur radius and its reliability at half input resolution.
-
-    Returns:
-        radius_px (B, 1, h2, w2) in input px (parabolic sub-level fit), and a boolean mask of
-        pixels that are textured, not saturated at the stack's end, and have a clear minimum.
-    """
-    err = evidence.log_error
-    index = err.argmin(dim=1, keepdim=True)
-    levels = err.new_tensor(BLUR_LEVELS_PX)
-    last = len(BLUR_LEVELS_PX) - 1
-    lo = torch.gather(err, 1, (index - 1).clamp(min=0))
-    hi = torch.gather(err, 1, (index + 1).clamp(max=last))
-    curvature = (lo + hi).clamp(min=1e-6)
-    offset = ((lo - hi) / (2 * curvature)).clamp(-0.5, 0.5)
-    step = torch.where(
-        offset < 0,
-        levels[index.clamp(min=1)] - levels[(index - 1).clamp(min=0)],
-        levels[(index + 1).clamp(max=last)] - levels[index],
-    )
-    radius = levels[index] + offset * step
-    sharp = err.mean(dim=1, keepdim=True) > 0.7
-    inner = (index > 0) | (hi > 0.2)
-    textured = evidence.texture > evidence.texture.flatten(1).median(dim=1).values.view(-1, 1, 1, 1)
-    return radius, sharp & textured & inner & (index < last)
-
-
-@_outside_autocast
-@torch.no_grad()
-def fit_optics(
-    evidence: BlurEvidence,
-    disparity_px: torch.Tensor,
-    known: torch.Tensor | None = None,
-    candidates: int = 97,
-) -> torch.Tensor:
-    """Fit ``r = K·|d − d_f|`` per sample from blur radii and a stereo disparity.
-
-    Args:
-        evidence: from `blur_evidence` (half input resolution).
-        disparity_px: (B, 1, H, W) stereo estimate, input px.
-        known: (B, 2) optics with NaN where unknown; a known K is kept fixed in the fit.
-        candidates: focus disparities tried over each sample's disparity range.
-
-    Returns:
-        (B, 2) (d_f px, K); NaN where fewer than 64 reliable pixels were found.
-    """
-    radius, reliable = best_radius(evidence)
-    d_half = F.interpolate(disparity_px.float(), size=radius.shape[-2:], mode="area")
-    out = torch.full((radius.shape[0], 2), float("nan"))
-    for b in range(radius.shape[0]):
-        keep = reliable[b, 0] & torch.isfinite(d_half[b, 0])
-        r, d = radius[b, 0][keep], d_half[b, 0][keep]
-        if r.numel() < 64:
-            continue
-        fixed_k = None
-        if known is not None and bool(torch.isfinite(known[b, 1])):
-            fixed_k = float(known[b, 1])
-        out[b] = _fit_focus_and_slope(r, d, candidates, fixed_k)
-    return out
-
-
-def _depth_balance(disparity_px: torch.Tensor, lo: float, span: float, bins: int = 24):
-    """Per-pixel weights (summing to 1) of 1/sqrt(pixels in the disparity bin), so that a
-    dominant plane does not fit the two-parameter model on its own (one depth fixes
-    nothing) while a few stray pixels at a rare depth do not either."""
-    index = ((disparity_px - lo) / span * bins).long().clamp(0, bins - 1)
-    counts = torch.bincount(index, minlength=bins).float()
-    weight = counts[index].rsqrt()
-    return weight / weight.sum()
-
-
-def _fit_focus_and_slope(
-    radius_px: torch.Tensor,
-    disparity_px: torch.Tensor,
-    candidates: int,
-    fixed_k: float | None = None,
-) -> torch.Tensor:
-    """A grid search over (d_f, K) of the truncated-L1 radius residual (one scale for every
-    candidate, so a flat, wrong fit cannot win by being loose), then a local least-squares
-    polish of K on the inliers. A known K stays fixed."""
-    if radius_px.numel() > _FIT_PIXELS:
-        pick = torch.linspace(0, radius_px.numel() - 1, _FIT_PIXELS).long()
-        radius_px, disparity_px = radius_px[pick], disparity_px[pick]
-    lo, hi = float(torch.quantile(disparity_px, 0.01)), float(torch.quantile(disparity_px, 0.99))
-    span = max(hi - lo, 1.0)  # the focus plane may lie outside the scene (e.g. at infinity)
-    focus = torch.linspace(max(0.0, lo - 0.5 * span), hi + 0.5 * span, candidates)
-    slopes = (
-        torch.tensor([fixed_k])
-        if fixed_k is not None
-        else torch.logspace(math.log10(0.01), math.log10(1.5), 64)
-    )
-    x = (disparity_px[None, :] - focus[:, None]).abs()  # (F, N)
-    residual = (radius_px[None, None, :] - slopes[None, :, None] * x[:, None, :]).abs()
-    weight = _depth_balance(disparity_px, lo, span)
-    cost = (residual.clamp(max=_FIT_TRUNCATION_PX) * weight).sum(dim=2)  # (F, S)
-    best = int(cost.argmin())
-    f_best, s_best = divmod(best, len(slopes))
-    slope = float(slopes[s_best])
-    if fixed_k is None:
-        xb = x[f_best]
-        inlier = residual[f_best, s_best] < 0.5 * _FIT_TRUNCATION_PX
-        if int(inlier.sum()) > 16:
-            slope = float((xb[inlier] * radius_px[inlier]).sum() / (xb[inlier] ** 2).sum())
-    return torch.tensor([float(focus[f_best]), max(slope, 0.0)])
-
-
-# ------------------------------------------------------------------------ the network
 
 
 class HybridOutput(NamedTuple):
@@ -635,7 +213,7 @@ class HybridNetwork(nn.Module):
     readout_names = READOUT_NAMES
     fp32_inputs = True
     """Images stay fp32 in a bf16 copy: the blur evidence and SGBM measure them in fp32,
-    and each learned stage casts its own input (`_in_dtype_of`)."""
+    and each learned stage casts its own input (`in_dtype_of`)."""
 
     def __init__(self, config: HybridConfig) -> None:
         super().__init__()
@@ -793,9 +371,7 @@ class _Stages:
             return [coarse, middle, net.refine_full(middle, self.left.float())]
         hint_px, valid = self.hint_full
         discrepancy = ((hint_px - middle).abs() / 4.0).clamp(max=4.0) * valid
-        guide = torch.cat(
-            [self.left.float(), hint_px / _REFINE_SCALE_PX, valid, discrepancy], dim=1
-        )
+        guide = torch.cat([self.left.float(), hint_px / REFINE_SCALE_PX, valid, discrepancy], dim=1)
         return [coarse, middle, net.refine_full(middle, guide, hint_px, valid)]
 
     def _hint_half(self) -> list[torch.Tensor]:
@@ -803,7 +379,7 @@ class _Stages:
         votes = F.avg_pool2d(self.hint.disparity_px * self.hint.valid, 2)
         valid = F.avg_pool2d(self.hint.valid, 2)
         disparity = votes / valid.clamp(min=1e-6) / 2.0
-        return [(disparity / _REFINE_SCALE_PX).to(self.half), valid.to(self.half)]
+        return [(disparity / REFINE_SCALE_PX).to(self.half), valid.to(self.half)]
 
     def _hint_full(self, ratio: float) -> tuple[torch.Tensor, torch.Tensor]:
         """The hint at the input's resolution: (disparity in input px, valid in {0, 1})."""
