@@ -121,9 +121,8 @@ def _origins(optics: Optics) -> tuple[str | None, str | None]:
     """The origin of d_f and of K (None: unknown), from ``source``."""
     parts = optics.source.split("+")
     known = (optics.focus_disparity_px is not None, optics.k is not None)
-    if len(parts) == 2:
-        return tuple(p if ok else None for p, ok in zip(parts, known))
-    return tuple(parts[0] if ok else None for ok in known)
+    focus_origin, k_origin = parts if len(parts) == 2 else (parts[0], parts[0])
+    return (focus_origin if known[0] else None, k_origin if known[1] else None)
 
 
 def _join(origins) -> str:
@@ -203,7 +202,8 @@ def resolve_optics(
         return Optics()
     recorded = optics_from_meta(dict(meta or {})).tolist()
     given = (override.focus_disparity_px, override.aperture_k)
-    values, origins = [], []
+    values: list[float | None] = []
+    origins: list[str | None] = []
     for flag, stored in zip(given, recorded):
         if flag is not None:
             values.append(float(np.float32(flag)))

@@ -92,7 +92,7 @@ def load_triplet(
     matching = match_exposure_first and "defocus" in wanted
     if matching and "left" not in wanted:
         wanted.append("left")
-    paths = {n: io.find_image(folder, n) for n in wanted}
+    found = {n: io.find_image(folder, n) for n in wanted}
     triplet = io.read_triplet(
         folder,
         images=wanted,
@@ -100,6 +100,7 @@ def load_triplet(
         read_disparity=need_disparity,
         ground_truth_px=ground_truth_px,
     )
+    paths = {n: p for n, p in found.items() if p is not None}  # read_triplet found them all
     linear = tuple(n for n in wanted if paths[n].suffix.lower() in io.RAW_SUFFIXES)
     images = {n: triplet.image(n) for n in wanted}
     fit = None

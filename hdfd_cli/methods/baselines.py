@@ -26,13 +26,17 @@ OpenCV StereoSGBM, as run here (:class:`SGBMBaseline`):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 
 from hdfd_cli.choices import BASELINES as BASELINES
 from hdfd_cli.errors import InputError
+
+if TYPE_CHECKING:
+    from hdfd_cli.optics import Optics
 from hdfd_cli.sgbm import fill_holes_background as fill_holes_background
 from hdfd_cli.sgbm import run_sgbm as run_sgbm
 from hdfd_cli.sgbm import sgbm_num_disparities as sgbm_num_disparities
@@ -43,8 +47,10 @@ DEFAULT_MAX_DISPARITY_PX = 127.0
 
 
 class Method(Protocol):
-    """What ``hdfd evaluate`` scores: a model or a baseline."""
+    """What ``hdfd evaluate`` scores: a model or a baseline (each a dataclass, so that a copy
+    under another name is ``dataclasses.replace(method, name=...)``)."""
 
+    __dataclass_fields__: ClassVar[dict[str, Any]]
     name: str
     inputs: tuple[str, ...]
 
@@ -54,6 +60,19 @@ class Method(Protocol):
 
     def describe(self) -> dict[str, Any]:
         """JSON-ready parameters for reports."""
+        ...
+
+
+class OpticsMethod(Method, Protocol):
+    """A method that takes each triplet's optics (``uses_optics`` true): the hybrid network,
+    the classical hybrid."""
+
+    uses_optics: bool
+
+    def predict_with_optics(
+        self, batch: Sequence[dict[str, Any]], optics: list[Optics]
+    ) -> list[tuple[np.ndarray, Optics | None]]:
+        """One disparity per triplet, with the optics the method used."""
         ...
 
 

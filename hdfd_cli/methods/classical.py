@@ -183,7 +183,7 @@ def _shifted(x: np.ndarray, dy: int, dx: int) -> np.ndarray:
     if dy == 0 and dx == 0:
         return x
     h, w = x.shape
-    m = np.float32([[1, 0, dx], [0, 1, dy]])
+    m: np.ndarray = np.float32([[1, 0, dx], [0, 1, dy]])  # type: ignore[arg-type, assignment]  # numpy stubs: float32(sequence) is an array
     return cv2.warpAffine(x, m, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
 
 
@@ -446,7 +446,7 @@ def optics_known(optics: Any) -> bool:
     if optics is not None and not isinstance(optics, Optics) and np.size(optics) != 2:
         return False
     known = Optics.from_array(optics)
-    return known.complete and known.k > 0
+    return known.complete and known.k > 0  # type: ignore[operator]  # Optics.complete: neither value is None (annotations only here)
 
 
 def cost_volume(
@@ -462,7 +462,7 @@ def cost_volume(
         lam = config.blur_weight * blur_tex * (1 + config.baseline_gain * (1 - stereo_tex))
         known = Optics.from_array(optics)
         focus_px, k = known.focus_disparity_px, known.k
-        cost += lam[..., None] * blur_cost(left, images["defocus"], num_disp, focus_px, k, config)
+        cost += lam[..., None] * blur_cost(left, images["defocus"], num_disp, focus_px, k, config)  # type: ignore[arg-type]  # Optics.complete: neither value is None (annotations only here)
     if config.sgbm_prior > 0:
         cost += np.float32(config.sgbm_prior) * sgbm_prior_cost(
             left, right, num_disp, config.prior_tau_px
@@ -557,7 +557,7 @@ class ClassicalHybrid:
     ) -> list[tuple[np.ndarray, Optics | None]]:
         """One disparity per triplet with its optics, and the optics used (the given ones
         when the blur term ran; ``off`` when it could not)."""
-        out = []
+        out: list[tuple[np.ndarray, Optics | None]] = []
         for images, given in zip(batch, optics):
             given = given or Optics()
             disparity_px = self.predict({**images, OPTICS_KEY: given.as_array()})

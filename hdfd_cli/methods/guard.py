@@ -120,7 +120,7 @@ class GuardResult:
 
 def _gray(rgb: np.ndarray) -> np.ndarray:
     """(H, W, 3) -> (H, W) float32 weighted sum of the channels (encoding kept)."""
-    return (np.asarray(rgb, np.float32) @ np.float32(_LUMA)).astype(np.float32)
+    return (np.asarray(rgb, np.float32) @ np.float32(_LUMA)).astype(np.float32)  # type: ignore[operator, arg-type]  # numpy stubs: float32(sequence) is an array
 
 
 def measure_shift_px(left: np.ndarray, defocus: np.ndarray) -> tuple[float, float] | None:
@@ -157,7 +157,7 @@ def _refine_shift(
         return shift
     dx, dy = shift
     for _ in range(steps):
-        matrix = np.float32([[1.0, 0.0, dx], [0.0, 1.0, dy]])
+        matrix: np.ndarray = np.float32([[1.0, 0.0, dx], [0.0, 1.0, dy]])  # type: ignore[arg-type, assignment]  # numpy stubs: float32(sequence) is an array
         moved = cv2.warpAffine(
             b,
             matrix,
@@ -209,10 +209,10 @@ def align_defocus(left: np.ndarray, defocus: np.ndarray) -> tuple[np.ndarray, De
 
     from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 
-    out = np.asarray(defocus, np.float32)
+    out: np.ndarray = np.asarray(defocus, np.float32)
     shift = measure_shift_px(left, out) or (0.0, 0.0)
     if max(abs(shift[0]), abs(shift[1])) >= 0.1:
-        matrix = np.float32([[1.0, 0.0, -shift[0]], [0.0, 1.0, -shift[1]]])
+        matrix: np.ndarray = np.float32([[1.0, 0.0, -shift[0]], [0.0, 1.0, -shift[1]]])  # type: ignore[arg-type, assignment]  # numpy stubs: float32(sequence) is an array
         out = cv2.warpAffine(
             np.ascontiguousarray(out),
             matrix,
@@ -319,7 +319,7 @@ def blur_costs(left: np.ndarray, defocus: np.ndarray) -> BlurCosts:
         blurred = cv2.filter2D(a, -1, kernel, borderType=cv2.BORDER_REPLICATE)
         costs.append(_box((detail(blurred) - b_detail) ** 2, BLUR_WINDOW_PX) / energy)
     cost = np.stack(costs).astype(np.float32)
-    return BlurCosts(cost - cost.min(axis=0, keepdims=True), np.float32(BLUR_LEVELS_PX))
+    return BlurCosts(cost - cost.min(axis=0, keepdims=True), np.float32(BLUR_LEVELS_PX))  # type: ignore[arg-type]  # numpy stubs: float32(sequence) is an array
 
 
 def _radius_px(disparity_px: np.ndarray, optics: np.ndarray) -> np.ndarray:

@@ -22,13 +22,13 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
 from hdfd_cli import io
 from hdfd_cli.errors import CheckpointError, HdfdError, InputError
-from hdfd_cli.methods.baselines import Method
+from hdfd_cli.methods.baselines import Method, OpticsMethod
 from hdfd_cli.models.names import DEFAULT_MODEL as DEFAULT_MODEL
 from hdfd_cli.models.names import SHIPPED_INDEX
 from hdfd_cli.optics import OPTICS_KEY as OPTICS_KEY
@@ -516,5 +516,6 @@ def method_predict_with_optics(
     """:func:`method_batch_predict` with each triplet's optics given, and the optics used
     returned with its disparity (None for a method that takes no optics)."""
     if getattr(method, "uses_optics", False):
-        return method.predict_with_optics(batch, [o or Optics() for o in optics])
+        with_optics = cast(OpticsMethod, method)
+        return with_optics.predict_with_optics(batch, [o or Optics() for o in optics])
     return [(d, None) for d in method_batch_predict(method, batch)]

@@ -5,13 +5,11 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from torch import nn
-
 from hdfd_cli.errors import InputError
 from hdfd_cli.models.hybrid import STRIDE as HYBRID_STRIDE
 from hdfd_cli.models.hybrid import HybridConfig, HybridNetwork
 from hdfd_cli.models.names import ARCH_SPECS, ARCHS, INPUTS, PRESETS, default_preset
-from hdfd_cli.models.networks import FusionNetwork, NetConfig, SubNetwork
+from hdfd_cli.models.networks import FusionNetwork, NetConfig, SubNetwork, ZooNetwork
 
 __all__ = [
     "ARCHS",
@@ -110,7 +108,7 @@ def _check_option_type(name: str, value: Any, default: Any) -> None:
         )
 
 
-def build_model(arch: str, preset: str | None = None, **overrides: Any) -> nn.Module:
+def build_model(arch: str, preset: str | None = None, **overrides: Any) -> ZooNetwork:
     """A freshly initialised network (train mode) of one architecture.
 
     Args:
@@ -133,11 +131,11 @@ def build_model(arch: str, preset: str | None = None, **overrides: Any) -> nn.Mo
     preset = preset or default_preset(arch)
     config = preset_config(preset, arch, **overrides)
     if ARCH_SPECS[arch].family == "hybrid":
-        model: nn.Module = HybridNetwork(config)
+        model: ZooNetwork = HybridNetwork(config)
         model.arch, model.preset, model.stride = arch, preset, HYBRID_STRIDE
         return model
     if arch in _FUSION_MODE:
-        model: nn.Module = FusionNetwork(config, _FUSION_MODE[arch])
+        model = FusionNetwork(config, _FUSION_MODE[arch])
     else:
         model = SubNetwork(config, INPUTS[arch])  # type: ignore[arg-type]
     model.arch = arch

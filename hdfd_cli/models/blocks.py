@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import os
+from typing import cast
 
 import torch
 import torch.nn.functional as F
@@ -310,6 +311,11 @@ class DeconvBNAct(nn.Sequential):
             FastPReLU(c_out, init=PRELU_INIT),
         )
 
+    @property
+    def out_channels(self) -> int:
+        """Channels of the output (the deconvolution's)."""
+        return cast(nn.ConvTranspose2d, self[0]).out_channels
+
     def can_write_into(self, x: torch.Tensor) -> bool:
         """Whether `forward_into` applies: phase path, no autograd, BN folded or in eval."""
         bn = self[1]
@@ -329,12 +335,16 @@ class DeconvBNAct(nn.Sequential):
         H <= 2h, W <= 2w, any dtype/layout. Returns `out`.
         """
         deconv, bn, act = self
+        # The layers `__init__` built (a BN folded away by `fold_batchnorm` is an Identity).
+        deconv, act = cast(nn.ConvTranspose2d, deconv), cast(nn.PReLU, act)
         phases = phase_maps(x, deconv.weight, deconv.bias)
         if isinstance(bn, nn.BatchNorm2d):
+            # nn.BatchNorm2d(c_out) tracks running statistics: neither buffer is None.
+            mean, var = cast(torch.Tensor, bn.running_mean), cast(torch.Tensor, bn.running_var)
             phases = F.batch_norm(
                 phases,
-                bn.running_mean.repeat(4),
-                bn.running_var.repeat(4),
+                mean.repeat(4),
+                var.repeat(4),
                 bn.weight.repeat(4),
                 bn.bias.repeat(4),
                 False,

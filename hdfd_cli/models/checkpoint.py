@@ -32,6 +32,7 @@ from hdfd_cli import __version__
 from hdfd_cli.errors import CheckpointError
 from hdfd_cli.io import atomic_path
 from hdfd_cli.models import ARCHS, build_model, config_to_dict
+from hdfd_cli.models.networks import ZooNetwork
 
 logger = logging.getLogger(__name__)
 
@@ -306,7 +307,7 @@ def _stored_config(arch: str, stored: Mapping[str, Any]) -> dict[str, Any]:
     return {**defaults, **stored}
 
 
-def _build_from_payload(path: Path, payload: dict[str, Any]) -> nn.Module:
+def _build_from_payload(path: Path, payload: dict[str, Any]) -> ZooNetwork:
     """The network described by a validated payload, with its weights loaded."""
     from hdfd_cli.errors import InputError
     from hdfd_cli.models.names import default_preset
@@ -348,7 +349,7 @@ def _read_payload(path: Path, map_location: Any) -> dict[str, Any]:
 
 def load_checkpoint(
     path: str | Path, map_location: Any = "cpu"
-) -> tuple[nn.Module, dict[str, Any]]:
+) -> tuple[ZooNetwork, dict[str, Any]]:
     """Load a checkpoint written by `save_checkpoint` without running any code from it.
 
     Args:

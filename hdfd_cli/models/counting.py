@@ -12,9 +12,12 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+from typing import cast
 
 import torch
 from torch import nn
+
+from hdfd_cli.models.networks import ZooNetwork
 
 
 def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:
@@ -54,7 +57,8 @@ def _channels(module: nn.Module) -> tuple[int, int]:
     """(input, output) channel count of a counted layer."""
     if isinstance(module, nn.Linear):
         return module.in_features, module.out_features
-    return module.in_channels, module.out_channels
+    conv = cast(nn.Conv2d | nn.Conv3d | nn.ConvTranspose2d, module)  # the rest of _COUNTED
+    return conv.in_channels, conv.out_channels
 
 
 class _ShapeOnly(nn.Module):
@@ -67,13 +71,14 @@ class _ShapeOnly(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Zeros of the layer's output shape; appends (name, in numel/ch, out numel/ch)."""
         layer = self.layer
+        padding = cast(tuple[int, ...], layer.padding)  # numeric: the zoo pads by size
         sizes = []
         for axis in (0, 1):
             n, k, s, p, d = (
                 x.shape[2 + axis],
                 layer.kernel_size[axis],
                 layer.stride[axis],
-                layer.padding[axis],
+                padding[axis],
                 layer.dilation[axis],
             )
             if isinstance(layer, nn.ConvTranspose2d):
@@ -110,20 +115,21 @@ def _probe_calls(model: nn.Module, height: int, width: int, batch: int) -> list 
     probe = build_model(arch, "paper", **fields).eval()
     names = {n for n, m in model.named_modules() if isinstance(m, _COUNTED)}
     layers = {n: m for n, m in probe.named_modules() if isinstance(m, _COUNTED)}
-    if names != set(layers) or any(isinstance(m, nn.Linear) for m in layers.values()):
+    planar = (nn.Conv2d, nn.ConvTranspose2d)  # what _ShapeOnly stands in for
+    if names != set(layers) or not all(isinstance(m, planar) for m in layers.values()):
         return None
     calls: list[tuple[str, int, int]] = []
     for name, layer in layers.items():
         parent_name, _, attr = name.rpartition(".")
         parent = probe.get_submodule(parent_name) if parent_name else probe
-        setattr(parent, attr, _ShapeOnly(layer, name, calls))
+        setattr(parent, attr, _ShapeOnly(cast(nn.Conv2d | nn.ConvTranspose2d, layer), name, calls))
     images = {n: torch.zeros(batch, 3, height, width) for n in probe.input_names}
     with torch.no_grad():
         probe(images)
     return calls
 
 
-def _meta_calls(model: nn.Module, height: int, width: int, batch: int) -> list:
+def _meta_calls(model: ZooNetwork, height: int, width: int, batch: int) -> list:
     """(name, in numel/ch, out numel/ch) per counted call, running a meta-device copy (a CPU
     copy on zeros, with optics given, for networks that take optics)."""
     takes_optics = "optics" in getattr(model, "optional_inputs", ())
@@ -154,7 +160,7 @@ def _meta_calls(model: nn.Module, height: int, width: int, batch: int) -> list:
     return calls
 
 
-def count_macs(model: nn.Module, height: int, width: int, batch: int = 1) -> int:
+def count_macs(model: ZooNetwork, height: int, width: int, batch: int = 1) -> int:
     """MACs of one forward pass at exactly (height, width) (no padding applied).
 
     Networks from `build_model` are traced through a 1-channel probe of the same layout on the

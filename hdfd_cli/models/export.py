@@ -19,6 +19,7 @@ from torch import nn
 
 from hdfd_cli.errors import HdfdError
 from hdfd_cli.io import atomic_path
+from hdfd_cli.models.networks import ZooNetwork
 
 logger = logging.getLogger(__name__)
 
@@ -36,7 +37,7 @@ class FinalDisparity(nn.Module):
 
 
 def export_onnx(
-    model: nn.Module,
+    model: ZooNetwork,
     path: str | Path,
     height: int = 128,
     width: int = 128,

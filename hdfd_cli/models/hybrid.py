@@ -69,7 +69,6 @@ from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
-from torch import nn
 
 from hdfd_cli.errors import InputError
 from hdfd_cli.models.hybrid_fit import best_radius, fit_optics
@@ -96,6 +95,7 @@ from hdfd_cli.models.hybrid_volumes import (
     linear_luminance,
     stereo_hint,
 )
+from hdfd_cli.models.networks import ZooNetwork
 
 __all__ = [
     "BLUR_LEVELS_PX",
@@ -200,7 +200,7 @@ class HybridOutput(NamedTuple):
     estimated_optics: torch.Tensor | None = None
 
 
-class HybridNetwork(nn.Module):
+class HybridNetwork(ZooNetwork):
     """Stereo + defocus evidence volumes, 3D aggregation, soft-argmin, guided refinement.
 
     Attributes set by the registry: ``arch``, ``preset``, ``config``, ``stride``;
@@ -320,11 +320,12 @@ class _Stages:
             else:
                 empty = work_left.new_zeros(work_left.shape[0], 1, *work_left.shape[-2:])
                 found = StereoHint(empty, empty)
-            self.hint = StereoHint(F.pad(found.disparity_px, pad), F.pad(found.valid, pad))
+            hint = StereoHint(F.pad(found.disparity_px, pad), F.pad(found.valid, pad))
+            self.hint = hint
             # independent of the optics: built once, used by every volume run
-            self.hint_votes = hint_volume(self.hint, net.config.hypotheses).to(self.correlation)
-            self.hint_half = self._hint_half()
-            self.hint_full = self._hint_full(1.0 / self.scale)
+            self.hint_votes = hint_volume(hint, net.config.hypotheses).to(self.correlation)
+            self.hint_half = self._hint_half(hint)
+            self.hint_full = self._hint_full(hint, 1.0 / self.scale)
 
     def _to_working(self, image: torch.Tensor) -> torch.Tensor:
         if self.scale == 1.0:
@@ -374,18 +375,18 @@ class _Stages:
         guide = torch.cat([self.left.float(), hint_px / REFINE_SCALE_PX, valid, discrepancy], dim=1)
         return [coarse, middle, net.refine_full(middle, guide, hint_px, valid)]
 
-    def _hint_half(self) -> list[torch.Tensor]:
+    def _hint_half(self, hint: StereoHint) -> list[torch.Tensor]:
         """The hint at 1/2 working resolution: [disparity (half-res px) / 32, valid]."""
-        votes = F.avg_pool2d(self.hint.disparity_px * self.hint.valid, 2)
-        valid = F.avg_pool2d(self.hint.valid, 2)
+        votes = F.avg_pool2d(hint.disparity_px * hint.valid, 2)
+        valid = F.avg_pool2d(hint.valid, 2)
         disparity = votes / valid.clamp(min=1e-6) / 2.0
         return [(disparity / REFINE_SCALE_PX).to(self.half), valid.to(self.half)]
 
-    def _hint_full(self, ratio: float) -> tuple[torch.Tensor, torch.Tensor]:
+    def _hint_full(self, hint: StereoHint, ratio: float) -> tuple[torch.Tensor, torch.Tensor]:
         """The hint at the input's resolution: (disparity in input px, valid in {0, 1})."""
         work_h, work_w = self.work_hw
-        disparity = self.hint.disparity_px[..., :work_h, :work_w]
-        valid = self.hint.valid[..., :work_h, :work_w]
+        disparity = hint.disparity_px[..., :work_h, :work_w]
+        valid = hint.valid[..., :work_h, :work_w]
         if self.scale == 1.0:
             return disparity, valid
         up = F.interpolate(disparity, size=self.size_hw, mode="nearest") * ratio

@@ -6,6 +6,8 @@ the two refinements (the last one gated by the stereo hint); see
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -115,7 +117,7 @@ class Refinement(nn.Module):
         self.blocks = nn.Sequential(*(ResBlock(channels, d) for d in dilations))
         self.residual = nn.Conv2d(channels, 1, 3, padding=1)
         nn.init.zeros_(self.residual.weight)
-        nn.init.zeros_(self.residual.bias)
+        nn.init.zeros_(cast(torch.Tensor, self.residual.bias))  # built with a bias
 
     def forward(self, disparity_px: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
         return self._refine(disparity_px, guide)[0]
@@ -142,7 +144,7 @@ class GatedRefinement(Refinement):
         super().__init__(c_guide, channels, dilations)
         self.gate = nn.Conv2d(channels, 1, 3, padding=1)
         nn.init.zeros_(self.gate.weight)
-        nn.init.constant_(self.gate.bias, -2.0)
+        nn.init.constant_(cast(torch.Tensor, self.gate.bias), -2.0)  # built with a bias
 
     def forward(
         self,
@@ -154,5 +156,7 @@ class GatedRefinement(Refinement):
         refined, features = self._refine(disparity_px, guide)
         if hint_px is None:
             return refined
+        if valid is None:
+            raise ValueError("GatedRefinement: a hint needs its valid mask")
         trust = torch.sigmoid(fp32_readout(self.gate, features)) * valid.float()
         return refined + trust * (hint_px - refined)

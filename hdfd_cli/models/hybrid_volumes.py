@@ -101,7 +101,8 @@ def stereo_hint(left: torch.Tensor, right: torch.Tensor, max_disparity_px: float
     raws = []
     for lv, rv in zip(left.detach().float().cpu(), right.detach().float().cpu()):
         pair = (to_uint8(view.permute(1, 2, 0).numpy()) for view in (lv, rv))
-        raws.append(run_sgbm(*(np.ascontiguousarray(x) for x in pair), num_disparities))
+        left_u8, right_u8 = (np.ascontiguousarray(x) for x in pair)
+        raws.append(run_sgbm(left_u8, right_u8, num_disparities))
     raw = torch.from_numpy(np.stack(raws)[:, None].astype(np.float32)).to(left.device)
     valid = (raw >= 0).to(torch.float32)
     return StereoHint(raw.clamp(min=0.0) / 16.0 * valid, valid)

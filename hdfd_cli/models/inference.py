@@ -12,7 +12,7 @@ import logging
 import weakref
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar, cast
 
 import torch
 import torch.nn.functional as F
@@ -21,7 +21,7 @@ from torch import nn
 from hdfd_cli.errors import InputError
 from hdfd_cli.models.names import PRECISIONS as PRECISIONS
 from hdfd_cli.models.names import bf16_verified_archs
-from hdfd_cli.models.networks import split_inputs
+from hdfd_cli.models.networks import ZooNetwork, split_inputs
 from hdfd_cli.optics import OPTICS_KEY
 
 logger = logging.getLogger(__name__)
@@ -90,9 +90,15 @@ def precision_choice(
 
 
 def _fold_bn(conv: nn.Conv2d | nn.ConvTranspose2d, bn: nn.BatchNorm2d) -> None:
-    """Fold eval-mode BN statistics into the preceding conv's weight and bias, in place."""
-    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
-    shift = bn.bias - bn.running_mean * scale
+    """Fold eval-mode BN statistics into the preceding conv's weight and bias, in place.
+
+    ``bn`` is affine and tracks running statistics (`fold_batchnorm` checks the latter; every
+    BN of the zoo is affine), so none of its four tensors is None.
+    """
+    weight, bias_bn = cast(torch.Tensor, bn.weight), cast(torch.Tensor, bn.bias)
+    mean, var = cast(torch.Tensor, bn.running_mean), cast(torch.Tensor, bn.running_var)
+    scale = weight / torch.sqrt(var + bn.eps)
+    shift = bias_bn - mean * scale
     with torch.no_grad():
         if isinstance(conv, nn.ConvTranspose2d):
             conv.weight.mul_(scale.view(1, -1, 1, 1))
@@ -102,19 +108,26 @@ def _fold_bn(conv: nn.Conv2d | nn.ConvTranspose2d, bn: nn.BatchNorm2d) -> None:
         conv.bias = nn.Parameter(bias.detach().clone())
 
 
-def fold_batchnorm(model: nn.Module) -> nn.Module:
+ModuleT = TypeVar("ModuleT", bound=nn.Module)
+
+
+def fold_batchnorm(model: ModuleT) -> ModuleT:
     """Replace every (conv, BN) pair inside an nn.Sequential by the folded conv (eval only)."""
     for seq in [m for m in model.modules() if isinstance(m, nn.Sequential)]:
         children = list(seq.named_children())
         for (_, first), (name, second) in zip(children, children[1:]):
-            foldable = isinstance(first, nn.Conv2d | nn.ConvTranspose2d) and first.groups == 1
-            if foldable and isinstance(second, nn.BatchNorm2d) and second.track_running_stats:
+            if (
+                isinstance(first, nn.Conv2d | nn.ConvTranspose2d)
+                and first.groups == 1
+                and isinstance(second, nn.BatchNorm2d)
+                and second.track_running_stats
+            ):
                 _fold_bn(first, second)
                 setattr(seq, name, nn.Identity())
     return model
 
 
-def to_channels_last(model: nn.Module) -> nn.Module:
+def to_channels_last(model: ModuleT) -> ModuleT:
     """4D weights to channels_last and 5D (Conv3d) weights to channels_last_3d, in place."""
     with torch.no_grad():
         for param in model.parameters():
@@ -126,8 +139,8 @@ def to_channels_last(model: nn.Module) -> nn.Module:
 
 
 def prepare_inference_model(
-    model: nn.Module, precision: str = "auto", device: torch.device | str | None = None
-) -> nn.Module:
+    model: ZooNetwork, precision: str = "auto", device: torch.device | str | None = None
+) -> ZooNetwork:
     """An eval-mode copy for fast inference; the original model is left untouched.
 
     BN is folded into the convs, weights and activations use channels_last (oneDNN/AMX on
@@ -155,10 +168,10 @@ def prepare_inference_model(
     return prepared
 
 
-_CACHE: weakref.WeakKeyDictionary[nn.Module, tuple[tuple, nn.Module]] = weakref.WeakKeyDictionary()
+_CACHE: weakref.WeakKeyDictionary[nn.Module, tuple[tuple, ZooNetwork]] = weakref.WeakKeyDictionary()
 
 
-def _cached_inference_model(model: nn.Module, precision: str, device: torch.device) -> nn.Module:
+def _cached_inference_model(model: ZooNetwork, precision: str, device: torch.device) -> ZooNetwork:
     """`prepare_inference_model`, reused while no parameter or buffer of `model` changed."""
     tensors = [*model.parameters(), *model.buffers()]
     key = (precision, str(device), tuple((id(t), t._version) for t in tensors))
@@ -214,7 +227,7 @@ def disparity_maps(output: Any) -> list[torch.Tensor]:
 
 
 def predict(
-    model: nn.Module,
+    model: ZooNetwork,
     images: Mapping[str, torch.Tensor],
     precision: str = "auto",
     **kwargs: Any,
@@ -225,7 +238,7 @@ def predict(
 
 
 def predict_with_optics(
-    model: nn.Module,
+    model: ZooNetwork,
     images: Mapping[str, torch.Tensor],
     precision: str = "auto",
     *,

@@ -43,6 +43,7 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -134,7 +135,7 @@ def no_autocast(device_type: str) -> contextlib.AbstractContextManager:
     return contextlib.nullcontext()
 
 
-def fp32_readout(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
+def fp32_readout(conv: nn.Conv2d | nn.Conv3d, x: torch.Tensor) -> torch.Tensor:
     """Apply a read-out conv in fp32, outside any autocast region. Shape as `conv`."""
     with no_autocast(x.device.type):
         return conv(x.float())
@@ -234,7 +235,7 @@ class Decoder(nn.Module):
         concatenation buffer, deconv2 straight into the fp32 read-out input (no crop copies,
         no separate up-cast). Same values as `forward`'s general path.
         """
-        d1, d2 = self.deconv1[0].out_channels, self.deconv2[0].out_channels
+        d1, d2 = self.deconv1.out_channels, self.deconv2.out_channels
         h2, w2 = halves[0].shape[-2:]
         fmt = layout_of(x)
         skip_channels = sum(h.shape[1] for h in halves)
@@ -265,7 +266,24 @@ def upsample_disparity(disparity_q: torch.Tensor, size: tuple[int, int]) -> torc
     return up[..., : size[0], : size[1]] * 4.0
 
 
-class SubNetwork(nn.Module):
+class ZooNetwork(nn.Module):
+    """What a network of the zoo carries besides its weights, declared for type checkers.
+
+    ``input_names`` (the images it reads) and ``config`` are set by the network itself;
+    ``arch``, ``preset`` and ``stride`` (the pad multiple of `predict`) by `build_model`;
+    ``precision`` on an inference copy. The class stores nothing itself: an attribute not set
+    yet is absent, as on any module (``getattr(model, "arch", None)``).
+    """
+
+    input_names: tuple[str, ...]
+    config: Any
+    arch: str
+    preset: str
+    stride: int
+    precision: str
+
+
+class SubNetwork(ZooNetwork):
     """HG-DfD-Net or HG-Stereo-Net: forward(inputs) -> [stack outputs..., final], px."""
 
     def __init__(self, config: NetConfig, input_names: tuple[str, str]) -> None:
@@ -292,7 +310,7 @@ class SubNetwork(nn.Module):
 FUSION_MODES = ("full", "first", "identity", "none")
 
 
-class FusionNetwork(nn.Module):
+class FusionNetwork(ZooNetwork):
     """HG-Fusion-Net and its ablations (see module docstring for `mode`).
 
     forward(inputs) -> [dfd_1, stereo_1, ..., dfd_n, stereo_n, final], each (B, 1, H, W) px.
