@@ -117,9 +117,9 @@ def test_bad_checkpoints_are_clear(tmp_path):
 
 
 def test_one_device_resolution_for_infer_and_train(monkeypatch):
-    from hdfd_cli.steps import train
+    from hdfd_cli.steps import train_setup  # where training resolves its device
 
-    assert train.resolve_device is methods.resolve_device
+    assert train_setup.resolve_device is methods.resolve_device
     assert methods.resolve_device("cpu", local_rank=3) == torch.device("cpu")
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     assert methods.resolve_device("auto", local_rank=1) == torch.device("cpu")
