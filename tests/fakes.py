@@ -75,3 +75,22 @@ def write_shifted_dataset(root, meta=None, n_train=2, n_test=1, shift_px=3):
                 ),
             )
     return root
+
+
+def write_random_dataset(root, n_train=2, n_test=1, h=64, w=64):
+    """A dataset folder (train/, test/) of random h×w triplets, disparity 2-10 px (no
+    structure: for run-folder and lock tests, not for accuracy). Returns ``root``."""
+    rng = np.random.default_rng(0)
+    for split, count in (("train", n_train), ("test", n_test)):
+        for i in range(count):
+            io.write_triplet(
+                root / split / f"s{i}",
+                io.Triplet(
+                    left=rng.random((h, w, 3), dtype=np.float32),
+                    right=rng.random((h, w, 3), dtype=np.float32),
+                    defocus=rng.random((h, w, 3), dtype=np.float32),
+                    disparity=rng.uniform(2, 10, (h, w)).astype(np.float32),
+                    meta={},
+                ),
+            )
+    return root

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pathlib
+import pickle
 
 import pytest
 import torch
@@ -188,3 +189,16 @@ def test_save_refuses_non_plain_state_and_bad_suffix(tmp_path):
     with pytest.raises(CheckpointError, match="unknown arch"):
         save_checkpoint(tmp_path / "m.pt", model, "hg", model.config)
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("protocol", [0, 2, 4, 5])
+def test_raw_pickle_checkpoint_message_is_whole_and_safe(tmp_path, protocol):
+    from hdfd_cli.models.checkpoint import load_checkpoint
+
+    path = tmp_path / "raw.pt"
+    path.write_bytes(pickle.dumps({"state_dict": {}, "arch": "fusion"}, protocol=protocol))
+    with pytest.raises(CheckpointError) as info:
+        load_checkpoint(path)
+    text = str(info.value)
+    assert "weights_only" not in text and not text.endswith("`torch.)")
+    assert "\n" not in text and text.startswith(str(path))

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hashlib
+import json
+import logging
 from pathlib import Path
 
 import cv2
@@ -14,7 +16,7 @@ from hdfd_cli import io
 from hdfd_cli.cli.app import cli
 from hdfd_cli.errors import InputError
 from hdfd_cli.synth import datasets
-from hdfd_cli.synth.datasets import SynthConfig, synthesize
+from hdfd_cli.synth.datasets import SynthConfig, synthesize, synthesize_image
 
 W, H = 48, 32
 
@@ -421,3 +423,70 @@ def test_cli_fixed_optics_dataset(tmp_path):
     assert isinstance(result.exception, InputError) and "not both" in str(result.exception)
     bad = runner.invoke(cli, ["synth", "--image", "x", "--aperture-k", "0.3", "--out", "y"])
     assert bad.exit_code == 2
+
+
+SMALL = SynthConfig(train=2, test=0, seed=3, size=(48, 32))
+"""Two 48×32 procedural training samples."""
+
+
+def test_unknown_scene_preset_is_named(tmp_path):
+    with pytest.raises(InputError, match="unknown scene preset 'nope'; choose from flying"):
+        synthesize(None, tmp_path / "ds", SynthConfig(train=1, test=0, scene_preset="nope"))
+    assert not (tmp_path / "ds").exists()
+
+
+def test_zero_samples_is_named(tmp_path):
+    with pytest.raises(InputError, match="nothing to synthesize"):
+        synthesize(None, tmp_path / "ds", SynthConfig(train=0, test=0))
+
+
+def test_synth_image_refuses_negative_disparity(tmp_path):
+    rgb = np.full((16, 16, 3), 0.5, np.float32)
+    io.write_image(tmp_path / "l.png", rgb)
+    d = np.full((16, 16), 5.0, np.float32)
+    d[3, 3] = -2.0
+    io.write_pfm(tmp_path / "d.pfm", d)
+    with pytest.raises(InputError, match="d.pfm: disparity has negative values"):
+        synthesize_image(tmp_path / "l.png", tmp_path / "d.pfm", tmp_path / "o.png", 5.0, 7)
+    assert not (tmp_path / "o.png").exists()
+
+
+def test_fewer_usable_frames_than_asked_is_refused(tmp_path):
+    root = tmp_path / "midd"
+    for i in range(3):
+        scene = root / f"Scene{i}"
+        scene.mkdir(parents=True)
+        rgb = np.full((16, 24, 3), 0.3 + 0.1 * i, np.float32)
+        io.write_image(scene / "im0.png", rgb)
+        io.write_image(scene / "im1.png", rgb)
+        io.write_pfm(scene / "disp0GT.pfm", np.full((16, 24), 4.0, np.float32))
+    with pytest.raises(InputError, match=r"only 3 usable train frames, asked for 750 .*at most 3"):
+        synthesize(root, tmp_path / "out", SynthConfig(train=750, test=1, noise=False))
+    assert not (tmp_path / "out").exists()
+
+
+def test_smaller_rerun_removes_the_samples_beyond_the_manifest(tmp_path):
+    out = tmp_path / "ds"
+    big = SynthConfig(**{**SMALL.__dict__, "train": 4, "test": 2})
+    synthesize(None, out, big, progress=True)
+    small = SynthConfig(**{**SMALL.__dict__, "train": 2, "test": 1})
+    synthesize(None, out, small, progress=True)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["counts"] == {"train": 2, "test": 1}
+    found = io.find_triplets([out])
+    assert [f"{p.parent.name}/{p.name}" for p in found] == [
+        "test/000000",
+        "train/000000",
+        "train/000001",
+    ]
+
+
+def test_folders_the_manifest_does_not_list_are_not_part_of_the_dataset(tmp_path, caplog):
+    caplog.set_level(logging.WARNING)  # another test may have run the CLI with -q
+    out = tmp_path / "ds"
+    synthesize(None, out, SMALL, progress=True)
+    stray = out / "train" / "000009"  # e.g. left by an older hdfd or copied in by hand
+    io.write_triplet(stray, io.Triplet(left=np.full((32, 48, 3), 0.5, np.float32), meta={}))
+    assert stray not in io.find_triplets([out])
+    assert len(io.find_triplets([out])) == 2
+    assert "1 triplet folder(s) not in manifest.json ignored" in caplog.text

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import struct
 
 import cv2
@@ -413,3 +414,15 @@ def test_raw_triplet_shares_one_white_balance(tmp_path):
     np.testing.assert_array_equal(triplet.right, triplet.left)
     np.testing.assert_array_equal(triplet.defocus, triplet.left)
     assert np.abs(alone - triplet.right).max() > 0.05  # its own as-shot balance differs
+
+
+def test_mixed_bit_depth_stereo_pair_is_reported(tmp_path, caplog):
+    caplog.set_level(logging.WARNING)  # another test may have run the CLI with -q
+    rgb = np.random.default_rng(0).random((16, 16, 3), dtype=np.float32)
+    folder = tmp_path / "t"
+    io.write_triplet(folder, io.Triplet(left=rgb, right=rgb, defocus=rgb, meta={}), bits=16)
+    io.read_triplet(folder)
+    assert "bit depth" not in caplog.text
+    io.write_image(folder / "right.png", rgb, bits=8)
+    io.read_triplet(folder)
+    assert "stereo pair differs in bit depth (left.png 16-bit, right.png 8-bit)" in caplog.text

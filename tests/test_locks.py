@@ -1,17 +1,25 @@
-"""Output folders: the lock never follows a planted link, and clean-up touches only the
-temporaries this tool named."""
+"""Output folders: one writer at a time (a second one is refused naming the holder, a dead
+holder's lock is taken over, shards lock apart), the lock never follows a planted link, and
+clean-up removes the temporaries a killed run left and touches only those this tool named."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+from fakes import tiny_train_config, write_random_dataset
 
+from hdfd_cli import lock
 from hdfd_cli.errors import InputError
 from hdfd_cli.io import atomic_path, write_json
 from hdfd_cli.lock import LOCK_NAME, folder_lock, remove_orphans
+from hdfd_cli.methods import baselines
+from hdfd_cli.steps import infer
+from hdfd_cli.steps.train import train
+from hdfd_cli.synth.datasets import SynthConfig, synthesize
 
 
 def test_a_planted_lock_symlink_is_refused_and_its_target_untouched(tmp_path):
@@ -185,3 +193,99 @@ def test_synth_workers_die_with_a_killed_parent(tmp_path):
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+SYNTH = SynthConfig(train=2, test=0, seed=3, size=(48, 32))
+
+
+def _dead_pid() -> int:
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+@pytest.mark.usefixtures("one_torch_thread")
+def test_second_writer_is_refused_naming_the_holder(tmp_path):
+    data = write_random_dataset(tmp_path / "data", n_train=2, n_test=1)
+    sgbm = baselines.SGBMBaseline(max_disparity_px=16.0)
+    for folder, start in (
+        (tmp_path / "ds", lambda f: synthesize(None, f, SYNTH, progress=True)),
+        (tmp_path / "run", lambda f: train([data], f, tiny_train_config(device="cpu", steps=1))),
+        (
+            tmp_path / "pred",
+            lambda f: infer.infer(
+                [data / "test"], sgbm, f, infer.InferConfig(workers=1), progress=True
+            ),
+        ),
+    ):
+        busy = pytest.raises(InputError, match=f"process {os.getpid()} is writing")
+        with lock.folder_lock(folder), busy:
+            start(folder)
+        start(folder)  # released: the next writer runs
+        assert not (folder / lock.LOCK_NAME).exists()
+
+
+def test_stale_lock_of_a_dead_process_is_taken_over(tmp_path):
+    out = tmp_path / "ds"
+    out.mkdir()
+    (out / lock.LOCK_NAME).write_text(f"{_dead_pid()} hdfd synth\n")
+    summary = synthesize(None, out, SYNTH, progress=True)
+    assert summary.written == 2
+
+
+def test_lock_in_another_process_refuses_then_frees(tmp_path):
+    folder = tmp_path / "f"
+    code = (
+        "import sys, time; from hdfd_cli.lock import folder_lock\n"
+        "with folder_lock(sys.argv[1]):\n    print('held', flush=True); time.sleep(60)\n"
+    )
+    holder = subprocess.Popen(
+        [sys.executable, "-c", code, str(folder)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        busy = pytest.raises(InputError, match=f"process {holder.pid} is writing")
+        with busy, lock.folder_lock(folder):
+            pass
+    finally:
+        holder.kill()  # SIGKILL: no cleanup runs, the kernel drops the flock
+        holder.wait()
+    assert lock.lock_holder(folder / lock.LOCK_NAME) == holder.pid  # stale file left behind
+    with lock.folder_lock(folder) as path:
+        assert lock.lock_holder(path) == os.getpid()
+
+
+def test_shards_lock_separately(tmp_path):
+    out = tmp_path / "ds"
+    with lock.folder_lock(out, ".hdfd.shard-1-of-2.lock"):
+        summary = synthesize(
+            None, out, SynthConfig(**{**SYNTH.__dict__, "shard": (0, 2)}), progress=True
+        )
+    assert summary.written == 1
+
+
+def test_synth_resume_removes_orphaned_temp_files(tmp_path):
+    out = tmp_path / "ds"
+    synthesize(None, out, SYNTH, progress=True)
+    orphan = out / "train" / "000001" / ".right.hdfd-tmp-0badc0de0badc0de.png"
+    orphan.write_bytes(b"\x89PNG" + bytes(1000))
+    (out / ".manifest.hdfd-tmp-1234567812345678.json").write_text("{")
+    synthesize(None, out, SYNTH, progress=True)
+    assert not list(out.rglob("*.hdfd-tmp-*"))
+
+
+def test_infer_removes_orphaned_temp_files(tmp_path):
+    data = write_random_dataset(tmp_path / "data", n_train=0, n_test=1, h=32, w=64)
+    out = tmp_path / "pred"
+    (out / "s0").mkdir(parents=True)
+    (out / "s0" / ".disparity.hdfd-tmp-0badc0de0badc0de.pfm").write_bytes(b"Pf\n")
+    (out / ".hdfd-write-test-abc").write_bytes(b"")
+    infer.infer(
+        [data / "test"],
+        baselines.SGBMBaseline(max_disparity_px=16.0),
+        out,
+        infer.InferConfig(workers=1),
+        progress=True,
+    )
+    assert not list(out.rglob("*.hdfd-tmp-*")) and not list(out.glob(".hdfd-write-test-*"))
+    assert (out / "s0" / "disparity.pfm").is_file()

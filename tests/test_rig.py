@@ -262,7 +262,7 @@ def test_depth_and_point_cloud_match_the_scene(tmp_path):
 
 
 def test_depth_needs_a_camera(tmp_path):
-    from test_infer import make_triplet
+    from fakes import make_triplet
 
     make_triplet(tmp_path / "in" / "t")
     runner = CliRunner()
@@ -308,7 +308,7 @@ def test_depth_needs_a_camera(tmp_path):
 
 
 def test_legend_leaves_the_preview_alone(tmp_path):
-    from test_infer import make_triplet
+    from fakes import make_triplet
 
     make_triplet(tmp_path / "in" / "t")
     sgbm = baselines.SGBMBaseline(max_disparity_px=30.0)

@@ -1,0 +1,103 @@
+"""Training runs that fail or were damaged: a refused or failed first start leaves no run
+files, and a resume copes with a torn config.json, a damaged checkpoint, a torn metrics line
+and temporaries a killed run left."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import pytest
+from fakes import tiny_train_config, write_random_dataset
+
+from hdfd_cli.errors import InputError
+from hdfd_cli.steps.train import TrainConfig, train
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def _train_config(**changes) -> TrainConfig:
+    return tiny_train_config(**{"device": "cpu", **changes})
+
+
+def test_batch_size_one_is_refused_in_one_line_and_leaves_no_run_files(tmp_path):
+    data, run = write_random_dataset(tmp_path / "data", n_test=0), tmp_path / "run"
+    with pytest.raises(InputError, match="BatchNorm one value per channel"):
+        train([data], run, _train_config(batch_size=1, steps=1))
+    assert not [p.name for p in run.glob("*")]  # nothing that would demand --overwrite
+    result = train([data], run, _train_config(batch_size=2, steps=1))  # no --overwrite needed
+    assert result.steps == 1
+    frozen = train(
+        [data], tmp_path / "frozen", _train_config(batch_size=1, steps=1, batch_norm="frozen")
+    )
+    assert frozen.steps == 1
+
+
+def test_a_failed_first_start_leaves_no_run_files(tmp_path, monkeypatch):
+    data, run = write_random_dataset(tmp_path / "data", n_test=0), tmp_path / "run"
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr("hdfd_cli.steps.train.train_step", boom)
+    with pytest.raises(RuntimeError):
+        train([data], run, _train_config())
+    assert not list(run.glob("*"))
+
+
+@pytest.fixture(scope="module")
+def stopped_run(tmp_path_factory):
+    """A 2-step run (last.pt at step 2) to be damaged and resumed to step 3."""
+    root = tmp_path_factory.mktemp("stopped")
+    data = write_random_dataset(root / "data", n_test=0)
+    train([data], root / "run", _train_config(steps=2))
+    return data, root / "run"
+
+
+def _copy_run(run: Path, to: Path) -> Path:
+    to.mkdir()
+    for path in run.iterdir():
+        (to / path.name).write_bytes(path.read_bytes())
+    return to
+
+
+def test_resume_with_a_truncated_config_json_uses_last_pt(stopped_run, tmp_path, caplog):
+    caplog.set_level(logging.WARNING)  # another test may have run the CLI with -q
+    data, run = stopped_run
+    run = _copy_run(run, tmp_path / "run")
+    text = (run / "config.json").read_text()
+    (run / "config.json").write_text(text[: len(text) // 2])
+    result = train([data], run, _train_config(steps=3), resume=True)
+    assert result.steps == 3
+    assert "using the settings saved in last.pt" in caplog.text
+    assert json.loads((run / "config.json").read_text())["train"]["steps"] == 3
+
+
+def test_resume_with_damaged_config_and_checkpoint_is_one_clear_error(stopped_run, tmp_path):
+    data, run = stopped_run
+    run = _copy_run(run, tmp_path / "run")
+    (run / "config.json").write_text('{"train": {"arch"')
+    (run / "last.pt").write_bytes((run / "last.pt").read_bytes()[:100])
+    with pytest.raises(InputError, match="config.json: not valid JSON.*cannot resume"):
+        train([data], run, _train_config(steps=3), resume=True)
+
+
+def test_resume_with_a_torn_metrics_line_drops_it(stopped_run, tmp_path, caplog):
+    caplog.set_level(logging.WARNING)  # another test may have run the CLI with -q
+    data, run = stopped_run
+    run = _copy_run(run, tmp_path / "run")
+    with open(run / "metrics.jsonl", "a") as fh:
+        fh.write('{"kind": "step", "st')
+    train([data], run, _train_config(steps=3), resume=True)
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records if r["kind"] == "step"] == [1, 2, 3]
+    assert "dropped 1 damaged line" in caplog.text
+
+
+def test_train_resume_removes_orphaned_temp_files(stopped_run, tmp_path):
+    data, run = stopped_run
+    run = _copy_run(run, tmp_path / "run")
+    (run / ".last.hdfd-tmp-0badc0de0badc0de.pt").write_bytes(b"PK\x03\x04")
+    train([data], run, _train_config(steps=3), resume=True)
+    assert not list(run.glob(".*hdfd-tmp-*"))
