@@ -3,6 +3,11 @@ layout."""
 
 from __future__ import annotations
 
+import ast
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -125,9 +130,22 @@ def test_stereo_never_flips_horizontally(triplets):
 
 
 def test_flips_depend_on_seed_epoch_index_only():
-    assert flips_for(5, 2, 9) == flips_for(5, 2, 9)
-    draws = {flips_for(5, e, i) for e in range(4) for i in range(8)}
-    assert draws == {(False, False), (False, True), (True, False), (True, True)}
+    """The same flips in another process whose global RNGs and hash seed differ (what a
+    DataLoader worker or a resumed run is): nothing but (seed, epoch, index) decides."""
+    table = [flips_for(5, e, i) for e in range(4) for i in range(8)]
+    code = (
+        "import random, numpy, torch\n"
+        "random.seed(11); numpy.random.seed(12); torch.manual_seed(13)\n"
+        "from hdfd_cli.steps.patches import flips_for\n"
+        "print(repr([flips_for(5, e, i) for e in range(4) for i in range(8)]))\n"
+    )
+    env = {**os.environ, "PYTHONHASHSEED": "7"}
+    child = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    )
+    assert ast.literal_eval(child.stdout.strip()) == table
+    assert set(table) == {(False, False), (False, True), (True, False), (True, True)}
+    assert [flips_for(6, e, i) for e in range(4) for i in range(8)] != table  # the seed counts
 
 
 def _batches(data, workers, seed=0, epoch=1):

@@ -125,8 +125,11 @@ def test_holdout_validates_on_training_triplets_not_the_test_split(tmp_path):
     assert held[0] not in config["data"]["train"] and len(config["data"]["train"]) == 3
     assert _records(tmp_path / "run")[0]["val"]["images"] == 1
     # The draw depends on the seed only, so a resumed run holds out the same triplet.
+    train([data], tmp_path / "run", _config(holdout=1, steps=3), progress=True, resume=True)
+    resumed = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert resumed["data"] == config["data"] and _records(tmp_path / "run")[-1]["step"] == 3
     folders = sorted((data / "train").iterdir())
-    assert train_module.hold_out(folders, 1, 0) == train_module.hold_out(folders, 1, 0)
+    assert [str(p) for p in train_module.hold_out(folders, 1, 0)[1]] == held
     draws = {tuple(train_module.hold_out(folders, 2, seed)[1]) for seed in range(10)}
     assert len(draws) > 1
     with pytest.raises(InputError, match="leaves no training triplet"):
