@@ -1,10 +1,14 @@
 """The package tree: every import of hdfd_cli goes down the layers or stays in its own package,
-and the module import graph has no cycle (lazy imports inside functions included)."""
+the module import graph has no cycle (lazy imports inside functions included), and every
+module is under 800 lines. The test suite: no test module imports another, and importing
+them writes nothing."""
 
 from __future__ import annotations
 
 import ast
 import importlib
+import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -110,3 +114,57 @@ def test_the_old_package_paths_re_export_the_old_modules():
 
     assert cli.main is cli.app.main and methods.resolve_model is methods.model.resolve_model
     assert lightfield.decode_lightfield is lightfield.decode.decode_lightfield
+
+
+MAX_MODULE_LINES = 800
+SPLIT_ELSEWHERE = {"hdfd_cli/lightfield/container.py", "hdfd_cli/lightfield/decode.py"}
+"""Modules over the limit that another branch splits (issue 25: the light-field container and
+decoder); drop a name here when that split lands."""
+
+
+def test_every_module_is_under_800_lines():
+    long = {
+        str(path.relative_to(PACKAGE.parent)): n
+        for path in _modules().values()
+        if (n := len(path.read_text(encoding="utf-8").splitlines())) >= MAX_MODULE_LINES
+    }
+    assert set(long) <= SPLIT_ELSEWHERE, long
+
+
+TESTS = Path(__file__).parent
+
+
+def test_no_test_module_imports_another():
+    """Helpers live in tests/fakes.py and conftest.py, never in a test module."""
+    test_modules = {p.stem for p in TESTS.glob("test_*.py")}
+    found = []
+    for path in sorted(TESTS.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            else:
+                continue
+            found += [f"{path.name}: {n}" for n in names if n.split(".")[-1] in test_modules]
+    assert not found
+
+
+@pytest.mark.slow
+def test_importing_the_test_modules_writes_nothing(tmp_path):
+    """Collection writes no file: every test module imported in a fresh process whose working
+    folder and TMPDIR are empty folders leaves both empty (and the tests folder unchanged)."""
+    work, tmp = tmp_path / "cwd", tmp_path / "tmp"
+    work.mkdir()
+    tmp.mkdir()
+    before = sorted(p.name for p in TESTS.iterdir())
+    code = (
+        "import importlib, pathlib, sys\n"
+        f"sys.path.insert(0, {str(TESTS)!r})\n"
+        f"for p in sorted(pathlib.Path({str(TESTS)!r}).glob('test_*.py')):\n"
+        "    importlib.import_module(p.stem)\n"
+    )
+    env = {**os.environ, "TMPDIR": str(tmp), "PYTHONDONTWRITEBYTECODE": "1"}
+    subprocess.run([sys.executable, "-c", code], cwd=work, env=env, check=True, timeout=300)
+    assert not list(work.iterdir()) and not list(tmp.iterdir())
+    assert sorted(p.name for p in TESTS.iterdir()) == before
