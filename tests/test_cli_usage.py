@@ -8,9 +8,9 @@ import subprocess
 import sys
 
 import pytest
+from fakes import make_triplet
 
 from hdfd_cli.models import names
-from tests.fakes import make_triplet
 
 HDFD = [sys.executable, "-m", "hdfd_cli"]
 

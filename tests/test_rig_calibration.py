@@ -280,7 +280,7 @@ def test_format_errors_are_format_errors(tmp_path):
     ],
 )
 def test_unusable_camera_in_meta_is_refused_for_depth(tmp_path, camera, message):
-    from tests.fakes import make_triplet
+    from fakes import make_triplet
 
     make_triplet(tmp_path / "t")
     meta = json.loads((tmp_path / "t" / "meta.json").read_text())

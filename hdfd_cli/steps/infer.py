@@ -61,6 +61,7 @@ from hdfd_cli.lock import writes_folder
 from hdfd_cli.methods.baselines import Method
 from hdfd_cli.methods.model import method_predict_with_optics
 from hdfd_cli.optics import OpticsOverride
+from hdfd_cli.steps import rectify as rig
 from hdfd_cli.triplets import Triplet, load_triplet
 
 logger = logging.getLogger(__name__)
@@ -73,11 +74,6 @@ OUTPUT_FILES = ("disparity.pfm", "disparity.png", "disparity_color.png", "dispar
 SIDECAR = OUTPUT_FILES[-1]
 LEGEND_FILE = "disparity_legend.png"
 DEPTH_FILES = ("depth.pfm", "points.ply")
-POINT_FRAME_TEXT = {
-    "rectified": "rectified left camera: x right (along the baseline), y down, z forward",
-    "camera": "left camera as calibrated (rectified frame rotated by R1ᵀ): x right, y down, "
-    "z forward",
-}
 ALL_OUTPUT_FILES = (*OUTPUT_FILES[:2], *DEPTH_FILES, OUTPUT_FILES[2], LEGEND_FILE, SIDECAR)
 """Every file a triplet can get, in writing order (the optional ones when asked for)."""
 COMPRESS_PNG = False
@@ -128,7 +124,7 @@ class InferConfig:
     optics: OpticsOverride = field(default_factory=OpticsOverride)
 
     def __post_init__(self) -> None:
-        if self.point_frame not in POINT_FRAME_TEXT:
+        if self.point_frame not in rig.POINT_FRAME_TEXT:
             raise InputError(f"point frame must be rectified or camera, got {self.point_frame!r}")
         if self.batch_size < 1 or self.workers < 1:
             raise InputError("batch size and workers must be at least 1")
@@ -360,8 +356,8 @@ def _write_triplet(folder, loaded, disparity_px, seconds, run, value_range, side
         io.write_disparity_png(folder / OUTPUT_FILES[1], disparity_px, COMPRESS_PNG),
     ]
     if loaded.camera is not None:
-        written += write_depth(
-            folder, disparity_px, loaded.images["left"], loaded.camera, run.point_frame
+        written += rig.write_depth(
+            folder, DEPTH_FILES, disparity_px, loaded.images["left"], loaded.camera, run.point_frame
         )
     if sidecar:
         written += finish_outputs(folder, loaded, disparity_px, seconds, run, value_range, stats)
@@ -391,26 +387,6 @@ def describe_triplet_run(loaded: Triplet, stats: dict[str, Any], seconds: float)
         parts.append(f"disparity {stats['min']:.2f}..{stats['max']:.2f} px")
     parts.append(f"{seconds:.2f} s")
     return "; ".join(parts)
-
-
-def write_depth(
-    folder: Path,
-    disparity_px: np.ndarray,
-    left_srgb: np.ndarray,
-    camera,
-    point_frame: str = "rectified",
-) -> list[Path]:
-    """Write ``depth.pfm`` (float32 m) and ``points.ply`` (one point per valid pixel,
-    coloured by the left image, float32 (H, W, 3) sRGB in [0, 1]; in ``point_frame``)."""
-    from hdfd_cli.steps import rectify as rig
-
-    depth_m = rig.depth_from_disparity(disparity_px, camera.focal_length_px, camera.baseline_m)
-    colours = np.rint(np.clip(left_srgb, 0.0, 1.0) * 255.0).astype(np.uint8)
-    xyz, rgb = rig.point_cloud(depth_m, colours, camera, point_frame)
-    return [
-        io.write_pfm(folder / DEPTH_FILES[0], depth_m),
-        io.write_ply(folder / DEPTH_FILES[1], xyz, rgb),
-    ]
 
 
 def finite_stats(disparity_px: np.ndarray) -> dict[str, float | None]:
@@ -521,7 +497,7 @@ def _optional_outputs(loaded: Triplet, run: RunInfo) -> dict[str, Any]:
         entries["points_ply"] = {
             "file": DEPTH_FILES[1],
             "unit": "m",
-            "frame": POINT_FRAME_TEXT[run.point_frame],
+            "frame": rig.POINT_FRAME_TEXT[run.point_frame],
         }
     return entries
 
@@ -614,20 +590,20 @@ def _not_done(triplets, folders, method: dict[str, Any], config: InferConfig, re
 
 
 def _checked_inputs(triplets: list[Path], method: Method, config: InferConfig):
-    """:func:`check_inputs_present` (and, for depth, :func:`triplet_camera`) per triplet:
+    """:func:`check_inputs_present` (and, for depth, ``rectify.camera_for_depth``) per triplet:
     (good triplets, [(bad triplet, reason)]); without ``keep_going`` the first bad one
     raises."""
     if not config.keep_going:
         check_inputs_present(triplets, method)
         for folder in triplets if config.depth else ():
-            triplet_camera(folder, config)
+            rig.camera_for_depth(folder, config.focal_length_px, config.baseline_m)
         return triplets, []
     good, failed = [], []
     for folder in triplets:
         try:
             check_inputs_present([folder], method)
             if config.depth:
-                triplet_camera(folder, config)
+                rig.camera_for_depth(folder, config.focal_length_px, config.baseline_m)
         except InputError as err:
             failed.append((folder, str(err)))
         else:
@@ -645,40 +621,6 @@ def _existing_outputs(folder: Path, config: InferConfig) -> tuple[Path, ...]:
     """The output files of a finished triplet folder these options ask for, in writing
     order."""
     return tuple(folder / name for name in config.outputs if (folder / name).is_file())
-
-
-def triplet_camera(folder: Path, config: InferConfig, meta: dict[str, Any] | None = None):
-    """The rectified camera for depth: flags first, then ``meta.json``'s ``"camera"``.
-
-    Args:
-        folder: the triplet folder (for messages, and to read ``meta.json`` when ``meta``
-            is None).
-        config: the flags.
-        meta: the triplet's parsed ``meta.json``, when already read.
-
-    Returns:
-        ``rig.RectifiedCamera`` (principal point from ``meta.json``, else the image centre).
-
-    Raises:
-        InputError: the focal length or the baseline is known from neither.
-    """
-    from hdfd_cli.steps import rectify as rig
-
-    if meta is None:
-        meta_path = folder / "meta.json"
-        meta = io.read_json(meta_path) if meta_path.is_file() else None
-    recorded = rig.camera_from_meta(meta, str(folder / "meta.json")) if meta else None
-    focal = config.focal_length_px or (recorded.focal_length_px if recorded else None)
-    baseline = config.baseline_m or (recorded.baseline_m if recorded else None)
-    if focal is None or baseline is None:
-        raise InputError(
-            f"{folder}: depth needs the focal length (px) and the baseline (m): "
-            "give --focal-length and --baseline, or rectify the photos with "
-            "hdfd rectify (it records them in meta.json)"
-        )
-    principal = recorded.principal_point_px if recorded else None
-    rotation = recorded.rectified_from_camera if recorded else None
-    return rig.RectifiedCamera(float(focal), float(baseline), principal, rotation)
 
 
 def _run_pipeline(
@@ -721,7 +663,12 @@ def _run_pipeline(
             if getattr(method, "uses_optics", False):
                 item = item.with_optics(config.optics)
             if config.depth:
-                item = dataclasses.replace(item, camera=triplet_camera(folder, config, item.meta))
+                item = dataclasses.replace(
+                    item,
+                    camera=rig.camera_for_depth(
+                        folder, config.focal_length_px, config.baseline_m, item.meta
+                    ),
+                )
             return item
         except HdfdError as err:
             if not config.keep_going:
