@@ -1,7 +1,8 @@
 """The procedural scene families (:data:`PRESETS`): ``flying`` (textured objects over a
 slanted background), ``staircase-stripes`` (horizontal bands of stepped disparity),
-``repetitive`` (periodic textures) and ``thin`` (fences, sticks, rings); :func:`make_scene`
-builds one from a seed and a :class:`SceneConfig`.
+``repetitive`` (periodic textures), ``thin`` (fences, sticks, rings) and ``world``
+(photographic textures, a ground plane, large slanted surfaces, weak texture);
+:func:`make_scene` builds one from a seed and a :class:`SceneConfig`.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 
 from hdfd_cli.errors import InputError
 from hdfd_cli.synth.layers import Layer, Scene, make_layer
+from hdfd_cli.synth.photos import photo_texture
 from hdfd_cli.synth.shapes import SHAPE_KINDS, make_shape
 from hdfd_cli.synth.textures import TEXTURE_KINDS, checkers, colourise, make_texture, stripes
 
@@ -21,7 +23,7 @@ log = logging.getLogger("hdfd_cli.synth.scenes")
 """Messages keep the logger name they had before the module was split."""
 
 
-PRESETS = ("flying", "staircase-stripes", "repetitive", "thin")
+PRESETS = ("flying", "staircase-stripes", "repetitive", "thin", "world")
 
 
 @dataclass(frozen=True)
@@ -127,7 +129,8 @@ def _object(
     x0 = rng.uniform(0, cfg.width - 1) - n // 2
     y0 = rng.uniform(0, cfg.height - 1) - n // 2
     plane = _random_plane(rng, (x0, y0, x0 + n - 1, y0 + n - 1), lo, hi, rng.uniform(0.0, 0.7))
-    name = f"{shape}:{texture if isinstance(texture, str) else 'periodic'}"
+    kind = texture if isinstance(texture, str) else _CALLABLE_NAMES.get(texture, "periodic")
+    name = f"{shape}:{kind}"
     return make_layer(tex, plane, origin=(x0, y0), coverage=cov, name=name)
 
 
@@ -250,9 +253,56 @@ def _step_heights(rng, height: int, n: int, step_px: float) -> tuple[float, floa
     return tread_h, (height - (n - 1) * tread_h) / n
 
 
+def _world_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """Mostly photographs (3 in 4), else a procedural texture."""
+    if rng.uniform() < 0.75:
+        return photo_texture(rng, h, w)
+    return make_texture(str(rng.choice(TEXTURE_KINDS)), _seed(rng), h, w)
+
+
+def _ground(rng, cfg: SceneConfig, lo: float, hi: float) -> Layer:
+    """A floor seen from above it: disparity grows down the frame (far at its top edge),
+    covering the frame's lower part."""
+    m = _margin_px(cfg)
+    top = rng.uniform(0.35, 0.7) * cfg.height
+    d_top, d_bottom = rng.uniform(lo, lo + 0.3 * (hi - lo)), rng.uniform(lo + 0.5 * (hi - lo), hi)
+    slope = (d_bottom - d_top) / (cfg.height - 1 - top)
+    w, n_rows = cfg.width + 2 * m, int(np.ceil(cfg.height + m - top)) + 2
+    y0 = int(np.floor(top))
+    cov = np.repeat(_band_coverage(y0, n_rows, top, cfg.height + m)[:, None], w, axis=1)
+    plane = (rng.uniform(-0.02, 0.02), slope, d_top - slope * top)
+    return make_layer(
+        photo_texture(rng, n_rows, w), plane, origin=(-m, y0), coverage=cov, name="ground:photo"
+    )
+
+
+def _build_world(rng, cfg: SceneConfig) -> list[Layer]:
+    """Photographic textures on a slanted background, often a ground plane, then 3–14
+    objects of every shape (some large, some weakly textured) over the whole range."""
+    span = cfg.disparity_max_px - cfg.disparity_min_px
+    lo, bg_hi = cfg.disparity_min_px, cfg.disparity_min_px + 0.35 * span
+    m = _margin_px(cfg)
+    layers = [
+        _background(rng, cfg, photo_texture(rng, cfg.height + 2 * m, cfg.width + 2 * m), lo, bg_hi)
+    ]
+    if rng.uniform() < 0.6:
+        layers.append(_ground(rng, cfg, lo, cfg.disparity_max_px))
+    obj_lo = lo + 0.05 * span
+    for _ in range(int(rng.integers(3, 15))):
+        shape = str(rng.choice(SHAPE_KINDS))
+        size = (0.1, 0.45) if rng.uniform() < 0.3 else (0.04, 0.22)
+        layers.append(
+            _object(rng, cfg, shape, _world_texture, obj_lo, cfg.disparity_max_px, size=size)
+        )
+    return layers
+
+
+_CALLABLE_NAMES = {_world_texture: "world"}
+
 _BUILDERS = {
     "flying": _build_flying,
     "staircase-stripes": _build_staircase,
     "repetitive": _build_repetitive,
     "thin": _build_thin,
+    "world": _build_world,
 }
