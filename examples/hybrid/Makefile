@@ -28,6 +28,11 @@
 # in examples/hybrid/state/ (`make stage3-save` after a slice; `make stage3` restores it into
 # an empty run folder first), and `state/progress.json` sums the steps and hours.
 #
+# Stage 4 ("photographs", `make stage4`, issue 20 item 4) continues stage 3's weights on the
+# same sets plus `world` scenes (photographic textures, a ground plane, weak texture,
+# synth --scene-preset world), three of them with small (Lytro-like, <= 16 px) disparities,
+# camera effects on 40 % of the patches; its state lives in examples/hybrid/state4/.
+#
 # Every target is a file written at the end of its step (a synth manifest, result.json, a
 # table), so an interrupted make continues; training resumes from last.pt (--resume, exact).
 SHELL := bash
@@ -58,6 +63,8 @@ SETS := fly384-77:300:384x192:77:flying:101 stripes384-77:100:384x192:77:stairca
         fly512-100:120:512x256:100:flying:107 stripes512-100:60:512x256:100:staircase-stripes:108 \
         rep512-100:60:512x256:100:repetitive:109
 WORLD_SETS := fly256-12:150:256x128:12:flying:110 fly384-16:100:384x192:16:flying:111
+PHOTO_SETS := world384-48:300:384x192:48:world:112 world256-16:200:256x128:16:world:113 \
+              world512-100:120:512x256:100:world:114
 field = $(word $(2),$(subst :, ,$(1)))
 # Real trees join the same recipe (random optics recorded in meta.json, noise, the same
 # augmentation): make FT3D=path/to/FlyingThings3D MIDDLEBURY=path/to/middlebury-2014
@@ -69,6 +76,8 @@ SET_NAMES := $(foreach s,$(SETS),$(call field,$(s),1)) $(foreach t,$(TREES),$(ca
 MANIFESTS := $(foreach n,$(SET_NAMES),$(DATA)/$(n)/manifest.json)
 WORLD_NAMES := $(SET_NAMES) $(foreach s,$(WORLD_SETS),$(call field,$(s),1))
 WORLD_MANIFESTS := $(foreach n,$(WORLD_NAMES),$(DATA)/$(n)/manifest.json)
+PHOTO_NAMES := $(WORLD_NAMES) $(foreach s,$(PHOTO_SETS),$(call field,$(s),1))
+PHOTO_MANIFESTS := $(foreach n,$(PHOTO_NAMES),$(DATA)/$(n)/manifest.json)
 
 .PHONY: all data train eval ablation ship
 all: data train
@@ -82,7 +91,7 @@ $(DATA)/$(call field,$(1),1)/manifest.json:
 	    --scene-preset $(call field,$(1),5) --seed $(call field,$(1),6) \
 	    --workers $(SYNTH_WORKERS) --out $(DATA)/$(call field,$(1),1) > /dev/null
 endef
-$(foreach s,$(SETS) $(WORLD_SETS),$(eval $(call SET_RULE,$(s))))
+$(foreach s,$(SETS) $(WORLD_SETS) $(PHOTO_SETS),$(eval $(call SET_RULE,$(s))))
 
 define TREE_RULE
 $(DATA)/$(call field,$(1),1)/manifest.json:
@@ -137,6 +146,28 @@ stage3: $(WORLD_MANIFESTS)
 # Keep the run's resumable state in the repository (commit examples/hybrid/state/).
 stage3-save:
 	$(PY) $(ROOT)/examples/hybrid/save_state.py --run $(RUN3) --state $(STATE)
+
+# --- stage 4: stage 3's weights on photographic textures too -----------------------------
+RUN4 := $(OUT)/runs/hybrid-photo
+STATE4 := $(ROOT)/examples/hybrid/state4
+INIT4 ?= $(RUN3)/last.pt
+STEPS4 ?= 20000
+MINUTES4 ?= 40
+STAGE4_ARGS := --arch hybrid --preset base --patch 256x128 --stride 64 --batch-size $(BATCH) \
+    --weight-decay 0 --lr-schedule cosine --workers 0 --holdout 30 --val-limit 30 \
+    --scale-aug 0.5:1 --save-every 100 --steps $(STEPS4) --lr 2e-4 --warmup-steps 100 --seed 4 \
+    --camera-effects 0.4 --precision fp32 --init-from $(INIT4) --max-minutes $(MINUTES4)
+
+.PHONY: stage4 stage4-save
+stage4: $(PHOTO_MANIFESTS)
+	mkdir -p $(RUN4)
+	test -f $(RUN4)/last.pt || ! test -f $(STATE4)/last.pt || cp $(STATE4)/last.pt $(STATE4)/config.json $(RUN4)/
+	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS)) $(HDFD) --quiet train \
+	    $(foreach n,$(PHOTO_NAMES),$(DATA)/$(n)/train) --out $(RUN4) $(STAGE4_ARGS) \
+	    $$(test -f $(RUN4)/last.pt && echo --resume) --json > $(RUN4).slice.json
+
+stage4-save:
+	$(PY) $(ROOT)/examples/hybrid/save_state.py --run $(RUN4) --state $(STATE4)
 
 # --- evaluation on fresh seeds (never used in training or for choosing best.pt) -----------
 # big: the issue's 960x540 set (max disparity 120, seed 3); table1: the CPU-scale Table 1
