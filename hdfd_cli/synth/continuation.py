@@ -49,7 +49,12 @@ class Continuation:
     nearer ``n`` (pooled over both, stripes along the edge look smooth across it and their
     last stripe was extrapolated far behind the edge). Near the edge the prediction follows
     the visible texture (gradients, oscillations); deeper it relaxes to the local mean, which
-    is the best guess when nothing is known.
+    is the best guess when nothing is known. The prediction is bounded by the residuals the
+    line shows (and the local mean): on a periodic texture the correlation stays high at the
+    period and the kriging weights can extrapolate far beyond anything visible (the
+    stripes-staircase fixture, tests/data: 36.2 / 36.6 / 38.7 dB in the occlusion band
+    unbounded, 40.6 / 42.1 / 44.2 dB bounded, against 37.2 / 41.6 / 41.6 for the naive
+    gather).
 
     Everything that does not depend on the view (normals, line samples, weights per depth) is
     computed once; `paint` only looks up weights by depth.
@@ -83,6 +88,10 @@ class Continuation:
             image.reshape(-1, 3), disp.ravel(), interior.ravel(), edge, tables, axis
         )
         self.resid = resid
+        # the prediction stays within what the line shows (and the local mean): kriging on a
+        # periodic correlation can extrapolate far beyond the visible texture (stripes)
+        self.low = np.minimum(resid.min(axis=1), 0.0)
+        self.high = np.maximum(resid.max(axis=1), 0.0)
         self.row0 = (
             np.ravel_multi_index(np.column_stack([axis, config]).T, tables.shape[:4]) * self.depths
         )
@@ -145,7 +154,8 @@ class Continuation:
         step -= hx * self.nx[k] + hy * self.ny[k]
         step = np.clip(step, 0, self.depths - 1).astype(np.int64)  # +0.5 in depth0: rounding
         w = self.weights[self.row0[k] + step]
-        colour = self.mean[k] + np.einsum("ns,nsc->nc", w, self.resid[k])
+        predicted = np.einsum("ns,nsc->nc", w, self.resid[k])
+        colour = self.mean[k] + np.clip(predicted, self.low[k], self.high[k])
         block = np.empty((rows.size, 6), dtype=np.float32)
         block[:, 0:3] = colour
         np.multiply(colour, sample[rows, 6:7], out=block[:, 3:6])
