@@ -34,14 +34,14 @@ def test_the_validation_photographs_are_never_textures():
 
 def test_world_scenes_use_photographs_and_keep_their_range():
     config = SceneConfig(
-        preset="world", width=160, height=96, disparity_min_px=0.5, disparity_max_px=16.0
+        preset="world", width=480, height=96, disparity_min_px=0.5, disparity_max_px=16.0
     )
     names = []
     for seed in range(6):
         scene = make_scene(seed, config)
         names += [layer.name for layer in scene.layers]
         left, disparity = render_view(scene, 0.0, 0.0)[:2]
-        assert left.shape == (96, 160, 3)
+        assert left.shape == (96, 480, 3)
         assert np.nanmin(disparity) >= 0.5 - 1e-3 and np.nanmax(disparity) <= 16.0 + 1e-3
     assert any(n.endswith(":world") for n in names) and any(n.startswith("ground") for n in names)
     again = make_scene(3, config)

@@ -270,7 +270,7 @@ def _ground(rng, cfg: SceneConfig, lo: float, hi: float) -> Layer:
     w, n_rows = cfg.width + 2 * m, int(np.ceil(cfg.height + m - top)) + 2
     y0 = int(np.floor(top))
     cov = np.repeat(_band_coverage(y0, n_rows, top, cfg.height + m)[:, None], w, axis=1)
-    plane = (rng.uniform(-0.02, 0.02), slope, d_top - slope * top)
+    plane = (0.0, slope, d_top - slope * top)  # level across: the range holds on every row
     return make_layer(
         photo_texture(rng, n_rows, w), plane, origin=(-m, y0), coverage=cov, name="ground:photo"
     )
