@@ -23,6 +23,7 @@ from hdfd_cli.errors import HdfdError, InputError
 from hdfd_cli.io import Triplet, write_triplet
 from hdfd_cli.models.checkpoint import load_checkpoint
 from hdfd_cli.steps import train as train_module
+from hdfd_cli.steps import train_setup
 from hdfd_cli.steps.train import TrainConfig, multi_output_loss, train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -88,7 +89,7 @@ def test_optimizer_is_adam_with_coupled_l2():
     assert (group["lr"], group["betas"], group["weight_decay"]) == (1e-3, (0.9, 0.999), 0.002)
     assert not group.get("decoupled_weight_decay", False)
     cosine = TrainConfig(lr_schedule="cosine", warmup_steps=2)
-    factor = train_module._make_schedule(cosine, total_steps=10)
+    factor = train_setup.make_schedule(cosine, total_steps=10)
     assert [factor(0), factor(1), factor(2)] == [0.5, 1.0, 1.0] and factor(10) < 1e-12
 
 
@@ -124,8 +125,11 @@ def test_holdout_validates_on_training_triplets_not_the_test_split(tmp_path):
     assert held[0] not in config["data"]["train"] and len(config["data"]["train"]) == 3
     assert _records(tmp_path / "run")[0]["val"]["images"] == 1
     # The draw depends on the seed only, so a resumed run holds out the same triplet.
+    train([data], tmp_path / "run", _config(holdout=1, steps=3), progress=True, resume=True)
+    resumed = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert resumed["data"] == config["data"] and _records(tmp_path / "run")[-1]["step"] == 3
     folders = sorted((data / "train").iterdir())
-    assert train_module.hold_out(folders, 1, 0) == train_module.hold_out(folders, 1, 0)
+    assert [str(p) for p in train_module.hold_out(folders, 1, 0)[1]] == held
     draws = {tuple(train_module.hold_out(folders, 2, seed)[1]) for seed in range(10)}
     assert len(draws) > 1
     with pytest.raises(InputError, match="leaves no training triplet"):
@@ -362,7 +366,7 @@ def test_two_process_gloo_matches_one_process_with_doubled_batch(tmp_path):
     )
     assert single.exit_code == 0, single.output
     ddp, one = _weights(tmp_path / "ddp" / "last.pt"), _weights(tmp_path / "one" / "last.pt")
-    train_module._seed_everything(0)
+    train_setup.seed_everything(0)
     init = dict(train_module.build_model("fusion", "tiny").named_parameters())
     moved = sum((one[k] - init[k]).norm() ** 2 for k in init) ** 0.5
     apart = sum((one[k] - ddp[k]).norm() ** 2 for k in init) ** 0.5

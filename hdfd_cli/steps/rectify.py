@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -282,7 +283,7 @@ def rectify_triplet(
     """
     folder = Path(out)
     if (folder / "meta.json").is_file() and not config.overwrite:
-        camera = camera_from_meta(io.read_json(folder / "meta.json"))
+        camera = camera_from_meta(io.read_json(folder / "meta.json"), str(folder / "meta.json"))
         if camera is not None:
             return RectifyResult(folder, camera, skipped=True)
         raise InputError(f"{folder}: has a meta.json without a rectified camera (--overwrite)")
@@ -374,18 +375,42 @@ def _read_photos(paths: dict[str, str | os.PathLike[str]]) -> dict[str, np.ndarr
 # ----------------------------------------------------------------------------- depth
 
 
-def camera_from_meta(meta: dict[str, Any]) -> RectifiedCamera | None:
-    """The ``"camera"`` entry of a triplet's ``meta.json`` (None when absent or incomplete),
-    with ``rectification.R1`` when recorded."""
+def camera_from_meta(meta: dict[str, Any], source: str = "meta.json") -> RectifiedCamera | None:
+    """The ``"camera"`` entry of a triplet's ``meta.json`` (None when absent or without a
+    focal length and a baseline), with ``rectification.R1`` when recorded.
+
+    Raises:
+        InputError: a value that is there but unusable (not a positive finite number; a
+            principal point that is not two finite numbers), naming ``source``.
+    """
     entry = meta.get("camera") if isinstance(meta, dict) else None
     if not isinstance(entry, dict):
         return None
     focal, baseline = entry.get("focal_length_px"), entry.get("baseline_m")
-    if not isinstance(focal, int | float) or not isinstance(baseline, int | float):
+    if focal is None or baseline is None:
         return None
+    for name, value in (("focal_length_px", focal), ("baseline_m", baseline)):
+        if not (_is_number(value) and math.isfinite(value) and value > 0):
+            raise InputError(
+                f"{source}: camera.{name} must be a positive finite number, got {value!r}"
+            )
     pp = entry.get("principal_point_px")
-    principal = (float(pp[0]), float(pp[1])) if isinstance(pp, list) and len(pp) == 2 else None
+    principal = None
+    if pp is not None:
+        if not (
+            isinstance(pp, list)
+            and len(pp) == 2
+            and all(_is_number(v) and math.isfinite(v) for v in pp)
+        ):
+            raise InputError(
+                f"{source}: camera.principal_point_px must be two finite numbers, got {pp!r}"
+            )
+        principal = (float(pp[0]), float(pp[1]))
     return RectifiedCamera(float(focal), float(baseline), principal, _recorded_r1(meta))
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def _recorded_r1(meta: dict[str, Any]) -> np.ndarray | None:
@@ -412,7 +437,13 @@ def depth_from_disparity(
     return depth.astype(np.float32)
 
 
-POINT_FRAMES = ("rectified", "camera")
+POINT_FRAME_TEXT = {
+    "rectified": "rectified left camera: x right (along the baseline), y down, z forward",
+    "camera": "left camera as calibrated (rectified frame rotated by R1ᵀ): x right, y down, "
+    "z forward",
+}
+"""What a sidecar says of ``points.ply``'s frame."""
+POINT_FRAMES = tuple(POINT_FRAME_TEXT)
 """Frames of ``points.ply``: the rectified left camera's (the disparity's own, x along the
 baseline) or the left camera's own, as calibrated (``X = R1ᵀ·X_rectified``)."""
 
@@ -438,3 +469,56 @@ def point_cloud(
     if frame == "camera" and camera.rectified_from_camera is not None:
         xyz = xyz @ camera.rectified_from_camera  # rows: (R1ᵀ·X)ᵀ = Xᵀ·R1
     return xyz.astype(np.float32), np.ascontiguousarray(rgb_u8[ys, xs], dtype=np.uint8)
+
+
+def camera_for_depth(
+    folder: Path,
+    focal_length_px: float | None,
+    baseline_m: float | None,
+    meta: dict[str, Any] | None = None,
+) -> RectifiedCamera:
+    """The rectified camera ``infer --depth`` uses: the flags first, then ``meta.json``'s
+    ``"camera"`` (with its principal point and R1 when recorded).
+
+    Args:
+        folder: the triplet folder (for messages, and to read ``meta.json`` when ``meta``
+            is None).
+        focal_length_px, baseline_m: from the flags (None: from ``meta.json``).
+        meta: the triplet's parsed ``meta.json``, when already read.
+
+    Raises:
+        InputError: the focal length or the baseline is known from neither, or
+            ``meta.json``'s camera is unusable.
+    """
+    if meta is None:
+        meta_path = folder / "meta.json"
+        meta = io.read_json(meta_path) if meta_path.is_file() else None
+    recorded = camera_from_meta(meta, str(folder / "meta.json")) if meta else None
+    focal = focal_length_px or (recorded.focal_length_px if recorded else None)
+    baseline = baseline_m or (recorded.baseline_m if recorded else None)
+    if focal is None or baseline is None:
+        raise InputError(
+            f"{folder}: depth needs the focal length (px) and the baseline (m): "
+            "give --focal-length and --baseline, or rectify the photos with "
+            "hdfd rectify (it records them in meta.json)"
+        )
+    principal = recorded.principal_point_px if recorded else None
+    rotation = recorded.rectified_from_camera if recorded else None
+    return RectifiedCamera(float(focal), float(baseline), principal, rotation)
+
+
+def write_depth(
+    folder: Path,
+    names: tuple[str, str],
+    disparity_px: np.ndarray,
+    left_srgb: np.ndarray,
+    camera: RectifiedCamera,
+    point_frame: str = "rectified",
+) -> list[Path]:
+    """Write the depth map (float32 m, PFM) and the point cloud (one point per valid pixel,
+    coloured by the left image, float32 (H, W, 3) sRGB in [0, 1]; in ``point_frame``) as
+    ``folder/names[0]`` and ``folder/names[1]``."""
+    depth_m = depth_from_disparity(disparity_px, camera.focal_length_px, camera.baseline_m)
+    colours = np.rint(np.clip(left_srgb, 0.0, 1.0) * 255.0).astype(np.uint8)
+    xyz, rgb = point_cloud(depth_m, colours, camera, point_frame)
+    return [io.write_pfm(folder / names[0], depth_m), io.write_ply(folder / names[1], xyz, rgb)]
