@@ -150,7 +150,7 @@ stage3-save:
 # --- stage 4: stage 3's weights on photographic textures too -----------------------------
 RUN4 := $(OUT)/runs/hybrid-photo
 STATE4 := $(ROOT)/examples/hybrid/state4
-INIT4 ?= $(RUN3)/last.pt
+INIT4 ?= $(STATE)/last.pt
 STEPS4 ?= 20000
 MINUTES4 ?= 40
 STAGE4_ARGS := --arch hybrid --preset base --patch 256x128 --stride 64 --batch-size $(BATCH) \
