@@ -3,7 +3,8 @@
 # PyTorch's CPU index where PyPI would pull a CUDA build.  Override it with e.g.
 #   make install TORCH='torch==2.13.0' TORCH_INDEX=          # macOS, or PyPI's default
 #   make install TORCH='torch==2.13.0+cu126' TORCH_INDEX=https://download.pytorch.org/whl/cu126
-# The other packages are pinned by constraints.txt (CONSTRAINTS= lifts the pins).
+# The other packages are pinned by constraints.txt (CONSTRAINTS= lifts the pins).  An index
+# that cannot be reached costs one retry (where a local wheel or PyPI has the build).
 SHELL := bash
 .SHELLFLAGS := -eu -o pipefail -c
 .DELETE_ON_ERROR:
@@ -29,7 +30,7 @@ install: $(STAMP)
 $(STAMP): pyproject.toml $(CONSTRAINTS)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	rm -f $(VENV)/.installed-*
-	$(PY) -m pip install -q --disable-pip-version-check \
+	$(PY) -m pip install -q --disable-pip-version-check --retries 1 --timeout 20 \
 	    $(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX)) '$(TORCH)'
 	$(PY) -m pip install -q --disable-pip-version-check \
 	    $(if $(CONSTRAINTS),-c $(CONSTRAINTS)) -e '.[dev]'
