@@ -22,6 +22,8 @@ FRAME_PASSES: tuple[str, ...] = ("clean", "final")
 """FlyingThings3D render passes."""
 COLOR_MODES: tuple[str, ...] = ("srgb", "linear")
 """``lf-extract --color``: the encoding of the written PNGs."""
+VIEW_AXES: tuple[str, ...] = ("sensor", "flipped")
+"""``lf-extract --view-axes``: the order of the decoded views."""
 PNG_BITS: tuple[str, ...] = ("8", "16")
 """PNG bits per channel of written triplets."""
 CALIBRATION_UNITS: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001}

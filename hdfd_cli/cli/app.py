@@ -725,10 +725,30 @@ def evaluate_command(
 )
 @click.option(
     "--view-disparity-ratio",
-    type=FiniteFloatRange(min=0, min_open=True),
+    type=FiniteFloatRange(-10, 10),
     default=None,
     help="Per-view disparity per px of stereo disparity of the rig (view baseline / stereo "
-    "baseline) [default: fitted on the pair].",
+    "baseline), either sign, not 0 [default: fitted on the pair].",
+)
+@click.option(
+    "--view-axes",
+    type=click.Choice(choices.VIEW_AXES),
+    default="sensor",
+    show_default=True,
+    help="View order: sensor (LF Toolbox's: u, v grow with the sample's offset on the "
+    "sensor) or flipped (both reversed); per-view disparities follow it.",
+)
+@click.option(
+    "--force",
+    is_flag=True,
+    help="Use a white image whose lenslet lattice disagrees with the capture (warn, not refuse).",
+)
+@click.option(
+    "--max-input-gib",
+    type=FiniteFloatRange(min=0, min_open=True),
+    default=1.0,
+    show_default=True,
+    help="Largest Lytro file or calibration-archive member read.",
 )
 @click.option(
     "--color",
@@ -739,6 +759,7 @@ def evaluate_command(
     "highlights kept, for your own grading.",
 )
 @click.option("--save-lightfield", is_flag=True, help="Also write views.png and lightfield.npy.")
+@click.option("--eslf", is_flag=True, help="Also write lightfield.eslf.png (ESLF mosaic).")
 @click.option(
     "--bits", type=click.Choice(choices.PNG_BITS), default="16", help="PNG bits per channel."
 )
@@ -756,8 +777,12 @@ def lf_extract(
     aperture_views,
     n_views,
     view_disparity_ratio,
+    view_axes: str,
+    force: bool,
+    max_input_gib: float,
     color: str,
     save_lightfield: bool,
+    eslf: bool,
     bits: str,
     overwrite: bool,
 ) -> None:
@@ -783,10 +808,12 @@ def lf_extract(
             focus = float(refocus_disparity)
         except ValueError:
             focus = math.nan
-        if not math.isfinite(focus):
+        if not (math.isfinite(focus) and abs(focus) <= 50):
             raise click.BadParameter(
-                "a finite number (px per view) or 'auto'", param_hint="--refocus-disparity"
+                "a number of px per view within ±50, or 'auto'", param_hint="--refocus-disparity"
             )
+    if view_disparity_ratio == 0:
+        raise click.BadParameter("must not be 0", param_hint="--view-disparity-ratio")
     if white_right is not None and right is None:
         raise click.UsageError("--white-right needs a RIGHT capture")
 
@@ -801,8 +828,12 @@ def lf_extract(
         aperture_views=aperture_views,
         n_views=n_views,
         view_disparity_ratio=view_disparity_ratio,
+        view_axes=view_axes,
+        force=force,
+        max_input_bytes=int(max_input_gib * 2**30),
         color=color,
         save_lightfield=save_lightfield,
+        eslf=eslf,
         overwrite=overwrite,
         bits=int(bits),
         progress_disable=state.show_progress,

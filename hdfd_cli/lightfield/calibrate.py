@@ -10,7 +10,7 @@ public name.
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -279,3 +279,78 @@ def _nearest_lenslet_distance(grid, kk, rr, xx, yy):
         cx, cy = grid.centres(k, r)
         best = np.minimum(best, np.hypot(xx - cx, yy - cy))
     return best
+
+
+# ---------------------------------------------------------------------------------------------
+# a lattice checked against the capture itself
+
+
+@dataclass(frozen=True)
+class CaptureCheck:
+    """A lattice (from a white image) against the micro-images of the capture it decodes.
+
+    Attributes:
+        residual_px: median, over the lenslets measured, of the distance between the lattice
+            and the lattice fitted to the capture's own centres: the lattice's fit residual
+            measured on the capture (texture noise of single centres averages out in the fit).
+        mismatch_px: 95th percentile of that distance (a shifted, rotated or scaled lattice
+            shows most at the frame's corners).
+        scatter_px: median distance of single capture centres from the lattice (scene
+            texture inside the micro-images dominates it).
+        shift_xy_px: median displacement capture − lattice (px).
+        lenslets: lenslets measured (bright enough to centre).
+    """
+
+    residual_px: float
+    mismatch_px: float
+    scatter_px: float
+    shift_xy_px: tuple[float, float]
+    lenslets: int
+
+    def summary(self) -> dict:
+        def num(x: float, nd: int = 4):
+            return None if not math.isfinite(x) else round(float(x), nd)
+
+        return {
+            "fit_residual_px": num(self.residual_px),
+            "white_vs_capture_px": num(self.mismatch_px),
+            "capture_centroid_scatter_px": num(self.scatter_px),
+            "white_vs_capture_shift_xy_px": [num(v) for v in self.shift_xy_px],
+            "lenslets_measured": self.lenslets,
+        }
+
+
+def check_on_capture(
+    raw_dn: np.ndarray, fmt: RawFormat, grid: LensletGrid, max_lenslets: int = 6000
+) -> CaptureCheck:
+    """Measure micro-image centres on the capture and compare them with `grid`.
+
+    Intensity-weighted centroids (as on a white image, `refine_grid`) start at the grid's
+    centres of up to `max_lenslets` lenslets spread over the framed rectangle; lenslets too
+    dark to centre (below 5 % of the image's bright level) are left out. The capture's
+    lattice is the least-squares fit through them with the grid's labels (`fit_lattice`).
+    """
+    img = MosaicSampler.from_white(raw_dn, fmt)
+    nan = float("nan")
+    if grid.n_rows < 2 or grid.n_cols < 2:
+        return CaptureCheck(nan, nan, nan, (nan, nan), 0)
+    stride = max(1, int(math.ceil(math.sqrt(grid.n_rows * grid.n_cols / max_lenslets))))
+    k, r = np.meshgrid(np.arange(0, grid.n_cols, stride), np.arange(0, grid.n_rows, stride))
+    k, r = k.ravel(), r.ravel()
+    px, py = grid.centres(k, r)
+    x, y = px, py
+    for _ in range(3):
+        x, y = _centroids(img, x, y, 0.5 * grid.pitch_px)
+    bright = img.bilinear(y, x)
+    keep = np.isfinite(x) & np.isfinite(y) & (bright > 0.05)
+    if keep.sum() < 50:
+        return CaptureCheck(nan, nan, nan, (nan, nan), int(keep.sum()))
+    k, r, x, y, px, py = (a[keep] for a in (k, r, x, y, px, py))
+    fitted, _ = fit_lattice(k, r, x, y, grid.hexagonal)
+    fx, fy = fitted.centres(k, r)
+    apart = np.hypot(fx - px, fy - py)
+    scatter = float(np.median(np.hypot(x - px, y - py)))
+    shift = (float(np.median(x - px)), float(np.median(y - py)))
+    return CaptureCheck(
+        float(np.median(apart)), float(np.percentile(apart, 95)), scatter, shift, len(k)
+    )

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from hdfd_cli.errors import FormatError, InputError
+from hdfd_cli.lightfield import defects
 from hdfd_cli.lightfield.metadata import CAMERA_MODELS as CAMERA_MODELS
 from hdfd_cli.lightfield.metadata import DEFAULT_VIEWS as DEFAULT_VIEWS
 from hdfd_cli.lightfield.metadata import MAX_SENSOR_PX as MAX_SENSOR_PX
@@ -53,10 +54,12 @@ from hdfd_cli.lightfield.sections import FILE_HEADER_BYTES as FILE_HEADER_BYTES
 from hdfd_cli.lightfield.sections import FILE_MAGIC as FILE_MAGIC
 from hdfd_cli.lightfield.sections import LFC_MAGIC as LFC_MAGIC
 from hdfd_cli.lightfield.sections import LFM_MAGIC as LFM_MAGIC
+from hdfd_cli.lightfield.sections import MAX_FILE_BYTES as MAX_FILE_BYTES
 from hdfd_cli.lightfield.sections import NAME_FIELD_BYTES as NAME_FIELD_BYTES
 from hdfd_cli.lightfield.sections import SECTION_HEADER_BYTES as SECTION_HEADER_BYTES
 from hdfd_cli.lightfield.sections import Container as Container
 from hdfd_cli.lightfield.sections import Section as Section
+from hdfd_cli.lightfield.sections import check_size as check_size
 from hdfd_cli.lightfield.sections import encode_container as encode_container
 from hdfd_cli.lightfield.sections import json_bytes as json_bytes
 from hdfd_cli.lightfield.sections import parse_container as parse_container
@@ -84,6 +87,8 @@ class Capture:
         white: uint16 (H, W) white image carried in the same file (Desktop exports), else None.
         white_info: metadata of that white image (or None).
         metadata, private: the raw JSON objects.
+        frame_refs: the TOC's frame references.
+        defects: (N, 2) sensor (x, y) of the hot/defective pixels the file lists.
     """
 
     path: Path
@@ -94,6 +99,7 @@ class Capture:
     metadata: dict = field(default_factory=dict)
     private: dict = field(default_factory=dict)
     frame_refs: dict = field(default_factory=dict)
+    defects: np.ndarray = field(default_factory=lambda: np.empty((0, 2), np.int64))
 
 
 def frame_refs(toc: dict, where: str) -> dict:
@@ -123,13 +129,14 @@ def _is_modulation(toc: dict) -> bool:
         return False
 
 
-def read_capture(path: str | Path, verify: bool = True) -> Capture:
+def read_capture(path: str | Path, verify: bool = True, max_bytes: int = MAX_FILE_BYTES) -> Capture:
     """Read a Lytro picture (.lfp F01, .lfr Illum, Desktop-exported .lfp, white-image LFP).
 
     Raises:
         FormatError: container problems, missing chunk or field, unknown model, raw size mismatch.
+        InputError: no such file, or larger than `max_bytes`.
     """
-    return capture_from_container(read_container(path, verify))
+    return capture_from_container(read_container(path, verify, max_bytes))
 
 
 def capture_from_container(cont: Container) -> Capture:
@@ -157,7 +164,22 @@ def capture_from_container(cont: Container) -> Capture:
     cap = Capture(cont.path, info, raw, metadata=meta, private=private, frame_refs=dict(frame))
     if frame.get("modulationDataRef") is not None:
         cap.white, cap.white_info = _embedded_white(cont, frame, info, where)
+    cap.defects = _listed_defects(cont, frame, meta, where)
     return cap
+
+
+def _listed_defects(cont: Container, frame: dict, meta: dict, where: str) -> np.ndarray:
+    """Hot/defective pixels the file lists (`hdfd_cli.lightfield.defects`), (N, 2) (x, y)."""
+    found = [defects.metadata_defects(meta, where)]
+    ref = frame.get("hotPixelRef")
+    if isinstance(ref, str):
+        section = cont.refs.get(ref)
+        if section is None:
+            logger.warning("%s: hotPixelRef points at a chunk not in the file; ignored", where)
+        else:
+            chunk = bytes(cont.chunk(ref, "hotPixelRef"))
+            found.append(defects.parse_hot_pixel_chunk(chunk, where))
+    return np.unique(np.concatenate(found), axis=0)
 
 
 def _embedded_white(cont: Container, frame: dict, info: FrameInfo, where: str):
@@ -178,9 +200,16 @@ def _embedded_white(cont: Container, frame: dict, info: FrameInfo, where: str):
     return white, winfo
 
 
-def capture_chunks(info: FrameInfo, raw: np.ndarray) -> tuple[bytes, bytes, bytes]:
-    """Packed raw, metadata JSON and private-metadata JSON bytes of a frame."""
+def capture_chunks(
+    info: FrameInfo, raw: np.ndarray, defect_array: list | None = None
+) -> tuple[bytes, bytes, bytes]:
+    """Packed raw, metadata JSON and private-metadata JSON bytes of a frame.
+
+    `defect_array` (if given) becomes the metadata's ``devices.mla.defectArray``.
+    """
     meta, private = build_frame_metadata(info)
+    if defect_array is not None:
+        meta["devices"]["mla"]["defectArray"] = list(defect_array)
     if raw.shape != (info.raw.height, info.raw.width):
         raise InputError(
             f"raw image {raw.shape} disagrees with metadata {info.raw.height}x{info.raw.width}"
@@ -188,14 +217,20 @@ def capture_chunks(info: FrameInfo, raw: np.ndarray) -> tuple[bytes, bytes, byte
     return pack_raw(raw, info.raw.bits, info.raw.endianness), json_bytes(meta), json_bytes(private)
 
 
-def encode_f01_lfp(info: FrameInfo, raw: np.ndarray, toc_pad_to: int | None = None) -> bytes:
+def encode_f01_lfp(
+    info: FrameInfo,
+    raw: np.ndarray,
+    toc_pad_to: int | None = None,
+    defect_array: list | None = None,
+) -> bytes:
     """An F01 camera ``.lfp``: TOC first, then raw, metadata, private metadata.
 
     Args:
         toc_pad_to: if set, pad the TOC JSON with spaces until its length ≡ this value (mod 16)
             (imageio's LFP reader needs exactly 5 padding bytes after the TOC: use 11).
+        defect_array: the metadata's ``devices.mla.defectArray`` (e.g. ``[[x, y], …]``).
     """
-    raw_b, meta_b, priv_b = capture_chunks(info, raw)
+    raw_b, meta_b, priv_b = capture_chunks(info, raw, defect_array)
     toc = {
         "version": {"major": 1, "minor": 0, "provisionalDate": "2011-08-03"},
         "picture": {
@@ -244,11 +279,17 @@ def encode_illum(
     raw: np.ndarray,
     thumbnail_jpeg: bytes,
     white: tuple[FrameInfo, np.ndarray] | None = None,
+    hot_pixels: np.ndarray | None = None,
 ) -> bytes:
     """An Illum container: camera ``.lfr`` (11 chunks, TOC last) or, with `white`, a
-    Desktop-exported ``.lfp`` that also carries the white image (13 chunks, TOC first)."""
+    Desktop-exported ``.lfp`` that also carries the white image (13 chunks, TOC first).
+
+    `hot_pixels` ((N, 2) sensor x, y) fill the ``hotPixelRef`` chunk
+    (`defects.encode_hot_pixel_chunk`); the other auxiliary chunks are placeholders."""
     raw_b, meta_b, priv_b = capture_chunks(info, raw)
     aux = {name: json_bytes({"synthetic": name}) for name in ILLUM_AUX_REFS}
+    if hot_pixels is not None:
+        aux["hotPixelRef"] = defects.encode_hot_pixel_chunk(hot_pixels)
     chunks = [raw_b, meta_b, priv_b, *aux.values(), thumbnail_jpeg]
     frame = {
         "imageRef": sha1_ref(raw_b),
@@ -295,18 +336,30 @@ def encode_calibration_archive(files: dict[str, bytes], next_file: str | None = 
     return encode_container(toc, [files[n] for n in names], toc_first=True)
 
 
-def read_calibration_archive(path: str | Path) -> dict[str, bytes]:
+def read_calibration_archive(
+    path: str | Path, full_names: bool = False, max_bytes: int = MAX_FILE_BYTES
+) -> dict[str, bytes]:
     """All files of a calibration archive, following ``nextFile`` volumes in the same folder.
 
+    Args:
+        full_names: key files by their whole name (``C:\\CALIB\\MOD_0000.RAW`` →
+            ``CALIB/MOD_0000.RAW``: drive stripped, ``/`` separators) instead of the base name.
+        max_bytes: per volume (`read_container`).
+
     Returns:
-        file base name (Windows path stripped, e.g. "MOD_0000.RAW") -> bytes.
+        file name -> bytes; by base name ("MOD_0000.RAW") unless `full_names`.
+
+    Raises:
+        FormatError: not an archive, a bad entry, or two files of one base name (without
+            `full_names`: they would shadow each other).
     """
     path = Path(path)
     files: dict[str, bytes] = {}
+    origin: dict[str, str] = {}
     seen = set()
     while path is not None and path.name not in seen:
         seen.add(path.name)
-        cont = read_container(path)
+        cont = read_container(path, max_bytes=max_bytes)
         entries = cont.toc.get("files")
         if not isinstance(entries, list):
             raise FormatError(
@@ -315,8 +368,12 @@ def read_calibration_archive(path: str | Path) -> dict[str, bytes]:
         for i, entry in enumerate(entries):
             if not isinstance(entry, dict) or not isinstance(entry.get("name"), str):
                 raise FormatError(f"{path}: table of contents files[{i}] has no name")
-            name = entry["name"].replace("\\", "/").rsplit("/", 1)[-1]
+            full = entry["name"].replace("\\", "/").split(":", 1)[-1].strip("/")
+            name = full if full_names else full.rsplit("/", 1)[-1]
+            if name in files and origin[name] != full:
+                raise FormatError(f"{path}: files {origin[name]} and {full} share the name {name}")
             files[name] = bytes(cont.chunk(entry.get("dataRef"), f"file {name}"))
+            origin[name] = full
         nxt = cont.toc.get("nextFile")
         if nxt is not None and (not isinstance(nxt, str) or "/" in nxt or "\\" in nxt):
             raise FormatError(f"{path}: table of contents nextFile is {nxt!r}, not a file name")

@@ -299,7 +299,8 @@ class LightField:
     """A decoded light field.
 
     Attributes:
-        views: float32 (V, U, H, W, 3) linear RGB, clipped to [0, 1].
+        views: float32 (V, U, H, W, 3) linear RGB, clipped to [0, 1] (unless decoded with
+            ``clip=False``).
         weight: float32 (V, U) white-image level at each view's sample (1 at the centre).
         valid: bool (V, U) views whose samples lie inside the lit micro-image (see
             `LensletGrid.view_valid`); the others mix in neighbouring lenslets' light.
@@ -320,15 +321,22 @@ class LightField:
         return self.views[c, c]
 
 
-def decode_lightfield(prep: Prepared, n_views: int) -> LightField:
-    """Decode all n_views × n_views views of a prepared capture."""
+def decode_lightfield(prep: Prepared, n_views: int, clip: bool = True) -> LightField:
+    """Decode all n_views × n_views views of a prepared capture.
+
+    With `clip` False the views keep the linear values `sample_view` gives (highlights above
+    1 and the matrix's negatives): exactly the arrays a streaming decoder would see.
+    """
     h, w = prep.grid.out_size_hw
     views = np.empty((n_views, n_views, h, w, 3), np.float32)
     weight = np.zeros((n_views, n_views), np.float32)
     grid_vu = [(v, u) for v in range(n_views) for u in range(n_views)]
     valid = np.zeros((n_views, n_views), bool)
     for v, u, view in iter_views(prep, n_views, grid_vu):
-        np.clip(view, 0.0, 1.0, out=views[v, u])
+        if clip:
+            np.clip(view, 0.0, 1.0, out=views[v, u])
+        else:
+            views[v, u] = view
         weight[v, u] = prep.grid.view_weight(n_views, v, u)
         valid[v, u] = prep.grid.view_valid(n_views, v, u)
     return LightField(views, weight, valid, view_step_px(prep.grid, n_views))

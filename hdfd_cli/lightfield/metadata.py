@@ -116,7 +116,10 @@ def _get(d: dict, dotted: str, where: str, default: Any = ...) -> Any:
 
 def _show(value: Any) -> str:
     """A short description of a JSON value for error messages."""
-    text = json.dumps(value)[:40] if not isinstance(value, float) else repr(value)
+    try:
+        text = json.dumps(value)[:40] if not isinstance(value, float) else repr(value)
+    except (RecursionError, ValueError):  # nested too deeply to print
+        text = "(deeply nested)"
     return f"{type(value).__name__} {text}"
 
 

@@ -37,6 +37,8 @@ FILE_HEADER_BYTES = 16
 SECTION_HEADER_BYTES = 96
 NAME_FIELD_BYTES = 80
 ALIGN_BYTES = 16
+#: largest file or archive member read (`check_size`); ``--max-input-gib`` overrides it
+MAX_FILE_BYTES = 1 << 30
 
 
 @dataclass(frozen=True)
@@ -85,10 +87,17 @@ def sha1_ref(data: bytes | memoryview) -> str:
 
 
 def parse_json(raw: bytes, where: str) -> dict:
+    """A JSON object from bytes (`where` names it in errors).
+
+    Raises:
+        FormatError: not UTF-8, not JSON, nested too deeply for the parser, or not an object.
+    """
     try:
         obj = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise FormatError(f"{where} is not valid JSON ({err})") from None
+    except RecursionError:
+        raise FormatError(f"{where} is JSON nested too deeply to read") from None
     if not isinstance(obj, dict):
         raise FormatError(f"{where} is JSON but not an object")
     return obj
@@ -153,21 +162,44 @@ def _read_section(data: bytes, pos: int, path: Path, verify: bool) -> Section:
     return Section(kinds[magic], name, start, length)
 
 
-def read_container(path: str | Path, verify: bool = True) -> Container:
+def read_container(
+    path: str | Path, verify: bool = True, max_bytes: int = MAX_FILE_BYTES
+) -> Container:
     """Read a Lytro container (.lfp, .lfr, data.C.*) and its table of contents.
+
+    Args:
+        max_bytes: refuse larger files before reading them (`check_size`).
 
     Raises:
         FormatError: see `scan_sections`; also a missing or non-JSON table of contents.
-        InputError: the file does not exist.
+        InputError: the file does not exist, or is larger than `max_bytes`.
     """
     path = Path(path)
     try:
+        check_size(path, path.stat().st_size, max_bytes)
         data = path.read_bytes()
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
     except IsADirectoryError:
         raise InputError(f"{path}: is a folder, not a Lytro file") from None
     return parse_container(data, path, verify)
+
+
+def check_size(what: str | Path, size: int, max_bytes: int) -> None:
+    """Refuse an input (a file, an archive member) that declares more than `max_bytes`.
+
+    Lytro files are ≤ ~110 MB (a Desktop export with its white image), calibration volumes
+    ≤ 256 MB; the limit keeps a sparse or forged file from making the reader allocate what it
+    declares. ``lf-extract --max-input-gib`` raises it.
+
+    Raises:
+        InputError: naming the input, its size and the limit.
+    """
+    if size > max_bytes:
+        raise InputError(
+            f"{what}: declares {size / 2**30:.3g} GiB, more than the {max_bytes / 2**30:.3g} GiB "
+            "limit for one Lytro input (raise it with --max-input-gib)"
+        )
 
 
 def parse_container(data: bytes, path: Path, verify: bool = True) -> Container:

@@ -462,8 +462,11 @@ class StereoRig:
 
     A point of stereo disparity d px (between the two central views, x_right = x_left − d)
     has the per-view disparity ``δ = view_disparity_ratio · d + offset_px_per_view`` inside
-    each capture: the ratio is the view baseline over the stereo baseline, the offset the
-    per-view disparity at infinity (set by the main lens's focus).
+    each capture, in the decoder's sensor view convention: |ratio| is the view baseline over
+    the stereo baseline, the offset the per-view disparity at infinity (set by the main
+    lens's focus). **Both signs of the ratio are real rigs**: positive when the views run
+    along the stereo baseline, negative when against it (micro-images are inverted images of
+    the aperture, so it depends on the camera and on how it sits on the stage).
     """
 
     view_disparity_ratio: float = 0.02
@@ -475,11 +478,15 @@ class StereoRig:
     def optics(self, focus_px_per_view: float, blur_radius_views: float) -> tuple[float, float]:
         """Exact (focus_disparity_px, K) of a refocus at δ_f over a disk of that radius.
 
-        The blur radius ``R·|δ − δ_f|`` equals ``K·|d − d_f|`` with K = R·ratio and
+        The blur radius ``R·|δ − δ_f|`` equals ``K·|d − d_f|`` with K = R·|ratio| and
         d_f = (δ_f − offset) / ratio.
         """
         a = self.view_disparity_ratio
-        return (focus_px_per_view - self.offset_px_per_view) / a, blur_radius_views * a
+        return (focus_px_per_view - self.offset_px_per_view) / a, blur_radius_views * abs(a)
+
+    def far_focus_px_per_view(self, stereo_px: tuple[float, ...]) -> float:
+        """The per-view disparity of the farthest (smallest stereo disparity) of these."""
+        return self.per_view_px(min(stereo_px))
 
 
 def stereo_band_lightfields(
@@ -510,6 +517,77 @@ def stereo_band_lightfields(
     return left, right
 
 
+@dataclass
+class StereoPair:
+    """A rendered and written stereo pair of a `StereoRig` (see `write_stereo_pair`).
+
+    Attributes:
+        paths: "L", "R" (captures) and "Lw", "Rw" (white-image LFPs).
+        rig, stereo_px: the rig and the bands' stereo disparities.
+        disparity: float32 (H, W) true stereo disparity of the left central view's pixels.
+        central: "L", "R" → float32 (H, W, 3) sRGB true central views.
+        specs, plans: per side.
+    """
+
+    paths: dict
+    rig: StereoRig
+    stereo_px: tuple[float, ...]
+    disparity: np.ndarray
+    central: dict
+    specs: dict
+    plans: dict
+
+
+def write_stereo_pair(
+    folder: str | Path,
+    generation: str,
+    rig: StereoRig,
+    stereo_px: tuple[float, ...] = (6.0, 12.0, 18.0),
+    sensor_wh: tuple[int, int] | None = None,
+    lenslets: tuple[int, int] | None = None,
+    seed: int = 0,
+    right_offset_px: tuple[float, float] = (0.0, 0.0),
+    **spec_overrides,
+) -> StereoPair:
+    """Render a rig's two captures (bands at `stereo_px`) and write them with their whites.
+
+    Two units (serials ``…1`` and ``…2``) of `camera_spec(generation, **spec_overrides)`
+    (e.g. ``rotation_rad``); the right unit's lattice may sit `right_offset_px` elsewhere on
+    its sensor (the light field follows the left unit's pixel grid, `render_capture`'s
+    ``scene_grid``). Files: ``L`` / ``R`` in the camera's own layout, ``L_white.lfp`` /
+    ``R_white.lfp``.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    ext = ".lfr" if lytro.CAMERA_MODELS[generation.upper()][0] == "ILLUM" else ".lfp"
+    specs, plans, paths, central = {}, {}, {}, {}
+    base = camera_spec(generation, **spec_overrides).serial[:-1]
+    for i, side in enumerate("LR"):
+        specs[side] = camera_spec(generation, **{**spec_overrides, "serial": f"{base}{i + 1}"})
+        offset = right_offset_px if side == "R" else (0.0, 0.0)
+        plans[side] = plan_capture(specs[side], lenslets, sensor_wh, offset_px=offset)
+    scene = plans["L"].grid
+    n = specs["L"].n_views
+    h, w = scene.out_size_hw
+    lfs = stereo_band_lightfields(h, w, n, rig, stereo_px, seed=seed)
+    for i, side in enumerate("LR"):
+        raw, white = render_capture(
+            lfs[i], specs[side], plans[side], seed=seed + 10 + i, scene_grid=scene
+        )
+        central[side] = lfs[i][n // 2, n // 2].copy()
+        paths[side] = write_capture_file(folder / f"{side}{ext}", specs[side], plans[side], raw)
+        paths[side + "w"] = write_white_lfp(
+            folder / f"{side}_white.lfp", specs[side], plans[side], white
+        )
+        del raw, white
+    del lfs
+    edges = np.linspace(0, h, len(stereo_px) + 1).round().astype(int)
+    disparity = np.empty((h, w), np.float32)
+    for i, d in enumerate(stereo_px):
+        disparity[edges[i] : edges[i + 1]] = d
+    return StereoPair(paths, rig, tuple(stereo_px), disparity, central, specs, plans)
+
+
 # ---------------------------------------------------------------------------------------------
 # files
 
@@ -531,23 +609,29 @@ def write_capture_file(
     white: np.ndarray | None = None,
     layout: str | None = None,
     toc_pad_to: int | None = None,
+    hot_pixels: np.ndarray | None = None,
 ) -> Path:
     """Write a synthetic capture as a real file layout (default: the camera's own).
 
     Layouts: "f01-lfp" (TOC first, 3 chunks), "illum-lfr" (11 chunks, TOC last),
-    "illum-desktop-lfp" (13 chunks incl. the white image; needs `white`).
+    "illum-desktop-lfp" (13 chunks incl. the white image; needs `white`). `hot_pixels`
+    ((N, 2) sensor x, y) are listed where the layout lists them: the Illum's ``hotPixelRef``
+    chunk, the F01's ``devices.mla.defectArray`` (as ``[x, y]`` pairs).
     """
     layout = layout or ("f01-lfp" if spec.generation == "F01" else "illum-lfr")
     info = frame_info(spec, plan)
     thumb = thumbnail_jpeg(np.zeros((1, 1, 96, 128, 3), np.float32) + 0.5)
+    hot = None if hot_pixels is None else np.asarray(hot_pixels, np.int64).reshape(-1, 2)
     if layout == "f01-lfp":
-        data = lytro.encode_f01_lfp(info, raw, toc_pad_to=toc_pad_to)
+        pairs = None if hot is None else hot.tolist()
+        data = lytro.encode_f01_lfp(info, raw, toc_pad_to=toc_pad_to, defect_array=pairs)
     elif layout == "illum-lfr":
-        data = lytro.encode_illum(info, raw, thumb)
+        data = lytro.encode_illum(info, raw, thumb, hot_pixels=hot)
     elif layout == "illum-desktop-lfp":
         if white is None:
             raise ValueError("illum-desktop-lfp needs the white image")
-        data = lytro.encode_illum(info, raw, thumb, white=(frame_info(spec, plan, True), white))
+        white_pair = (frame_info(spec, plan, True), white)
+        data = lytro.encode_illum(info, raw, thumb, white=white_pair, hot_pixels=hot)
     else:
         raise ValueError(f"unknown layout {layout!r} (known: {', '.join(LAYOUTS)})")
     return write_bytes(path, data)

@@ -18,7 +18,7 @@ nearest zoomStep → nearest focusStep → brightest exposure.
 
 from __future__ import annotations
 
-import json
+import functools
 import logging
 import tarfile
 from collections.abc import Callable
@@ -28,8 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from hdfd_cli.errors import FormatError, InputError
+from hdfd_cli.lightfield import calibrate
 from hdfd_cli.lightfield import container as lytro
+from hdfd_cli.lightfield.calibrate import CaptureCheck
 from hdfd_cli.lightfield.container import Capture, FrameInfo
+from hdfd_cli.lightfield.lattice import LensletGrid
 
 logger = logging.getLogger(__name__)
 
@@ -53,61 +56,104 @@ class WhiteImage:
     source: str
 
 
+@dataclass(frozen=True)
+class _Member:
+    """One file of a calibration set: its size and how to read it (on demand)."""
+
+    size: int
+    read: Callable[[], bytes]
+
+
+def _clean(name: str) -> str:
+    """A member name with ``/`` separators, no drive, no leading ``./`` or ``/``."""
+    name = name.replace("\\", "/").split(":", 1)[-1]
+    while name.startswith(("./", "/")):
+        name = name[2:] if name.startswith("./") else name[1:]
+    return name
+
+
 def _pair_candidates(
-    files: dict[str, bytes], where: str, manifest: dict | None = None
+    members: dict[str, _Member], where: str, manifests: dict[str, dict] | None = None
 ) -> list[WhiteCandidate]:
-    """Candidates from a name → bytes mapping holding MOD_xxxx.RAW/.TXT (and .GCT) files."""
-    by_upper = {n.upper(): n for n in files}
-    hashes: dict[str, list[str]] = {}
-    for entry in (manifest or {}).get("calibrationFiles", []):
-        stem = entry["name"].rsplit(".", 1)[0].upper()
-        hashes.setdefault(stem, []).append(entry["hash"])
+    """Candidates from MOD_xxxx.RAW/.TXT members, paired within their own folder.
+
+    Members are keyed by their whole path (``<unit>/MOD_0000.RAW``), never by the base name
+    alone, so two units' files of one name stay apart; a ``cal_file_manifest.json`` maps the
+    files of its own folder to their hashes (`manifests`: folder → manifest).
+    """
+    by_upper = {n.upper(): n for n in members}
     out = []
     for upper, name in sorted(by_upper.items()):
-        base = upper.replace("\\", "/").rsplit("/", 1)[-1]
+        folder, _, base = upper.rpartition("/")
         if not (base.startswith("MOD_") and base.endswith(".TXT")):
             continue
         raw_name = by_upper.get(upper[:-4] + ".RAW")
         if raw_name is None:
             logger.warning("%s: %s has no .RAW beside it; skipped", where, name)
             continue
-        info = lytro.parse_white_txt(files[name], f"{where}:{name}")
-        raw_bytes = files[raw_name]
+        info = lytro.parse_white_txt(members[name].read(), f"{where}:{name}")
+        raw_member = members[raw_name]
 
-        def load(info=info, raw_bytes=raw_bytes, raw_name=raw_name) -> np.ndarray:
+        def load(info=info, raw_member=raw_member, raw_name=raw_name) -> np.ndarray:
             r = info.raw
             return lytro.unpack_raw(
-                raw_bytes, r.width, r.height, r.bits, r.endianness, f"{where}:{raw_name}"
+                raw_member.read(), r.width, r.height, r.bits, r.endianness, f"{where}:{raw_name}"
             )
 
-        out.append(
-            WhiteCandidate(f"{where}:{raw_name}", info, load, tuple(hashes.get(upper[:-4], ())))
-        )
+        hashes = _manifest_hashes((manifests or {}).get(folder), base[:-4])
+        out.append(WhiteCandidate(f"{where}:{raw_name}", info, load, hashes))
     return out
 
 
-def _folder_files(folder: Path) -> dict[str, bytes]:
-    files = {}
+def _manifest_hashes(manifest: dict | None, stem_upper: str) -> tuple[str, ...]:
+    entries = (manifest or {}).get("calibrationFiles", [])
+    return tuple(e["hash"] for e in entries if e["name"].rsplit(".", 1)[0].upper() == stem_upper)
+
+
+def _folder_members(folder: Path, max_bytes: int) -> dict[str, _Member]:
+    members = {}
     for p in sorted(folder.rglob("*")):
-        if p.is_file() and p.name.upper().startswith("MOD_"):
-            files[str(p.relative_to(folder))] = p.read_bytes()
-    return files
+        if p.is_file() and p.name.upper().startswith("MOD_") and p.suffix.upper() != ".GCT":
+            size = p.stat().st_size
+            lytro.check_size(p, size, max_bytes)
+            members[p.relative_to(folder).as_posix()] = _Member(size, p.read_bytes)
+    return members
 
 
-def _tar_files(path: Path) -> tuple[dict[str, bytes], dict | None]:
+def _tar_members(path: Path, max_bytes: int) -> tuple[dict[str, _Member], dict[str, dict]]:
+    """The MOD files of a tar (read on demand) and its manifests (folder → manifest).
+
+    Every regular member's declared size is checked before anything is read (a sparse tar can
+    declare gigabytes in a few kilobytes).
+    """
     try:
         with tarfile.open(path) as tar:
-            files = {}
-            for member in tar.getmembers():
-                if member.isfile():
-                    fh = tar.extractfile(member)
-                    files[member.name.rsplit("/", 1)[-1]] = fh.read() if fh else b""
-    except tarfile.TarError as err:
+            entries = [m for m in tar.getmembers() if m.isfile()]
+    except (tarfile.TarError, EOFError, ValueError) as err:
         raise FormatError(f"{path}: not a readable calibration tar ({err})") from None
-    manifest = None
-    if "cal_file_manifest.json" in files:
-        manifest = _manifest(files.pop("cal_file_manifest.json"), path)
-    return files, manifest
+    members: dict[str, _Member] = {}
+    manifests: dict[str, dict] = {}
+    for m in entries:
+        lytro.check_size(f"{path}: member {m.name}", m.size, max_bytes)
+        name = _clean(m.name)
+        folder, _, base = name.rpartition("/")
+        if base.lower() == "cal_file_manifest.json":
+            manifests[folder.upper()] = _manifest(_read_member(path, m.name, max_bytes), path)
+        elif base.upper().startswith("MOD_") and not base.upper().endswith(".GCT"):
+            read = functools.partial(_read_member, path, m.name, max_bytes)
+            members[name] = _Member(m.size, read)
+    return members, manifests
+
+
+def _read_member(path: Path, name: str, max_bytes: int) -> bytes:
+    try:
+        with tarfile.open(path) as tar:
+            fh = tar.extractfile(name)
+            data = fh.read(max_bytes + 1) if fh is not None else b""
+    except (tarfile.TarError, EOFError, KeyError, ValueError) as err:
+        raise FormatError(f"{path}: cannot read member {name} ({err})") from None
+    lytro.check_size(f"{path}: member {name}", len(data), max_bytes)
+    return data
 
 
 def _manifest(raw: bytes, path: Path) -> dict:
@@ -117,11 +163,8 @@ def _manifest(raw: bytes, path: Path) -> dict:
         FormatError: not JSON, or not that structure (naming the tar and the field).
     """
     where = f"{path}: cal_file_manifest.json"
-    try:
-        obj = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise FormatError(f"{where} is not valid JSON ({err})") from None
-    entries = obj.get("calibrationFiles", []) if isinstance(obj, dict) else None
+    obj = lytro.parse_json(raw, where)
+    entries = obj.get("calibrationFiles", [])
     if not isinstance(entries, list) or not all(
         isinstance(e, dict) and isinstance(e.get("name"), str) and isinstance(e.get("hash"), str)
         for e in entries
@@ -130,28 +173,36 @@ def _manifest(raw: bytes, path: Path) -> dict:
     return {"calibrationFiles": entries}
 
 
-def calibration_candidates(path: str | Path) -> list[WhiteCandidate]:
-    """Every white image in a calibration folder, ``data.C.*`` archive or ``caldata-*.tar``."""
+def _same(data: bytes) -> bytes:
+    return data
+
+
+def calibration_candidates(
+    path: str | Path, max_bytes: int = lytro.MAX_FILE_BYTES
+) -> list[WhiteCandidate]:
+    """Every white image in a calibration folder, ``data.C.*`` archive or ``caldata-*.tar``.
+
+    Raises:
+        InputError: no such path, no white image in a folder, or a file over `max_bytes`.
+        FormatError: an unreadable archive or white-image metadata.
+    """
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such calibration file or folder")
     if path.is_dir():
-        cands = _pair_candidates(_pair_files_in(path), str(path))
+        cands = _pair_candidates(_folder_members(path, max_bytes), str(path))
         for sub in sorted(path.rglob("data.C.0")) + sorted(path.rglob("*.tar")):
-            cands += calibration_candidates(sub)
+            cands += calibration_candidates(sub, max_bytes)
         mods = [p for p in path.rglob("*") if p.suffix.upper() == ".RAW"]
         if not cands and not mods:
             raise InputError(f"{path}: no white images (MOD_*.RAW/.TXT, data.C.*, caldata-*.tar)")
         return cands
     if tarfile.is_tarfile(path):
-        files, manifest = _tar_files(path)
-        return _pair_candidates(files, str(path), manifest)
-    return _pair_candidates(lytro.read_calibration_archive(path), str(path))
-
-
-def _pair_files_in(folder: Path) -> dict[str, bytes]:
-    files = _folder_files(folder)
-    return {k: v for k, v in files.items() if not k.upper().endswith((".GCT",))}
+        members, manifests = _tar_members(path, max_bytes)
+        return _pair_candidates(members, str(path), manifests)
+    files = lytro.read_calibration_archive(path, full_names=True, max_bytes=max_bytes)
+    members = {n: _Member(len(b), functools.partial(_same, b)) for n, b in files.items()}
+    return _pair_candidates(members, str(path))
 
 
 def select_white(cands: list[WhiteCandidate], capture: Capture, where: str) -> WhiteImage:
@@ -206,25 +257,31 @@ def capture_geometry_ref(capture: Capture) -> str | None:
     return ref if isinstance(ref, str) else None
 
 
-def load_white(path: str | Path, capture: Capture) -> WhiteImage:
-    """Load a white image from any accepted source (module docstring) for `capture`."""
+def load_white(
+    path: str | Path, capture: Capture, max_bytes: int = lytro.MAX_FILE_BYTES
+) -> WhiteImage:
+    """Load a white image from any accepted source (module docstring) for `capture`.
+
+    Raises:
+        InputError, FormatError: a missing, unreadable or oversized (`max_bytes`) source.
+    """
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such white image")
     suffix = path.suffix.upper()
     if path.is_dir() or suffix == ".TAR" or path.name.startswith("data.C."):
-        return select_white(calibration_candidates(path), capture, str(path))
+        return select_white(calibration_candidates(path, max_bytes), capture, str(path))
     if suffix in (".RAW", ".TXT"):
-        return _load_pair(path)
+        return _load_pair(path, max_bytes)
     try:
-        cont = lytro.read_container(path)
+        cont = lytro.read_container(path, max_bytes=max_bytes)
     except FormatError:
         if tarfile.is_tarfile(path):
-            return select_white(calibration_candidates(path), capture, str(path))
+            return select_white(calibration_candidates(path, max_bytes), capture, str(path))
         raise
     if "files" in cont.toc:
-        return select_white(calibration_candidates(path), capture, str(path))
-    white_cap = lytro.read_capture(path)
+        return select_white(calibration_candidates(path, max_bytes), capture, str(path))
+    white_cap = lytro.capture_from_container(cont)
     if white_cap.white is not None:  # a Desktop export: its white is its own camera's
         winfo = white_cap.white_info
         if winfo is not None and not winfo.serial:
@@ -233,7 +290,7 @@ def load_white(path: str | Path, capture: Capture) -> WhiteImage:
     return WhiteImage(white_cap.raw, white_cap.info, str(path))
 
 
-def _load_pair(path: Path) -> WhiteImage:
+def _load_pair(path: Path, max_bytes: int) -> WhiteImage:
     stem = path.with_suffix("")
     raw = next((p for p in (stem.with_suffix(s) for s in (".RAW", ".raw")) if p.exists()), None)
     txt = next(
@@ -241,6 +298,8 @@ def _load_pair(path: Path) -> WhiteImage:
     )
     if raw is None or txt is None:
         raise InputError(f"{path}: a white image needs both {stem.name}.RAW and {stem.name}.TXT")
+    for p in (raw, txt):
+        lytro.check_size(p, p.stat().st_size, max_bytes)
     info, dn = lytro.read_white_pair(raw.read_bytes(), txt.read_bytes(), str(raw))
     return WhiteImage(dn, info, str(raw))
 
@@ -273,3 +332,41 @@ def check_white(white: WhiteImage, capture: Capture) -> None:
             f"{white.source}: white image mosaic {wr.bayer} differs from "
             f"{capture.path}'s {cr.bayer}"
         )
+
+
+#: a white image whose lattice is further than this from the capture's own (95th percentile
+#: over the frame, `calibrate.CaptureCheck.mismatch_px`) is refused (or, forced, warned about)
+WHITE_MISMATCH_LIMIT_PX = 0.5
+
+
+def check_white_on_capture(
+    white: WhiteImage, capture: Capture, grid: LensletGrid, force: bool = False
+) -> CaptureCheck:
+    """Compare the white image's lattice with the micro-images of the capture itself.
+
+    Whatever the serials say, a white image of another unit (or of a far-off zoom) puts its
+    lenslet centres where the capture has none: its lattice is compared with the lattice
+    measured on the capture (`calibrate.check_on_capture`), and a mismatch over
+    `WHITE_MISMATCH_LIMIT_PX` is refused, or with `force` only warned about.
+
+    Raises:
+        InputError: the lattices disagree (naming both files and the distance).
+    """
+    check = calibrate.check_on_capture(capture.raw, capture.info.raw, grid)
+    if check.lenslets < 50:
+        logger.warning(
+            "%s: too few micro-images bright enough to check the white image %s against it",
+            capture.path,
+            white.source,
+        )
+        return check
+    if check.mismatch_px > WHITE_MISMATCH_LIMIT_PX:
+        msg = (
+            f"{white.source}: the white image's lenslet lattice lies {check.mismatch_px:.2f} px "
+            f"from the lattice measured on {capture.path} (limit {WHITE_MISMATCH_LIMIT_PX} px): "
+            "it is not this camera's white image (or not at its zoom and focus)"
+        )
+        if not force:
+            raise InputError(msg + "; give the right one, or --force to use it anyway")
+        logger.warning("%s; used anyway (--force)", msg)
+    return check
