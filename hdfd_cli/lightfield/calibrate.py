@@ -320,14 +320,37 @@ class CaptureCheck:
         }
 
 
+def _disk_centroids(img: MosaicSampler, x: np.ndarray, y: np.ndarray, radius: float):
+    """Centroids of the lit disks around (x, y): texture-blind weights.
+
+    Each sample's weight rises from 0 at 20 % to 1 at 50 % of its micro-image's bright level
+    (90th percentile inside the disk), so a lit micro-image counts as a uniform disk whatever
+    the scene inside it (value-squared weights follow the texture: 5–10× the error here).
+    """
+    h_img, w_img = img.shape
+    h = int(math.ceil(radius))
+    oy, ox = np.mgrid[-h : h + 1, -h : h + 1]
+    xi = np.clip(np.rint(x).astype(np.int64), h, w_img - 1 - h)
+    yi = np.clip(np.rint(y).astype(np.int64), h, h_img - 1 - h)
+    val = np.clip(img.take(yi[:, None] + oy.ravel(), xi[:, None] + ox.ravel()), 0, None)
+    fx = (xi - x)[:, None] + ox.ravel()[None, :]
+    fy = (yi - y)[:, None] + oy.ravel()[None, :]
+    inside = fx * fx + fy * fy <= radius * radius
+    peak = np.nanpercentile(np.where(inside, val, np.nan), 90, axis=1)[:, None]
+    wgt = np.clip((val - 0.2 * peak) / (0.3 * peak + 1e-9), 0.0, 1.0)
+    wgt[~inside] = 0.0
+    tot = wgt.sum(axis=1) + 1e-12
+    return x + (wgt * fx).sum(axis=1) / tot, y + (wgt * fy).sum(axis=1) / tot
+
+
 def check_on_capture(
     raw_dn: np.ndarray, fmt: RawFormat, grid: LensletGrid, max_lenslets: int = 6000
 ) -> CaptureCheck:
     """Measure micro-image centres on the capture and compare them with `grid`.
 
-    Intensity-weighted centroids (as on a white image, `refine_grid`) start at the grid's
-    centres of up to `max_lenslets` lenslets spread over the framed rectangle; lenslets too
-    dark to centre (below 5 % of the image's bright level) are left out. The capture's
+    Centroids of the lit micro-image disks (`_disk_centroids`) start at the grid's centres
+    of up to `max_lenslets` lenslets spread over the framed rectangle; lenslets too dark to
+    centre (below 5 % of the image's bright level) are left out. The capture's
     lattice is the least-squares fit through them with the grid's labels (`fit_lattice`).
     """
     img = MosaicSampler.from_white(raw_dn, fmt)
@@ -339,8 +362,8 @@ def check_on_capture(
     k, r = k.ravel(), r.ravel()
     px, py = grid.centres(k, r)
     x, y = px, py
-    for _ in range(3):
-        x, y = _centroids(img, x, y, 0.5 * grid.pitch_px)
+    for _ in range(4):
+        x, y = _disk_centroids(img, x, y, 0.5 * grid.pitch_px)
     bright = img.bilinear(y, x)
     keep = np.isfinite(x) & np.isfinite(y) & (bright > 0.05)
     if keep.sum() < 50:
