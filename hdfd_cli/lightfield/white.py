@@ -126,15 +126,18 @@ def _tar_members(path: Path, max_bytes: int) -> tuple[dict[str, _Member], dict[s
     Every regular member's declared size is checked before anything is read (a sparse tar can
     declare gigabytes in a few kilobytes).
     """
+    entries = []
     try:
         with tarfile.open(path) as tar:
-            entries = [m for m in tar.getmembers() if m.isfile()]
+            while (m := tar.next()) is not None:  # each size checked before the next header
+                if m.isfile():
+                    lytro.check_size(f"{path}: member {m.name}", m.size, max_bytes)
+                    entries.append(m)
     except (tarfile.TarError, EOFError, ValueError) as err:
         raise FormatError(f"{path}: not a readable calibration tar ({err})") from None
     members: dict[str, _Member] = {}
     manifests: dict[str, dict] = {}
     for m in entries:
-        lytro.check_size(f"{path}: member {m.name}", m.size, max_bytes)
         name = _clean(m.name)
         folder, _, base = name.rpartition("/")
         if base.lower() == "cal_file_manifest.json":
