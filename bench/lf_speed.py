@@ -1,26 +1,32 @@
 """Speed, memory, coverage and accuracy of `hdfd lf-extract` on full-size synthetic Lytro pairs.
 
 Generates (no files shipped) a full-size Illum pair (7728×5368, 10-bit, camera .lfr, 11 chunks)
-and/or a full-size F01 pair (3280×3280, 12-bit .lfp): two units (two serials, each with its own
-white-image LFP) of a stereo rig (`lfsim.StereoRig`: bands at stereo disparities 10, 25, 40 px)
-with lattices rotated by `--rotation-deg` (0.5° by default, the worst the issue names). Then
-times ``hdfd lf-extract LEFT RIGHT --out DIR --white-left W --white-right W`` in a fresh
-process (wall clock including interpreter start and imports; CPU time and peak RSS of that
-process — on a shared machine the CPU time is the figure that does not depend on the other
-load; the 1-minute load average before and after each run is printed). Reported besides:
-lenslet coverage of both cameras (decoded / inside the sensor), central-view PSNR of left.png
-and right.png against the truth, and K / focus_disparity_px against the rig's exact values.
-Baseline measured in the same run: imageio's Lytro plugin merely reading both raw images.
-Targets: Illum ≤ 15 s, F01 ≤ 5 s, ≤ 4 GiB, coverage ≥ 97 %, central views ≥ 35 dB.
+and/or a full-size F01 pair (3280×3280, 12-bit .lfp) with `lfsim.write_stereo_pair`: two units
+(two serials, each with its own white-image LFP, the right unit's lattice 2.3 / −1.1 px
+elsewhere on its sensor) of a stereo rig (`lfsim.StereoRig`, bands at `--bands` stereo
+disparities, ratio `--ratio` of **either sign** per camera, offset `--offset`) with lattices
+rotated by `--rotation-deg`. Then times ``hdfd lf-extract LEFT RIGHT --out DIR --white-left W
+--white-right W`` in a fresh process (wall clock including interpreter start and imports; CPU
+time and peak RSS of that process — on a shared machine the CPU time is the figure that does
+not depend on the other load; the 1-minute load average before and after each run is
+printed). Reported besides: lenslet coverage of both cameras (decoded / inside the sensor),
+central-view PSNR of left.png and right.png against the truth, the white-vs-capture lattice
+check, and K / focus_disparity_px against the rig's exact values. Baseline measured in the
+same run: imageio's Lytro plugin merely reading both raw images. Targets: Illum ≤ 15 s,
+F01 ≤ 5 s, ≤ 4 GiB, coverage ≥ 97 %, central views ≥ 35 dB, K within 10 %, d_f within 1 px.
 
     PYTHONPATH=. .venv/bin/python bench/lf_speed.py [--generation illum|f01|both] [--repeat N]
-        [--workdir DIR [--reuse]] [--rotation-deg 0.5]
+        [--workdir DIR [--reuse]] [--rotation-deg 0.5] [--sign -1|1]
+        [--bands 3.3,7.6,13.9]
+
+Pairs live in ``DIR/<generation>_<neg|pos>/`` (``--reuse`` takes them from there).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import subprocess
@@ -52,38 +58,39 @@ print("BENCH", code, time.perf_counter() - t0, hwm, ru.ru_utime + ru.ru_stime)
 """
 
 
-RIG_DISPARITIES_PX = (10.0, 25.0, 40.0)
+#: per camera: |ratio| and |offset| of the rig (the held-out pairs of issue 22: K ≈ 0.43 / 0.70)
+RIG = {"F01": (0.098, -0.7), "ILLUM": (0.113, -0.8)}
 
 
-def make_pair(generation: str, folder: Path, rotation_deg: float) -> dict:
+def pair_folder(base: Path, generation: str, sign: float) -> Path:
+    return base / f"{generation.lower()}_{'neg' if sign < 0 else 'pos'}"
+
+
+def make_pair(generation: str, folder: Path, rotation_deg: float, sign: float, bands) -> dict:
     """Render and write a full-size synthetic stereo pair with white images; returns paths."""
-    import math
 
     from hdfd_cli.lightfield import sim as lfsim
 
-    rig = lfsim.StereoRig(view_disparity_ratio=0.01, offset_px_per_view=-0.15)
+    ratio, offset = (sign * v for v in RIG[generation])
+    rig = lfsim.StereoRig(view_disparity_ratio=ratio, offset_px_per_view=offset)
     t0 = time.perf_counter()
-    ext = ".lfr" if generation == "ILLUM" else ".lfp"
-    paths = {}
-    for i, side in enumerate(("L", "R")):
-        spec = lfsim.camera_spec(
-            generation, rotation_rad=math.radians(rotation_deg), serial=f"{generation[0]}51000{i}"
-        )
-        plan = lfsim.plan_capture(spec, sensor_wh=SENSORS[generation])
-        lf = lfsim.stereo_band_lightfields(
-            *plan.lf_hw, spec.n_views, rig, RIG_DISPARITIES_PX, seed=1
-        )[i]
-        raw, white = lfsim.render_capture(lf, spec, plan, seed=10 + i)
-        c = spec.n_views // 2
-        np.save(folder / f"truth_central_{side}.npy", lf[c, c])
-        del lf
-        paths[side] = lfsim.write_capture_file(
-            folder / f"{side}{ext}", spec, plan, raw, toc_pad_to=11 if ext == ".lfp" else None
-        )
-        paths[side + "w"] = lfsim.write_white_lfp(folder / f"{side}_white.lfp", spec, plan, white)
-        del raw, white
-    (folder / "rig.json").write_text(json.dumps(rig.__dict__))
-    return {"paths": paths, "gen_s": time.perf_counter() - t0}
+    pair = lfsim.write_stereo_pair(
+        folder,
+        generation,
+        rig,
+        tuple(bands),
+        sensor_wh=SENSORS[generation],
+        seed=5,
+        right_offset_px=(2.3, -1.1),
+        rotation_rad=math.radians(rotation_deg),
+    )
+    for side in "LR":
+        np.save(folder / f"central_{side}.npy", pair.central[side])
+    np.save(folder / "disparity.npy", pair.disparity)
+    (folder / "rig.json").write_text(
+        json.dumps({"ratio": ratio, "offset": offset, "stereo_px": pair.stereo_px})
+    )
+    return {"paths": pair.paths, "gen_s": time.perf_counter() - t0}
 
 
 def reuse(generation: str, folder: Path) -> dict | None:
@@ -95,7 +102,7 @@ def reuse(generation: str, folder: Path) -> dict | None:
         "Lw": folder / "L_white.lfp",
         "Rw": folder / "R_white.lfp",
     }
-    truth = [folder / f"truth_central_{s}.npy" for s in "LR"] + [folder / "rig.json"]
+    truth = [folder / f"central_{s}.npy" for s in "LR"] + [folder / "rig.json"]
     if all(p.exists() for p in [*paths.values(), *truth]):
         return {"paths": paths, "gen_s": 0.0}
     return None
@@ -136,15 +143,21 @@ def run_extract(paths: dict, out: Path) -> tuple[float, float, float, float]:
 
 
 def imageio_baseline(generation: str, paths: dict) -> float:
-    """Seconds for imageio's Lytro plugin to read both raw images."""
+    """Seconds for imageio's Lytro plugin to read both raw images (NaN if it cannot: its F01
+    reader needs exactly 5 padding bytes after the table of contents)."""
     import imageio.v2 as iio
 
     fmt = "lytro-lfr" if generation == "ILLUM" else "lytro-lfp"
     t0 = time.perf_counter()
     for side in ("L", "R"):
-        img = iio.imread(
-            paths[side], format=fmt, **({"include_thumbnail": False} if fmt == "lytro-lfr" else {})
-        )
+        try:
+            img = iio.imread(
+                paths[side],
+                format=fmt,
+                **({"include_thumbnail": False} if fmt == "lytro-lfr" else {}),
+            )
+        except RuntimeError:
+            return float("nan")
         del img
     return time.perf_counter() - t0
 
@@ -158,7 +171,7 @@ def central_psnr(out: Path, folder: Path, meta: dict) -> tuple[float, float]:
     out_db = []
     for side, name in (("L", "left.png"), ("R", "right.png")):
         img = read_image(out / name)
-        truth = np.load(folder / f"truth_central_{side}.npy")[y0 : y0 + h, x0 : x0 + w]
+        truth = np.load(folder / f"central_{side}.npy")[y0 : y0 + h, x0 : x0 + w]
         err = img[4 : h - 4, 4 : w - 4] - truth[4 : h - 4, 4 : w - 4]
         out_db.append(float(10 * np.log10(1 / np.mean(err.astype(np.float64) ** 2))))
     return out_db[0], out_db[1]
@@ -168,7 +181,8 @@ def exact_optics(folder: Path, meta: dict) -> tuple[float, float]:
     """The rig's exact (focus_disparity_px, K) for the refocus lf-extract chose."""
     from hdfd_cli.lightfield import sim as lfsim
 
-    rig = lfsim.StereoRig(**json.loads((folder / "rig.json").read_text()))
+    spec = json.loads((folder / "rig.json").read_text())
+    rig = lfsim.StereoRig(spec["ratio"], spec["offset"])
     ref = meta["refocus"]
     return rig.optics(ref["disparity_px_per_view"], ref["blur_radius_views"])
 
@@ -186,7 +200,7 @@ def _row(gen: str, made: dict, folder: Path, args) -> dict:
     return {
         "generation": gen,
         "sensor": "x".join(map(str, SENSORS[gen])),
-        "rotation_deg": args.rotation_deg,
+        "rotation_deg": round(math.degrees(cams["left"]["calibration"]["rotation_rad"]), 3),
         "views": f"{meta['n_views']}x{meta['n_views']}",
         "size_hw": meta["size_hw"],
         "coverage_left": cams["left"]["calibration"]["coverage"],
@@ -205,6 +219,13 @@ def _row(gen: str, made: dict, folder: Path, args) -> dict:
         "K_got_exact": [meta["K"], round(k_blur, 5)],
         "focus_disparity_px_got_exact": [meta["focus_disparity_px"], round(d_f, 3)],
         "optics_source": meta["optics"]["source"],
+        "slope_got_exact": [
+            meta["stereo_relation"]["slope"],
+            json.loads((folder / "rig.json").read_text())["ratio"],
+        ],
+        "white_vs_capture_px_left_right": [
+            cams[s]["calibration"].get("white_vs_capture_px") for s in ("left", "right")
+        ],
         "left_clipped": meta["color"]["left_clipped"],
         "generation_s": round(made["gen_s"], 1),
     }
@@ -217,6 +238,8 @@ def main() -> None:
     ap.add_argument("--workdir", type=Path, default=None, help="keep files here")
     ap.add_argument("--reuse", action="store_true", help="reuse captures already in --workdir")
     ap.add_argument("--rotation-deg", type=float, default=0.5, help="lattice rotation of both")
+    ap.add_argument("--sign", type=float, choices=[-1.0, 1.0], default=-1.0, help="rig ratio sign")
+    ap.add_argument("--bands", default="3.3,7.6,13.9", help="stereo disparities of the bands, px")
     args = ap.parse_args()
     gens = ["ILLUM", "F01"] if args.generation == "both" else [args.generation.upper()]
     print(
@@ -227,10 +250,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         base = args.workdir or Path(tmp)
         for gen in gens:
-            folder = base / gen.lower()
+            folder = pair_folder(base, gen, args.sign)
             folder.mkdir(parents=True, exist_ok=True)
             made = reuse(gen, folder) if args.reuse else None
-            made = made or make_pair(gen, folder, args.rotation_deg)
+            bands = [float(b) for b in args.bands.split(",")]
+            made = made or make_pair(gen, folder, args.rotation_deg, args.sign, bands)
             rows.append(_row(gen, made, folder, args))
             print(json.dumps(rows[-1]), flush=True)
     print()

@@ -712,7 +712,7 @@ def evaluate_command(
 @click.option(
     "--aperture",
     "aperture_views",
-    type=FiniteFloatRange(),
+    type=FiniteFloatRange(min=1),
     default=None,
     help="Radius of the disk of views averaged (views) [default: all valid views].",
 )

@@ -336,7 +336,10 @@ def _disk_centroids(img: MosaicSampler, x: np.ndarray, y: np.ndarray, radius: fl
     fx = (xi - x)[:, None] + ox.ravel()[None, :]
     fy = (yi - y)[:, None] + oy.ravel()[None, :]
     inside = fx * fx + fy * fy <= radius * radius
-    peak = np.nanpercentile(np.where(inside, val, np.nan), 90, axis=1)[:, None]
+    m = int(inside.sum(axis=1).min())  # the disk holds m or m + a few samples
+    ranked = np.where(inside, val, -1.0)
+    top = ranked.shape[1] - 1 - int(0.1 * m)
+    peak = np.partition(ranked, top, axis=1)[:, top : top + 1]  # ≈ 90th percentile inside
     wgt = np.clip((val - 0.2 * peak) / (0.3 * peak + 1e-9), 0.0, 1.0)
     wgt[~inside] = 0.0
     tot = wgt.sum(axis=1) + 1e-12

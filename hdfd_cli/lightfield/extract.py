@@ -185,6 +185,12 @@ def _right_job(cap: lytro.Capture, config: LfConfig, n_views: int):
 
 
 def _check_pair(caps: list[lytro.Capture]) -> None:
+    for cap in caps:
+        if cap.info.modulation:
+            raise InputError(
+                f"{cap.path}: is a white image (modulation frame), not a picture: give it "
+                "with --white-left / --white-right"
+            )
     if len(caps) == 2 and caps[0].info.model != caps[1].info.model:
         raise InputError(
             f"{caps[0].path} is from a {caps[0].info.model} camera but "

@@ -575,7 +575,13 @@ def write_stereo_pair(
             lfs[i], specs[side], plans[side], seed=seed + 10 + i, scene_grid=scene
         )
         central[side] = lfs[i][n // 2, n // 2].copy()
-        paths[side] = write_capture_file(folder / f"{side}{ext}", specs[side], plans[side], raw)
+        paths[side] = write_capture_file(  # F01: the TOC padding imageio's reader needs
+            folder / f"{side}{ext}",
+            specs[side],
+            plans[side],
+            raw,
+            toc_pad_to=11 if ext == ".lfp" else None,
+        )
         paths[side + "w"] = write_white_lfp(
             folder / f"{side}_white.lfp", specs[side], plans[side], white
         )

@@ -10,8 +10,13 @@ Accepted white-image sources (``--white-left/--white-right``):
 Calibration sets (``--calibration``, repeatable: one per camera): a camera's calibration folder
 (``MOD_*`` pairs, possibly in sub-folders), a ``data.C.0`` archive (following ``nextFile``
 volumes), ``caldata-<serial>.tar``, or a folder holding any of these (several cameras' tars).
-A white image is never used for a capture from another unit (`check_white`). The choice
-follows the reference tools: the capture's geometry-correction hash when a
+Archive members are keyed by their whole path (``<unit>/MOD_0000.RAW``), so one archive
+may hold several units; a ``.RAW`` pairs with the ``.TXT`` of its own folder, a manifest
+serves its own folder, and members are read only when chosen (each declared size checked
+first against the input limit). A white image is never used for a capture from another unit
+(`check_white`: serials), and its lattice is checked against the capture itself
+(`check_white_on_capture`), whatever the serials say. The choice follows the reference
+tools: the capture's geometry-correction hash when a
 ``cal_file_manifest.json`` maps it to a file, else same camera serial → same sensor size →
 nearest zoomStep → nearest focusStep → brightest exposure.
 """
