@@ -329,3 +329,45 @@ def test_infer_with_the_written_optics_is_no_worse_than_with_the_exact(tmp_path,
         pred = read_pfm(out / "trip" / "disparity.pfm")
         mae[name] = float(np.nanmean(np.abs(pred - truth)[8:-8, 8:-8]))
     assert mae["written"] <= mae["exact"] + 0.02, mae
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("generation", "sensor_wh", "sign", "rotation_deg"),
+    [
+        ("F01", (3280, 3280), "negative", 0.5),
+        ("F01", (3280, 3280), "positive", -0.3),
+        ("ILLUM", (7728, 1200), "negative", -0.5),
+        ("ILLUM", (7728, 1200), "positive", 0.2),
+    ],
+)
+def test_full_sensor_pairs_of_both_signs_meet_the_optics_targets(
+    tmp_path, monkeypatch, generation, sensor_wh, sign, rotation_deg
+):
+    """Full F01 sensors and full-width Illum strips, lattices rotated, the right unit's
+    lattice offset: K within 10 %, d_f within 1 px, the far end, the right white accepted."""
+    ratio, offset = {"F01": (0.098, -0.7), "ILLUM": (0.113, -0.8)}[generation]
+    k = 1 if sign == "positive" else -1
+    rig = lfsim.StereoRig(k * ratio, k * offset)
+    pair = lfsim.write_stereo_pair(
+        tmp_path / "p",
+        generation,
+        rig,
+        BANDS,
+        sensor_wh=sensor_wh,
+        seed=9,
+        right_offset_px=(2.3, -1.1),
+        rotation_rad=math.radians(rotation_deg),
+    )
+    out = tmp_path / "t"
+    assert _run(monkeypatch, "lf-extract", *_pair_args(pair), "--out", out) == 0
+    meta = read_json(out / "meta.json")
+    focus_px, k_blur = _exact(pair, meta)
+    assert meta["optics"]["source"] == "fit"
+    assert meta["K"] == pytest.approx(k_blur, rel=0.10)
+    assert meta["focus_disparity_px"] == pytest.approx(focus_px, abs=1.0)
+    assert meta["focus_disparity_px"] == pytest.approx(min(BANDS), abs=1.0)  # the far end
+    for side in ("left", "right"):
+        cal = meta["cameras"][side]["calibration"]
+        assert cal["white_vs_capture_px"] < 0.2
+        assert cal["coverage"] > (0.97 if generation == "F01" else 0.93)  # strips lose wedges
