@@ -165,3 +165,11 @@ def test_wrong_types_name_the_file_and_the_field(path, value, words):
 def test_the_unmutated_documents_parse():
     for generation, docs in DOCS.items():
         _parse(generation, docs["meta"], docs["private"])
+
+
+def test_a_text_value_with_a_line_break_stays_on_one_line():
+    """hypothesis found it: the raw packing's endianness "\\n" broke the one-line message."""
+    meta = _mutate(DOCS["ILLUM"]["meta"], ("image", "pixelPacking", "endianness"), "value", "\n")
+    with pytest.raises(FormatError) as err:
+        _parse("ILLUM", meta, DOCS["ILLUM"]["private"])
+    assert "unsupported raw packing" in str(err.value) and "\n" not in str(err.value)

@@ -810,7 +810,8 @@ def lf_extract(
             focus = math.nan
         if not (math.isfinite(focus) and abs(focus) <= 50):
             raise click.BadParameter(
-                "a number of px per view within ±50, or 'auto'", param_hint="--refocus-disparity"
+                "a finite number of px per view within ±50, or 'auto'",
+                param_hint="--refocus-disparity",
             )
     if view_disparity_ratio == 0:
         raise click.BadParameter("must not be 0", param_hint="--view-disparity-ratio")

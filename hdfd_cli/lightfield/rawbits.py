@@ -32,7 +32,7 @@ def unpack_raw(
     """
     packing = (int(bits), str(endianness).lower())
     if packing not in ((12, "big"), (10, "little"), (16, "big"), (16, "little")):
-        raise FormatError(f"{where}: unsupported raw packing {bits}-bit {endianness}")
+        raise FormatError(f"{where}: unsupported raw packing {bits}-bit {endianness!r}")
     expected = raw_nbytes(width, height, bits)
     if (width * height * bits) % 8 or len(buf) != expected:
         raise FormatError(
@@ -92,5 +92,5 @@ def pack_raw(image: np.ndarray, bits: int, endianness: str) -> bytes:
     elif bits == 16:
         return v.astype(">u2" if packing[1] == "big" else "<u2").tobytes()
     else:
-        raise InputError(f"unsupported raw packing {bits}-bit {endianness}")
+        raise InputError(f"unsupported raw packing {bits}-bit {endianness!r}")
     return out.tobytes()
