@@ -117,9 +117,9 @@ def test_the_old_package_paths_re_export_the_old_modules():
 
 
 MAX_MODULE_LINES = 800
-SPLIT_ELSEWHERE = {"hdfd_cli/lightfield/container.py", "hdfd_cli/lightfield/decode.py"}
-"""Modules over the limit that another branch splits (issue 25: the light-field container and
-decoder); drop a name here when that split lands."""
+SPLIT_ELSEWHERE: set[str] = set()
+"""Modules over the limit that another branch splits (none left: the light-field container
+and decoder were split on the issue-22 branch)."""
 
 
 def test_every_module_is_under_800_lines():
