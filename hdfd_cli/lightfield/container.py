@@ -17,17 +17,16 @@ Frame metadata paths differ by generation: F01 (and the Illum's ``B01`` white im
 raw description under ``image.rawDetails``; the Illum puts it directly under ``image``.
 Raw packing: F01 12-bit "big" (2 pixels in 3 bytes), Illum 10-bit "little" (4 pixels in 5 bytes).
 
-This module reads and writes all of the above; it imports numpy but neither torch nor cv2.
+This module holds the captures (a picture read from a container), the writers of both
+generations' files and the calibration archives; the container itself is
+`hdfd_cli.lightfield.sections`, the metadata `hdfd_cli.lightfield.metadata` and the raw bit
+packing `hdfd_cli.lightfield.rawbits`, whose public names are re-exported here (numpy, but
+neither torch nor cv2).
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
-import math
-import struct
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,671 +34,42 @@ from typing import Any
 import numpy as np
 
 from hdfd_cli.errors import FormatError, InputError
+from hdfd_cli.lightfield import defects
+from hdfd_cli.lightfield.metadata import CAMERA_MODELS as CAMERA_MODELS
+from hdfd_cli.lightfield.metadata import DEFAULT_VIEWS as DEFAULT_VIEWS
+from hdfd_cli.lightfield.metadata import MAX_SENSOR_PX as MAX_SENSOR_PX
+from hdfd_cli.lightfield.metadata import ColorInfo as ColorInfo
+from hdfd_cli.lightfield.metadata import FrameInfo as FrameInfo
+from hdfd_cli.lightfield.metadata import MlaModel as MlaModel
+from hdfd_cli.lightfield.metadata import RawFormat as RawFormat
+from hdfd_cli.lightfield.metadata import _object
+from hdfd_cli.lightfield.metadata import bayer_pattern as bayer_pattern
+from hdfd_cli.lightfield.metadata import build_frame_metadata as build_frame_metadata
+from hdfd_cli.lightfield.metadata import parse_frame_info as parse_frame_info
+from hdfd_cli.lightfield.rawbits import pack_raw as pack_raw
+from hdfd_cli.lightfield.rawbits import raw_nbytes as raw_nbytes
+from hdfd_cli.lightfield.rawbits import unpack_raw as unpack_raw
+from hdfd_cli.lightfield.sections import ALIGN_BYTES as ALIGN_BYTES
+from hdfd_cli.lightfield.sections import FILE_HEADER_BYTES as FILE_HEADER_BYTES
+from hdfd_cli.lightfield.sections import FILE_MAGIC as FILE_MAGIC
+from hdfd_cli.lightfield.sections import LFC_MAGIC as LFC_MAGIC
+from hdfd_cli.lightfield.sections import LFM_MAGIC as LFM_MAGIC
+from hdfd_cli.lightfield.sections import MAX_FILE_BYTES as MAX_FILE_BYTES
+from hdfd_cli.lightfield.sections import NAME_FIELD_BYTES as NAME_FIELD_BYTES
+from hdfd_cli.lightfield.sections import SECTION_HEADER_BYTES as SECTION_HEADER_BYTES
+from hdfd_cli.lightfield.sections import Container as Container
+from hdfd_cli.lightfield.sections import Section as Section
+from hdfd_cli.lightfield.sections import check_size as check_size
+from hdfd_cli.lightfield.sections import encode_container as encode_container
+from hdfd_cli.lightfield.sections import json_bytes as json_bytes
+from hdfd_cli.lightfield.sections import parse_container as parse_container
+from hdfd_cli.lightfield.sections import parse_json as parse_json
+from hdfd_cli.lightfield.sections import read_container as read_container
+from hdfd_cli.lightfield.sections import scan_sections as scan_sections
+from hdfd_cli.lightfield.sections import section_bytes as section_bytes
+from hdfd_cli.lightfield.sections import sha1_ref as sha1_ref
 
 logger = logging.getLogger(__name__)
-
-FILE_MAGIC = b"\x89LFP\r\n\x1a\n"
-LFM_MAGIC = b"\x89LFM\r\n\x1a\n"
-LFC_MAGIC = b"\x89LFC\r\n\x1a\n"
-FILE_HEADER_BYTES = 16
-SECTION_HEADER_BYTES = 96
-NAME_FIELD_BYTES = 80
-ALIGN_BYTES = 16
-
-#: camera model -> (generation, metadata path style)
-CAMERA_MODELS = {
-    "F01": ("F01", "rawDetails"),
-    "ILLUM": ("ILLUM", "flat"),
-    "B01": ("ILLUM", "rawDetails"),
-}
-#: views per axis the decoder samples by default (LFToolbox: 11 on the F01, 15 on the Illum)
-DEFAULT_VIEWS = {"F01": 11, "ILLUM": 15}
-_BAYER_CODES = ("r", "gr", "gb", "b")
-
-
-# ---------------------------------------------------------------------------------------------
-# container
-
-
-@dataclass(frozen=True)
-class Section:
-    """One section of a container: kind "LFM" or "LFC", its reference name, data offset, length."""
-
-    kind: str
-    ref: str
-    offset: int
-    length: int
-
-
-@dataclass
-class Container:
-    """A parsed container: the file bytes, its sections and its table of contents (JSON)."""
-
-    path: Path
-    data: bytes
-    sections: list[Section]
-    toc: dict
-
-    @property
-    def refs(self) -> dict[str, Section]:
-        """Chunk reference name -> section."""
-        return {s.ref: s for s in self.sections if s.kind == "LFC"}
-
-    def chunk(self, ref: str, what: str) -> memoryview:
-        """The data bytes of the chunk named `ref` (`what` names it in errors)."""
-        if not isinstance(ref, str):
-            raise FormatError(f"{self.path}: table of contents gives no reference for {what}")
-        section = self.refs.get(ref)
-        if section is None:
-            raise FormatError(
-                f"{self.path}: table of contents points {what} at {ref}, which is not in the file"
-            )
-        return memoryview(self.data)[section.offset : section.offset + section.length]
-
-    def json_chunk(self, ref: str, what: str) -> dict:
-        """The chunk named `ref` decoded as JSON."""
-        return _parse_json(bytes(self.chunk(ref, what)), f"{self.path}: {what}")
-
-
-def sha1_ref(data: bytes | memoryview) -> str:
-    """The reference name of a chunk: ``"sha1-"`` + the SHA-1 of its bytes in lowercase hex."""
-    return "sha1-" + hashlib.sha1(data).hexdigest()
-
-
-def _parse_json(raw: bytes, where: str) -> dict:
-    try:
-        obj = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise FormatError(f"{where} is not valid JSON ({err})") from None
-    if not isinstance(obj, dict):
-        raise FormatError(f"{where} is JSON but not an object")
-    return obj
-
-
-def scan_sections(data: bytes, path: Path, verify: bool = True) -> list[Section]:
-    """Find every section of a container by its magic.
-
-    Args:
-        data: the whole file.
-        path: file name for error messages.
-        verify: check each section's SHA-1 against its name.
-
-    Raises:
-        FormatError: not a Lytro container, truncated section, SHA-1 mismatch, stray bytes.
-    """
-    if len(data) < FILE_HEADER_BYTES or data[:8] != FILE_MAGIC:
-        raise FormatError(f"{path}: not a Lytro LFP/LFR file (bad file magic)")
-    header_len = struct.unpack(">I", data[12:16])[0]
-    pos = FILE_HEADER_BYTES + header_len
-    sections = []
-    while True:
-        pos = _skip_padding(data, pos)
-        if pos >= len(data):
-            return sections
-        sections.append(_read_section(data, pos, path, verify))
-        last = sections[-1]
-        pos = last.offset + last.length
-
-
-def _skip_padding(data: bytes, pos: int) -> int:
-    """Skip NUL bytes (alignment padding) from `pos`; tolerant of any padding length."""
-    n = len(data)
-    while pos < n and data[pos] == 0:
-        end = min(n, pos + 4096)
-        rest = data[pos:end].lstrip(b"\x00")
-        pos = end - len(rest)
-    return pos
-
-
-def _read_section(data: bytes, pos: int, path: Path, verify: bool) -> Section:
-    magic = data[pos : pos + 8]
-    kinds = {LFM_MAGIC: "LFM", LFC_MAGIC: "LFC"}
-    if magic not in kinds:
-        raise FormatError(f"{path}: unexpected bytes at offset {pos} (no section magic)")
-    if pos + SECTION_HEADER_BYTES > len(data):
-        raise FormatError(f"{path}: truncated section header at offset {pos}")
-    length = struct.unpack(">Q", data[pos + 8 : pos + 16])[0]
-    name = data[pos + 16 : pos + SECTION_HEADER_BYTES].rstrip(b"\x00").decode("ascii", "replace")
-    start = pos + SECTION_HEADER_BYTES
-    if start + length > len(data):
-        raise FormatError(
-            f"{path}: truncated section {name or '?'} at offset {pos} "
-            f"(declares {length} bytes, {len(data) - start} present)"
-        )
-    if verify and name.startswith("sha1-"):
-        actual = sha1_ref(memoryview(data)[start : start + length])
-        if actual != name:
-            raise FormatError(
-                f"{path}: sha1 mismatch in section at offset {pos} (name {name}, data {actual})"
-            )
-    return Section(kinds[magic], name, start, length)
-
-
-def read_container(path: str | Path, verify: bool = True) -> Container:
-    """Read a Lytro container (.lfp, .lfr, data.C.*) and its table of contents.
-
-    Raises:
-        FormatError: see `scan_sections`; also a missing or non-JSON table of contents.
-        InputError: the file does not exist.
-    """
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a folder, not a Lytro file") from None
-    return parse_container(data, path, verify)
-
-
-def parse_container(data: bytes, path: Path, verify: bool = True) -> Container:
-    """A container from its bytes (`path` names it in errors); see `read_container`."""
-    sections = scan_sections(data, path, verify)
-    tocs = [s for s in sections if s.kind == "LFM"]
-    if not tocs:
-        raise FormatError(f"{path}: no table of contents (LFM section) in the file")
-    if len(tocs) > 1:
-        logger.warning("%s: %d tables of contents; using the first", path, len(tocs))
-    toc_raw = data[tocs[0].offset : tocs[0].offset + tocs[0].length]
-    toc = _parse_json(toc_raw, f"{path}: table of contents")
-    return Container(path, data, sections, toc)
-
-
-def section_bytes(kind: str, data: bytes) -> bytes:
-    """Encode one section (header, name, data, NUL padding to 16 bytes)."""
-    magic = {"LFM": LFM_MAGIC, "LFC": LFC_MAGIC}[kind]
-    name = sha1_ref(data).encode("ascii").ljust(NAME_FIELD_BYTES, b"\x00")
-    pad = (-len(data)) % ALIGN_BYTES
-    return magic + struct.pack(">II", 0, len(data)) + name + bytes(data) + b"\x00" * pad
-
-
-def encode_container(toc: dict | bytes, chunks: Sequence[bytes], toc_first: bool) -> bytes:
-    """Encode a whole container: file header, then the TOC before or after the chunks."""
-    toc_raw = toc if isinstance(toc, bytes) else json_bytes(toc)
-    body = [section_bytes("LFC", c) for c in chunks]
-    toc_sec = section_bytes("LFM", toc_raw)
-    parts = [toc_sec, *body] if toc_first else [*body, toc_sec]
-    return FILE_MAGIC + struct.pack(">II", 1, 0) + b"".join(parts)
-
-
-def json_bytes(obj: Any) -> bytes:
-    """Pretty-printed ASCII JSON, one key per line, as Lytro writes it."""
-    return json.dumps(obj, indent=3, ensure_ascii=True).encode("ascii") + b"\n"
-
-
-# ---------------------------------------------------------------------------------------------
-# raw bit packing
-
-
-def raw_nbytes(width: int, height: int, bits: int) -> int:
-    """Bytes of a packed raw image of `width`×`height` pixels at `bits` per pixel."""
-    return width * height * bits // 8
-
-
-def unpack_raw(
-    buf: bytes | memoryview, width: int, height: int, bits: int, endianness: str, where: str
-) -> np.ndarray:
-    """Unpack Lytro raw bits into uint16 (height, width) digital numbers.
-
-    Args:
-        buf: packed bytes, row-major, no row padding.
-        width, height: image size in pixels (from the metadata).
-        bits, endianness: 12/"big" (F01) or 10/"little" (Illum); 16 (either) is accepted too.
-        where: file/chunk name for error messages.
-
-    Raises:
-        FormatError: unsupported packing or a byte count that disagrees with the size.
-    """
-    packing = (int(bits), str(endianness).lower())
-    if packing not in ((12, "big"), (10, "little"), (16, "big"), (16, "little")):
-        raise FormatError(f"{where}: unsupported raw packing {bits}-bit {endianness}")
-    expected = raw_nbytes(width, height, bits)
-    if (width * height * bits) % 8 or len(buf) != expected:
-        raise FormatError(
-            f"{where}: raw data has {len(buf)} bytes but the metadata says {width}x{height} "
-            f"pixels at {bits} bits = {expected} bytes"
-        )
-    b = np.frombuffer(buf, dtype=np.uint8)
-    if packing == (12, "big"):
-        out = _unpack12(b)
-    elif packing == (10, "little"):
-        out = _unpack10(b)
-    else:
-        out = b.view(">u2" if packing[1] == "big" else "<u2").astype(np.uint16)
-    return out.reshape(height, width)
-
-
-def _unpack12(b: np.ndarray) -> np.ndarray:
-    t = b.reshape(-1, 3)
-    out = np.empty((t.shape[0], 2), dtype=np.uint16)
-    b1 = t[:, 1]
-    np.left_shift(t[:, 0], 4, out=out[:, 0], dtype=np.uint16)
-    out[:, 0] |= b1 >> 4
-    np.left_shift(b1 & 0x0F, 8, out=out[:, 1], dtype=np.uint16)
-    out[:, 1] |= t[:, 2]
-    return out
-
-
-def _unpack10(b: np.ndarray) -> np.ndarray:
-    t = b.reshape(-1, 5)
-    out = np.empty((t.shape[0], 4), dtype=np.uint16)
-    low = t[:, 4]
-    for k in range(4):
-        np.left_shift(t[:, k], 2, out=out[:, k], dtype=np.uint16)
-        out[:, k] |= (low >> (2 * k)) & 3
-    return out
-
-
-def pack_raw(image: np.ndarray, bits: int, endianness: str) -> bytes:
-    """Pack uint16 (H, W) digital numbers into Lytro raw bytes (inverse of `unpack_raw`)."""
-    v = np.ascontiguousarray(image, dtype=np.uint16).reshape(-1)
-    if int(v.max(initial=0)) >= (1 << bits):
-        raise InputError(f"raw values exceed {bits} bits")
-    packing = (int(bits), str(endianness).lower())
-    if packing == (12, "big"):
-        p = v.reshape(-1, 2)
-        out = np.empty((p.shape[0], 3), dtype=np.uint8)
-        out[:, 0] = p[:, 0] >> 4
-        out[:, 1] = ((p[:, 0] & 0x0F) << 4) | (p[:, 1] >> 8)
-        out[:, 2] = p[:, 1] & 0xFF
-    elif packing == (10, "little"):
-        p = v.reshape(-1, 4)
-        out = np.empty((p.shape[0], 5), dtype=np.uint8)
-        out[:, :4] = p >> 2
-        out[:, 4] = (
-            (p[:, 0] & 3) | ((p[:, 1] & 3) << 2) | ((p[:, 2] & 3) << 4) | ((p[:, 3] & 3) << 6)
-        )
-    elif bits == 16:
-        return v.astype(">u2" if packing[1] == "big" else "<u2").tobytes()
-    else:
-        raise InputError(f"unsupported raw packing {bits}-bit {endianness}")
-    return out.tobytes()
-
-
-# ---------------------------------------------------------------------------------------------
-# frame metadata
-
-
-@dataclass(frozen=True)
-class RawFormat:
-    """How the raw chunk is laid out: size, packing, levels per Bayer site, mosaic.
-
-    `bayer` is the 2×2 pattern starting at pixel (0, 0), e.g. "BGGR" (F01) or "GRBG" (Illum).
-    Levels are digital numbers per site "r", "gr", "gb", "b".
-    """
-
-    width: int
-    height: int
-    bits: int
-    endianness: str
-    black: dict
-    white: dict
-    bayer: str
-    origin_on_sensor: tuple[int, int] = (0, 0)
-
-
-@dataclass(frozen=True)
-class MlaModel:
-    """Microlens array as the metadata describes it (metres, radians)."""
-
-    tiling: str
-    lens_pitch_m: float
-    pixel_pitch_m: float
-    rotation_rad: float = 0.0
-    scale_xy: tuple[float, float] = (1.0, 1.0)
-    sensor_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    exit_pupil_z_m: float | None = None
-
-    @property
-    def hexagonal(self) -> bool:
-        return self.tiling.lower().startswith("hex")
-
-
-@dataclass(frozen=True)
-class ColorInfo:
-    """White-balance gains (r, g, b), 3×3 camera-RGB→sRGB-primaries matrix (row-major), gamma."""
-
-    wb_gains: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    ccm: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
-    gamma: float | None = None
-
-    def matrix(self) -> np.ndarray:
-        return np.asarray(self.ccm, dtype=np.float64).reshape(3, 3)
-
-
-@dataclass(frozen=True)
-class FrameInfo:
-    """Everything hdfd needs from a frame's metadata and private metadata."""
-
-    model: str
-    generation: str
-    raw: RawFormat
-    mla: MlaModel
-    color: ColorInfo = field(default_factory=ColorInfo)
-    serial: str | None = None
-    sensor_serial: str | None = None
-    zoom_step: float | None = None
-    focus_step: float | None = None
-    modulation: bool = False
-
-
-def _get(d: dict, dotted: str, where: str, default: Any = ...) -> Any:
-    """The value at a dotted path; `default` when absent (FormatError when none is given).
-
-    Raises:
-        FormatError: a required field is missing, or a step of the path is not an object.
-    """
-    cur: Any = d
-    walked = []
-    for key in dotted.split("."):
-        if not isinstance(cur, dict):
-            raise FormatError(
-                f"{where}: metadata field {'.'.join(walked)} is {_show(cur)}, expected an object"
-            )
-        walked.append(key)
-        if key not in cur or cur[key] is None:
-            if default is ...:
-                raise FormatError(f"{where}: metadata lacks required field {dotted}")
-            return default
-        cur = cur[key]
-    return cur
-
-
-def _show(value: Any) -> str:
-    """A short description of a JSON value for error messages."""
-    text = json.dumps(value)[:40] if not isinstance(value, float) else repr(value)
-    return f"{type(value).__name__} {text}"
-
-
-def _number(
-    value: Any, where: str, name: str, lo: float = -math.inf, hi: float = math.inf
-) -> float:
-    """A finite JSON number within [lo, hi] (booleans are not numbers).
-
-    Raises:
-        FormatError: naming the file and the field.
-    """
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise FormatError(f"{where}: metadata field {name} is {_show(value)}, expected a number")
-    out = float(value)
-    if not math.isfinite(out) or not lo <= out <= hi:
-        raise FormatError(f"{where}: metadata field {name} is {value!r}, expected {lo:g}…{hi:g}")
-    return out
-
-
-def _integer(value: Any, where: str, name: str, lo: int, hi: int) -> int:
-    """A whole JSON number within [lo, hi] (3280 and 3280.0 both accepted)."""
-    out = _number(value, where, name, lo, hi)
-    if out != int(out):
-        raise FormatError(f"{where}: metadata field {name} is {value!r}, expected a whole number")
-    return int(out)
-
-
-def _text(value: Any, where: str, name: str) -> str:
-    if not isinstance(value, str):
-        raise FormatError(f"{where}: metadata field {name} is {_show(value)}, expected a string")
-    return value
-
-
-def _object(value: Any, where: str, name: str) -> dict:
-    if not isinstance(value, dict):
-        raise FormatError(f"{where}: metadata field {name} is {_show(value)}, expected an object")
-    return value
-
-
-_ABSENT = object()
-
-
-def _get_number(
-    d: dict, dotted: str, where: str, default: Any = ..., lo=-math.inf, hi=math.inf
-) -> Any:
-    """`_get` then `_number` (the default, if given, is returned unchecked when absent)."""
-    value = _get(d, dotted, where, ... if default is ... else _ABSENT)
-    if value is _ABSENT:
-        return default
-    return _number(value, where, dotted, lo, hi)
-
-
-def _serial(value: Any, where: str, name: str) -> str | None:
-    """A serial number: a string, or a number (firmware-1 Illums), or absent."""
-    if value is None:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (str, int)):
-        raise FormatError(f"{where}: metadata field {name} is {_show(value)}, expected a string")
-    return str(value)
-
-
-def bayer_pattern(tile: Any, upper_left: Any, where: str) -> str:
-    """The 2×2 pattern at pixel (0, 0), e.g. "BGGR", from a mosaic ``tile`` + ``upperLeftPixel``."""
-    tile = _text(tile, where, "mosaic.tile")
-    upper_left = _text(upper_left, where, "mosaic.upperLeftPixel")
-    rows = [r.split(",") for r in tile.split(":")]
-    if (
-        len(rows) != 2
-        or any(len(r) != 2 for r in rows)
-        or sorted(sum(rows, [])) != sorted(_BAYER_CODES)
-    ):
-        raise FormatError(f"{where}: unsupported mosaic tile {tile!r}")
-    flat = sum(rows, [])
-    if upper_left not in flat:
-        raise FormatError(f"{where}: mosaic upperLeftPixel {upper_left!r} not in tile {tile!r}")
-    k = flat.index(upper_left)
-    ri, ci = divmod(k, 2)
-    grid = [[rows[(ri + y) % 2][(ci + x) % 2] for x in range(2)] for y in range(2)]
-    return "".join(c[0].upper() for c in sum(grid, []))
-
-
-def _levels(d: Any, where: str, name: str) -> dict:
-    """Levels per Bayer site ("r", "gr", "gb", "b"), digital numbers (one number: all sites)."""
-    if not isinstance(d, dict):
-        return dict.fromkeys(_BAYER_CODES, _number(d, where, name, 0, 65535))
-    if not all(k in d for k in _BAYER_CODES):
-        raise FormatError(f"{where}: metadata field {name} lacks r/gr/gb/b levels")
-    return {k: _number(d[k], where, f"{name}.{k}", 0, 65535) for k in _BAYER_CODES}
-
-
-def parse_frame_info(
-    meta: dict, private: dict | None, where: str, modulation: bool = False
-) -> FrameInfo:
-    """Read a frame's metadata (and private metadata) by camera generation.
-
-    Every value is checked for its type and a plausible range, so that nothing downstream
-    meets a string where a number belongs.
-
-    Raises:
-        FormatError: unknown camera model, a missing required field, or a field of the wrong
-            type, structure or range (the file and the field are named).
-    """
-    meta = _object(meta, where, "(metadata)")
-    model = _text(_get(meta, "camera.model", where), where, "camera.model")
-    if model.upper() not in CAMERA_MODELS:
-        known = ", ".join(CAMERA_MODELS)
-        raise FormatError(f"{where}: unknown camera model {model!r} (known: {known})")
-    generation, style = CAMERA_MODELS[model.upper()]
-    raw = _parse_raw_format(meta, style, generation, where)
-    mla = _parse_mla(meta, where)
-    private = _object(private or {}, where, "(private metadata)")
-    sensor_serial = _get(private, "devices.sensor.sensorSerial", where, None)
-    if sensor_serial is None:
-        sensor_serial = _get(private, "devices.sensor.serialNumber", where, None)
-    serial = _get(private, "camera.serialNumber", where, None)
-    steps = {
-        k: _get_number(meta, f"devices.lens.{k}", where, None) for k in ("zoomStep", "focusStep")
-    }
-    return FrameInfo(
-        model=model.upper(),
-        generation=generation,
-        raw=raw,
-        mla=mla,
-        color=_parse_color(meta, where),
-        serial=_serial(serial, where, "camera.serialNumber"),
-        sensor_serial=_serial(sensor_serial, where, "devices.sensor serial"),
-        zoom_step=steps["zoomStep"],
-        focus_step=steps["focusStep"],
-        modulation=modulation,
-    )
-
-
-#: largest raw size accepted (px per side): the Illum is 7728 wide
-MAX_SENSOR_PX = 1 << 15
-
-
-def _parse_raw_format(meta: dict, style: str, generation: str, where: str) -> RawFormat:
-    base = "image.rawDetails." if style == "rawDetails" else "image."
-    width = _integer(_get(meta, "image.width", where), where, "image.width", 1, MAX_SENSOR_PX)
-    height = _integer(_get(meta, "image.height", where), where, "image.height", 1, MAX_SENSOR_PX)
-    name = base + "pixelPacking.bitsPerPixel"
-    bits = _integer(_get(meta, name, where), where, name, 1, 16)
-    name = base + "pixelPacking.endianness"
-    endian = _text(_get(meta, name, where), where, name)
-    black = _levels(
-        _get(meta, base + "pixelFormat.black", where), where, base + "pixelFormat.black"
-    )
-    white = _levels(
-        _get(meta, base + "pixelFormat.white", where), where, base + "pixelFormat.white"
-    )
-    if any(white[k] <= black[k] for k in _BAYER_CODES):
-        raise FormatError(f"{where}: metadata white level {white} is not above black {black}")
-    default_ul = "b" if generation == "F01" else "gr"
-    tile = _get(meta, base + "mosaic.tile", where, "r,gr:gb,b")
-    upper_left = _get(meta, base + "mosaic.upperLeftPixel", where, default_ul)
-    origin = _object(
-        _get(meta, "image.originOnSensor", where, {"x": 0, "y": 0}), where, "image.originOnSensor"
-    )
-    ox, oy = (
-        _integer(origin.get(k, 0), where, f"image.originOnSensor.{k}", 0, MAX_SENSOR_PX)
-        for k in ("x", "y")
-    )
-    return RawFormat(
-        width, height, bits, endian, black, white, bayer_pattern(tile, upper_left, where), (ox, oy)
-    )
-
-
-def _parse_mla(meta: dict, where: str) -> MlaModel:
-    """The microlens array; ranges bound what real cameras write (µm pitches, mrad rotations)."""
-    _object(_get(meta, "devices.mla", where), where, "devices.mla")
-    lens = _get_number(meta, "devices.mla.lensPitch", where, lo=1e-7, hi=1e-3)
-    pixel = _get_number(meta, "devices.sensor.pixelPitch", where, lo=1e-8, hi=1e-4)
-    if not 2.0 <= lens / pixel <= 200.0:
-        raise FormatError(
-            f"{where}: metadata lensPitch / pixelPitch = {lens / pixel:.3g} px, expected 2…200"
-        )
-
-    def num(key: str, default: float, lo: float, hi: float) -> float:
-        return _get_number(meta, "devices.mla." + key, where, default, lo, hi)
-
-    pupil = _get_number(meta, "devices.lens.exitPupilOffset.z", where, None, 1e-4, 100.0)
-    return MlaModel(
-        tiling=_text(
-            _get(meta, "devices.mla.tiling", where, "hexUniformRowMajor"), where, "tiling"
-        ),
-        lens_pitch_m=lens,
-        pixel_pitch_m=pixel,
-        rotation_rad=num("rotation", 0.0, -0.1, 0.1),
-        scale_xy=(num("scaleFactor.x", 1.0, 0.5, 2.0), num("scaleFactor.y", 1.0, 0.5, 2.0)),
-        sensor_offset_m=(
-            num("sensorOffset.x", 0.0, -1e-2, 1e-2),
-            num("sensorOffset.y", 0.0, -1e-2, 1e-2),
-            num("sensorOffset.z", 0.0, 0.0, 1e-2),
-        ),
-        exit_pupil_z_m=pupil,
-    )
-
-
-def _parse_color(meta: dict, where: str) -> ColorInfo:
-    color = _object(_get(meta, "image.color", where, {}), where, "image.color")
-    gains = _object(color.get("whiteBalanceGain", {}), where, "image.color.whiteBalanceGain")
-
-    def gain(key: str) -> float:
-        value = gains.get(key, 1.0)
-        return _number(value, where, f"image.color.whiteBalanceGain.{key}", 1e-3, 1e3)
-
-    wb = (gain("r"), 0.5 * (gain("gr") + gain("gb")), gain("b"))
-    name = "ccmRgbToSrgbArray" if "ccmRgbToSrgbArray" in color else "ccm"
-    ccm = color.get(name)
-    if ccm is None:
-        ccm = ColorInfo().ccm
-    if not isinstance(ccm, list) or len(ccm) != 9:
-        raise FormatError(
-            f"{where}: metadata field image.color.{name} is {_show(ccm)}, expected 9 numbers"
-        )
-    ccm = tuple(_number(c, where, f"image.color.{name}[{i}]", -100, 100) for i, c in enumerate(ccm))
-    gamma = color.get("gamma")
-    gamma = None if gamma is None else _number(gamma, where, "image.color.gamma", 0.01, 10.0)
-    return ColorInfo(wb, ccm, gamma)
-
-
-def build_frame_metadata(info: FrameInfo) -> tuple[dict, dict]:
-    """Metadata and private-metadata JSON objects for `info`, in its generation's layout.
-
-    The inverse of `parse_frame_info` (used by the synthetic-capture writer and tests).
-    """
-    generation, style = CAMERA_MODELS[info.model]
-    r = info.raw
-    raw_desc = {
-        "pixelPacking": {"endianness": r.endianness, "bitsPerPixel": r.bits},
-        "pixelFormat": {"rightShift": 0, "black": dict(r.black), "white": dict(r.white)},
-        "mosaic": {"tile": "r,gr:gb,b", "upperLeftPixel": _upper_left_code(r.bayer)},
-    }
-    c = info.color
-    gains = {"r": c.wb_gains[0], "gr": c.wb_gains[1], "gb": c.wb_gains[1], "b": c.wb_gains[2]}
-    color: dict[str, Any] = {"whiteBalanceGain": gains}
-    image: dict[str, Any] = {"width": r.width, "height": r.height, "orientation": 1}
-    if style == "rawDetails":
-        image["representation"] = "rawPacked"
-        image["rawDetails"] = raw_desc
-        color["ccmRgbToSrgbArray"] = list(c.ccm)
-        if c.gamma is not None:
-            color["gamma"] = c.gamma
-    else:
-        image.update(raw_desc)
-        image["originOnSensor"] = {"x": r.origin_on_sensor[0], "y": r.origin_on_sensor[1]}
-        color["ccm"] = list(c.ccm)
-    image["color"] = color
-    meta = {
-        "type": "lightField",
-        "image": image,
-        "devices": _devices_json(info),
-        "camera": {"make": "Lytro, Inc.", "model": info.model, "firmware": "hdfd-synthetic"},
-    }
-    if generation == "ILLUM" and style == "flat":
-        meta["generator"] = "lightning"
-    sensor_key = "sensorSerial" if info.generation == "F01" else "serialNumber"
-    private = {
-        "devices": {"sensor": {sensor_key: info.sensor_serial or "0"}},
-        "camera": {"serialNumber": info.serial or ""},
-    }
-    return meta, private
-
-
-def _devices_json(info: FrameInfo) -> dict:
-    m = info.mla
-    lens: dict[str, Any] = {}
-    if info.zoom_step is not None:
-        lens["zoomStep"] = info.zoom_step
-    if info.focus_step is not None:
-        lens["focusStep"] = info.focus_step
-    if m.exit_pupil_z_m is not None:
-        lens["exitPupilOffset"] = {"z": m.exit_pupil_z_m}
-    sensor: dict[str, Any] = {"pixelPitch": m.pixel_pitch_m, "bitsPerPixel": info.raw.bits}
-    if info.generation == "ILLUM":
-        sensor.update(pixelWidth=info.raw.width, pixelHeight=info.raw.height)
-    mla = {
-        "tiling": m.tiling,
-        "lensPitch": m.lens_pitch_m,
-        "rotation": m.rotation_rad,
-        "scaleFactor": {"x": m.scale_xy[0], "y": m.scale_xy[1]},
-        "sensorOffset": dict(zip("xyz", m.sensor_offset_m, strict=True)),
-        "config": "com.lytro.mla.synthetic",
-    }
-    return {"sensor": sensor, "lens": lens, "mla": mla}
-
-
-def _upper_left_code(bayer: str) -> str:
-    first = bayer[0].lower()
-    if first != "g":
-        return first
-    return "gr" if bayer[1].upper() == "R" else "gb"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -717,6 +87,8 @@ class Capture:
         white: uint16 (H, W) white image carried in the same file (Desktop exports), else None.
         white_info: metadata of that white image (or None).
         metadata, private: the raw JSON objects.
+        frame_refs: the TOC's frame references.
+        defects: (N, 2) sensor (x, y) of the hot/defective pixels the file lists.
     """
 
     path: Path
@@ -727,6 +99,7 @@ class Capture:
     metadata: dict = field(default_factory=dict)
     private: dict = field(default_factory=dict)
     frame_refs: dict = field(default_factory=dict)
+    defects: np.ndarray = field(default_factory=lambda: np.empty((0, 2), np.int64))
 
 
 def frame_refs(toc: dict, where: str) -> dict:
@@ -756,13 +129,14 @@ def _is_modulation(toc: dict) -> bool:
         return False
 
 
-def read_capture(path: str | Path, verify: bool = True) -> Capture:
+def read_capture(path: str | Path, verify: bool = True, max_bytes: int = MAX_FILE_BYTES) -> Capture:
     """Read a Lytro picture (.lfp F01, .lfr Illum, Desktop-exported .lfp, white-image LFP).
 
     Raises:
         FormatError: container problems, missing chunk or field, unknown model, raw size mismatch.
+        InputError: no such file, or larger than `max_bytes`.
     """
-    return capture_from_container(read_container(path, verify))
+    return capture_from_container(read_container(path, verify, max_bytes))
 
 
 def capture_from_container(cont: Container) -> Capture:
@@ -790,7 +164,22 @@ def capture_from_container(cont: Container) -> Capture:
     cap = Capture(cont.path, info, raw, metadata=meta, private=private, frame_refs=dict(frame))
     if frame.get("modulationDataRef") is not None:
         cap.white, cap.white_info = _embedded_white(cont, frame, info, where)
+    cap.defects = _listed_defects(cont, frame, meta, where)
     return cap
+
+
+def _listed_defects(cont: Container, frame: dict, meta: dict, where: str) -> np.ndarray:
+    """Hot/defective pixels the file lists (`hdfd_cli.lightfield.defects`), (N, 2) (x, y)."""
+    found = [defects.metadata_defects(meta, where)]
+    ref = frame.get("hotPixelRef")
+    if isinstance(ref, str):
+        section = cont.refs.get(ref)
+        if section is None:
+            logger.warning("%s: hotPixelRef points at a chunk not in the file; ignored", where)
+        else:
+            chunk = bytes(cont.chunk(ref, "hotPixelRef"))
+            found.append(defects.parse_hot_pixel_chunk(chunk, where))
+    return np.unique(np.concatenate(found), axis=0)
 
 
 def _embedded_white(cont: Container, frame: dict, info: FrameInfo, where: str):
@@ -811,9 +200,16 @@ def _embedded_white(cont: Container, frame: dict, info: FrameInfo, where: str):
     return white, winfo
 
 
-def capture_chunks(info: FrameInfo, raw: np.ndarray) -> tuple[bytes, bytes, bytes]:
-    """Packed raw, metadata JSON and private-metadata JSON bytes of a frame."""
+def capture_chunks(
+    info: FrameInfo, raw: np.ndarray, defect_array: list | None = None
+) -> tuple[bytes, bytes, bytes]:
+    """Packed raw, metadata JSON and private-metadata JSON bytes of a frame.
+
+    `defect_array` (if given) becomes the metadata's ``devices.mla.defectArray``.
+    """
     meta, private = build_frame_metadata(info)
+    if defect_array is not None:
+        meta["devices"]["mla"]["defectArray"] = list(defect_array)
     if raw.shape != (info.raw.height, info.raw.width):
         raise InputError(
             f"raw image {raw.shape} disagrees with metadata {info.raw.height}x{info.raw.width}"
@@ -821,14 +217,20 @@ def capture_chunks(info: FrameInfo, raw: np.ndarray) -> tuple[bytes, bytes, byte
     return pack_raw(raw, info.raw.bits, info.raw.endianness), json_bytes(meta), json_bytes(private)
 
 
-def encode_f01_lfp(info: FrameInfo, raw: np.ndarray, toc_pad_to: int | None = None) -> bytes:
+def encode_f01_lfp(
+    info: FrameInfo,
+    raw: np.ndarray,
+    toc_pad_to: int | None = None,
+    defect_array: list | None = None,
+) -> bytes:
     """An F01 camera ``.lfp``: TOC first, then raw, metadata, private metadata.
 
     Args:
         toc_pad_to: if set, pad the TOC JSON with spaces until its length ≡ this value (mod 16)
             (imageio's LFP reader needs exactly 5 padding bytes after the TOC: use 11).
+        defect_array: the metadata's ``devices.mla.defectArray`` (e.g. ``[[x, y], …]``).
     """
-    raw_b, meta_b, priv_b = capture_chunks(info, raw)
+    raw_b, meta_b, priv_b = capture_chunks(info, raw, defect_array)
     toc = {
         "version": {"major": 1, "minor": 0, "provisionalDate": "2011-08-03"},
         "picture": {
@@ -877,11 +279,17 @@ def encode_illum(
     raw: np.ndarray,
     thumbnail_jpeg: bytes,
     white: tuple[FrameInfo, np.ndarray] | None = None,
+    hot_pixels: np.ndarray | None = None,
 ) -> bytes:
     """An Illum container: camera ``.lfr`` (11 chunks, TOC last) or, with `white`, a
-    Desktop-exported ``.lfp`` that also carries the white image (13 chunks, TOC first)."""
+    Desktop-exported ``.lfp`` that also carries the white image (13 chunks, TOC first).
+
+    `hot_pixels` ((N, 2) sensor x, y) fill the ``hotPixelRef`` chunk
+    (`defects.encode_hot_pixel_chunk`); the other auxiliary chunks are placeholders."""
     raw_b, meta_b, priv_b = capture_chunks(info, raw)
     aux = {name: json_bytes({"synthetic": name}) for name in ILLUM_AUX_REFS}
+    if hot_pixels is not None:
+        aux["hotPixelRef"] = defects.encode_hot_pixel_chunk(hot_pixels)
     chunks = [raw_b, meta_b, priv_b, *aux.values(), thumbnail_jpeg]
     frame = {
         "imageRef": sha1_ref(raw_b),
@@ -928,18 +336,30 @@ def encode_calibration_archive(files: dict[str, bytes], next_file: str | None = 
     return encode_container(toc, [files[n] for n in names], toc_first=True)
 
 
-def read_calibration_archive(path: str | Path) -> dict[str, bytes]:
+def read_calibration_archive(
+    path: str | Path, full_names: bool = False, max_bytes: int = MAX_FILE_BYTES
+) -> dict[str, bytes]:
     """All files of a calibration archive, following ``nextFile`` volumes in the same folder.
 
+    Args:
+        full_names: key files by their whole name (``C:\\CALIB\\MOD_0000.RAW`` →
+            ``CALIB/MOD_0000.RAW``: drive stripped, ``/`` separators) instead of the base name.
+        max_bytes: per volume (`read_container`).
+
     Returns:
-        file base name (Windows path stripped, e.g. "MOD_0000.RAW") -> bytes.
+        file name -> bytes; by base name ("MOD_0000.RAW") unless `full_names`.
+
+    Raises:
+        FormatError: not an archive, a bad entry, or two files of one base name (without
+            `full_names`: they would shadow each other).
     """
     path = Path(path)
     files: dict[str, bytes] = {}
+    origin: dict[str, str] = {}
     seen = set()
     while path is not None and path.name not in seen:
         seen.add(path.name)
-        cont = read_container(path)
+        cont = read_container(path, max_bytes=max_bytes)
         entries = cont.toc.get("files")
         if not isinstance(entries, list):
             raise FormatError(
@@ -948,8 +368,12 @@ def read_calibration_archive(path: str | Path) -> dict[str, bytes]:
         for i, entry in enumerate(entries):
             if not isinstance(entry, dict) or not isinstance(entry.get("name"), str):
                 raise FormatError(f"{path}: table of contents files[{i}] has no name")
-            name = entry["name"].replace("\\", "/").rsplit("/", 1)[-1]
+            full = entry["name"].replace("\\", "/").split(":", 1)[-1].strip("/")
+            name = full if full_names else full.rsplit("/", 1)[-1]
+            if name in files and origin[name] != full:
+                raise FormatError(f"{path}: files {origin[name]} and {full} share the name {name}")
             files[name] = bytes(cont.chunk(entry.get("dataRef"), f"file {name}"))
+            origin[name] = full
         nxt = cont.toc.get("nextFile")
         if nxt is not None and (not isinstance(nxt, str) or "/" in nxt or "\\" in nxt):
             raise FormatError(f"{path}: table of contents nextFile is {nxt!r}, not a file name")
@@ -966,7 +390,7 @@ def white_txt_json(info: FrameInfo) -> bytes:
 
 def parse_white_txt(raw: bytes, where: str) -> FrameInfo:
     """Frame info of a white image from its ``MOD_xxxx.TXT`` (or a bare metadata JSON)."""
-    obj = _parse_json(raw, where)
+    obj = parse_json(raw, where)
     if "master" not in obj:
         frame = {"metadata": obj, "privateMetadata": {}}
     else:
