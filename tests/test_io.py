@@ -163,7 +163,7 @@ def test_read_image_grey_becomes_three_channels(tmp_path):
 def test_read_png_corrupt_file(tmp_path):
     path = tmp_path / "broken.png"
     path.write_bytes(b"\x89PNG\r\n\x1a\nnot really")
-    with pytest.raises(FormatError, match="cannot decode") as info:
+    with pytest.raises(FormatError, match="damaged image header") as info:
         io.read_png(path)
     assert str(path) in str(info.value)
 

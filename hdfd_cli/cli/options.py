@@ -12,8 +12,9 @@ from dataclasses import dataclass
 
 import click
 
-from hdfd_cli import choices
+from hdfd_cli import choices, limits
 from hdfd_cli.choices import RANGE_MODES
+from hdfd_cli.errors import HdfdError
 from hdfd_cli.models import names
 
 
@@ -194,11 +195,15 @@ class FiniteFloatRange(click.FloatRange):
         return number
 
 
-def parse_size(value: str, option: str, minimum: int | None = None) -> tuple[int, int]:
-    """The one WxH parser: '512x256' -> (width, height), each at least ``minimum``.
+def parse_size(
+    value: str, option: str, minimum: int | None = None, max_pixels: int | None = None
+) -> tuple[int, int]:
+    """The one WxH parser: '512x256' -> (width, height), each at least ``minimum``, and at
+    most ``max_pixels`` in all (default: the per-image limit, ``HDFD_MAX_PIXELS``).
 
     Raises:
-        click.BadParameter: not two integers joined by x, or below ``minimum``.
+        click.BadParameter: not two integers joined by x, below ``minimum``, or too many
+            pixels.
     """
     try:
         width, height = (int(v) for v in value.lower().split("x"))
@@ -210,6 +215,12 @@ def parse_size(value: str, option: str, minimum: int | None = None) -> tuple[int
         raise click.BadParameter(
             f"size must be at least {minimum}x{minimum}, got {value!r}", param_hint=option
         )
+    try:
+        problem = limits.pixel_limit_problem(width, height, max_pixels)
+    except HdfdError as err:  # HDFD_MAX_PIXELS itself is malformed
+        raise click.BadParameter(str(err), param_hint=option) from None
+    if problem is not None:
+        raise click.BadParameter(problem, param_hint=option)
     return width, height
 
 

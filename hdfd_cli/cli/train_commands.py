@@ -29,6 +29,11 @@ view's disparity, which triplets lack); vertical flips for every arch.
 """
 
 
+HYBRID_COUNT_MAX_PIXELS = 3840 * 2160
+"""`models --size` limit when the hybrid is listed: its MAC count runs on the CPU (about 90 s
+and 4 GB at 3840×2160 on a 2-core machine); the paper networks count on the meta device."""
+
+
 def _parse_patch(ctx: click.Context, param: click.Parameter, value: str) -> tuple[int, int]:
     """'512x256' -> (width, height)."""
     return parse_size(value, "--patch")
@@ -297,7 +302,8 @@ def train_command(
     "--size",
     default="960x540",
     metavar="WxH",
-    help="Input size for the MAC count (padded to the network stride, as predict does).",
+    help="Input size for the MAC count (padded to the network stride, as predict does); at "
+    "most 3840x2160 when the hybrid is listed (its count runs on the CPU).",
 )
 @click.option("--format", "fmt", type=click.Choice(choices.LISTING_FORMATS), default="table")
 def models_command(archs: tuple[str, ...], presets: tuple[str, ...], size: str, fmt: str) -> None:
@@ -310,18 +316,31 @@ def models_command(archs: tuple[str, ...], presets: tuple[str, ...], size: str, 
     """
     import json
 
-    from hdfd_cli.models import ARCHS, PRESETS
-    from hdfd_cli.models.summary import SummaryConfig, summarize_models
-
-    width, height = parse_size(size, "--size")
-    chosen_presets = PRESETS if "all" in presets else (presets or ("paper", "base"))
-    for name, value, known in (("--arch", archs, ARCHS), ("--preset", chosen_presets, PRESETS)):
+    archs_known, presets_known = names.ARCHS, names.PRESETS
+    chosen_archs = archs or archs_known
+    chosen_presets = presets_known if "all" in presets else (presets or ("paper", "base"))
+    for name, value, known in (
+        ("--arch", archs, archs_known),
+        ("--preset", chosen_presets, presets_known),
+    ):
         unknown = [v for v in value if v not in known]
         if unknown:
             raise click.BadParameter(
                 f"unknown {unknown[0]!r}; choose from {', '.join(known)}", param_hint=name
             )
-    config = SummaryConfig(archs=archs or ARCHS, presets=chosen_presets, width=width, height=height)
+    width, height = parse_size(size, "--size")
+    if any(names.ARCH_SPECS[a].family == "hybrid" for a in chosen_archs) and (
+        width * height > HYBRID_COUNT_MAX_PIXELS
+    ):
+        raise click.BadParameter(
+            f"{width}x{height}: the hybrid's count runs on the CPU and is limited to "
+            f"{HYBRID_COUNT_MAX_PIXELS:,} px (3840x2160); leave the hybrid out (--arch) "
+            "for a larger size",
+            param_hint="--size",
+        )
+    from hdfd_cli.models.summary import SummaryConfig, summarize_models
+
+    config = SummaryConfig(archs=chosen_archs, presets=chosen_presets, width=width, height=height)
     rows = summarize_models(config)
     if fmt == "json":
         click.echo(json.dumps(rows, indent=2))

@@ -4,6 +4,7 @@ and their conversion to float32 ``H×W×3`` RGB in [0, 1] (BGR never leaves this
 
 from __future__ import annotations
 
+import logging
 import os
 import struct
 from pathlib import Path
@@ -13,6 +14,10 @@ import numpy as np
 
 from hdfd_cli.errors import FormatError, InputError
 from hdfd_cli.io.files import atomic_path, require_file
+from hdfd_cli.io.headers import ORIENTATION_NAMES, apply_orientation, check_header
+from hdfd_cli.limits import check_pixel_count
+
+logger = logging.getLogger("hdfd_cli.io")
 
 RASTER_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".webp", ".bmp", ".ppm", ".pgm")
 
@@ -24,26 +29,75 @@ RAW_SUFFIXES = (
 
 
 def read_png(path: str | os.PathLike[str]) -> np.ndarray:
-    """Read an 8- or 16-bit image exactly as stored (also TIFF/JPEG through OpenCV).
+    """Read an 8- or 16-bit image exactly as stored (also TIFF/JPEG/WebP through OpenCV).
+
+    The header is checked first (`hdfd_cli.io.headers`): an image declaring more pixels than
+    the limit (``HDFD_MAX_PIXELS``) is refused before any pixel is decoded. An EXIF
+    orientation (JPEG, PNG, WebP) is applied, as image viewers do, so the pixels come back
+    upright; float TIFFs (16/32/64-bit) come back as float32.
 
     Returns:
-        uint8 or uint16 array, ``(H, W)`` grey, ``(H, W, 3)`` RGB or ``(H, W, 4)`` RGBA.
+        uint8, uint16 or float32 array, ``(H, W)`` grey, ``(H, W, 3)`` RGB or ``(H, W, 4)``
+        RGBA.
 
     Raises:
-        InputError: the file does not exist.
-        FormatError: OpenCV cannot decode it.
+        InputError: the file does not exist, or it has more pixels than the limit.
+        FormatError: an unrecognised or damaged header, a sample type other than unsigned
+            8/16-bit or float (signed or 32-bit integer TIFFs), or OpenCV cannot decode it.
     """
     import cv2
 
     p = Path(path)
     require_file(p)
+    header = check_header(p)  # before any pixel is allocated
+    if header.kind == "tiff" and header.orientation > 4:
+        raise FormatError(
+            f"{p}: TIFF orientation {header.orientation} "
+            f"({ORIENTATION_NAMES[header.orientation]}) cannot be decoded; save the image upright"
+        )
     image = _imread_quietly(cv2, p)
     if image is None:
         raise FormatError(f"{p}: cannot decode image (corrupt file or unsupported format)")
-    if image.ndim == 3 and image.shape[2] == 3:
+    check_pixel_count(p, image.shape[1], image.shape[0])  # what was decoded, not only declared
+    image = _supported_pixels(p, image)
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    elif image.ndim == 3 and image.shape[2] == 3:
         image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
     elif image.ndim == 3 and image.shape[2] == 4:
         image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGBA)
+    if header.kind != "tiff" and header.orientation != 1:  # OpenCV turns TIFFs itself
+        logger.debug(
+            "%s: EXIF orientation %d (%s) applied",
+            p,
+            header.orientation,
+            ORIENTATION_NAMES[header.orientation],
+        )
+        image = apply_orientation(image, header.orientation)
+    return image
+
+
+SUPPORTED_PIXEL_TYPES = ("uint8", "uint16", "float16", "float32", "float64")
+"""Sample types an input image may have; floats become float32 (then checked finite)."""
+
+
+def _supported_pixels(path: Path, image: np.ndarray) -> np.ndarray:
+    """Refuse signed or 32-bit integer samples and odd channel counts; floats → float32.
+
+    Raises:
+        FormatError: the sample type or channel count is not one hdfd reads.
+    """
+    if image.dtype.name not in SUPPORTED_PIXEL_TYPES:
+        raise FormatError(
+            f"{path}: {image.dtype.name} samples are not supported (use 8- or 16-bit "
+            "unsigned integers, or floats in [0, 1])"
+        )
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3, 4)):
+        channels = image.shape[2] if image.ndim == 3 else image.ndim
+        raise FormatError(f"{path}: {channels} channels; expected grey, RGB or RGBA")
+    if image.dtype.kind == "f" and image.dtype != np.float32:
+        with np.errstate(over="ignore"):  # beyond float32: inf, refused by read_image
+            image = image.astype(np.float32)
     return image
 
 
@@ -199,12 +253,25 @@ def read_raw(path: str | os.PathLike[str], white_balance: list[float] | None = N
         kwargs["use_camera_wb"] = True
     else:
         kwargs["user_wb"] = [float(v) for v in white_balance]
-    try:
-        with raw:
+    with raw:
+        _check_raw_size(p, raw)
+        try:
             rgb16 = raw.postprocess(**kwargs)
-    except Exception as err:  # rawpy raises its own LibRaw* exception family
-        raise FormatError(f"{p}: cannot develop RAW file ({err})") from None
+        except Exception as err:  # rawpy raises its own LibRaw* exception family
+            raise FormatError(f"{p}: cannot develop RAW file ({err})") from None
     return to_float_rgb(rgb16)
+
+
+def _check_raw_size(path: Path, raw) -> None:
+    """The pixel limit on a RAW file's developed size (and its sensor's), before developing."""
+    try:
+        sizes = raw.sizes
+        width, height = max(sizes.width, sizes.iwidth), max(sizes.height, sizes.iheight)
+        sensor = (sizes.raw_width, sizes.raw_height)
+    except Exception as err:  # a LibRaw error on a damaged file
+        raise FormatError(f"{path}: not a readable RAW file ({err})") from None
+    check_pixel_count(path, width, height)
+    check_pixel_count(f"{path} (sensor)", *sensor)
 
 
 def _open_raw(path: Path):
