@@ -101,3 +101,98 @@ def test_train_resume_removes_orphaned_temp_files(stopped_run, tmp_path):
     (run / ".last.hdfd-tmp-0badc0de0badc0de.pt").write_bytes(b"PK\x03\x04")
     train([data], run, _train_config(steps=3), resume=True)
     assert not list(run.glob(".*hdfd-tmp-*"))
+
+
+def _edit_train_state(run: Path, edit) -> None:
+    """Rewrite last.pt with its train_state changed by ``edit`` (a hostile or damaged one)."""
+    import torch
+
+    payload = torch.load(run / "last.pt", weights_only=True)
+    edit(payload["train_state"])
+    torch.save(payload, run / "last.pt")
+
+
+def _set(*keys_and_value):
+    *keys, value = keys_and_value
+
+    def edit(state):
+        for key in keys[:-1]:
+            state = state[key]
+        state[keys[-1]] = value(state[keys[-1]]) if callable(value) else value
+
+    return edit
+
+
+def _drop(key):
+    return lambda state: state.pop(key)
+
+
+HOSTILE_TRAIN_STATES = {
+    "no optimizer": _drop("optimizer"),
+    "no rng": _drop("rng"),
+    "step is text": _set("step", "ten"),
+    "step is negative": _set("step", -4),
+    "step is fractional": _set("step", 1.5),
+    "step is nan": _set("step", float("nan")),
+    "loss sum is inf": _set("epoch_loss_sum", float("inf")),
+    "history is not JSON": _set("history", "{"),
+    "torch rng too short": _set("rng", "torch", lambda t: t[:10]),
+    "torch rng floats": _set("rng", "torch", lambda t: t.float()),
+    "numpy rng short": _set("rng", "numpy", ["MT19937", [1, 2, 3], 0, 0, 0.0]),
+    "python rng junk": _set("rng", "python", "junk"),
+    "optimizer lr is text": _set("optimizer", "param_groups", 0, "lr", "x"),
+    "optimizer no groups": _set("optimizer", "param_groups", []),
+    "optimizer buffer shape": _set("optimizer", "state", 0, "exp_avg", lambda t: t.flatten()[:1]),
+    "optimizer buffer nan": _set("optimizer", "state", 0, "exp_avg_sq", lambda t: t * float("nan")),
+    "optimizer unknown param": _set("optimizer", "state", lambda s: {**s, 999: {}}),
+    "scheduler junk field": _set("scheduler", lambda s: {**s, "lr_lambdas": "x", "evil": 1}),
+    "scheduler epoch text": _set("scheduler", "last_epoch", "x"),
+    "scaler fields": _set("scaler", {"scale": "x"}),
+}
+
+
+FAST_CASES = ("no optimizer", "step is text", "torch rng too short")
+"""The issue's three; the others run with the slow tests (each case is a 3-4 s start)."""
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        pytest.param(c, marks=() if c in FAST_CASES else pytest.mark.slow)
+        for c in sorted(HOSTILE_TRAIN_STATES)
+    ],
+)
+def test_resume_from_a_hostile_train_state_is_one_clean_error(stopped_run, tmp_path, case):
+    from hdfd_cli.errors import CheckpointError
+
+    data, run = stopped_run
+    run = _copy_run(run, tmp_path / "run")
+    _edit_train_state(run, HOSTILE_TRAIN_STATES[case])
+    with pytest.raises(CheckpointError, match="training state is damaged") as info:
+        train([data], run, _train_config(steps=3), resume=True)
+    message = str(info.value)
+    assert "\n" not in message and "last.pt" in message and "--overwrite" in message
+
+
+def test_resume_from_a_hostile_train_state_via_the_cli_prints_one_line(stopped_run, tmp_path):
+    import subprocess
+    import sys
+
+    data, run = stopped_run
+    run = _copy_run(run, tmp_path / "run")
+    _edit_train_state(run, _set("step", "ten"))
+    config = _train_config(steps=3)
+    args = [
+        *("--arch", config.arch, "--preset", config.preset, "--steps", "3"),
+        *("--batch-size", "2", "--patch", "64x64", "--stride", "64", "--workers", "0"),
+        *("--save-every", "1", "--log-every", "1", "--precision", "fp32", "--device", "cpu"),
+    ]
+    result = subprocess.run(
+        [sys.executable, "-m", "hdfd_cli", "-q", "train", str(data), "--out", str(run), *args]
+        + ["--resume"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 1, result.stderr
+    assert result.stderr.count("\n") == 1 and "step is str" in result.stderr

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from hdfd_cli import __version__
-from hdfd_cli.errors import HdfdError, InputError
+from hdfd_cli.errors import CheckpointError, HdfdError, InputError
 from hdfd_cli.io import atomic_path, read_json, write_json
 from hdfd_cli.models import config_to_dict
 from hdfd_cli.models.checkpoint import load_checkpoint, save_checkpoint
@@ -123,21 +123,205 @@ def save(
 
 
 def restore(run: TrainRun, path: Path) -> None:
-    """Load last.pt into the run (model, optimizer, scheduler, scaler, counters, RNG)."""
+    """Load last.pt into the run (model, optimizer, scheduler, scaler, counters, RNG).
+
+    Every part of the training state is checked against what this run's own objects hold
+    before anything is loaded: the optimizer's groups and per-parameter state (shapes,
+    finite values), the scheduler's and scaler's fields (names and types), the counters
+    (whole numbers ≥ 0, finite sums) and the three RNG states.
+
+    Raises:
+        InputError: the checkpoint has no training state.
+        CheckpointError: the training state is damaged or does not fit this run.
+    """
     loaded, info = load_checkpoint(path, map_location=run.ctx.device)
     state = info.get("train_state")
     if not state:
         raise InputError(f"{path}: checkpoint has no training state; cannot resume from it")
-    run.model.load_state_dict(loaded.state_dict())
-    run.optimizer.load_state_dict(state["optimizer"])
-    run.scheduler.load_state_dict(state["scheduler"])
-    run.scaler.load_state_dict(state["scaler"])
-    run.step = int(state["step"])
-    run.best_score = float(state["best_score"])
-    run.epoch_loss_sum = float(state["epoch_loss_sum"])
-    run.epoch_loss_steps = int(state["epoch_loss_steps"])
-    run.history = json.loads(state["history"])
-    _set_rng_state(state["rng"])
+    try:
+        counters = _checked_train_state(run, state)
+        rng = state["rng"]
+        _check_rng_state(rng)
+        run.model.load_state_dict(loaded.state_dict())
+        run.optimizer.load_state_dict(state["optimizer"])
+        run.scheduler.load_state_dict(state["scheduler"])
+        run.scaler.load_state_dict(state["scaler"])
+        _set_rng_state(rng)
+    except _DamagedState as err:
+        raise CheckpointError(f"{path}: {_RESUME_REFUSED.format(err)}") from None
+    except (KeyError, TypeError, ValueError, RuntimeError, IndexError, AttributeError) as err:
+        what = f"{type(err).__name__}: {str(err).splitlines()[0][:120] if str(err) else ''}"
+        raise CheckpointError(f"{path}: {_RESUME_REFUSED.format(what)}") from None
+    for name, value in counters.items():
+        setattr(run, name, value)
+
+
+_RESUME_REFUSED = "training state is damaged ({}); cannot resume (use --overwrite to start again)"
+
+
+class _DamagedState(Exception):
+    """One part of a saved training state that does not fit (message: which and why)."""
+
+
+_COUNTERS = {  # name -> (kind, allow inf)
+    "step": (int, False),
+    "epoch_loss_steps": (int, False),
+    "epoch_loss_sum": (float, False),
+    "best_score": (float, True),
+}
+
+
+def _checked_train_state(run: TrainRun, state: Any) -> dict[str, Any]:
+    """The counters and history of ``state`` after checking every part against ``run``.
+
+    Raises:
+        _DamagedState: a part is missing, of the wrong type or shape, or not finite.
+    """
+    if not isinstance(state, dict):
+        raise _DamagedState(f"a {type(state).__name__}, not a dict")
+    missing = [
+        k
+        for k in ("optimizer", "scheduler", "scaler", "rng", "history", *_COUNTERS)
+        if k not in state
+    ]
+    if missing:
+        raise _DamagedState(f"no {', '.join(missing)}")
+    values: dict[str, Any] = {}
+    for name, (kind, allow_inf) in _COUNTERS.items():
+        values[name] = _counter(name, state[name], kind, allow_inf)
+    try:
+        history = json.loads(state["history"])
+    except (TypeError, ValueError, RecursionError):
+        history = None
+    if not isinstance(history, dict):
+        raise _DamagedState("history is not a JSON object")
+    values["history"] = history
+    _check_optimizer_state(run.optimizer, state["optimizer"])
+    _check_like("scheduler", state["scheduler"], run.scheduler.state_dict())
+    _check_like("scaler", state["scaler"], run.scaler.state_dict())
+    return values
+
+
+def _counter(name: str, value: Any, kind: type, allow_inf: bool) -> int | float:
+    if isinstance(value, torch.Tensor) and value.numel() == 1:
+        value = value.item()
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _DamagedState(f"{name} is {type(value).__name__}, not a number")
+    if math.isnan(value) or (math.isinf(value) and not allow_inf):
+        raise _DamagedState(f"{name} is {value}")
+    if kind is int and (value != int(value) or value < 0):
+        raise _DamagedState(f"{name} is {value}, not a whole number ≥ 0")
+    return int(value) if kind is int else float(value)
+
+
+def _check_like(where: str, saved: Any, fresh: Any) -> None:
+    """``saved`` has the structure of ``fresh`` (its keys, the same kinds of leaf, finite
+    numbers); flags an older torch did not save may be missing.
+
+    Raises:
+        _DamagedState: naming the first place that differs.
+    """
+    if isinstance(fresh, dict):
+        if not isinstance(saved, dict):
+            raise _DamagedState(f"{where} is {type(saved).__name__}, not a dict")
+        unknown = [k for k in saved if k not in fresh]
+        missing = [k for k, v in fresh.items() if k not in saved and not _optional_field(v)]
+        if unknown or missing:
+            raise _DamagedState(
+                f"{where} has {'unknown' if unknown else 'no'} field {(unknown or missing)[0]!r}"
+            )
+        for key, value in saved.items():
+            _check_like(f"{where}.{key}", value, fresh[key])
+    elif isinstance(fresh, list | tuple):
+        if not isinstance(saved, list | tuple) or len(saved) != len(fresh):
+            raise _DamagedState(f"{where} is not a list of {len(fresh)}")
+        for i, (a, b) in enumerate(zip(saved, fresh)):
+            _check_like(f"{where}[{i}]", a, b)
+    elif isinstance(fresh, bool) or fresh is None or isinstance(fresh, str):
+        if type(saved) is not type(fresh):
+            raise _DamagedState(f"{where} is {type(saved).__name__}")
+    elif isinstance(fresh, int | float):
+        if isinstance(saved, bool) or not isinstance(saved, int | float):
+            raise _DamagedState(f"{where} is {type(saved).__name__}, not a number")
+        if not math.isfinite(saved) or (isinstance(fresh, int) and saved != int(saved)):
+            raise _DamagedState(f"{where} is {saved}")
+    elif isinstance(fresh, torch.Tensor):
+        _check_tensor(where, saved, tuple(fresh.shape))
+
+
+def _optional_field(fresh: Any) -> bool:
+    """A flag (bool/None/str) that an older torch did not save; the current default stays."""
+    return isinstance(fresh, bool | str) or fresh is None
+
+
+def _check_tensor(where: str, value: Any, shape: tuple[int, ...]) -> None:
+    if not isinstance(value, torch.Tensor) or tuple(value.shape) != shape:
+        got = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+        raise _DamagedState(f"{where} is {got}, expected a tensor of shape {shape}")
+    if not (value.is_floating_point() or value.dtype in (torch.int64, torch.int32)):
+        raise _DamagedState(f"{where} has {value.dtype} values")
+    if not torch.isfinite(value).all():
+        raise _DamagedState(f"{where} has non-finite values")
+
+
+_OPTIMIZER_STATE_KEYS = ("exp_avg", "exp_avg_sq", "max_exp_avg_sq", "momentum_buffer")
+
+
+def _check_optimizer_state(optimizer: torch.optim.Optimizer, saved: Any) -> None:
+    """Adam's (or SGD's) state: the groups' settings like this run's, per-parameter buffers
+    of each parameter's shape, steps ≥ 0, every value finite."""
+    fresh = optimizer.state_dict()
+    if not isinstance(saved, dict) or set(saved) != {"state", "param_groups"}:
+        raise _DamagedState("optimizer does not have an optimizer's fields")
+    groups = saved["param_groups"]
+    if not isinstance(groups, list) or len(groups) != len(fresh["param_groups"]):
+        raise _DamagedState("optimizer has another number of parameter groups")
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    for i, (group, mine) in enumerate(zip(groups, fresh["param_groups"])):
+        if not isinstance(group, dict) or "params" not in group:
+            raise _DamagedState(f"optimizer group {i} is damaged")
+        settings = {k: v for k, v in group.items() if k != "params"}
+        _check_like(
+            f"optimizer group {i}", settings, {k: v for k, v in mine.items() if k != "params"}
+        )
+        if list(group["params"]) != list(mine["params"]):
+            raise _DamagedState(f"optimizer group {i} lists other parameters")
+    per_param = saved["state"]
+    if not isinstance(per_param, dict):
+        raise _DamagedState("optimizer state is not a dict")
+    for index, buffers in per_param.items():
+        if not (isinstance(index, int) and 0 <= index < len(params)) or not isinstance(
+            buffers, dict
+        ):
+            raise _DamagedState(f"optimizer state {index!r} names no parameter")
+        for key, value in buffers.items():
+            where = f"optimizer state {index}.{key}"
+            if key == "step":
+                _counter(where, value, float, False)
+                if float(value) < 0:
+                    raise _DamagedState(f"{where} is negative")
+            elif key in _OPTIMIZER_STATE_KEYS:
+                _check_tensor(where, value, tuple(params[index].shape))
+            else:
+                raise _DamagedState(f"optimizer state {index} has an unknown field {key!r}")
+
+
+def _check_rng_state(rng: Any) -> None:
+    """The three RNG states set on copies first (none of the process's own is touched)."""
+    if not isinstance(rng, dict) or not {"torch", "numpy", "python"} <= set(rng):
+        raise _DamagedState("rng does not hold the torch, numpy and python states")
+    generator = torch.Generator()
+    value = rng["torch"]
+    if not isinstance(value, torch.Tensor) or value.dtype != torch.uint8:
+        raise _DamagedState("rng.torch is not a byte tensor")
+    try:
+        generator.set_state(value)
+        name, keys, *rest = rng["numpy"]
+        np.random.RandomState().set_state((name, np.asarray(keys, dtype=np.uint32), *rest))
+        kind, internal, gauss = rng["python"]
+        random.Random().setstate((kind, tuple(internal), gauss))
+    except (TypeError, ValueError, RuntimeError, OverflowError, IndexError) as err:
+        raise _DamagedState(f"bad rng state ({type(err).__name__})") from None
 
 
 def _json_safe(value: Any) -> Any:
