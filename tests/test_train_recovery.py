@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 from pathlib import Path
 
 import pytest
@@ -174,9 +175,9 @@ def test_resume_from_a_hostile_train_state_is_one_clean_error(stopped_run, tmp_p
     assert "\n" not in message and "last.pt" in message and "--overwrite" in message
 
 
+@pytest.mark.slow  # a train process: 10-40 s on a shared 2-core machine
 def test_resume_from_a_hostile_train_state_via_the_cli_prints_one_line(stopped_run, tmp_path):
     import subprocess
-    import sys
 
     data, run = stopped_run
     run = _copy_run(run, tmp_path / "run")
@@ -196,3 +197,91 @@ def test_resume_from_a_hostile_train_state_via_the_cli_prints_one_line(stopped_r
     )
     assert result.returncode == 1, result.stderr
     assert result.stderr.count("\n") == 1 and "step is str" in result.stderr
+
+
+def test_a_full_disk_during_a_checkpoint_save_leaves_the_old_file(tmp_path, monkeypatch):
+    import errno
+
+    import torch
+
+    from hdfd_cli.errors import CheckpointError
+    from hdfd_cli.models import build_model
+    from hdfd_cli.models.checkpoint import save_checkpoint
+
+    model = build_model("fusion", "tiny")
+    for name in ("m.pt", "m.safetensors"):
+        path = save_checkpoint(tmp_path / name, model, "fusion", model.config)
+        before = path.read_bytes()
+
+        def full(payload, fh, *args, **kwargs):
+            fh.write(b"PK\x03\x04" + bytes(1000))  # part of it, then the disk is full
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        monkeypatch.setattr(torch, "save", full)
+        if name.endswith(".safetensors"):
+            monkeypatch.setattr("builtins.open", _full_disk_open(open))
+        with pytest.raises(CheckpointError, match="No space left on device") as info:
+            save_checkpoint(path, model, "fusion", model.config)
+        monkeypatch.undo()
+        assert "\n" not in str(info.value) and "nothing was written" in str(info.value)
+        assert path.read_bytes() == before
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+            n for n in ("m.pt", "m.safetensors") if (tmp_path / n).exists()
+        )
+
+
+def _full_disk_open(real_open):
+    """``open`` whose binary write handles fail with ENOSPC after a few bytes."""
+    import errno
+
+    class Full:
+        def __init__(self, fh):
+            self.fh = fh
+
+        def write(self, data):
+            self.fh.write(data[:100])
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.fh.close()
+
+    def fake(file, mode="r", *args, **kwargs):
+        fh = real_open(file, mode, *args, **kwargs)
+        return Full(fh) if "w" in mode and "b" in mode else fh
+
+    return fake
+
+
+@pytest.mark.slow  # a train process: 10-40 s on a shared 2-core machine
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_FSIZE semantics")
+def test_train_on_a_full_disk_prints_one_line_and_leaves_no_checkpoint(tmp_path):
+    """The real writer under a file-size limit (EFBIG, as a full disk gives ENOSPC): torch's
+    own writer would raise a RuntimeError ("unexpected pos") with a traceback."""
+    import resource
+    import signal
+    import subprocess
+
+    data, run = write_random_dataset(tmp_path / "data", n_test=0), tmp_path / "run"
+
+    def limit_file_size():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, 64 * 1024))
+
+    args = [
+        *("--arch", "fusion", "--preset", "tiny", "--steps", "2", "--batch-size", "2"),
+        *("--patch", "64x64", "--stride", "64", "--workers", "0", "--save-every", "1"),
+        *("--precision", "fp32", "--device", "cpu"),
+    ]
+    result = subprocess.run(
+        [sys.executable, "-m", "hdfd_cli", "-q", "train", str(data), "--out", str(run), *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        preexec_fn=limit_file_size,
+    )
+    assert result.returncode == 1, result.stderr
+    assert result.stderr.count("\n") == 1 and "could not write the checkpoint" in result.stderr
+    assert not list(run.glob("*.pt")) and not list(run.glob(".*hdfd-tmp-*"))

@@ -129,13 +129,23 @@ def save_checkpoint(
     if train_state is not None:
         payload["train_state"] = dict(train_state)
     suffix = path.suffix.lower()
-    with atomic_path(path) as tmp:
-        if suffix in TORCH_SUFFIXES:
-            torch.save(payload, tmp)
-        elif suffix == SAFETENSORS_SUFFIX:
-            _write_safetensors(tmp, payload)
-        else:
-            raise CheckpointError(f"{path}: unknown checkpoint suffix; use .pt or .safetensors")
+    if suffix not in (*TORCH_SUFFIXES, SAFETENSORS_SUFFIX):
+        raise CheckpointError(f"{path}: unknown checkpoint suffix; use .pt or .safetensors")
+    data = _safetensors_bytes(path, payload) if suffix == SAFETENSORS_SUFFIX else None
+    try:
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+            # Through a Python file: a full disk is an OSError naming the cause (torch's own
+            # file writer reports it as "unexpected pos" in a RuntimeError).
+            if data is None:
+                torch.save(payload, fh)
+            else:
+                fh.write(data)
+    except (OSError, RuntimeError) as err:
+        reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
+        raise CheckpointError(
+            f"{path}: could not write the checkpoint ({reason.splitlines()[0][:160]}); "
+            "nothing was written and an earlier file of that name is unchanged"
+        ) from None
     logger.info("wrote %s checkpoint %s", arch, path)
     return path
 
@@ -164,9 +174,9 @@ def _restore_tensors(value: Any, tensors: Mapping[str, torch.Tensor]) -> Any:
     return value
 
 
-def _write_safetensors(path: Path, payload: dict[str, Any]) -> None:
-    """Write the payload as safetensors: weights + train_state tensors, JSON metadata."""
-    from safetensors.torch import save_file
+def _safetensors_bytes(path: Path, payload: dict[str, Any]) -> bytes:
+    """The payload as a safetensors file: weights + train_state tensors, JSON metadata."""
+    from safetensors.torch import save
 
     tensors = dict(payload["state_dict"])
     metadata = {
@@ -187,7 +197,7 @@ def _write_safetensors(path: Path, payload: dict[str, Any]) -> None:
         extra: dict[str, torch.Tensor] = {}
         metadata["train_state"] = json.dumps(_extract_tensors(payload["train_state"], extra))
         tensors.update(extra)
-    save_file(tensors, str(path), metadata=metadata)
+    return save(tensors, metadata=metadata)
 
 
 def _torch_load(path: Path, map_location: Any) -> Any:
