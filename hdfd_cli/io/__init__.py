@@ -41,8 +41,10 @@ from hdfd_cli.io.disparity import (
 )
 from hdfd_cli.io.files import atomic_path, read_json, write_bytes, write_json
 from hdfd_cli.io.images import (
+    IMAGE_OUTPUT_SUFFIXES,
     RASTER_SUFFIXES,
     RAW_SUFFIXES,
+    check_output_image,
     png_size,
     raw_camera_white_balance,
     read_image,
@@ -56,6 +58,7 @@ from hdfd_cli.io.layout import (
     GLOB_CHARACTERS,
     IMAGE_NAMES,
     Triplet,
+    check_disparity_within_width,
     expand_globs,
     find_image,
     find_triplets,
@@ -71,11 +74,14 @@ __all__ = [
     "DISPARITY_PNG_SCALE",
     "GLOB_CHARACTERS",
     "IMAGE_NAMES",
+    "IMAGE_OUTPUT_SUFFIXES",
     "PLY_VERTEX",
     "RASTER_SUFFIXES",
     "RAW_SUFFIXES",
     "Triplet",
     "atomic_path",
+    "check_disparity_within_width",
+    "check_output_image",
     "disparity_preview",
     "disparity_range",
     "expand_globs",

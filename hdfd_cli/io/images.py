@@ -115,6 +115,34 @@ def _imread_quietly(cv2, path: Path) -> np.ndarray | None:
         log.setLogLevel(before)
 
 
+IMAGE_OUTPUT_SUFFIXES = {
+    8: (".png", ".tif", ".tiff", ".jpg", ".jpeg"),
+    16: (".png", ".tif", ".tiff"),
+}
+"""Suffixes an image of 8 or 16 bits per channel can be written as (OpenCV chooses the codec
+by suffix; JPEG has no 16-bit form)."""
+
+
+def check_output_image(path: str | os.PathLike[str], bits: int = 16) -> Path:
+    """Refuse an output image path before any work: a folder, or a suffix without a
+    writer for ``bits`` per channel.
+
+    Raises:
+        InputError: naming the path and the suffixes that work.
+    """
+    p = Path(path)
+    suffixes = IMAGE_OUTPUT_SUFFIXES[bits]
+    if p.is_dir():
+        raise InputError(f"{p}: is a folder; give an image file name (e.g. {p / 'image.png'})")
+    if p.suffix.lower() not in suffixes:
+        raise InputError(
+            f"{p}: cannot write {'an' if bits == 8 else 'a'} {bits}-bit image as "
+            f"{p.suffix or 'a file without a suffix'}; "
+            f"use {', '.join(suffixes)}"
+        )
+    return p
+
+
 def write_png(path: str | os.PathLike[str], array: np.ndarray, compress: bool = True) -> Path:
     """Write a uint8 or uint16 grey/RGB/RGBA array as PNG (or by suffix), atomically.
 
@@ -138,10 +166,15 @@ def write_png(path: str | os.PathLike[str], array: np.ndarray, compress: bool = 
         a = cv2.cvtColor(a, cv2.COLOR_RGBA2BGRA)
     elif a.ndim != 2:
         raise TypeError(f"write_png needs (H, W), (H, W, 3) or (H, W, 4), got {a.shape}")
-    final = Path(path)
+    final = check_output_image(path, 8 if a.dtype == np.uint8 else 16)
     params = [] if compress else _png_stored_params(cv2)
     with atomic_path(final) as tmp:
-        if not cv2.imwrite(str(tmp), a, params):
+        try:
+            written = cv2.imwrite(str(tmp), a, params)
+        except cv2.error as err:
+            reason = (str(err).strip().splitlines() or ["OpenCV error"])[-1][:160]
+            raise FormatError(f"{final}: OpenCV could not write the image ({reason})") from None
+        if not written:
             raise FormatError(f"{final}: OpenCV could not write the image")
     return final
 

@@ -234,6 +234,24 @@ def _read_triplet_disparity(folder: Path, need_disparity: bool) -> np.ndarray | 
     return disparity
 
 
+def check_disparity_within_width(path: object, disparity_px: np.ndarray) -> None:
+    """Refuse finite disparities above the map's width: no point seen in both views of a
+    W px wide pair is shifted by more than W px, so such values (1e10, 1e30) are a broken
+    file, and would give a blur, a loss or a search range of that size.
+
+    Raises:
+        InputError: naming the largest value and the width.
+    """
+    width = disparity_px.shape[1]
+    finite = disparity_px[np.isfinite(disparity_px)]
+    top = float(finite.max(initial=0.0))
+    if top > width:
+        raise InputError(
+            f"{path}: disparity up to {top:.4g} px is larger than the image width ({width} px); "
+            "no point seen in both views has such a disparity"
+        )
+
+
 def _check_triplet_sizes(triplet: Triplet) -> None:
     sizes = {
         name: getattr(triplet, name).shape[:2]

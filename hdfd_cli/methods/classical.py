@@ -418,7 +418,7 @@ def right_disparity(volume: np.ndarray) -> np.ndarray:
     h, w, num = volume.shape
     best_cost = np.full((h, w), np.inf, np.float32)
     best_d = np.zeros((h, w), np.int64)
-    for d in range(num):
+    for d in range(min(num, w)):  # hypotheses beyond the width match no column
         cost = np.full((h, w), np.inf, np.float32)
         cost[:, : w - d] = volume[:, d:, d]
         better = cost < best_cost

@@ -109,6 +109,7 @@ def evaluate(
             f"({len(missing_gt)} of {len(triplets)} test triplets lack it)"
         )
     if config.figure is not None:
+        io.check_output_image(config.figure, bits=8)
         prepare_output_folder(Path(config.figure).parent)
     methods, ground_truths = _with_data_range(
         distinct_names(methods), triplets, config.max_disparity_px
@@ -140,6 +141,9 @@ def _with_data_range(methods, triplets, cap: float | None):
     top = 0.0
     for gt in ground_truths.values():
         top = max(top, float(np.nanmax(np.where(np.isfinite(gt), gt, np.nan), initial=0.0)))
+    # No disparity beyond the image width can be matched: ground truth above it (1e10 px)
+    # must not size SGBM's search (its disparity count is a C int).
+    top = min(top, float(max(gt.shape[1] for gt in ground_truths.values())))
     if cap is not None:
         top = min(top, cap)
     logger.info("SGBM search range from the data: 0..%.2f px", top)

@@ -50,7 +50,7 @@ import torch
 from torch.utils.data import Dataset, DistributedSampler
 
 from hdfd_cli.errors import InputError
-from hdfd_cli.io import read_triplet
+from hdfd_cli.io import check_disparity_within_width, read_triplet
 from hdfd_cli.optics import OPTICS_KEY as OPTICS_KEY
 from hdfd_cli.optics import optics_from_meta
 from hdfd_cli.steps.camera_effects import CameraEffects, apply_camera_effects
@@ -137,6 +137,7 @@ def _triplet_arrays(
         for name in image_names
     }
     disparity = triplet.disparity.astype(np.float32, copy=False)
+    check_disparity_within_width(folder / "disparity.pfm", disparity)
     disparity = np.where(np.isfinite(disparity), disparity, np.nan).astype(np.float32)
     arrays[DISPARITY_KEY] = disparity[None]
     if optics:
@@ -148,7 +149,8 @@ class TripletStore:
     """Decoded triplets, kept in memory when they fit under a byte budget.
 
     Every triplet is read once at construction: missing images, missing ground truth,
-    unequal sizes and undecodable files raise here, before any training step.
+    ground truth above the image width, unequal sizes and undecodable files raise here,
+    before any training step. ``max_disparity_px`` is the largest ground truth of all.
 
     Args:
         folders: triplet folders.
@@ -170,11 +172,14 @@ class TripletStore:
         self.image_names = tuple(image_names)
         self.optics = optics
         self.sizes_hw: list[tuple[int, int]] = []
+        self.max_disparity_px = 0.0
         self._cache: list[dict[str, np.ndarray]] | None = []
         total = 0
         for folder in self.folders:
             arrays = _triplet_arrays(folder, self.image_names, optics)
             self.sizes_hw.append(arrays[DISPARITY_KEY].shape[1:])
+            top = float(np.nanmax(arrays[DISPARITY_KEY], initial=0.0))
+            self.max_disparity_px = max(self.max_disparity_px, top)
             total += sum(a.nbytes for a in arrays.values())
             if self._cache is not None:
                 self._cache.append(arrays)

@@ -98,6 +98,11 @@ def build_data(data, val_data, config: TrainConfig, stride: int):
     check_patch_size(config.patch_hw, config.patch_stride, stride)
     budget = int(config.cache_gib * 2**30)
     train_store = TripletStore(train_dirs, names, budget, optics)
+    if train_store.max_disparity_px == 0.0:
+        raise InputError(
+            f"{train_store.folders[0].parent}: the ground truth of every training triplet is "
+            "0 px; there is nothing to learn (the loss would be 0 from the first step)"
+        )
     scale_range = None if config.scale_min is None else (config.scale_min, config.scale_max)
     camera = CameraEffects(config.camera_effects) if config.camera_effects > 0 else None
     dataset = PatchDataset(

@@ -371,6 +371,7 @@ def synthesize_image(
     from hdfd_cli.color import linear_to_srgb, srgb_to_linear
     from hdfd_cli.synth import defocus
 
+    io.check_output_image(out, bits)  # before any work
     rgb = io.read_image(image)
     dpath = Path(disparity)
     d = io.read_pfm(dpath) if dpath.suffix.lower() == ".pfm" else io.read_disparity_png(dpath)
@@ -390,18 +391,23 @@ def synthesize_image(
     lin = np.clip(lin, 0.0, 1.0)
     if noise_peak is not None:
         lin = defocus.add_poisson_noise(lin, noise_peak, np.random.default_rng(seed))
+    try:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise InputError(f"{out}: cannot create its folder ({err.strerror or err})") from None
     return io.write_image(out, linear_to_srgb(lin).astype(np.float32), bits=bits)
 
 
 def _check_image_disparity(path: Path, disparity_px: np.ndarray) -> None:
     """The rule of ``evaluate`` and ``train`` (`hdfd_cli.io.read_triplet`): finite values
-    positive, at least one finite pixel.
+    positive, at least one finite pixel; and ``train``'s: none above the width.
 
     Raises:
-        InputError: no finite pixel, or a negative one.
+        InputError: no finite pixel, a negative one, or one above the image width.
     """
     finite = np.isfinite(disparity_px)
     if not finite.any():
         raise InputError(f"{path}: disparity has no valid (finite) pixel")
     if (disparity_px[finite] < 0).any():
         raise InputError(f"{path}: disparity has negative values (expected positive px)")
+    io.check_disparity_within_width(path, disparity_px)
