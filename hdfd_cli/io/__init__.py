@@ -39,7 +39,7 @@ from hdfd_cli.io.disparity import (
     write_disparity_preview,
     write_ply,
 )
-from hdfd_cli.io.files import atomic_path, read_json, write_bytes, write_json
+from hdfd_cli.io.files import atomic_path, loads_json, read_json, write_bytes, write_json
 from hdfd_cli.io.images import (
     IMAGE_OUTPUT_SUFFIXES,
     RASTER_SUFFIXES,
@@ -87,6 +87,7 @@ __all__ = [
     "expand_globs",
     "find_image",
     "find_triplets",
+    "loads_json",
     "is_triplet_dir",
     "manifest_samples",
     "png_size",

@@ -50,21 +50,63 @@ def write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
     return final
 
 
+MAX_JSON_DEPTH = 64
+"""Nesting limit of the JSON files hdfd reads (its own nest 5 deep): deeper ones are refused
+at once instead of raising RecursionError in whatever later walks them."""
+
+
 def read_json(path: str | os.PathLike[str]) -> Any:
     """Read a JSON file.
 
     Raises:
         InputError: the file does not exist.
-        FormatError: the file is not valid JSON.
+        FormatError: the file is not valid JSON, or nests deeper than `MAX_JSON_DEPTH`.
     """
     p = Path(path)
     require_file(p)
     try:
-        return json.loads(p.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
         raise FormatError(f"{p}: not valid JSON ({err})") from None
+    return loads_json(text, p)
+
+
+def loads_json(text: str | bytes, source: object) -> Any:
+    """Parse JSON text from ``source`` (named in errors), nesting at most `MAX_JSON_DEPTH`.
+
+    Raises:
+        FormatError: not valid JSON, or nested too deeply.
+    """
+    try:
+        value = json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise FormatError(f"{source}: not valid JSON ({err})") from None
     except RecursionError:
-        raise FormatError(f"{p}: not valid JSON (nested too deeply)") from None
+        value, deep = None, True
+    else:
+        deep = _deeper_than(value, MAX_JSON_DEPTH)
+    if deep:
+        raise FormatError(
+            f"{source}: not valid JSON for hdfd (nested deeper than {MAX_JSON_DEPTH} levels)"
+        )
+    return value
+
+
+def _deeper_than(value: Any, limit: int) -> bool:
+    """Whether lists/objects nest more than ``limit`` levels (iterative: no recursion)."""
+    stack = [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, dict):
+            children = list(item.values())
+        elif isinstance(item, list):
+            children = item
+        else:
+            continue
+        if depth > limit:
+            return True
+        stack.extend((child, depth + 1) for child in children)
+    return False
 
 
 def write_json(path: str | os.PathLike[str], obj: Any) -> Path:

@@ -14,7 +14,6 @@ determinant +1, a non-zero baseline.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -23,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from hdfd_cli.errors import FormatError, InputError
+from hdfd_cli.io import read_json
 
 CALIBRATION_KEYS = {
     "K1": ("K1", "M1", "cameraMatrix1"),
@@ -163,12 +163,7 @@ def _read_matrices(path: Path) -> dict[str, Any]:
 
 
 def _read_json_matrices(path: Path) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except RecursionError:
-        raise FormatError(f"{path}: JSON nested too deeply") from None
-    except (ValueError, UnicodeDecodeError) as err:
-        raise FormatError(f"{path}: not valid JSON ({err})") from None
+    data = read_json(path)
     if not isinstance(data, dict):
         raise FormatError(f"{path}: expected a JSON object with K1, D1, K2, D2, R, T")
     return {k: _json_matrix(v, k, path) for k, v in data.items()}

@@ -281,8 +281,8 @@ def done_by(folder: Path) -> dict[str, Any] | None:
     wrote them (checkpoint hash, precision, device...). A missing or unreadable sidecar: None.
     """
     try:
-        written_by = json.loads((folder / SIDECAR).read_text(encoding="utf-8")).get("model")
-    except (OSError, ValueError, AttributeError):
+        written_by = io.read_json(folder / SIDECAR).get("model")
+    except (HdfdError, OSError, AttributeError):
         return None
     return written_by if isinstance(written_by, dict) else None
 

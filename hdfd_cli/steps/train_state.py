@@ -25,7 +25,7 @@ from torch import nn
 
 from hdfd_cli import __version__
 from hdfd_cli.errors import CheckpointError, HdfdError, InputError
-from hdfd_cli.io import atomic_path, read_json, write_json
+from hdfd_cli.io import atomic_path, loads_json, read_json, write_json
 from hdfd_cli.models import config_to_dict
 from hdfd_cli.models.checkpoint import load_checkpoint, save_checkpoint
 from hdfd_cli.steps.patches import PatchDataset, TripletStore
@@ -190,8 +190,8 @@ def _checked_train_state(run: TrainRun, state: Any) -> dict[str, Any]:
     for name, (kind, allow_inf) in _COUNTERS.items():
         values[name] = _counter(name, state[name], kind, allow_inf)
     try:
-        history = json.loads(state["history"])
-    except (TypeError, ValueError, RecursionError):
+        history = loads_json(state["history"], "history")
+    except (HdfdError, TypeError):
         history = None
     if not isinstance(history, dict):
         raise _DamagedState("history is not a JSON object")
@@ -393,7 +393,9 @@ def _saved_train_config(run_dir: Path) -> dict[str, Any]:
         problem = "is not a JSON object"
     try:
         _, info = load_checkpoint(run_dir / "last.pt")
-        saved = json.loads(info["train_state"]["train_config"])
+        saved = loads_json(info["train_state"]["train_config"], "train_config")
+        if not isinstance(saved, dict):
+            raise TypeError("train_config is not an object")
     except (HdfdError, KeyError, TypeError, ValueError):
         raise InputError(
             f"{path}: {problem}, and last.pt holds no readable settings; "
