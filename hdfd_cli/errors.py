@@ -37,3 +37,10 @@ class IncompleteRunError(HdfdError):
         super().__init__(
             f"{len(self.failed)} of {total} {what} failed (named above); the other {done} are done"
         )
+
+
+class Terminated(BaseException):
+    """SIGTERM arrived (`hdfd_cli.runtime.terminate_gracefully`): raised in the main thread so
+    that the command unwinds as on Ctrl-C (locks released, temporaries removed, workers
+    stopped) and exits with status 143. A BaseException, like KeyboardInterrupt, so that no
+    ``except Exception`` takes it for an error of an item."""

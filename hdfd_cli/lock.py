@@ -25,6 +25,7 @@ import os
 import re
 import stat
 import sys
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -57,32 +58,141 @@ def lock_holder(path: str | os.PathLike[str]) -> int | None:
     return int(first[0]) if first and first[0].isdigit() else None
 
 
+LOCK_GLOB = ".hdfd*.lock"
+"""Every lock file name this tool uses (`LOCK_NAME`, the synth shards' ``.hdfd.shard-*``)."""
+NESTED_SCAN_DEPTH = 4
+"""How deep below an output folder the writers of nested folders are looked for."""
+NESTED_SCAN_FOLDERS = 20_000
+"""At most this many folders are looked into below an output folder."""
+_BUSY_RETRIES = 5
+"""Attempts at a lock that another process holds: a probe of a nested folder's lock holds it
+for microseconds, so a writer retries briefly (20 ms apart) before refusing."""
+
+
 @contextlib.contextmanager
-def folder_lock(folder: str | os.PathLike[str], name: str = LOCK_NAME) -> Iterator[Path]:
+def folder_lock(
+    folder: str | os.PathLike[str], name: str = LOCK_NAME, shared: bool = False
+) -> Iterator[Path]:
     """Hold the write lock of ``folder`` (created when missing) for the ``with`` block.
 
-    Yields the lock file's path. The file is removed when the block ends, and so is the
-    folder when this call created it and it is still empty (a run refused for bad input
-    leaves nothing behind).
+    Yields the lock file's path. The file is removed when the block ends (a ``shared`` one
+    only by its last holder), and so is the folder when this call created it and it is
+    still empty (a run refused for bad input leaves nothing behind).
+
+    ``shared`` takes the lock together with other shared holders (the shards of one synth
+    run) but never with an exclusive one (an unsharded run). A folder inside another that a
+    live process is writing, or one holding such a folder, is refused as well: two writers
+    never touch one tree (the outer one's clean-up would delete the inner one's
+    temporaries).
 
     Raises:
-        InputError: another live process holds the lock, or the folder cannot be written.
+        InputError: another live process holds the lock or writes a nested folder, or the
+            folder cannot be written.
     """
     path = Path(folder) / name
     created = not path.parent.exists()
-    fd = _acquire(path)
+    fd = _acquire(path, shared)
+    try:
+        _refuse_nested_writers(path.parent)
+    except BaseException:
+        _release(fd, path, shared)
+        raise
     try:
         yield path
     finally:
-        with contextlib.suppress(OSError):
-            path.unlink()
-        os.close(fd)
+        _release(fd, path, shared)
         if created:
             with contextlib.suppress(OSError):
                 path.parent.rmdir()
 
 
-def _acquire(path: Path) -> int:
+def _release(fd: int, path: Path, shared: bool) -> None:
+    """Remove the lock file (when no other shared holder remains) and drop the lock."""
+    last = True
+    if shared:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # only when nobody else holds it
+        except OSError:
+            last = False
+    if last and _same_file(fd, path):
+        with contextlib.suppress(OSError):
+            path.unlink()
+    os.close(fd)
+
+
+def is_held(path: str | os.PathLike[str]) -> bool:
+    """Whether a live process holds the lock file ``path`` exclusively (no symlink followed;
+    a missing, stale or shared-only lock is not held)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError:
+        return False
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return False
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError as err:
+        return err.errno in (errno.EAGAIN, errno.EACCES)
+    finally:
+        os.close(fd)
+    return False
+
+
+def _refuse_nested_writers(folder: Path) -> None:
+    """Refuse when a live writer holds a folder above ``folder`` or one below it."""
+    try:
+        here = folder.resolve()
+    except OSError:
+        return
+    for parent in here.parents:
+        for lock in _lock_files(parent):
+            if is_held(lock):
+                raise InputError(
+                    f"{folder}: inside {parent}, which {_holder(lock)} is writing (lock "
+                    f"{lock.name}); choose an output folder outside it"
+                )
+    for lock in _nested_lock_files(here):
+        if is_held(lock):
+            raise InputError(
+                f"{folder}: {lock.parent} inside it is being written by {_holder(lock)} "
+                f"(lock {lock.name}); choose another output folder or wait"
+            )
+
+
+def _lock_files(folder: Path) -> list[Path]:
+    try:
+        return sorted(folder.glob(LOCK_GLOB))
+    except OSError:
+        return []
+
+
+def _nested_lock_files(root: Path) -> Iterator[Path]:
+    """Lock files in the folders below ``root`` (breadth first, bounded, no symlinks)."""
+    level, seen = [root], 0
+    for _ in range(NESTED_SCAN_DEPTH):
+        below = []
+        for folder in level:
+            try:
+                entries = list(os.scandir(folder))
+            except OSError:
+                continue
+            for entry in entries:
+                if seen >= NESTED_SCAN_FOLDERS:
+                    return
+                if entry.is_dir(follow_symlinks=False):
+                    seen += 1
+                    child = Path(entry.path)
+                    below.append(child)
+                    yield from _lock_files(child)
+        level = below
+
+
+def _holder(lock: Path) -> str:
+    pid = lock_holder(lock)
+    return f"process {pid}" if pid is not None else "another process"
+
+
+def _acquire(path: Path, shared: bool = False) -> int:
     """Open, ``flock`` and stamp the lock file; returns its descriptor (kept open)."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -105,7 +215,7 @@ def _acquire(path: Path) -> int:
             os.close(fd)
             raise InputError(f"{path}: the lock file is not a regular file (remove it)")
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            _flock_briefly_retried(fd, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
         except OSError as err:
             os.close(fd)
             if err.errno not in (errno.EAGAIN, errno.EACCES):
@@ -118,6 +228,18 @@ def _acquire(path: Path) -> int:
     os.ftruncate(fd, 0)
     os.pwrite(fd, stamp, 0)
     return fd
+
+
+def _flock_briefly_retried(fd: int, kind: int) -> None:
+    """``flock`` without blocking, retried a few times 20 ms apart (see `_BUSY_RETRIES`)."""
+    for attempt in range(_BUSY_RETRIES):
+        try:
+            fcntl.flock(fd, kind | fcntl.LOCK_NB)
+            return
+        except OSError as err:
+            if err.errno not in (errno.EAGAIN, errno.EACCES) or attempt == _BUSY_RETRIES - 1:
+                raise
+            time.sleep(0.02)
 
 
 def _same_file(fd: int, path: Path) -> bool:

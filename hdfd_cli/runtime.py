@@ -1,12 +1,15 @@
-"""Process-level settings the `hdfd` entry point applies before torch is imported.
+"""Process-level settings the `hdfd` entry point applies: huge pages for torch (before it is
+imported) and SIGTERM handled like Ctrl-C.
 
 Kept free of heavy imports: it runs at CLI start-up.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
+from collections.abc import Iterator
 
 THP_ENV = "THP_MEM_ALLOC_ENABLE"
 
@@ -26,3 +29,32 @@ def enable_huge_page_tensors() -> bool:
     """
     os.environ.setdefault(THP_ENV, "1")
     return "torch" not in sys.modules
+
+
+@contextlib.contextmanager
+def terminate_gracefully() -> Iterator[None]:
+    """While the block runs, SIGTERM raises `hdfd_cli.errors.Terminated` in the main thread.
+
+    The command then unwinds as on Ctrl-C: ``with`` blocks release the output folder's lock
+    and remove temporaries, and the entry point prints one line and exits 143 (128 + 15).
+    A second SIGTERM during that unwinding is ignored, so the clean-up finishes. The
+    previous handler is restored afterwards; outside the main thread nothing changes.
+    """
+    import signal
+    import threading
+
+    from hdfd_cli.errors import Terminated
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -8,7 +8,8 @@ imports only Click and the standard library at module level; every heavy module 
 numpy) is imported inside the command that needs it, so `hdfd --help` and shell completion
 stay instant.
 
-Exit codes: 0 success, 1 runtime failure (one line on stderr), 2 usage error, 130 on Ctrl-C.
+Exit codes: 0 success, 1 runtime failure (one line on stderr), 2 usage error, 130 on Ctrl-C,
+143 on SIGTERM.
 """
 
 from __future__ import annotations
@@ -30,13 +31,14 @@ from hdfd_cli.cli.options import (
 )
 from hdfd_cli.cli.run_commands import evaluate_command, infer_command
 from hdfd_cli.cli.train_commands import models_command, train_command
-from hdfd_cli.errors import HdfdError
-from hdfd_cli.runtime import enable_huge_page_tensors
+from hdfd_cli.errors import HdfdError, Terminated
+from hdfd_cli.runtime import enable_huge_page_tensors, terminate_gracefully
 
 __all__ = [
     "CONTEXT_SETTINGS",
     "ENVIRONMENT",
     "INTERNAL_ERROR_EXIT",
+    "TERMINATED_EXIT",
     "cli",
     "main",
     "run_guarded",
@@ -123,6 +125,8 @@ for _command in (
 
 INTERNAL_ERROR_EXIT = 70
 """Exit status of an error no check anticipated (sysexits' EX_SOFTWARE): a bug to report."""
+TERMINATED_EXIT = 143
+"""Exit status after SIGTERM (128 + 15, what the shell reports for a process it killed)."""
 
 
 def main() -> None:
@@ -135,12 +139,17 @@ def run_guarded(func: Callable[[], object], prog: str) -> None:
     """Run an entry point; every failure becomes one line on stderr and an exit status.
 
     0 success, 1 an error the library names (bad input, bad file, OS error), 2 usage
-    (Click), 70 an error no check anticipated, 130 interrupted. ``--debug`` among the
+    (Click), 70 an error no check anticipated, 130 interrupted (Ctrl-C), 143 terminated
+    (SIGTERM, handled like Ctrl-C: locks released, temporaries removed). ``--debug`` among the
     arguments re-raises with the traceback. Also used by the ``examples/`` scripts.
     """
     debug = "--debug" in sys.argv[1:]
     try:
-        func()
+        with terminate_gracefully():
+            func()
+    except Terminated:
+        click.echo(f"{prog}: terminated (SIGTERM)", err=True)
+        sys.exit(TERMINATED_EXIT)
     except click.exceptions.Abort:
         click.echo(f"{prog}: interrupted", err=True)
         sys.exit(130)

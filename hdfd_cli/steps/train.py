@@ -59,7 +59,7 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader
 
-from hdfd_cli.errors import HdfdError
+from hdfd_cli.errors import HdfdError, Terminated
 from hdfd_cli.lock import folder_lock, remove_orphans
 from hdfd_cli.models import build_model, predict
 from hdfd_cli.models.checkpoint import warm_start
@@ -552,7 +552,7 @@ def _loop(
             while run.step < run.total_steps:
                 train_one_epoch(run, make_loader(dataset, run, sampler), bar)
                 _finish_unit(run, test_store)
-        except KeyboardInterrupt:
+        except (KeyboardInterrupt, Terminated):
             if run.ctx.is_main:
                 held = "nothing" if run.saved_step is None else f"step {run.saved_step}"
                 logger.warning(

@@ -58,6 +58,7 @@ this module builds the dataset (locks, workers, manifest) and re-exports their p
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import logging
 import multiprocessing
 import os
@@ -73,8 +74,8 @@ import numpy as np
 from hdfd_cli import __version__, io
 from hdfd_cli.choices import SPLITS
 from hdfd_cli.choices import SYNTH_PRESETS as PRESETS
-from hdfd_cli.errors import InputError
-from hdfd_cli.lock import LOCK_NAME, folder_lock, remove_orphans
+from hdfd_cli.errors import InputError, Terminated
+from hdfd_cli.lock import LOCK_NAME, folder_lock, is_held, remove_orphans
 from hdfd_cli.synth.defocus import DEFAULT_VIEW_SPACING_PX
 from hdfd_cli.synth.samples import Job, render_sample, run_job, sample_parameters, select_jobs
 from hdfd_cli.synth.sources import (
@@ -168,13 +169,39 @@ def synthesize(
     out_dir = Path(out)
     source = detect_source(Path(root) if root is not None else None, config)
     jobs, skipped = select_jobs(source, config)
-    with folder_lock(out_dir, _lock_name(config.shard)):
+    with _dataset_lock(out_dir, config.shard):
         return _synthesize_locked(source, jobs, skipped, out_dir, config, progress)
 
 
 def _lock_name(shard: tuple[int, int]) -> str:
     """One lock per shard: the shards of one dataset write side by side."""
     return LOCK_NAME if shard == (0, 1) else f".hdfd.shard-{shard[0]}-of-{shard[1]}.lock"
+
+
+@contextlib.contextmanager
+def _dataset_lock(out_dir: Path, shard: tuple[int, int]) -> Iterator[None]:
+    """The locks of one writer of ``out_dir``: an unsharded run holds the folder's lock
+    alone; a shard holds it shared with the other shards, and its own shard's lock.
+
+    So an unsharded run and a shard never write one folder together, nor two runs of one
+    shard, nor shards of different counts (``0/2`` and ``0/3`` both write sample 0).
+
+    Raises:
+        InputError: one of those is running.
+    """
+    if shard == (0, 1):
+        with folder_lock(out_dir):
+            yield
+        return
+    with folder_lock(out_dir, shared=True), folder_lock(out_dir, _lock_name(shard)) as mine:
+        for other in sorted(out_dir.glob(".hdfd.shard-*-of-*.lock")):
+            count = re.fullmatch(r"\.hdfd\.shard-\d+-of-(\d+)\.lock", other.name)
+            if other != mine and count and int(count[1]) != shard[1] and is_held(other):
+                raise InputError(
+                    f"{out_dir}: a shard of another count ({other.name}) is writing this "
+                    f"folder; every shard of a dataset needs the same n (here {shard[1]})"
+                )
+        yield
 
 
 def _synthesize_locked(
@@ -301,10 +328,21 @@ def _results(source, todo, out_dir, config) -> Iterator[str]:
         try:
             for fut in concurrent.futures.as_completed(futures):
                 yield fut.result()
-        except BaseException:
+        except BaseException as err:
             for fut in futures:
                 fut.cancel()
+            if isinstance(err, KeyboardInterrupt | Terminated):
+                _stop_workers(pool)  # no sample finishes after the lock is released
             raise
+
+
+def _stop_workers(pool: concurrent.futures.ProcessPoolExecutor) -> None:
+    """SIGTERM the pool's workers (interrupted run): their half-written temporaries are the
+    next run's orphans; the pool then finds them gone and shuts down at once."""
+    processes = getattr(pool, "_processes", None) or {}
+    for process in list(processes.values()):
+        with contextlib.suppress(OSError, AttributeError):
+            process.terminate()
 
 
 def _init_worker(parent_pid: int | None = None) -> None:
