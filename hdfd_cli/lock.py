@@ -94,10 +94,6 @@ def folder_lock(
     fd = _acquire(path, shared)
     try:
         _refuse_nested_writers(path.parent)
-    except BaseException:
-        _release(fd, path, shared)
-        raise
-    try:
         yield path
     finally:
         _release(fd, path, shared)

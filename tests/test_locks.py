@@ -1,6 +1,8 @@
 """Output folders: one writer at a time (a second one is refused naming the holder, a dead
-holder's lock is taken over, shards lock apart), the lock never follows a planted link, and
-clean-up removes the temporaries a killed run left and touches only those this tool named."""
+holder's lock is taken over, shards lock apart but never beside an unsharded run or shards
+of another count, nested output folders are refused), the lock never follows a planted link,
+SIGTERM releases it like Ctrl-C, and clean-up removes the temporaries a killed run left and
+touches only those this tool named."""
 
 from __future__ import annotations
 
@@ -289,3 +291,167 @@ def test_infer_removes_orphaned_temp_files(tmp_path):
     )
     assert not list(out.rglob("*.hdfd-tmp-*")) and not list(out.glob(".hdfd-write-test-*"))
     assert (out / "s0" / "disparity.pfm").is_file()
+
+
+def _holding(folder, name=LOCK_NAME, shared=False):
+    """A separate process holding ``folder``'s lock (``name``) until killed."""
+    code = (
+        "import sys, time; from hdfd_cli.lock import folder_lock\n"
+        "with folder_lock(sys.argv[1], sys.argv[2], sys.argv[3] == '1'):\n"
+        "    print('held', flush=True); time.sleep(120)\n"
+    )
+    holder = subprocess.Popen(
+        [sys.executable, "-c", code, str(folder), name, "1" if shared else "0"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert holder.stdout.readline().strip() == "held"
+    return holder
+
+
+def _stop(holder) -> None:
+    holder.kill()
+    holder.wait()
+
+
+def test_an_unsharded_synth_and_a_shard_never_write_one_folder_together(tmp_path):
+    out = tmp_path / "ds"
+    shard = SynthConfig(**{**SYNTH.__dict__, "shard": (0, 2)})
+    holder = _holding(out, ".hdfd.shard-1-of-2.lock")
+    other = _holding(out, LOCK_NAME, shared=True)  # shard 1/2 as synth holds it
+    try:
+        with pytest.raises(InputError, match="is writing this folder"):
+            synthesize(None, out, SYNTH, progress=True)  # unsharded: refused
+        assert synthesize(None, out, shard, progress=True).written == 1  # shard 0/2 runs
+        three = SynthConfig(**{**SYNTH.__dict__, "shard": (0, 3)})
+        with pytest.raises(InputError, match="a shard of another count"):
+            synthesize(None, out, three, progress=True)
+    finally:
+        _stop(holder), _stop(other)
+    busy = _holding(out)  # an unsharded run: a shard is refused
+    try:
+        with pytest.raises(InputError, match=f"process {busy.pid} is writing this folder"):
+            synthesize(None, out, shard, progress=True)
+    finally:
+        _stop(busy)
+
+
+def test_a_shared_lock_file_is_removed_by_its_last_holder_only(tmp_path):
+    out = tmp_path / "ds"
+    other = _holding(out, LOCK_NAME, shared=True)
+    try:
+        with folder_lock(out, shared=True):
+            pass
+        assert (out / LOCK_NAME).exists()  # the other shard still holds it
+        with pytest.raises(InputError, match="is writing this folder"), folder_lock(out):
+            pass
+    finally:
+        _stop(other)
+    with folder_lock(out, shared=True) as path:
+        pass
+    assert not path.exists()
+
+
+@pytest.mark.parametrize("outer_first", [True, False])
+def test_nested_output_folders_are_refused_either_way(tmp_path, outer_first):
+    outer, inner = tmp_path / "O", tmp_path / "O" / "000000"
+    first, second = (outer, inner) if outer_first else (inner, outer)
+    holder = _holding(first)
+    try:
+        where = "inside .*O, which process" if outer_first else "inside it is being written"
+        with pytest.raises(InputError, match=where), folder_lock(second):
+            pass
+        with folder_lock(tmp_path / "P"):  # a sibling is fine
+            pass
+    finally:
+        _stop(holder)
+    with folder_lock(second):  # the first writer gone: allowed
+        pass
+
+
+def test_infer_into_a_folder_nested_in_a_running_infer_is_refused_in_one_line(tmp_path):
+    from fakes import make_triplet
+
+    triplet = make_triplet(tmp_path / "t")
+    holder = _holding(tmp_path / "O")
+    try:
+        result = subprocess.run(
+            [sys.executable, "-m", "hdfd_cli", "-q", "infer", str(triplet), "--model", "sgbm"]
+            + ["--out", str(tmp_path / "O" / "000000")],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    finally:
+        _stop(holder)
+    assert result.returncode == 1
+    assert result.stderr.count("\n") == 1 and f"process {holder.pid}" in result.stderr
+    assert not (tmp_path / "O" / "000000").exists()
+
+
+def _wait_for(predicate, timeout_s: float) -> bool:
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return predicate()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_sigterm_is_handled_like_ctrl_c(tmp_path):
+    """synth with workers: one line, exit 143, lock released, workers gone, no temporaries."""
+    import signal
+
+    out = tmp_path / "ds"
+    command = [sys.executable, "-m", "hdfd_cli", "-q", "synth", "--procedural", "--train"]
+    command += ["200", "--test", "0", "--size", "256x128", "--workers", "2", "--out", str(out)]
+    parent = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        assert _wait_for(lambda: len(_children(parent.pid)) >= 2, 60), "no workers"
+        assert _wait_for(lambda: any(out.glob("train/*/meta.json")), 120), "no sample"
+        workers = _children(parent.pid)
+        os.kill(parent.pid, signal.SIGTERM)
+        err = parent.communicate(timeout=30)[1].decode()
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+    assert parent.returncode == 143, err
+    assert err.splitlines() == ["hdfd: terminated (SIGTERM)"]
+    assert not (out / LOCK_NAME).exists()
+    assert _wait_for(lambda: not [p for p in workers if _alive(p)], 2.0)
+    assert not list(out.rglob("*.hdfd-tmp-*"))
+    with folder_lock(out):  # free for the next run
+        pass
+
+
+@pytest.mark.slow  # a train and an infer process: 10-40 s on a shared 2-core machine
+def test_sigterm_in_infer_and_train_releases_the_lock(tmp_path):
+    import signal
+
+    data = write_random_dataset(tmp_path / "data", n_train=2, n_test=40, h=64, w=64)
+    runs = {
+        "pred": ["infer", str(data / "test"), "--model", "classical", "--workers", "1"],
+        "run": ["train", str(data), "--arch", "fusion", "--preset", "tiny", "--steps", "100000"]
+        + ["--batch-size", "2", "--patch", "64x64", "--workers", "0", "--device", "cpu"]
+        + ["--val-every", "0"],
+    }
+    for name, args in runs.items():
+        out = tmp_path / name
+        process = subprocess.Popen(
+            [sys.executable, "-m", "hdfd_cli", "-q", *args, "--out", str(out)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
+        try:
+            assert _wait_for(lambda out=out: lock.is_held(out / LOCK_NAME), 120), name
+            os.kill(process.pid, signal.SIGTERM)
+            err = process.communicate(timeout=60)[1].decode()
+        finally:
+            if process.poll() is None:
+                process.kill()
+        assert process.returncode == 143, (name, err)
+        assert err.splitlines()[-1] == "hdfd: terminated (SIGTERM)", (name, err)
+        assert not (out / LOCK_NAME).exists(), name
