@@ -15,3 +15,12 @@ def default_search_range_px(width_px: int) -> float:
     multiple of 8. (A range below the network's matched 96 px is matched on an enlarged
     image, up to its ``max_upscale``, with finer hypotheses.)"""
     return float(max(32, 8 * math.ceil(0.2 * width_px / 8)))
+
+
+def searched_range_px(requested_px: float | None, width_px: int) -> float:
+    """The range a method searches on an image ``width_px`` wide: the one requested (None:
+    :func:`default_search_range_px`), at most the width. No point seen in both views lies
+    farther apart than the image is wide, and a larger range (``--max-disparity 1e300``)
+    would only size a cost volume beyond memory or a C integer."""
+    requested = default_search_range_px(width_px) if requested_px is None else requested_px
+    return float(min(requested, max(width_px, 1)))

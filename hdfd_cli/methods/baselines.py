@@ -37,6 +37,7 @@ from hdfd_cli.errors import InputError
 
 if TYPE_CHECKING:
     from hdfd_cli.optics import Optics
+from hdfd_cli.search_range import searched_range_px
 from hdfd_cli.sgbm import fill_holes_background as fill_holes_background
 from hdfd_cli.sgbm import run_sgbm as run_sgbm
 from hdfd_cli.sgbm import sgbm_num_disparities as sgbm_num_disparities
@@ -124,7 +125,9 @@ class SGBMBaseline:
             InputError: the left or right image is missing or their sizes differ.
         """
         left, right = _stereo_pair(images)
-        raw = run_sgbm(to_uint8(left), to_uint8(right), self.num_disparities, self.block_size)
+        top = DEFAULT_MAX_DISPARITY_PX if self.max_disparity_px is None else self.max_disparity_px
+        count = sgbm_num_disparities(searched_range_px(top, left.shape[1]))
+        raw = run_sgbm(to_uint8(left), to_uint8(right), count, self.block_size)
         valid = raw >= 0
         self.last_valid_fraction = float(valid.mean())
         disparity = raw.astype(np.float32) / 16.0

@@ -55,7 +55,7 @@ import numpy as np
 from hdfd_cli.color import srgb_to_linear
 from hdfd_cli.errors import InputError
 from hdfd_cli.optics import OPTICS_KEY, Optics
-from hdfd_cli.search_range import default_search_range_px
+from hdfd_cli.search_range import searched_range_px
 from hdfd_cli.sgbm import fill_holes_background, run_sgbm, sgbm_num_disparities, to_uint8
 
 NAME = "classical"
@@ -566,9 +566,7 @@ class ClassicalHybrid:
 
     def predict_with_reliability(self, images: dict[str, np.ndarray]) -> ClassicalResult:
         """Disparity and per-pixel reliability (left-right consistent, unique)."""
-        top = self.max_disparity_px
-        if top is None:
-            top = default_search_range_px(images["left"].shape[1])
+        top = searched_range_px(self.max_disparity_px, images["left"].shape[1])
         result = classical_disparity(images, top, self.config)
         self.last_used_blur = result.used_blur
         self.last_reliable_fraction = float(result.reliable.mean())

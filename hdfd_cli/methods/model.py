@@ -44,6 +44,7 @@ SATURATION_FRACTION = 0.005
 
 
 from hdfd_cli.search_range import default_search_range_px as default_search_range_px  # noqa: E402
+from hdfd_cli.search_range import searched_range_px  # noqa: E402
 
 default_max_disparity_px = default_search_range_px
 """The name of `default_search_range_px` before 0.2.0 (removed in 0.3.0)."""
@@ -214,7 +215,7 @@ class ModelMethod:
         from hdfd_cli.methods.guard import AGREEMENT_MIN, guard_disparity
 
         width_px = images["left"].shape[1]
-        range_px = self.search_range_px or default_search_range_px(width_px)
+        range_px = searched_range_px(self.search_range_px, width_px)
         rows = used.as_array() if used is not None else None
         result = guard_disparity(images, rows, network_px, range_px)
         if not result.blur_used and not math.isnan(result.blur_agreement):
@@ -258,7 +259,7 @@ class ModelMethod:
                 tensor = tensor.pin_memory().to(self.device, non_blocking=True)
             tensors[name] = tensor
         width_px = batch[0][self.inputs[0]].shape[1]
-        range_px = self.search_range_px or default_search_range_px(width_px)
+        range_px = searched_range_px(self.search_range_px, width_px)
         if not self.uses_optics:
             prediction = predict_with_optics(self.model, tensors, precision=self.precision_used)
             out = prediction.disparity[:, 0].float().cpu().numpy()
@@ -290,7 +291,7 @@ class ModelMethod:
         if ground_truth_px is None or not self.uses_optics:
             return
         finite = ground_truth_px[np.isfinite(ground_truth_px)]
-        range_px = self.search_range_px or default_search_range_px(ground_truth_px.shape[1])
+        range_px = searched_range_px(self.search_range_px, ground_truth_px.shape[1])
         if finite.size and float(finite.max()) > range_px:
             self._warn_once(
                 "gt-range",
