@@ -61,3 +61,9 @@ def check_pixel_count(what: object, width: int, height: int) -> None:
     problem = pixel_limit_problem(width, height)
     if problem is not None:
         raise InputError(f"{what}: {problem}")
+
+
+NOISE_PEAK_PHOTONS = (1e-3, 1e16)
+"""The photon peaks (at white) shot noise accepts: below 1e-3 photons the scale 1/peak
+overflows to inf (a denormal peak gave NaN pixels); above 1e16 the noise is far below float32
+resolution and the float32 counts overflow for peaks past 3.4e38."""

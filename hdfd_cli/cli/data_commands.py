@@ -16,6 +16,7 @@ from hdfd_cli.cli.options import (
     parse_size,
     pass_state,
 )
+from hdfd_cli.limits import NOISE_PEAK_PHOTONS
 
 
 def _parse_size(value: str) -> tuple[int, int]:
@@ -74,7 +75,7 @@ def _parse_shard(value: str) -> tuple[int, int]:
 )
 @click.option(
     "--noise-peak",
-    type=FiniteFloatRange(min=0, min_open=True),
+    type=FiniteFloatRange(*NOISE_PEAK_PHOTONS),
     default=None,
     help="Poisson photon peak at white: for --image (default: no noise), or one "
     "peak for every sample of a dataset (default: see --preset).",

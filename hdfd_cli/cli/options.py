@@ -250,7 +250,9 @@ def parse_range(value: str) -> str | tuple[float, float]:
     try:
         low, high = parse_low_high(value, "--range", "0:96")
     except click.BadParameter:
-        raise click.BadParameter("use auto, shared or LOW:HIGH in px (e.g. 0:96)") from None
+        raise click.BadParameter(
+            "use auto, shared or LOW:HIGH in px (e.g. 0:96)", param_hint="--range"
+        ) from None
     if not low < high:
-        raise click.BadParameter(f"LOW must be below HIGH, got {value}")
+        raise click.BadParameter(f"LOW must be below HIGH, got {value}", param_hint="--range")
     return low, high

@@ -75,6 +75,7 @@ from hdfd_cli import __version__, io
 from hdfd_cli.choices import SPLITS
 from hdfd_cli.choices import SYNTH_PRESETS as PRESETS
 from hdfd_cli.errors import InputError, Terminated
+from hdfd_cli.limits import NOISE_PEAK_PHOTONS
 from hdfd_cli.lock import LOCK_NAME, folder_lock, is_held, remove_orphans
 from hdfd_cli.synth.defocus import DEFAULT_VIEW_SPACING_PX
 from hdfd_cli.synth.samples import Job, render_sample, run_job, sample_parameters, select_jobs
@@ -298,6 +299,9 @@ def _check_config(config: SynthConfig, procedural: bool = False) -> None:
         raise InputError(f"largest kernel must be at least 1 px, got {config.max_kernel_px}")
     if config.aperture_k is not None and not config.aperture_k >= 0:
         raise InputError(f"aperture K must be ≥ 0, got {config.aperture_k}")
+    low, high = NOISE_PEAK_PHOTONS
+    if config.noise_peak is not None and not low <= config.noise_peak <= high:
+        raise InputError(f"noise peak must be {low:g} to {high:g} photons, got {config.noise_peak}")
 
 
 def _done(out_dir: Path, job: Job) -> bool:
@@ -410,6 +414,9 @@ def synthesize_image(
     from hdfd_cli.synth import defocus
 
     io.check_output_image(out, bits)  # before any work
+    low, high = NOISE_PEAK_PHOTONS
+    if noise_peak is not None and not low <= noise_peak <= high:
+        raise InputError(f"noise peak must be {low:g} to {high:g} photons, got {noise_peak}")
     rgb = io.read_image(image)
     dpath = Path(disparity)
     d = io.read_pfm(dpath) if dpath.suffix.lower() == ".pfm" else io.read_disparity_png(dpath)

@@ -8,6 +8,7 @@ import numpy as np
 
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 from hdfd_cli.errors import InputError
+from hdfd_cli.limits import NOISE_PEAK_PHOTONS
 
 _EXACT_POISSON_BELOW = 20.0
 """Expected photon counts below this are drawn exactly; above, by the skew-corrected normal."""
@@ -29,8 +30,9 @@ def add_poisson_noise(
 
     Returns float32 linear RGB clipped to [0, 1].
     """
-    if peak_photons <= 0:
-        raise InputError(f"noise peak must be positive, got {peak_photons}")
+    low, high = NOISE_PEAK_PHOTONS
+    if not low <= peak_photons <= high:
+        raise InputError(f"noise peak must be {low:g} to {high:g} photons, got {peak_photons}")
     mean = np.clip(np.asarray(image_linear, dtype=np.float32), 0.0, 1.0)
     mean *= np.float32(peak_photons)
     z = rng.standard_normal(mean.shape, dtype=np.float32)
