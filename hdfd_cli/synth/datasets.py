@@ -78,7 +78,14 @@ from hdfd_cli.errors import InputError, Terminated
 from hdfd_cli.limits import NOISE_PEAK_PHOTONS
 from hdfd_cli.lock import LOCK_NAME, folder_lock, is_held, remove_orphans
 from hdfd_cli.synth.defocus import DEFAULT_VIEW_SPACING_PX
-from hdfd_cli.synth.samples import Job, render_sample, run_job, sample_parameters, select_jobs
+from hdfd_cli.synth.samples import (
+    Job,
+    check_blur_radius,
+    render_sample,
+    run_job,
+    sample_parameters,
+    select_jobs,
+)
 from hdfd_cli.synth.sources import (
     LAYOUTS,
     FlyingThingsFull,
@@ -430,6 +437,7 @@ def synthesize_image(
     _check_image_disparity(dpath, d)
     filled = fill_invalid_disparity(d)
     aperture_k = defocus.aperture_from_max_kernel(filled, focus_disparity_px, max_kernel_px)
+    check_blur_radius(filled, focus_disparity_px, aperture_k, image)
     lin = defocus.defocus_linear(
         srgb_to_linear(rgb), filled, focus_disparity_px, aperture_k, renderer, view_spacing_px
     )

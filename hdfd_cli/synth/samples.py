@@ -151,6 +151,28 @@ def sample_parameters(
     }
 
 
+def check_blur_radius(
+    disparity_px: np.ndarray, focus_disparity_px: float, aperture_k: float, what: object
+) -> None:
+    """Refuse optics whose largest blur radius ``K·max|d − d_f|`` exceeds the image's larger
+    side: such a blur spreads every pixel over the whole frame, and its kernel (a 1e300 K,
+    a 10^6 px --max-kernel) would not fit in memory or take hours to render.
+
+    Raises:
+        InputError: naming the radius, the image size and the options that set it.
+    """
+    from hdfd_cli.synth.defocus import max_abs_defocus_px
+
+    h, w = disparity_px.shape[:2]
+    with np.errstate(over="ignore", invalid="ignore"):
+        radius = float(aperture_k) * max_abs_defocus_px(disparity_px, focus_disparity_px)
+    if not radius <= max(h, w):
+        raise InputError(
+            f"{what}: the largest blur radius would be {radius:.4g} px, more than the image "
+            f"({w}×{h} px); lower --max-kernel or --aperture-k"
+        )
+
+
 def render_sample(
     frame: Frame, params: dict[str, Any], config: SynthConfig, split: str, index: int
 ) -> io.Triplet:
@@ -159,6 +181,8 @@ def render_sample(
     from hdfd_cli.synth import defocus
 
     filled = fill_invalid_disparity(frame.disparity_px)
+    what = f"sample {split}/{index:06d}"
+    check_blur_radius(filled, params["focus_disparity_px"], params["K"], what)
     left_lin = srgb_to_linear(frame.left)
     right_lin = srgb_to_linear(frame.right)
     blurred = defocus.defocus_linear(
