@@ -188,6 +188,12 @@ class FiniteFloatRange(click.FloatRange):
 
     name = "finite float"
 
+    def _describe_range(self) -> str:
+        """No bounds: nothing to show (click would print ``x<=None``)."""
+        if self.min is None and self.max is None:
+            return ""
+        return super()._describe_range()
+
     def convert(self, value, param, ctx):
         number = super().convert(value, param, ctx)
         if not math.isfinite(number):
