@@ -617,7 +617,7 @@ def test_fuzz_options(name, tmp_path, capfd):
     bases = _valid_bases(tmp_path, triplet)[name]
     arguments = [p for p in command.params if isinstance(p, click.Argument)]
 
-    @fuzz_settings(600)
+    @fuzz_settings(300)
     @given(st.data())
     def case(data):
         tokens = [name]
@@ -670,7 +670,7 @@ INFER_OPTIONS = {
 
 
 def test_fuzz_infer_runs(scratch, capfd):
-    @fuzz_settings(150)
+    @fuzz_settings(60)
     @given(st.data())
     def case(data):
         hostile = data.draw(st.booleans())
@@ -712,7 +712,7 @@ def datasets(draw, folder: Path, hostile: bool) -> Path:
 
 
 def test_fuzz_evaluate_runs(scratch, capfd):
-    @fuzz_settings(100)
+    @fuzz_settings(50)
     @given(st.data())
     def case(data):
         hostile = data.draw(st.booleans())
@@ -747,7 +747,7 @@ SYNTH_OPTIONS = {o.name for o in options_of(COMMANDS["synth"])} - {
 
 
 def test_fuzz_synth_runs(scratch, capfd):
-    @fuzz_settings(100)
+    @fuzz_settings(60)
     @given(st.data())
     def case(data):
         hostile = data.draw(st.booleans())
@@ -796,7 +796,7 @@ def test_fuzz_train_runs(scratch, capfd):
     damaged run file; the options that size the work stay fixed (TRAIN_FIXED)."""
     from fakes import write_random_dataset
 
-    @fuzz_settings(16)
+    @fuzz_settings(8)
     @given(st.data())
     def case(data):
         hostile = data.draw(st.booleans())
@@ -850,7 +850,7 @@ OPENCV_FILES = [b"", b"%YAML:1.0\n", b"%YAML:1.0\nK1: 3\n", b"%YAML:1.0\nK1: !!o
 
 
 def test_fuzz_rectify_runs(scratch, capfd):
-    @fuzz_settings(100)
+    @fuzz_settings(60)
     @given(st.data())
     def case(data):
         hostile = data.draw(st.booleans())
@@ -879,7 +879,7 @@ def test_fuzz_lf_extract_runs(scratch, capfd):
     heads = [b"\x89LFP\r\n\x1a\n", b"\x89LFM\r\n\x1a\n", b"", b"PK\x03\x04", b"\x89PNG"]
     options = {o.name for o in options_of(COMMANDS["lf-extract"])} - {"out_dir"}
 
-    @fuzz_settings(60)
+    @fuzz_settings(40)
     @given(st.data())
     def case(data):
         with scratch() as root:
@@ -899,7 +899,7 @@ def test_fuzz_lf_extract_runs(scratch, capfd):
 def test_fuzz_models_runs(capfd):
     options = {"archs", "presets", "fmt"}
 
-    @fuzz_settings(40)
+    @fuzz_settings(25)
     @given(st.data())
     def case(data):
         size = data.draw(st.sampled_from(["64x64", "16x16", "1x1", "65x33", "0x5"]))

@@ -164,3 +164,10 @@ def test_size_options_are_bounded(args):
     result = CliRunner().invoke(cli.cli, args)
     assert result.exit_code == 2 and "limit" in result.output, result.output
     assert time.perf_counter() - start < 5.0
+
+
+def test_the_limit_is_documented_in_the_help():
+    from hdfd_cli.limits import DEFAULT_MAX_PIXELS, MAX_PIXELS_ENV
+
+    text = CliRunner().invoke(cli.cli, ["--help"]).output
+    assert MAX_PIXELS_ENV in text and f"{DEFAULT_MAX_PIXELS}" in text
