@@ -51,6 +51,7 @@ def terminate_gracefully() -> Iterator[None]:
 
     def handler(signum: int, frame: object) -> None:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        _quiet_pool_teardown()
         raise Terminated()
 
     previous = signal.signal(signal.SIGTERM, handler)
@@ -58,3 +59,22 @@ def terminate_gracefully() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def _quiet_pool_teardown() -> None:
+    """From now on, a worker pool's manager thread that trips over a future the unwinding
+    already cancelled stays silent: CPython 3.11's ``ProcessPoolExecutor`` then raises
+    ``InvalidStateError`` in its thread (``terminate_broken`` sets an exception on a cancelled
+    future) and the default hook would print its traceback after the one-line message.
+    Every other thread exception still goes to the previous hook."""
+    import concurrent.futures
+    import threading
+
+    previous = threading.excepthook
+
+    def hook(args: threading.ExceptHookArgs) -> None:
+        if isinstance(args.exc_value, concurrent.futures.InvalidStateError):
+            return
+        previous(args)
+
+    threading.excepthook = hook
