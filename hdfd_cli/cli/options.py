@@ -36,7 +36,16 @@ pass_state = click.make_pass_decorator(AppState, ensure=True)
 
 
 def guard_option(func):
-    """--guard/--no-guard (infer, evaluate)."""
+    """--guard/--no-guard and --guard-mode (infer, evaluate)."""
+    func = click.option(
+        "--guard-mode",
+        type=click.Choice(["pick", "sgm"]),
+        default="pick",
+        show_default=True,
+        help="How the guard combines them: pick (per pixel, SGBM's map or the network's) or "
+        "sgm (one semi-global matching of the stereo and blur costs with the network as a "
+        "soft prior; slower, 3-5 s more at 960x540).",
+    )(func)
     return click.option(
         "--guard/--no-guard",
         default=True,

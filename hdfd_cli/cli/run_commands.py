@@ -148,6 +148,7 @@ def infer_command(
     point_frame: str,
     search_range_px: float | None,
     guard: bool,
+    guard_mode: str,
     **optics,
 ) -> None:
     """Predict disparity for triplet folders, dataset folders or globs of them.
@@ -197,6 +198,7 @@ def infer_command(
             search_range_px=search_range_px,
             estimate_optics=config.optics.mode != "off",
             guard=guard,
+            guard_mode=guard_mode,
         )
 
     def echo_files(outcome) -> None:
@@ -306,6 +308,7 @@ def evaluate_command(
     precision: str,
     workers: int,
     guard: bool,
+    guard_mode: str,
     **optics,
 ) -> None:
     """Score checkpoints and baselines on test triplets: >1/>3/>5 px, MAE, time per image.
@@ -344,6 +347,7 @@ def evaluate_command(
             search_range_px=max_disparity,
             estimate_optics=config.optics.mode != "off",
             guard=guard,
+            guard_mode=guard_mode,
         )
         for m, label in zip(models, labels or [None] * len(models))
     ]

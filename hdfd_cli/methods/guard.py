@@ -248,6 +248,12 @@ def _box(x: np.ndarray, size: int) -> np.ndarray:
     return cv2.boxFilter(x, -1, (size, size), borderType=cv2.BORDER_REPLICATE)
 
 
+def majority_5x5(mask: np.ndarray) -> np.ndarray:
+    """bool (H, W): where more than half of the 5×5 window around a pixel is set (isolated
+    picks removed, small holes closed)."""
+    return _box(mask.astype(np.float32), 5) > 0.5
+
+
 def _half(x: np.ndarray) -> np.ndarray:
     """2×2 block mean (odd sizes: the last row/column is its own block): (H, W) -> (⌈H/2⌉,
     ⌈W/2⌉) float32."""
@@ -425,10 +431,10 @@ def guard_disparity(
     if Optics.from_array(optics).complete and "defocus" in images:
         optics = np.asarray(optics, np.float32)
         blur = blur_costs(images["left"], images["defocus"])
-        agreement = _agreement(blur, sgbm_px, network_px, confident, optics)
+        agreement = stated_blur_agreement(blur, sgbm_px, network_px, confident, optics)
         blur_used = math.isnan(agreement) or agreement >= AGREEMENT_MIN
         if blur_used:
-            blur_per = _blur_per_candidate(blur, [sgbm_px, network_px], optics, sgbm_px.shape)
+            blur_per = blur_per_candidate(blur, [sgbm_px, network_px], optics, sgbm_px.shape)
             cost = cost + BLUR_WEIGHT * blur_per
             informative = informative | (any_direction > TEXTURE_MIN)
     trusted = _network_trusted(cost, blur_per if blur_used else None, confident)
@@ -438,7 +444,7 @@ def guard_disparity(
     else:  # SGBM by default; the network only where the evidence prefers it
         cost[0] -= SGBM_BONUS * valid.astype(np.float32)
         better = (cost[1] + NETWORK_MARGIN < cost[0]) & informative
-        pick = _box(better.astype(np.float32), 5) > 0.5
+        pick = majority_5x5(better)
     out = np.where(pick, network_px, sgbm_px).astype(np.float32)
     return GuardResult(out, float(pick.mean()), float(valid.mean()), agreement, blur_used, trusted)
 
@@ -463,7 +469,7 @@ def _network_trusted(
     return float((blur_cost[1][confident] - blur_cost[0][confident]).mean()) <= TRUST_BLUR_MAX
 
 
-def _agreement(
+def stated_blur_agreement(
     blur: BlurCosts,
     sgbm_px: np.ndarray,
     network_px: np.ndarray,
@@ -480,7 +486,7 @@ def _agreement(
     return agreement
 
 
-def _blur_per_candidate(
+def blur_per_candidate(
     blur: BlurCosts, candidates: list[np.ndarray], optics: np.ndarray, size_hw: tuple[int, int]
 ):
     """(N, H, W) float32: each candidate's blur cost, brought to full resolution."""

@@ -78,6 +78,10 @@ def resolve_device(device: str = "auto", local_rank: int | None = None):
     return resolved
 
 
+GUARD_MODES = ("pick", "sgm")
+"""How the guard combines SGBM and the network (`ModelMethod.guard_mode`)."""
+
+
 @dataclass
 class ModelMethod:
     """A loaded checkpoint behind the method interface of ``hdfd_cli.methods.baselines``.
@@ -104,6 +108,10 @@ class ModelMethod:
             (`hdfd_cli.methods.guard`): the defocused image aligned first, then SGBM kept
             where it is reliable and the network taken where the evidence prefers it
             (False: the network alone).
+        guard_mode: how the guard combines them: ``pick`` (per pixel, SGBM's map or the
+            network's: `hdfd_cli.methods.guard`) or ``sgm`` (a semi-global matching of the
+            stereo and blur costs with the network as a soft prior:
+            `hdfd_cli.methods.prior_sgm`).
         last_guards: the guard's summaries of the last batch, in order (None without it).
         warmed: :meth:`warm_up` has run (it runs once per method, not once per run).
         warned: the warnings already given (each kind once per run).
@@ -124,6 +132,7 @@ class ModelMethod:
     estimate_optics: bool = True
     use_stereo_hint: bool = True
     guard: bool = True
+    guard_mode: str = "pick"
     last_guards: list[dict[str, Any]] | None = field(default=None, repr=False, compare=False)
     warmed: bool = field(default=False, repr=False, compare=False)
     warned: set = field(default_factory=set, repr=False, compare=False)
@@ -145,6 +154,7 @@ class ModelMethod:
             "device": str(self.device),
             "precision": self.precision_used,
             "guard": self.guard and self.uses_optics,
+            **({"guard_mode": self.guard_mode} if self.guard and self.uses_optics else {}),
         }
 
     def warm_up(self) -> None:
@@ -213,11 +223,13 @@ class ModelMethod:
         """The guard on one triplet (see :meth:`predict_with_optics`): the disparity, the
         optics used and the guard's JSON-ready summary."""
         from hdfd_cli.methods.guard import AGREEMENT_MIN, guard_disparity
+        from hdfd_cli.methods.prior_sgm import prior_sgm_disparity
 
+        combine = prior_sgm_disparity if self.guard_mode == "sgm" else guard_disparity
         width_px = images["left"].shape[1]
         range_px = searched_range_px(self.search_range_px, width_px)
         rows = used.as_array() if used is not None else None
-        result = guard_disparity(images, rows, network_px, range_px)
+        result = combine(images, rows, network_px, range_px)
         if not result.blur_used and not math.isnan(result.blur_agreement):
             self._warn_once(
                 "blur",
@@ -230,7 +242,7 @@ class ModelMethod:
                 100 * AGREEMENT_MIN,
             )
             network_px, _ = self._network_with_optics([images], [Optics()], estimate=False)[0]
-            result = guard_disparity(images, None, network_px, range_px)
+            result = combine(images, None, network_px, range_px)
             used = Optics(source="off")
         elif used is not None and result.blur_used and math.isfinite(result.blur_agreement):
             # the share of checked pixels whose blur the optics explain: their confidence
@@ -401,6 +413,7 @@ def resolve_model(
     search_range_px: float | None = None,
     estimate_optics: bool = True,
     guard: bool = True,
+    guard_mode: str = "pick",
 ) -> ModelMethod:
     """Turn a ``--model`` value into a runnable method.
 
@@ -415,6 +428,8 @@ def resolve_model(
     from hdfd_cli.models import INPUTS
     from hdfd_cli.models.inference import precision_choice
 
+    if guard_mode not in GUARD_MODES:
+        raise InputError(f"guard mode must be one of {', '.join(GUARD_MODES)}, got {guard_mode!r}")
     shipped = _is_model_name(spec)
     path = shipped_model_path(spec) if shipped else Path(spec)
     if not path.is_file():
@@ -450,6 +465,7 @@ def resolve_model(
         search_range_px=search_range_px,
         estimate_optics=estimate_optics,
         guard=guard,
+        guard_mode=guard_mode,
     )
 
 

@@ -1,0 +1,206 @@
+"""The network as a prior of a semi-global matching (``--guard-mode sgm``, issue 20).
+
+The stereo guard (`guard.guard_disparity`, ``--guard-mode pick``) chooses per pixel between
+two finished maps, SGBM's and the network's. Where both are wrong it can only pick the less
+wrong, and its per-image trust test decides most of the result (issue 20's notes). This
+mode lets the measurements decide instead, with the network as a soft prior:
+
+1. **One cost volume** over integer disparities ``d = 0 … D − 1`` (D from the network's own
+   range, `guard.sgbm_range_px`): the training-free hybrid's census + blur cost
+   (`cost_volume`; the blur term only when the stated optics explain the blur,
+   the guard's blur-agreement check, `guard.stated_blur_agreement`) plus the prior
+   ``β · min(|d − d_net(x)|, τ) / τ``. Where the image is textured the data terms differ
+   by far more than β between hypotheses and decide; where they cannot (no texture along
+   the baseline, periodic texture) the prior does.
+2. **SGM** along 8 paths, winner-take-all with sub-pixel refinement, uniqueness and a
+   left-right check (all from `classical`). Pixels that fail the checks (occlusions,
+   mostly) get the **background rule** (the smaller of the nearest reliable disparities
+   left and right): on Motorcycle, real photographs, the network's values there were worse
+   (5.8 px against 8.7 px MAE on those pixels) because it learned occlusions from rendered
+   scenes. A 5×5 median follows.
+3. **Conflicts**: where the result and the network differ by more than `CONFLICT_PX`, the
+   network wins the pixel if its stereo + blur evidence (`guard.stereo_costs`, the blur
+   cost at its radius) is better by `CONFLICT_MARGIN`, by a 5×5 majority.
+Chosen on the validation caches only (Motorcycle at three focus settings, procedural
+960×540 / 480×270, stripes and repetitive validation seeds; `bench/world_validation.py`
+for the report): β 0.1, τ 8 px (β 0.05 was better on Motorcycle, 1.13 px, and worse on
+every procedural set; β 0.2 the reverse), conflicts at 3 px, margin 0.1 (2–3 px and
+0–0.25 changed the means by < 5 %).
+
+Costs: the volume is (H, W, D) float32 twice (cost and aggregate): ~0.9 GiB at 960×540 with
+D = 110, ~3.5 GiB at 1920×1080 with D = 210; 3–5 s at 960×540 on one EPYC core.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hdfd_cli.methods.guard import (
+    AGREEMENT_MIN,
+    BLUR_WEIGHT,
+    TEXTURE_MIN,
+    BlurCosts,
+    blur_costs,
+    blur_per_candidate,
+    majority_5x5,
+    sgbm_candidates,
+    sgbm_range_px,
+    stated_blur_agreement,
+    stereo_costs,
+    texture_energy,
+)
+from hdfd_cli.optics import Optics
+
+PRIOR_WEIGHT = 0.1  # β, against census (0..1) + blur costs per pixel and hypothesis
+PRIOR_TAU_PX = 8.0  # τ: the prior's truncation
+CONFLICT_PX = 3.0  # result and network this far apart: the evidence decides the pixel
+CONFLICT_MARGIN = 0.1  # the network's evidence must be better by this to win a conflict
+_ROWS_PER_CHUNK = 64
+
+
+@dataclass(frozen=True)
+class PriorSGMResult:
+    """The disparity of ``--guard-mode sgm`` and how it was reached.
+
+    Attributes:
+        disparity_px: float32 (H, W).
+        reliable_share: fraction of pixels that passed the uniqueness and left-right checks.
+        network_share: fraction of pixels whose conflict the network won.
+        sgbm_valid_share: fraction of pixels where SGBM (used for the checks) was valid.
+        blur_agreement: share of checked pixels whose stated blur beats no blur (NaN: no
+            optics or too few pixels).
+        blur_used: the blur term was in the volume.
+    """
+
+    disparity_px: np.ndarray
+    reliable_share: float
+    network_share: float
+    sgbm_valid_share: float
+    blur_agreement: float
+    blur_used: bool
+
+    def as_dict(self) -> dict:
+        """JSON-ready summary (no maps), the keys of `guard.GuardResult.as_dict` and more."""
+
+        def rounded(value: float) -> float | None:
+            return None if math.isnan(value) else round(value, 4)
+
+        return {
+            "mode": "sgm",
+            "network_share": round(self.network_share, 4),
+            "sgbm_valid_share": round(self.sgbm_valid_share, 4),
+            "reliable_share": round(self.reliable_share, 4),
+            "blur_agreement": rounded(self.blur_agreement),
+            "blur_used": self.blur_used,
+            "network_trusted": False,
+        }
+
+
+def add_prior(
+    cost: np.ndarray,
+    network_px: np.ndarray,
+    weight: float = PRIOR_WEIGHT,
+    tau_px: float = PRIOR_TAU_PX,
+) -> None:
+    """Add ``weight · min(|d − network_px|, tau) / tau`` to a float32 (H, W, D) cost over
+    d = 0 … D − 1, in place, a band of rows at a time (no second volume in memory)."""
+    d = np.arange(cost.shape[-1], dtype=np.float32)
+    scale = np.float32(weight / tau_px)
+    for y0 in range(0, cost.shape[0], _ROWS_PER_CHUNK):
+        rows = slice(y0, y0 + _ROWS_PER_CHUNK)
+        gap = np.abs(d[None, None, :] - network_px[rows, :, None])
+        cost[rows] += scale * np.minimum(gap, np.float32(tau_px))
+
+
+def prior_sgm_disparity(
+    images: dict[str, np.ndarray],
+    optics: np.ndarray | None,
+    network_px: np.ndarray,
+    range_px: float,
+) -> PriorSGMResult:
+    """The semi-global matching with the network as its prior (module doc).
+
+    Args:
+        images: ``left``, ``right`` and optionally ``defocus``, float32 (H, W, 3) sRGB in
+            [0, 1] (the defocused image aligned, `guard.align_defocus`).
+        optics: (d_f px, K) or None / NaN when unknown (then stereo only).
+        network_px: float32 (H, W), the network's disparity, px.
+        range_px: the requested search range, px (the volume spans the network's own
+            range within it, `guard.sgbm_range_px`).
+
+    Returns:
+        `PriorSGMResult`.
+    """
+    from hdfd_cli.methods.classical import (
+        ClassicalConfig,
+        aggregate,
+        cost_volume,
+        left_right_consistent,
+        right_disparity,
+        subpixel_wta,
+        unique_mask,
+    )
+    from hdfd_cli.optics import OPTICS_KEY
+    from hdfd_cli.sgbm import fill_holes_background
+
+    network_px = np.nan_to_num(np.asarray(network_px, np.float32))
+    range_px = sgbm_range_px(network_px, range_px)
+    raw, filled, valid = sgbm_candidates(images["left"], images["right"], range_px)
+    sgbm_px = np.where(valid, raw, filled).astype(np.float32)
+    along_x, _ = texture_energy(images["left"])
+    confident = valid & (along_x > TEXTURE_MIN)
+    agreement, blur_used, blur = float("nan"), False, None
+    if Optics.from_array(optics).complete and "defocus" in images:
+        optics = np.asarray(optics, np.float32)
+        blur = blur_costs(images["left"], images["defocus"])
+        agreement = stated_blur_agreement(blur, sgbm_px, network_px, confident, optics)
+        blur_used = math.isnan(agreement) or agreement >= AGREEMENT_MIN
+    config = ClassicalConfig()
+    stated = np.full(2, np.nan, np.float32) if optics is None or not blur_used else optics
+    num_disp = int(math.floor(range_px)) + 2
+    cost, _ = cost_volume({**images, OPTICS_KEY: np.asarray(stated, np.float32)}, num_disp, config)
+    add_prior(cost, network_px)
+    volume = aggregate(cost, images["left"], config)
+    del cost
+    matched, best = subpixel_wta(volume)
+    reliable = unique_mask(volume, best, config.uniqueness)
+    reliable &= left_right_consistent(matched, right_disparity(volume))
+    del volume
+    out = _median(fill_holes_background(matched, reliable))
+    out, picked = _resolve_conflicts(images, out, network_px, optics if blur_used else None, blur)
+    return PriorSGMResult(
+        out,
+        float(reliable.mean()),
+        float(picked.mean()),
+        float(valid.mean()),
+        agreement,
+        blur_used,
+    )
+
+
+def _median(disparity_px: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.medianBlur(np.ascontiguousarray(disparity_px, np.float32), 5)
+
+
+def _resolve_conflicts(
+    images: dict[str, np.ndarray],
+    matched_px: np.ndarray,
+    network_px: np.ndarray,
+    optics: np.ndarray | None,
+    blur: BlurCosts | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where the matched map and the network differ by more than `CONFLICT_PX`, the one
+    whose stereo (+ blur, with optics) evidence is better by `CONFLICT_MARGIN` (the network
+    must win clearly; 5×5 majority). Returns (disparity px, the pixels the network won)."""
+    candidates = [matched_px, network_px]
+    cost = stereo_costs(images["left"], images["right"], candidates)
+    if optics is not None and blur is not None:
+        cost = cost + BLUR_WEIGHT * blur_per_candidate(blur, candidates, optics, matched_px.shape)
+    better = (np.abs(matched_px - network_px) > CONFLICT_PX) & (cost[1] + CONFLICT_MARGIN < cost[0])
+    picked = majority_5x5(better)
+    return np.where(picked, network_px, matched_px).astype(np.float32), picked
