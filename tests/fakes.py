@@ -94,3 +94,67 @@ def write_random_dataset(root, n_train=2, n_test=1, h=64, w=64):
                 ),
             )
     return root
+
+
+BOX_ROWS, BOX_COLS = (30, 90), (110, 160)
+FLAT_ROWS, FLAT_COLS = (40, 80), (30, 70)
+FAR_PX, NEAR_PX = 8, 20
+
+
+def occlusion_scene(h=120, w=200, seed=0, noise=0.004):
+    """A rectified pair: a textured plane (disparity ``FAR_PX``) with a flat grey patch, and a
+    nearer textured box (``NEAR_PX``) that hides a band of the plane, left of the box, from
+    the right camera. Exact integer disparities, independent noise of ``noise`` per view.
+
+    Returns:
+        left, right: float32 (H, W, 3) in [0, 1]; disparity_px: float32 (H, W);
+        regions: name -> bool (H, W): ``occluded`` (the band the right view cannot see),
+        ``flat`` (the untextured patch), ``outside`` (x − d < 0), ``visible`` (the rest).
+    """
+    rng = np.random.default_rng(seed)
+
+    def texture(width):
+        noise_img = rng.random((h, width, 3)).astype(np.float32)
+        return cv2.GaussianBlur(noise_img, (0, 0), 1.0)
+
+    plane, box = texture(w + FAR_PX), texture(w + NEAR_PX)
+    (y0, y1), (fx0, fx1) = FLAT_ROWS, FLAT_COLS
+    plane[y0:y1, fx0:fx1] = 0.5
+    ys, xs = np.mgrid[0:h, 0:w]
+    in_box = (ys >= BOX_ROWS[0]) & (ys < BOX_ROWS[1])
+    left_box = in_box & (xs >= BOX_COLS[0]) & (xs < BOX_COLS[1])
+    right_box = in_box & (xs + NEAR_PX >= BOX_COLS[0]) & (xs + NEAR_PX < BOX_COLS[1])
+    left = np.where(left_box[..., None], box[:, :w], plane[:, :w])
+    right = np.where(right_box[..., None], box[:, NEAR_PX:], plane[:, FAR_PX:])
+    disparity = np.where(left_box, NEAR_PX, FAR_PX).astype(np.float32)
+    band = in_box & (xs >= BOX_COLS[0] - (NEAR_PX - FAR_PX)) & (xs < BOX_COLS[0])
+    outside = xs - disparity < 0
+    flat = (ys >= y0) & (ys < y1) & (xs >= fx0) & (xs < fx1)
+    regions = {
+        "occluded": band,
+        "flat": flat,
+        "outside": outside,
+        "visible": ~(band | flat | outside),
+    }
+    views = [
+        np.clip(v + rng.normal(0, noise, v.shape), 0, 1).astype(np.float32) for v in (left, right)
+    ]
+    return views[0], views[1], disparity, regions
+
+
+def write_occlusion_triplet(folder, seed=0, right=True):
+    """`occlusion_scene` as an 8-bit triplet folder (defocus: a blurred left view, ground
+    truth included); without ``right`` the folder has no right view. Returns its regions."""
+    left, right_view, disparity, regions = occlusion_scene(seed=seed)
+    io.write_triplet(
+        folder,
+        io.Triplet(
+            left=left,
+            right=right_view if right else None,
+            defocus=cv2.GaussianBlur(left, (0, 0), 1.5),
+            disparity=disparity,
+            meta={"seed": seed},
+        ),
+        bits=8,
+    )
+    return regions

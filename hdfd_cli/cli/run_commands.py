@@ -116,6 +116,23 @@ from hdfd_cli.models import names
     "(meta.json's R1 from hdfd rectify).",
 )
 @click.option(
+    "--confidence",
+    is_flag=True,
+    help="Also write confidence.pfm: per-pixel confidence in [0, 1] of the disparity, the "
+    "same for every method (0 where occluded in the right view, outside it or invalid; "
+    "texture x max(ZNCC match, SGBM's left-right-checked agreement) elsewhere); reads the "
+    "right image.",
+)
+@click.option(
+    "--min-confidence",
+    type=FiniteFloatRange(min=0, max=1),
+    default=0.0,
+    show_default=True,
+    metavar="C",
+    help="points.ply keeps only the pixels of confidence >= C (depth.pfm stays dense); "
+    "needs --depth; above 0 also writes confidence.pfm.",
+)
+@click.option(
     "--max-disparity",
     "search_range_px",
     type=FiniteFloatRange(min=0, min_open=True),
@@ -146,6 +163,8 @@ def infer_command(
     focal_length_px: float | None,
     baseline_m: float | None,
     point_frame: str,
+    confidence: bool,
+    min_confidence: float,
     search_range_px: float | None,
     guard: bool,
     **optics,
@@ -160,7 +179,8 @@ def infer_command(
       disparity.png        16-bit, value = disparity x 256, 0 = invalid
       disparity_color.png  turbo preview
       disparity.json       sidecar: model, precision, device, time, size, range
-    and with --legend disparity_legend.png, with --depth depth.pfm and points.ply;
+    and with --legend disparity_legend.png, with --depth depth.pfm and points.ply,
+    with --confidence (or --min-confidence above 0) confidence.pfm;
     --legend-inside draws the colour bar under the map in disparity_color.png.
     Prints each triplet's files on stdout, one per line, as soon as they are written;
     a triplet done by an earlier run is skipped and its files are printed too, so a rerun
@@ -183,6 +203,8 @@ def infer_command(
         focal_length_px=focal_length_px,
         baseline_m=baseline_m,
         point_frame=point_frame,
+        confidence=confidence,
+        min_confidence=min_confidence,
         optics=optics_override(**optics),
     )
     if model_spec in choices.BASELINES:  # a baseline (hdfd_cli.methods.baselines), not a file

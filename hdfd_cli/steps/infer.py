@@ -10,14 +10,16 @@ runs on the next batch, so that file I/O hides behind the forward pass. Per trip
     disparity_color.png  8-bit turbo preview (range in the sidecar)
     disparity.json       sidecar, written last: model, precision, device, time, size...
 
-and on request (``legend``, ``depth``)::
+and on request (``legend``, ``confidence``/``min_confidence``, ``depth``)::
 
     disparity_legend.png the preview's colour bar, ticks in px, with the range used
                          (``legend_inside`` draws the same bar inside disparity_color.png
                          instead, under the map, with depth ticks in m when depth is known)
+    confidence.pfm       float32 in [0, 1], left view (``hdfd_cli.steps.confidence``)
     depth.pfm            float32 metres, Z = f·B/d (NaN where d is invalid)
     points.ply           coloured point cloud, metres, the rectified left camera's frame
-                         (x right, y down, z forward), or the left camera's own frame
+                         (x right, y down, z forward), or the left camera's own frame;
+                         with ``min_confidence`` only the pixels of confidence >= it
 
 Depth needs the rectified focal length (px) and baseline (m): from the flags, else from the
 triplet's ``meta.json`` (``"camera"``, written by ``hdfd rectify``).
@@ -50,7 +52,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -62,9 +64,15 @@ from hdfd_cli.errors import HdfdError, IncompleteRunError, InputError
 from hdfd_cli.lock import writes_folder
 from hdfd_cli.methods.baselines import Method
 from hdfd_cli.methods.model import method_predict_with_optics
-from hdfd_cli.optics import OpticsOverride
+from hdfd_cli.steps import confidence as conf
 from hdfd_cli.steps import preview
 from hdfd_cli.steps import rectify as rig
+from hdfd_cli.steps.infer_config import ALL_OUTPUT_FILES as ALL_OUTPUT_FILES
+from hdfd_cli.steps.infer_config import DEPTH_FILES as DEPTH_FILES
+from hdfd_cli.steps.infer_config import LEGEND_FILE as LEGEND_FILE
+from hdfd_cli.steps.infer_config import OUTPUT_FILES as OUTPUT_FILES
+from hdfd_cli.steps.infer_config import SIDECAR as SIDECAR
+from hdfd_cli.steps.infer_config import InferConfig as InferConfig
 from hdfd_cli.triplets import Triplet, load_triplet
 
 logger = logging.getLogger(__name__)
@@ -72,87 +80,10 @@ logger = logging.getLogger(__name__)
 LoadedTriplet = Triplet
 """The name of `hdfd_cli.triplets.Triplet` before 0.2.0 (removed in 0.3.0)."""
 
-OUTPUT_FILES = ("disparity.pfm", "disparity.png", "disparity_color.png", "disparity.json")
-"""Files written per triplet, in writing order (the sidecar last marks the triplet done)."""
-SIDECAR = OUTPUT_FILES[-1]
-LEGEND_FILE = "disparity_legend.png"
-DEPTH_FILES = ("depth.pfm", "points.ply")
-ALL_OUTPUT_FILES = (*OUTPUT_FILES[:2], *DEPTH_FILES, OUTPUT_FILES[2], LEGEND_FILE, SIDECAR)
-"""Every file a triplet can get, in writing order (the optional ones when asked for)."""
 COMPRESS_PNG = False
 """Deflate-compress ``disparity.png`` and the preview (True: OpenCV's default, its fastest
 compressing setting, ~10× slower to write than stored; files 2× (noisy maps) to 5–30×
 (smooth maps) smaller)."""
-
-
-# ----------------------------------------------------------------------------- configs
-
-
-@dataclass(frozen=True)
-class InferConfig:
-    """Options of :func:`infer`.
-
-    Attributes:
-        batch_size: triplets per forward pass (only same-size triplets share a batch).
-        value_range: preview colour range: ``"auto"`` (each map's own min..max),
-            ``"shared"`` (min..max over all maps of this run) or a fixed ``(low, high)`` px.
-        overwrite: redo triplets whose outputs exist.
-        match_exposure: normalise the defocused image to the all-focus one first.
-        workers: threads for decoding and for encoding (each pool).
-        keep_going: a triplet that cannot be read or written is logged and left out, the
-            run goes on, and :class:`IncompleteRunError` is raised at the end (instead of
-            stopping at the first bad triplet).
-        legend: also write ``disparity_legend.png`` (the preview's colour bar).
-        legend_inside: draw the colour bar inside ``disparity_color.png``, under the map
-            (px ticks; depth ticks in m too with ``depth``); off, the preview is the raw
-            colour-mapped map, pixel for pixel, for pipelines.
-        depth: also write ``depth.pfm`` (m) and ``points.ply``.
-        focal_length_px: rectified focal length for ``depth`` (None: from ``meta.json``).
-        baseline_m: baseline for ``depth`` (None: from ``meta.json``).
-        point_frame: frame of ``points.ply``: ``rectified`` (the rectified left camera's)
-            or ``camera`` (the left camera's own, through ``meta.json``'s R1), see
-            ``steps.rectify.point_cloud``.
-        optics: optics given on the command line, for models that use them (see
-            ``hdfd_cli.optics``).
-    """
-
-    batch_size: int = 4
-    value_range: str | tuple[float, float] = "auto"
-    overwrite: bool = False
-    match_exposure: bool = False
-    workers: int = 2
-    keep_going: bool = False
-    legend: bool = False
-    legend_inside: bool = False
-    depth: bool = False
-    focal_length_px: float | None = None
-    baseline_m: float | None = None
-    point_frame: str = "rectified"
-    optics: OpticsOverride = field(default_factory=OpticsOverride)
-
-    def __post_init__(self) -> None:
-        if self.point_frame not in rig.POINT_FRAME_TEXT:
-            raise InputError(f"point frame must be rectified or camera, got {self.point_frame!r}")
-        if self.batch_size < 1 or self.workers < 1:
-            raise InputError("batch size and workers must be at least 1")
-        for name in ("focal_length_px", "baseline_m"):
-            value = getattr(self, name)
-            if value is not None and not value > 0:
-                raise InputError(f"{name} must be positive, got {value}")
-
-    @property
-    def outputs(self) -> tuple[str, ...]:
-        """The files each triplet gets with these options, in writing order."""
-        wanted = set(OUTPUT_FILES) | ({LEGEND_FILE} if self.legend else set())
-        wanted |= set(DEPTH_FILES) if self.depth else set()
-        return tuple(name for name in ALL_OUTPUT_FILES if name in wanted)
-        if isinstance(self.value_range, str):
-            if self.value_range not in RANGE_MODES:
-                raise InputError(
-                    f"--range must be auto, shared or LOW:HIGH, got {self.value_range!r}"
-                )
-        elif not self.value_range[0] < self.value_range[1]:
-            raise InputError(f"--range needs LOW < HIGH, got {self.value_range}")
 
 
 # ----------------------------------------------------------------------------- reading
@@ -322,6 +253,8 @@ class RunInfo:
     legend: bool = False
     point_frame: str = "rectified"
     legend_inside: bool = False
+    min_confidence: float | None = None
+    """``InferConfig.confidence_threshold``: None = no confidence map."""
 
 
 def write_outputs(
@@ -363,10 +296,9 @@ def _write_triplet(folder, loaded, disparity_px, seconds, run, value_range, side
         io.write_pfm(folder / OUTPUT_FILES[0], disparity_px),
         io.write_disparity_png(folder / OUTPUT_FILES[1], disparity_px, COMPRESS_PNG),
     ]
-    if loaded.camera is not None:
-        written += rig.write_depth(
-            folder, DEPTH_FILES, disparity_px, loaded.images["left"], loaded.camera, run.point_frame
-        )
+    written += conf.write_depth_outputs(
+        folder, loaded, disparity_px, run.min_confidence, run.point_frame, DEPTH_FILES
+    )
     if sidecar:
         written += finish_outputs(folder, loaded, disparity_px, seconds, run, value_range, stats)
     logger.info("%s", describe_triplet_run(loaded, stats, seconds))
@@ -447,12 +379,12 @@ def finish_outputs(
 
         written.append(io.write_png(folder / LEGEND_FILE, pictures.disparity_legend(shown)))
     side = io.write_json(
-        folder / SIDECAR, _sidecar(loaded, disparity_px.shape, seconds, run, shown, stats)
+        folder / SIDECAR, _sidecar(folder, loaded, disparity_px.shape, seconds, run, shown, stats)
     )
     return [*written, side]
 
 
-def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, Any]:
+def _sidecar(folder, loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, Any]:
     h, w = size_hw
     return {
         "hdfd_version": __version__,
@@ -485,7 +417,7 @@ def _sidecar(loaded, size_hw, seconds, run: RunInfo, shown, stats) -> dict[str, 
                 "range_mode": run.range_mode,
                 "legend_inside": run.legend_inside,
             },
-            **_optional_outputs(loaded, run),
+            **_optional_outputs(folder, loaded, run),
         },
         "disparity_px": dict(stats),
     }
@@ -498,8 +430,8 @@ def _image_file(loaded: Triplet, name: str) -> str:
     return io.find_image(loaded.path, name).name
 
 
-def _optional_outputs(loaded: Triplet, run: RunInfo) -> dict[str, Any]:
-    """Sidecar entries of the legend and depth files, when written."""
+def _optional_outputs(folder: Path, loaded: Triplet, run: RunInfo) -> dict[str, Any]:
+    """Sidecar entries of the legend, confidence and depth files, when written."""
     entries: dict[str, Any] = {}
     if run.legend:
         entries["legend"] = {"file": LEGEND_FILE, "unit": "px"}
@@ -515,6 +447,8 @@ def _optional_outputs(loaded: Triplet, run: RunInfo) -> dict[str, Any]:
             "unit": "m",
             "frame": rig.POINT_FRAME_TEXT[run.point_frame],
         }
+    for name, entry in conf.sidecar_entries(folder, run.min_confidence, loaded.camera).items():
+        entries[name] = {**entries.get(name, {}), **entry}
     return entries
 
 
@@ -569,6 +503,7 @@ def infer(
             config.legend,
             config.point_frame,
             config.legend_inside,
+            config.confidence_threshold,
         )
         written = _run_pipeline(
             todo,
@@ -589,8 +524,9 @@ def _not_done(triplets, folders, method: dict[str, Any], config: InferConfig, re
     """The triplets to (re)do; the others are reported as skipped with their files.
 
     Done = the sidecar names this very method, every file asked for exists and the preview
-    has the legend asked for; another model's outputs (or a run without
-    ``--depth``/``--legend``/``--legend-inside``) are redone.
+    has the legend asked for and ``points.ply`` the confidence threshold; another model's
+    outputs (or a run without ``--depth``/``--legend``/``--legend-inside``/``--confidence``)
+    are redone.
     """
     previous = {t: None if config.overwrite else done_by(folders[t]) for t in triplets}
     wanted = json.loads(json.dumps(method))
@@ -600,6 +536,7 @@ def _not_done(triplets, folders, method: dict[str, Any], config: InferConfig, re
         if previous[t] == wanted
         and all((folders[t] / f).is_file() for f in config.outputs)
         and preview.sidecar_legend_inside(folders[t] / SIDECAR) == config.legend_inside
+        and conf.sidecar_threshold(folders[t] / SIDECAR) == (config.confidence_threshold or 0.0)
     }
     if finished:
         logger.info(
@@ -623,6 +560,8 @@ def _checked_inputs(triplets: list[Path], method: Method, config: InferConfig):
         check_inputs_present(triplets, method)
         for folder in triplets if config.depth else ():
             rig.camera_for_depth(folder, config.focal_length_px, config.baseline_m)
+        for folder in triplets if config.confidence_threshold is not None else ():
+            conf.check_stereo_present(folder)
         return triplets, []
     good, failed = [], []
     for folder in triplets:
@@ -630,6 +569,8 @@ def _checked_inputs(triplets: list[Path], method: Method, config: InferConfig):
             check_inputs_present([folder], method)
             if config.depth:
                 rig.camera_for_depth(folder, config.focal_length_px, config.baseline_m)
+            if config.confidence_threshold is not None:
+                conf.check_stereo_present(folder)
         except InputError as err:
             failed.append((folder, str(err)))
         else:
@@ -768,9 +709,11 @@ def _run_pipeline(
 
 
 def _kept_images(item: Triplet, config: InferConfig) -> dict[str, Any]:
-    """The images the writer still needs (the left one for the point cloud's colours); the
-    others are dropped (names kept, for the sidecar) so decoded batches are freed early."""
+    """The images the writer still needs (the left one for the point cloud's colours, both
+    views for the confidence); the others are dropped (names kept, for the sidecar) so
+    decoded batches are freed early."""
     keep = {"left"} if config.depth else set()
+    keep |= {"left", "right"} if config.confidence_threshold is not None else set()
     return {name: (image if name in keep else None) for name, image in item.images.items()}
 
 

@@ -514,11 +514,16 @@ def write_depth(
     left_srgb: np.ndarray,
     camera: RectifiedCamera,
     point_frame: str = "rectified",
+    keep: np.ndarray | None = None,
 ) -> list[Path]:
     """Write the depth map (float32 m, PFM) and the point cloud (one point per valid pixel,
     coloured by the left image, float32 (H, W, 3) sRGB in [0, 1]; in ``point_frame``) as
-    ``folder/names[0]`` and ``folder/names[1]``."""
+    ``folder/names[0]`` and ``folder/names[1]``.
+
+    ``keep``: bool (H, W), the pixels the point cloud may hold (None: all); the depth map
+    stays dense."""
     depth_m = depth_from_disparity(disparity_px, camera.focal_length_px, camera.baseline_m)
     colours = np.rint(np.clip(left_srgb, 0.0, 1.0) * 255.0).astype(np.uint8)
-    xyz, rgb = point_cloud(depth_m, colours, camera, point_frame)
+    points_m = depth_m if keep is None else np.where(keep, depth_m, np.float32(np.nan))
+    xyz, rgb = point_cloud(points_m, colours, camera, point_frame)
     return [io.write_pfm(folder / names[0], depth_m), io.write_ply(folder / names[1], xyz, rgb)]
