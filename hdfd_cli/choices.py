@@ -34,6 +34,8 @@ AVERAGING_MODES: tuple[str, ...] = ("image", "pixel")
 """``evaluate --averaging``: per image then mean, or pooled over all pixels."""
 REPORT_FORMATS: tuple[str, ...] = ("table", "json", "csv", "markdown")
 """``evaluate --format``."""
+FIGURE_LAYOUTS: tuple[str, ...] = ("wide", "tall")
+"""``evaluate --figure-layout``: one row per triplet, or one column per triplet."""
 LISTING_FORMATS: tuple[str, ...] = ("table", "json")
 """``models --format``."""
 LR_SCHEDULES: tuple[str, ...] = ("constant", "cosine")

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from fakes import FAR_PX, FLAT_COLS, FLAT_ROWS, occlusion_scene, write_occlusion_triplet
+from fakes import FLAT_COLS, FLAT_ROWS, occlusion_scene, write_occlusion_triplet
 
 from hdfd_cli import io
 from hdfd_cli.cli import app as cli

@@ -14,7 +14,7 @@ from hdfd_cli.errors import CheckpointError, InputError
 from hdfd_cli.methods import model as methods
 from hdfd_cli.models import build_model, predict
 from hdfd_cli.models.checkpoint import save_checkpoint
-from hdfd_cli.steps import infer
+from hdfd_cli.steps import infer, report
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -196,6 +196,16 @@ def test_evaluate_models_and_baseline(ckpts, tmp_path):
     grid = io.read_png(tmp_path / "grid.png")
     # defocus, left, right, ground truth, then (disparity, error) for 3 methods
     assert grid.shape[1] == 10 * 240
+    tall = runner.invoke(
+        cli.cli,
+        ["-q", "evaluate", str(root), "--baseline", "sgbm", "--device", "cpu"]
+        + ["--figure", str(tmp_path / "tall.png"), "--figure-layout", "tall"],
+    )
+    assert tall.exit_code == 0, tall.output
+    kinds = ["left", "right", "ground truth", "sgbm", "sgbm |error|"]  # what SGBM reads
+    picture = io.read_png(tmp_path / "tall.png")
+    assert picture.shape[1] == report.label_column_width(kinds) + 2 * 240  # 2 test triplets
+    assert 5 * 133 < picture.shape[0] < 5 * 133 + 80  # 5 rows of 240x133 tiles, the legend
 
 
 def test_cli_infer_reads_a_dslr_raw_triplet(ckpts, tmp_path):

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from hdfd_cli import io
+from hdfd_cli import io, pictures
 from hdfd_cli.steps import metrics, report
 
 
@@ -118,3 +118,60 @@ def test_figure_grid_shares_one_disparity_range_with_a_colour_bar():
     assert (legend == top_colour).all(axis=2).any()  # the bar reaches the top colour
     label = grid[top + tile_h - 16 : top + tile_h - 4, 2:40]  # "row0" on the bright tile
     assert label.mean() < 0.6 * 0.95 * 255  # on a dark plate
+
+
+def _grid_samples(count=3, h=30, w=60):
+    rng = np.random.default_rng(2)
+    samples = []
+    for i in range(count):
+        gt = np.tile(np.linspace(4 + i, 30, w, dtype=np.float32), (h, 1))
+        gt[:2] = np.nan
+        images = {n: rng.random((h, w, 3)).astype(np.float32) for n in ("defocus", "left")}
+        estimates = {"sgbm": gt + 1.0, "fusion-identity": gt + rng.normal(0, 3, gt.shape)}
+        samples.append(
+            report.FigureSample(f"t{i}", images, gt, estimates, metrics.evaluation_mask(gt))
+        )
+    return samples
+
+
+def test_tall_grid_is_the_wide_grid_transposed():
+    """Every tile of the tall grid is the wide grid's tile of the same triplet and image
+    kind; the row names are drawn at the left, the colour bars at the bottom."""
+    samples = _grid_samples()
+    tile_w, tile_h = 80, 40
+    wide = report.figure_grid(samples, tile_width=tile_w)
+    tall = report.figure_grid(samples, tile_width=tile_w, layout="tall")
+    kinds = ["defocus", "left", "ground truth", "sgbm", "sgbm |error|"]
+    kinds += ["fusion-identity", "fusion-identity |error|"]
+    label_w = report.label_column_width(kinds)
+    assert label_w == max(pictures.text_width(k) for k in kinds) + 2 * report.LABEL_PAD_PX
+    assert tall.dtype == np.uint8 and tall.shape[1] == label_w + len(samples) * tile_w
+    assert wide.shape[1] == len(kinds) * tile_w
+    for k, kind in enumerate(kinds):
+        for j in range(len(samples)):
+            got = tall[k * tile_h : (k + 1) * tile_h, label_w + j * tile_w :][:, :tile_w]
+            top = report.HEADER_HEIGHT_PX + j * tile_h
+            want = wide[top : top + tile_h, k * tile_w : (k + 1) * tile_w]
+            np.testing.assert_array_equal(got, want, err_msg=f"{kind}, triplet {j}")
+        label = np.full((tile_h, label_w, 3), 255, np.uint8)
+        pictures.draw_text(label, kind, (report.LABEL_PAD_PX, tile_h // 2 + 5))
+        np.testing.assert_array_equal(tall[k * tile_h : (k + 1) * tile_h, :label_w], label)
+    legend = tall[len(kinds) * tile_h :]
+    assert 0 < legend.shape[0] < 80 and (legend != 255).any()
+    top_colour = io.disparity_preview(np.full((1, 1), 30.0, np.float32), (4.0, 30.0))[0, 0]
+    assert (legend == top_colour).all(axis=2).any()  # the shared disparity bar
+
+
+def test_tall_grid_of_four_triplets_fits_a_page():
+    samples = _grid_samples(count=4, h=64, w=128)
+    tall = report.figure_grid(samples, layout="tall")
+    assert 4 * 240 < tall.shape[1] < 1150
+    with pytest.raises(ValueError, match="wide or tall"):
+        report.figure_grid(samples, layout="square")
+
+
+def test_the_wide_layout_is_the_default():
+    samples = _grid_samples(count=2)
+    np.testing.assert_array_equal(
+        report.figure_grid(samples, 80), report.figure_grid(samples, 80, layout="wide")
+    )

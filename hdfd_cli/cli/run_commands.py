@@ -306,6 +306,15 @@ def _rich_table(rep, console) -> None:
 @click.option(
     "--figure-rows", type=click.IntRange(min=1), default=4, help="Triplets shown in the figure."
 )
+@click.option(
+    "--figure-layout",
+    type=click.Choice(choices.FIGURE_LAYOUTS),
+    default="wide",
+    show_default=True,
+    help="wide: one row per triplet (inputs, ground truth, each method's disparity and "
+    "|error|); tall: one column per triplet, one row per image kind, named at the left "
+    "(4 triplets: about 1100 px wide, for pages).",
+)
 @device_option
 @precision_option
 @workers_option("Decoding threads.")
@@ -324,6 +333,7 @@ def evaluate_command(
     fmt: str,
     figure: Path | None,
     figure_rows: int,
+    figure_layout: str,
     device: str,
     precision: str,
     workers: int,
@@ -354,6 +364,7 @@ def evaluate_command(
         split=split,
         figure=figure,
         figure_rows=figure_rows,
+        figure_layout=figure_layout,
         workers=workers,
         optics=optics_override(**optics),
     )

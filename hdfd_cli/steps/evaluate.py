@@ -47,6 +47,8 @@ class EvaluateConfig:
         split: dataset split to score; ``None`` = ``test`` when the folder has one.
         figure: write a Fig. 4-style grid PNG here (None: no figure).
         figure_rows: triplets shown in the figure (the first ones).
+        figure_layout: ``wide`` (one row per triplet) or ``tall`` (one column per triplet),
+            see ``report.figure_grid``.
         workers: decoding threads.
         optics: optics given on the command line (models that use them; see
             ``hdfd_cli.optics``).
@@ -57,12 +59,15 @@ class EvaluateConfig:
     split: str | None = None
     figure: Path | None = None
     figure_rows: int = 4
+    figure_layout: str = "wide"
     workers: int = 2
     optics: OpticsOverride = field(default_factory=OpticsOverride)
 
     def __post_init__(self) -> None:
         if self.averaging not in metrics.AVERAGING_MODES:
             raise InputError(f"averaging must be image or pixel, got {self.averaging!r}")
+        if self.figure_layout not in report.FIGURE_LAYOUTS:
+            raise InputError(f"figure layout must be wide or tall, got {self.figure_layout!r}")
         if self.max_disparity_px is not None and self.max_disparity_px <= 0:
             raise InputError(f"--max-disparity must be positive, got {self.max_disparity_px}")
 
@@ -122,7 +127,7 @@ def evaluate(
     results = [_method_result(m, scores[m.name], config.averaging) for m in methods]
     rep = report.EvaluationReport([str(p) for p in paths], len(triplets), policy, results)
     if config.figure is not None:
-        report.write_figure_grid(config.figure, samples)
+        report.write_figure_grid(config.figure, samples, layout=config.figure_layout)
     return rep
 
 

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from hdfd_cli import io, pictures
+from hdfd_cli.choices import FIGURE_LAYOUTS as FIGURE_LAYOUTS
 from hdfd_cli.steps import metrics
 
 COLUMNS = (
@@ -35,6 +36,8 @@ TILE_WIDTH_PX = 240
 """Width of one tile of the figure (its height keeps the triplets' aspect ratio)."""
 HEADER_HEIGHT_PX = 24
 """Height of the figure's heading strip (the column names) above the first row."""
+LABEL_PAD_PX = 6
+"""Space left and right of the row names of a ``tall`` figure."""
 
 
 @dataclass(frozen=True)
@@ -209,27 +212,61 @@ class FigureSample:
     scored: np.ndarray
 
 
-def figure_grid(samples: list[FigureSample], tile_width: int = TILE_WIDTH_PX) -> np.ndarray:
+def figure_grid(
+    samples: list[FigureSample], tile_width: int = TILE_WIDTH_PX, layout: str = "wide"
+) -> np.ndarray:
     """Draw the Fig. 4-style grid: inputs, ground truth, then per method disparity and error.
 
-    Each row is one triplet. Every disparity tile of the grid shares one range, the scored
-    ground truth's min..max over all rows (turbo colours); error tiles show |estimate − gt|
+    ``wide``: each row is one triplet, the image kinds named in a heading strip above.
+    ``tall``: each column is one triplet and each row one image kind, named at its left
+    (``defocus``, ..., ``ground truth``, ``sgbm``, ``sgbm |error|``); the same tiles, only
+    laid out transposed (4 triplets of 240 px: 960 px plus the names). Either way the first
+    tile of a triplet carries its name and each error tile its MAE.
+
+    Every disparity tile of the grid shares one range, the scored ground truth's min..max
+    over all triplets (turbo colours); error tiles show |estimate − gt|
     from 0 (black) to ``ERROR_MAP_MAX_PX`` px (white, inferno colours), unscored pixels
     blue-grey. A legend closes the picture: the disparity colour bar and the error colour
     bar, each with ticks in px. Labels are white on a translucent dark plate.
 
     Returns:
         uint8 (H, W, 3) RGB.
+
+    Raises:
+        ValueError: no sample, or an unknown ``layout``.
     """
     if not samples:
         raise ValueError("figure_grid needs at least one sample")
+    if layout not in FIGURE_LAYOUTS:
+        raise ValueError(f"figure layout must be wide or tall, got {layout!r}")
     h0, w0 = samples[0].ground_truth_px.shape
     tile_h = max(1, round(tile_width * h0 / w0))
     headings = _figure_headings(samples[0])
     value_range = _shared_range(samples)
+    tiles = [_figure_tiles(s, tile_width, tile_h, value_range) for s in samples]
+    if layout == "tall":
+        body = _tall_body(headings, tiles, tile_h)
+        return np.concatenate([body, _legend_strip(body.shape[1], value_range)], axis=0)
     rows = [_header_strip(headings, tile_width)]
-    rows += [_figure_row(s, tile_width, tile_h, value_range) for s in samples]
+    rows += [np.concatenate(row, axis=1) for row in tiles]
     rows.append(_legend_strip(len(headings) * tile_width, value_range))
+    return np.concatenate(rows, axis=0)
+
+
+def label_column_width(headings: list[str]) -> int:
+    """Width in px of a ``tall`` figure's row-name column: the longest name and its margins."""
+    return max(pictures.text_width(h) for h in headings) + 2 * LABEL_PAD_PX
+
+
+def _tall_body(headings: list[str], tiles: list[list[np.ndarray]], tile_h: int) -> np.ndarray:
+    """One row per image kind: its name on white at the left, then that tile of every
+    triplet (``tiles``: per triplet, per kind)."""
+    label_w = label_column_width(headings)
+    rows = []
+    for kind, heading in enumerate(headings):
+        label = np.full((tile_h, label_w, 3), 255, np.uint8)
+        pictures.draw_text(label, heading, (LABEL_PAD_PX, tile_h // 2 + 5))
+        rows.append(np.concatenate([label, *(sample[kind] for sample in tiles)], axis=1))
     return np.concatenate(rows, axis=0)
 
 
@@ -246,10 +283,13 @@ def _shared_range(samples: list[FigureSample]) -> tuple[float, float]:
 
 
 def write_figure_grid(
-    path: str | Path, samples: list[FigureSample], tile_width: int = TILE_WIDTH_PX
+    path: str | Path,
+    samples: list[FigureSample],
+    tile_width: int = TILE_WIDTH_PX,
+    layout: str = "wide",
 ):
     """Write :func:`figure_grid` as an 8-bit PNG, atomically; returns the path."""
-    return io.write_png(path, figure_grid(samples, tile_width))
+    return io.write_png(path, figure_grid(samples, tile_width, layout))
 
 
 def _figure_headings(sample: FigureSample) -> list[str]:
@@ -259,9 +299,10 @@ def _figure_headings(sample: FigureSample) -> list[str]:
     return names
 
 
-def _figure_row(
+def _figure_tiles(
     sample: FigureSample, tile_w: int, tile_h: int, value_range: tuple[float, float]
-) -> np.ndarray:
+) -> list[np.ndarray]:
+    """One triplet's tiles, in heading order, uint8 (tile_h, tile_w, 3) each, captioned."""
     tiles = [_to_uint8(image) for image in sample.inputs.values()]
     gt_shown = np.where(sample.scored, sample.ground_truth_px, np.nan)
     tiles.append(io.disparity_preview(gt_shown, value_range))
@@ -275,7 +316,7 @@ def _figure_row(
     resized = [_fit_tile(t, tile_w, tile_h) for t in tiles]
     for tile, caption in zip(resized, captions):
         pictures.draw_label(tile, caption, (5, tile_h - 6))
-    return np.concatenate(resized, axis=1)
+    return resized
 
 
 def _to_uint8(rgb01: np.ndarray) -> np.ndarray:
