@@ -1,5 +1,5 @@
 """examples/paper/docs_pictures.py: an evaluate grid laid out again in bands of readable
-width, at the grid's own resolution."""
+width, at the grid's own resolution; a tall grid copied as it is."""
 
 from __future__ import annotations
 
@@ -74,3 +74,12 @@ def test_a_picture_that_is_no_grid_is_refused():
     docs = _module()
     with pytest.raises(ValueError, match="rows of tiles|multiple of the tile"):
         docs.grid_geometry(np.zeros((300, 480, 3), np.uint8), 4, report.TILE_WIDTH_PX)
+
+
+def test_a_tall_grid_is_copied_as_it_is():
+    docs = _module()
+    tall = report.figure_grid(_samples(4, 4), layout="tall")
+    assert tall.shape[1] <= docs.PAGE_WIDTH_PX
+    assert docs.docs_grid(tall, 4) is tall
+    wide = report.figure_grid(_samples(4, 4))
+    np.testing.assert_array_equal(docs.docs_grid(wide, 4), docs.reflow_grid(wide, 4))

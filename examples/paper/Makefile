@@ -43,6 +43,9 @@ HEAVY_PEAK ?= 100
 THREADS ?=
 SYNTH_WORKERS ?= 2
 FIGURE_ROWS ?= 4
+# The grids' layout: tall = one column per triplet, one row per image kind (4 triplets: about
+# 1100 px wide, what docs/img shows at its own size); wide = one row per triplet (~2900 px).
+FIGURE_LAYOUT ?= tall
 
 ARCHS := dfd stereo fusion fusion-nointer fusion-less fusion-identity
 RUNS := $(ARCHS) fusion-clean
@@ -65,7 +68,8 @@ THREAD_ENV := $(if $(strip $(THREADS)),OMP_NUM_THREADS=$(THREADS) MKL_NUM_THREAD
 TRAIN_BASE := $(THREAD_ENV) $(HDFD) train --preset $(PRESET) --device $(DEVICE) --patch $(PATCH) \
               --batch-size $(BATCH) --workers 0 --val-every 0 --val-limit 8 --save-every 50
 TRAIN := $(TRAIN_BASE) $(LENGTH)
-EVAL := $(HDFD) evaluate --device $(DEVICE) --format markdown --figure-rows $(FIGURE_ROWS)
+EVAL := $(HDFD) evaluate --device $(DEVICE) --format markdown --figure-rows $(FIGURE_ROWS) \
+        --figure-layout $(FIGURE_LAYOUT)
 # last.pt = the model after the last step (best.pt may be an earlier one chosen on the
 # validation images, which are the test split: never used for the tables).
 ckpt = $(foreach r,$(1),--model $(OUT)/runs/$(r)/last.pt)

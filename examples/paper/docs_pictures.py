@@ -3,8 +3,10 @@
 ``hdfd evaluate --figure`` draws one row per triplet, every method side by side: 14 to 18
 tiles of 240 px, too wide for a page. Here the grid is laid out again in bands of
 ``--tiles`` columns (default 4: 960 px), one band under the other, each with its own column
-names, at the figure's own resolution; the colour bars follow, one under the other. The
-Lytro strip (left view, defocused view, disparity) gets the disparity colour bar under it.
+names, at the figure's own resolution; the colour bars follow, one under the other. A grid
+no wider than :data:`PAGE_WIDTH_PX` (``evaluate --figure-layout tall``, what
+``examples/paper/Makefile`` draws: one column per triplet) is copied as it is. The Lytro
+strip (left view, defocused view, disparity) gets the disparity colour bar under it.
 
     python examples/paper/docs_pictures.py --demo build/demo --out docs/img
     python examples/paper/docs_pictures.py --demo build/demo --paper build/paper --out docs/img
@@ -22,6 +24,8 @@ from hdfd_cli import io, pictures
 from hdfd_cli.steps import report
 
 WHITE = 255
+PAGE_WIDTH_PX = 1400
+"""A grid at most this wide is readable on a page as it is (no reflow)."""
 
 
 def grid_geometry(grid: np.ndarray, rows: int, tile_width: int) -> tuple[int, int]:
@@ -72,6 +76,14 @@ def reflow_grid(grid: np.ndarray, rows: int, tiles: int = 4, show_rows: int | No
         bands.append(np.full((8, band_w, 3), WHITE, np.uint8))
     bands += _legend_rows(grid[legend_top:], band_w)
     return np.concatenate(bands, axis=0)
+
+
+def docs_grid(grid: np.ndarray, rows: int, tiles: int = 4, show_rows: int | None = None):
+    """The docs copy of an ``evaluate --figure`` grid: itself when it fits a page (a tall
+    grid), else :func:`reflow_grid`."""
+    if grid.shape[1] <= PAGE_WIDTH_PX:
+        return grid
+    return reflow_grid(grid, rows, tiles, show_rows)
 
 
 def _legend_rows(legend: np.ndarray, width: int) -> list[np.ndarray]:
@@ -146,7 +158,7 @@ def main() -> None:
         for name in ("fig5b-grid.png", "table1-grid.png", "camera-grid.png"):
             if (args.paper / "figures" / name).is_file():
                 grid = io.read_png(args.paper / "figures" / name)[..., :3]
-                pictures_[f"paper-{name}"] = reflow_grid(
+                pictures_[f"paper-{name}"] = docs_grid(
                     grid, args.rows, args.tiles, args.show_rows or None
                 )
     for name, image in pictures_.items():
