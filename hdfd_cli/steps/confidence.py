@@ -56,7 +56,7 @@ WINDOW_PX = 7
 TEXTURE_NOISE = 0.01
 OCCLUSION_MARGIN_PX = 1.0
 SGBM_AGREEMENT_PX = 1.0
-_LUMA = np.float32([0.299, 0.587, 0.114])
+_LUMA = np.array([0.299, 0.587, 0.114], np.float32)
 
 
 def _luma(rgb: np.ndarray) -> np.ndarray:
