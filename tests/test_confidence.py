@@ -189,8 +189,20 @@ def test_reruns_redo_what_the_confidence_options_change(tmp_path):
     assert redone() and _ply_count(folder / "points.ply") < full
     assert filtered.exit_code == 0
     stamp = (folder / "disparity.json").stat().st_mtime_ns
+    plain = [tmp_path / "in", "--out", out, "--model", "sgbm"]
+    assert _run(plain).exit_code == 0 and not redone()  # no point cloud asked for: skipped
     assert _run(base).exit_code == 0 and redone()  # the full point cloud again
     assert _ply_count(folder / "points.ply") == full
+
+
+def test_a_shared_range_records_the_points_kept(tmp_path):
+    write_occlusion_triplet(tmp_path / "in" / "box")
+    folder = tmp_path / "out" / "box"
+    args = [tmp_path / "in", "--out", tmp_path / "out", "--model", "sgbm", *DEPTH]
+    result = _run([*args, "--min-confidence", "0.5", "--range", "shared"])
+    assert result.exit_code == 0, result.output
+    points = io.read_json(folder / "disparity.json")["outputs"]["points_ply"]["points"]
+    assert points == _ply_count(folder / "points.ply") > 0
 
 
 def test_confidence_reads_the_right_view_for_a_method_that_does_not(tmp_path):

@@ -530,13 +530,14 @@ def _not_done(triplets, folders, method: dict[str, Any], config: InferConfig, re
     """
     previous = {t: None if config.overwrite else done_by(folders[t]) for t in triplets}
     wanted = json.loads(json.dumps(method))
+    threshold = config.confidence_threshold or 0.0  # of points.ply, with depth
     finished = {
         t
         for t in triplets
         if previous[t] == wanted
         and all((folders[t] / f).is_file() for f in config.outputs)
         and preview.sidecar_legend_inside(folders[t] / SIDECAR) == config.legend_inside
-        and conf.sidecar_threshold(folders[t] / SIDECAR) == (config.confidence_threshold or 0.0)
+        and (not config.depth or conf.sidecar_threshold(folders[t] / SIDECAR) == threshold)
     }
     if finished:
         logger.info(
