@@ -116,6 +116,23 @@ from hdfd_cli.models import names
     "(meta.json's R1 from hdfd rectify).",
 )
 @click.option(
+    "--confidence",
+    is_flag=True,
+    help="Also write confidence.pfm: per-pixel confidence in [0, 1] of the disparity, the "
+    "same for every method (0 where occluded in the right view, outside it or invalid; "
+    "texture x max(ZNCC match, SGBM's left-right-checked agreement) elsewhere); reads the "
+    "right image.",
+)
+@click.option(
+    "--min-confidence",
+    type=FiniteFloatRange(min=0, max=1),
+    default=0.0,
+    show_default=True,
+    metavar="C",
+    help="points.ply keeps only the pixels of confidence >= C (depth.pfm stays dense); "
+    "needs --depth; above 0 also writes confidence.pfm.",
+)
+@click.option(
     "--max-disparity",
     "search_range_px",
     type=FiniteFloatRange(min=0, min_open=True),
@@ -146,6 +163,8 @@ def infer_command(
     focal_length_px: float | None,
     baseline_m: float | None,
     point_frame: str,
+    confidence: bool,
+    min_confidence: float,
     search_range_px: float | None,
     guard: bool,
     guard_mode: str,
@@ -161,7 +180,8 @@ def infer_command(
       disparity.png        16-bit, value = disparity x 256, 0 = invalid
       disparity_color.png  turbo preview
       disparity.json       sidecar: model, precision, device, time, size, range
-    and with --legend disparity_legend.png, with --depth depth.pfm and points.ply;
+    and with --legend disparity_legend.png, with --depth depth.pfm and points.ply,
+    with --confidence (or --min-confidence above 0) confidence.pfm;
     --legend-inside draws the colour bar under the map in disparity_color.png.
     Prints each triplet's files on stdout, one per line, as soon as they are written;
     a triplet done by an earlier run is skipped and its files are printed too, so a rerun
@@ -184,6 +204,8 @@ def infer_command(
         focal_length_px=focal_length_px,
         baseline_m=baseline_m,
         point_frame=point_frame,
+        confidence=confidence,
+        min_confidence=min_confidence,
         optics=optics_override(**optics),
     )
     if model_spec in choices.BASELINES:  # a baseline (hdfd_cli.methods.baselines), not a file
@@ -286,6 +308,15 @@ def _rich_table(rep, console) -> None:
 @click.option(
     "--figure-rows", type=click.IntRange(min=1), default=4, help="Triplets shown in the figure."
 )
+@click.option(
+    "--figure-layout",
+    type=click.Choice(choices.FIGURE_LAYOUTS),
+    default="wide",
+    show_default=True,
+    help="wide: one row per triplet (inputs, ground truth, each method's disparity and "
+    "|error|); tall: one column per triplet, one row per image kind, named at the left "
+    "(4 triplets: about 1100 px wide, for pages).",
+)
 @device_option
 @precision_option
 @workers_option("Decoding threads.")
@@ -304,6 +335,7 @@ def evaluate_command(
     fmt: str,
     figure: Path | None,
     figure_rows: int,
+    figure_layout: str,
     device: str,
     precision: str,
     workers: int,
@@ -335,6 +367,7 @@ def evaluate_command(
         split=split,
         figure=figure,
         figure_rows=figure_rows,
+        figure_layout=figure_layout,
         workers=workers,
         optics=optics_override(**optics),
     )
