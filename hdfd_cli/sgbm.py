@@ -94,3 +94,27 @@ def fill_holes_background(disparity_px: np.ndarray, valid: np.ndarray) -> np.nda
     background = np.float32(disparity_px[valid].min())
     filled[~np.isfinite(filled)] = background
     return filled.astype(np.float32)
+
+
+def scene_range_px(left: np.ndarray, right: np.ndarray, range_px: float) -> float | None:
+    """The largest disparity of a scene as SGBM sees it at half resolution: the 99.5th
+    percentile of its valid (left-right consistent, unique) matches within ``range_px``, px
+    of the input; None with fewer than 1 % valid pixels.
+
+    Args:
+        left, right: float32 (H, W, 3) sRGB in [0, 1].
+        range_px: the largest disparity searched, px.
+
+    (False matches of periodic texture reach the top of the range and so keep it: this
+    estimate only ever narrows a range for scenes SGBM sees clearly.)"""
+    import cv2
+
+    half = [
+        cv2.resize(to_uint8(x), None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+        for x in (left, right)
+    ]
+    raw = run_sgbm(half[0], half[1], sgbm_num_disparities(range_px / 2.0))
+    valid = raw[raw >= 0]
+    if valid.size < 0.01 * raw.size:
+        return None
+    return float(np.quantile(valid, 0.995)) / 16.0 * 2.0

@@ -270,8 +270,7 @@ class ModelMethod:
             if self.device.type == "cuda":
                 tensor = tensor.pin_memory().to(self.device, non_blocking=True)
             tensors[name] = tensor
-        width_px = batch[0][self.inputs[0]].shape[1]
-        range_px = searched_range_px(self.search_range_px, width_px)
+        range_px = self._network_range_px(batch)
         if not self.uses_optics:
             prediction = predict_with_optics(self.model, tensors, precision=self.precision_used)
             out = prediction.disparity[:, 0].float().cpu().numpy()
@@ -297,6 +296,24 @@ class ModelMethod:
         self._warn_estimated(estimated, rows)
         self._warn_saturated(out, range_px)
         return [(np.ascontiguousarray(d), o) for d, o in zip(out, used)]
+
+    def _network_range_px(self, batch: Sequence[dict[str, Any]]) -> float:
+        """The range the network searches on a batch: the requested one; without one, the
+        default narrowed to the scenes' own range on large images
+        (`hdfd_cli.search_range.network_range_px`, the largest over the batch)."""
+        from hdfd_cli.search_range import network_range_px
+
+        width_px = batch[0][self.inputs[0]].shape[1]
+        range_px = searched_range_px(self.search_range_px, width_px)
+        if self.search_range_px is not None or not {"left", "right"} <= set(self.inputs):
+            return range_px
+        if network_range_px(range_px, 0.0) == range_px:  # nothing to narrow at this width
+            return range_px
+        from hdfd_cli.sgbm import scene_range_px
+
+        scenes = [scene_range_px(i["left"], i["right"], range_px) for i in batch]
+        known = [s for s in scenes if s is not None]
+        return network_range_px(range_px, max(known) if len(known) == len(scenes) else None)
 
     def check_range(self, ground_truth_px: np.ndarray | None) -> None:
         """Warn (once) when a ground truth reaches beyond the range the model searches."""
