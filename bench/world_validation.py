@@ -18,10 +18,15 @@ Sets (each built by a function of its own, reusable from tests):
     absent (defocus := left) with optics stated, optics withheld.
 (c) fresh procedural 960×540 scenes (seed 310), the ``staircase-stripes`` (seed 320) and
     ``repetitive`` (seed 330) presets at 480×270.
+(d) with ``--large``: two fresh procedural 1920×1080 scenes (seed 340).
+
+Each ``--model`` is scored in each ``--guard-mode`` (``pick``, ``sgm``: see ``hdfd infer
+--guard-mode``).
 
 Validation data for the tuned SGBM and the constant: procedural 960×540, seed 301.
 
-    python bench/world_validation.py [--quick] [--model hybrid] [--out build/world_validation]
+    python bench/world_validation.py [--quick] [--large] [--model hybrid] [--guard-mode pick]
+        [--out build/world_validation]
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ from hdfd_cli.steps import metrics
 
 FOCUS_PX = (12.0, 32.0, 52.0)
 KERNEL_PX = 15
-TUNE_SEED, PROCEDURAL_SEED, STRIPES_SEED, REPETITIVE_SEED = 301, 310, 320, 330
+TUNE_SEED, PROCEDURAL_SEED, STRIPES_SEED, REPETITIVE_SEED, LARGE_SEED = 301, 310, 320, 330, 340
 PERTURBATIONS = (
     "k_x0.7",
     "k_x1.3",
@@ -320,8 +325,8 @@ def print_table(name: str, rows, elapsed_s: float) -> None:
     sys.stdout.flush()
 
 
-def build_sets(out: Path, quick: bool) -> list[Path]:
-    """Every reported set, in print order (module doc)."""
+def build_sets(out: Path, quick: bool, large: bool = False) -> list[Path]:
+    """Every reported set, in print order (module doc); ``large`` adds (d)."""
     focus = (32.0,) if quick else FOCUS_PX
     moto = build_motorcycle(out, focus)
     kinds = (
@@ -336,6 +341,8 @@ def build_sets(out: Path, quick: bool) -> list[Path]:
         sets.append(
             build_procedural(out, f"{name}_480x270", seed, 1 if quick else 2, (480, 270), preset)
         )
+    if large:
+        sets.append(build_procedural(out, "procedural_1920x1080", LARGE_SEED, 2, (1920, 1080)))
     return sets
 
 
@@ -364,6 +371,14 @@ def main() -> None:
         help="also score each model without its stereo guard (the network alone)",
     )
     ap.add_argument("--no-classical", action="store_true", help="skip the training-free hybrid")
+    ap.add_argument(
+        "--guard-mode",
+        action="append",
+        choices=("sgm", "pick"),
+        default=None,
+        help="score each model in this guard mode (repeat; default: sgm)",
+    )
+    ap.add_argument("--large", action="store_true", help="add two 1920x1080 procedural scenes")
     args = ap.parse_args()
     from hdfd_cli.methods.baselines import SGBMBaseline
     from hdfd_cli.methods.classical import ClassicalHybrid
@@ -381,7 +396,18 @@ def main() -> None:
         f"px); constant = {constant:.2f} px ({time.perf_counter() - start:.0f} s)"
     )
     names = args.model or ["hybrid"]
-    models = [resolve_model(m, device="cpu", precision=args.precision) for m in names]
+    modes = args.guard_mode or ["sgm"]
+    models = [
+        resolve_model(
+            m,
+            device="cpu",
+            precision=args.precision,
+            guard_mode=mode,
+            label=f"{m} ({mode})" if len(modes) > 1 else None,
+        )
+        for m in names
+        for mode in modes
+    ]
     if args.unguarded:
         models += [
             resolve_model(
@@ -390,7 +416,7 @@ def main() -> None:
             for m in names
         ]
     classical = [] if args.no_classical else [ClassicalHybrid()]
-    for folder in build_sets(args.out, args.quick):
+    for folder in build_sets(args.out, args.quick, args.large):
         t0 = time.perf_counter()
         methods = [*models, *classical, SGBMBaseline(), tuned, ConstantPredictor(constant)]
         print_table(

@@ -106,7 +106,7 @@ def test_a_model_runs_in_either_mode_and_says_which():
         out = model.predict({**images, "optics": optics})
         assert out.shape == truth.shape and np.isfinite(out).all()
         assert model.describe()["guard_mode"] == mode
-        assert model.last_guards[0].get("mode", "pick") == mode
+        assert model.last_guards[0]["mode"] == mode
     with pytest.raises(InputError, match="guard mode"):
         resolve_model("hybrid", device="cpu", guard_mode="vote")
 

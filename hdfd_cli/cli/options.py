@@ -39,12 +39,12 @@ def guard_option(func):
     """--guard/--no-guard and --guard-mode (infer, evaluate)."""
     func = click.option(
         "--guard-mode",
-        type=click.Choice(["pick", "sgm"]),
-        default="pick",
+        type=click.Choice(["sgm", "pick"]),
+        default="sgm",
         show_default=True,
-        help="How the guard combines them: pick (per pixel, SGBM's map or the network's) or "
-        "sgm (one semi-global matching of the stereo and blur costs with the network as a "
-        "soft prior; slower, 3-5 s more at 960x540).",
+        help="How the guard combines them: sgm (one semi-global matching of the stereo and "
+        "blur costs with the network as a soft prior) or pick (per pixel, SGBM's map or the "
+        "network's: 5x faster, less accurate on real photographs and large scenes).",
     )(func)
     return click.option(
         "--guard/--no-guard",

@@ -111,6 +111,7 @@ class GuardResult:
         """JSON-ready summary (no maps)."""
         agreement = None if math.isnan(self.blur_agreement) else round(self.blur_agreement, 4)
         return {
+            "mode": "pick",
             "network_share": round(self.network_share, 4),
             "sgbm_valid_share": round(self.sgbm_valid_share, 4),
             "blur_agreement": agreement,

@@ -78,7 +78,7 @@ def resolve_device(device: str = "auto", local_rank: int | None = None):
     return resolved
 
 
-GUARD_MODES = ("pick", "sgm")
+GUARD_MODES = ("sgm", "pick")
 """How the guard combines SGBM and the network (`ModelMethod.guard_mode`)."""
 
 
@@ -108,10 +108,10 @@ class ModelMethod:
             (`hdfd_cli.methods.guard`): the defocused image aligned first, then SGBM kept
             where it is reliable and the network taken where the evidence prefers it
             (False: the network alone).
-        guard_mode: how the guard combines them: ``pick`` (per pixel, SGBM's map or the
-            network's: `hdfd_cli.methods.guard`) or ``sgm`` (a semi-global matching of the
+        guard_mode: how the guard combines them: ``sgm`` (a semi-global matching of the
             stereo and blur costs with the network as a soft prior:
-            `hdfd_cli.methods.prior_sgm`).
+            `hdfd_cli.methods.prior_sgm`) or ``pick`` (per pixel, SGBM's map or the
+            network's: `hdfd_cli.methods.guard`).
         last_guards: the guard's summaries of the last batch, in order (None without it).
         warmed: :meth:`warm_up` has run (it runs once per method, not once per run).
         warned: the warnings already given (each kind once per run).
@@ -132,7 +132,7 @@ class ModelMethod:
     estimate_optics: bool = True
     use_stereo_hint: bool = True
     guard: bool = True
-    guard_mode: str = "pick"
+    guard_mode: str = "sgm"
     last_guards: list[dict[str, Any]] | None = field(default=None, repr=False, compare=False)
     warmed: bool = field(default=False, repr=False, compare=False)
     warned: set = field(default_factory=set, repr=False, compare=False)
@@ -430,7 +430,7 @@ def resolve_model(
     search_range_px: float | None = None,
     estimate_optics: bool = True,
     guard: bool = True,
-    guard_mode: str = "pick",
+    guard_mode: str = "sgm",
 ) -> ModelMethod:
     """Turn a ``--model`` value into a runnable method.
 

@@ -320,8 +320,14 @@ def describe_triplet_run(loaded: Triplet, stats: dict[str, Any], seconds: float)
         parts.append(f"optics {optics.source}{shown}")
     if loaded.guard:
         share = loaded.guard.get("network_share")
-        trusted = "trusted" if loaded.guard.get("network_trusted") else "not trusted"
-        if share is not None:
+        if loaded.guard.get("mode") == "sgm" and share is not None:
+            reliable = 100 * loaded.guard.get("reliable_share", float("nan"))
+            parts.append(
+                f"guard sgm: {reliable:.0f} % matched reliably, network won "
+                f"{100 * share:.0f} % of pixels"
+            )
+        elif share is not None:
+            trusted = "trusted" if loaded.guard.get("network_trusted") else "not trusted"
             parts.append(f"guard: network {trusted}, {100 * share:.0f} % of pixels")
     if stats.get("min") is not None:
         parts.append(f"disparity {stats['min']:.2f}..{stats['max']:.2f} px")
