@@ -158,3 +158,23 @@ def write_occlusion_triplet(folder, seed=0, right=True):
         bits=8,
     )
     return regions
+
+
+def smooth_texture(height: int, width: int, seed: int) -> np.ndarray:
+    """float32 (H, W, 3) in [0, 1]: three octaves of cubic-upsampled noise (2, 6, 20 px
+    cells), texture at every scale for stereo and blur tests."""
+    rng = np.random.default_rng(seed)
+    out = np.zeros((height, width, 3), np.float32)
+    for cell, weight in ((2, 0.3), (6, 0.4), (20, 0.3)):
+        small = rng.random((height // cell + 2, width // cell + 2, 3), dtype=np.float32)
+        out += weight * cv2.resize(small, (width, height), interpolation=cv2.INTER_CUBIC)
+    return np.clip(out, 0.0, 1.0)
+
+
+def disk_blurred(image: np.ndarray, radius_px: float) -> np.ndarray:
+    """``image`` convolved with the project's uniform disk of ``radius_px`` (reflected
+    borders), clipped to [0, 1]."""
+    from hdfd_cli.models.hybrid import disk_kernel
+
+    kernel = disk_kernel(radius_px).numpy()
+    return np.clip(cv2.filter2D(image, -1, kernel, borderType=cv2.BORDER_REFLECT), 0, 1)

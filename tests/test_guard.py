@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from fakes import disk_blurred, smooth_texture
 
 from hdfd_cli.color import linear_to_srgb, srgb_to_linear
 from hdfd_cli.methods import guard
@@ -14,34 +15,14 @@ from hdfd_cli.methods import guard
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def _texture(height: int, width: int, seed: int) -> np.ndarray:
-    import cv2
-
-    rng = np.random.default_rng(seed)
-    out = np.zeros((height, width, 3), np.float32)
-    for cell, weight in ((2, 0.3), (6, 0.4), (20, 0.3)):
-        small = rng.random((height // cell + 2, width // cell + 2, 3), dtype=np.float32)
-        out += weight * cv2.resize(small, (width, height), interpolation=cv2.INTER_CUBIC)
-    return np.clip(out, 0.0, 1.0)
-
-
-def _blurred(image: np.ndarray, radius_px: float) -> np.ndarray:
-    import cv2
-
-    from hdfd_cli.models.hybrid import disk_kernel
-
-    kernel = disk_kernel(radius_px).numpy()
-    return np.clip(cv2.filter2D(image, -1, kernel, borderType=cv2.BORDER_REFLECT), 0, 1)
-
-
 def _fronto_triplet(shift_px: int = 8, radius_px: float = 3.0, seed: int = 0):
     """A textured plane at disparity ``shift_px``, blurred by a disk of ``radius_px``."""
-    wide = _texture(96, 160 + shift_px, seed)
+    wide = smooth_texture(96, 160 + shift_px, seed)
     left, right = wide[:, :-shift_px], wide[:, shift_px:]  # left(x) = right(x − d)
     images = {
         "left": np.ascontiguousarray(left),
         "right": np.ascontiguousarray(right),
-        "defocus": _blurred(np.ascontiguousarray(left), radius_px),
+        "defocus": disk_blurred(np.ascontiguousarray(left), radius_px),
     }
     return images, np.full(left.shape[:2], float(shift_px), np.float32)
 
@@ -92,7 +73,7 @@ def test_the_guard_takes_the_network_where_stereo_cannot_decide_and_blur_can():
     rows = (np.arange(96)[:, None] // 3 % 2).astype(np.float32)
     left = np.repeat(np.repeat(rows, 160, axis=1)[..., None], 3, axis=2) * 0.8 + 0.1
     truth = np.full((96, 160), 10.0, np.float32)
-    images = {"left": left, "right": left.copy(), "defocus": _blurred(left, 2.0)}
+    images = {"left": left, "right": left.copy(), "defocus": disk_blurred(left, 2.0)}
     optics = np.float32([6.0, 0.5])  # radius 0.5 · |10 − 6| = 2 px
     result = guard.guard_disparity(images, optics, truth, 32.0)
     inner = (slice(8, -8), slice(8, -8))

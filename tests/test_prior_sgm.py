@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from fakes import disk_blurred, smooth_texture
 
 from hdfd_cli.errors import InputError
 from hdfd_cli.methods import prior_sgm
@@ -12,32 +13,12 @@ from hdfd_cli.methods import prior_sgm
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def _texture(height: int, width: int, seed: int) -> np.ndarray:
-    import cv2
-
-    rng = np.random.default_rng(seed)
-    out = np.zeros((height, width, 3), np.float32)
-    for cell, weight in ((2, 0.3), (6, 0.4), (20, 0.3)):
-        small = rng.random((height // cell + 2, width // cell + 2, 3), dtype=np.float32)
-        out += weight * cv2.resize(small, (width, height), interpolation=cv2.INTER_CUBIC)
-    return np.clip(out, 0.0, 1.0)
-
-
-def _blurred(image: np.ndarray, radius_px: float) -> np.ndarray:
-    import cv2
-
-    from hdfd_cli.models.hybrid import disk_kernel
-
-    kernel = disk_kernel(radius_px).numpy()
-    return np.clip(cv2.filter2D(image, -1, kernel, borderType=cv2.BORDER_REFLECT), 0, 1)
-
-
 def _box_scene(seed: int = 3):
     """A textured background at 6 px and a textured box at 14 px in front of it, rendered
     by shifting each layer's texture (left(x) = right(x − d)); the defocused image is the
     left one blurred by 0.5·|d − 2| px per layer. Returns (images, truth px)."""
     h, w = 96, 192
-    back, front = _texture(h, w + 32, seed), _texture(h, w + 32, seed + 1)
+    back, front = smooth_texture(h, w + 32, seed), smooth_texture(h, w + 32, seed + 1)
     truth = np.full((h, w), 6.0, np.float32)
     truth[24:72, 80:136] = 14.0
     xs = np.arange(w)
@@ -46,7 +27,7 @@ def _box_scene(seed: int = 3):
     left[24:72, 80:136] = front[24:72, 80 + 16 : 136 + 16]
     right[24:72, 80 - 14 : 136 - 14] = front[24:72, 80 + 16 : 136 + 16]
     defocus = np.where(
-        truth[..., None] > 10, _blurred(left, 0.5 * 12.0), _blurred(left, 0.5 * 4.0)
+        truth[..., None] > 10, disk_blurred(left, 0.5 * 12.0), disk_blurred(left, 0.5 * 4.0)
     ).astype(np.float32)
     return {"left": left, "right": right, "defocus": defocus}, truth
 
@@ -81,7 +62,7 @@ def test_where_stereo_cannot_decide_the_network_prior_does():
     rows = (np.arange(96)[:, None] // 3 % 2).astype(np.float32)
     left = np.repeat(np.repeat(rows, 160, axis=1)[..., None], 3, axis=2) * 0.8 + 0.1
     truth = np.full((96, 160), 10.0, np.float32)
-    images = {"left": left, "right": left.copy(), "defocus": _blurred(left, 2.0)}
+    images = {"left": left, "right": left.copy(), "defocus": disk_blurred(left, 2.0)}
     result = prior_sgm.prior_sgm_disparity(images, None, truth, 32.0)
     inner = (slice(8, -8), slice(8, -8))
     assert np.abs(result.disparity_px - truth)[inner].mean() < 1.0

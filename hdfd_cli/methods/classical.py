@@ -470,6 +470,18 @@ def cost_volume(
     return cost, used_blur
 
 
+def match(
+    cost: np.ndarray, left_rgb: np.ndarray, config: ClassicalConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """SGM over a float32 (H, W, D) cost, then sub-pixel winner-take-all and the checks:
+    (disparity px float32 (H, W), reliable bool (H, W): unique and left-right consistent)."""
+    volume = aggregate(cost, left_rgb, config)
+    disparity_px, best = subpixel_wta(volume)
+    reliable = unique_mask(volume, best, config.uniqueness)
+    reliable &= left_right_consistent(disparity_px, right_disparity(volume))
+    return disparity_px, reliable
+
+
 def classical_disparity(
     images: dict[str, np.ndarray],
     max_disparity_px: float,
@@ -489,12 +501,8 @@ def classical_disparity(
     _check_images(images)
     num_disp = int(math.floor(max_disparity_px)) + 2
     cost, used_blur = cost_volume(images, num_disp, config)
-    volume = aggregate(cost, images["left"], config)
+    raw, reliable = match(cost, images["left"], config)
     del cost
-    raw, best = subpixel_wta(volume)
-    reliable = unique_mask(volume, best, config.uniqueness)
-    reliable &= left_right_consistent(raw, right_disparity(volume))
-    del volume
     filled = fill_holes_background(raw, reliable)
     if config.median_px:
         filled = cv2.medianBlur(filled, config.median_px)

@@ -134,15 +134,7 @@ def prior_sgm_disparity(
     Returns:
         `PriorSGMResult`.
     """
-    from hdfd_cli.methods.classical import (
-        ClassicalConfig,
-        aggregate,
-        cost_volume,
-        left_right_consistent,
-        right_disparity,
-        subpixel_wta,
-        unique_mask,
-    )
+    from hdfd_cli.methods.classical import ClassicalConfig, cost_volume, match
     from hdfd_cli.optics import OPTICS_KEY
     from hdfd_cli.sgbm import fill_holes_background
 
@@ -163,12 +155,8 @@ def prior_sgm_disparity(
     num_disp = int(math.floor(range_px)) + 2
     cost, _ = cost_volume({**images, OPTICS_KEY: np.asarray(stated, np.float32)}, num_disp, config)
     add_prior(cost, network_px)
-    volume = aggregate(cost, images["left"], config)
+    matched, reliable = match(cost, images["left"], config)
     del cost
-    matched, best = subpixel_wta(volume)
-    reliable = unique_mask(volume, best, config.uniqueness)
-    reliable &= left_right_consistent(matched, right_disparity(volume))
-    del volume
     out = _median(fill_holes_background(matched, reliable))
     out, picked = _resolve_conflicts(images, out, network_px, optics if blur_used else None, blur)
     return PriorSGMResult(
