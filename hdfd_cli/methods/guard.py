@@ -397,6 +397,63 @@ def sgbm_candidates(left: np.ndarray, right: np.ndarray, range_px: float):
     return disparity_px, fill_holes_background(disparity_px, valid), valid
 
 
+@dataclass
+class Evidence:
+    """What both guard modes measure before they combine (`measure_evidence`).
+
+    Attributes:
+        sgbm_px: float32 (H, W): SGBM's valid matches, background-filled elsewhere.
+        valid: bool (H, W): SGBM's left-right consistent, unique matches.
+        along_x, any_direction: float32 (H, W), `texture_energy` of the left view.
+        confident: bool (H, W): valid and textured along the baseline.
+        blur: the per-radius blur costs (None without complete optics or a defocused image).
+        optics: float32 (d_f px, K) when complete, else None.
+        blur_agreement: `stated_blur_agreement` (NaN: not checked or too few pixels).
+        blur_used: the stated optics explain the blur (or nothing contradicts them).
+    """
+
+    sgbm_px: np.ndarray
+    valid: np.ndarray
+    along_x: np.ndarray
+    any_direction: np.ndarray
+    confident: np.ndarray
+    blur: BlurCosts | None
+    optics: np.ndarray | None
+    agreement: float
+    blur_used: bool
+
+
+def measure_evidence(
+    images: dict[str, np.ndarray],
+    optics: np.ndarray | None,
+    network_px: np.ndarray,
+    range_px: float,
+) -> Evidence:
+    """SGBM over the network's own range (`sgbm_range_px`), the texture, and whether the
+    stated optics explain the blur (`stated_blur_agreement` ≥ `AGREEMENT_MIN`).
+
+    Args:
+        images: ``left``, ``right`` and optionally ``defocus``, float32 (H, W, 3) sRGB.
+        optics: (d_f px, K) or None / NaN when unknown.
+        network_px: float32 (H, W), finite.
+        range_px: the requested range, px.
+    """
+    range_px = sgbm_range_px(network_px, range_px)
+    raw, filled, valid = sgbm_candidates(images["left"], images["right"], range_px)
+    sgbm_px = np.where(valid, raw, filled).astype(np.float32)
+    along_x, any_direction = texture_energy(images["left"])
+    confident = valid & (along_x > TEXTURE_MIN)
+    blur, stated, agreement, blur_used = None, None, float("nan"), False
+    if Optics.from_array(optics).complete and "defocus" in images:
+        stated = np.asarray(optics, np.float32)
+        blur = blur_costs(images["left"], images["defocus"])
+        agreement = stated_blur_agreement(blur, sgbm_px, network_px, confident, stated)
+        blur_used = math.isnan(agreement) or agreement >= AGREEMENT_MIN
+    return Evidence(
+        sgbm_px, valid, along_x, any_direction, confident, blur, stated, agreement, blur_used
+    )
+
+
 def guard_disparity(
     images: dict[str, np.ndarray],
     optics: np.ndarray | None,
@@ -421,24 +478,19 @@ def guard_disparity(
         `GuardResult`.
     """
     network_px = np.nan_to_num(np.asarray(network_px, np.float32))
-    range_px = sgbm_range_px(network_px, range_px)
-    raw, filled, valid = sgbm_candidates(images["left"], images["right"], range_px)
-    sgbm_px = np.where(valid, raw, filled).astype(np.float32)
-    along_x, any_direction = texture_energy(images["left"])
-    informative = along_x > TEXTURE_MIN
-    confident = valid & informative
+    found = measure_evidence(images, optics, network_px, range_px)
+    sgbm_px, valid, confident = found.sgbm_px, found.valid, found.confident
+    informative = found.along_x > TEXTURE_MIN
     cost = stereo_costs(images["left"], images["right"], [sgbm_px, network_px])
-    agreement, blur_used, blur_per = float("nan"), False, None
-    if Optics.from_array(optics).complete and "defocus" in images:
-        optics = np.asarray(optics, np.float32)
-        blur = blur_costs(images["left"], images["defocus"])
-        agreement = stated_blur_agreement(blur, sgbm_px, network_px, confident, optics)
-        blur_used = math.isnan(agreement) or agreement >= AGREEMENT_MIN
-        if blur_used:
-            blur_per = blur_per_candidate(blur, [sgbm_px, network_px], optics, sgbm_px.shape)
-            cost = cost + BLUR_WEIGHT * blur_per
-            informative = informative | (any_direction > TEXTURE_MIN)
-    trusted = _network_trusted(cost, blur_per if blur_used else None, confident)
+    blur_per = None
+    if found.blur_used and found.blur is not None and found.optics is not None:
+        blur_per = blur_per_candidate(
+            found.blur, [sgbm_px, network_px], found.optics, sgbm_px.shape
+        )
+        cost = cost + BLUR_WEIGHT * blur_per
+        informative = informative | (found.any_direction > TEXTURE_MIN)
+    agreement, blur_used = found.agreement, found.blur_used
+    trusted = _network_trusted(cost, blur_per, confident)
     if trusted:  # the network by default; SGBM only where it clearly matches better
         keep = confident & (cost[0] + SGBM_MARGIN < cost[1])
         pick = _box((~keep).astype(np.float32), 5) > 0.5

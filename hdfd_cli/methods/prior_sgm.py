@@ -27,8 +27,8 @@ for the report): β 0.1, τ 8 px (β 0.05 was better on Motorcycle, 1.13 px, and
 every procedural set; β 0.2 the reverse), conflicts at 3 px, margin 0.1 (2–3 px and
 0–0.25 changed the means by < 5 %).
 
-Costs: the volume is (H, W, D) float32 twice (cost and aggregate): ~0.9 GiB at 960×540 with
-D = 110, ~3.5 GiB at 1920×1080 with D = 210; 3–5 s at 960×540 on one EPYC core.
+Costs: the volume is (H, W, D) float32 twice (cost and aggregate): ~0.5 GiB at 960×540 with
+D = 112, ~3.5 GiB at 1920×1080 with D = 212; 3–5 s at 960×540 on one EPYC core.
 """
 
 from __future__ import annotations
@@ -39,20 +39,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from hdfd_cli.methods.guard import (
-    AGREEMENT_MIN,
     BLUR_WEIGHT,
-    TEXTURE_MIN,
     BlurCosts,
-    blur_costs,
     blur_per_candidate,
     majority_5x5,
-    sgbm_candidates,
+    measure_evidence,
     sgbm_range_px,
-    stated_blur_agreement,
     stereo_costs,
-    texture_energy,
 )
-from hdfd_cli.optics import Optics
 
 PRIOR_WEIGHT = 0.1  # β, against census (0..1) + blur costs per pixel and hypothesis
 PRIOR_TAU_PX = 8.0  # τ: the prior's truncation
@@ -139,17 +133,9 @@ def prior_sgm_disparity(
     from hdfd_cli.sgbm import fill_holes_background
 
     network_px = np.nan_to_num(np.asarray(network_px, np.float32))
+    found = measure_evidence(images, optics, network_px, range_px)
     range_px = sgbm_range_px(network_px, range_px)
-    raw, filled, valid = sgbm_candidates(images["left"], images["right"], range_px)
-    sgbm_px = np.where(valid, raw, filled).astype(np.float32)
-    along_x, _ = texture_energy(images["left"])
-    confident = valid & (along_x > TEXTURE_MIN)
-    agreement, blur_used, blur = float("nan"), False, None
-    if Optics.from_array(optics).complete and "defocus" in images:
-        optics = np.asarray(optics, np.float32)
-        blur = blur_costs(images["left"], images["defocus"])
-        agreement = stated_blur_agreement(blur, sgbm_px, network_px, confident, optics)
-        blur_used = math.isnan(agreement) or agreement >= AGREEMENT_MIN
+    blur_used, optics = found.blur_used, found.optics
     config = ClassicalConfig()
     stated = np.full(2, np.nan, np.float32) if optics is None or not blur_used else optics
     num_disp = int(math.floor(range_px)) + 2
@@ -158,13 +144,15 @@ def prior_sgm_disparity(
     matched, reliable = match(cost, images["left"], config)
     del cost
     out = _median(fill_holes_background(matched, reliable))
-    out, picked = _resolve_conflicts(images, out, network_px, optics if blur_used else None, blur)
+    out, picked = _resolve_conflicts(
+        images, out, network_px, optics if blur_used else None, found.blur
+    )
     return PriorSGMResult(
         out,
         float(reliable.mean()),
         float(picked.mean()),
-        float(valid.mean()),
-        agreement,
+        float(found.valid.mean()),
+        found.agreement,
         blur_used,
     )
 
