@@ -50,9 +50,9 @@ def guard_option(func):
         "--guard/--no-guard",
         default=True,
         show_default=True,
-        help="Hybrid: align the defocused image, then keep SGBM where it is reliable and take "
-        "the network where the stereo and blur evidence prefer it (--no-guard: the network "
-        "alone).",
+        help="Hybrid: align the defocused image, then let the stereo and blur measurements "
+        "correct the network where they are reliable (how: --guard-mode; --no-guard: the "
+        "network alone).",
     )(func)
 
 
