@@ -1,4 +1,5 @@
-"""Resource limits on what an input may ask for: the pixels per image (``HDFD_MAX_PIXELS``).
+"""Resource limits on what an input may ask for: the pixels per image (``HDFD_MAX_PIXELS``)
+and the memory of the sgm guard's cost volume (``HDFD_SGM_MAX_GIB``).
 
 An image header, a ``--size`` or ``--patch`` option and a RAW file's sensor size are all
 checked against :func:`max_pixels` before anything is allocated, so a 1 MB file declaring
@@ -67,3 +68,29 @@ NOISE_PEAK_PHOTONS = (1e-3, 1e16)
 """The photon peaks (at white) shot noise accepts: below 1e-3 photons the scale 1/peak
 overflows to inf (a denormal peak gave NaN pixels); above 1e16 the noise is far below float32
 resolution and the float32 counts overflow for peaks past 3.4e38."""
+
+
+SGM_MAX_GIB_ENV = "HDFD_SGM_MAX_GIB"
+"""Environment variable that overrides the memory budget of the sgm guard's cost volume."""
+DEFAULT_SGM_MAX_GIB = 8.0
+"""GiB the sgm guard's volumes may take (`prior_sgm.volume_gib`: 1920×1080 with a 212 px
+range needs 5.3, 3840×2160 with 424 px 42)."""
+
+
+def sgm_max_gib() -> float:
+    """The sgm guard's memory budget, GiB: ``HDFD_SGM_MAX_GIB`` when set, else
+    `DEFAULT_SGM_MAX_GIB`.
+
+    Raises:
+        InputError: the variable is set to something that is not a positive number.
+    """
+    text = os.environ.get(SGM_MAX_GIB_ENV, "").strip()
+    if not text:
+        return DEFAULT_SGM_MAX_GIB
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise InputError(f"{SGM_MAX_GIB_ENV}={text!r}: expected a positive number of GiB")
+    return value

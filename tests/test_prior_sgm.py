@@ -122,3 +122,25 @@ def test_infer_guard_mode_sgm_from_the_cli(tmp_path):
     assert sidecar["guard"]["mode"] == "sgm" and sidecar["model"]["guard_mode"] == "sgm"
     bad = CliRunner().invoke(cli, ["infer", str(folder), "--guard-mode", "vote"])
     assert bad.exit_code == 2
+
+
+def test_an_image_beyond_the_memory_budget_runs_the_pick_guard_with_a_warning(monkeypatch, caplog):
+    from hdfd_cli.methods.model import resolve_model
+
+    images, truth = _box_scene()
+    needed = prior_sgm.volume_gib(truth.shape, truth, 32.0)
+    assert needed == pytest.approx(
+        96 * 192 * (int(prior_sgm.sgbm_range_px(truth, 32.0)) + 2) * 13 / 2**30
+    )
+    model = resolve_model("hybrid", device="cpu", precision="fp32")
+    monkeypatch.setenv("HDFD_SGM_MAX_GIB", f"{needed / 2:.6f}")
+    with caplog.at_level("WARNING"):
+        model.predict({**images, "optics": np.float32([2.0, 0.5])})
+    assert model.last_guards[0]["mode"] == "pick"
+    assert "HDFD_SGM_MAX_GIB" in caplog.text and "--guard-mode pick" in caplog.text
+    monkeypatch.setenv("HDFD_SGM_MAX_GIB", f"{needed * 2:.6f}")
+    model.predict({**images, "optics": np.float32([2.0, 0.5])})
+    assert model.last_guards[0]["mode"] == "sgm"
+    monkeypatch.setenv("HDFD_SGM_MAX_GIB", "lots")
+    with pytest.raises(InputError, match="HDFD_SGM_MAX_GIB"):
+        model.predict({**images, "optics": np.float32([2.0, 0.5])})

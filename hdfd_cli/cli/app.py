@@ -95,6 +95,9 @@ _GROUP_EPILOG = """\b
 Limits: an input image (PNG, JPEG, TIFF, WebP, BMP, PNM, RAW) may have at most
 HDFD_MAX_PIXELS pixels (default 134217728, 2^27, e.g. 16384x8192), checked from its header
 before it is decoded; --size and --patch too. Set the variable to read larger photos.
+The sgm guard's cost volume may take HDFD_SGM_MAX_GIB GiB (default 8: a 1920x1080 image
+with a 200 px range needs about 5); a larger one runs with --guard-mode pick, with a
+warning.
 
 \b
 Exit status: 0 done, 1 error (one line), 2 usage, 70 internal error, 130 Ctrl-C,

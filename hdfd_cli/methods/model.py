@@ -223,11 +223,12 @@ class ModelMethod:
         """The guard on one triplet (see :meth:`predict_with_optics`): the disparity, the
         optics used and the guard's JSON-ready summary."""
         from hdfd_cli.methods.guard import AGREEMENT_MIN, guard_disparity
-        from hdfd_cli.methods.prior_sgm import prior_sgm_disparity
 
-        combine = prior_sgm_disparity if self.guard_mode == "sgm" else guard_disparity
         width_px = images["left"].shape[1]
         range_px = searched_range_px(self.search_range_px, width_px)
+        combine = guard_disparity
+        if self.guard_mode == "sgm":
+            combine = self._sgm_or_pick(images["left"].shape[:2], network_px, range_px)
         rows = used.as_array() if used is not None else None
         result = combine(images, rows, network_px, range_px)
         if not result.blur_used and not math.isnan(result.blur_agreement):
@@ -248,6 +249,29 @@ class ModelMethod:
             # the share of checked pixels whose blur the optics explain: their confidence
             used = dataclasses.replace(used, confidence=round(result.blur_agreement, 4))
         return result.disparity_px, used, result.as_dict()
+
+    def _sgm_or_pick(self, size_hw: tuple[int, int], network_px: np.ndarray, range_px: float):
+        """`prior_sgm.prior_sgm_disparity`, or the pick guard (warned about once) when its
+        volumes would exceed ``HDFD_SGM_MAX_GIB`` (`hdfd_cli.limits.sgm_max_gib`)."""
+        from hdfd_cli.limits import SGM_MAX_GIB_ENV, sgm_max_gib
+        from hdfd_cli.methods.guard import guard_disparity
+        from hdfd_cli.methods.prior_sgm import prior_sgm_disparity, volume_gib
+
+        needed, budget = volume_gib(size_hw, network_px, range_px), sgm_max_gib()
+        if needed <= budget:
+            return prior_sgm_disparity
+        self._warn_once(
+            "sgm-memory",
+            "%s: the sgm guard would need %.1f GiB for a %dx%d image (%s=%.1f): "
+            "using --guard-mode pick for it",
+            self.name,
+            needed,
+            size_hw[1],
+            size_hw[0],
+            SGM_MAX_GIB_ENV,
+            budget,
+        )
+        return guard_disparity
 
     def _network_with_optics(
         self,

@@ -109,6 +109,15 @@ def add_prior(
         cost[rows] += scale * np.minimum(gap, np.float32(tau_px))
 
 
+def volume_gib(size_hw: tuple[int, int], network_px: np.ndarray, range_px: float) -> float:
+    """Peak memory of `prior_sgm_disparity`'s volumes for an image, GiB: the cost and its
+    aggregate (float32, (H, W, D)) and the census costs (uint8) with their float copy, D
+    from the network's own range (`guard.sgbm_range_px`)."""
+    h, w = size_hw
+    num_disp = int(math.floor(sgbm_range_px(np.nan_to_num(network_px), range_px))) + 2
+    return h * w * num_disp * (2 * 4 + 1 + 4) / 2**30
+
+
 def prior_sgm_disparity(
     images: dict[str, np.ndarray],
     optics: np.ndarray | None,
