@@ -171,7 +171,9 @@ def census_cost(
     for d in range(num_disp):
         cost[d] = np.bitwise_count(cl ^ padded[:, num_disp - d : num_disp - d + w])
     scale = np.float32(1.0 / (window_px * window_px - 1))
-    return np.ascontiguousarray(cost.transpose(1, 2, 0)).astype(np.float32) * scale
+    out = np.empty((h, w, num_disp), np.float32)  # one float volume, no intermediate copies
+    np.multiply(cost.transpose(1, 2, 0), scale, out=out)
+    return out
 
 
 def _box(x: np.ndarray, window_px: int) -> np.ndarray:
@@ -462,7 +464,10 @@ def cost_volume(
         lam = config.blur_weight * blur_tex * (1 + config.baseline_gain * (1 - stereo_tex))
         known = Optics.from_array(optics)
         focus_px, k = known.focus_disparity_px, known.k
-        cost += lam[..., None] * blur_cost(left, images["defocus"], num_disp, focus_px, k, config)  # type: ignore[arg-type]  # Optics.complete: neither value is None (annotations only here)
+        blur = blur_cost(left, images["defocus"], num_disp, focus_px, k, config)  # type: ignore[arg-type]  # Optics.complete: neither value is None (annotations only here)
+        blur *= lam[..., None]  # in place: no third volume
+        cost += blur
+        del blur
     if config.sgbm_prior > 0:
         cost += np.float32(config.sgbm_prior) * sgbm_prior_cost(
             left, right, num_disp, config.prior_tau_px
