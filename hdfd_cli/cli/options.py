@@ -42,9 +42,10 @@ def guard_option(func):
         type=click.Choice(["sgm", "pick"]),
         default="sgm",
         show_default=True,
-        help="How the guard combines them: sgm (one semi-global matching of the stereo and "
-        "blur costs with the network as a soft prior) or pick (per pixel, SGBM's map or the "
-        "network's: 5x faster, less accurate on real photographs and large scenes).",
+        help="How the guard combines network and measurements: sgm (one semi-global matching "
+        "of the stereo and blur costs with the network as a soft prior) or pick (per pixel, "
+        "SGBM's map or the network's: 5x faster, less accurate on real photographs and "
+        "large scenes).",
     )(func)
     return click.option(
         "--guard/--no-guard",
