@@ -639,6 +639,27 @@ def test_fuzz_options(name, tmp_path, capfd):
     case()
 
 
+@pytest.mark.parametrize("name", sorted(COMMANDS))
+def test_the_largest_finite_value_of_every_float_option_is_refused_or_taken(name, tmp_path, capfd):
+    """1e308 (finite, but not once multiplied: ``--max-input-gib 1e308`` once overflowed an
+    int and exited 70) for every float option, one at a time: parse layer, library stubbed."""
+    command = COMMANDS[name]
+    triplet = make_triplet(tmp_path / "t", h=32, w=48)
+    base = _valid_bases(tmp_path, triplet)[name][0]
+    out = (
+        ["--out", str(tmp_path / "out")]
+        if name in ("infer", "synth", "lf-extract", "rectify", "train")
+        else []
+    )
+    floats = [o for o in options_of(command) if _is_float(o.type) and not o.is_flag]
+    for option in floats:
+        for value in ("1e308", "-1e308"):
+            tokens = [name, *base, *out, f"{option.opts[-1]}={value}"]
+            with _library_stubbed():
+                code, err = invoke(tokens, capfd)
+            check_outcome(tokens, code, err)
+
+
 # ----------------------------------------------------------------------------- run layer
 
 

@@ -293,7 +293,7 @@ def synth_command(
 )
 @click.option(
     "--max-input-gib",
-    type=FiniteFloatRange(min=0, min_open=True),
+    type=FiniteFloatRange(min=0, min_open=True, max=2.0**20),  # up to 1 PiB: bytes fit an int64
     default=1.0,
     show_default=True,
     help="Largest Lytro file or calibration-archive member read.",
