@@ -52,13 +52,32 @@ def terminate_gracefully() -> Iterator[None]:
     def handler(signum: int, frame: object) -> None:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         _quiet_pool_teardown()
+        _TERMINATION.append(signum)  # if the raise below is swallowed, the next check sees it
         raise Terminated()
 
+    _TERMINATION.clear()
     previous = signal.signal(signal.SIGTERM, handler)
     try:
         yield
+        stop_if_terminated()  # the block ended normally: was a SIGTERM swallowed on the way?
     finally:
         signal.signal(signal.SIGTERM, previous)
+        _TERMINATION.clear()
+
+
+_TERMINATION: list[int] = []
+"""Signals `terminate_gracefully`'s handler received (its exception can be lost: raised
+while the interpreter runs a weakref callback or ``__del__``, e.g. inside an import's module
+lock, Python prints "Exception ignored" and goes on)."""
+
+
+def stop_if_terminated() -> None:
+    """Raise `hdfd_cli.errors.Terminated` when a SIGTERM arrived whose exception was lost:
+    long loops call it at their safe points (a finished triplet, a training step)."""
+    if _TERMINATION:
+        from hdfd_cli.errors import Terminated
+
+        raise Terminated()
 
 
 def _quiet_pool_teardown() -> None:

@@ -455,3 +455,28 @@ def test_sigterm_in_infer_and_train_releases_the_lock(tmp_path):
         assert process.returncode == 143, (name, err)
         assert err.splitlines()[-1] == "hdfd: terminated (SIGTERM)", (name, err)
         assert not (out / LOCK_NAME).exists(), name
+
+
+def test_a_sigterm_whose_exception_is_swallowed_still_stops_the_command(monkeypatch):
+    """The handler's exception is lost when it lands in a ``__del__`` (or an import's weakref
+    callback: seen once as exit 0 after a SIGTERM); the block still ends in Terminated."""
+    import signal
+
+    from hdfd_cli.errors import Terminated
+    from hdfd_cli.runtime import stop_if_terminated, terminate_gracefully
+
+    class SignalsOnCollection:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(1000):  # the handler runs here, and its raise is swallowed
+                pass
+
+    swallowed = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda info: swallowed.append(info.exc_type))
+    reached_after = False
+    with pytest.raises(Terminated), terminate_gracefully():
+        item = SignalsOnCollection()
+        del item
+        reached_after = True
+    assert reached_after and swallowed == [Terminated]
+    stop_if_terminated()  # cleared once the block is left: nothing pending

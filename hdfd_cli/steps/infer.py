@@ -64,6 +64,7 @@ from hdfd_cli.errors import HdfdError, IncompleteRunError, InputError
 from hdfd_cli.lock import writes_folder
 from hdfd_cli.methods.baselines import Method
 from hdfd_cli.methods.model import method_predict_with_optics
+from hdfd_cli.runtime import stop_if_terminated
 from hdfd_cli.steps import confidence as conf
 from hdfd_cli.steps import preview
 from hdfd_cli.steps import rectify as rig
@@ -707,6 +708,7 @@ def _run_pipeline(
             ):
                 collect_one()  # finished writes are reported at once, in order
             bar.update(len(batch))
+            stop_if_terminated()
         while pending:
             collect_one()
         if shared and done:

@@ -65,6 +65,7 @@ from hdfd_cli.models import build_model, predict
 from hdfd_cli.models.checkpoint import warm_start
 from hdfd_cli.models.inference import disparity_maps, forget_inference_model
 from hdfd_cli.models.names import ARCH_SPECS, TRAIN_PRECISIONS
+from hdfd_cli.runtime import stop_if_terminated
 from hdfd_cli.steps.metrics import image_errors, summarize
 from hdfd_cli.steps.patches import DISPARITY_KEY, EpochSampler, PatchDataset, TripletStore
 from hdfd_cli.steps.train_config import (
@@ -203,6 +204,7 @@ def train_one_epoch(run: TrainRun, loader: DataLoader, bar: Any) -> None:
     patches_per_step = config.batch_size * run.ctx.world_size
     tick = time.perf_counter()
     for batch in loader:
+        stop_if_terminated()
         lr = run.optimizer.param_groups[0]["lr"]
         loss, final_mae = train_step(run, batch)
         run.step += 1
