@@ -22,25 +22,28 @@ from pathlib import Path
 
 def slice_hours(run: Path, after_step: int, up_to_step: int) -> float:
     """Training hours of the step records of run/metrics.jsonl past ``after_step`` and not
-    past ``up_to_step`` (the step the saved checkpoint holds)."""
+    past ``up_to_step`` (the step the saved checkpoint holds). A record slower than a
+    quarter of the slice's median rate spans a pause (the process stopped with SIGSTOP
+    while a test suite ran) and counts at that quarter rate, not at its wall time."""
     config = json.loads((run / "config.json").read_text())["train"]
     per_record = config["log_every"] * config["batch_size"]
-    seconds = 0.0
     metrics = run / "metrics.jsonl"
     lines = metrics.read_text().splitlines() if metrics.is_file() else []
+    rates = []
     for line in lines:
         try:
             record = json.loads(line)
         except ValueError:
             continue
-        if record.get("kind") != "step" or record.get("step", 0) <= after_step:
-            continue
-        if record["step"] > up_to_step:
+        if record.get("kind") != "step" or not after_step < record.get("step", 0) <= up_to_step:
             continue
         rate = record.get("patches_per_s") or 0.0
         if rate > 0:
-            seconds += per_record / rate
-    return seconds / 3600.0
+            rates.append(rate)
+    if not rates:
+        return 0.0
+    floor = 0.25 * sorted(rates)[len(rates) // 2]
+    return sum(per_record / max(rate, floor) for rate in rates) / 3600.0
 
 
 def checkpoint_step(path: Path) -> int:
