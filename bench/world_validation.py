@@ -43,6 +43,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from hdfd_cli import io
+from hdfd_cli.choices import GUARD_MODES
 from hdfd_cli.steps import metrics
 
 FOCUS_PX = (12.0, 32.0, 52.0)
@@ -374,7 +375,7 @@ def main() -> None:
     ap.add_argument(
         "--guard-mode",
         action="append",
-        choices=("sgm", "pick"),
+        choices=GUARD_MODES,
         default=None,
         help="score each model in this guard mode (repeat; default: sgm)",
     )

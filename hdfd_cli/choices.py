@@ -34,6 +34,9 @@ AVERAGING_MODES: tuple[str, ...] = ("image", "pixel")
 """``evaluate --averaging``: per image then mean, or pooled over all pixels."""
 REPORT_FORMATS: tuple[str, ...] = ("table", "json", "csv", "markdown")
 """``evaluate --format``."""
+GUARD_MODES: tuple[str, ...] = ("sgm", "pick")
+"""``infer``/``evaluate --guard-mode``: how a hybrid's guard combines the network and the
+measurements (`hdfd_cli.methods.prior_sgm`, `hdfd_cli.methods.guard`)."""
 FIGURE_LAYOUTS: tuple[str, ...] = ("wide", "tall")
 """``evaluate --figure-layout``: one row per triplet, or one column per triplet."""
 LISTING_FORMATS: tuple[str, ...] = ("table", "json")

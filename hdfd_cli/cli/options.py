@@ -39,8 +39,8 @@ def guard_option(func):
     """--guard/--no-guard and --guard-mode (infer, evaluate)."""
     func = click.option(
         "--guard-mode",
-        type=click.Choice(["sgm", "pick"]),
-        default="sgm",
+        type=click.Choice(choices.GUARD_MODES),
+        default=choices.GUARD_MODES[0],
         show_default=True,
         help="How the guard combines network and measurements: sgm (one semi-global matching "
         "of the stereo and blur costs with the network as a soft prior) or pick (per pixel, "

@@ -123,7 +123,7 @@ class GuardResult:
 # ------------------------------------------------------------------ defocus alignment
 
 
-def _gray(rgb: np.ndarray) -> np.ndarray:
+def luma(rgb: np.ndarray) -> np.ndarray:
     """(H, W, 3) -> (H, W) float32 weighted sum of the channels (encoding kept)."""
     return (np.asarray(rgb, np.float32) @ np.float32(_LUMA)).astype(np.float32)  # type: ignore[operator, arg-type]  # numpy stubs: float32(sequence) is an array
 
@@ -133,7 +133,7 @@ def measure_shift_px(left: np.ndarray, defocus: np.ndarray) -> tuple[float, floa
     the peak is weak or beyond `MAX_SHIFT_PX` (nothing to trust)."""
     import cv2
 
-    a, b = (_gray(x).astype(np.float64) for x in (left, defocus))
+    a, b = (luma(x).astype(np.float64) for x in (left, defocus))
     window = cv2.createHanningWindow(a.shape[::-1], cv2.CV_64F)
     (dx, dy), response = cv2.phaseCorrelate(a, b, window)
     if response < 0.05 or max(abs(dx), abs(dy)) > MAX_SHIFT_PX:
@@ -186,7 +186,7 @@ def measure_exposure(left: np.ndarray, defocus: np.ndarray) -> tuple[float, floa
     from hdfd_cli.color import srgb_to_linear
 
     a, b = (
-        cv2.GaussianBlur(_gray(srgb_to_linear(np.clip(x, 0, 1))), (0, 0), 12)
+        cv2.GaussianBlur(luma(srgb_to_linear(np.clip(x, 0, 1))), (0, 0), 12)
         for x in (left, defocus)
     )
     usable = (a > 0.02) & (a < 0.9) & (b > 0.02) & (b < 0.95)
@@ -287,7 +287,7 @@ def stereo_costs(left: np.ndarray, right: np.ndarray, candidates: list[np.ndarra
 
     (Taking the best over the candidate ± 0.5 / 1 px was measured on the validation sets and
     changed nothing that mattered: Motorcycle +1 %, repetitive −1 %.)"""
-    a, b = _gray(left), _gray(right)
+    a, b = luma(left), luma(right)
     return np.stack(
         [
             _ncc_cost(a, _warp_right(b, np.nan_to_num(np.asarray(c, np.float32))), STEREO_WINDOW_PX)
@@ -321,7 +321,7 @@ def blur_costs(left: np.ndarray, defocus: np.ndarray) -> BlurCosts:
     def detail(x):
         return x - _box(x, BLUR_WINDOW_PX)
 
-    a, b = _half(_gray(left)), _half(_gray(defocus))
+    a, b = _half(luma(left)), _half(luma(defocus))
     b_detail = detail(b)
     energy = _box(detail(a) ** 2, BLUR_WINDOW_PX) + _box(b_detail**2, BLUR_WINDOW_PX) + 1e-5
     costs = []
@@ -369,7 +369,7 @@ def blur_agreement(
 def texture_energy(left: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Windowed mean squared gradient of the left image, (along x, any direction): (H, W)
     float32 each, encoded units² (stereo needs x-gradients; blur any)."""
-    gray = _gray(left)
+    gray = luma(left)
     gx = np.zeros_like(gray)
     gy = np.zeros_like(gray)
     gx[:, 1:-1] = 0.5 * (gray[:, 2:] - gray[:, :-2])
@@ -402,6 +402,8 @@ class Evidence:
     """What both guard modes measure before they combine (`measure_evidence`).
 
     Attributes:
+        range_px: the range SGBM searched: the network's own within the requested one
+            (`sgbm_range_px`).
         sgbm_px: float32 (H, W): SGBM's valid matches, background-filled elsewhere.
         valid: bool (H, W): SGBM's left-right consistent, unique matches.
         along_x, any_direction: float32 (H, W), `texture_energy` of the left view.
@@ -412,6 +414,7 @@ class Evidence:
         blur_used: the stated optics explain the blur (or nothing contradicts them).
     """
 
+    range_px: float
     sgbm_px: np.ndarray
     valid: np.ndarray
     along_x: np.ndarray
@@ -421,6 +424,12 @@ class Evidence:
     optics: np.ndarray | None
     agreement: float
     blur_used: bool
+
+    def stated_blur(self) -> tuple[BlurCosts, np.ndarray] | None:
+        """(blur costs, optics) when the stated optics explain the blur, else None."""
+        if self.blur_used and self.blur is not None and self.optics is not None:
+            return self.blur, self.optics
+        return None
 
 
 def measure_evidence(
@@ -450,7 +459,16 @@ def measure_evidence(
         agreement = stated_blur_agreement(blur, sgbm_px, network_px, confident, stated)
         blur_used = math.isnan(agreement) or agreement >= AGREEMENT_MIN
     return Evidence(
-        sgbm_px, valid, along_x, any_direction, confident, blur, stated, agreement, blur_used
+        range_px,
+        sgbm_px,
+        valid,
+        along_x,
+        any_direction,
+        confident,
+        blur,
+        stated,
+        agreement,
+        blur_used,
     )
 
 
@@ -483,10 +501,9 @@ def guard_disparity(
     informative = found.along_x > TEXTURE_MIN
     cost = stereo_costs(images["left"], images["right"], [sgbm_px, network_px])
     blur_per = None
-    if found.blur_used and found.blur is not None and found.optics is not None:
-        blur_per = blur_per_candidate(
-            found.blur, [sgbm_px, network_px], found.optics, sgbm_px.shape
-        )
+    if (stated := found.stated_blur()) is not None:
+        blur, optics_used = stated
+        blur_per = blur_per_candidate(blur, [sgbm_px, network_px], optics_used, sgbm_px.shape)
         cost = cost + BLUR_WEIGHT * blur_per
         informative = informative | (found.any_direction > TEXTURE_MIN)
     agreement, blur_used = found.agreement, found.blur_used

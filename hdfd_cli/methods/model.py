@@ -26,7 +26,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from hdfd_cli import io
+from hdfd_cli import choices, io
 from hdfd_cli.errors import CheckpointError, HdfdError, InputError
 from hdfd_cli.methods.baselines import Method, OpticsMethod
 from hdfd_cli.models.names import DEFAULT_MODEL as DEFAULT_MODEL
@@ -78,7 +78,7 @@ def resolve_device(device: str = "auto", local_rank: int | None = None):
     return resolved
 
 
-GUARD_MODES = ("sgm", "pick")
+GUARD_MODES = choices.GUARD_MODES
 """How the guard combines SGBM and the network (`ModelMethod.guard_mode`)."""
 
 
@@ -325,13 +325,13 @@ class ModelMethod:
         """The range the network searches on a batch: the requested one; without one, the
         default narrowed to the scenes' own range on large images
         (`hdfd_cli.search_range.network_range_px`, the largest over the batch)."""
-        from hdfd_cli.search_range import network_range_px
+        from hdfd_cli.search_range import NETWORK_MIN_RANGE_PX, network_range_px
 
         width_px = batch[0][self.inputs[0]].shape[1]
         range_px = searched_range_px(self.search_range_px, width_px)
         if self.search_range_px is not None or not {"left", "right"} <= set(self.inputs):
             return range_px
-        if network_range_px(range_px, 0.0) == range_px:  # nothing to narrow at this width
+        if range_px <= NETWORK_MIN_RANGE_PX:  # nothing to narrow at this width
             return range_px
         from hdfd_cli.sgbm import scene_range_px
 

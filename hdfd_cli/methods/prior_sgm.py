@@ -28,7 +28,8 @@ every procedural set; β 0.2 the reverse), conflicts at 3 px, margin 0.1 (2–3 
 0–0.25 changed the means by < 5 %).
 
 Costs: the volume is (H, W, D) float32 twice (cost and aggregate): ~0.5 GiB at 960×540 with
-D = 112, ~3.5 GiB at 1920×1080 with D = 212; 3–5 s at 960×540 on one EPYC core.
+D = 112, ~3.5 GiB at 1920×1080 with D = 212; 2.2 s at 960×540 on an idle EPYC core
+(3–5 s beside a training).
 """
 
 from __future__ import annotations
@@ -110,9 +111,10 @@ def add_prior(
 
 
 def volume_gib(size_hw: tuple[int, int], network_px: np.ndarray, range_px: float) -> float:
-    """Peak memory of `prior_sgm_disparity`'s volumes for an image, GiB: the cost and its
-    aggregate (float32, (H, W, D)) and the census costs (uint8) with their float copy, D
-    from the network's own range (`guard.sgbm_range_px`)."""
+    """Memory of `prior_sgm_disparity`'s volumes for an image, GiB, an upper bound: 13 bytes
+    per pixel and hypothesis, for the cost, its aggregate and the blur term (float32) and the
+    census (uint8), though not all four are held at once; D from the network's own range
+    (`guard.sgbm_range_px`)."""
     h, w = size_hw
     num_disp = int(math.floor(sgbm_range_px(np.nan_to_num(network_px), range_px))) + 2
     return h * w * num_disp * (2 * 4 + 1 + 4) / 2**30
@@ -143,26 +145,23 @@ def prior_sgm_disparity(
 
     network_px = np.nan_to_num(np.asarray(network_px, np.float32))
     found = measure_evidence(images, optics, network_px, range_px)
-    range_px = sgbm_range_px(network_px, range_px)
-    blur_used, optics = found.blur_used, found.optics
+    stated = found.stated_blur()
     config = ClassicalConfig()
-    stated = np.full(2, np.nan, np.float32) if optics is None or not blur_used else optics
-    num_disp = int(math.floor(range_px)) + 2
-    cost, _ = cost_volume({**images, OPTICS_KEY: np.asarray(stated, np.float32)}, num_disp, config)
+    volume_optics = stated[1] if stated is not None else np.full(2, np.nan, np.float32)
+    num_disp = int(math.floor(found.range_px)) + 2
+    cost, _ = cost_volume({**images, OPTICS_KEY: volume_optics}, num_disp, config)
     add_prior(cost, network_px)
     matched, reliable = match(cost, images["left"], config)
     del cost
     out = _median(fill_holes_background(matched, reliable))
-    out, picked = _resolve_conflicts(
-        images, out, network_px, optics if blur_used else None, found.blur
-    )
+    out, picked = _resolve_conflicts(images, out, network_px, stated)
     return PriorSGMResult(
         out,
         float(reliable.mean()),
         float(picked.mean()),
         float(found.valid.mean()),
         found.agreement,
-        blur_used,
+        found.blur_used,
     )
 
 
@@ -176,15 +175,16 @@ def _resolve_conflicts(
     images: dict[str, np.ndarray],
     matched_px: np.ndarray,
     network_px: np.ndarray,
-    optics: np.ndarray | None,
-    blur: BlurCosts | None,
+    stated: tuple[BlurCosts, np.ndarray] | None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Where the matched map and the network differ by more than `CONFLICT_PX`, the one
-    whose stereo (+ blur, with optics) evidence is better by `CONFLICT_MARGIN` (the network
-    must win clearly; 5×5 majority). Returns (disparity px, the pixels the network won)."""
+    whose stereo (+ blur, with ``stated`` = `guard.Evidence.stated_blur`) evidence is better
+    by `CONFLICT_MARGIN` (the network must win clearly; 5×5 majority). Returns (disparity
+    px, the pixels the network won)."""
     candidates = [matched_px, network_px]
     cost = stereo_costs(images["left"], images["right"], candidates)
-    if optics is not None and blur is not None:
+    if stated is not None:
+        blur, optics = stated
         cost = cost + BLUR_WEIGHT * blur_per_candidate(blur, candidates, optics, matched_px.shape)
     better = (np.abs(matched_px - network_px) > CONFLICT_PX) & (cost[1] + CONFLICT_MARGIN < cost[0])
     picked = majority_5x5(better)

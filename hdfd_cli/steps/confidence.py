@@ -56,12 +56,6 @@ WINDOW_PX = 7
 TEXTURE_NOISE = 0.01
 OCCLUSION_MARGIN_PX = 1.0
 SGBM_AGREEMENT_PX = 1.0
-_LUMA = np.array([0.299, 0.587, 0.114], np.float32)
-
-
-def _luma(rgb: np.ndarray) -> np.ndarray:
-    """(H, W, 3) float in [0, 1] -> (H, W) float32."""
-    return np.ascontiguousarray(np.asarray(rgb, np.float32) @ _LUMA)
 
 
 def visibility(disparity_px: np.ndarray) -> np.ndarray:
@@ -90,10 +84,12 @@ def texture_weight(left: np.ndarray) -> np.ndarray:
     """T of the module doc: float32 (H, W) in [0, 1) from the left view (H, W, 3) in [0, 1]."""
     import cv2
 
-    luma = _luma(left)
+    from hdfd_cli.methods.guard import luma
+
+    grey = luma(left)
     size = (WINDOW_PX, WINDOW_PX)
-    mean = cv2.boxFilter(luma, -1, size, borderType=cv2.BORDER_REPLICATE)
-    square = cv2.boxFilter(luma * luma, -1, size, borderType=cv2.BORDER_REPLICATE)
+    mean = cv2.boxFilter(grey, -1, size, borderType=cv2.BORDER_REPLICATE)
+    square = cv2.boxFilter(grey * grey, -1, size, borderType=cv2.BORDER_REPLICATE)
     variance = np.maximum(square - mean * mean, 0.0)
     return (variance / (variance + TEXTURE_NOISE**2)).astype(np.float32)
 
@@ -249,13 +245,10 @@ def ply_vertex_count(path: Path) -> int:
     raise FormatError(f"{path}: no vertex count in the PLY header")
 
 
-def sidecar_threshold(sidecar: Path) -> float:
-    """The ``min_confidence`` a triplet's ``points.ply`` was filtered with (0.0: not
+def threshold_of(sidecar: dict[str, Any] | None) -> float:
+    """The ``min_confidence`` a parsed sidecar's ``points.ply`` was filtered with (0.0: not
     filtered, no point cloud, a sidecar from before the option, or none)."""
-    import json
-
     try:
-        written = json.loads(sidecar.read_text(encoding="utf-8"))
-        return float(written["outputs"]["points_ply"].get("min_confidence", 0.0))
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return float(sidecar["outputs"]["points_ply"].get("min_confidence", 0.0))
+    except (KeyError, TypeError, AttributeError, ValueError):
         return 0.0

@@ -213,16 +213,27 @@ def prepare_output_folder(out: Path) -> Path:
     return out
 
 
+def read_sidecar(folder: Path) -> dict[str, Any] | None:
+    """A triplet's parsed ``disparity.json`` (written last: the outputs are complete), or
+    None when it is missing, unreadable or not a JSON object."""
+    try:
+        sidecar = io.read_json(folder / SIDECAR)
+    except (HdfdError, OSError):
+        return None
+    return sidecar if isinstance(sidecar, dict) else None
+
+
 def done_by(folder: Path) -> dict[str, Any] | None:
     """The method (its ``describe()``) that completed a triplet's outputs, or None.
 
     Outputs are complete when the sidecar, written last, exists; it names the method that
     wrote them (checkpoint hash, precision, device...). A missing or unreadable sidecar: None.
     """
-    try:
-        written_by = io.read_json(folder / SIDECAR).get("model")
-    except (HdfdError, OSError, AttributeError):
-        return None
+    return _written_by(read_sidecar(folder))
+
+
+def _written_by(sidecar: dict[str, Any] | None) -> dict[str, Any] | None:
+    written_by = sidecar.get("model") if sidecar is not None else None
     return written_by if isinstance(written_by, dict) else None
 
 
@@ -535,7 +546,8 @@ def _not_done(triplets, folders, method: dict[str, Any], config: InferConfig, re
     outputs (or a run without ``--depth``/``--legend``/``--legend-inside``/``--confidence``)
     are redone.
     """
-    previous = {t: None if config.overwrite else done_by(folders[t]) for t in triplets}
+    sidecars = {t: None if config.overwrite else read_sidecar(folders[t]) for t in triplets}
+    previous = {t: _written_by(sidecar) for t, sidecar in sidecars.items()}
     wanted = json.loads(json.dumps(method))
     threshold = config.confidence_threshold or 0.0  # of points.ply, with depth
     finished = {
@@ -543,8 +555,8 @@ def _not_done(triplets, folders, method: dict[str, Any], config: InferConfig, re
         for t in triplets
         if previous[t] == wanted
         and all((folders[t] / f).is_file() for f in config.outputs)
-        and preview.sidecar_legend_inside(folders[t] / SIDECAR) == config.legend_inside
-        and (not config.depth or conf.sidecar_threshold(folders[t] / SIDECAR) == threshold)
+        and preview.legend_inside_of(sidecars[t]) == config.legend_inside
+        and (not config.depth or conf.threshold_of(sidecars[t]) == threshold)
     }
     if finished:
         logger.info(

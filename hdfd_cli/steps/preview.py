@@ -9,8 +9,8 @@ rerun asking for the other redoes the preview.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -37,11 +37,10 @@ def write_preview(
     return io.write_png(path, picture, compress)
 
 
-def sidecar_legend_inside(sidecar: Path) -> bool:
-    """Whether the preview a sidecar describes has its colour bar inside (a sidecar from
-    before the option, or none: False)."""
+def legend_inside_of(sidecar: dict[str, Any] | None) -> bool:
+    """Whether the preview a parsed sidecar describes has its colour bar inside (a sidecar
+    from before the option, or none: False)."""
     try:
-        written = json.loads(sidecar.read_text(encoding="utf-8"))
-        return bool(written["outputs"]["preview"].get("legend_inside", False))
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return bool(sidecar["outputs"]["preview"].get("legend_inside", False))
+    except (KeyError, TypeError, AttributeError):
         return False
