@@ -32,6 +32,8 @@
 # same sets plus `world` scenes (photographic textures, a ground plane, weak texture,
 # synth --scene-preset world), three of them with small (Lytro-like, <= 16 px) disparities,
 # camera effects on 40 % of the patches; its state lives in examples/hybrid/state4/.
+# Stage 5 (`make stage5`) continues stage 4's finished weights: a second cosine cycle at half
+# the rate, camera effects on 50 % of the patches; its state lives in examples/hybrid/state5/.
 #
 # Every target is a file written at the end of its step (a synth manifest, result.json, a
 # table), so an interrupted make continues; training resumes from last.pt (--resume, exact).
@@ -124,50 +126,54 @@ endef
 $(eval $(call TRAIN_RULE,$(RUN1),$(STAGE1_ARGS),$(MANIFESTS),$(STEPS1)))
 $(eval $(call TRAIN_RULE,$(RUN),$(STAGE2_ARGS),$(MANIFESTS) $(RUN1)/result.json,$(STEPS2)))
 
-# --- stage 3: the shipped weights, continued with real-camera effects ----------------------
+# --- stages 3-5: the weights continued on world-like data, in resumable slices -----------
+# $(call CONTINUE_RULE,N,RUN,STATE,DATA NAMES,MANIFESTS,ARGS): `make stageN` runs one slice
+# (restoring the committed STATE into an empty RUN first), `make stageN-save` copies the run's
+# resumable state back to STATE (commit it).
+define CONTINUE_RULE
+.PHONY: stage$(1) stage$(1)-save
+stage$(1): $(5)
+	mkdir -p $(2)
+	test -f $(2)/last.pt || ! test -f $(3)/last.pt || cp $(3)/last.pt $(3)/config.json $(2)/
+	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS)) $(HDFD) --quiet train \
+	    $(foreach n,$(4),$(DATA)/$(n)/train) --out $(2) $(6) \
+	    $$$$(test -f $(2)/last.pt && echo --resume) --json > $(2).slice.json
+stage$(1)-save:
+	$(PY) $(ROOT)/examples/hybrid/save_state.py --run $(2) --state $(3)
+endef
+CONTINUE_ARGS := --arch hybrid --preset base --patch 256x128 --stride 64 --batch-size $(BATCH) \
+    --weight-decay 0 --lr-schedule cosine --workers 0 --holdout 30 --val-limit 30 \
+    --scale-aug 0.5:1 --save-every 100 --warmup-steps 100 --precision fp32
+
+# Stage 3: the shipped stage-2 weights with real-camera effects on 30 % of the patches.
 RUN3 := $(OUT)/runs/hybrid-world
 STATE := $(ROOT)/examples/hybrid/state
 STEPS3 ?= 20000
 MINUTES3 ?= 40
-STAGE3_ARGS := --arch hybrid --preset base --patch 256x128 --stride 64 --batch-size $(BATCH) \
-    --weight-decay 0 --lr-schedule cosine --workers 0 --holdout 30 --val-limit 30 \
-    --scale-aug 0.5:1 --save-every 100 --steps $(STEPS3) --lr 3e-4 --warmup-steps 100 --seed 2 \
-    --camera-effects 0.3 --precision fp32 --init-from $(PRETRAINED)/hybrid.safetensors \
-    --max-minutes $(MINUTES3)
+STAGE3_ARGS := $(CONTINUE_ARGS) --steps $(STEPS3) --lr 3e-4 --seed 2 --camera-effects 0.3 \
+    --init-from $(PRETRAINED)/hybrid.safetensors --max-minutes $(MINUTES3)
+$(eval $(call CONTINUE_RULE,3,$(RUN3),$(STATE),$(WORLD_NAMES),$(WORLD_MANIFESTS),$(STAGE3_ARGS)))
 
-.PHONY: stage3 stage3-save
-stage3: $(WORLD_MANIFESTS)
-	mkdir -p $(RUN3)
-	test -f $(RUN3)/last.pt || ! test -f $(STATE)/last.pt || cp $(STATE)/last.pt $(STATE)/config.json $(RUN3)/
-	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS)) $(HDFD) --quiet train \
-	    $(foreach n,$(WORLD_NAMES),$(DATA)/$(n)/train) --out $(RUN3) $(STAGE3_ARGS) \
-	    $$(test -f $(RUN3)/last.pt && echo --resume) --json > $(RUN3).slice.json
-
-# Keep the run's resumable state in the repository (commit examples/hybrid/state/).
-stage3-save:
-	$(PY) $(ROOT)/examples/hybrid/save_state.py --run $(RUN3) --state $(STATE)
-
-# --- stage 4: stage 3's weights on photographic textures too -----------------------------
+# Stage 4: stage 3's weights on photographic textures too.
 RUN4 := $(OUT)/runs/hybrid-photo
 STATE4 := $(ROOT)/examples/hybrid/state4
 INIT4 ?= $(STATE)/last.pt
 STEPS4 ?= 20000
 MINUTES4 ?= 40
-STAGE4_ARGS := --arch hybrid --preset base --patch 256x128 --stride 64 --batch-size $(BATCH) \
-    --weight-decay 0 --lr-schedule cosine --workers 0 --holdout 30 --val-limit 30 \
-    --scale-aug 0.5:1 --save-every 100 --steps $(STEPS4) --lr 2e-4 --warmup-steps 100 --seed 4 \
-    --camera-effects 0.4 --precision fp32 --init-from $(INIT4) --max-minutes $(MINUTES4)
+STAGE4_ARGS := $(CONTINUE_ARGS) --steps $(STEPS4) --lr 2e-4 --seed 4 --camera-effects 0.4 \
+    --init-from $(INIT4) --max-minutes $(MINUTES4)
+$(eval $(call CONTINUE_RULE,4,$(RUN4),$(STATE4),$(PHOTO_NAMES),$(PHOTO_MANIFESTS),$(STAGE4_ARGS)))
 
-.PHONY: stage4 stage4-save
-stage4: $(PHOTO_MANIFESTS)
-	mkdir -p $(RUN4)
-	test -f $(RUN4)/last.pt || ! test -f $(STATE4)/last.pt || cp $(STATE4)/last.pt $(STATE4)/config.json $(RUN4)/
-	$(if $(THREADS),OMP_NUM_THREADS=$(THREADS)) $(HDFD) --quiet train \
-	    $(foreach n,$(PHOTO_NAMES),$(DATA)/$(n)/train) --out $(RUN4) $(STAGE4_ARGS) \
-	    $$(test -f $(RUN4)/last.pt && echo --resume) --json > $(RUN4).slice.json
-
-stage4-save:
-	$(PY) $(ROOT)/examples/hybrid/save_state.py --run $(RUN4) --state $(STATE4)
+# Stage 5: stage 4's finished weights (step 20000), a second cosine cycle at half its rate on
+# the same data, camera effects on half the patches.
+RUN5 := $(OUT)/runs/hybrid-photo5
+STATE5 := $(ROOT)/examples/hybrid/state5
+INIT5 ?= $(STATE4)/last.pt
+STEPS5 ?= 20000
+MINUTES5 ?= 40
+STAGE5_ARGS := $(CONTINUE_ARGS) --steps $(STEPS5) --lr 1e-4 --seed 5 --camera-effects 0.5 \
+    --init-from $(INIT5) --max-minutes $(MINUTES5)
+$(eval $(call CONTINUE_RULE,5,$(RUN5),$(STATE5),$(PHOTO_NAMES),$(PHOTO_MANIFESTS),$(STAGE5_ARGS)))
 
 # --- evaluation on fresh seeds (never used in training or for choosing best.pt) -----------
 # big: the issue's 960x540 set (max disparity 120, seed 3); table1: the CPU-scale Table 1
