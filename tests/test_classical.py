@@ -148,3 +148,90 @@ def test_cli_evaluate_and_infer(triplet_set, tmp_path):
         "source": "meta.json",
         "confidence": None,
     }
+
+
+# ----------------------------------------------------------------- the volume passes, exactly
+
+
+def _reference_sgm(cost: np.ndarray, grey255: np.ndarray, config: ClassicalConfig) -> np.ndarray:
+    """SGM written pixel by pixel (Hirschmüller's recursion, the module's edge rules): a path
+    whose predecessor x − dx falls off the image steps from (y − dy, x); one without a
+    previous row or column starts at its cost."""
+    from hdfd_cli.methods.classical import _edge_p2
+
+    h, w, num = cost.shape
+    dirs = [(0, 1), (0, -1), (1, 0), (-1, 0)]
+    if config.paths == 8:
+        dirs += [(1, 1), (1, -1), (-1, 1), (-1, -1)]
+    total = np.zeros_like(cost, dtype=np.float64)
+    for dy, dx in dirs:
+        p2 = _edge_p2(grey255, dy, dx, config)
+        path = np.zeros_like(cost)
+        ys = range(h) if dy >= 0 else range(h - 1, -1, -1)
+        xs = range(w) if dx >= 0 else range(w - 1, -1, -1)
+        for y in ys:
+            for x in xs:
+                py, px = y - dy, x - dx
+                if dy != 0 and not 0 <= px < w:
+                    px = x
+                if not (0 <= py < h and 0 <= px < w):
+                    path[y, x] = cost[y, x]
+                    continue
+                prev = path[py, px].astype(np.float64)
+                best = prev.min()
+                step = np.minimum(prev, best + p2[y, x])
+                step[1:] = np.minimum(step[1:], prev[:-1] + config.p1)
+                step[:-1] = np.minimum(step[:-1], prev[1:] + config.p1)
+                path[y, x] = cost[y, x] + step - best
+        total += path
+    return total
+
+
+@pytest.mark.parametrize("paths", [4, 8])
+def test_aggregate_matches_a_pixel_by_pixel_sgm(paths):
+    from hdfd_cli.methods.classical import aggregate, grey
+
+    rng = np.random.default_rng(5)
+    cost = rng.random((6, 9, 7), dtype=np.float32)
+    left = rng.random((6, 9, 3), dtype=np.float32)
+    config = ClassicalConfig(paths=paths)
+    expected = _reference_sgm(cost, grey(left) * np.float32(255.0), config)
+    np.testing.assert_allclose(aggregate(cost, left, config), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_right_disparity_is_the_argmin_along_each_diagonal():
+    from hdfd_cli.methods.classical import right_disparity
+
+    rng = np.random.default_rng(6)
+    h, w, num = 70, 11, 6  # more rows than a band, D > the last columns' valid hypotheses
+    volume = rng.integers(0, 4, (h, w, num)).astype(np.float32)  # many ties: the smallest d wins
+    expected = np.zeros((h, w), np.int64)
+    for y in range(h):
+        for xr in range(w):
+            costs = [volume[y, xr + d, d] for d in range(num) if xr + d < w]
+            expected[y, xr] = int(np.argmin(costs))
+    np.testing.assert_array_equal(right_disparity(volume), expected)
+
+
+def test_blur_cost_is_added_with_its_weight_interpolated_in_radius():
+    from hdfd_cli.methods import classical as C
+
+    rng = np.random.default_rng(7)
+    left = _texture(rng, 40, 50)
+    defocus = _disk_defocus(left, 2.0)
+    weight = rng.random((40, 50), dtype=np.float32)
+    config = ClassicalConfig()
+    base = rng.random((40, 50, 9), dtype=np.float32)
+    cost = base.copy()
+    C.add_blur_cost(cost, left, defocus, weight, 3.0, 0.4, config)
+    lin = lambda im: C.grey(srgb_to_linear(im))  # noqa: E731
+    radii = C.blur_radii(0.4 * 5.0, config.radius_step_px)
+    levels = C.normalise_levels(
+        C.blur_cost_levels(lin(left), lin(defocus), radii, config.ncc_px, config.shift_px),
+        config.blur_floor,
+    )
+    for d in range(9):
+        r = 0.4 * abs(d - 3.0) / config.radius_step_px
+        i = min(int(r), len(radii) - 2)
+        blur = levels[..., i] * (i + 1 - r) + levels[..., i + 1] * (r - i)
+        np.testing.assert_allclose(cost[..., d], base[..., d] + weight * blur, atol=2e-6)

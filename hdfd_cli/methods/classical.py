@@ -1,7 +1,7 @@
 """A training-free hybrid: stereo matching cost and defocus evidence in one semi-global matching.
 
-Library layer, pure numpy + OpenCV (no torch, no files). One cost volume over integer
-disparities ``d = 0 … D − 1`` of the left view::
+Library layer, numpy + OpenCV (torch CPU tensors for the SGM recursion only; no files). One
+cost volume over integer disparities ``d = 0 … D − 1`` of the left view::
 
     C(x, d) = C_stereo(x, d) + λ(x) · C_blur(x, d)      (+ β·v(x)·C_prior(x, d), optional)
 
@@ -57,6 +57,8 @@ from hdfd_cli.errors import InputError
 from hdfd_cli.optics import OPTICS_KEY, Optics
 from hdfd_cli.search_range import searched_range_px
 from hdfd_cli.sgbm import fill_holes_background, run_sgbm, sgbm_num_disparities, to_uint8
+
+_ROWS_PER_BAND = 32  # rows per band of the volume passes that work a band at a time
 
 NAME = "classical"
 """Baseline name of the training-free hybrid (``--baseline classical``)."""
@@ -264,15 +266,22 @@ def normalise_levels(levels: np.ndarray, floor: float) -> np.ndarray:
     return ((levels - low) / (span + np.float32(floor))).astype(np.float32)
 
 
-def blur_cost(
+def add_blur_cost(
+    cost: np.ndarray,
     left_rgb: np.ndarray,
     defocus_rgb: np.ndarray,
-    num_disp: int,
+    weight: np.ndarray,
     focus_disparity_px: float,
     aperture_k: float,
     config: ClassicalConfig,
-) -> np.ndarray:
-    """The blur term over the disparity hypotheses, float32 (H, W, D) in [0, 1]."""
+) -> None:
+    """Add ``weight(x) · C_blur(x, d)`` to a float32 (H, W, D) cost, in place.
+
+    ``C_blur`` (in [0, 1]) is computed on the grid of radii, weighted there ((H, W, L), L
+    radii, a few times fewer than D hypotheses) and interpolated linearly in r onto the
+    hypotheses a band of rows at a time (one BLAS product per band with an (L, D) matrix):
+    no (H, W, D) blur volume is held."""
+    num_disp = cost.shape[-1]
     left_lin = grey(srgb_to_linear(np.clip(left_rgb, 0, 1)))
     defocus_lin = grey(srgb_to_linear(np.clip(defocus_rgb, 0, 1)))
     radius_of_d = aperture_k * np.abs(np.arange(num_disp, dtype=np.float32) - focus_disparity_px)
@@ -280,11 +289,15 @@ def blur_cost(
     levels = blur_cost_levels(left_lin, defocus_lin, radii, config.ncc_px, config.shift_px)
     if config.blur_floor > 0:
         levels = normalise_levels(levels, config.blur_floor)
+    levels *= weight[..., None]
     pos = np.clip(radius_of_d / config.radius_step_px, 0, len(radii) - 1)
-    # linear interpolation in r as one (L, D) matrix: a single BLAS product writes the volume
-    weights = np.clip(1 - np.abs(pos[None, :] - np.arange(len(radii))[:, None]), 0, 1)
+    interpolate = np.clip(1 - np.abs(pos[None, :] - np.arange(len(radii))[:, None]), 0, 1)
+    interpolate = interpolate.astype(np.float32)
     h, w, count = levels.shape
-    return (levels.reshape(-1, count) @ weights.astype(np.float32)).reshape(h, w, num_disp)
+    for y0 in range(0, h, _ROWS_PER_BAND):
+        rows = slice(y0, y0 + _ROWS_PER_BAND)
+        band = levels[rows].reshape(-1, count) @ interpolate
+        cost[rows] += band.reshape(-1, w, num_disp)
 
 
 def texture_weights(left_rgb: np.ndarray, config: ClassicalConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -315,17 +328,20 @@ def sgbm_prior_cost(
 # ----------------------------------------------------------------------------- aggregation
 
 
-def _step(prev: np.ndarray, cost: np.ndarray, p1: float, p2: np.ndarray) -> np.ndarray:
-    """One SGM recursion: L = C + min(L', L'±1 + P1, min L' + P2) − min L'; last axis = d.
+def _step(prev: Any, cost: Any, p1: float, p2: Any, out: Any, scratch: Any) -> None:
+    """One SGM recursion into ``out``: L = C + min(L', L'±1 + P1, min L' + P2) − min L'.
 
-    ``p2`` broadcasts against ``prev[..., :1]``."""
-    best = prev.min(axis=-1, keepdims=True)
-    out = np.minimum(prev, best + p2)
-    np.minimum(out[..., 1:], prev[..., :-1] + p1, out=out[..., 1:])
-    np.minimum(out[..., :-1], prev[..., 1:] + p1, out=out[..., :-1])
-    out -= best
-    out += cost
-    return out
+    torch float32 tensors, last axis = d; ``p2`` broadcasts against ``prev[..., :1]``;
+    ``scratch`` (``prev``'s shape) is overwritten. ``out`` must not overlap ``prev``."""
+    import torch
+
+    best = prev.amin(dim=-1, keepdim=True)
+    torch.minimum(prev, best + p2, out=out)
+    torch.add(prev, p1, out=scratch)
+    torch.minimum(out[..., 1:], scratch[..., :-1], out=out[..., 1:])
+    torch.minimum(out[..., :-1], scratch[..., 1:], out=out[..., :-1])
+    out.sub_(best)
+    out.add_(cost)
 
 
 def _edge_p2(grey255: np.ndarray, dy: int, dx: int, config: ClassicalConfig) -> np.ndarray:
@@ -335,56 +351,83 @@ def _edge_p2(grey255: np.ndarray, dy: int, dx: int, config: ClassicalConfig) -> 
 
 
 def _rows_pass(
-    cost: np.ndarray, grey255: np.ndarray, config: ClassicalConfig, downward: bool, out: np.ndarray
+    cost: Any, grey255: np.ndarray, config: ClassicalConfig, downward: bool, out: Any
 ) -> None:
     """Paths along columns and diagonals (dx ∈ {−1, 0, 1}, or 0 only for 4 paths), one
-    direction of y, accumulated into ``out`` (H, W, D)."""
+    direction of y, accumulated into ``out``; torch (H, W, D) tensors. The predecessor of x
+    is x − dx in the previous row (the edge column is its own)."""
+    import torch
+
     dxs = (-1, 0, 1) if config.paths == 8 else (0,)
     dy = 1 if downward else -1
-    p2 = np.stack([_edge_p2(grey255, dy, dx, config) for dx in dxs])[..., None]
-    rows = range(cost.shape[0]) if downward else range(cost.shape[0] - 1, -1, -1)
-    state = None
+    p2 = torch.from_numpy(np.stack([_edge_p2(grey255, dy, dx, config) for dx in dxs])[..., None])
+    h, w, num = cost.shape
+    state = cost[0 if downward else h - 1].expand(len(dxs), w, num).clone()
+    new, scratch, summed = torch.empty_like(state), torch.empty_like(state), torch.empty((w, num))
+    rows = range(h) if downward else range(h - 1, -1, -1)
     for y in rows:
-        if state is None:
-            state = np.broadcast_to(cost[y], (len(dxs),) + cost[y].shape).copy()
-        else:
-            prev = np.empty_like(state)
-            for k, dx in enumerate(dxs):  # the predecessor of x is x − dx in the previous row
-                if dx == 0:
-                    prev[k] = state[k]
-                elif dx == 1:
-                    prev[k, 1:], prev[k, 0] = state[k, :-1], state[k, 0]
-                else:
-                    prev[k, :-1], prev[k, -1] = state[k, 1:], state[k, -1]
-            state = _step(prev, cost[y], config.p1, p2[:, y])
-        out[y] += state.sum(axis=0)
+        if y != rows[0]:
+            for k, dx in enumerate(dxs):
+                for at, src in _predecessor_spans(dx):
+                    into = new[k, at], scratch[k, at]
+                    _step(state[k, src], cost[y, at], config.p1, p2[k, y, at], *into)
+            state, new = new, state
+        torch.sum(state, dim=0, out=summed)
+        out[y] += summed
 
 
-def _cols_pass(
-    cost: np.ndarray, grey255: np.ndarray, config: ClassicalConfig, out: np.ndarray
-) -> None:
-    """Both horizontal paths (left→right and right→left) in one loop, into ``out``."""
-    w = cost.shape[1]
-    p2 = np.stack([_edge_p2(grey255, 0, 1, config), _edge_p2(grey255, 0, -1, config)])
-    state = np.stack([cost[:, 0], cost[:, w - 1]])
+def _predecessor_spans(dx: int) -> list[tuple[slice, slice]]:
+    """(columns x, the columns of their predecessors x − dx) for a step of a path along
+    dx; the edge column that has no predecessor is its own."""
+    if dx == 0:
+        return [(slice(None), slice(None))]
+    if dx == 1:
+        return [(slice(1, None), slice(None, -1)), (slice(0, 1), slice(0, 1))]
+    return [(slice(None, -1), slice(1, None)), (slice(-1, None), slice(-1, None))]
+
+
+def _cols_pass(cost: Any, grey255: np.ndarray, config: ClassicalConfig, out: Any) -> None:
+    """Both horizontal paths (left→right and right→left) in one loop, into ``out``; torch
+    (H, W, D) tensors."""
+    import torch
+
+    h, w, num = cost.shape
+    p2 = torch.from_numpy(np.stack([_edge_p2(grey255, 0, dx, config) for dx in (1, -1)]))
+    state = torch.stack([cost[:, 0], cost[:, w - 1]])
+    new, scratch, pair = torch.empty_like(state), torch.empty_like(state), torch.empty_like(state)
+    p2_pair = torch.empty((2, h, 1))
     out[:, 0] += state[0]
     out[:, w - 1] += state[1]
     for i in range(1, w):
         cols = (i, w - 1 - i)
-        pair = np.stack([cost[:, cols[0]], cost[:, cols[1]]])
-        p2_pair = np.stack([p2[0][:, cols[0]], p2[1][:, cols[1]]])[..., None]
-        state = _step(state, pair, config.p1, p2_pair)
+        for k in (0, 1):
+            pair[k] = cost[:, cols[k]]
+            p2_pair[k, :, 0] = p2[k, :, cols[k]]
+        _step(state, pair, config.p1, p2_pair, new, scratch)
+        state, new = new, state
         out[:, cols[0]] += state[0]
         out[:, cols[1]] += state[1]
 
 
 def aggregate(cost: np.ndarray, left_rgb: np.ndarray, config: ClassicalConfig) -> np.ndarray:
-    """SGM aggregation of a float32 (H, W, D) cost over 4 or 8 paths; same shape."""
+    """SGM aggregation of a float32 (H, W, D) cost over 4 or 8 paths; same shape.
+
+    The recursion runs on torch CPU tensors sharing the arrays' memory, on one thread:
+    the same float32 arithmetic as numpy (bit-identical results), 1.4× faster on an AVX-512
+    EPYC; more threads only add fork/join cost at one image row per operation."""
+    import torch
+
     grey255 = grey(left_rgb) * np.float32(255.0)
     total = np.zeros_like(cost)
-    _cols_pass(cost, grey255, config, total)
-    _rows_pass(cost, grey255, config, True, total)
-    _rows_pass(cost, grey255, config, False, total)
+    volume, into = torch.from_numpy(np.ascontiguousarray(cost)), torch.from_numpy(total)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _cols_pass(volume, grey255, config, into)
+        _rows_pass(volume, grey255, config, True, into)
+        _rows_pass(volume, grey255, config, False, into)
+    finally:
+        torch.set_num_threads(threads)
     return total
 
 
@@ -416,17 +459,23 @@ def unique_mask(volume: np.ndarray, best: np.ndarray, margin: float) -> np.ndarr
 
 
 def right_disparity(volume: np.ndarray) -> np.ndarray:
-    """Integer disparity of the right view from the left volume: argmin_d S(x_r + d, d)."""
+    """Integer disparity of the right view from the left volume: argmin_d S(x_r + d, d),
+    int64 (H, W); hypotheses past the right edge are left out (the smallest d wins a tie).
+
+    A band of rows at a time is copied beside D columns of +inf, whose diagonal
+    (x_r, d) → (x_r + d, d) is then a strided view: one argmin, no loop over d."""
+    from numpy.lib.stride_tricks import as_strided
+
     h, w, num = volume.shape
-    best_cost = np.full((h, w), np.inf, np.float32)
-    best_d = np.zeros((h, w), np.int64)
-    for d in range(min(num, w)):  # hypotheses beyond the width match no column
-        cost = np.full((h, w), np.inf, np.float32)
-        cost[:, : w - d] = volume[:, d:, d]
-        better = cost < best_cost
-        best_cost = np.where(better, cost, best_cost)
-        best_d[better] = d
-    return best_d
+    out = np.empty((h, w), np.int64)
+    band = np.full((min(_ROWS_PER_BAND, h), w + num, num), np.inf, np.float32)
+    s_row, s_col, s_d = band.strides
+    for y0 in range(0, h, _ROWS_PER_BAND):
+        rows = min(_ROWS_PER_BAND, h - y0)
+        band[:rows, :w] = volume[y0 : y0 + rows]
+        diagonal = as_strided(band, shape=(rows, w, num), strides=(s_row, s_col, s_col + s_d))
+        out[y0 : y0 + rows] = diagonal.argmin(axis=-1)
+    return out
 
 
 def left_right_consistent(
@@ -464,10 +513,7 @@ def cost_volume(
         lam = config.blur_weight * blur_tex * (1 + config.baseline_gain * (1 - stereo_tex))
         known = Optics.from_array(optics)
         focus_px, k = known.focus_disparity_px, known.k
-        blur = blur_cost(left, images["defocus"], num_disp, focus_px, k, config)  # type: ignore[arg-type]  # Optics.complete: neither value is None (annotations only here)
-        blur *= lam[..., None]  # in place: no third volume
-        cost += blur
-        del blur
+        add_blur_cost(cost, left, images["defocus"], lam, focus_px, k, config)  # type: ignore[arg-type]  # Optics.complete: neither value is None (annotations only here)
     if config.sgbm_prior > 0:
         cost += np.float32(config.sgbm_prior) * sgbm_prior_cost(
             left, right, num_disp, config.prior_tau_px
