@@ -3,6 +3,7 @@
 #   make -C examples/paper                       # CPU scale: procedural scenes, tiny nets
 #   make -C examples/paper -j2 THREADS=1         # two trainings at a time, one thread each
 #   make -C examples/paper seeds SEEDS="1 2"     # the fusion ablations again with other seeds
+#   make -C examples/paper table1 SHIPPED="dfd stereo fusion"  # those three: the shipped weights
 #   make -C examples/paper camera                # fixed optics instead of random focus/aperture
 #   make -C examples/paper camera-seeds SEEDS=1  # ... and its fusion ablations with other seeds
 #   make -C examples/paper FT3D=path/to/FlyingThings3D PRESET=paper DEVICE=cuda \
@@ -72,7 +73,15 @@ EVAL := $(HDFD) evaluate --device $(DEVICE) --format markdown --figure-rows $(FI
         --figure-layout $(FIGURE_LAYOUT)
 # last.pt = the model after the last step (best.pt may be an earlier one chosen on the
 # validation images, which are the test split: never used for the tables).
-ckpt = $(foreach r,$(1),--model $(OUT)/runs/$(r)/last.pt)
+# SHIPPED="dfd stereo fusion": those archs' noisy-set runs are the shipped weights
+# (hdfd_cli/pretrained, trained on this recipe at its defaults: models.json) instead of runs
+# trained here; every model is labelled by its arch.
+SHIPPED ?=
+model_of = $(if $(filter $(1),$(SHIPPED)),$(1),$(OUT)/runs/$(1)/last.pt)
+ckpt = $(foreach r,$(1),--model $(call model_of,$(r)))
+labelled = $(foreach r,$(1),--model $(call model_of,$(r)) --label $(r))
+# $(call run_results,ARCHS): the training results the noisy-set tables wait for
+run_results = $(foreach r,$(filter-out $(SHIPPED),$(1)),$(OUT)/runs/$(r)/result.json)
 
 .PHONY: all data train tables ship clean-tables
 all: tables
@@ -185,26 +194,26 @@ cues: $(TAB)/cues.md
 tables: $(TAB)/table1.md $(TAB)/fig5b-stairs.md noise cues
 
 # Table 1: all six archs and SGBM on the noisy test split, with a Fig. 4-style grid.
-$(TAB)/table1.md: $(DATA)/noisy/manifest.json $(foreach r,$(ARCHS),$(OUT)/runs/$(r)/result.json)
+$(TAB)/table1.md: $(DATA)/noisy/manifest.json $(call run_results,$(ARCHS))
 	mkdir -p $(@D) $(FIG)
-	$(EVAL) $(DATA)/noisy $(call ckpt,$(ARCHS)) --baseline sgbm \
+	$(EVAL) $(DATA)/noisy $(call labelled,$(ARCHS)) --baseline sgbm \
 	    --figure $(FIG)/table1-grid.png > $@.tmp
 	mv $@.tmp $@
 # Fig. 5b: staircase stripes, DfD and Fusion against Stereo and SGBM.
-$(TAB)/fig5b-stairs.md: $(DATA)/stairs/manifest.json $(foreach r,dfd stereo fusion,$(OUT)/runs/$(r)/result.json)
+$(TAB)/fig5b-stairs.md: $(DATA)/stairs/manifest.json $(call run_results,dfd stereo fusion)
 	mkdir -p $(@D) $(FIG)
-	$(EVAL) $(DATA)/stairs $(call ckpt,dfd stereo fusion) --baseline sgbm \
+	$(EVAL) $(DATA)/stairs $(call labelled,dfd stereo fusion) --baseline sgbm \
 	    --figure $(FIG)/fig5b-grid.png > $@.tmp
 	mv $@.tmp $@
 # Which cues the Table 1 networks use: their MAE with the blur or the parallax removed.
-$(TAB)/cues.md: $(DATA)/noisy/manifest.json $(foreach r,$(ARCHS),$(OUT)/runs/$(r)/result.json)
+$(TAB)/cues.md: $(DATA)/noisy/manifest.json $(call run_results,$(ARCHS))
 	mkdir -p $(@D)
 	PYTHONPATH=$(ROOT) $(PY) cue_ablation.py $(DATA)/noisy $(call ckpt,$(ARCHS)) > $@.tmp
 	mv $@.tmp $@
 # Section 5.2: Fusion trained with and without noise, scored on noisy, clean and heavy-noise inputs.
-$(TAB)/noise-%.md: $(DATA)/%/manifest.json $(foreach r,fusion fusion-clean,$(OUT)/runs/$(r)/result.json)
+$(TAB)/noise-%.md: $(DATA)/%/manifest.json $(call run_results,fusion fusion-clean)
 	mkdir -p $(@D)
-	$(EVAL) $(DATA)/$* $(call ckpt,fusion fusion-clean) > $@.tmp
+	$(EVAL) $(DATA)/$* $(call labelled,fusion fusion-clean) > $@.tmp
 	mv $@.tmp $@
 
 # Shipped models: dfd, stereo and fusion re-saved as safetensors into the package, with the
@@ -213,7 +222,7 @@ PRETRAINED ?= $(ROOT)/hdfd_cli/pretrained
 $(TAB)/shipped.json: $(DATA)/noisy/manifest.json $(foreach r,dfd stereo fusion,$(OUT)/runs/$(r)/result.json)
 	mkdir -p $(@D)
 	$(HDFD) evaluate --device $(DEVICE) --format json $(DATA)/noisy \
-	    $(call ckpt,dfd stereo fusion) > $@.tmp
+	    $(foreach r,dfd stereo fusion,--model $(OUT)/runs/$(r)/last.pt) > $@.tmp
 	mv $@.tmp $@
 ship: $(TAB)/shipped.json
 	PYTHONPATH=$(ROOT) $(PY) ship_models.py --runs $(OUT)/runs --report $< --out $(PRETRAINED)
