@@ -3,6 +3,7 @@ stereo and blur costs (`hdfd_cli.methods.prior_sgm`)."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from fakes import disk_blurred, smooth_texture
@@ -144,3 +145,16 @@ def test_an_image_beyond_the_memory_budget_runs_the_pick_guard_with_a_warning(mo
     monkeypatch.setenv("HDFD_SGM_MAX_GIB", "lots")
     with pytest.raises(InputError, match="HDFD_SGM_MAX_GIB"):
         model.predict({**images, "optics": np.float32([2.0, 0.5])})
+
+
+def test_the_prior_weighs_more_where_the_census_cannot_tell_hypotheses_apart():
+    from hdfd_cli.methods.classical import census_cost, grey
+
+    rng = np.random.default_rng(3)
+    rows = cv2.GaussianBlur(rng.random((64, 1)).astype(np.float32), (0, 0), 1.0)
+    stripes = np.repeat(np.repeat(rows, 96, axis=1)[..., None], 3, axis=2)  # along the baseline
+    texture = cv2.GaussianBlur(rng.random((64, 96, 3)).astype(np.float32), (0, 0), 1.0)
+    for image, expected in ((stripes, 0.1 * 11), (texture, 0.1)):
+        census = census_cost(grey(image), grey(np.roll(image, -4, axis=1)), 16, 7)
+        weight = prior_sgm.prior_weight(census)[8:-8, 24:-8]  # away from the borders
+        np.testing.assert_allclose(np.median(weight), expected, rtol=1e-5)

@@ -504,8 +504,16 @@ def cost_volume(
     images: dict[str, np.ndarray], num_disp: int, config: ClassicalConfig
 ) -> tuple[np.ndarray, bool]:
     """C(x, d) of the module doc, float32 (H, W, D), and whether the blur term is in it."""
+    cost = census_cost(grey(images["left"]), grey(images["right"]), num_disp, config.census_px)
+    return cost, add_image_terms(cost, images, config)
+
+
+def add_image_terms(
+    cost: np.ndarray, images: dict[str, np.ndarray], config: ClassicalConfig
+) -> bool:
+    """Add the blur term (where ``images`` has a defocused image and known optics) and the
+    optional SGBM prior to a (H, W, D) stereo cost, in place; returns whether blur was added."""
     left, right = images["left"], images["right"]
-    cost = census_cost(grey(left), grey(right), num_disp, config.census_px)
     optics = images.get(OPTICS_KEY)
     used_blur = images.get("defocus") is not None and optics_known(optics)
     if used_blur:
@@ -516,9 +524,9 @@ def cost_volume(
         add_blur_cost(cost, left, images["defocus"], lam, focus_px, k, config)  # type: ignore[arg-type]  # Optics.complete: neither value is None (annotations only here)
     if config.sgbm_prior > 0:
         cost += np.float32(config.sgbm_prior) * sgbm_prior_cost(
-            left, right, num_disp, config.prior_tau_px
+            left, right, num_disp=cost.shape[-1], tau_px=config.prior_tau_px
         )
-    return cost, used_blur
+    return used_blur
 
 
 def match(

@@ -9,9 +9,11 @@ mode lets the measurements decide instead, with the network as a soft prior:
    range, `guard.sgbm_range_px`): the training-free hybrid's census + blur cost
    (`cost_volume`; the blur term only when the stated optics explain the blur,
    the guard's blur-agreement check, `guard.stated_blur_agreement`) plus the prior
-   ``β · min(|d − d_net(x)|, τ) / τ``. Where the image is textured the data terms differ
+   ``β(x) · min(|d − d_net(x)|, τ) / τ``. Where the image is textured the data terms differ
    by far more than β between hypotheses and decide; where they cannot (no texture along
-   the baseline, periodic texture) the prior does.
+   the baseline, periodic texture) the prior does. β(x) grows from β to 11 β where the census
+   cost is flat over the hypotheses (`prior_weight`): there the blur term and the SGM's
+   smoothness would otherwise carry values along stripes parallel to the baseline.
 2. **SGM** along 8 paths, winner-take-all with sub-pixel refinement, uniqueness and a
    left-right check (all from `classical`). Pixels that fail the checks (occlusions,
    mostly) get the **background rule** (the smaller of the nearest reliable disparities
@@ -25,7 +27,11 @@ Chosen on the validation caches only (Motorcycle at three focus settings, proced
 960×540 / 480×270, stripes and repetitive validation seeds; `bench/world_validation.py`
 for the report): β 0.1, τ 8 px (β 0.05 was better on Motorcycle, 1.13 px, and worse on
 every procedural set; β 0.2 the reverse), conflicts at 3 px, margin 0.1 (2–3 px and
-0–0.25 changed the means by < 5 %).
+0–0.25 changed the means by < 5 %). The flat-census gain 10 with a span of 0.3 (gains 2–60,
+spans 0.15–0.6 tried) left Motorcycle at 1.161 px and lowered every other validation set
+(stripes 6.83 → 6.41, procedural 480×270 2.02 → 1.98, 1920×1080 4.48 → 4.41 px); gains ≥ 20
+or a span of 0.6 cost Motorcycle up to 1.5 %. A weight grown where the baseline has no
+x-texture instead (gradient-based) had cost Motorcycle 15 %.
 
 Costs: the volume is (H, W, D) float32 twice (cost and aggregate): ~0.5 GiB at 960×540 with
 D = 112, ~3.5 GiB at 1920×1080 with D = 212; 2.2 s at 960×540 on an idle EPYC core
@@ -51,6 +57,8 @@ from hdfd_cli.methods.guard import (
 
 PRIOR_WEIGHT = 0.1  # β, against census (0..1) + blur costs per pixel and hypothesis
 PRIOR_TAU_PX = 8.0  # τ: the prior's truncation
+FLAT_GAIN = 10.0  # β grows to β·(1 + FLAT_GAIN) where the census cost is flat over d ...
+FLAT_SPAN = 0.3  # ... i.e. where its range over the hypotheses is 0 (none from FLAT_SPAN up)
 CONFLICT_PX = 3.0  # result and network this far apart: the evidence decides the pixel
 CONFLICT_MARGIN = 0.1  # the network's evidence must be better by this to win a conflict
 _ROWS_PER_CHUNK = 64
@@ -97,17 +105,29 @@ class PriorSGMResult:
 def add_prior(
     cost: np.ndarray,
     network_px: np.ndarray,
-    weight: float = PRIOR_WEIGHT,
+    weight: float | np.ndarray = PRIOR_WEIGHT,
     tau_px: float = PRIOR_TAU_PX,
 ) -> None:
     """Add ``weight · min(|d − network_px|, tau) / tau`` to a float32 (H, W, D) cost over
-    d = 0 … D − 1, in place, a band of rows at a time (no second volume in memory)."""
+    d = 0 … D − 1, in place, a band of rows at a time (no second volume in memory);
+    ``weight`` a number or float32 (H, W) per pixel."""
     d = np.arange(cost.shape[-1], dtype=np.float32)
-    scale = np.float32(weight / tau_px)
+    scale = np.broadcast_to(np.asarray(weight, np.float32) / np.float32(tau_px), cost.shape[:2])
     for y0 in range(0, cost.shape[0], _ROWS_PER_CHUNK):
         rows = slice(y0, y0 + _ROWS_PER_CHUNK)
-        gap = np.abs(d[None, None, :] - network_px[rows, :, None])
-        cost[rows] += scale * np.minimum(gap, np.float32(tau_px))
+        gap = np.minimum(np.abs(d[None, None, :] - network_px[rows, :, None]), np.float32(tau_px))
+        cost[rows] += scale[rows, :, None] * gap
+
+
+def prior_weight(census: np.ndarray) -> np.ndarray:
+    """β per pixel, float32 (H, W), from the census cost (H, W, D): ``PRIOR_WEIGHT ·
+    (1 + FLAT_GAIN · flat)``, ``flat = 1 − min(range_d census / FLAT_SPAN, 1)``. Where the
+    census cannot tell the hypotheses apart (no texture along the baseline: stripes parallel
+    to it, flat walls) the network's prior weighs up to 11× more against the blur term
+    and the SGM's smoothness, which otherwise carry values along the stripes."""
+    span = census.max(axis=-1) - census.min(axis=-1)
+    flat = 1.0 - np.minimum(span / np.float32(FLAT_SPAN), 1.0)
+    return (PRIOR_WEIGHT * (1.0 + FLAT_GAIN * flat)).astype(np.float32)
 
 
 def volume_gib(size_hw: tuple[int, int], network_px: np.ndarray, range_px: float) -> float:
@@ -139,7 +159,13 @@ def prior_sgm_disparity(
     Returns:
         `PriorSGMResult`.
     """
-    from hdfd_cli.methods.classical import ClassicalConfig, cost_volume, match
+    from hdfd_cli.methods.classical import (
+        ClassicalConfig,
+        add_image_terms,
+        census_cost,
+        grey,
+        match,
+    )
     from hdfd_cli.optics import OPTICS_KEY
     from hdfd_cli.sgbm import fill_holes_background
 
@@ -149,8 +175,10 @@ def prior_sgm_disparity(
     config = ClassicalConfig()
     volume_optics = stated[1] if stated is not None else np.full(2, np.nan, np.float32)
     num_disp = int(math.floor(found.range_px)) + 2
-    cost, _ = cost_volume({**images, OPTICS_KEY: volume_optics}, num_disp, config)
-    add_prior(cost, network_px)
+    cost = census_cost(grey(images["left"]), grey(images["right"]), num_disp, config.census_px)
+    weight = prior_weight(cost)
+    add_image_terms(cost, {**images, OPTICS_KEY: volume_optics}, config)
+    add_prior(cost, network_px, weight)
     matched, reliable = match(cost, images["left"], config)
     del cost
     out = _median(fill_holes_background(matched, reliable))
