@@ -235,23 +235,3 @@ def test_blur_cost_is_added_with_its_weight_interpolated_in_radius():
         i = min(int(r), len(radii) - 2)
         blur = levels[..., i] * (i + 1 - r) + levels[..., i + 1] * (r - i)
         np.testing.assert_allclose(cost[..., d], base[..., d] + weight * blur, atol=2e-6)
-
-
-def test_aggregate_in_parallel_threads_equals_one_thread_bit_for_bit():
-    import torch
-
-    from hdfd_cli.methods.classical import aggregate
-
-    rng = np.random.default_rng(8)
-    cost = rng.random((20, 30, 9), dtype=np.float32)
-    left = rng.random((20, 30, 3), dtype=np.float32)
-    before = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        sequential = aggregate(cost, left, ClassicalConfig())
-        torch.set_num_threads(3)
-        parallel = aggregate(cost, left, ClassicalConfig())
-        assert torch.get_num_threads() == 3  # restored
-    finally:
-        torch.set_num_threads(before)
-    assert np.array_equal(sequential, parallel)

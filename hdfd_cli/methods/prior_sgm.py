@@ -33,9 +33,9 @@ spans 0.15–0.6 tried) left Motorcycle at 1.161 px and lowered every other vali
 or a span of 0.6 cost Motorcycle up to 1.5 %. A weight grown where the baseline has no
 x-texture instead (gradient-based) had cost Motorcycle 15 %.
 
-Costs: the volume is (H, W, D) float32 twice (cost and aggregate), and twice more while the
-SGM passes run in parallel threads (`classical.aggregate`, volumes up to 0.5 GiB): ~0.9 GiB
-at 960×540 with D = 112, ~3.5 GiB at 1920×1080 with D = 212.
+Costs: the volume is (H, W, D) float32 twice (cost and aggregate): ~0.5 GiB at 960×540 with
+D = 112, ~3.5 GiB at 1920×1080 with D = 212; 2.2 s at 960×540 on an idle EPYC core
+(3–5 s beside a training).
 """
 
 from __future__ import annotations
@@ -131,18 +131,13 @@ def prior_weight(census: np.ndarray) -> np.ndarray:
 
 
 def volume_gib(size_hw: tuple[int, int], network_px: np.ndarray, range_px: float) -> float:
-    """Memory of `prior_sgm_disparity`'s volumes for an image, GiB, an upper bound: 9 bytes
-    per pixel and hypothesis, for the cost and its aggregate (float32) and the census
-    (uint8), plus the two volumes of the parallel SGM passes where they run
-    (`classical.PARALLEL_EXTRA_BYTES`); D from the network's own range
+    """Memory of `prior_sgm_disparity`'s volumes for an image, GiB, an upper bound: 13 bytes
+    per pixel and hypothesis, for the cost, its aggregate and the blur term (float32) and the
+    census (uint8), though not all four are held at once; D from the network's own range
     (`guard.sgbm_range_px`)."""
-    from hdfd_cli.methods.classical import PARALLEL_EXTRA_BYTES
-
     h, w = size_hw
     num_disp = int(math.floor(sgbm_range_px(np.nan_to_num(network_px), range_px))) + 2
-    elements = h * w * num_disp
-    parallel = 2 * 4 * elements if 2 * 4 * elements <= PARALLEL_EXTRA_BYTES else 0
-    return (elements * (4 + 4 + 1) + parallel) / 2**30
+    return h * w * num_disp * (2 * 4 + 1 + 4) / 2**30
 
 
 def prior_sgm_disparity(
