@@ -74,7 +74,7 @@ SGM_MAX_GIB_ENV = "HDFD_SGM_MAX_GIB"
 """Environment variable that overrides the memory budget of the sgm guard's cost volume."""
 DEFAULT_SGM_MAX_GIB = 8.0
 """GiB the sgm guard's volumes may take (`prior_sgm.volume_gib`: 1920×1080 with a 212 px
-range needs 5.3, 3840×2160 with 424 px 42)."""
+range needs 3.7, 3840×2160 with 424 px 29)."""
 
 
 def sgm_max_gib() -> float:

@@ -131,7 +131,7 @@ def test_an_image_beyond_the_memory_budget_runs_the_pick_guard_with_a_warning(mo
     images, truth = _box_scene()
     needed = prior_sgm.volume_gib(truth.shape, truth, 32.0)
     assert needed == pytest.approx(
-        96 * 192 * (int(prior_sgm.sgbm_range_px(truth, 32.0)) + 2) * 13 / 2**30
+        96 * 192 * (int(prior_sgm.sgbm_range_px(truth, 32.0)) + 2) * 9 / 2**30
     )
     model = resolve_model("hybrid", device="cpu", precision="fp32")
     monkeypatch.setenv("HDFD_SGM_MAX_GIB", f"{needed / 2:.6f}")

@@ -34,8 +34,7 @@ or a span of 0.6 cost Motorcycle up to 1.5 %. A weight grown where the baseline 
 x-texture instead (gradient-based) had cost Motorcycle 15 %.
 
 Costs: the volume is (H, W, D) float32 twice (cost and aggregate): ~0.5 GiB at 960×540 with
-D = 112, ~3.5 GiB at 1920×1080 with D = 212; 2.2 s at 960×540 on an idle EPYC core
-(3–5 s beside a training).
+D = 112, ~3.5 GiB at 1920×1080 with D = 212; about 2 s at 960×540 on an idle EPYC core.
 """
 
 from __future__ import annotations
@@ -131,13 +130,12 @@ def prior_weight(census: np.ndarray) -> np.ndarray:
 
 
 def volume_gib(size_hw: tuple[int, int], network_px: np.ndarray, range_px: float) -> float:
-    """Memory of `prior_sgm_disparity`'s volumes for an image, GiB, an upper bound: 13 bytes
-    per pixel and hypothesis, for the cost, its aggregate and the blur term (float32) and the
-    census (uint8), though not all four are held at once; D from the network's own range
-    (`guard.sgbm_range_px`)."""
+    """Memory of `prior_sgm_disparity`'s volumes for an image, GiB, an upper bound: 9 bytes
+    per pixel and hypothesis, for the cost and its aggregate (float32) and the census
+    (uint8); D from the network's own range (`guard.sgbm_range_px`)."""
     h, w = size_hw
     num_disp = int(math.floor(sgbm_range_px(np.nan_to_num(network_px), range_px))) + 2
-    return h * w * num_disp * (2 * 4 + 1 + 4) / 2**30
+    return h * w * num_disp * (4 + 4 + 1) / 2**30
 
 
 def prior_sgm_disparity(
