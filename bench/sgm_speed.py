@@ -1,0 +1,143 @@
+"""Time of the default guard (``--guard-mode sgm``) and its parts against OpenCV SGBM, same run.
+
+One procedural 960×540 test triplet (``hdfd synth``, seed 420) is rendered once; each code
+version (this checkout, and ``--baseline DIR`` for another checkout, e.g. the commit before a
+speed change) is timed in a fresh subprocess on it, one thread (``OMP_NUM_THREADS=1``,
+torch and OpenCV at 1), best of ``--repeats`` after a warm-up:
+
+* ``guard``: `prior_sgm.prior_sgm_disparity` as a whole (evidence, volume, SGM, checks,
+  fill, conflicts), with the ground truth plus 1 px of seeded noise standing in for the
+  network's map (the network's own time is `bench/infer_speed.py`'s);
+* its parts: ``evidence`` (`guard.measure_evidence`: SGBM, texture, blur check), ``volume``
+  (`classical.cost_volume`: census + blur term), ``aggregate`` (the 8-path SGM),
+  ``right`` (`classical.right_disparity`), ``wta`` (`classical.subpixel_wta`);
+* ``sgbm``: hdfd's SGBM baseline (128 disparities, what ``hdfd evaluate --baseline sgbm``
+  runs), the reference of the ratios.
+
+    PYTHONPATH=. .venv/bin/python bench/sgm_speed.py
+    PYTHONPATH=. .venv/bin/python bench/sgm_speed.py --baseline ../old-checkout --repeats 5
+
+The machine is printed; timings on a shared machine are upper bounds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+PARTS = ("guard", "evidence", "volume", "aggregate", "right", "wta", "sgbm")
+
+
+def render(folder: Path) -> Path:
+    """One procedural 960×540 test triplet; returns its folder."""
+    sys.path.insert(0, str(REPO))
+    from hdfd_cli.synth.datasets import SynthConfig, synthesize
+
+    synthesize(None, folder, SynthConfig(train=0, test=1, seed=420, size=(960, 540)))
+    return next(p for p in sorted((folder / "test").iterdir()) if p.is_dir())
+
+
+def worker(triplet: Path, repeats: int) -> dict[str, float]:
+    """Best wall seconds of each part, in this process (the variant's hdfd_cli on sys.path)."""
+    import cv2
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    from hdfd_cli import io
+    from hdfd_cli.methods import classical, guard, prior_sgm
+    from hdfd_cli.methods.baselines import SGBMBaseline
+
+    images = {n: io.read_image(triplet / f"{n}.png") for n in ("left", "right", "defocus")}
+    meta = io.read_json(triplet / "meta.json")
+    optics = np.float32([meta["focus_disparity_px"], meta["K"]])
+    truth = io.read_pfm(triplet / "disparity.pfm")
+    network_px = (truth + np.random.default_rng(0).normal(0, 1, truth.shape)).astype(np.float32)
+    range_px = 1.25 * float(np.nanmax(truth)) + 8
+    config = classical.ClassicalConfig()
+    num_disp = int(range_px) + 2
+    with_optics = {**images, "optics": optics}
+    cost, _ = classical.cost_volume(with_optics, num_disp, config)
+    volume = classical.aggregate(cost, images["left"], config)
+    sgbm = SGBMBaseline(max_disparity_px=127.0)
+    calls = {
+        "guard": lambda: prior_sgm.prior_sgm_disparity(images, optics, network_px, range_px),
+        "evidence": lambda: guard.measure_evidence(images, optics, network_px, range_px),
+        "volume": lambda: classical.cost_volume(with_optics, num_disp, config),
+        "aggregate": lambda: classical.aggregate(cost, images["left"], config),
+        "right": lambda: classical.right_disparity(volume),
+        "wta": lambda: classical.subpixel_wta(volume),
+        "sgbm": lambda: sgbm.predict(images),
+    }
+    best = {}
+    for name, call in calls.items():
+        call()
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            call()
+            times.append(time.perf_counter() - start)
+        best[name] = min(times)
+    return best
+
+
+def run_variant(root: Path, triplet: Path, repeats: int) -> dict[str, float]:
+    """Time ``root``'s hdfd_cli in a fresh process."""
+    env = {**os.environ, "PYTHONPATH": str(root), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    code = (
+        f"import json, sys, pathlib; sys.path.insert(0, {str(REPO / 'bench')!r}); "
+        f"import sgm_speed; triplet = pathlib.Path({str(triplet)!r}); "
+        f"print(json.dumps(sgm_speed.worker(triplet, {repeats})))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise SystemExit(f"{root}: the timing worker failed:\n{out.stderr}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def cpu_model() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return "unknown"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--baseline", type=Path, default=None, help="another checkout to time too")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    flags = Path("/proc/cpuinfo").read_text()
+    bf16 = [f for f in ("avx512_bf16", "amx_bf16") if f in flags]
+    load = os.getloadavg()[0]
+    names = ", ".join(bf16) or "no bf16 flags"
+    print(f"CPU: {cpu_model()} ({names}), one thread; load {load:.2f}")
+    with tempfile.TemporaryDirectory() as tmp:
+        triplet = render(Path(tmp) / "scene")
+        variants = {"this checkout": REPO}
+        if args.baseline is not None:
+            variants = {"baseline": args.baseline.resolve(), **variants}
+        results = {
+            name: run_variant(root, triplet, args.repeats) for name, root in variants.items()
+        }
+    print(f"load after {os.getloadavg()[0]:.2f}; best of {args.repeats}, seconds (× SGBM)")
+    print("| variant | " + " | ".join(PARTS) + " |")
+    print("|---|" + "---:|" * len(PARTS))
+    for name, best in results.items():
+        cells = [f"{best[p]:.3f} ({best[p] / best['sgbm']:.1f}×)" for p in PARTS]
+        print(f"| {name} | " + " | ".join(cells) + " |")
+    if args.baseline is not None:
+        ratios = [results["this checkout"][p] / results["baseline"][p] for p in PARTS]
+        print("| this / baseline | " + " | ".join(f"{r:.2f}" for r in ratios) + " |")
+
+
+if __name__ == "__main__":
+    main()
