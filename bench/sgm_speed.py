@@ -103,23 +103,14 @@ def run_variant(root: Path, triplet: Path, repeats: int) -> dict[str, float]:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--baseline", type=Path, default=None, help="another checkout to time too")
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
-    flags = Path("/proc/cpuinfo").read_text()
-    bf16 = [f for f in ("avx512_bf16", "amx_bf16") if f in flags]
-    load = os.getloadavg()[0]
-    names = ", ".join(bf16) or "no bf16 flags"
-    print(f"CPU: {cpu_model()} ({names}), one thread; load {load:.2f}")
+    from bf16_agreement import cpu_text  # bench/ is on sys.path: this script's folder
+
+    print(f"CPU: {cpu_text()}; one thread; load {os.getloadavg()[0]:.2f}")
     with tempfile.TemporaryDirectory() as tmp:
         triplet = render(Path(tmp) / "scene")
         variants = {"this checkout": REPO}
