@@ -2,8 +2,9 @@
 
 One procedural 960×540 test triplet (``hdfd synth``, seed 420) is rendered once; each code
 version (this checkout, and ``--baseline DIR`` for another checkout, e.g. the commit before a
-speed change) is timed in a fresh subprocess on it, one thread (``OMP_NUM_THREADS=1``,
-torch and OpenCV at 1), best of ``--repeats`` after a warm-up:
+speed change) is timed in fresh subprocesses on it (``--rounds``, the variants interleaved),
+one thread (``OMP_NUM_THREADS=1``, torch and OpenCV at 1), best of ``--repeats`` calls after
+a warm-up:
 
 * ``guard``: `prior_sgm.prior_sgm_disparity` as a whole (evidence, volume, SGM, checks,
   fill, conflicts), with the ground truth plus 1 px of seeded noise standing in for the
@@ -106,7 +107,10 @@ def run_variant(root: Path, triplet: Path, repeats: int) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--baseline", type=Path, default=None, help="another checkout to time too")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=3, help="timed calls per part and process")
+    ap.add_argument(
+        "--rounds", type=int, default=2, help="fresh processes per variant, interleaved"
+    )
     args = ap.parse_args()
     from bf16_agreement import cpu_text  # bench/ is on sys.path: this script's folder
 
@@ -119,7 +123,10 @@ def main() -> None:
         results = {
             name: run_variant(root, triplet, args.repeats) for name, root in variants.items()
         }
-    print(f"load after {os.getloadavg()[0]:.2f}; best of {args.repeats}, seconds (× SGBM)")
+    print(
+        f"load after {os.getloadavg()[0]:.2f}; best of {args.repeats} calls × {args.rounds} "
+        "processes, seconds (× SGBM)"
+    )
     print("| variant | " + " | ".join(PARTS) + " |")
     print("|---|" + "---:|" * len(PARTS))
     for name, best in results.items():

@@ -1,7 +1,7 @@
 """A training-free hybrid: stereo matching cost and defocus evidence in one semi-global matching.
 
-Library layer, numpy + OpenCV (torch CPU tensors for the SGM recursion only; no files). One
-cost volume over integer disparities ``d = 0 … D − 1`` of the left view::
+Library layer, pure numpy + OpenCV (no torch, no files). One cost volume over integer
+disparities ``d = 0 … D − 1`` of the left view::
 
     C(x, d) = C_stereo(x, d) + λ(x) · C_blur(x, d)      (+ β·v(x)·C_prior(x, d), optional)
 
@@ -328,20 +328,17 @@ def sgbm_prior_cost(
 # ----------------------------------------------------------------------------- aggregation
 
 
-def _step(prev: Any, cost: Any, p1: float, p2: Any, out: Any, scratch: Any) -> None:
-    """One SGM recursion into ``out``: L = C + min(L', L'±1 + P1, min L' + P2) − min L'.
+def _step(prev: np.ndarray, cost: np.ndarray, p1: float, p2: np.ndarray) -> np.ndarray:
+    """One SGM recursion: L = C + min(L', L'±1 + P1, min L' + P2) − min L'; last axis = d.
 
-    torch float32 tensors, last axis = d; ``p2`` broadcasts against ``prev[..., :1]``;
-    ``scratch`` (``prev``'s shape) is overwritten. ``out`` must not overlap ``prev``."""
-    import torch
-
-    best = prev.amin(dim=-1, keepdim=True)
-    torch.minimum(prev, best + p2, out=out)
-    torch.add(prev, p1, out=scratch)
-    torch.minimum(out[..., 1:], scratch[..., :-1], out=out[..., 1:])
-    torch.minimum(out[..., :-1], scratch[..., 1:], out=out[..., :-1])
-    out.sub_(best)
-    out.add_(cost)
+    ``p2`` broadcasts against ``prev[..., :1]``."""
+    best = prev.min(axis=-1, keepdims=True)
+    out = np.minimum(prev, best + p2)
+    np.minimum(out[..., 1:], prev[..., :-1] + p1, out=out[..., 1:])
+    np.minimum(out[..., :-1], prev[..., 1:] + p1, out=out[..., :-1])
+    out -= best
+    out += cost
+    return out
 
 
 def _edge_p2(grey255: np.ndarray, dy: int, dx: int, config: ClassicalConfig) -> np.ndarray:
@@ -351,83 +348,56 @@ def _edge_p2(grey255: np.ndarray, dy: int, dx: int, config: ClassicalConfig) -> 
 
 
 def _rows_pass(
-    cost: Any, grey255: np.ndarray, config: ClassicalConfig, downward: bool, out: Any
+    cost: np.ndarray, grey255: np.ndarray, config: ClassicalConfig, downward: bool, out: np.ndarray
 ) -> None:
     """Paths along columns and diagonals (dx ∈ {−1, 0, 1}, or 0 only for 4 paths), one
-    direction of y, accumulated into ``out``; torch (H, W, D) tensors. The predecessor of x
-    is x − dx in the previous row (the edge column is its own)."""
-    import torch
-
+    direction of y, accumulated into ``out`` (H, W, D)."""
     dxs = (-1, 0, 1) if config.paths == 8 else (0,)
     dy = 1 if downward else -1
-    p2 = torch.from_numpy(np.stack([_edge_p2(grey255, dy, dx, config) for dx in dxs])[..., None])
-    h, w, num = cost.shape
-    state = cost[0 if downward else h - 1].expand(len(dxs), w, num).clone()
-    new, scratch, summed = torch.empty_like(state), torch.empty_like(state), torch.empty((w, num))
-    rows = range(h) if downward else range(h - 1, -1, -1)
+    p2 = np.stack([_edge_p2(grey255, dy, dx, config) for dx in dxs])[..., None]
+    rows = range(cost.shape[0]) if downward else range(cost.shape[0] - 1, -1, -1)
+    state = None
     for y in rows:
-        if y != rows[0]:
-            for k, dx in enumerate(dxs):
-                for at, src in _predecessor_spans(dx):
-                    into = new[k, at], scratch[k, at]
-                    _step(state[k, src], cost[y, at], config.p1, p2[k, y, at], *into)
-            state, new = new, state
-        torch.sum(state, dim=0, out=summed)
-        out[y] += summed
+        if state is None:
+            state = np.broadcast_to(cost[y], (len(dxs),) + cost[y].shape).copy()
+        else:
+            prev = np.empty_like(state)
+            for k, dx in enumerate(dxs):  # the predecessor of x is x − dx in the previous row
+                if dx == 0:
+                    prev[k] = state[k]
+                elif dx == 1:
+                    prev[k, 1:], prev[k, 0] = state[k, :-1], state[k, 0]
+                else:
+                    prev[k, :-1], prev[k, -1] = state[k, 1:], state[k, -1]
+            state = _step(prev, cost[y], config.p1, p2[:, y])
+        out[y] += state.sum(axis=0)
 
 
-def _predecessor_spans(dx: int) -> list[tuple[slice, slice]]:
-    """(columns x, the columns of their predecessors x − dx) for a step of a path along
-    dx; the edge column that has no predecessor is its own."""
-    if dx == 0:
-        return [(slice(None), slice(None))]
-    if dx == 1:
-        return [(slice(1, None), slice(None, -1)), (slice(0, 1), slice(0, 1))]
-    return [(slice(None, -1), slice(1, None)), (slice(-1, None), slice(-1, None))]
-
-
-def _cols_pass(cost: Any, grey255: np.ndarray, config: ClassicalConfig, out: Any) -> None:
-    """Both horizontal paths (left→right and right→left) in one loop, into ``out``; torch
-    (H, W, D) tensors."""
-    import torch
-
-    h, w, num = cost.shape
-    p2 = torch.from_numpy(np.stack([_edge_p2(grey255, 0, dx, config) for dx in (1, -1)]))
-    state = torch.stack([cost[:, 0], cost[:, w - 1]])
-    new, scratch, pair = torch.empty_like(state), torch.empty_like(state), torch.empty_like(state)
-    p2_pair = torch.empty((2, h, 1))
+def _cols_pass(
+    cost: np.ndarray, grey255: np.ndarray, config: ClassicalConfig, out: np.ndarray
+) -> None:
+    """Both horizontal paths (left→right and right→left) in one loop, into ``out``."""
+    w = cost.shape[1]
+    p2 = np.stack([_edge_p2(grey255, 0, 1, config), _edge_p2(grey255, 0, -1, config)])
+    state = np.stack([cost[:, 0], cost[:, w - 1]])
     out[:, 0] += state[0]
     out[:, w - 1] += state[1]
     for i in range(1, w):
         cols = (i, w - 1 - i)
-        for k in (0, 1):
-            pair[k] = cost[:, cols[k]]
-            p2_pair[k, :, 0] = p2[k, :, cols[k]]
-        _step(state, pair, config.p1, p2_pair, new, scratch)
-        state, new = new, state
+        pair = np.stack([cost[:, cols[0]], cost[:, cols[1]]])
+        p2_pair = np.stack([p2[0][:, cols[0]], p2[1][:, cols[1]]])[..., None]
+        state = _step(state, pair, config.p1, p2_pair)
         out[:, cols[0]] += state[0]
         out[:, cols[1]] += state[1]
 
 
 def aggregate(cost: np.ndarray, left_rgb: np.ndarray, config: ClassicalConfig) -> np.ndarray:
-    """SGM aggregation of a float32 (H, W, D) cost over 4 or 8 paths; same shape.
-
-    The recursion runs on torch CPU tensors sharing the arrays' memory, on one thread:
-    the same float32 arithmetic as numpy (bit-identical results), 1.4× faster on an AVX-512
-    EPYC; more threads only add fork/join cost at one image row per operation."""
-    import torch
-
+    """SGM aggregation of a float32 (H, W, D) cost over 4 or 8 paths; same shape."""
     grey255 = grey(left_rgb) * np.float32(255.0)
     total = np.zeros_like(cost)
-    volume, into = torch.from_numpy(np.ascontiguousarray(cost)), torch.from_numpy(total)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        _cols_pass(volume, grey255, config, into)
-        _rows_pass(volume, grey255, config, True, into)
-        _rows_pass(volume, grey255, config, False, into)
-    finally:
-        torch.set_num_threads(threads)
+    _cols_pass(cost, grey255, config, total)
+    _rows_pass(cost, grey255, config, True, total)
+    _rows_pass(cost, grey255, config, False, total)
     return total
 
 
