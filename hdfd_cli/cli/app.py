@@ -96,7 +96,7 @@ Limits: an input image (PNG, JPEG, TIFF, WebP, BMP, PNM, RAW) may have at most
 HDFD_MAX_PIXELS pixels (default 134217728, 2^27, e.g. 16384x8192), checked from its header
 before it is decoded; --size and --patch too. Set the variable to read larger photos.
 The sgm guard's cost volume may take HDFD_SGM_MAX_GIB GiB (default 8: a 1920x1080 image
-with a 200 px range needs about 5); a larger one runs with --guard-mode pick, with a
+with a 200 px range needs about 3.3); a larger one runs with --guard-mode pick, with a
 warning.
 
 \b

@@ -410,7 +410,7 @@ class Evidence:
         confident: bool (H, W): valid and textured along the baseline.
         blur: the per-radius blur costs (None without complete optics or a defocused image).
         optics: float32 (d_f px, K) when complete, else None.
-        blur_agreement: `stated_blur_agreement` (NaN: not checked or too few pixels).
+        agreement: `stated_blur_agreement` (NaN: not checked or too few pixels).
         blur_used: the stated optics explain the blur (or nothing contradicts them).
     """
 

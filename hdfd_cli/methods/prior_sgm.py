@@ -7,8 +7,9 @@ mode lets the measurements decide instead, with the network as a soft prior:
 
 1. **One cost volume** over integer disparities ``d = 0 … D − 1`` (D from the network's own
    range, `guard.sgbm_range_px`): the training-free hybrid's census + blur cost
-   (`cost_volume`; the blur term only when the stated optics explain the blur,
-   the guard's blur-agreement check, `guard.stated_blur_agreement`) plus the prior
+   (`classical.census_cost`, `classical.add_image_terms`; the blur term only when the stated
+   optics explain the blur, the guard's blur-agreement check, `guard.stated_blur_agreement`)
+   plus the prior
    ``β(x) · min(|d − d_net(x)|, τ) / τ``. Where the image is textured the data terms differ
    by far more than β between hypotheses and decide; where they cannot (no texture along
    the baseline, periodic texture) the prior does. β(x) grows from β to 11 β where the census
@@ -34,7 +35,8 @@ or a span of 0.6 cost Motorcycle up to 1.5 %. A weight grown where the baseline 
 x-texture instead (gradient-based) had cost Motorcycle 15 %.
 
 Costs: the volume is (H, W, D) float32 twice (cost and aggregate): ~0.5 GiB at 960×540 with
-D = 112, ~3.5 GiB at 1920×1080 with D = 212; about 2 s at 960×540 on an idle EPYC core.
+D = 112, ~3.5 GiB at 1920×1080 with D = 212; 2.55 s at 960×540 on an idle EPYC core, 16×
+SGBM (`bench/sgm_speed.py`: the SGM 1.0 s, the cost volume 0.57 s).
 """
 
 from __future__ import annotations
@@ -124,7 +126,7 @@ def prior_weight(census: np.ndarray) -> np.ndarray:
     census cannot tell the hypotheses apart (no texture along the baseline: stripes parallel
     to it, flat walls) the network's prior weighs up to 11× more against the blur term
     and the SGM's smoothness, which otherwise carry values along the stripes."""
-    span = census.max(axis=-1) - census.min(axis=-1)
+    span = np.ptp(census, axis=-1)
     flat = 1.0 - np.minimum(span / np.float32(FLAT_SPAN), 1.0)
     return (PRIOR_WEIGHT * (1.0 + FLAT_GAIN * flat)).astype(np.float32)
 
