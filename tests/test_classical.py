@@ -199,20 +199,6 @@ def test_aggregate_matches_a_pixel_by_pixel_sgm(paths):
     np.testing.assert_allclose(aggregate(cost, left, config), expected, rtol=1e-5, atol=1e-5)
 
 
-def test_right_disparity_is_the_argmin_along_each_diagonal():
-    from hdfd_cli.methods.classical import right_disparity
-
-    rng = np.random.default_rng(6)
-    h, w, num = 70, 11, 6  # more rows than a band, D > the last columns' valid hypotheses
-    volume = rng.integers(0, 4, (h, w, num)).astype(np.float32)  # many ties: the smallest d wins
-    expected = np.zeros((h, w), np.int64)
-    for y in range(h):
-        for xr in range(w):
-            costs = [volume[y, xr + d, d] for d in range(num) if xr + d < w]
-            expected[y, xr] = int(np.argmin(costs))
-    np.testing.assert_array_equal(right_disparity(volume), expected)
-
-
 def test_blur_cost_is_added_with_its_weight_interpolated_in_radius():
     from hdfd_cli.methods import classical as C
 

@@ -34,7 +34,8 @@ def test_help_does_not_import_heavy_modules():
         "import sys\n"
         "from hdfd_cli import cli\n"
         "try:\n    cli.cli.main(['--help'], standalone_mode=False)\nexcept SystemExit: pass\n"
-        "heavy = [m for m in ('torch', 'cv2', 'numpy', 'rawpy', 'rich') if m in sys.modules]\n"
+        "names = ('torch', 'cv2', 'numpy', 'rawpy', 'rich', 'numba')\n"
+        "heavy = [m for m in names if m in sys.modules]\n"
         "print(heavy)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

@@ -1,6 +1,7 @@
 """A training-free hybrid: stereo matching cost and defocus evidence in one semi-global matching.
 
-Library layer, pure numpy + OpenCV (no torch, no files). One cost volume over integer
+Library layer: numpy, OpenCV and the compiled volume passes of `sgm_kernels` (numba); no
+torch, no files. One cost volume over integer
 disparities ``d = 0 … D − 1`` of the left view::
 
     C(x, d) = C_stereo(x, d) + λ(x) · C_blur(x, d)      (+ β·v(x)·C_prior(x, d), optional)
@@ -145,37 +146,15 @@ def grey(rgb: np.ndarray) -> np.ndarray:
     return (rgb @ np.asarray([0.2126, 0.7152, 0.0722], np.float32)).astype(np.float32)
 
 
-def census_transform(grey_img: np.ndarray, window_px: int) -> np.ndarray:
-    """Census bits of a (H, W) image: uint64 (H, W), one bit per window neighbour
-    (neighbour < centre), borders replicated."""
-    half = window_px // 2
-    padded = np.pad(grey_img, half, mode="edge")
-    h, w = grey_img.shape
-    bits = np.zeros((h, w), np.uint64)
-    for dy in range(window_px):
-        for dx in range(window_px):
-            if dy == half and dx == half:
-                continue
-            neighbour = padded[dy : dy + h, dx : dx + w]
-            bits = (bits << np.uint64(1)) | (neighbour < grey_img).astype(np.uint64)
-    return bits
-
-
 def census_cost(
     left_grey: np.ndarray, right_grey: np.ndarray, num_disp: int, window_px: int
 ) -> np.ndarray:
-    """Census Hamming cost, float32 (H, W, D) in [0, 1] (module doc)."""
-    cl = census_transform(left_grey, window_px)
-    cr = census_transform(right_grey, window_px)
-    h, w = cl.shape
-    padded = np.concatenate([np.repeat(cr[:, :1], num_disp, axis=1), cr], axis=1)
-    cost = np.empty((num_disp, h, w), np.uint8)
-    for d in range(num_disp):
-        cost[d] = np.bitwise_count(cl ^ padded[:, num_disp - d : num_disp - d + w])
-    scale = np.float32(1.0 / (window_px * window_px - 1))
-    out = np.empty((h, w, num_disp), np.float32)  # one float volume, no intermediate copies
-    np.multiply(cost.transpose(1, 2, 0), scale, out=out)
-    return out
+    """Census Hamming cost, float32 (H, W, D) in [0, 1] (module doc; compiled:
+    `sgm_kernels.census_hamming`)."""
+    from hdfd_cli.methods.sgm_kernels import census_bits, census_hamming
+
+    bits = census_bits(left_grey, window_px), census_bits(right_grey, window_px)
+    return census_hamming(*bits, num_disp, window_px * window_px - 1)
 
 
 def _box(x: np.ndarray, window_px: int) -> np.ndarray:
@@ -328,124 +307,34 @@ def sgbm_prior_cost(
 # ----------------------------------------------------------------------------- aggregation
 
 
-def _step(prev: np.ndarray, cost: np.ndarray, p1: float, p2: np.ndarray) -> np.ndarray:
-    """One SGM recursion: L = C + min(L', L'±1 + P1, min L' + P2) − min L'; last axis = d.
-
-    ``p2`` broadcasts against ``prev[..., :1]``."""
-    best = prev.min(axis=-1, keepdims=True)
-    out = np.minimum(prev, best + p2)
-    np.minimum(out[..., 1:], prev[..., :-1] + p1, out=out[..., 1:])
-    np.minimum(out[..., :-1], prev[..., 1:] + p1, out=out[..., :-1])
-    out -= best
-    out += cost
-    return out
-
-
 def _edge_p2(grey255: np.ndarray, dy: int, dx: int, config: ClassicalConfig) -> np.ndarray:
     """P2 at each pixel for the step from (y − dy, x − dx), float32 (H, W)."""
     step = np.abs(grey255 - _shifted(grey255, dy, dx))
     return np.maximum(config.p2 / (1.0 + step / config.edge_px), config.p1).astype(np.float32)
 
 
-def _rows_pass(
-    cost: np.ndarray, grey255: np.ndarray, config: ClassicalConfig, downward: bool, out: np.ndarray
-) -> None:
-    """Paths along columns and diagonals (dx ∈ {−1, 0, 1}, or 0 only for 4 paths), one
-    direction of y, accumulated into ``out`` (H, W, D)."""
-    dxs = (-1, 0, 1) if config.paths == 8 else (0,)
-    dy = 1 if downward else -1
-    p2 = np.stack([_edge_p2(grey255, dy, dx, config) for dx in dxs])[..., None]
-    rows = range(cost.shape[0]) if downward else range(cost.shape[0] - 1, -1, -1)
-    state = None
-    for y in rows:
-        if state is None:
-            state = np.broadcast_to(cost[y], (len(dxs),) + cost[y].shape).copy()
-        else:
-            prev = np.empty_like(state)
-            for k, dx in enumerate(dxs):  # the predecessor of x is x − dx in the previous row
-                if dx == 0:
-                    prev[k] = state[k]
-                elif dx == 1:
-                    prev[k, 1:], prev[k, 0] = state[k, :-1], state[k, 0]
-                else:
-                    prev[k, :-1], prev[k, -1] = state[k, 1:], state[k, -1]
-            state = _step(prev, cost[y], config.p1, p2[:, y])
-        out[y] += state.sum(axis=0)
-
-
-def _cols_pass(
-    cost: np.ndarray, grey255: np.ndarray, config: ClassicalConfig, out: np.ndarray
-) -> None:
-    """Both horizontal paths (left→right and right→left) in one loop, into ``out``."""
-    w = cost.shape[1]
-    p2 = np.stack([_edge_p2(grey255, 0, 1, config), _edge_p2(grey255, 0, -1, config)])
-    state = np.stack([cost[:, 0], cost[:, w - 1]])
-    out[:, 0] += state[0]
-    out[:, w - 1] += state[1]
-    for i in range(1, w):
-        cols = (i, w - 1 - i)
-        pair = np.stack([cost[:, cols[0]], cost[:, cols[1]]])
-        p2_pair = np.stack([p2[0][:, cols[0]], p2[1][:, cols[1]]])[..., None]
-        state = _step(state, pair, config.p1, p2_pair)
-        out[:, cols[0]] += state[0]
-        out[:, cols[1]] += state[1]
-
-
 def aggregate(cost: np.ndarray, left_rgb: np.ndarray, config: ClassicalConfig) -> np.ndarray:
-    """SGM aggregation of a float32 (H, W, D) cost over 4 or 8 paths; same shape."""
+    """SGM aggregation of a float32 (H, W, D) cost over 4 or 8 paths; same shape.
+
+    Each path's recursion ``L(x, d) = C(x, d) + min(L(x − r, d), L(x − r, d ± 1) + P1,
+    min L(x − r) + P2) − min L(x − r)`` starts at the image border with ``L = C``; P2 is
+    lowered across intensity edges (`_edge_p2`). Compiled: `sgm_kernels.aggregate_paths`."""
+    from hdfd_cli.methods.sgm_kernels import aggregate_paths
+
     grey255 = grey(left_rgb) * np.float32(255.0)
-    total = np.zeros_like(cost)
-    _cols_pass(cost, grey255, config, total)
-    _rows_pass(cost, grey255, config, True, total)
-    _rows_pass(cost, grey255, config, False, total)
-    return total
+    dxs = (-1, 0, 1) if config.paths == 8 else (0,)
+    return aggregate_paths(
+        cost,
+        _edge_p2(grey255, 0, 1, config),
+        _edge_p2(grey255, 0, -1, config),
+        np.stack([_edge_p2(grey255, 1, dx, config) for dx in dxs]),
+        np.stack([_edge_p2(grey255, -1, dx, config) for dx in dxs]),
+        np.asarray(dxs, np.int64),
+        config.p1,
+    )
 
 
 # ----------------------------------------------------------------------------- selection
-
-
-def subpixel_wta(volume: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Winner-take-all with parabola refinement: (disparity px float32, integer winner)."""
-    best = volume.argmin(axis=-1)
-    d = volume.shape[-1]
-    inner = np.clip(best, 1, d - 2)
-    take = lambda k: np.take_along_axis(volume, k[..., None], axis=-1)[..., 0]  # noqa: E731
-    c0, cm, cp = take(inner), take(inner - 1), take(inner + 1)
-    denom = cm - 2 * c0 + cp
-    offset = np.where(denom > 1e-9, (cm - cp) / (2 * np.maximum(denom, 1e-9)), 0.0)
-    offset = np.where((best == inner), np.clip(offset, -0.5, 0.5), 0.0)
-    return (best + offset).astype(np.float32), best
-
-
-def unique_mask(volume: np.ndarray, best: np.ndarray, margin: float) -> np.ndarray:
-    """Second best outside ±1 px of the winner at least (1 + margin) × the best cost."""
-    lowest = np.take_along_axis(volume, best[..., None], axis=-1)[..., 0]
-    near = np.clip(best[..., None] + np.arange(-1, 2), 0, volume.shape[-1] - 1)
-    kept = np.take_along_axis(volume, near, axis=-1)
-    np.put_along_axis(volume, near, np.inf, axis=-1)  # in place, restored below
-    second = volume.min(axis=-1)
-    np.put_along_axis(volume, near, kept, axis=-1)
-    return second >= lowest * (1.0 + margin)
-
-
-def right_disparity(volume: np.ndarray) -> np.ndarray:
-    """Integer disparity of the right view from the left volume: argmin_d S(x_r + d, d),
-    int64 (H, W); hypotheses past the right edge are left out (the smallest d wins a tie).
-
-    A band of rows at a time is copied beside D columns of +inf, whose diagonal
-    (x_r, d) → (x_r + d, d) is then a strided view: one argmin, no loop over d."""
-    from numpy.lib.stride_tricks import as_strided
-
-    h, w, num = volume.shape
-    out = np.empty((h, w), np.int64)
-    band = np.full((min(_ROWS_PER_BAND, h), w + num, num), np.inf, np.float32)
-    s_row, s_col, s_d = band.strides
-    for y0 in range(0, h, _ROWS_PER_BAND):
-        rows = min(_ROWS_PER_BAND, h - y0)
-        band[:rows, :w] = volume[y0 : y0 + rows]
-        diagonal = as_strided(band, shape=(rows, w, num), strides=(s_row, s_col, s_col + s_d))
-        out[y0 : y0 + rows] = diagonal.argmin(axis=-1)
-    return out
 
 
 def left_right_consistent(
@@ -504,11 +393,11 @@ def match(
 ) -> tuple[np.ndarray, np.ndarray]:
     """SGM over a float32 (H, W, D) cost, then sub-pixel winner-take-all and the checks:
     (disparity px float32 (H, W), reliable bool (H, W): unique and left-right consistent)."""
+    from hdfd_cli.methods.sgm_kernels import select
+
     volume = aggregate(cost, left_rgb, config)
-    disparity_px, best = subpixel_wta(volume)
-    reliable = unique_mask(volume, best, config.uniqueness)
-    reliable &= left_right_consistent(disparity_px, right_disparity(volume))
-    return disparity_px, reliable
+    disparity_px, _, unique, right = select(volume, config.uniqueness)
+    return disparity_px, unique & left_right_consistent(disparity_px, right)
 
 
 def classical_disparity(

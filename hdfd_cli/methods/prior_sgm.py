@@ -62,7 +62,6 @@ FLAT_GAIN = 10.0  # β grows to β·(1 + FLAT_GAIN) where the census cost is fla
 FLAT_SPAN = 0.3  # ... i.e. where its range over the hypotheses is 0 (none from FLAT_SPAN up)
 CONFLICT_PX = 3.0  # result and network this far apart: the evidence decides the pixel
 CONFLICT_MARGIN = 0.1  # the network's evidence must be better by this to win a conflict
-_ROWS_PER_CHUNK = 64
 
 
 @dataclass(frozen=True)
@@ -110,14 +109,13 @@ def add_prior(
     tau_px: float = PRIOR_TAU_PX,
 ) -> None:
     """Add ``weight · min(|d − network_px|, tau) / tau`` to a float32 (H, W, D) cost over
-    d = 0 … D − 1, in place, a band of rows at a time (no second volume in memory);
-    ``weight`` a number or float32 (H, W) per pixel."""
-    d = np.arange(cost.shape[-1], dtype=np.float32)
-    scale = np.broadcast_to(np.asarray(weight, np.float32) / np.float32(tau_px), cost.shape[:2])
-    for y0 in range(0, cost.shape[0], _ROWS_PER_CHUNK):
-        rows = slice(y0, y0 + _ROWS_PER_CHUNK)
-        gap = np.minimum(np.abs(d[None, None, :] - network_px[rows, :, None]), np.float32(tau_px))
-        cost[rows] += scale[rows, :, None] * gap
+    d = 0 … D − 1, in place (no second volume in memory);
+    ``weight`` a number or float32 (H, W) per pixel (compiled:
+    `sgm_kernels.add_truncated_prior`)."""
+    from hdfd_cli.methods.sgm_kernels import add_truncated_prior
+
+    scale = np.asarray(weight, np.float32) / np.float32(tau_px)
+    add_truncated_prior(cost, network_px, np.broadcast_to(scale, cost.shape[:2]), tau_px)
 
 
 def prior_weight(census: np.ndarray) -> np.ndarray:
@@ -126,7 +124,9 @@ def prior_weight(census: np.ndarray) -> np.ndarray:
     census cannot tell the hypotheses apart (no texture along the baseline: stripes parallel
     to it, flat walls) the network's prior weighs up to 11× more against the blur term
     and the SGM's smoothness, which otherwise carry values along the stripes."""
-    span = np.ptp(census, axis=-1)
+    from hdfd_cli.methods.sgm_kernels import value_range
+
+    span = value_range(census)
     flat = 1.0 - np.minimum(span / np.float32(FLAT_SPAN), 1.0)
     return (PRIOR_WEIGHT * (1.0 + FLAT_GAIN * flat)).astype(np.float32)
 

@@ -65,6 +65,7 @@ import os
 import re
 import shutil
 import sys
+import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -344,16 +345,22 @@ def _results(source, todo, out_dir, config) -> Iterator[str]:
                 fut.cancel()
             if isinstance(err, KeyboardInterrupt | Terminated):
                 _stop_workers(pool)  # no sample finishes after the lock is released
+                remove_orphans(out_dir)  # what they were writing (the lock is still ours)
             raise
 
 
-def _stop_workers(pool: concurrent.futures.ProcessPoolExecutor) -> None:
-    """SIGTERM the pool's workers (interrupted run): their half-written temporaries are the
-    next run's orphans; the pool then finds them gone and shuts down at once."""
-    processes = getattr(pool, "_processes", None) or {}
-    for process in list(processes.values()):
+def _stop_workers(pool: concurrent.futures.ProcessPoolExecutor, wait_s: float = 10.0) -> None:
+    """SIGTERM the pool's workers (interrupted run) and wait up to ``wait_s`` for them to
+    exit, so that nothing writes after this returns; the pool then finds them gone and
+    shuts down at once. Their half-written temporaries are left for the caller."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    for process in processes:
         with contextlib.suppress(OSError, AttributeError):
             process.terminate()
+    deadline = time.monotonic() + wait_s
+    for process in processes:
+        with contextlib.suppress(OSError, AttributeError, AssertionError):
+            process.join(max(deadline - time.monotonic(), 0.0))
 
 
 def _init_worker(parent_pid: int | None = None) -> None:

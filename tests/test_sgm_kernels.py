@@ -1,0 +1,117 @@
+"""The compiled volume passes (`hdfd_cli.methods.sgm_kernels`) against plain references.
+
+The SGM recursion itself is checked pixel by pixel in test_classical; here: the census,
+the range and prior passes, the selection (winner, sub-pixel, uniqueness, the right view's
+winners, with ties) and that the thread count does not change a bit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hdfd_cli.methods import sgm_kernels
+
+
+def _census_reference(image: np.ndarray, window_px: int) -> np.ndarray:
+    half = window_px // 2
+    h, w = image.shape
+    out = np.zeros((h, w), np.uint64)
+    for y in range(h):
+        for x in range(w):
+            bits = 0
+            for dy in range(-half, half + 1):
+                for dx in range(-half, half + 1):
+                    if dy == dx == 0:
+                        continue
+                    yy, xx = min(max(y + dy, 0), h - 1), min(max(x + dx, 0), w - 1)
+                    bits = (bits << 1) | int(image[yy, xx] < image[y, x])
+            out[y, x] = bits
+    return out
+
+
+@pytest.mark.parametrize("window_px", [3, 5, 7])
+def test_census_bits_and_hamming_cost_match_a_pixel_loop(window_px):
+    rng = np.random.default_rng(1)
+    left = rng.integers(0, 6, (7, 12)).astype(np.float32)  # ties: equal is not darker
+    right = rng.integers(0, 6, (7, 12)).astype(np.float32)
+    bits_l = sgm_kernels.census_bits(left, window_px)
+    bits_r = sgm_kernels.census_bits(right, window_px)
+    np.testing.assert_array_equal(bits_l, _census_reference(left, window_px))
+    count = window_px * window_px - 1
+    cost = sgm_kernels.census_hamming(bits_l, bits_r, 5, count)
+    for y, x, d in np.ndindex(cost.shape):
+        source = bits_r[y, max(x - d, 0)]
+        expected = np.float32(bin(int(bits_l[y, x] ^ source)).count("1")) * np.float32(1 / count)
+        assert cost[y, x, d] == expected
+
+
+def test_value_range_and_truncated_prior():
+    rng = np.random.default_rng(2)
+    volume = rng.random((5, 6, 9), dtype=np.float32)
+    np.testing.assert_array_equal(sgm_kernels.value_range(volume), np.ptp(volume, axis=-1))
+    centre = rng.uniform(0, 8, (5, 6)).astype(np.float32)
+    scale = rng.random((5, 6), dtype=np.float32)
+    gap = np.minimum(np.abs(np.arange(9, dtype=np.float32) - centre[..., None]), np.float32(3))
+    expected = volume + scale[..., None] * gap
+    sgm_kernels.add_truncated_prior(volume, centre, scale, 3.0)
+    np.testing.assert_array_equal(volume, expected)
+    with pytest.raises(ValueError, match="C-contiguous float32"):
+        sgm_kernels.add_truncated_prior(volume[:, ::2], centre[:, ::2], scale[:, ::2], 3.0)
+
+
+def _select_reference(volume: np.ndarray, margin: float):
+    h, w, num = volume.shape
+    disparity = np.zeros((h, w), np.float32)
+    winner = np.zeros((h, w), np.int64)
+    unique = np.zeros((h, w), bool)
+    right = np.zeros((h, w), np.int64)
+    for y, x in np.ndindex(h, w):
+        cell = volume[y, x]
+        best = int(np.argmin(cell))  # the first of a tie
+        offset = 0.0
+        if 0 < best < num - 1:
+            cm, c0, cp = (float(v) for v in cell[best - 1 : best + 2])
+            denom = cm - 2 * c0 + cp
+            if denom > 1e-9:
+                offset = float(np.clip((cm - cp) / (2 * denom), -0.5, 0.5))
+        winner[y, x], disparity[y, x] = best, best + offset
+        others = [cell[d] for d in range(num) if abs(d - best) > 1]
+        unique[y, x] = not others or min(others) >= cell[best] * (1 + margin)
+        right[y, x] = int(np.argmin([volume[y, x + d, d] for d in range(num) if x + d < w]))
+    return disparity, winner, unique, right
+
+
+def test_select_matches_a_pixel_loop_with_ties():
+    rng = np.random.default_rng(3)
+    volume = rng.integers(0, 5, (9, 13, 7)).astype(np.float32)  # many ties
+    volume[0, 0] = 1.0  # every hypothesis equal: winner 0, not unique
+    volume[1] += rng.random((13, 7), dtype=np.float32)  # smooth rows: sub-pixel offsets
+    disparity, winner, unique, right = sgm_kernels.select(volume, 0.02)
+    expected = _select_reference(volume, 0.02)
+    np.testing.assert_allclose(disparity, expected[0], atol=1e-6)
+    for got, want in zip((winner, unique, right), expected[1:]):
+        np.testing.assert_array_equal(got, want)
+    assert winner[0, 0] == 0 and not unique[0, 0]
+
+
+def test_kernels_give_the_same_bits_on_one_thread_and_on_all():
+    import numba
+
+    from hdfd_cli.methods.classical import ClassicalConfig, aggregate
+
+    rng = np.random.default_rng(4)
+    cost = rng.random((40, 57, 11), dtype=np.float32)
+    left = rng.random((40, 57, 3), dtype=np.float32)
+    config = ClassicalConfig()
+    before = numba.get_num_threads()
+    try:
+        sgm_kernels.set_threads(1)
+        one = aggregate(cost, left, config), sgm_kernels.select(cost, 0.02)
+        sgm_kernels.set_threads(numba.config.NUMBA_NUM_THREADS)
+        every = aggregate(cost, left, config), sgm_kernels.select(cost, 0.02)
+    finally:
+        numba.set_num_threads(before)
+    np.testing.assert_array_equal(one[0], every[0])
+    for a, b in zip(one[1], every[1]):
+        np.testing.assert_array_equal(a, b)
