@@ -35,8 +35,10 @@ or a span of 0.6 cost Motorcycle up to 1.5 %. A weight grown where the baseline 
 x-texture instead (gradient-based) had cost Motorcycle 15 %.
 
 Costs: the volume is (H, W, D) float32 twice (cost and aggregate): ~0.5 GiB at 960×540 with
-D = 112, ~3.5 GiB at 1920×1080 with D = 212; 2.55 s at 960×540 on an idle EPYC core, 16×
-SGBM (`bench/sgm_speed.py`: the SGM 1.0 s, the cost volume 0.57 s).
+D = 112, ~3.5 GiB at 1920×1080 with D = 212. Time at 960×540 on one EPYC core (the volume
+passes compiled, `sgm_kernels`): 1.35 s, 9× SGBM's 0.15 s (`bench/sgm_speed.py`: the cost
+volume 0.42 s, of it the blur term 0.3 s; the SGM 0.25 s; the evidence 0.2 s, SGBM in it;
+the selection 0.11 s); on two cores 0.86 s.
 """
 
 from __future__ import annotations

@@ -1,12 +1,13 @@
 """Compiled kernels of the semi-global matching (numba): the passes over (H, W, D) volumes.
 
 `classical` and `prior_sgm` spend their time in passes over a float32 cost volume of H × W
-pixels and D integer disparity hypotheses (d innermost). In numpy each pass is several
-whole-volume temporaries (the SGM recursion alone was 40 % of the sgm guard's 2.55 s at
-960×540); here each is one loop nest that keeps a pixel's D values in cache. Every kernel
-computes exactly what the numpy formulation in its docstring computes, in float32 and in the
-same order of operations, so outputs are bit-identical to it (the tests check each against
-a numpy or pixel-by-pixel reference).
+pixels and D integer disparity hypotheses (d innermost). In numpy each pass was several
+whole-volume temporaries (the SGM recursion alone 1.4 s of the sgm guard's 2.5 s at
+960×540); here each is one loop nest that keeps a pixel's D values in cache (the SGM 0.25 s,
+`bench/sgm_speed.py`). Every kernel computes exactly what the numpy formulation in its
+docstring computes, in float32 and in the same order of operations, so outputs are
+bit-identical to it (the tests check each against a pixel-by-pixel reference; the guard's
+maps on the validation sets are unchanged bit for bit).
 
 Threads: the kernels run on `numba`'s thread pool, rows or pixels split between threads;
 results do not depend on the thread count (no reductions across threads). The pool has
@@ -14,8 +15,9 @@ results do not depend on the thread count (no reductions across threads). The po
 set (as for torch), it is followed at import. `set_threads` changes it at run time.
 
 Compiled on first use and cached on disk (``cache=True``: next to this module when it is
-writable, else numba's user cache directory; ``NUMBA_CACHE_DIR`` overrides), so a fresh
-process pays the compilation once per installation, not once per run.
+writable, else numba's user cache directory; ``NUMBA_CACHE_DIR`` overrides), so the
+compilation (about 15 s on a 2-core EPYC) is paid once per installation; a fresh process
+then loads the kernels in about 0.6 s.
 """
 
 from __future__ import annotations
