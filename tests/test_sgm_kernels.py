@@ -115,3 +115,63 @@ def test_kernels_give_the_same_bits_on_one_thread_and_on_all():
     np.testing.assert_array_equal(one[0], every[0])
     for a, b in zip(one[1], every[1]):
         np.testing.assert_array_equal(a, b)
+
+
+_NETWORK_AFTER_THE_KERNELS = """
+import hashlib, sys
+import numpy as np
+if sys.argv[1] == "kernels-first":
+    from hdfd_cli.methods import sgm_kernels
+    p2 = np.full((16, 24), 0.4, np.float32)
+    steps = np.stack([p2] * 3)
+    cost = np.ones((16, 24, 8), np.float32)
+    sgm_kernels.aggregate_paths(cost, p2, p2, steps, steps, np.array([-1, 0, 1]), 0.05)
+from hdfd_cli.methods.model import resolve_model
+rng = np.random.default_rng(0)
+left = rng.random((128, 256, 3), dtype=np.float32)
+images = {"left": left, "right": np.roll(left, -6, axis=1), "defocus": left}
+out = resolve_model("hybrid", precision="bf16", guard=False).predict(images)
+print(hashlib.sha256(out.tobytes()).hexdigest())
+"""
+
+
+def test_the_kernels_thread_pool_leaves_the_network_unchanged():
+    """numba's OpenMP pool, sized one per core, made torch run on two threads under
+    OMP_NUM_THREADS=1 once it started (its bf16 outputs then differed, module doc): the
+    network gives the same bits with or without the kernels having run first."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_")}
+    env["OMP_NUM_THREADS"] = "1"
+
+    def digest(order: str) -> str:
+        command = [sys.executable, "-c", _NETWORK_AFTER_THE_KERNELS, order]
+        out = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
+        return out.stdout.split()[-1]
+
+    assert digest("kernels-first") == digest("network-alone")
+
+
+_THREADS_AFTER_A_LAUNCH = """
+import numpy as np, torch
+torch.set_num_threads(1)
+from hdfd_cli.methods import sgm_kernels
+p2 = np.full((16, 24), 0.4, np.float32)
+steps = np.stack([p2] * 3)
+sgm_kernels.aggregate_paths(np.ones((16, 24, 8), np.float32), p2, p2, steps, steps,
+                            np.array([-1, 0, 1]), 0.05)
+print(torch.get_num_threads())
+"""
+
+
+def test_a_launch_keeps_the_thread_count_torch_was_given():
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "OMP_"))}
+    command = [sys.executable, "-c", _THREADS_AFTER_A_LAUNCH]
+    out = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split()[-1] == "1", out.stdout + out.stderr

@@ -10,9 +10,16 @@ bit-identical to it (the tests check each against a pixel-by-pixel reference; th
 maps on the validation sets are unchanged bit for bit).
 
 Threads: the kernels run on `numba`'s thread pool, rows or pixels split between threads;
-results do not depend on the thread count (no reductions across threads). The pool has
-``NUMBA_NUM_THREADS`` threads, by default one per core; where only ``OMP_NUM_THREADS`` is
-set (as for torch), it is followed at import. `set_threads` changes it at run time.
+results do not depend on the thread count (no reductions across threads). The pool is as
+large as torch's: ``NUMBA_NUM_THREADS`` when set, else torch's thread count when torch is
+loaded, else ``OMP_NUM_THREADS``, else one per core (`_match_torch_threads`, at import,
+unless numba was imported before).
+numba's OpenMP pool sets the OpenMP thread count it shares with torch to its own size when
+it starts: a pool of one per core had made torch run on two threads under
+``OMP_NUM_THREADS=1``, and torch's bf16 outputs depend on its thread count (up to 0.1 px of
+the default model's disparity on the README's triplets) — a network's output must not
+depend on whether a guard ran before it. One launch at a time (`_LAUNCH`: numba's own
+``workqueue`` pool, used where no OpenMP is found, cannot serve two threads at once).
 
 Compiled on first use and cached on disk (``cache=True``: next to this module when it is
 writable, else numba's user cache directory; ``NUMBA_CACHE_DIR`` overrides), so the
@@ -23,13 +30,35 @@ then loads the kernels in about 0.6 s.
 from __future__ import annotations
 
 import os
+import sys
+import threading
 from typing import Literal
 
-import numba
 import numpy as np
-from llvmlite import ir  # type: ignore[import-untyped]  # llvmlite ships no stubs
-from numba import prange, types
-from numba.extending import intrinsic
+
+
+def _match_torch_threads() -> None:
+    """Size numba's pool as torch's threads (module doc): ``NUMBA_NUM_THREADS`` into the
+    environment before numba is imported (it sizes the pool from it once)."""
+    if "NUMBA_NUM_THREADS" in os.environ or "numba" in sys.modules:
+        return
+    count = os.environ.get("OMP_NUM_THREADS", "")
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        count = str(torch.get_num_threads())
+    if count.isdigit() and int(count) > 0:
+        os.environ["NUMBA_NUM_THREADS"] = count
+
+
+_match_torch_threads()
+
+import numba  # noqa: E402  # after the pool's size is in the environment
+from llvmlite import ir  # type: ignore[import-untyped]  # noqa: E402  # llvmlite ships no stubs
+from numba import prange, types  # noqa: E402
+from numba.extending import intrinsic  # noqa: E402
+
+_LAUNCH = threading.Lock()
+"""Held while a parallel kernel runs (module doc: one launch at a time)."""
 
 
 def _kernel(
@@ -45,13 +74,6 @@ def _kernel(
         inline=inline,
         fastmath={"nnan", "nsz"} if minmax else False,
     )
-
-
-def _threads_from_environment() -> None:
-    """Follow ``OMP_NUM_THREADS`` (torch's and OpenCV's setting) unless numba has its own."""
-    count = os.environ.get("OMP_NUM_THREADS", "")
-    if "NUMBA_NUM_THREADS" not in os.environ and count.isdigit() and int(count) > 0:
-        set_threads(int(count))
 
 
 def set_threads(count: int) -> None:
@@ -231,10 +253,11 @@ def aggregate_paths(
     cost = np.ascontiguousarray(cost, np.float32)
     total = np.empty_like(cost)
     p1_32 = np.float32(p1)
-    _horizontal(cost, _f32(p2_from_left), _f32(p2_from_right), p1_32, total)
     steps = np.ascontiguousarray(dxs, np.int64)
-    _vertical(cost, _f32(p2_down), steps, True, p1_32, total)
-    _vertical(cost, _f32(p2_up), steps, False, p1_32, total)
+    with _LAUNCH:
+        _horizontal(cost, _f32(p2_from_left), _f32(p2_from_right), p1_32, total)
+        _vertical(cost, _f32(p2_down), steps, True, p1_32, total)
+        _vertical(cost, _f32(p2_up), steps, False, p1_32, total)
     return total
 
 
@@ -308,7 +331,8 @@ def census_hamming(left_bits: np.ndarray, right_bits: np.ndarray, num_disp: int,
     out = np.empty((h, w, num_disp), np.float32)
     left = np.ascontiguousarray(left_bits, np.uint64)
     right = np.ascontiguousarray(right_bits, np.uint64)
-    _census_cost(left, right, int(num_disp), np.float32(1.0 / bits), out)
+    with _LAUNCH:
+        _census_cost(left, right, int(num_disp), np.float32(1.0 / bits), out)
     return out
 
 
@@ -448,8 +472,6 @@ def select(
     best = np.empty((h, w), np.int64)
     unique = np.empty((h, w), np.bool_)
     right = np.empty((h, w), np.int64)
-    _select(volume, np.float32(1.0 + margin), disparity, best, unique, right)
+    with _LAUNCH:
+        _select(volume, np.float32(1.0 + margin), disparity, best, unique, right)
     return disparity, best, unique, right
-
-
-_threads_from_environment()
