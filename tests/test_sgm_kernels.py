@@ -175,3 +175,24 @@ def test_a_launch_keeps_the_thread_count_torch_was_given():
     command = [sys.executable, "-c", _THREADS_AFTER_A_LAUNCH]
     out = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
     assert out.stdout.split()[-1] == "1", out.stdout + out.stderr
+
+
+def test_kernels_compile_where_no_cache_folder_is_writable(monkeypatch):
+    """numba refuses ``cache=True`` where it finds no writable cache folder (a read-only
+    install, no home): the kernels then compile in each process instead of failing."""
+    import numba
+
+    real = numba.njit
+
+    def njit(**options):
+        if options.get("cache"):
+            raise RuntimeError("cannot cache function 'f': no locator available for file 'f.py'")
+        return real(**options)
+
+    monkeypatch.setattr(sgm_kernels.numba, "njit", njit)
+
+    @sgm_kernels._kernel()
+    def add_one(x):
+        return x + 1
+
+    assert add_one(1.5) == 2.5

@@ -64,16 +64,24 @@ _LAUNCH = threading.Lock()
 def _kernel(
     *, parallel: bool = False, inline: Literal["never", "always"] = "never", minmax: bool = False
 ):
-    """``numba.njit``, cached on disk; ``minmax``: no NaN, no signed zeros, so that min/max
-    compile to vector min/max (exact on these costs: finite and ≥ 0)."""
-    return numba.njit(
-        cache=True,
-        nogil=True,
-        error_model="numpy",
-        parallel=parallel,
-        inline=inline,
-        fastmath={"nnan", "nsz"} if minmax else False,
-    )
+    """``numba.njit``, cached on disk where some cache folder is writable (else compiled in
+    each process); ``minmax``: no NaN, no signed zeros, so that min/max compile to vector
+    min/max (exact on these costs: finite and ≥ 0)."""
+    options = {
+        "nogil": True,
+        "error_model": "numpy",
+        "parallel": parallel,
+        "inline": inline,
+        "fastmath": {"nnan", "nsz"} if minmax else False,
+    }
+
+    def compiled(function):
+        try:
+            return numba.njit(cache=True, **options)(function)
+        except RuntimeError:  # "cannot cache function …: no locator available"
+            return numba.njit(cache=False, **options)(function)
+
+    return compiled
 
 
 def set_threads(count: int) -> None:
