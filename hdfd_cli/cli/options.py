@@ -44,7 +44,7 @@ def guard_option(func):
         show_default=True,
         help="How the guard combines network and measurements: sgm (one semi-global matching "
         "of the stereo and blur costs with the network as a soft prior) or pick (per pixel, "
-        "SGBM's map or the network's: 5x faster, less accurate on real photographs and "
+        "SGBM's map or the network's: about 1.5x faster, less accurate on real photographs and "
         "large scenes).",
     )(func)
     return click.option(
