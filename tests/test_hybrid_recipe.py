@@ -61,3 +61,29 @@ def test_stage_two_starts_the_hint_layout_from_stage_one(tmp_path):
     assert "--model-option stereo_hint=false" in stage1 and "--init-from" not in stage1
     assert f"--init-from {tmp_path}/runs/hybrid-stage1/last.pt" in stage2
     assert "stereo_hint" not in stage2 and f"--out {tmp_path}/runs/hybrid " in stage2
+
+
+def test_saving_a_finished_run_again_adds_no_slice(tmp_path, monkeypatch):
+    """The training loop saves after every slice; once the run has reached its last step,
+    the saves that follow must not append empty slices to progress.json."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location("save_state", HYBRID / "save_state.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    run, state = tmp_path / "run", tmp_path / "state"
+    run.mkdir()
+    (run / "last.pt").write_bytes(b"weights")
+    (run / "config.json").write_text(json.dumps({"train": {"log_every": 10, "batch_size": 4}}))
+    record = {"kind": "step", "step": 10, "patches_per_s": 4.0}
+    (run / "metrics.jsonl").write_text(json.dumps(record) + "\n")
+    monkeypatch.setattr(module, "checkpoint_step", lambda path: 10)
+    monkeypatch.setattr(sys, "argv", ["save_state.py", "--run", str(run), "--state", str(state)])
+    for _ in range(3):
+        module.main()
+    progress = json.loads((state / "progress.json").read_text())
+    assert progress["steps"] == 10
+    assert [(s["from_step"], s["to_step"]) for s in progress["slices"]] == [(0, 10)]
+    assert progress["hours"] == round(10 * 4 / 4.0 / 3600, 3)

@@ -71,6 +71,10 @@ def main() -> None:
         else {"steps": 0, "hours": 0.0, "slices": []}
     )
     step = checkpoint_step(args.run / "last.pt")
+    if step == progress["steps"] and (args.state / "last.pt").is_file():
+        # nothing trained since the last save (a finished run resumed): no empty slice
+        print(f"{args.state}: step {step}, already saved")
+        return
     hours = slice_hours(args.run, progress["steps"], step)
     for name in ("last.pt", "config.json"):
         with atomic_path(args.state / name) as tmp:
