@@ -19,7 +19,7 @@ best of ``--repeats`` calls after a warm-up, the best over the rounds reported:
   runs), the reference of the ratios.
 
 ``--threads`` (default 1) is given to torch, OpenCV and numba (``NUMBA_NUM_THREADS``) alike;
-OpenCV's SGBM runs on one thread whatever it is.
+OpenCV's SGBM uses them too (0.15 s on one, 0.09–0.12 s on two at 960×540 on the 2-core EPYC).
 
     PYTHONPATH=. .venv/bin/python bench/sgm_speed.py
     PYTHONPATH=. .venv/bin/python bench/sgm_speed.py --baseline ../old-checkout --rounds 3

@@ -1,8 +1,8 @@
 """A training-free hybrid: stereo matching cost and defocus evidence in one semi-global matching.
 
 Library layer: numpy, OpenCV and the compiled volume passes of `sgm_kernels` (numba); no
-torch, no files. One cost volume over integer
-disparities ``d = 0 … D − 1`` of the left view::
+torch, no files. One cost volume over integer disparities ``d = 0 … D − 1`` of the left
+view::
 
     C(x, d) = C_stereo(x, d) + λ(x) · C_blur(x, d)      (+ β·v(x)·C_prior(x, d), optional)
 

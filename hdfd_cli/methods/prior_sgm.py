@@ -9,12 +9,12 @@ mode lets the measurements decide instead, with the network as a soft prior:
    range, `guard.sgbm_range_px`): the training-free hybrid's census + blur cost
    (`classical.census_cost`, `classical.add_image_terms`; the blur term only when the stated
    optics explain the blur, the guard's blur-agreement check, `guard.stated_blur_agreement`)
-   plus the prior
-   ``β(x) · min(|d − d_net(x)|, τ) / τ``. Where the image is textured the data terms differ
-   by far more than β between hypotheses and decide; where they cannot (no texture along
-   the baseline, periodic texture) the prior does. β(x) grows from β to 11 β where the census
-   cost is flat over the hypotheses (`prior_weight`): there the blur term and the SGM's
-   smoothness would otherwise carry values along stripes parallel to the baseline.
+   plus the prior ``β(x) · min(|d − d_net(x)|, τ) / τ``. Where the image is textured the
+   data terms differ by far more than β between hypotheses and decide; where they cannot
+   (no texture along the baseline, periodic texture) the prior does. β(x) grows from β to
+   11 β where the census cost is flat over the hypotheses (`prior_weight`): there the blur
+   term and the SGM's smoothness would otherwise carry values along stripes parallel to
+   the baseline.
 2. **SGM** along 8 paths, winner-take-all with sub-pixel refinement, uniqueness and a
    left-right check (all from `classical`). Pixels that fail the checks (occlusions,
    mostly) get the **background rule** (the smaller of the nearest reliable disparities
@@ -111,9 +111,8 @@ def add_prior(
     tau_px: float = PRIOR_TAU_PX,
 ) -> None:
     """Add ``weight · min(|d − network_px|, tau) / tau`` to a float32 (H, W, D) cost over
-    d = 0 … D − 1, in place (no second volume in memory);
-    ``weight`` a number or float32 (H, W) per pixel (compiled:
-    `sgm_kernels.add_truncated_prior`)."""
+    d = 0 … D − 1, in place (no second volume in memory); ``weight`` a number or float32
+    (H, W) per pixel (compiled: `sgm_kernels.add_truncated_prior`)."""
     from hdfd_cli.methods.sgm_kernels import add_truncated_prior
 
     scale = np.asarray(weight, np.float32) / np.float32(tau_px)

@@ -99,10 +99,7 @@ def _min_nonnegative(values):  # pragma: no cover - compiled
     as their int32 bit patterns, which order non-negative floats as their values do (a
     reduction LLVM vectorises; the float one it leaves scalar, 4× slower)."""
     bits = values.view(np.int32)
-    best = bits[0]
-    for d in range(1, bits.shape[0]):
-        best = min(best, bits[d])
-    return _as_float32(best)
+    return _as_float32(_min_bits(bits, 1, bits.shape[0], bits[0]))
 
 
 @intrinsic
